@@ -1,0 +1,82 @@
+"""The occupancy-grid encoding shared by the world, the networks and the wire.
+
+Conventions follow the authors' simulation (``../shared/reference/README.md``): the grid is
+(1, 60, 60) uint8; cell (r, c) is the finger at world (r * step, c * step), so the first axis is
+world x and the second world y.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+GRID_SIZE = 60
+GRID_SHAPE = (1, GRID_SIZE, GRID_SIZE)
+
+# Pixel values of the encoding.
+UNEXPLORED = 127
+FREE = 0
+CONTACT = 255
+CURRENT = 63  # the finger's cell; the explorer sees it, the discriminator sees FREE instead
+ENCODING_VALUES = (FREE, CURRENT, UNEXPLORED, CONTACT)
+
+# Moves, as (d_row, d_col): 0 up = r-1, 1 right = c+1, 2 down = r+1, 3 left = c-1.
+UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
+NUM_MOVES = 4
+MOVE_DELTAS = np.array([(-1, 0), (0, 1), (1, 0), (0, -1)], dtype=np.int64)
+
+
+def next_cell(row: int, col: int, move: int, size: int = GRID_SIZE) -> tuple[int, int]:
+    """The cell a move leads to; a move off the grid leaves the finger where it is."""
+    d_row, d_col = MOVE_DELTAS[move]
+    new_row, new_col = row + int(d_row), col + int(d_col)
+    if 0 <= new_row < size and 0 <= new_col < size:
+        return new_row, new_col
+    return row, col
+
+
+def strip_marker(grids: np.ndarray) -> np.ndarray:
+    """The discriminator's view: a copy with the current-position marker replaced by FREE."""
+    out = np.array(grids, dtype=np.uint8, copy=True)
+    out[out == CURRENT] = FREE
+    return out
+
+
+def marker_position(grid: np.ndarray) -> tuple[int, int] | None:
+    """(row, col) of the current-position marker in one grid, or None if absent."""
+    hits = np.argwhere(np.asarray(grid).reshape(GRID_SIZE, GRID_SIZE) == CURRENT)
+    if len(hits) == 0:
+        return None
+    return int(hits[0][0]), int(hits[0][1])
+
+
+class GridFormatError(ValueError):
+    """An array is not a grid, or a batch of grids, in our encoding."""
+
+
+def as_grid_batch(array: np.ndarray, allow_marker: bool = True) -> np.ndarray:
+    """Validate `array` and return it as an (N, 1, 60, 60) uint8 batch.
+
+    Accepts (60, 60), (1, 60, 60) and (N, 1, 60, 60). Raises GridFormatError naming what is
+    wrong: the shape, the dtype, or values outside the encoding.
+    """
+    array = np.asarray(array)
+    if array.dtype != np.uint8:
+        raise GridFormatError(f"grids must be uint8, got {array.dtype}")
+    if array.shape == (GRID_SIZE, GRID_SIZE):
+        batch = array.reshape(1, *GRID_SHAPE)
+    elif array.shape == GRID_SHAPE:
+        batch = array.reshape(1, *GRID_SHAPE)
+    elif array.ndim == 4 and array.shape[1:] == GRID_SHAPE:
+        batch = array
+    else:
+        raise GridFormatError(
+            f"grid array must have shape (60, 60), (1, 60, 60) or (N, 1, 60, 60); got {array.shape}"
+        )
+    allowed = ENCODING_VALUES if allow_marker else (FREE, UNEXPLORED, CONTACT)
+    bad = ~np.isin(batch, allowed)
+    if bad.any():
+        values = sorted(int(v) for v in np.unique(batch[bad])[:8])
+        raise GridFormatError(
+            f"grid values must be in {sorted(allowed)} (free, marker, unexplored, contact); found {values}"
+        )
+    return batch
