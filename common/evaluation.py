@@ -1,0 +1,242 @@
+"""`tandem eval`: paired trials of an explorer and a discriminator, reported like the paper's Table I.
+
+A trial follows the authors' loop exactly: the discriminator judges the grid before each move;
+the move is still made (and counted); the episode ends after that move when the confidence
+exceeded the threshold, or once `max_actions` moves were made. The prediction is the
+discriminator's argmax on the last judged grid.
+
+Trials are paired: trial t of seed S always starts from the episode seed derived from (S, t), so
+every method meets the same objects, poses and noise sequence. Trials are spread over processes
+(spawned, as zenoh and torch want) and, within one, over a vectorised env so the discriminator
+and explorer run batched.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from common.config import WorldConfig
+from common.grid import strip_marker
+
+
+@dataclass
+class EvalSpec:
+    explorer: str
+    discriminator: str
+    objects: str = "reference"
+    noise: float = 0.005
+    trials: int = 1000
+    seed: int = 0
+    explorer_checkpoint: str | None = None
+    discriminator_checkpoint: str | None = None
+    threshold: float = 0.98
+    max_actions: int = 2000
+    workers: int = 0
+    envs_per_worker: int = 8
+    sample_pictures: int = 16
+    device: str = "cpu"
+
+
+@dataclass
+class TrialRecord:
+    trial: int
+    object: int
+    prediction: int
+    success: bool
+    actions: int
+    explored: int
+    confidence: float
+    yaw_deg: float
+    final_grid: list | None = field(default=None, repr=False)
+
+
+def trial_seed(seed: int, trial: int) -> int:
+    """The episode seed of trial `trial`: independent of the method, the worker and the order."""
+    return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
+
+
+def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> list[TrialRecord]:
+    """Run some trials in this process with a vectorised env; returns their records."""
+    import torch
+
+    torch.set_num_threads(1)
+    from common.discriminators import make_discriminator
+    from common.env import FingerVecEnv
+    from common.explorers import make_explorer
+
+    world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions)
+    num_envs = max(1, min(spec.envs_per_worker, len(trial_ids)))
+    env = FingerVecEnv(num_envs, spec.objects, world)
+    discriminator = make_discriminator(
+        spec.discriminator, env.object_set, checkpoint=spec.discriminator_checkpoint, world=world, device=spec.device
+    )
+    explorer = make_explorer(
+        spec.explorer,
+        num_envs,
+        seed=trial_seed(spec.seed, -1 - trial_ids[0]),
+        discriminator=discriminator,
+        checkpoint=spec.explorer_checkpoint,
+        device=spec.device,
+        deterministic=True,
+    )
+    pending = list(trial_ids)
+    slot_trial = [-1] * num_envs
+    records: list[TrialRecord] = []
+
+    def start(slot: int) -> None:
+        trial = pending.pop(0)
+        slot_trial[slot] = trial
+        env.reset(slot, seed=trial_seed(spec.seed, trial))
+        explorer.reset(slot)
+
+    for slot in range(num_envs):
+        start(slot)
+    while True:
+        active = np.array([s for s in range(num_envs) if slot_trial[s] >= 0], dtype=np.int64)
+        if len(active) == 0:
+            break
+        grids = env.grids[active]
+        probs = discriminator.predict_proba(strip_marker(grids))
+        confidence = probs.max(axis=1)
+        prediction = probs.argmax(axis=1)
+        moves = explorer.act(grids, env.positions[active], active)
+        env.step(moves, active)
+        for row, slot in enumerate(active.tolist()):
+            episode = env.episodes[slot]
+            if confidence[row] > spec.threshold or episode.truncated:
+                trial = slot_trial[slot]
+                records.append(
+                    TrialRecord(
+                        trial=trial,
+                        object=episode.pose.label,
+                        prediction=int(prediction[row]),
+                        success=bool(prediction[row] == episode.pose.label),
+                        actions=episode.actions,
+                        explored=episode.explored,
+                        confidence=float(confidence[row]),
+                        yaw_deg=episode.pose.yaw_deg,
+                        final_grid=episode.grid[0].tolist() if trial in keep_grids else None,
+                    )
+                )
+                slot_trial[slot] = -1
+                if pending:
+                    start(slot)
+    env.close()
+    return records
+
+
+def summarize(records: list[TrialRecord]) -> dict:
+    actions = np.array([r.actions for r in records], dtype=np.float64)
+    explored = np.array([r.explored for r in records], dtype=np.float64)
+    success = np.array([r.success for r in records], dtype=np.float64)
+    ear = explored / np.maximum(actions, 1)
+    return {
+        "trials": len(records),
+        "success_rate": float(success.mean()) if len(records) else math.nan,
+        "actions_mean": float(actions.mean()) if len(records) else math.nan,
+        "actions_std": float(actions.std()) if len(records) else math.nan,
+        "explored_mean": float(explored.mean()) if len(records) else math.nan,
+        "explored_std": float(explored.std()) if len(records) else math.nan,
+        "ear_mean": float(ear.mean()) if len(records) else math.nan,
+    }
+
+
+def evaluate(spec: EvalSpec, progress=None) -> dict:
+    """Run `spec.trials` paired trials on all cores and return the summary with every record."""
+    if spec.trials < 1:
+        raise ValueError("trials must be at least 1")
+    workers = spec.workers or os.cpu_count() or 1
+    workers = max(1, min(workers, spec.trials))
+    trial_ids = list(range(spec.trials))
+    # Interleaved chunks balance long and short trials across workers.
+    chunks = [trial_ids[w::workers] for w in range(workers)]
+    keep = set(range(min(spec.sample_pictures, spec.trials)))
+    started = time.monotonic()
+    records: list[TrialRecord] = []
+    if workers == 1:
+        records = _run_chunk(spec, chunks[0], keep)
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_run_chunk, spec, chunk, keep) for chunk in chunks]
+            for future in futures:
+                records.extend(future.result())
+    records.sort(key=lambda r: r.trial)
+    summary = summarize(records)
+    summary.update(
+        {
+            "explorer": spec.explorer,
+            "discriminator": spec.discriminator,
+            "objects": spec.objects,
+            "noise": spec.noise,
+            "seed": spec.seed,
+            "threshold": spec.threshold,
+            "max_actions": spec.max_actions,
+            "explorer_checkpoint": spec.explorer_checkpoint,
+            "discriminator_checkpoint": spec.discriminator_checkpoint,
+            "seconds": time.monotonic() - started,
+            "records": [
+                {k: v for k, v in asdict(r).items() if k != "final_grid"} for r in records
+            ],
+        }
+    )
+    summary["_final_grids"] = {r.trial: r for r in records if r.final_grid is not None}
+    return summary
+
+
+def table_row(summary: dict) -> str:
+    name = f"{summary['explorer']} + {summary['discriminator']}"
+    return (
+        f"| {name} | {summary['actions_mean']:.1f} ± {summary['actions_std']:.1f} "
+        f"| {summary['explored_mean']:.1f} ± {summary['explored_std']:.1f} "
+        f"| {summary['success_rate']:.3f} | {summary['ear_mean']:.3f} |"
+    )
+
+
+TABLE_HEADER = "| method | #actions | #explored pixels | success rate | EAR |\n|---|---|---|---|---|"
+
+
+def save_pictures(summary: dict, path: Path) -> Path | None:
+    """A montage of the grids at termination for the sampled trials."""
+    grids = summary.get("_final_grids") or {}
+    if not grids:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [grids[t] for t in sorted(grids)]
+    columns = min(4, len(records))
+    rows = math.ceil(len(records) / columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(3 * columns, 3.2 * rows), squeeze=False)
+    for axis in axes.flat:
+        axis.axis("off")
+    for axis, record in zip(axes.flat, records):
+        axis.imshow(np.array(record.final_grid, dtype=np.uint8), cmap="gray", vmin=0, vmax=255)
+        mark = "ok" if record.success else "WRONG"
+        axis.set_title(
+            f"#{record.trial} obj {record.object} -> {record.prediction} ({mark})\n"
+            f"{record.actions} actions, conf {record.confidence:.2f}",
+            fontsize=8,
+        )
+    figure.suptitle(f"{summary['explorer']} + {summary['discriminator']}, noise {summary['noise']}")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=80)
+    plt.close(figure)
+    return path
+
+
+def write_json(summary: dict, path: Path) -> None:
+    public = {k: v for k, v in summary.items() if not k.startswith("_")}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(public, indent=2))
