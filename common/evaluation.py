@@ -82,7 +82,8 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> li
     explorer = make_explorer(
         spec.explorer,
         num_envs,
-        seed=trial_seed(spec.seed, -1 - trial_ids[0]),
+        # The explorer's own randomness gets a stream apart from every trial's episode seed.
+        seed=int(np.random.SeedSequence([spec.seed, trial_ids[0], 0xE7]).generate_state(1)[0]),
         discriminator=discriminator,
         checkpoint=spec.explorer_checkpoint,
         device=spec.device,

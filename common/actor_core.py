@@ -1,0 +1,267 @@
+"""The actor's algorithm, without any transport: K envs, batched explorer and discriminator.
+
+One `step()` advances every env by one move, following the authors' loop: the discriminator
+judges the grid before the move (marker removed); the explorer picks the move from the grid
+with the marker; the move is made; when the confidence exceeded the threshold, or the episode
+reached its action limit, the episode ends after that move, with reward 1 for a confident end
+(the paper's sparse reward, blind to correctness) and 0 otherwise.
+
+What comes out goes to an `ActorSink`:
+- labelled grids: the discriminator's input after each move that revealed a new pixel, with the
+  true label (the authors pushed only those), batched;
+- PPO segments of `segment_length` steps of all K envs, with the bootstrap value;
+- one record per finished episode.
+
+Weights arrive through `set_explorer_weights` / `set_discriminator_weights` with a version.
+Until explorer weights exist the actor moves at random and publishes no PPO segments (there
+is no policy whose log-probabilities they would carry); until discriminator weights exist no
+episode ends early, so the first episodes are the paper's random, up-to-2,000-action ones that
+fill the initial buffer.
+
+The actor service (services/actor) and the in-process runner both drive this class.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from common.config import TandemConfig
+from common.discriminators import CNNDiscriminator
+from common.env import FingerVecEnv
+from common.grid import strip_marker
+from common.networks import build_discriminator, build_explorer, resolve_device
+from common.ppo import PolicyActor, Rollout
+
+NO_WEIGHTS = -1  # version of a module that has not received weights yet
+
+
+@dataclass
+class GridRecords:
+    """Labelled grids, the discriminator's input (marker removed), ready to publish."""
+
+    grids: np.ndarray  # (N, 1, 60, 60) uint8
+    labels: np.ndarray  # (N,) int16
+    episode_ids: np.ndarray  # (N,) int64
+    step_indices: np.ndarray  # (N,) int32
+    episode_end: np.ndarray  # (N,) bool
+    explorer_version: int
+    discriminator_version: int
+
+
+@dataclass
+class EpisodeRecord:
+    episode_id: int
+    label: int
+    prediction: int
+    confidence: float
+    success: bool
+    actions: int
+    explored: int
+    confident: bool  # ended by the discriminator (else by the action limit)
+    explorer_version: int
+    discriminator_version: int
+
+
+@dataclass
+class SegmentRecord:
+    rollout: Rollout
+    explorer_version: int
+    discriminator_version: int
+
+
+class ActorSink(Protocol):
+    def grids(self, records: GridRecords) -> None: ...
+    def segment(self, record: SegmentRecord) -> None: ...
+    def episode(self, record: EpisodeRecord) -> None: ...
+
+
+@dataclass
+class ActorStats:
+    env_steps: int = 0
+    episodes: int = 0
+    grids: int = 0
+    segments: int = 0
+    started: float = field(default_factory=time.monotonic)
+
+
+def actor_episode_base(actor_id: str) -> int:
+    """Episode ids are unique across actors: a 32-bit hash of the actor id in the high bits."""
+    return (zlib.crc32(actor_id.encode()) & 0x7FFFFFFF) << 32
+
+
+class ActorCore:
+    def __init__(self, config: TandemConfig, actor_id: str, sink: ActorSink, seed: int | None = None,
+                 device: str | None = None):
+        self.config = config
+        self.actor_id = actor_id
+        self.sink = sink
+        self.num_envs = config.actor.num_envs
+        self.threshold = config.episode.confidence_threshold
+        self.segment_length = config.actor.segment_length
+        self.grid_batch = config.actor.publish_grids_every
+        self.device = resolve_device(device or config.network.device)
+        self.env = FingerVecEnv(
+            self.num_envs, config.objects.set, config.world, seed=seed,
+            cache_dir=config.objects.resolved_cache_dir(), reference_dir=config.objects.resolved_reference_dir(),
+        )
+        self.num_classes = self.env.object_set.num_classes
+        self.rng = np.random.default_rng(seed)
+        self.policy = PolicyActor(build_explorer(config.network.explorer_arch).to(self.device), self.device)
+        self.discriminator = CNNDiscriminator(
+            build_discriminator(config.network.discriminator_arch, self.num_classes).to(self.device), self.device
+        )
+        self.explorer_version = NO_WEIGHTS
+        self.discriminator_version = NO_WEIGHTS
+        self.stats = ActorStats()
+        self._episode_ids = itertools.count(actor_episode_base(actor_id))
+        self.episode_id = np.zeros(self.num_envs, dtype=np.int64)
+        for index in range(self.num_envs):
+            self._start_episode(index)
+        self._reset_segment()
+        self._pending: list[tuple] = []  # grids waiting to be batched
+        self._pending_count = 0
+
+    # -- weights ---------------------------------------------------------------------------------
+    def set_explorer_weights(self, version: int, state_dict: Mapping) -> None:
+        self.policy.set_weights(state_dict)
+        changed = int(version) != self.explorer_version
+        self.explorer_version = int(version)
+        if changed:
+            # Steps already in the segment were made by the previous policy: start a fresh one so
+            # that a segment's version says exactly which weights produced every step in it.
+            self._reset_segment()
+
+    def set_discriminator_weights(self, version: int, state_dict: Mapping) -> None:
+        self.discriminator.set_weights(state_dict)
+        self.discriminator_version = int(version)
+
+    # -- the loop --------------------------------------------------------------------------------
+    def _start_episode(self, index: int) -> None:
+        self.env.reset(index)
+        self.episode_id[index] = next(self._episode_ids)
+
+    def _reset_segment(self) -> None:
+        T, K = self.segment_length, self.num_envs
+        self._seg_obs = np.zeros((T, K, 1, 60, 60), dtype=np.uint8)
+        self._seg_actions = np.zeros((T, K), dtype=np.int64)
+        self._seg_logprobs = np.zeros((T, K), dtype=np.float32)
+        self._seg_values = np.zeros((T, K), dtype=np.float32)
+        self._seg_rewards = np.zeros((T, K), dtype=np.float32)
+        self._seg_dones = np.zeros((T, K), dtype=bool)
+        self._seg_t = 0
+        # A segment carries the versions in force at its first step. The explorer version never
+        # changes within a segment (see set_explorer_weights); the discriminator's may in the
+        # async schedule, and the alternating schedule discards segments begun before its switch.
+        self._seg_versions = (self.explorer_version, self.discriminator_version)
+
+    def step(self) -> None:
+        env, K = self.env, self.num_envs
+        grids = env.grids  # (K, 1, 60, 60), the explorer's view
+        # The discriminator judges the grid before the move.
+        if self.discriminator_version != NO_WEIGHTS:
+            probs = self.discriminator.predict_proba(strip_marker(grids))
+            confidence = probs.max(axis=1)
+            prediction = probs.argmax(axis=1)
+        else:
+            confidence = np.full(K, 1.0 / self.num_classes)
+            prediction = self.rng.integers(self.num_classes, size=K)
+        confident = confidence > self.threshold
+        learning = self.explorer_version != NO_WEIGHTS
+        if learning:
+            moves, logprobs, values = self.policy.act(grids)
+            t = self._seg_t
+            self._seg_obs[t] = grids
+            self._seg_actions[t] = moves
+            self._seg_logprobs[t] = logprobs
+            self._seg_values[t] = values
+        else:
+            moves = self.rng.integers(4, size=K)
+        env.step(moves)
+        truncated = env.truncated
+        ended = confident | truncated
+        if learning:
+            self._seg_rewards[t] = confident.astype(np.float32)
+            self._seg_dones[t] = ended
+        # Grids that revealed a new pixel, before any reset overwrites them.
+        revealed = np.flatnonzero(env.revealed)
+        if len(revealed):
+            self._queue_grids(revealed, ended)
+        for index in np.flatnonzero(ended).tolist():
+            episode = env.episodes[index]
+            self.sink.episode(EpisodeRecord(
+                episode_id=int(self.episode_id[index]), label=episode.pose.label,
+                prediction=int(prediction[index]), confidence=float(confidence[index]),
+                success=bool(prediction[index] == episode.pose.label), actions=episode.actions,
+                explored=episode.explored, confident=bool(confident[index]),
+                explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
+            ))
+            self.stats.episodes += 1
+            self._start_episode(index)
+        self.stats.env_steps += K
+        if learning:
+            self._seg_t += 1
+            if self._seg_t == self.segment_length:
+                self._emit_segment()
+        if self._pending_count >= self.grid_batch:
+            self.flush_grids()
+
+    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray) -> None:
+        env = self.env
+        self._pending.append((
+            strip_marker(env.grids[rows]),
+            env.labels[rows].astype(np.int16),
+            self.episode_id[rows].copy(),
+            env.actions[rows].astype(np.int32),
+            ended[rows].copy(),
+        ))
+        self._pending_count += len(rows)
+
+    def flush_grids(self) -> None:
+        if not self._pending:
+            return
+        parts = list(zip(*self._pending))
+        records = GridRecords(
+            grids=np.concatenate(parts[0]), labels=np.concatenate(parts[1]),
+            episode_ids=np.concatenate(parts[2]), step_indices=np.concatenate(parts[3]),
+            episode_end=np.concatenate(parts[4]),
+            explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
+        )
+        self._pending.clear()
+        self._pending_count = 0
+        self.stats.grids += len(records.labels)
+        self.sink.grids(records)
+
+    def _emit_segment(self) -> None:
+        bootstrap_values = self.policy.value(self.env.grids).astype(np.float32)
+        rollout = Rollout(
+            obs=self._seg_obs, actions=self._seg_actions, logprobs=self._seg_logprobs,
+            values=self._seg_values, rewards=self._seg_rewards, dones=self._seg_dones,
+            bootstrap_values=bootstrap_values, bootstrap_dones=self._seg_dones[-1].copy(),
+        )
+        explorer_version, discriminator_version = self._seg_versions
+        self._reset_segment()
+        self.stats.segments += 1
+        self.sink.segment(SegmentRecord(rollout, explorer_version, discriminator_version))
+
+    def close(self) -> None:
+        self.flush_grids()
+        self.env.close()
+
+
+def steps_per_second(stats: ActorStats) -> float:
+    elapsed = time.monotonic() - stats.started
+    return stats.env_steps / elapsed if elapsed > 0 else math.nan
+
+
+def set_torch_threads(threads: int = 1) -> None:
+    """Actors run one process per core; one intra-op thread each avoids oversubscription."""
+    torch.set_num_threads(max(1, threads))

@@ -1,0 +1,85 @@
+"""The actor's algorithm driven in process: what it emits before and after it has weights."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.actor_core import NO_WEIGHTS, ActorCore
+from common.config import build_config
+from common.grid import CURRENT, UNEXPLORED
+from common.networks import build_discriminator, build_explorer
+
+
+class CollectingSink:
+    def __init__(self):
+        self.grid_batches, self.segments, self.episodes = [], [], []
+
+    def grids(self, records):
+        self.grid_batches.append(records)
+
+    def segment(self, record):
+        self.segments.append(record)
+
+    def episode(self, record):
+        self.episodes.append(record)
+
+
+def make_core(**overrides):
+    config = build_config("smoke", overrides=[f"{k}={v}" for k, v in overrides.items()])
+    sink = CollectingSink()
+    return ActorCore(config, "test-actor", sink, seed=0, device="cpu"), sink, config
+
+
+def test_without_weights_moves_at_random_and_publishes_grids_but_no_segments():
+    core, sink, config = make_core(**{"world.max_actions": 50, "actor.num_envs": 2})
+    for _ in range(120):
+        core.step()
+    core.flush_grids()
+    assert core.explorer_version == NO_WEIGHTS and not sink.segments
+    # No discriminator weights: every episode runs to the action limit.
+    assert sink.episodes and all(e.actions == 50 and not e.confident for e in sink.episodes)
+    grids = np.concatenate([b.grids for b in sink.grid_batches])
+    assert grids.dtype == np.uint8 and grids.shape[1:] == (1, 60, 60)
+    assert not (grids == CURRENT).any()  # the discriminator's view
+    labels = np.concatenate([b.labels for b in sink.grid_batches])
+    assert ((labels >= 0) & (labels < 10)).all()
+    # Only grids that revealed a pixel are published: within an episode, each has more
+    # explored pixels than the one before.
+    ids = np.concatenate([b.episode_ids for b in sink.grid_batches])
+    first = ids == ids[0]
+    explored = (grids[first] != UNEXPLORED).reshape(first.sum(), -1).sum(axis=1)
+    assert (np.diff(explored) > 0).all()
+
+
+def test_with_weights_publishes_versioned_segments_with_bootstrap():
+    core, sink, config = make_core(**{"actor.num_envs": 3, "actor.segment_length": 16})
+    explorer = build_explorer(config.network.explorer_arch)
+    core.set_explorer_weights(4, explorer.state_dict())
+    for _ in range(40):
+        core.step()
+    assert len(sink.segments) == 2
+    record = sink.segments[0]
+    rollout = record.rollout
+    rollout.validate()
+    assert record.explorer_version == 4
+    assert rollout.obs.shape == (16, 3, 1, 60, 60) and rollout.bootstrap_values.shape == (3,)
+    assert (rollout.obs == CURRENT).reshape(16 * 3, -1).sum(axis=1).min() == 1  # explorer's view
+    assert np.allclose(np.exp(rollout.logprobs) <= 1.0, True)
+
+
+def test_a_confident_discriminator_ends_episodes_with_reward_one():
+    core, sink, config = make_core(**{"actor.num_envs": 2, "actor.segment_length": 8})
+    discriminator = build_discriminator(config.network.discriminator_arch, 10)
+    # Make the discriminator certain of class 3 whatever it sees: zero weights, a large bias.
+    state = {k: v * 0 for k, v in discriminator.state_dict().items()}
+    last_bias = [k for k in state if k.endswith("bias")][-1]
+    state[last_bias][3] = 50.0
+    core.set_discriminator_weights(1, state)
+    core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+    for _ in range(8):
+        core.step()
+    # Every step is judged confident: each episode is one action long, rewarded 1.
+    assert all(e.actions == 1 and e.confident and e.prediction == 3 for e in sink.episodes)
+    rollout = sink.segments[0].rollout
+    assert rollout.rewards.min() == 1.0 and rollout.dones.all()
+    assert all(s.discriminator_version == 1 for s in sink.segments)
