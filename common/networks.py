@@ -1,0 +1,337 @@
+"""The discriminator and explorer networks, chosen by architecture name.
+
+Every network takes the raw grid batch, (B, 1, 60, 60) uint8 in the encoding of `common.grid`
+(float tensors holding the same values 0, 63, 127, 255 are accepted too), and normalises it
+inside, so that actors, learners and evaluators never preprocess and can never disagree about
+how. Two input encodings are used:
+
+- "scaled" (the paper's nets): one channel, value / 255. This is what the authors fed their CNN.
+  It places "unexplored" (0.5) halfway between "free" (0) and "contact" (1), which a linear filter
+  cannot tell apart from a blurred contact; the paper's nets are kept faithful anyway.
+- "onehot" (our cheaper nets): one channel per cell state, so that free, unexplored, contact and
+  the finger are independent features and zero padding reads as "off the grid", which is none of
+  them. With so few parameters this is worth more than the extra input channels cost.
+
+The discriminator maps the finger marker (63) to free (0) itself: the paper removes the marker
+before the discriminator, and doing it inside means a caller that forgets cannot feed it a value
+it never saw in training. Discriminators return logits (B, N); softmax them for probabilities.
+Explorers return (action logits (B, 4), value (B,)).
+
+Architectures (`ARCHITECTURES`):
+
+- "paper": the paper's Fig. 2 nets, about 130 MFLOP per grid. conv(32, 3, 1) - ReLU - conv(64, 3,
+  1) - ReLU - max-pool 2 - dropout 0.25 - flatten (64 * 28 * 28 = 50176) - fc(50176, 128) - ReLU -
+  dropout 0.5 - fc(128, N), and for the explorer separate weights with an actor fc(128, 4) and a
+  critic fc(128, 1) in place of the last layer.
+- "small": about 4.5 MFLOP, meant to co-train on a 2-core CPU. Three 3x3 stride-2 convolutions
+  (60 -> 30 -> 15 -> 8) then fc(2048, 128). A 3x3 kernel at stride 2 still covers every input
+  cell, so a single 5 mm contact pixel reaches the features; the receptive field at the 8 x 8
+  map is 15 cells (7.5 cm) and the fully connected layer sees the whole map, which a polygon up
+  to 20 cm across needs, while keeping where each edge fragment lies relative to the others.
+- "tiny": about 0.4 MFLOP, for smoke tests; 4x4 patches, one stride-2 conv, fc(1024, 32).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED
+
+ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny")
+KINDS: tuple[str, ...] = ("discriminator", "explorer")
+
+
+def _check_arch(arch: str) -> None:
+    if arch not in ARCHITECTURES:
+        raise ValueError(f"unknown network architecture {arch!r}; known: {', '.join(ARCHITECTURES)}")
+
+
+def _check_num_classes(num_classes: int) -> None:
+    if isinstance(num_classes, bool) or not isinstance(num_classes, (int, np.integer)) or num_classes < 1:
+        raise ValueError(f"num_classes must be a positive integer, got {num_classes!r}")
+
+
+class GridEncoder(nn.Module):
+    """Validates a raw grid batch and turns it into the float input of the first convolution.
+
+    mode "scaled": 1 channel, value / 255. mode "onehot": channels (free, unexplored, contact),
+    plus a marker channel between free and unexplored when the marker is kept.
+    strip_marker: the marker counts as free (the discriminator's view).
+    """
+
+    def __init__(self, mode: str, strip_marker: bool):
+        super().__init__()
+        if mode not in ("scaled", "onehot"):
+            raise ValueError(f"unknown grid encoding {mode!r}; known: scaled, onehot")
+        self.mode = mode
+        self.strip_marker = strip_marker
+        if mode == "scaled":
+            self.out_channels = 1
+        else:
+            self.out_channels = 3 if strip_marker else 4
+
+    @staticmethod
+    def _check_values(x: torch.Tensor) -> None:
+        # Checked on every call: a grid scaled twice, or a stray value, would otherwise give
+        # confident nonsense rather than an error. For uint8 a histogram is the cheapest check
+        # (about a third of the encoding's cost at batch 64); floats need comparisons.
+        allowed = (FREE, CURRENT, UNEXPLORED, CONTACT)
+        if x.dtype == torch.uint8:
+            counts = torch.bincount(x.reshape(-1), minlength=256)
+            counts[list(allowed)] = 0
+            if not bool(counts.any()):
+                return
+            bad = torch.nonzero(counts).flatten()[:8].tolist()
+        else:
+            valid = (x == FREE) | (x == CURRENT) | (x == UNEXPLORED) | (x == CONTACT)
+            if bool(valid.all()):
+                return
+            bad = torch.unique(x[~valid])[:8].tolist()
+        raise ValueError(
+            f"grid values must be in {sorted(allowed)} (free, marker, unexplored, contact); found {bad}"
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"grids must be a torch.Tensor (use networks.to_tensor), got {type(x).__name__}")
+        if x.ndim != 4 or tuple(x.shape[1:]) != GRID_SHAPE:
+            raise ValueError(f"grid batch must have shape (B, 1, {GRID_SIZE}, {GRID_SIZE}); got {tuple(x.shape)}")
+        if x.dtype != torch.uint8 and not x.dtype.is_floating_point:
+            raise TypeError(f"grids must be uint8 (or float holding the same values), got {x.dtype}")
+        self._check_values(x)
+        marker = x == CURRENT
+        if self.mode == "scaled":
+            values = x.to(torch.float32)
+            if self.strip_marker:
+                values = values.masked_fill(marker, float(FREE))
+            return values / 255.0
+        free, unexplored, contact = x == FREE, x == UNEXPLORED, x == CONTACT
+        if self.strip_marker:
+            channels = (free | marker, unexplored, contact)
+        else:
+            channels = (free, marker, unexplored, contact)
+        return torch.cat(channels, dim=1).to(torch.float32)
+
+
+def _paper_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
+    trunk = nn.Sequential(
+        nn.Conv2d(in_channels, 32, kernel_size=3, stride=1),  # 60 -> 58
+        nn.ReLU(),
+        nn.Conv2d(32, 64, kernel_size=3, stride=1),  # 58 -> 56
+        nn.ReLU(),
+        nn.MaxPool2d(2),  # 56 -> 28
+        nn.Dropout(0.25),
+        nn.Flatten(),
+        nn.Linear(64 * 28 * 28, 128),  # 50176 -> 128
+        nn.ReLU(),
+        nn.Dropout(0.5),
+    )
+    return trunk, 128
+
+
+def _small_trunk(in_channels: int, dropout: float) -> tuple[nn.Sequential, int]:
+    layers: list[nn.Module] = [
+        nn.Conv2d(in_channels, 16, kernel_size=3, stride=2, padding=1),  # 60 -> 30
+        nn.ReLU(),
+        nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1),  # 30 -> 15
+        nn.ReLU(),
+        nn.Conv2d(32, 32, kernel_size=3, stride=2, padding=1),  # 15 -> 8
+        nn.ReLU(),
+        nn.Flatten(),
+        nn.Linear(32 * 8 * 8, 128),
+        nn.ReLU(),
+    ]
+    if dropout > 0:
+        layers.append(nn.Dropout(dropout))
+    return nn.Sequential(*layers), 128
+
+
+def _tiny_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
+    trunk = nn.Sequential(
+        nn.Conv2d(in_channels, 8, kernel_size=4, stride=4),  # 60 -> 15, non-overlapping patches
+        nn.ReLU(),
+        nn.Conv2d(8, 16, kernel_size=3, stride=2, padding=1),  # 15 -> 8
+        nn.ReLU(),
+        nn.Flatten(),
+        nn.Linear(16 * 8 * 8, 32),
+        nn.ReLU(),
+    )
+    return trunk, 32
+
+
+def _build_trunk(arch: str, kind: str) -> tuple[GridEncoder, nn.Sequential, int]:
+    strip = kind == "discriminator"
+    if arch == "paper":
+        encoder = GridEncoder("scaled", strip_marker=strip)
+        trunk, hidden = _paper_trunk(encoder.out_channels)
+    elif arch == "small":
+        encoder = GridEncoder("onehot", strip_marker=strip)
+        # Dropout only in the discriminator: in the explorer it would make the PPO ratio between
+        # the rollout's (eval) and the update's (train) log-probabilities noisy.
+        trunk, hidden = _small_trunk(encoder.out_channels, dropout=0.25 if strip else 0.0)
+    else:
+        encoder = GridEncoder("onehot", strip_marker=strip)
+        trunk, hidden = _tiny_trunk(encoder.out_channels)
+    return encoder, trunk, hidden
+
+
+class Discriminator(nn.Module):
+    """Grid -> object logits (B, N). `kind`, `arch` and `num_classes` travel with checkpoints."""
+
+    kind = "discriminator"
+
+    def __init__(self, arch: str, num_classes: int):
+        super().__init__()
+        _check_arch(arch)
+        _check_num_classes(num_classes)
+        self.arch = arch
+        self.num_classes = int(num_classes)
+        self.encoder, self.trunk, hidden = _build_trunk(arch, self.kind)
+        self.head = nn.Linear(hidden, self.num_classes)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.trunk(self.encoder(x)))
+
+
+def _layer_init(layer: nn.Module, std: float) -> None:
+    # CleanRL's PPO init: orthogonal weights with gain `std`, zero bias.
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, 0.0)
+
+
+class Explorer(nn.Module):
+    """Grid (with marker) -> (move logits (B, 4), state value (B,))."""
+
+    kind = "explorer"
+
+    def __init__(self, arch: str):
+        super().__init__()
+        _check_arch(arch)
+        self.arch = arch
+        # The explorer does not depend on the object set's size; kept for a uniform interface.
+        self.num_classes = None
+        self.encoder, self.trunk, hidden = _build_trunk(arch, self.kind)
+        self.actor = nn.Linear(hidden, NUM_MOVES)
+        self.critic = nn.Linear(hidden, 1)
+        for module in self.trunk.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                _layer_init(module, math.sqrt(2.0))
+        # Small actor gain: near-uniform initial policy. Unit critic gain: values start near 0.
+        _layer_init(self.actor, 0.01)
+        _layer_init(self.critic, 1.0)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.trunk(self.encoder(x))
+        return self.actor(features), self.critic(features).squeeze(-1)
+
+
+def build_discriminator(arch: str, num_classes: int) -> Discriminator:
+    """A freshly initialised discriminator; forward(x) -> logits (B, num_classes)."""
+    return Discriminator(arch, num_classes)
+
+
+def build_explorer(arch: str) -> Explorer:
+    """A freshly initialised explorer; forward(x) -> (logits (B, 4), value (B,))."""
+    return Explorer(arch)
+
+
+def build_network(kind: str, arch: str, num_classes: int | None = None) -> nn.Module:
+    """Either kind by name; num_classes is required for a discriminator and ignored otherwise."""
+    if kind == "discriminator":
+        if num_classes is None:
+            raise ValueError("a discriminator needs num_classes")
+        return build_discriminator(arch, num_classes)
+    if kind == "explorer":
+        return build_explorer(arch)
+    raise ValueError(f"unknown network kind {kind!r}; known: {', '.join(KINDS)}")
+
+
+def resolve_device(spec: str = "auto") -> torch.device:
+    """'auto': CUDA when present, else CPU. 'cpu', 'cuda' and 'cuda:N' are taken as given,
+    but asking for CUDA on a machine without it is an error rather than a silent CPU run."""
+    if not isinstance(spec, str):
+        raise ValueError(f"device must be a string ('auto', 'cpu', 'cuda', 'cuda:N'), got {spec!r}")
+    spec = spec.strip().lower()
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if spec == "cpu":
+        return torch.device("cpu")
+    if spec == "cuda" or spec.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {spec!r} requested but CUDA is not available; use 'auto' or 'cpu'")
+        try:
+            device = torch.device(spec)
+        except RuntimeError as error:
+            raise ValueError(f"bad device {spec!r}: {error}") from error
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device {spec!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+        return device
+    raise ValueError(f"unknown device {spec!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'")
+
+
+def to_tensor(grids: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
+    """A uint8 grid array, (B, 1, 60, 60) or a single (1, 60, 60) / (60, 60) grid, as a
+    (B, 1, 60, 60) uint8 tensor on `device`. On the CPU the tensor shares the array's memory
+    when the array is contiguous; the bytes, not floats, cross to a GPU (4x less to copy)."""
+    array = np.asarray(grids)
+    if array.dtype != np.uint8:
+        raise ValueError(f"grids must be uint8, got {array.dtype}")
+    if array.shape in ((GRID_SIZE, GRID_SIZE), GRID_SHAPE):
+        array = array.reshape(1, *GRID_SHAPE)
+    elif not (array.ndim == 4 and array.shape[1:] == GRID_SHAPE):
+        raise ValueError(
+            f"grid array must have shape (60, 60), (1, 60, 60) or (B, 1, 60, 60); got {array.shape}"
+        )
+    # torch.from_numpy needs a contiguous array and warns on a read-only one; only then copy.
+    if not array.flags.c_contiguous:
+        array = np.ascontiguousarray(array)
+    if not array.flags.writeable:
+        array = array.copy()
+    tensor = torch.from_numpy(array)
+    device = torch.device(device)
+    if device.type != "cpu":
+        tensor = tensor.to(device, non_blocking=True)
+    return tensor
+
+
+def count_flops(module: nn.Module, input_shape: tuple[int, ...] = (1, *GRID_SHAPE)) -> int:
+    """FLOPs of one forward on a batch of `input_shape`: 2 per multiply-add of every Conv2d and
+    Linear (biases, activations and pooling are not counted), measured with forward hooks."""
+    total = 0
+
+    def conv_hook(layer: nn.Conv2d, _inputs, output: torch.Tensor) -> None:
+        nonlocal total
+        per_output = (layer.in_channels // layer.groups) * math.prod(layer.kernel_size)
+        total += 2 * output.numel() * per_output
+
+    def linear_hook(layer: nn.Linear, _inputs, output: torch.Tensor) -> None:
+        nonlocal total
+        total += 2 * output.numel() * layer.in_features
+
+    handles = []
+    for layer in module.modules():
+        if isinstance(layer, nn.Conv2d):
+            handles.append(layer.register_forward_hook(conv_hook))
+        elif isinstance(layer, nn.Linear):
+            handles.append(layer.register_forward_hook(linear_hook))
+    was_training = module.training
+    try:
+        parameter = next(module.parameters(), None)
+        device = parameter.device if parameter is not None else torch.device("cpu")
+        module.eval()
+        with torch.no_grad():
+            # All free, as float: a valid grid for our nets and an ordinary input for any other.
+            module(torch.zeros(input_shape, dtype=torch.float32, device=device))
+    finally:
+        for handle in handles:
+            handle.remove()
+        module.train(was_training)
+    return int(total)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return int(sum(p.numel() for p in module.parameters()))

@@ -1,0 +1,122 @@
+"""`tandem router`: a Zenoh session in router mode, so no external zenohd is needed.
+
+Every other service connects to it as a client. It listens on one endpoint (default
+tcp/127.0.0.1:7447; ``--listen tcp/0.0.0.0:7447`` to serve several hosts), holds the liveliness
+token alive/router/<id>, publishes metrics/router/<id> (uptime, connected sessions, alive
+services) and exits within about a second of SIGINT or SIGTERM. It runs alone in its process:
+a router sharing a process with heavy work stalled large transfers.
+
+    python -m services.router.main --listen tcp/127.0.0.1:7447 --run default
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+from common.config import TransportConfig, build_config
+from common.transport import MembershipWatcher, MetricsPublisher, declare_alive, make_config, open_session
+from common.wire import Keys
+
+log = logging.getLogger("tandem.router")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = TransportConfig()
+    parser.add_argument("--listen", default=None, help=f"endpoint to listen on (default {defaults.listen}; tcp/0.0.0.0:PORT for several hosts)")
+    parser.add_argument("--run", default=None, help=f"run name; keys live under tandem/<run>/ (default {defaults.run!r})")
+    parser.add_argument("--id", default="router", help="this router's id in metrics and liveliness keys")
+    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
+    parser.add_argument("--preset", default=None, help="config preset (transport.listen and transport.run are read)")
+    parser.add_argument("--config", default=None, help="TOML config file")
+    parser.add_argument("--set", action="append", default=[], help="section.field=value override")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def _transport_counts(session: Any) -> dict[str, int]:
+    counts: Counter[str] = Counter()
+    try:
+        for transport in session.info.transports():
+            counts[str(transport.whatami).split(".")[-1].lower()] += 1
+    except Exception:  # noqa: BLE001 - metrics are best effort
+        pass
+    return dict(counts)
+
+
+def run_router(
+    listen: str,
+    stop_event: threading.Event,
+    *,
+    run: str = "default",
+    router_id: str = "router",
+    metrics_interval: float = 2.0,
+    ready_event: threading.Event | None = None,
+) -> None:
+    """Route until `stop_event` is set; the session is always closed on the way out."""
+    keys = Keys(run)
+    config = make_config("router", listen=[listen])
+    started = time.monotonic()
+    with open_session(config=config, wait=0.0) as session:
+        token = declare_alive(session, keys, "router", router_id)
+        metrics = MetricsPublisher(session, keys, "router", router_id)
+        watcher = MembershipWatcher(session, keys, debounce=1.0)
+        log.info("router %s listening on %s (run %r, zid %s)", router_id, listen, run, session.info.zid())
+        print(f"tandem router ready: listening on {listen}", flush=True)
+        if ready_event is not None:
+            ready_event.set()
+        try:
+            while not stop_event.is_set():
+                alive = Counter(service for service, _ in watcher.members())
+                metrics.publish(
+                    {
+                        "uptime_s": round(time.monotonic() - started, 1),
+                        "listen": listen,
+                        "transports": _transport_counts(session),
+                        "alive": dict(alive),
+                    }
+                )
+                stop_event.wait(metrics_interval)
+        finally:
+            watcher.close()
+            metrics.close()
+            token.undeclare()
+    log.info("router %s stopped", router_id)
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    config = build_config(args.preset, args.config, args.set)
+    listen = args.listen or config.transport.listen
+    run_name = args.run or config.transport.run
+    stop = threading.Event()
+
+    def _stop(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        run_router(listen, stop, run=run_name, router_id=args.id, metrics_interval=args.metrics_interval)
+    except Exception as error:  # noqa: BLE001 - e.g. the port is taken
+        log.error("router failed: %s", error)
+        return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tandem router", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
