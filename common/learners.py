@@ -1,0 +1,153 @@
+"""The two learners' state, independent of how data reaches them.
+
+Each learner owns its network, its trainer (`DiscriminatorTrainer` / `PPOLearner`), a weight
+version that only ever increases, and checkpoint/resume. The learner services feed them with
+batches fetched over Zenoh; the in-process runner feeds them from local stores. Neither copies
+the algorithm.
+
+Versions: 0 is the freshly initialised network, which is never published; every publication
+is a new, larger version, and a resumed learner continues from the version in its checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
+from common.config import TandemConfig
+from common.discriminator_training import DiscriminatorTrainer
+from common.networks import build_discriminator, build_explorer, resolve_device
+from common.ppo import PPOLearner, Rollout
+
+
+class _Versioned:
+    kind: str
+    module: object
+    version: int
+    path: Path
+
+    def _meta(self, steps: int, extra: dict) -> CheckpointMeta:
+        return CheckpointMeta(
+            kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
+            object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
+            version=self.version, steps=steps, extra=extra,
+        )
+
+    def weights(self) -> dict:
+        return {k: v.detach().cpu() for k, v in self.module.state_dict().items()}
+
+    def bump_version(self) -> int:
+        self.version += 1
+        return self.version
+
+
+class DiscriminatorLearner(_Versioned):
+    kind = "discriminator"
+
+    def __init__(self, config: TandemConfig, object_set, checkpoint_dir: str | Path | None = None, device=None):
+        self.config = config
+        self.object_set = object_set
+        self.num_classes = object_set.num_classes
+        self.arch = config.network.discriminator_arch
+        self.device = resolve_device(device or config.network.device)
+        self.module = build_discriminator(self.arch, self.num_classes).to(self.device)
+        self.trainer = DiscriminatorTrainer(self.module, config.discriminator, self.device)
+        self.version = 0
+        self.last_eval: dict = {}
+        directory = Path(checkpoint_dir or config.learner.checkpoint_dir)
+        self.path = directory / "discriminator.pt"
+
+    def train_step(self, grids: np.ndarray, labels: np.ndarray) -> dict:
+        return self.trainer.train_step(grids, labels)
+
+    def evaluate(self, grids: np.ndarray, labels: np.ndarray) -> dict:
+        self.last_eval = self.trainer.evaluate(grids, labels)
+        return self.last_eval
+
+    def save(self, path: str | Path | None = None) -> Path:
+        extra = {"last_eval": {k: float(v) for k, v in self.last_eval.items()}, "saved_at": time.time()}
+        return save_checkpoint(
+            path or self.path, self.module, self._meta(self.trainer.samples_seen, extra),
+            extra_state={"trainer": _plain(self.trainer.state_dict())},
+        )
+
+    def resume(self, path: str | Path | None = None) -> bool:
+        """Load the checkpoint if there is one; returns whether it did."""
+        path = Path(path or self.path)
+        if not path.is_file():
+            return False
+        module, meta, extras = load_checkpoint(
+            path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
+            object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
+            map_location=self.device,
+        )
+        self.module.load_state_dict(module.state_dict())
+        trainer_state = (extras.get("extra_state") or {}).get("trainer")
+        if trainer_state:
+            self.trainer.load_state_dict(trainer_state)
+        self.version = meta.version
+        return True
+
+
+class ExplorerLearner(_Versioned):
+    kind = "explorer"
+
+    def __init__(self, config: TandemConfig, object_set, checkpoint_dir: str | Path | None = None, device=None):
+        self.config = config
+        self.object_set = object_set
+        self.num_classes = object_set.num_classes
+        self.arch = config.network.explorer_arch
+        self.device = resolve_device(device or config.network.device)
+        self.module = build_explorer(self.arch).to(self.device)
+        self.ppo = PPOLearner(self.module, config.ppo, self.device)
+        self.version = 0
+        directory = Path(checkpoint_dir or config.learner.checkpoint_dir)
+        self.path = directory / "explorer.pt"
+
+    def update(self, rollouts: list[Rollout], env_steps_total: int | None = None) -> dict:
+        """One PPO update on the union of segments; bumps the version (the weights changed)."""
+        steps = sum(r.num_samples for r in rollouts)
+        self.ppo.set_progress(env_steps_total if env_steps_total is not None else self.ppo.env_steps + steps)
+        stats = self.ppo.update(rollouts)
+        self.bump_version()
+        return stats
+
+    def save(self, path: str | Path | None = None) -> Path:
+        return save_checkpoint(
+            path or self.path, self.module, self._meta(self.ppo.env_steps, {"saved_at": time.time()}),
+            extra_state={"ppo": _plain(self.ppo.state_dict())},
+        )
+
+    def resume(self, path: str | Path | None = None) -> bool:
+        path = Path(path or self.path)
+        if not path.is_file():
+            return False
+        module, meta, extras = load_checkpoint(
+            path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
+            object_fingerprint=self.object_set.fingerprint(), map_location=self.device,
+        )
+        self.module.load_state_dict(module.state_dict())
+        ppo_state = (extras.get("extra_state") or {}).get("ppo")
+        if ppo_state:
+            self.ppo.load_state_dict(ppo_state)
+        self.version = meta.version
+        return True
+
+
+def _plain(state):
+    """Trainer state dicts hold tensors, numbers and nested dicts/lists: all checkpoint-safe, but
+    tuples and numpy scalars are not accepted by weights_only loading, so normalise them."""
+    import torch
+
+    if isinstance(state, dict):
+        return {str(k) if not isinstance(k, int) else k: _plain(v) for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        return [_plain(v) for v in state]
+    if isinstance(state, np.generic):
+        return state.item()
+    if isinstance(state, np.ndarray):
+        return torch.from_numpy(state.copy())
+    return state

@@ -1,0 +1,159 @@
+"""What every tandem service shares: config, session, liveliness, heartbeat metrics, shutdown.
+
+A service is a small class with one job. It subclasses `Service` and implements
+- `setup(session)`: declare subscribers, queryables, publishers;
+- `tick()`: one turn of its main loop (return quickly; the loop also publishes metrics);
+- `metrics()`: the fields of its metrics message;
+- `teardown()`: final work (checkpoints) before the session closes.
+
+`Service.main()` opens a client session to the router, holds a liveliness token
+`alive/<service>/<id>` for as long as it runs, publishes `metrics/<service>/<id>` every
+`metrics_interval` seconds (the heartbeat, as a mixin in Sample Factory), and stops cleanly on
+SIGINT or SIGTERM: the loop ends, `teardown()` runs, the zenoh objects are undeclared before the
+session closes (a declared callback at exit would hang Python).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from typing import Any
+
+from common.config import TandemConfig, build_config
+from common.transport import MetricsPublisher, declare_alive, open_client
+from common.wire import Keys
+
+log = logging.getLogger("tandem.service")
+
+
+def add_common_arguments(parser: argparse.ArgumentParser, default_id: str | None = None) -> None:
+    parser.add_argument("--preset", help="config preset: smoke, paper or cpu2")
+    parser.add_argument("--config", help="TOML config file (every parameter; see `tandem config --fields`)")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="override one config field (repeatable)")
+    parser.add_argument("--connect", help="router endpoint, e.g. tcp/HOST:7447 (overrides transport.router)")
+    parser.add_argument("--run", help="run name (overrides transport.run)")
+    parser.add_argument("--id", default=default_id, help="this instance's id (default: host-pid)")
+    parser.add_argument("--log-level", default=os.environ.get("TANDEM_LOG_LEVEL", "INFO"))
+
+
+def config_from_args(args: argparse.Namespace) -> TandemConfig:
+    overrides = list(args.set or [])
+    if getattr(args, "connect", None):
+        overrides.append(f"transport.router={args.connect}")
+    if getattr(args, "run", None):
+        overrides.append(f"transport.run={args.run}")
+    return build_config(args.preset, args.config, overrides)
+
+
+def default_instance_id() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, str(level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+
+
+class Service:
+    name = "service"
+    metrics_interval = 2.0
+    tick_sleep = 0.0  # seconds to sleep after a tick that did nothing (tick returns False)
+
+    def __init__(self, config: TandemConfig, instance_id: str | None = None):
+        self.config = config
+        self.id = instance_id or default_instance_id()
+        self.keys = Keys(config.transport.run)
+        self.stop_event = threading.Event()
+        self.started = time.monotonic()
+        self.session = None
+        self._metrics: MetricsPublisher | None = None
+        self._closables: list[Any] = []
+
+    # -- for subclasses ------------------------------------------------------------------------------
+    def setup(self, session) -> None:
+        pass
+
+    def tick(self) -> bool:
+        """One turn of the loop; return False when there was nothing to do (the loop then sleeps)."""
+        self.stop_event.wait(0.1)
+        return True
+
+    def metrics(self) -> dict[str, Any]:
+        return {}
+
+    def teardown(self) -> None:
+        pass
+
+    def closing(self, thing):
+        """Register a zenoh helper (subscriber, server...) to close before the session."""
+        self._closables.append(thing)
+        return thing
+
+    # -- the loop --------------------------------------------------------------------------------
+    def publish_metrics(self) -> None:
+        if self._metrics is None:
+            return
+        fields = {"uptime_s": round(time.monotonic() - self.started, 1), "pid": os.getpid()}
+        try:
+            fields.update(self.metrics())
+        except Exception as error:  # a metrics bug must not take the service down
+            log.exception("%s/%s: metrics failed: %s", self.name, self.id, error)
+        self._metrics.publish(fields)
+
+    def request_stop(self, *_: Any) -> None:
+        self.stop_event.set()
+
+    def install_signal_handlers(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.request_stop)
+            signal.signal(signal.SIGTERM, self.request_stop)
+
+    def main(self) -> int:
+        self.install_signal_handlers()
+        log.info("%s %s connecting to %s (run %r)", self.name, self.id, self.config.transport.router,
+                 self.config.transport.run)
+        with open_client(self.config.transport, wait=30.0) as session:
+            self.session = session
+            token = declare_alive(session, self.keys, self.name, self.id)
+            self._metrics = MetricsPublisher(session, self.keys, self.name, self.id)
+            try:
+                self.setup(session)
+                print(f"tandem {self.name} {self.id} ready (router {self.config.transport.router})", flush=True)
+                next_metrics = time.monotonic()
+                while not self.stop_event.is_set():
+                    busy = self.tick()
+                    now = time.monotonic()
+                    if now >= next_metrics:
+                        self.publish_metrics()
+                        next_metrics = now + self.metrics_interval
+                    if not busy and self.tick_sleep:
+                        self.stop_event.wait(self.tick_sleep)
+            finally:
+                log.info("%s %s stopping", self.name, self.id)
+                try:
+                    self.teardown()
+                finally:
+                    self.publish_metrics()
+                    for thing in reversed(self._closables):
+                        try:
+                            thing.close()
+                        except Exception as error:  # keep closing the rest
+                            log.warning("closing %r: %s", thing, error)
+                    self._metrics.close()
+                    token.undeclare()
+        return 0
+
+
+def run_service(service_class, args: argparse.Namespace) -> int:
+    configure_logging(args.log_level)
+    config = config_from_args(args)
+    service = service_class(config, args.id)
+    return service.main()
