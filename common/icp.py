@@ -42,12 +42,20 @@ What it does differently, and why:
   tangent, which does not change the line, so the error of the lookup is curvature times the
   squared offset, under 0.1 mm where the curve is most curved. Points beyond the table use the
   line of the nearest border cell, which still grows with their distance.
-* All objects and all initial orientations are aligned at once as one batch of hypotheses; after
-  `prune_after` iterations only the `keep_per_object` best orientations of each object go on, and
-  the loop stops early once no hypothesis moves by more than `tolerance`.
+* All objects and all initial orientations are aligned at once, as one batch of hypotheses, with
+  few numpy calls per iteration (a call costs about what its arithmetic does at these sizes).
+  Every hypothesis first takes a few screening steps on a subset of the cloud; those still far
+  from any fit are dropped, the rest go on with the whole cloud. A hypothesis stops once it
+  converges or stops improving, and an object stops once one of its hypotheses is under the
+  threshold (its error is then the best found, already a match). Against aligning every
+  hypothesis to convergence (60 iterations), on 240 partial and complete outlines of the
+  reference objects this changed 6 of 2400 per-object match decisions, each a wrong object that
+  an outline of 8-30 points fits only after a long slide, and never missed the true object.
 * The initial translation puts the model's frame at the nominal object centre, as the authors
   do: the object is at most 5 mm (7 mm diagonally) away from it. The centroid of a partial cloud
-  says little about where the object's frame is, so centroid alignment is worse here.
+  says little about where the object's frame is: starting with the cloud's centroid on the
+  model's instead missed the true object on 29 of those 240 outlines (all partial), this start
+  on none.
 """
 
 from __future__ import annotations
@@ -60,10 +68,10 @@ from typing import Callable
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
-from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.geometry import MultiPolygon, Polygon
 
 from common.config import WorldConfig
-from common.grid import CONTACT, GRID_SIZE
+from common.grid import CONTACT, GRID_SHAPE, as_grid_batch
 from common.world import contact_radius
 
 # Mean depth of the outline cells' centres below the boundary of the finger-reach region, in
@@ -195,10 +203,10 @@ class ICPDiscriminator:
         min_points: int = 5,
         max_iterations: int = 50,
         tolerance: float = 2e-5,
-        patience: int = 2,
-        min_gain: float = 0.0,
+        patience: int = 1,
+        min_gain: float = 0.01,
         stop_at_match: bool = True,
-        screen_iterations: int = 4,
+        screen_iterations: int = 5,
         screen_points: int = 32,
         abandon_error: float | None = None,
         inset: float | None = None,
@@ -214,15 +222,20 @@ class ICPDiscriminator:
         min_points: fewer contact cells than this give the uniform distribution (authors: 5).
         max_iterations: ICP iterations at most per alignment (most hypotheses stop far sooner).
         tolerance: a hypothesis has converged once an iteration moves its points by less (m).
-        patience: a hypothesis also stops after this many iterations in a row that did not lower
-            its error by 1 micrometre (the lowest error it met stands).
+        patience, min_gain: a hypothesis also stops after `patience` iterations in a row that
+            did not lower its error by `min_gain` of it plus 1 micrometre (the lowest error it
+            met stands): point-to-line steps converge in a few iterations, so one that has
+            stopped improving is circling (points hopping between two branches of the curve)
+            or sliding along a curve that fits no better.
+        stop_at_match: stop aligning an object once one of its hypotheses is within
+            error_threshold; its error is then the best found so far rather than the minimum.
         screen_iterations, screen_points, abandon_error: every (object, yaw) hypothesis first
             takes `screen_iterations` steps with at most `screen_points` points of the cloud;
             then only those within `abandon_error` (m; None means 3 * error_threshold), and the
             best of each object, go on with the whole cloud. ICP started within 5 degrees and
-            7 mm of a fit reaches it in 2-4 steps; a hypothesis still this far off is on its way
-            to a fit that a neighbouring start reaches sooner. 0 screen_iterations, or an
-            infinite abandon_error, aligns every hypothesis to convergence.
+            7 mm of a fit reaches it in 2-4 steps; a hypothesis still this far off after
+            screening is sliding towards a fit that a neighbouring start reaches sooner, if at
+            all. 0 screen_iterations aligns every hypothesis with the whole cloud throughout.
         inset: how far inside the reach boundary the model curve lies (m); None means
             0.45 cells, the mean depth of outline cells (module docstring).
         resolution, margin: cell size and extent beyond the curve of the line lookup table (m).
@@ -256,8 +269,7 @@ class ICPDiscriminator:
             shapes.append(shape)
             offsets.append(total)
             total += shape[0] * shape[1]
-        # All objects' lines in one flat table, one array per column so that a look-up is a 1-D
-        # take. The alignment works in cell units of each object's table: u = x / resolution + b
+        # All objects' lines in one flat table. The alignment works in cell units of each object's table: u = x / resolution + b
         # with b = 0.5 - origin / resolution, so that cell (floor(u), floor(v)) is the one whose
         # centre is nearest, and row offset + floor(u) * stride + floor(v) holds its line. A line
         # n . x = n . f becomes n . u = n . f / resolution + n . b in those units.
@@ -286,7 +298,8 @@ class ICPDiscriminator:
     def match_errors(self, points: np.ndarray) -> np.ndarray:
         """(N,) the smallest mean point-to-model error (m) over initial orientations, per object.
 
-        `points` (K, 2) world metres. An empty cloud gives inf for every object.
+        `points` (K, 2) world metres. An empty cloud gives inf for every object. With
+        stop_at_match, a matching object's error is the first found under the threshold.
         """
         return self._align(np.asarray(points, dtype=np.float64).reshape(-1, 2))[0]
 
@@ -358,7 +371,8 @@ class ICPDiscriminator:
         # Turns are solved for as arcs at the cloud's RMS radius (cells), so that the three
         # unknowns share a scale and one small damping suits them all.
         radius = max(float(np.sqrt((centred**2).sum(axis=1).mean())), 1.0)
-        damping = 1e-4 * num_points
+        damping = np.zeros((9, 1))
+        damping[_DIAGONAL] = 1e-4 * num_points
         # Scales of the sums (turn row and column in arcs) and a trust region per step: a tenth
         # of a radian, 1 cm.
         sum_scale = np.array([1 / radius**2, 1 / radius, 1 / radius, 1 / radius, 1, 1, 1, 1, 1])[:, None]
@@ -412,14 +426,15 @@ class ICPDiscriminator:
             dot = nu * uv[0]
             dot += nv * uv[1]
             residual = np.subtract(dot, work[3], out=work[3])
-            mean_error = (np.abs(residual) @ ones) * inv_k
             if converge:
+                mean_error = (np.abs(residual) @ ones) * inv_k
                 stalled = mean_error >= best * keep_fraction - improvement
                 np.minimum(best, mean_error, out=best)
                 stall += 1
                 stall *= stalled
-            else:
-                best = mean_error
+            elif iteration == iterations - 1:
+                # Without `converge` only the error before the last step is wanted.
+                best = (np.abs(residual) @ ones) * inv_k
             if iteration == iterations:
                 break  # the evaluation after the last step
             # Turning by dtheta about T moves a point by dtheta * (-turned_v, turned_u).
@@ -431,7 +446,7 @@ class ICPDiscriminator:
             np.multiply(work[1:2], work[1:], out=products[4:7])
             np.multiply(work[2:3], work[2:], out=products[7:9])
             sums = (products.reshape(9 * count, num_points) @ ones).reshape(9, count) * sum_scale
-            sums[_DIAGONAL] += damping
+            sums += damping
             delta = _solve_normal(sums)
             np.minimum(np.maximum(delta, lower, out=delta), limit, out=delta)
             dtheta = delta[0] * (1.0 / radius)
@@ -474,13 +489,15 @@ class ICPDiscriminator:
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
         """(B, N) probabilities for grids (B, 1, 60, 60) (or one (1, 60, 60) / (60, 60) grid).
 
-        The grids must have the marker removed; only their contact cells (255) are read.
+        The grids are the discriminator's view (marker removed); only their contact cells (255)
+        are read, so a marker left in changes nothing. Raises GridFormatError for arrays of the
+        wrong shape or dtype (values are not checked: that would cost more than a memoised call).
         """
         grids = np.asarray(grids)
-        if grids.ndim == 2:
-            grids = grids[None, None]
-        elif grids.ndim == 3:
-            grids = grids[None]
+        if grids.dtype == np.uint8 and grids.shape in (GRID_SHAPE, GRID_SHAPE[1:]):
+            grids = grids.reshape(1, *GRID_SHAPE)
+        if not (grids.dtype == np.uint8 and grids.ndim == 4 and grids.shape[1:] == GRID_SHAPE):
+            grids = as_grid_batch(grids)  # raises, naming what is wrong
         size = grids.shape[-1]
         masks = grids.reshape(len(grids), -1) == CONTACT
         out = np.empty((len(grids), self.num_classes), dtype=np.float64)
@@ -509,22 +526,24 @@ class ICPDiscriminator:
 # Sums of products over points, numbered: 0 j j, 1 j n_u, 2 j n_v, 3 j r, 4 n_u n_u, 5 n_u n_v,
 # 6 n_u r, 7 n_v n_v, 8 n_v r (j the turn column, r the residual): A's upper triangle and g.
 _DIAGONAL = np.array([0, 4, 7])
-# Cofactors of the symmetric A = [[0 1 2] [1 4 5] [2 5 7]], as c = A[p] A[q] - A[r] A[s], in the
-# order c00 c01 c02 c11 c12 c22.
-_COFACTOR_P = np.array([4, 2, 1, 0, 1, 0])
-_COFACTOR_Q = np.array([7, 5, 5, 7, 2, 4])
-_COFACTOR_R = np.array([5, 1, 2, 2, 0, 1])
-_COFACTOR_S = np.array([5, 7, 4, 2, 5, 1])
-# The adjugate (symmetric) from the six cofactors, and g.
-_ADJUGATE = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
-_GRADIENT = np.array([3, 6, 8])
+# The cofactors c00 c01 c02 c11 c12 c22 of the symmetric A = [[0 1 2] [1 4 5] [2 5 7]] are
+# c = A[p] A[q] - A[r] A[s]; one gather of the rows p, q, r, s (in this order) serves them all.
+_COFACTOR_ROWS = np.array(
+    [4, 2, 1, 0, 1, 0] + [7, 5, 5, 7, 2, 4] + [5, 1, 2, 2, 0, 1] + [5, 7, 4, 2, 5, 1]
+)
+# The adjugate of A (symmetric) from the cofactors, row by row, and the g each entry multiplies.
+_ADJUGATE = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
+_GRADIENT = np.array([3, 6, 8] * 3)
 
 
 def _solve_normal(sums: np.ndarray) -> np.ndarray:
     """delta (3, H) solving A delta = -g for each column of `sums` (9, H), by cofactors."""
-    cofactors = sums[_COFACTOR_P] * sums[_COFACTOR_Q] - sums[_COFACTOR_R] * sums[_COFACTOR_S]
+    count = sums.shape[1]
+    rows = sums[_COFACTOR_ROWS]
+    cofactors = rows[0:6] * rows[6:12]
+    cofactors -= rows[12:18] * rows[18:24]
     determinant = (sums[:3] * cofactors[:3]).sum(axis=0)  # a00 c00 + a01 c01 + a02 c02
-    step = (cofactors[_ADJUGATE] * sums[_GRADIENT][None]).sum(axis=1)
+    step = (cofactors[_ADJUGATE] * sums[_GRADIENT]).reshape(3, 3, count).sum(axis=1)
     step *= -1.0 / determinant
     return step
 
@@ -555,19 +574,35 @@ def outline_grid(polygon: np.ndarray, yaw: float, shift, world: WorldConfig | No
     return grid
 
 
-def _ordered_outline(grid: np.ndarray, step: float) -> np.ndarray:
-    """The outline's points in the order an edge follower would meet them (by angle)."""
+def _contact_run(grid: np.ndarray, size: int, start: int, step: float) -> np.ndarray:
+    """`size` contact points of an outline grid, as an edge follower meets them from `start`.
+
+    Outline cells are ordered by angle about their centroid and a run of `size` is taken; past
+    the whole outline, cells of the contact region just inside it are added (what a flipped
+    reading that let the finger in would reveal), so that larger clouds can be timed too.
+    """
     points = grid_to_points(grid, step)
     centre = points.mean(axis=0)
-    angle = np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0])
-    return points[np.argsort(angle)]
+    order = np.argsort(np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0]))
+    points = np.roll(points[order], -(start % len(points)), axis=0)
+    if size <= len(points):
+        return points[:size]
+    contact = grid == CONTACT
+    padded = np.pad(contact, 1)
+    beside = padded[:-2, 1:-1] | padded[2:, 1:-1] | padded[1:-1, :-2] | padded[1:-1, 2:]
+    # Cells next to the outline on its inner side: not outline, but 4-adjacent to it and nearer
+    # the centroid than the outline cell's ring.
+    cells = np.argwhere(beside & ~contact).astype(np.float64) * step
+    inner = cells[np.hypot(*(cells - centre).T) < np.hypot(*(points - centre).T).mean()]
+    return np.concatenate([points, inner[: size - len(points)]])
 
 
 def benchmark(out: Callable[[str], None] = print, repeats: int = 20, seed: int = 0) -> dict[int, float]:
-    """Print and return milliseconds per decision (all objects, no cache) by cloud size.
+    """Print and return mean milliseconds per decision (all objects, no cache) by cloud size.
 
-    Clouds are contiguous runs of the complete outline of a random reference object at a random
-    pose, the kind of cloud an edge follower collects.
+    Clouds are runs of the complete outline of a random reference object at a random pose, the
+    kind of cloud an edge follower collects. Both wall-clock and process CPU time are printed:
+    on a shared machine the second is the fairer measure of one core's work.
     """
     from common.objects import load_object_set
 
@@ -575,27 +610,33 @@ def benchmark(out: Callable[[str], None] = print, repeats: int = 20, seed: int =
     world = WorldConfig()
     t0 = time.perf_counter()
     icp = ICPDiscriminator(objects, world)
-    out(f"ICP discriminator built in {1e3 * (time.perf_counter() - t0):.0f} ms "
-        f"({objects.num_classes} objects, {icp.num_orientations} orientations)")
+    out(
+        f"ICP discriminator: built in {1e3 * (time.perf_counter() - t0):.0f} ms; {objects.num_classes} objects x "
+        f"{icp.num_orientations} orientations, threshold {1e3 * icp.error_threshold:.1f} mm"
+    )
     rng = np.random.default_rng(seed)
-    results: dict[int, float] = {}
-    outlines = []
+    grids = []
     for _ in range(repeats):
         label = int(rng.integers(objects.num_classes))
-        grid = outline_grid(objects.polygons[label], rng.uniform(0, 2 * math.pi), rng.uniform(-0.005, 0.005, 2), world)
-        outlines.append(_ordered_outline(grid, world.step))
+        yaw = rng.uniform(0.0, 2.0 * math.pi)
+        grids.append(outline_grid(objects.polygons[label], yaw, rng.uniform(-0.005, 0.005, 2), world))
+    results: dict[int, float] = {}
     for size in (10, 25, 50, 100, 150):
-        clouds = []
-        for outline in outlines:
-            start = int(rng.integers(len(outline)))
-            clouds.append(np.roll(outline, -start, axis=0)[: min(size, len(outline))])
+        clouds = [_contact_run(g, size, int(rng.integers(1 << 30)), world.step) for g in grids]
         icp.match_errors(clouds[0])  # warm up
-        t0 = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         for cloud in clouds:
             icp.match_errors(cloud)
-        ms = 1e3 * (time.perf_counter() - t0) / len(clouds)
-        results[size] = ms
-        out(f"{size:4d} points: {ms:6.2f} ms per decision")
+        wall = 1e3 * (time.perf_counter() - wall) / len(clouds)
+        cpu = 1e3 * (time.process_time() - cpu) / len(clouds)
+        results[size] = wall
+        out(f"{size:4d} points: {wall:6.2f} ms per decision (CPU {cpu:5.2f} ms)")
+    grid = grids[0][None]
+    icp.predict_proba(grid)
+    t0 = time.perf_counter()
+    for _ in range(1000):
+        icp.predict_proba(grid)
+    out(f"memoised grid: {1e3 * (time.perf_counter() - t0):.1f} us per predict_proba call")
     return results
 
 

@@ -218,6 +218,9 @@ class InProcessTrainer:
 
 
 def run_inprocess(config: TandemConfig, env_steps: int, seed: int = 0, log=print) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)  # small nets: a second thread only waits for a busy core
     trainer = InProcessTrainer(config, seed=seed)
     started = time.monotonic()
     try:

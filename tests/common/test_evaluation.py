@@ -1,0 +1,151 @@
+"""`tandem eval` and `tandem classify`: full episodes of every explorer, the JSON schema, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from common.checkpoint import CheckpointMeta, save_checkpoint
+from common.cli import main as cli_main
+from common.evaluation import EvalSpec, _run_chunk, evaluate, trial_seed
+from common.networks import build_discriminator, build_explorer
+from common.objects import load_object_set
+
+RECORD_KEYS = {"object", "prediction", "success", "actions", "explored"}
+SUMMARY_KEYS = {
+    "trials", "success_rate", "actions_mean", "actions_std", "explored_mean", "explored_std", "ear_mean", "records",
+}
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Untrained but real checkpoints of the tiny architecture for the reference set."""
+    directory = tmp_path_factory.mktemp("ckpt")
+    objects = load_object_set("reference")
+    paths = {}
+    for kind, module in (("discriminator", build_discriminator("tiny", 10)), ("explorer", build_explorer("tiny"))):
+        meta = CheckpointMeta(kind=kind, arch="tiny", object_set="reference",
+                              object_fingerprint=objects.fingerprint(), num_classes=10, version=1, steps=0)
+        paths[kind] = save_checkpoint(directory / f"{kind}.pt", module, meta)
+    return paths
+
+
+@pytest.mark.parametrize("explorer", ["random", "not-go-back", "info-gain", "edge", "ppo"])
+def test_a_full_episode_for_each_explorer(explorer, checkpoints):
+    spec = EvalSpec(
+        explorer=explorer, discriminator="icp", trials=2, seed=3, max_actions=150, envs_per_worker=2,
+        explorer_checkpoint=str(checkpoints["explorer"]) if explorer == "ppo" else None,
+    )
+    records = _run_chunk(spec, [0, 1], keep_grids=set())
+    assert sorted(r.trial for r in records) == [0, 1]
+    for record in records:
+        assert 1 <= record.actions <= 150
+        assert 0 <= record.explored <= record.actions
+        assert 0 <= record.prediction < 10 and 0 <= record.object < 10
+        # An episode ends by confidence or at the action limit, never otherwise.
+        assert record.confidence > 0.98 or record.actions == 150
+
+
+def test_trials_are_paired_across_methods():
+    """Equal seeds give every method the same objects and poses."""
+    a = _run_chunk(EvalSpec("random", "icp", trials=3, seed=5, max_actions=20), [0, 1, 2], set())
+    b = _run_chunk(EvalSpec("edge", "icp", trials=3, seed=5, max_actions=20), [0, 1, 2], set())
+    assert [(r.object, r.yaw_deg) for r in sorted(a, key=lambda r: r.trial)] == [
+        (r.object, r.yaw_deg) for r in sorted(b, key=lambda r: r.trial)
+    ]
+    assert trial_seed(5, 0) != trial_seed(5, 1) and trial_seed(5, 0) != trial_seed(6, 0)
+
+
+def test_eval_json_schema(tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    code = cli_main([
+        "eval", "--explorer", "edge", "--discriminator", "icp", "--objects", "reference", "--noise", "0.001",
+        "--trials", "4", "--seed", "1", "--json", str(out), "--workers", "2", "--max-actions", "300",
+    ])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| edge + icp |" in printed and "±" in printed
+    data = json.loads(out.read_text())
+    assert SUMMARY_KEYS <= set(data)
+    assert data["trials"] == 4 and len(data["records"]) == 4
+    for record in data["records"]:
+        assert RECORD_KEYS <= set(record)
+        assert isinstance(record["success"], bool)
+        assert isinstance(record["actions"], int) and isinstance(record["explored"], int)
+    assert data["success_rate"] == pytest.approx(np.mean([r["success"] for r in data["records"]]))
+    assert data["actions_mean"] == pytest.approx(np.mean([r["actions"] for r in data["records"]]))
+    assert data["ear_mean"] == pytest.approx(np.mean([r["explored"] / r["actions"] for r in data["records"]]))
+    assert out.with_suffix(".png").stat().st_size > 1000  # pictures of grids at termination
+
+
+def test_eval_rejects_unknown_names_and_missing_checkpoints(capsys):
+    assert cli_main(["eval", "--explorer", "teleport", "--trials", "1"]) == 2
+    assert "unknown explorer" in capsys.readouterr().err
+    assert cli_main(["eval", "--explorer", "ppo", "--trials", "1"]) == 2
+    assert "--explorer-checkpoint" in capsys.readouterr().err
+    assert cli_main(["eval", "--discriminator", "cnn", "--trials", "1"]) == 2
+
+
+def _classify(*args):
+    return subprocess.run([sys.executable, "-m", "common.cli", "classify", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints):
+    grids = np.full((3, 1, 60, 60), 127, dtype=np.uint8)
+    grids[:, 0, 10, 10] = 63  # the marker is accepted and removed
+    grids[1, 0, 20:25, 30] = 255
+    path = tmp_path / "grids.npy"
+    np.save(path, grids)
+    result = _classify("--checkpoint", checkpoints["discriminator"], path)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 3 and all("class" in line and "confidence" in line for line in lines)
+    result = _classify("--checkpoint", checkpoints["discriminator"], path, "--json")
+    data = json.loads(result.stdout)
+    assert len(data["predictions"]) == 3 and len(data["confidences"]) == 3
+    assert all(0 <= c <= 1 for c in data["confidences"])
+    # (60, 60) and (1, 60, 60) are single grids.
+    for shape in ((60, 60), (1, 60, 60)):
+        np.save(path, np.full(shape, 127, dtype=np.uint8))
+        result = _classify("--checkpoint", checkpoints["discriminator"], path, "--json")
+        assert result.returncode == 0 and len(json.loads(result.stdout)["predictions"]) == 1
+
+
+@pytest.mark.parametrize(
+    "array, message",
+    [
+        (np.full((60, 61), 127, dtype=np.uint8), "shape"),
+        (np.full((2, 60, 60), 127, dtype=np.uint8), "shape"),
+        (np.full((60, 60), 127, dtype=np.float32), "uint8"),
+        (np.full((60, 60), 5, dtype=np.uint8), "values"),
+    ],
+)
+def test_classify_rejects_bad_arrays(tmp_path, checkpoints, array, message):
+    path = tmp_path / "bad.npy"
+    np.save(path, array)
+    result = _classify("--checkpoint", checkpoints["discriminator"], path)
+    assert result.returncode != 0
+    assert message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_classify_rejects_non_npy_missing_file_and_wrong_checkpoint(tmp_path, checkpoints):
+    text = tmp_path / "grids.npy"
+    text.write_text("not an array")
+    result = _classify("--checkpoint", checkpoints["discriminator"], text)
+    assert result.returncode != 0 and "not a .npy" in result.stderr
+    result = _classify("--checkpoint", checkpoints["discriminator"], tmp_path / "missing.npy")
+    assert result.returncode != 0 and "no such file" in result.stderr
+    np.save(text, np.full((60, 60), 127, dtype=np.uint8))
+    result = _classify("--checkpoint", checkpoints["explorer"], text)  # an explorer is no discriminator
+    assert result.returncode != 0 and "kind" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_evaluate_summary_is_consistent():
+    summary = evaluate(EvalSpec("not-go-back", "icp", trials=3, seed=2, max_actions=50, workers=1))
+    assert summary["trials"] == 3
+    assert all(r["actions"] == 50 or r["success"] in (True, False) for r in summary["records"])
