@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Set up, then run the main job on its embedded default: the smoke preset end to end (router,
+# buffer, both learners, actors) for a few minutes, then evaluate what it trained next to the
+# committed models.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash deploy/setup.sh
+. .venv/bin/activate
+RUN=${RUN:-quickstart}
+LOGDIR=runs/$RUN
+tandem train --preset smoke --run "$RUN" --logdir "$LOGDIR" --duration "${DURATION:-240}"
+tandem eval --explorer ppo --explorer-checkpoint "$LOGDIR/checkpoints/explorer.pt" \
+  --discriminator cnn --discriminator-checkpoint "$LOGDIR/checkpoints/discriminator.pt" \
+  --max-actions 300 --trials 50 --json "$LOGDIR/eval-smoke.json"
+if [ -f models/cpu2/explorer.pt ]; then
+  tandem eval --explorer ppo --explorer-checkpoint models/cpu2/explorer.pt \
+    --discriminator cnn --discriminator-checkpoint models/cpu2/discriminator.pt \
+    --noise 0.005 --trials 200 --json "$LOGDIR/eval-cpu2-model.json"
+fi
