@@ -266,7 +266,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # What trains best on a 2-core CPU: cheap nets so the env, not inference, sets the pace.
     "cpu2": {
-        "network": {"discriminator_arch": "small", "explorer_arch": "small"},
+        "network": {"discriminator_arch": "small", "explorer_arch": "ego"},
         "ppo": {"num_envs": 16, "steps_per_env": 128, "total_steps": 20_000_000},
         "discriminator": {"batch_size": 128},
         "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},

@@ -29,6 +29,12 @@ Architectures (`ARCHITECTURES`):
   map is 15 cells (7.5 cm) and the fully connected layer sees the whole map, which a polygon up
   to 20 cm across needs, while keeping where each edge fragment lies relative to the others.
 - "tiny": about 0.4 MFLOP, for smoke tests; 4x4 patches, one stride-2 conv, fc(1024, 32).
+- "ego" (explorer only): what to touch next depends on the grid around the finger, wherever the
+  finger is, so the explorer looks through a 21 x 21 window centred on the finger (full
+  resolution, off-grid cells read as none of the states) beside a 4x-pooled view of the whole
+  grid and the finger's absolute cell. The window makes edge-like behaviour translation
+  invariant, which a net that must learn it separately at every position of a 60 x 60 grid
+  pays for in samples; on a CPU samples are what is short. About 2 MFLOP.
 """
 
 from __future__ import annotations
@@ -41,7 +47,11 @@ from torch import nn
 
 from common.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED
 
-ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny")
+ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny", "ego")
+EXPLORER_ONLY: frozenset[str] = frozenset({"ego"})
+DISCRIMINATOR_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in EXPLORER_ONLY)
+EXPLORER_ARCHITECTURES: tuple[str, ...] = ARCHITECTURES
+EGO_WINDOW = 21  # cells; odd, so the finger sits in the middle
 KINDS: tuple[str, ...] = ("discriminator", "explorer")
 
 
@@ -163,8 +173,52 @@ def _tiny_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
     return trunk, 32
 
 
-def _build_trunk(arch: str, kind: str) -> tuple[GridEncoder, nn.Sequential, int]:
+class EgocentricTrunk(nn.Module):
+    """One-hot grid (B, 4, 60, 60) with the marker in channel 1 -> features (B, 128)."""
+
+    def __init__(self, in_channels: int, window: int = EGO_WINDOW):
+        super().__init__()
+        self.window = window
+        self.pad = window // 2
+        self.local = nn.Sequential(
+            nn.Conv2d(in_channels, 16, kernel_size=3, padding=1),  # 21 x 21
+            nn.ReLU(),
+            nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1),  # 11 x 11
+            nn.ReLU(),
+            nn.Conv2d(32, 32, kernel_size=3, stride=2, padding=1),  # 6 x 6
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        self.overview = nn.Sequential(
+            nn.AvgPool2d(4),  # 60 -> 15: what has been explored where, coarsely
+            nn.Conv2d(in_channels, 16, kernel_size=3, stride=2, padding=1),  # 8 x 8
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        self.fc = nn.Sequential(nn.Linear(32 * 6 * 6 + 16 * 8 * 8 + 2, 128), nn.ReLU())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        batch = x.shape[0]
+        flat = x[:, 1].reshape(batch, -1).argmax(dim=1)  # the finger's cell (marker channel)
+        rows, cols = flat // GRID_SIZE, flat % GRID_SIZE
+        padded = nn.functional.pad(x, (self.pad, self.pad, self.pad, self.pad))
+        offsets = torch.arange(self.window, device=x.device)
+        r = (rows[:, None] + offsets)[:, :, None]  # padded coordinates of the window's rows
+        c = (cols[:, None] + offsets)[:, None, :]
+        b = torch.arange(batch, device=x.device)[:, None, None]
+        window = padded.permute(0, 2, 3, 1)[b, r, c].permute(0, 3, 1, 2)  # (B, C, 21, 21)
+        position = torch.stack((rows, cols), dim=1).to(x.dtype) / (GRID_SIZE - 1)
+        return self.fc(torch.cat((self.local(window), self.overview(x), position), dim=1))
+
+
+def _build_trunk(arch: str, kind: str) -> tuple[GridEncoder, nn.Module, int]:
     strip = kind == "discriminator"
+    if arch in EXPLORER_ONLY and kind != "explorer":
+        raise ValueError(f"{arch!r} is an explorer architecture; discriminators: "
+                         f"{', '.join(a for a in ARCHITECTURES if a not in EXPLORER_ONLY)}")
+    if arch == "ego":
+        encoder = GridEncoder("onehot", strip_marker=False)
+        return encoder, EgocentricTrunk(encoder.out_channels), 128
     if arch == "paper":
         encoder = GridEncoder("scaled", strip_marker=strip)
         trunk, hidden = _paper_trunk(encoder.out_channels)

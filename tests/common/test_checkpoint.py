@@ -235,3 +235,17 @@ def test_checkpoint_sizes(tmp_path):
     assert small.stat().st_size < 5e6
     paper = save_checkpoint(tmp_path / "paper.pt", build_discriminator("paper", 10), _meta(arch="paper"))
     assert 25e6 < paper.stat().st_size < 27e6
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_checkpoint_loads_on_cpu(tmp_path):
+    net = build_discriminator("small", 10).cuda().eval()
+    x = torch.full((2, 1, 60, 60), 127, dtype=torch.uint8)
+    with torch.no_grad():
+        expected = net(x.cuda()).cpu()
+    path = save_checkpoint(tmp_path / "gpu.pt", net, _meta(arch="small"))
+    loaded, _, _ = load_checkpoint(path, map_location="cpu")
+    with torch.no_grad():
+        assert torch.allclose(loaded(x), expected, atol=1e-5)
+    on_gpu, _, _ = load_checkpoint(path, map_location="auto")
+    assert next(on_gpu.parameters()).is_cuda

@@ -13,6 +13,7 @@ from common.bench_networks import compare_accuracy, run, synthetic_grids
 from common.grid import CONTACT, CURRENT, FREE, UNEXPLORED
 from common.networks import (
     ARCHITECTURES,
+    DISCRIMINATOR_ARCHITECTURES,
     build_discriminator,
     build_explorer,
     build_network,
@@ -47,10 +48,13 @@ def grids() -> np.ndarray:
 
 
 def test_architecture_names():
-    assert ARCHITECTURES == ("paper", "small", "tiny")
+    assert ARCHITECTURES == ("paper", "small", "tiny", "ego")
+    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny")
+    with pytest.raises(ValueError, match="explorer architecture"):
+        build_discriminator("ego", 10)
 
 
-@pytest.mark.parametrize("arch", ARCHITECTURES)
+@pytest.mark.parametrize("arch", DISCRIMINATOR_ARCHITECTURES)
 def test_discriminator_output(arch, grids):
     net = _net("discriminator", arch, 7)
     with torch.no_grad():
@@ -77,6 +81,8 @@ def test_explorer_output(arch, grids):
 @pytest.mark.parametrize("arch", ARCHITECTURES)
 @pytest.mark.parametrize("kind", ["discriminator", "explorer"])
 def test_uint8_and_float_inputs_agree(arch, kind, grids):
+    if kind == "discriminator" and arch not in DISCRIMINATOR_ARCHITECTURES:
+        pytest.skip(f"{arch} is an explorer-only architecture")
     net = _net(kind, arch)
     x = torch.from_numpy(grids)
     with torch.no_grad():
@@ -85,7 +91,7 @@ def test_uint8_and_float_inputs_agree(arch, kind, grids):
         assert torch.equal(left, right)
 
 
-@pytest.mark.parametrize("arch", ARCHITECTURES)
+@pytest.mark.parametrize("arch", DISCRIMINATOR_ARCHITECTURES)
 def test_discriminator_ignores_marker(arch):
     """The discriminator sees the marker as free, whether or not the caller stripped it."""
     net = _net("discriminator", arch)
@@ -106,6 +112,26 @@ def test_explorer_sees_marker(arch):
     marked[0, 0, 30, 30] = CURRENT
     with torch.no_grad():
         assert not torch.equal(net(torch.from_numpy(base))[1], net(torch.from_numpy(marked))[1])
+
+
+def test_ego_explorer_looks_through_a_window_centred_on_the_finger():
+    """Two grids that are the same around the finger, shifted by a few cells, give the same
+    window features: only the overview and the absolute position differ."""
+    net = build_explorer("ego").eval()
+    grid = np.full((2, 1, 60, 60), UNEXPLORED, np.uint8)
+    for b, (row, col) in enumerate([(30, 30), (33, 27)]):
+        grid[b, 0, row, col] = CURRENT
+        grid[b, 0, row + 1, col - 2 : col + 3] = CONTACT
+    encoded = net.encoder(torch.from_numpy(grid))
+    trunk = net.trunk
+    captured = {}
+    trunk.local.register_forward_hook(lambda m, i, o: captured.update(window=i[0]))
+    with torch.no_grad():
+        net(torch.from_numpy(grid))
+    window = captured["window"]
+    assert window.shape == (2, encoded.shape[1], 21, 21)
+    assert torch.equal(window[0], window[1])
+    assert window[0, 1, 10, 10] == 1  # the finger in the middle
 
 
 def test_paper_layer_sizes():

@@ -1,0 +1,432 @@
+"""`tandem buffer`: the replay buffer between the actors and the two learners.
+
+Inputs (pub/sub, BLOCK publishers, each drained by its own thread from a bounded FifoChannel):
+- ``data/grids``: `GridBatch` of labelled grids. Decoded with ``transport.max_message_bytes``,
+  checked against this buffer's object set (``objects.set``: its number of classes and its spec
+  must match), then stored in a compact FIFO `GridStore` of ``buffer.capacity`` grids (the
+  paper's 1e6), whose held-out split is ``discriminator.test_fraction`` of the *episodes*
+  (hashed episode ids). The oldest grids are evicted first. Sequence numbers per sender are
+  tracked so that losses are counted, never silent.
+- ``data/segments``: PPO `Segment` messages, queued in a bounded `SegmentQueue` that drops
+  segments whose explorer version lags the current one by more than ``buffer.max_policy_lag``.
+- ``weights/explorer/notice``: the current explorer version (for that lag check).
+
+Anything malformed, of another schema or version, oversized, or inconsistent with the object set
+is rejected: logged (rate limited), counted per topic with its last reason, and the service goes
+on; the store validates a batch completely before changing anything.
+
+Outputs (queryables):
+- ``buffer/sample``: `SampleRequest` -> `SampleReply` with a batch drawn uniformly (with
+  replacement) from the requested split, with the buffer's size, held-out size and inserted
+  total. In async mode train-split requests pass the sample-to-insert limiter
+  (`SampleToInsertRatio`, the same parameters as `common.inprocess`); a refused request gets
+  ``status="not_ready"`` and the reason. Held-out requests are never rate limited. In
+  alternating mode (``schedule.mode``) the discriminator trains whole epochs on the buffer as it
+  is, as inprocess does, so no request is rate limited. A request with a seed is drawn with that
+  seed.
+- ``buffer/segments``: `SegmentRequest` -> `SegmentReply` with up to ``max_segments`` fresh
+  segments (oldest first; ones below ``min_explorer_version`` are dropped and counted), or
+  ``status="empty"``.
+
+Metrics (``metrics/buffer/<id>``, every ``--metrics-interval`` seconds): size, capacity, fill,
+inserted/evicted totals, bytes per grid, bytes used, insert and sample rates over the last
+interval, limiter stats, rejections per topic with the last reason, sequence gaps and losses,
+segment queue stats and the current explorer version.
+
+Persistence: on exit the store is written to ``<learner.checkpoint_dir>/buffer.npz`` (with
+``buffer.json`` naming its object set) and reloaded on start when the object set matches
+(``--no-persist`` turns both off). 1e6 grids take about 40 MB.
+
+    tandem buffer --connect tcp/127.0.0.1:7447 --run default --preset smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.grid import GRID_SHAPE
+from common.grid_store import GridStore
+from common.rate_limiter import SampleToInsertRatio
+from common.schedule import MODES
+from common.segment_queue import SegmentQueue
+from common.transport import QueryServer, QueueSubscriber
+from common.wire import (
+    GridBatch,
+    SampleReply,
+    SampleRequest,
+    Segment,
+    SegmentReply,
+    SegmentRequest,
+    SequenceTracker,
+    WeightsNotice,
+    WireError,
+)
+from services.base import Service, add_common_arguments, config_from_args, configure_logging
+
+log = logging.getLogger("tandem.buffer")
+
+STORE_FILE = "buffer.npz"
+STORE_META_FILE = "buffer.json"
+_GRID_BYTES = int(np.prod(GRID_SHAPE)) + 2  # a grid and its int16 label on the wire, uncompressed
+
+
+class _QueuedSegment:
+    """What the SegmentQueue sees of a segment. Its unit is one segment (num_steps = 1), so that
+    ``take(n)`` returns up to n segments; the env steps it holds are kept beside it."""
+
+    __slots__ = ("segment", "explorer_version", "num_steps", "env_steps")
+
+    def __init__(self, segment: Segment) -> None:
+        self.segment = segment
+        self.explorer_version = segment.explorer_version
+        self.num_steps = 1
+        self.env_steps = segment.num_steps * segment.num_envs
+
+
+class _Rejections:
+    """Rejected messages of one topic or queryable: how many, and the last one's reason."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.last_reason: str | None = None
+        self.last_time: float | None = None
+
+    def add(self, reason: str) -> None:
+        self.count += 1
+        self.last_reason = reason[:500]
+        self.last_time = time.time()
+
+    def stats(self) -> dict[str, Any]:
+        return {"count": self.count, "last_reason": self.last_reason, "last_time": self.last_time}
+
+
+class BufferService(Service):
+    name = "buffer"
+
+    def __init__(self, config, instance_id: str | None = None, *, persist: bool = True,
+                 metrics_interval: float = 2.0) -> None:
+        super().__init__(config, instance_id)
+        from common.objects import load_object_set
+
+        if config.schedule.mode not in MODES:
+            raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
+        self.metrics_interval = metrics_interval
+        self.persist = persist
+        self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
+        self.num_classes = self.object_set.num_classes
+        self.max_bytes = int(config.transport.max_message_bytes)
+        self.rate_limited = config.schedule.mode == "async"
+        buffer = config.buffer
+        self.checkpoint_dir = Path(config.learner.checkpoint_dir)
+        self.store_path = self.checkpoint_dir / STORE_FILE
+        self._lock = threading.Lock()  # the store is not thread-safe: inserts, samples, stats, save
+        self._rng = np.random.default_rng(config.seed)
+        self.store = self._load_store() if persist else None
+        if self.store is None:
+            self.store = GridStore(
+                capacity=buffer.capacity, num_classes=self.num_classes, seed=config.seed,
+                holdout_fraction=config.discriminator.test_fraction,
+            )
+        self.limiter = SampleToInsertRatio(
+            buffer.samples_per_insert, buffer.min_size_to_sample,
+            max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size, buffer.samples_per_insert),
+        )
+        if len(self.store):
+            self.limiter.on_insert(len(self.store))
+        self.segments = SegmentQueue(buffer.segment_queue, buffer.max_policy_lag)
+        self.grid_tracker = SequenceTracker()
+        self.segment_tracker = SequenceTracker()
+        self.rejected = {"grids": _Rejections(), "segments": _Rejections(), "sample_requests": _Rejections(),
+                         "segment_requests": _Rejections()}
+        self.explorer_version = 0
+        self.notices_rejected = 0
+        self.samples_served = {"train": 0, "holdout": 0}
+        self.sample_requests = 0
+        self.refused = {"not_ready": 0, "empty": 0, "error": 0}
+        self.segments_served = 0
+        self.segment_requests = 0
+        self.segments_below_min_version = 0
+        self._segment_carry: _QueuedSegment | None = None  # taken but did not fit in a reply
+        self._dropped_stale_reported = 0
+        self._evicted_seen = self.store.stats()["evicted_total"]
+        self._last_rates = (time.monotonic(), self.store.stats()["inserted_total"], 0)
+        self.grid_sub = self.segment_sub = self.notice_sub = None
+
+    # -- persistence -----------------------------------------------------------------------------
+    def _load_store(self) -> GridStore | None:
+        path, meta_path = self.store_path, self.store_path.with_name(STORE_META_FILE)
+        if not path.is_file():
+            return None
+        try:
+            meta = json.loads(meta_path.read_text())
+            if meta.get("object_set") != self.object_set.spec or meta.get("fingerprint") != self.object_set.fingerprint():
+                log.warning("%s holds grids of object set %r, not %r: starting empty", path,
+                            meta.get("object_set"), self.object_set.spec)
+                return None
+            store = GridStore.load(path, seed=self.config.seed)
+        except (OSError, ValueError, KeyError) as error:
+            log.warning("cannot reload %s (%s): starting empty", path, error)
+            return None
+        if store.num_classes != self.num_classes:
+            log.warning("%s has %s classes, this object set %d: starting empty", path, store.num_classes, self.num_classes)
+            return None
+        store.capacity = int(self.config.buffer.capacity)  # a smaller capacity evicts at the next insert
+        store.split_holdout(self.config.discriminator.test_fraction)
+        log.info("reloaded %d grids from %s", len(store), path)
+        return store
+
+    def _save_store(self) -> None:
+        started = time.monotonic()
+        with self._lock:
+            size = len(self.store)
+            self.store.save(self.store_path)
+        meta = {"object_set": self.object_set.spec, "fingerprint": self.object_set.fingerprint(),
+                "num_classes": self.num_classes, "size": size, "saved_at": time.time()}
+        tmp = self.store_path.with_name(f".{STORE_META_FILE}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(meta, indent=2) + "\n")
+        os.replace(tmp, self.store_path.with_name(STORE_META_FILE))
+        log.info("saved %d grids to %s in %.2f s", size, self.store_path, time.monotonic() - started)
+
+    # -- service ---------------------------------------------------------------------------------
+    def setup(self, session) -> None:
+        keys = self.keys
+        self.grid_sub = self.closing(QueueSubscriber(
+            session, keys.grids, self._guarded("grids", self._decode_grids), self._on_grids, capacity=64,
+            tracker=self.grid_tracker, name="grids",
+        ))
+        self.segment_sub = self.closing(QueueSubscriber(
+            session, keys.segments, self._guarded("segments", lambda p, a: Segment.decode(p, a, self.max_bytes)),
+            self._on_segment,
+            capacity=64, tracker=self.segment_tracker, name="segments",
+        ))
+        self.notice_sub = self.closing(QueueSubscriber(
+            session, keys.weights_notice("explorer"), WeightsNotice.decode, self._on_explorer_notice,
+            capacity=8, ring=True, name="explorer-notice",
+        ))
+        self.sample_server = self.closing(QueryServer(session, keys.buffer_sample, self._serve_sample, name="sample"))
+        self.segment_server = self.closing(QueryServer(session, keys.buffer_segments, self._serve_segments, name="segments"))
+        log.info("buffer: capacity %d, %d grids stored, object set %r (%d classes), %s sampling",
+                 self.store.capacity, len(self.store), self.object_set.spec, self.num_classes,
+                 "rate-limited" if self.rate_limited else "unlimited (alternating)")
+
+    def teardown(self) -> None:
+        if self.persist:
+            # The subscribers are closed after teardown: stop them first so nothing lands mid-save.
+            for sub in (self.grid_sub, self.segment_sub):
+                if sub is not None:
+                    sub.close()
+            try:
+                self._save_store()
+            except Exception as error:  # noqa: BLE001 - never hang the exit on a failed save
+                log.error("could not save the buffer to %s: %s", self.store_path, error)
+
+    # -- grids -----------------------------------------------------------------------------------
+    def _decode_grids(self, payload: bytes, attachment: bytes) -> GridBatch:
+        batch = GridBatch.decode(payload, attachment, self.max_bytes)
+        if batch.num_classes != self.num_classes:
+            raise WireError(f"GridBatch from {batch.sender!r} has num_classes {batch.num_classes}, "
+                            f"this buffer's object set {self.object_set.spec!r} has {self.num_classes}")
+        if batch.object_set != self.object_set.spec:
+            raise WireError(f"GridBatch from {batch.sender!r} is of object set {batch.object_set!r}, "
+                            f"this buffer holds {self.object_set.spec!r}")
+        return batch
+
+    def _on_grids(self, batch: GridBatch) -> None:
+        try:
+            with self._lock:
+                stored = self.store.add(
+                    batch.grids, batch.labels, batch.episode_ids, batch.step_indices, batch.episode_end,
+                    batch.explorer_version, batch.discriminator_version,
+                )
+                evicted = self.store.stats()["evicted_total"]
+        except ValueError as error:  # validated before any change: the store is intact
+            self.rejected["grids"].add(f"store refused a batch from {batch.sender!r}: {error}")
+            log.warning("grids: store refused a batch from %r: %s", batch.sender, error)
+            return
+        self.limiter.on_insert(stored)
+        if evicted > self._evicted_seen:
+            self.limiter.on_delete(evicted - self._evicted_seen)
+            self._evicted_seen = evicted
+
+    # -- segments --------------------------------------------------------------------------------
+    def _on_segment(self, segment: Segment) -> None:
+        self.segments.put(_QueuedSegment(segment))
+
+    def _on_explorer_notice(self, notice: WeightsNotice) -> None:
+        if notice.kind != "explorer":
+            self.notices_rejected += 1
+            return
+        if notice.version > self.explorer_version:
+            self.explorer_version = notice.version
+            self.segments.set_current_version(notice.version)
+
+    def _serve_segments(self, payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:
+        try:
+            request = SegmentRequest.decode(payload, attachment)
+        except WireError as error:
+            self.rejected["segment_requests"].add(str(error))
+            raise
+        self.segment_requests += 1
+        chosen: list[Segment] = []
+        nbytes = 0
+        budget = self.max_bytes - 4096
+        while len(chosen) < request.max_segments:
+            if self._segment_carry is not None:
+                item, self._segment_carry = self._segment_carry, None
+                if self.explorer_version - item.explorer_version > self.segments.max_lag:
+                    continue  # went stale while carried
+            else:
+                taken = self.segments.take(1)
+                if not taken:
+                    break
+                item = taken[0]
+            if item.explorer_version < request.min_explorer_version:
+                self.segments_below_min_version += 1
+                continue
+            size = item.env_steps * (int(np.prod(GRID_SHAPE)) + 18)
+            if chosen and nbytes + size > budget:
+                self._segment_carry = item
+                break
+            chosen.append(item.segment)
+            nbytes += size
+        stats = self.segments.stats()
+        dropped = stats["dropped_stale"] - self._dropped_stale_reported
+        self._dropped_stale_reported = stats["dropped_stale"]
+        queued = stats["size"] + (self._segment_carry is not None)
+        if not chosen:
+            reply = SegmentReply(status="empty", message="no fresh segments queued", queued=queued,
+                                 dropped_stale=dropped, sender=self.id)
+        else:
+            reply = SegmentReply(segments=chosen, queued=queued, dropped_stale=dropped, sender=self.id)
+            self.segments_served += len(chosen)
+        return reply.encode(self.max_bytes)
+
+    # -- samples ---------------------------------------------------------------------------------
+    def _refusal(self, status: str, message: str, split: str, sizes: tuple[int, int, int]) -> tuple[bytes, bytes]:
+        self.refused[status] += 1
+        reply = SampleReply.refusal(
+            status, message, num_classes=self.num_classes, split=split, buffer_size=sizes[0],
+            holdout_size=sizes[1], inserted_total=sizes[2], object_set=self.object_set.spec, sender=self.id,
+        )
+        return reply.encode(self.max_bytes)
+
+    def _sizes(self) -> tuple[int, int, int]:
+        """(stored, held out, inserted in all); call with the lock held."""
+        stats = self.store.stats()
+        return stats["size"], stats["holdout_size"], stats["inserted_total"]
+
+    def _serve_sample(self, payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:
+        try:
+            request = SampleRequest.decode(payload, attachment)
+        except WireError as error:
+            self.rejected["sample_requests"].add(str(error))
+            raise
+        self.sample_requests += 1
+        n, split = request.batch_size, request.split
+        with self._lock:
+            sizes = self._sizes()
+            available = self.store.split_size(split)
+        if n * _GRID_BYTES > self.max_bytes - 4096:
+            return self._refusal("error", f"{n} grids exceed the {self.max_bytes}-byte message limit; "
+                                 f"ask for at most {(self.max_bytes - 4096) // _GRID_BYTES}", split, sizes)
+        if available == 0:
+            status = "not_ready" if split == "train" else "empty"
+            return self._refusal(status, f"the {split} split is empty ({sizes[0]} grids stored)", split, sizes)
+        if split == "train" and self.rate_limited and not self.limiter.try_sample(n):
+            if sizes[0] < self.limiter.min_size_to_sample:
+                reason = f"{sizes[0]} grids stored, sampling starts at {self.limiter.min_size_to_sample}"
+            else:
+                reason = (f"sample/insert ratio reached: {self.limiter.max_samples_now()} samples allowed now, "
+                          f"{n} asked (target {self.limiter.samples_per_insert} per insert)")
+            return self._refusal("not_ready", reason, split, sizes)
+        rng = self._rng if request.seed is None else np.random.default_rng(request.seed)
+        with self._lock:
+            sample = self.store.sample(n, rng, split=split)
+            sizes = self._sizes()
+        self.samples_served[split] += n
+        reply = SampleReply(
+            grids=sample["grids"], labels=sample["labels"].astype(np.int16), num_classes=self.num_classes,
+            split=split, buffer_size=sizes[0], holdout_size=sizes[1], inserted_total=sizes[2],
+            object_set=self.object_set.spec, sender=self.id,
+        )
+        return reply.encode(self.max_bytes)
+
+    # -- metrics ---------------------------------------------------------------------------------
+    def _guarded(self, topic: str, decoder):
+        """`decoder`, with every failure counted in this topic's rejections (then re-raised, so the
+        subscriber counts and logs it too)."""
+
+        def decode(payload: bytes, attachment: bytes):
+            try:
+                return decoder(payload, attachment)
+            except Exception as error:
+                reason = str(error) if isinstance(error, WireError) else f"{type(error).__name__}: {error}"
+                self.rejected[topic].add(reason)
+                raise
+
+        return decode
+
+    def metrics(self) -> dict[str, Any]:
+        with self._lock:
+            store = self.store.stats()
+        now = time.monotonic()
+        served = self.samples_served["train"] + self.samples_served["holdout"]
+        then, inserted_before, served_before = self._last_rates
+        elapsed = max(1e-6, now - then)
+        self._last_rates = (now, store["inserted_total"], served)
+        limiter = self.limiter.stats()
+        achieved = limiter["samples"] / limiter["inserts"] if limiter["inserts"] else 0.0
+        return {
+            "size": store["size"],
+            "capacity": store["capacity"],
+            "fill": store["size"] / store["capacity"],
+            "train_size": store["train_size"],
+            "holdout_size": store["holdout_size"],
+            "inserted_total": store["inserted_total"],
+            "evicted_total": store["evicted_total"],
+            "bytes_per_grid": store["bytes_per_grid"],
+            "bytes_used": store["bytes_used"],
+            "bytes_live_per_grid": store["bytes_live_per_grid"],
+            "open_episodes": store["open_episodes"],
+            "insert_rate": (store["inserted_total"] - inserted_before) / elapsed,
+            "sample_rate": (served - served_before) / elapsed,
+            "samples_served": dict(self.samples_served),
+            "sample_requests": self.sample_requests,
+            "refused": dict(self.refused),
+            "rate_limited": self.rate_limited,
+            "limiter": {**limiter, "samples_per_insert_achieved": achieved},
+            "rejected": {topic: r.stats() for topic, r in self.rejected.items()},
+            "grids_received": self.grid_sub.stats() if self.grid_sub is not None else {},
+            "segments_received": self.segment_sub.stats() if self.segment_sub is not None else {},
+            "seq": {"grids": self.grid_tracker.stats(), "segments": self.segment_tracker.stats()},
+            "segment_queue": {**self.segments.stats(), "served": self.segments_served,
+                              "requests": self.segment_requests, "below_min_version": self.segments_below_min_version},
+            "explorer_version": self.explorer_version,
+        }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser)
+    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
+    parser.add_argument("--no-persist", action="store_true",
+                        help="neither reload nor save <learner.checkpoint_dir>/buffer.npz")
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level)
+    config = config_from_args(args)
+    try:
+        service = BufferService(config, args.id, persist=not args.no_persist, metrics_interval=args.metrics_interval)
+    except ValueError as error:  # a bad object set or schedule mode
+        log.error("cannot start: %s", error)
+        return 2
+    return service.main()

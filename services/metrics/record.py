@@ -1,0 +1,373 @@
+"""`tandem record`: write the metrics stream to TensorBoard event files, so training shows as curves.
+
+Every numeric field of every metrics message becomes one scalar tag ``<service>/<id>/<field>``
+(nested fields join with '/'), and every ``--interval`` seconds the aggregates that
+`tandem metrics` shows are written too:
+
+* ``actors/...``: alive, envs, steps_per_s, episodes_per_s, success_rate, episode_length,
+  env_steps_total (a counter that survives actor restarts);
+* ``buffers/...``: size, fill, inserts_per_s, samples_per_s, segments_queued;
+* ``learners/<kind>/...``: version, loss, accuracy, updates_per_s (and the PPO losses);
+* ``versions/<kind>/...``: published, actors_min, lag.
+
+The step is whole seconds since the first recording into this log directory (kept in the file
+``.tandem_record_start``, so a restarted run continues its curves), or with ``--step env_steps``
+the actors' total env steps. Event files are flushed every ``--flush-secs`` and on SIGINT/SIGTERM.
+
+    tandem record --logdir runs/demo/tb --connect tcp/HOST:7447 --run demo
+    tensorboard --logdir runs/demo/tb
+    tandem record --logdir runs/demo/tb --plot docs/training_curves.png    # draw, then exit
+
+`plot_curves(logdir, png_path)` draws success rate, episode length, discriminator accuracy and
+the losses against time from the event files (for docs/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from services.base import add_common_arguments, config_from_args, configure_logging
+from services.metrics.main import ACTOR_FIELDS, _pick, flatten, number, role_of
+
+log = logging.getLogger("tandem.record")
+
+START_FILE = ".tandem_record_start"
+SKIP_FIELDS = {"pid"}  # numeric, but no curve to look at
+
+# Aggregates written every interval: tag -> path into summarize()'s output.
+AGGREGATES: dict[str, tuple[str, ...]] = {
+    "actors/alive": ("actors", "alive"),
+    "actors/envs": ("actors", "envs"),
+    "actors/steps_per_s": ("actors", "steps_per_s"),
+    "actors/episodes_per_s": ("actors", "episodes_per_s"),
+    "actors/success_rate": ("actors", "success_rate"),
+    "actors/episode_length": ("actors", "episode_length"),
+    "buffers/size": ("buffer", "size"),
+    "buffers/fill": ("buffer", "fill"),
+    "buffers/inserts_per_s": ("buffer", "inserts_per_s"),
+    "buffers/samples_per_s": ("buffer", "samples_per_s"),
+    "buffers/segments_queued": ("buffer", "segments_queued"),
+    "rejected/total": ("rejected_total",),
+}
+for _kind in ("discriminator", "explorer"):
+    for _name in ("version", "loss", "accuracy", "train_accuracy", "updates_per_s", "policy_loss", "value_loss",
+                  "entropy"):
+        AGGREGATES[f"learners/{_kind}/{_name}"] = ("learners", _kind, _name)
+    for _name in ("published", "actors_min", "actors_max", "lag"):
+        AGGREGATES[f"versions/{_kind}/{_name}"] = ("versions", _kind, _name)
+
+
+def _dig(data: Any, path: tuple[str, ...]) -> Any:
+    for part in path:
+        if not isinstance(data, dict):
+            return None
+        data = data.get(part)
+    return data
+
+
+def _tag_part(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(text)) or "_"
+
+
+def scalars_of(service: str, ident: str, fields: dict[str, Any]) -> dict[str, float]:
+    """{"<service>/<id>/<field>": value} for every numeric (or boolean) field, nested with '/'."""
+    out: dict[str, float] = {}
+    prefix = f"{_tag_part(service)}/{_tag_part(ident)}"
+    for name, value in flatten(fields).items():
+        if name in SKIP_FIELDS:
+            continue
+        as_number = float(value) if isinstance(value, bool) else number(value)
+        if as_number is None:
+            continue
+        tag = "/".join(_tag_part(part) for part in name.split("."))
+        out[f"{prefix}/{tag}"] = as_number
+    return out
+
+
+def aggregate_scalars(summary: dict[str, Any]) -> dict[str, float]:
+    """The aggregate tags of one summarize() output that have a value."""
+    out = {}
+    for tag, path in AGGREGATES.items():
+        value = number(_dig(summary, path))
+        if value is not None:
+            out[tag] = value
+    return out
+
+
+class EnvStepCounter:
+    """Total env steps over all actors, monotone across actor restarts (a counter that drops restarts)."""
+
+    def __init__(self) -> None:
+        self.total = 0.0
+        self._last: dict[tuple[str, str], float] = {}
+
+    def observe(self, service: str, ident: str, fields: dict[str, Any]) -> None:
+        if role_of(service) != "actor":
+            return
+        steps = _pick(flatten(fields), ACTOR_FIELDS["env_steps"])
+        if steps is None:
+            return
+        last = self._last.get((service, ident))
+        if last is None or steps < last:  # first sight, or the actor restarted from 0
+            self.total += steps
+        else:
+            self.total += steps - last
+        self._last[(service, ident)] = steps
+
+
+class Recorder:
+    """Writes scalars into one SummaryWriter; steps are seconds since the log directory's first start."""
+
+    def __init__(self, logdir: str | Path, *, step_mode: str = "seconds", flush_secs: float = 5.0) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        if step_mode not in ("seconds", "env_steps"):
+            raise ValueError(f"step_mode must be 'seconds' or 'env_steps', got {step_mode!r}")
+        self.logdir = Path(logdir)
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        self.step_mode = step_mode
+        self.start = self._start_time()
+        self.env_steps = EnvStepCounter()
+        self.writer = SummaryWriter(log_dir=str(self.logdir), flush_secs=max(1, int(flush_secs)))
+        self.written = 0
+        self._lock = threading.Lock()
+
+    def _start_time(self) -> float:
+        path = self.logdir / START_FILE
+        try:
+            return float(json.loads(path.read_text())["start"])
+        except (OSError, ValueError, KeyError, TypeError):
+            start = time.time()
+            path.write_text(json.dumps({"start": start}))
+            return start
+
+    def step(self, wall_time: float | None = None) -> int:
+        if self.step_mode == "env_steps":
+            return int(self.env_steps.total)
+        return max(0, int((wall_time if wall_time is not None else time.time()) - self.start))
+
+    def record_message(self, service: str, ident: str, fields: dict[str, Any], wall_time: float | None = None) -> int:
+        """Write one metrics message's scalars; returns how many."""
+        wall_time = time.time() if wall_time is None else wall_time
+        self.env_steps.observe(service, ident, fields)
+        return self._write(scalars_of(service, ident, fields), wall_time)
+
+    def record_summary(self, summary: dict[str, Any], wall_time: float | None = None) -> int:
+        wall_time = time.time() if wall_time is None else wall_time
+        scalars = aggregate_scalars(summary)
+        scalars["actors/env_steps_total"] = self.env_steps.total
+        return self._write(scalars, wall_time)
+
+    def _write(self, scalars: dict[str, float], wall_time: float) -> int:
+        step = self.step(wall_time)
+        with self._lock:
+            for tag, value in scalars.items():
+                self.writer.add_scalar(tag, value, global_step=step, walltime=wall_time)
+            self.written += len(scalars)
+        return len(scalars)
+
+    def flush(self) -> None:
+        with self._lock:
+            self.writer.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            self.writer.flush()
+            self.writer.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Reading back and plotting
+
+
+def _event_dirs(logdir: Path) -> list[Path]:
+    return sorted({p.parent for p in Path(logdir).rglob("events.out.tfevents.*")})
+
+
+def read_scalars(logdir: str | Path) -> dict[str, list[tuple[float, int, float]]]:
+    """{tag: [(wall_time, step, value), ...]} from every event file under `logdir`, sorted by step."""
+    from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
+
+    merged: dict[str, list[tuple[float, int, float]]] = {}
+    for directory in _event_dirs(Path(logdir)):
+        accumulator = EventAccumulator(str(directory), size_guidance={SCALARS: 0})
+        accumulator.Reload()
+        for tag in accumulator.Tags().get("scalars", []):
+            merged.setdefault(tag, []).extend((e.wall_time, e.step, e.value) for e in accumulator.Scalars(tag))
+    for events in merged.values():
+        events.sort(key=lambda e: (e[1], e[0]))
+    return merged
+
+
+PLOT_PANELS: list[tuple[str, list[str], str]] = [
+    ("success rate (last 100 episodes)", ["actors/success_rate"], "success rate"),
+    ("episode length (last 100 episodes)", ["actors/episode_length"], "actions"),
+    ("discriminator accuracy", ["learners/discriminator/accuracy", "learners/discriminator/train_accuracy"],
+     "accuracy"),
+    ("losses", ["learners/discriminator/loss", "learners/explorer/loss", "learners/explorer/value_loss"], "loss"),
+]
+
+
+def plot_curves(logdir: str | Path, png_path: str | Path, *, x: str = "step") -> dict[str, int]:
+    """Draw success rate, episode length, discriminator accuracy and losses vs time into a PNG.
+
+    x='step' uses the recorded step (seconds since start, shown in minutes); x='wall' uses wall
+    time since the first event. Returns {tag: points drawn}; a panel without data says so.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scalars = read_scalars(logdir)
+    step_mode = "seconds"
+    if "actors/env_steps_total" in scalars and _steps_look_like_env_steps(scalars):
+        step_mode = "env_steps"
+    drawn: dict[str, int] = {}
+    wall0 = min((events[0][0] for events in scalars.values() if events), default=0.0)
+    figure, axes = plt.subplots(2, 2, figsize=(12, 8), constrained_layout=True)
+    for axis, (title, tags, ylabel) in zip(axes.flat, PLOT_PANELS):
+        any_data = False
+        for tag in tags:
+            events = scalars.get(tag, [])
+            if not events:
+                continue
+            if x == "wall":
+                xs = [(e[0] - wall0) / 60.0 for e in events]
+            elif step_mode == "env_steps":
+                xs = [e[1] for e in events]
+            else:
+                xs = [e[1] / 60.0 for e in events]
+            axis.plot(xs, [e[2] for e in events], label=tag, linewidth=1.2)
+            drawn[tag] = len(events)
+            any_data = True
+        axis.set_title(title)
+        axis.set_ylabel(ylabel)
+        axis.set_xlabel("env steps" if step_mode == "env_steps" and x != "wall" else "minutes")
+        axis.grid(True, alpha=0.3)
+        if any_data:
+            axis.legend(fontsize=8)
+        else:
+            axis.text(0.5, 0.5, "no data", ha="center", va="center", transform=axis.transAxes, color="gray")
+    figure.suptitle(f"tandem training curves: {Path(logdir)}")
+    png_path = Path(png_path)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(png_path, dpi=110)
+    plt.close(figure)
+    return drawn
+
+
+def _steps_look_like_env_steps(scalars: dict[str, list[tuple[float, int, float]]]) -> bool:
+    """True when steps track the env-steps counter rather than seconds."""
+    events = scalars.get("actors/env_steps_total", [])
+    if len(events) < 2:
+        return False
+    return all(abs(step - value) < 1.0 for _, step, value in events[-5:]) and events[-1][2] > 0
+
+
+# --------------------------------------------------------------------------------------------
+# Command
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser, default_id=None)
+    parser.add_argument("--logdir", required=True, help="directory for the TensorBoard event files")
+    parser.add_argument("--step", choices=("seconds", "env_steps"), default="seconds",
+                        help="x axis: seconds since the first recording here (default) or total env steps")
+    parser.add_argument("--interval", type=float, default=2.0, help="seconds between aggregate scalars")
+    parser.add_argument("--flush-secs", type=float, default=5.0, help="seconds between flushes to disk")
+    parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: until a signal)")
+    parser.add_argument("--plot", metavar="PNG", help="draw the curves already in --logdir into PNG and exit")
+
+
+def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode: str = "seconds",
+           interval: float = 2.0, flush_secs: float = 5.0, seconds: float = 0.0,
+           ready: threading.Event | None = None) -> dict[str, Any]:
+    """Record until `stop` is set (or `seconds` passed); returns counts. Always closes the writer."""
+    from common.transport import open_client
+    from common.wire import Keys
+    from services.metrics.main import MetricsWatcher
+
+    keys = Keys(config.transport.run)
+    recorder = Recorder(logdir, step_mode=step_mode, flush_secs=flush_secs)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    messages = 0
+    deadline = time.monotonic() + seconds if seconds > 0 else None
+    try:
+        with open_client(config.transport, wait=30.0) as session:
+            with MetricsWatcher(session, keys, listener=lambda s, i, e: inbox.put((s, i, e))) as watcher:
+                print(f"tandem record ready: run {keys.run!r} into {recorder.logdir}", flush=True)
+                if ready is not None:
+                    ready.set()
+                next_summary = time.monotonic() + interval
+                next_flush = time.monotonic() + flush_secs
+                while True:
+                    finished = stop.is_set() or (deadline is not None and time.monotonic() >= deadline)
+                    try:
+                        while True:
+                            service, ident, entry = inbox.get_nowait()
+                            recorder.record_message(service, ident, entry["fields"], entry["received"])
+                            messages += 1
+                    except queue.Empty:
+                        pass
+                    now = time.monotonic()
+                    if now >= next_summary or finished:
+                        recorder.record_summary(watcher.summary())
+                        next_summary = now + interval
+                    if now >= next_flush:
+                        recorder.flush()
+                        next_flush = now + flush_secs
+                    if finished:
+                        break
+                    stop.wait(0.25)
+    finally:
+        recorder.close()
+        log.info("recorded %d messages, %d scalars into %s", messages, recorder.written, recorder.logdir)
+    return {"messages": messages, "scalars": recorder.written, "logdir": str(recorder.logdir)}
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level)
+    if args.plot:
+        drawn = plot_curves(args.logdir, args.plot)
+        print(f"curves drawn to {args.plot}: " + (", ".join(f"{t} ({n})" for t, n in drawn.items()) or "no data"))
+        return 0
+    config = config_from_args(args)
+    stop = threading.Event()
+
+    def _stop(signum: int, _frame: Any) -> None:
+        log.info("signal %d: flushing and stopping", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        counts = record(config, args.logdir, stop, step_mode=args.step, interval=args.interval,
+                        flush_secs=args.flush_secs, seconds=args.seconds)
+    except Exception as error:  # noqa: BLE001 - e.g. no router answers
+        log.error("record failed: %s", error)
+        return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(f"tandem record: {counts['messages']} messages, {counts['scalars']} scalars in {counts['logdir']}",
+          flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tandem record", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""The discriminator learner service against a real buffer process and router.
+
+The test plays the actors (publishing labelled grids into the buffer) and, in alternating mode,
+the explorer learner's side of the phase protocol (common.schedule).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from common.checkpoint import load_state_dict_bytes, read_meta
+from common.networks import build_discriminator
+from common.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
+from common.transport import MessagePublisher, WeightsClient
+from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
+from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def start(service: str, router, keys, checkpoint_dir, *extra: str) -> ServiceProcess:
+    return ServiceProcess(service, router.endpoint, keys.run, "--metrics-interval", "0.3",
+                          "--set", f"learner.checkpoint_dir={checkpoint_dir}", *extra)
+
+
+def start_learner(router, keys, checkpoint_dir, *extra: str) -> ServiceProcess:
+    return start("learner-discriminator", router, keys, checkpoint_dir, "--threads", "1", *extra)
+
+
+class VersionLog:
+    """Every discriminator version a WeightsClient fetched, in order."""
+
+    def __init__(self, session, keys) -> None:
+        self.versions: list[int] = []
+        self.latest = None
+        self._lock = threading.Lock()
+        self.client = WeightsClient(session, keys, "discriminator", on_update=self._on, poll_interval=0.2)
+
+    def _on(self, weights) -> None:
+        with self._lock:
+            self.versions.append(weights.notice.version)
+            self.latest = weights
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def test_async_learner_publishes_versions_checkpoints_and_resumes(zenoh_router, zenoh_session, run_keys, tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist")
+    learner = None
+    feeder = None
+    try:
+        learner = start_learner(zenoh_router, run_keys, checkpoints, "--set", "learner.publish_interval=1.0",
+                                "--eval-interval", "2", "--eval-samples", "512")
+        metrics = MetricsWatcher(zenoh_session, run_keys, "learner-discriminator")
+        versions = VersionLog(zenoh_session, run_keys)
+        metrics.wait_for(lambda f: f["version"] == 0, timeout=10)
+        publisher = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
+        feeder = Feeder(publisher, GridSource(), per_batch=128, interval=0.25)
+
+        assert wait_until(lambda: len(versions.versions) >= 3, timeout=45, interval=0.1), versions.versions
+        seen = list(versions.versions)
+        assert seen[0] >= 1 and seen == sorted(set(seen)), seen
+        weights = versions.latest
+        assert weights.notice.arch == "tiny" and weights.notice.num_classes == 10
+        assert weights.notice.object_set == "reference"
+        load_state_dict_bytes(build_discriminator("tiny", 10), weights.data)  # the bytes are a loadable state dict
+        fields = metrics.wait_for(lambda f: f["holdout_accuracy"] is not None and f["updates"] >= 20, timeout=30)
+        assert fields["samples_seen"] == 64 * fields["updates"]
+        assert fields["buffer_size"] > 0 and fields["loss"] is not None and fields["last_publish_time"]
+        assert 0.0 <= fields["holdout_accuracy"] <= 1.0
+
+        last_seen = versions.versions[-1]
+        learner.stop()  # SIGTERM: publishes what trained since, checkpoints, exits within 10 s
+        path = checkpoints / "discriminator.pt"
+        assert path.is_file()
+        saved = read_meta(path)
+        assert saved.version >= last_seen and saved.kind == "discriminator" and saved.steps > 0
+        versions.close()
+
+        learner = start_learner(zenoh_router, run_keys, checkpoints, "--set", "learner.publish_interval=1.0")
+        resumed = VersionLog(zenoh_session, run_keys)
+        assert wait_until(lambda: resumed.versions, timeout=15, interval=0.05)
+        assert resumed.versions[0] == saved.version  # the resumed weights, published at once
+        fields = metrics.wait_for(lambda f: f["resumed"] and f["resumed_version"] == saved.version, timeout=10)
+        assert fields["samples_seen"] >= saved.steps
+        assert wait_until(lambda: resumed.versions[-1] > saved.version, timeout=30, interval=0.1), resumed.versions
+        assert resumed.versions == sorted(set(resumed.versions))
+        resumed.close()
+        metrics.close()
+    finally:
+        if feeder is not None:
+            feeder.stop()
+        if learner is not None:
+            learner.stop()
+        buffer.stop()
+
+
+def test_alternating_learner_follows_the_phase_protocol(zenoh_router, zenoh_session, run_keys, tmp_path):
+    alternating = ["--set", "schedule.mode=alternating", "--set", "schedule.initial_random_grids=600",
+                   "--set", "discriminator.epochs_per_iteration=2"]
+    checkpoints = tmp_path / "checkpoints"
+    buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist", *alternating)
+    learner = None
+    explorer = PhaseBroadcaster(zenoh_session, run_keys, "test-explorer")  # the test plays the explorer learner
+    phases = PhaseWatcher(zenoh_session, run_keys)
+    try:
+        learner = start_learner(zenoh_router, run_keys, checkpoints, *alternating)
+        metrics = MetricsWatcher(zenoh_session, run_keys, "learner-discriminator")
+        versions = VersionLog(zenoh_session, run_keys)
+        source = GridSource()
+        grids = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
+
+        # Iteration 0 waits for the initial random buffer.
+        first = phases.wait_for(lambda p: p.phase == DISCRIMINATOR, timeout=15)
+        assert first.iteration == 0 and first.discriminator_version == 0
+        grids.publish(source.batch(400))
+        metrics.wait_for(lambda f: f["buffer_size"] == 400, timeout=10)
+        time.sleep(1.0)
+        assert phases.latest().phase == DISCRIMINATOR and not versions.versions
+        grids.publish(source.batch(400))
+
+        done = phases.wait_for(lambda p: p.phase == EXPLORER, timeout=30)
+        assert done.iteration == 0 and done.discriminator_version == 1
+        assert versions.client.wait(1, timeout=10) is not None
+        fields = metrics.wait_for(lambda f: f["iterations_done"] == 1, timeout=10)
+        assert len(fields["epoch_accuracies"]) == 2 and fields["phase"] == EXPLORER
+        assert fields["updates"] == 2 * ((800 - fields["buffer_holdout_size"]) // 64)  # N_d epochs of train/batch
+        heard = phases.heard
+        assert wait_until(lambda: phases.heard >= heard + 2, timeout=5)  # re-published every second
+        time.sleep(1.0)
+        assert versions.versions == [1]  # frozen during the explorer phase
+
+        explorer.announce(discriminator_phase(1, 1))  # the explorer finished iteration 0
+        done = phases.wait_for(lambda p: p.phase == EXPLORER and p.iteration == 1, timeout=30)
+        assert done.discriminator_version == 2
+        learner.stop()
+        assert read_meta(checkpoints / "discriminator.pt").version == 2
+
+        # A restarted learner hears where the run is and keeps waiting for the explorer.
+        learner = start_learner(zenoh_router, run_keys, checkpoints, *alternating)
+        resumed = VersionLog(zenoh_session, run_keys)
+        assert resumed.client.wait(2, timeout=15) is not None
+        metrics.wait_for(lambda f: f["resumed_version"] == 2 and f["phase"] == EXPLORER and f["iteration"] == 1,
+                         timeout=15)
+        explorer.announce(discriminator_phase(2, 2))
+        done = phases.wait_for(lambda p: p.phase == EXPLORER and p.iteration == 2, timeout=30)
+        assert done.discriminator_version == 3
+        assert resumed.client.wait(3, timeout=10) is not None
+        versions.close()
+        resumed.close()
+        metrics.close()
+        grids.close()
+    finally:
+        explorer.close()
+        phases.close()
+        if learner is not None:
+            learner.stop()
+        buffer.stop()
+
+
+def test_killed_learner_never_reuses_a_published_version(zenoh_router, zenoh_session, run_keys, tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist")
+    learner = None
+    feeder = None
+    try:
+        # Checkpoints far apart: SIGKILL lands after publications the checkpoint does not know.
+        learner = start_learner(zenoh_router, run_keys, checkpoints, "--set", "learner.publish_interval=0.5",
+                                "--set", "learner.checkpoint_interval=600")
+        versions = VersionLog(zenoh_session, run_keys)
+        feeder = Feeder(MessagePublisher(zenoh_session, run_keys.grids, "test-actor"), GridSource(),
+                        per_batch=128, interval=0.25)
+        assert wait_until(lambda: versions.versions and versions.versions[-1] >= 2, timeout=45, interval=0.1)
+        learner.kill()
+        last_seen = versions.versions[-1]
+        versions.close()
+        assert not (checkpoints / "discriminator.pt").exists()  # no checkpoint yet, only publications
+
+        learner = start_learner(zenoh_router, run_keys, checkpoints)
+        resumed = VersionLog(zenoh_session, run_keys)
+        assert wait_until(lambda: resumed.versions, timeout=15, interval=0.05)
+        assert resumed.versions[0] > last_seen, (resumed.versions, last_seen)
+        resumed.close()
+    finally:
+        if feeder is not None:
+            feeder.stop()
+        if learner is not None:
+            learner.stop()
+        buffer.stop()

@@ -1,0 +1,177 @@
+"""`tandem record`: metrics to TensorBoard event files that EventAccumulator reads back, and plots."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+from common.transport import MetricsPublisher, declare_alive
+from services.metrics.main import summarize
+from services.metrics.record import (
+    START_FILE,
+    EnvStepCounter,
+    Recorder,
+    aggregate_scalars,
+    plot_curves,
+    read_scalars,
+    scalars_of,
+)
+from tests.zenoh_fixtures import ChildProcess, run_keys, zenoh_router, zenoh_session  # noqa: F401
+
+
+def values(scalars, tag):
+    return [value for _, _, value in scalars[tag]]
+
+
+def test_scalars_of_names_every_numeric_field():
+    scalars = scalars_of("actor", "a0", {
+        "env_steps": 100, "pid": 1234, "ready": True, "name": "x", "nothing": None,
+        "versions": {"explorer": 3, "discriminator": 4}, "list": [1, 2], "odd key/with*chars": 1.5,
+    })
+    assert scalars == {
+        "actor/a0/env_steps": 100.0,
+        "actor/a0/ready": 1.0,
+        "actor/a0/versions/explorer": 3.0,
+        "actor/a0/versions/discriminator": 4.0,
+        "actor/a0/odd_key_with_chars": 1.5,
+    }
+
+
+def test_env_step_counter_survives_restarts():
+    counter = EnvStepCounter()
+    counter.observe("actor", "a", {"env_steps": 100})
+    counter.observe("actor", "a", {"env_steps": 250})
+    counter.observe("actor", "b", {"env_steps": 50})
+    counter.observe("buffer", "0", {"env_steps": 10_000})  # not an actor
+    counter.observe("actor", "a", {"env_steps": 30})  # restarted from zero
+    assert counter.total == 250 + 50 + 30
+
+
+def test_recorder_writes_events_that_read_back(tmp_path):
+    recorder = Recorder(tmp_path, flush_secs=1)
+    start = recorder.start
+    recorder.record_message("actor", "a0", {"env_steps": 1000, "success_rate": 0.25, "versions": {"explorer": 2}},
+                            wall_time=start + 1.2)
+    recorder.record_message("actor", "a0", {"env_steps": 2000, "success_rate": 0.5, "versions": {"explorer": 3}},
+                            wall_time=start + 3.7)
+    latest = {("actor", "a0"): {"fields": {"envs": 4, "steps_per_s": 250.0, "success_rate": 0.5,
+                                           "episode_length": 33.0}, "time": start + 3.7, "received": start + 3.7},
+              ("learner-discriminator", "0"): {"fields": {"version": 5, "loss": 0.9, "holdout_accuracy": 0.55},
+                                               "time": start + 3.7, "received": start + 3.7}}
+    summary = summarize(latest, now=start + 4)
+    assert aggregate_scalars(summary)["actors/success_rate"] == 0.5
+    recorder.record_summary(summary, wall_time=start + 4.0)
+    recorder.close()
+
+    scalars = read_scalars(tmp_path)
+    assert values(scalars, "actor/a0/env_steps") == [1000.0, 2000.0]
+    assert [step for _, step, _ in scalars["actor/a0/env_steps"]] == [1, 3]  # seconds since start
+    assert values(scalars, "actor/a0/versions/explorer") == [2.0, 3.0]
+    assert values(scalars, "actors/success_rate") == [0.5]
+    assert values(scalars, "actors/steps_per_s") == [250.0]
+    assert values(scalars, "actors/envs") == [4.0]
+    assert values(scalars, "learners/discriminator/accuracy") == [pytest.approx(0.55)]
+    assert values(scalars, "learners/discriminator/loss") == [pytest.approx(0.9)]
+    assert values(scalars, "versions/discriminator/published") == [5.0]
+    assert values(scalars, "actors/env_steps_total") == [2000.0]
+
+    # a restarted recorder continues the same clock and adds a second event file
+    again = Recorder(tmp_path)
+    assert again.start == pytest.approx(start)
+    again.record_message("actor", "a0", {"env_steps": 3000}, wall_time=start + 10)
+    again.close()
+    assert values(read_scalars(tmp_path), "actor/a0/env_steps") == [1000.0, 2000.0, 3000.0]
+    assert (tmp_path / START_FILE).is_file()
+
+
+def test_env_steps_mode_uses_total_steps(tmp_path):
+    recorder = Recorder(tmp_path, step_mode="env_steps")
+    recorder.record_message("actor", "a", {"env_steps": 500})
+    recorder.record_message("actor", "b", {"env_steps": 700})
+    recorder.close()
+    steps = [step for _, step, _ in read_scalars(tmp_path)["actor/b/env_steps"]]
+    assert steps == [1200]
+    with pytest.raises(ValueError):
+        Recorder(tmp_path, step_mode="minutes")
+
+
+def test_plot_curves_draws_a_png(tmp_path):
+    recorder = Recorder(tmp_path / "tb")
+    start = recorder.start
+    for second in range(0, 600, 30):
+        fields = {"success_rate": second / 1200, "episode_length": 300 - second / 4, "envs": 4}
+        latest = {("actor", "a"): {"fields": fields, "received": start + second},
+                  ("learner-discriminator", "0"): {"fields": {"loss": 2 - second / 600, "holdout_accuracy": second / 700},
+                                                   "received": start + second},
+                  ("learner-explorer", "0"): {"fields": {"policy_loss": 0.1, "value_loss": 1 / (1 + second)},
+                                              "received": start + second}}
+        recorder.record_summary(summarize(latest, now=start + second), wall_time=start + second)
+    recorder.close()
+    png = tmp_path / "docs" / "curves.png"
+    drawn = plot_curves(tmp_path / "tb", png)
+    assert png.is_file() and png.stat().st_size > 10_000
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for tag in ("actors/success_rate", "actors/episode_length", "learners/discriminator/accuracy",
+                "learners/discriminator/loss", "learners/explorer/loss", "learners/explorer/value_loss"):
+        assert drawn[tag] == 20
+    # an empty log directory still gives a picture (panels say "no data")
+    empty = plot_curves(tmp_path / "nothing", tmp_path / "empty.png")
+    assert empty == {} and (tmp_path / "empty.png").is_file()
+
+
+def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, run_keys):  # noqa: F811
+    logdir = tmp_path / "tb"
+    recorder = ChildProcess(
+        ["-m", "common.cli", "record", "--logdir", str(logdir), "--connect", zenoh_router.endpoint,
+         "--run", run_keys.run, "--interval", "0.3", "--flush-secs", "1"],
+        ready_text="tandem record ready", timeout=60,
+    )
+    token = declare_alive(zenoh_session, run_keys, "actor", "a7")
+    actor = MetricsPublisher(zenoh_session, run_keys, "actor", "a7")
+    learner = MetricsPublisher(zenoh_session, run_keys, "learner-explorer", "0")
+    try:
+        time.sleep(0.5)  # the recorder's subscriber is declared; pub/sub keeps no history
+        published = []
+        for index in range(12):
+            steps = 100 * (index + 1)
+            published.append(steps)
+            actor.publish({"envs": 3, "env_steps": steps, "steps_per_s": 50.0 + index, "success_rate": 0.1 * index,
+                           "weights": {"explorer": {"version": index}}})
+            learner.publish({"version": index, "policy_loss": 0.5, "value_loss": 2.0})
+            time.sleep(0.15)
+        time.sleep(0.5)
+        recorder.signal(signal.SIGINT)  # flushes and exits
+        assert recorder.wait(20) == 0, "".join(recorder.output)
+    finally:
+        recorder.kill()
+        actor.close()
+        learner.close()
+        token.undeclare()
+    assert any("tandem record:" in line for line in recorder.output)
+    scalars = read_scalars(logdir)
+    assert values(scalars, "actor/a7/env_steps") == [float(s) for s in published]
+    assert values(scalars, "actor/a7/weights/explorer/version") == [float(i) for i in range(12)]
+    assert values(scalars, "learner-explorer/0/value_loss") == [2.0] * 12
+    assert max(values(scalars, "actors/steps_per_s")) == pytest.approx(61.0)
+    assert values(scalars, "actors/alive")[-1] == 1.0
+    assert max(values(scalars, "actors/env_steps_total")) == 1200.0
+    assert max(values(scalars, "learners/explorer/version")) == 11.0
+
+
+def test_record_plot_command(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.zenoh_fixtures import REPO_ROOT
+
+    recorder = Recorder(tmp_path)
+    recorder.record_summary({"actors": {"success_rate": 0.3}}, wall_time=recorder.start + 5)
+    recorder.close()
+    result = subprocess.run([sys.executable, "-m", "common.cli", "record", "--logdir", str(tmp_path),
+                             "--plot", str(tmp_path / "c.png")], cwd=REPO_ROOT, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "actors/success_rate (1)" in result.stdout
+    assert (tmp_path / "c.png").is_file()
