@@ -602,6 +602,7 @@ class WeightsServer:
             arch=arch,
             object_set=object_set,
             num_classes=num_classes,
+            published_at=time.time(),
             sender=self.sender,
         )
         encoded = weights.encode(self.max_bytes)

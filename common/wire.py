@@ -679,6 +679,7 @@ class WeightsNotice(_Message):
     num_classes: int
     nbytes: int
     sha256: str
+    published_at: float = 0.0  # wall-clock time.time() of publication; 0.0: unknown (older senders)
     sender: str = ""
     seq: int = 0
 
@@ -697,6 +698,10 @@ class WeightsNotice(_Message):
         if not isinstance(self.arch, str) or not isinstance(self.object_set, str):
             raise WireError(f"{schema}: arch and object_set must be strings")
         _check_sha(self.sha256, schema)
+        published_at = self.published_at
+        if (not isinstance(published_at, (int, float, np.integer, np.floating)) or isinstance(published_at, bool)
+                or not math.isfinite(published_at) or published_at < 0):
+            raise WireError(f"{schema}: published_at must be a finite non-negative number, got {published_at!r}")
         header.update(
             kind=self.kind,
             version=int(self.version),
@@ -705,6 +710,7 @@ class WeightsNotice(_Message):
             num_classes=int(self.num_classes),
             nbytes=int(self.nbytes),
             sha256=self.sha256,
+            published_at=float(published_at),
         )
         return header
 
@@ -723,6 +729,11 @@ class WeightsNotice(_Message):
             nbytes=_get_int(header, "nbytes", schema, lo=0),
             sha256=_check_sha(_get_str(header, "sha256", schema, max_len=64), schema),
         )
+        if "published_at" in header:  # absent in headers from senders before it existed
+            published_at = _get(header, "published_at", float, schema)
+            if published_at < 0:
+                raise WireError(f"{schema}: published_at {published_at} is negative")
+            fields["published_at"] = published_at
         return fields
 
     def encode(self) -> tuple[bytes, bytes]:

@@ -1,0 +1,128 @@
+"""Actor speed: env steps/s of one actor process with inference, per network architecture.
+
+Run: `tandem bench actor` (or `python -m services.actor.bench`). Prints a markdown table and
+returns the figures; asserts nothing. Each row is an `ActorCore` (the actor service's whole
+algorithm, without Zenoh) with explorer and discriminator weights set, so that every step runs
+both forward passes over the K envs, publishing to an in-memory sink that only counts. The
+baseline, measured in the same run, is the bare `FingerVecEnv` with K envs and random moves: what
+the actor would reach if inference were free. The cheap architectures are meant to keep at least
+half of it. One intra-op torch thread, as in the service (one actor process per core).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from common.actor_core import ActorCore, set_torch_threads
+from common.config import build_config
+from common import networks
+from common.networks import build_discriminator, build_explorer
+
+
+def default_pairs() -> list[tuple[str, str]]:
+    """(explorer, discriminator) architectures: each shared one with itself, and each
+    explorer-only architecture with the two cheap discriminators."""
+    explorer_only = sorted(getattr(networks, "EXPLORER_ONLY", ()))
+    shared = [a for a in networks.ARCHITECTURES if a not in explorer_only]
+    return [(a, a) for a in shared] + [(e, d) for e in explorer_only for d in ("small", "tiny") if d in shared]
+
+
+class CountingSink:
+    """Counts what the actor emits and keeps nothing."""
+
+    def __init__(self) -> None:
+        self.grid_count = 0
+        self.segment_count = 0
+        self.episode_count = 0
+
+    def grids(self, records) -> None:
+        self.grid_count += len(records.labels)
+
+    def segment(self, record) -> None:
+        self.segment_count += 1
+
+    def episode(self, record) -> None:
+        self.episode_count += 1
+
+
+def _config(explorer: str, discriminator: str, num_envs: int, max_actions: int):
+    return build_config(overrides=[
+        f"network.explorer_arch={explorer}", f"network.discriminator_arch={discriminator}", "network.device=cpu",
+        f"actor.num_envs={num_envs}", f"world.max_actions={max_actions}",
+    ])
+
+
+def bare_env_steps(num_envs: int, seconds: float, max_actions: int = 2000) -> float:
+    """Env steps/s of FingerVecEnv with random moves, resetting envs at the action limit."""
+    from common.env import FingerVecEnv
+
+    config = _config("tiny", "tiny", num_envs, max_actions)
+    env = FingerVecEnv(num_envs, config.objects.set, config.world, seed=0,
+                       cache_dir=config.objects.resolved_cache_dir(),
+                       reference_dir=config.objects.resolved_reference_dir())
+    env.reset_all()
+    rng = np.random.default_rng(0)
+    batches = rng.integers(0, 4, size=(500, num_envs))
+    steps = 0
+    started = time.perf_counter()
+    while time.perf_counter() - started < seconds:
+        for moves in batches:
+            env.step(moves)
+            for index in np.flatnonzero(env.truncated):
+                env.reset(int(index))
+        steps += len(batches) * num_envs
+    elapsed = time.perf_counter() - started
+    env.close()
+    return steps / elapsed
+
+
+def actor_steps(pair: tuple[str, str] | None, num_envs: int, seconds: float, max_actions: int = 2000,
+                device: str = "cpu") -> dict:
+    """Env steps/s of an ActorCore with the (explorer, discriminator) nets in use on every step.
+
+    pair None: no weights at all (random moves, no discriminator), the core's own overhead.
+    """
+    explorer, discriminator = pair or ("tiny", "tiny")
+    config = _config(explorer, discriminator, num_envs, max_actions)
+    sink = CountingSink()
+    core = ActorCore(config, f"bench-{explorer}-{discriminator}", sink, seed=0, device=device)
+    if pair is not None:
+        core.set_explorer_weights(1, build_explorer(explorer).state_dict())
+        core.set_discriminator_weights(1, build_discriminator(discriminator, core.num_classes).state_dict())
+    for _ in range(3):  # warm up (first forward passes allocate)
+        core.step()
+    start_steps = core.stats.env_steps
+    started = time.perf_counter()
+    while time.perf_counter() - started < seconds:
+        for _ in range(10):
+            core.step()
+    elapsed = time.perf_counter() - started
+    steps = core.stats.env_steps - start_steps
+    core.close()
+    return {"steps_per_s": steps / elapsed, "segments": sink.segment_count, "grids": sink.grid_count,
+            "episodes": sink.episode_count}
+
+
+def run(out=print, seconds: float = 5.0, num_envs: int = 16, pairs: list[tuple[str, str]] | None = None,
+        device: str = "cpu") -> dict:
+    set_torch_threads(1)
+    pairs = default_pairs() if pairs is None else pairs
+    bare = bare_env_steps(num_envs, seconds)
+    no_weights = actor_steps(None, num_envs, seconds)["steps_per_s"]
+    rows = {pair: actor_steps(pair, num_envs, seconds, device=device) for pair in pairs}
+    figures = {"bare_env_steps_per_s": bare, "no_weights_steps_per_s": no_weights,
+               **{f"{e}+{d}_steps_per_s": r["steps_per_s"] for (e, d), r in rows.items()}}
+    out(f"| actor process, {num_envs} envs, 1 torch thread, inference on {device} | env steps/s | share of bare env |")
+    out("|---|---|---|")
+    out(f"| bare FingerVecEnv, random moves (baseline) | {bare:,.0f} | 100% |")
+    out(f"| ActorCore without weights (random moves, no discriminator) | {no_weights:,.0f} | {no_weights / bare:.0%} |")
+    for (explorer, discriminator), row in rows.items():
+        rate = row["steps_per_s"]
+        out(f"| ActorCore, '{explorer}' explorer + '{discriminator}' discriminator | {rate:,.0f} | {rate / bare:.0%} |")
+    return figures
+
+
+if __name__ == "__main__":
+    run()

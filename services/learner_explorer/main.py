@@ -1,0 +1,478 @@
+"""`tandem learner-explorer`: the PPO learner; pulls segments from the buffer, publishes weights.
+
+State is `common.learners.ExplorerLearner` (network, PPO trainer, a version that only grows,
+checkpoint/resume), the same object the in-process runner drives. On start it resumes from
+``<learner.checkpoint_dir>/explorer.pt`` when there is one: versions continue, never restart at
+0. Weights go out through a `WeightsServer` (kind "explorer"): a small notice, re-sent every
+second, and the bytes from a queryable.
+
+First weights: the fresh network (version 0) is never published. The learner listens to the
+discriminator's weight notices and publishes version 1 only once the discriminator has published
+a version, as `common.inprocess` does: until then actors random-walk and fill the buffer, the
+paper's initial random buffer. A resumed learner publishes its resumed version at once.
+
+Data: `SegmentRequest` queries to the buffer's ``buffer/segments`` queryable, asking only for
+segments with ``explorer_version >= version - buffer.max_policy_lag``. Segments wait in a local
+`SegmentQueue` (the same lag rule, applied again as the version moves on) until it holds
+``ppo.num_envs * ppo.steps_per_env`` env steps; then one PPO update on that batch (lr annealed by
+the env steps consumed, kept in the checkpoint), a new version, published at once. The next
+request is sent before the update starts, so the buffer's reply travels while the update runs.
+Segments that cannot be used are counted in ``segments_rejected`` by reason: stale (policy lag),
+wrong discriminator version (alternating schedule), or from a version newer than this learner's
+(actors still hold weights of a learner that crashed after its last checkpoint: the learner then
+moves its version past theirs, so that its next weights replace them).
+
+Schedules (``schedule.mode``):
+- async: update whenever a batch is ready.
+- alternating: the phase protocol of `common.schedule` (read its docstring). On
+  ``("explorer", i, v)`` the learner trains on segments with ``discriminator_version == v``
+  until ``schedule.explorer_steps_per_iteration`` env steps were consumed, then announces
+  ``("discriminator", i + 1, v)`` (re-published every second by a `PhaseBroadcaster`) and idles.
+  The last finished iteration is kept in ``explorer_schedule.json`` beside the checkpoint, so a
+  restarted learner neither repeats an iteration nor loses the hand-over.
+
+Checkpoints every ``learner.checkpoint_interval`` seconds and on exit (SIGINT/SIGTERM: the
+current request or update finishes, then the final checkpoint is written).
+
+    tandem learner-explorer --connect tcp/HOST:7447 [--preset smoke] [--set section.field=value]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from common.checkpoint import state_dict_to_bytes
+from common.learners import ExplorerLearner
+from common.objects import load_object_set
+from common.ppo import Rollout
+from common.schedule import (
+    EXPLORER,
+    MODES,
+    LISTEN_ON_START,
+    Phase,
+    PhaseBroadcaster,
+    PhaseWatcher,
+    discriminator_phase,
+    phase_from_dict,
+)
+from common.segment_queue import SegmentQueue
+from common.transport import QueueSubscriber, RequestError, WeightsServer, _RateLimitedLog, request_async
+from common.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
+from services.base import Service, add_common_arguments, run_service
+
+log = logging.getLogger("tandem.learner_explorer")
+
+SCHEDULE_FILE = "explorer_schedule.json"
+REQUEST_TIMEOUT = 5.0  # seconds a segment request may take (the buffer answers at once)
+EMPTY_BACKOFF = 0.05  # seconds to wait after an empty reply
+NO_BUFFER_BACKOFF = 0.5  # seconds to wait when no buffer answered
+MAX_SEGMENTS_PER_REQUEST = 64
+
+
+class _Queued:
+    """A wire Segment as the local SegmentQueue sees it: num_steps counts env steps (T x E)."""
+
+    __slots__ = ("segment", "explorer_version", "discriminator_version", "num_steps")
+
+    def __init__(self, segment: Segment) -> None:
+        self.segment = segment
+        self.explorer_version = segment.explorer_version
+        self.discriminator_version = segment.discriminator_version
+        self.num_steps = segment.num_steps * segment.num_envs
+
+    def rollout(self) -> Rollout:
+        s = self.segment
+        return Rollout(obs=s.obs, actions=s.actions, logprobs=s.logprobs, values=s.values, rewards=s.rewards,
+                       dones=s.dones, bootstrap_values=s.bootstrap_values, bootstrap_dones=s.bootstrap_dones)
+
+
+class ExplorerLearnerService(Service):
+    name = "learner-explorer"
+
+    def __init__(self, config, instance_id: str | None = None, *, metrics_interval: float = 2.0) -> None:
+        super().__init__(config, instance_id)
+        if config.schedule.mode not in MODES:
+            raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
+        self.metrics_interval = metrics_interval
+        self.alternating = config.schedule.mode == "alternating"
+        self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
+        self.learner = ExplorerLearner(config, self.object_set)
+        self.checkpoint_dir = Path(config.learner.checkpoint_dir)
+        self.schedule_path = self.checkpoint_dir / SCHEDULE_FILE
+        self.resumed = self.learner.resume()
+        if self.resumed:
+            log.info("resumed explorer v%d (%d env steps) from %s", self.learner.version,
+                     self.learner.ppo.env_steps, self.learner.path)
+        self.batch_steps = config.ppo.num_envs * config.ppo.steps_per_env
+        self.max_lag = config.buffer.max_policy_lag
+        self.queue = SegmentQueue(max(config.buffer.segment_queue, 1), self.max_lag, self.learner.version)
+        self.published_version: int | None = None
+        self.discriminator_version = 0  # the newest the discriminator has announced
+        self._disc_event = threading.Event()
+        self._pending = None  # a PendingRequest in flight
+        self._request_seq = 0
+        self._segment_steps_guess = max(1, config.actor.segment_length * config.actor.num_envs)
+        self._log = _RateLimitedLog(log, 10.0)
+        # counters
+        self.requests = 0
+        self.request_failures = 0
+        self.empty_replies = 0
+        self.segments_received = 0
+        self.segments_used = 0
+        # segments refused here (the local queue counts its own stale and overflow drops)
+        self.rejected = {"buffer_stale": 0, "wrong_discriminator": 0, "foreign_version": 0, "bad_reply": 0}
+        # Versions whose weights this learner knows: up to the resumed one, and those it published.
+        self._known_up_to = self.learner.version
+        self._published_ranges: list[list[int]] = []
+        self.updates = 0
+        self.last_stats: dict[str, float] = {}
+        self.last_lag: dict[str, Any] = {"mean": None, "max": None}
+        self.lag_total = 0
+        self.lag_count = 0
+        self.update_seconds = 0.0
+        self.publish_seconds = 0.0
+        self.checkpoints = 0
+        self._next_checkpoint = time.monotonic() + config.learner.checkpoint_interval
+        self._rate_mark = (time.monotonic(), 0)
+        # alternating schedule
+        self.completed_iteration = -1  # the last explorer iteration finished
+        self.phase: Phase | None = None  # what this learner is doing now
+        self.iteration_steps = 0  # env steps consumed in the current explorer iteration
+        self._load_schedule()
+
+    # -- setup / teardown --------------------------------------------------------------------------
+    def setup(self, session) -> None:
+        self.server = self.closing(WeightsServer(session, self.keys, "explorer", self.id,
+                                                 max_bytes=self.config.transport.max_message_bytes))
+        self.disc_notices = self.closing(QueueSubscriber(
+            session, self.keys.weights_notice("discriminator"), WeightsNotice.decode, self._on_discriminator_notice,
+            capacity=8, ring=True, name="discriminator-notice",
+        ))
+        if self.alternating:
+            self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
+            self.watcher = self.closing(PhaseWatcher(session, self.keys, on_change=self._on_phase))
+        if self.learner.version > 0:
+            self._publish()  # a resumed learner: its weights are usable at once
+        if self.alternating:
+            # Hear the current phase (re-published every second) before acting on it.
+            self.stop_event.wait(LISTEN_ON_START)
+            self._follow_phase()
+
+    def teardown(self) -> None:
+        self._checkpoint()
+
+    # -- inputs ------------------------------------------------------------------------------------
+    def _on_discriminator_notice(self, notice: WeightsNotice) -> None:
+        if notice.kind == "discriminator" and notice.version > self.discriminator_version:
+            self.discriminator_version = notice.version
+            self._disc_event.set()
+
+    def _on_phase(self, phase: Phase) -> None:
+        if phase.discriminator_version > self.discriminator_version:
+            self.discriminator_version = phase.discriminator_version
+            self._disc_event.set()
+
+    # -- weights -----------------------------------------------------------------------------------
+    def _publish(self) -> None:
+        started = time.perf_counter()
+        data = state_dict_to_bytes(self.learner.module)
+        self.server.publish(data, version=self.learner.version, arch=self.learner.arch,
+                            object_set=self.object_set.spec, num_classes=self.object_set.num_classes)
+        version = self.learner.version
+        self.published_version = version
+        if self._published_ranges and self._published_ranges[-1][1] == version - 1:
+            self._published_ranges[-1][1] = version
+        else:
+            self._published_ranges.append([version, version])
+        self.queue.set_current_version(version)
+        self.publish_seconds += time.perf_counter() - started
+
+    def _ensure_published(self) -> bool:
+        """Publish version 1 once the discriminator has a version; True once weights are out."""
+        if self.published_version is not None:
+            return True
+        if self.discriminator_version < 1:
+            return False
+        if self.learner.version == 0:
+            self.learner.bump_version()
+        log.info("discriminator v%d exists: publishing explorer v%d", self.discriminator_version, self.learner.version)
+        self._publish()
+        return True
+
+    # -- checkpoints -------------------------------------------------------------------------------
+    def _checkpoint(self) -> None:
+        started = time.perf_counter()
+        try:
+            self.learner.save()
+            self._save_schedule()
+        except Exception as error:  # noqa: BLE001 - a failed periodic save must not end training
+            log.error("checkpoint to %s failed: %s", self.learner.path, error)
+            return
+        self.checkpoints += 1
+        self._next_checkpoint = time.monotonic() + self.config.learner.checkpoint_interval
+        log.info("checkpoint v%d written to %s in %.2f s", self.learner.version, self.learner.path,
+                 time.perf_counter() - started)
+
+    def _load_schedule(self) -> None:
+        if not self.schedule_path.is_file():
+            return
+        try:
+            data = json.loads(self.schedule_path.read_text())
+            self.completed_iteration = int(data.get("completed_iteration", -1))
+            current = phase_from_dict(data.get("phase"))
+            if current is not None and current.phase == EXPLORER and current.iteration > self.completed_iteration:
+                self.phase = current
+                self.iteration_steps = int(data.get("iteration_steps", 0))
+        except (OSError, ValueError, TypeError) as error:
+            log.warning("cannot read %s (%s): starting the schedule afresh", self.schedule_path, error)
+
+    def _save_schedule(self) -> None:
+        data = {"completed_iteration": self.completed_iteration, "iteration_steps": self.iteration_steps,
+                "phase": None if self.phase is None else self.phase.data(), "version": self.learner.version,
+                "saved_at": time.time()}
+        self.schedule_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.schedule_path.with_name(f".{SCHEDULE_FILE}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, self.schedule_path)
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def tick(self) -> bool:
+        if time.monotonic() >= self._next_checkpoint:
+            self._checkpoint()
+        if not self._ensure_published():
+            self._disc_event.wait(0.2)
+            self._disc_event.clear()
+            return True
+        if self.alternating:
+            self._follow_phase()
+            if self.phase is None or self.phase.phase != EXPLORER:
+                self.stop_event.wait(0.1)
+                return True
+        if self.queue.steps_held() >= self.batch_steps:
+            self._update()
+            return True
+        self._receive()
+        return True
+
+    def _follow_phase(self) -> None:
+        """Pick up the latest phase: start an explorer iteration, or re-announce a finished one."""
+        latest = self.watcher.latest()
+        if latest is None or latest.phase != EXPLORER:
+            return
+        if latest.iteration <= self.completed_iteration:
+            # Finished before (e.g. before a restart): make sure the hand-over was heard.
+            handover = discriminator_phase(self.completed_iteration + 1, latest.discriminator_version)
+            current = self.broadcaster.current
+            if current is None or handover.is_after(current):
+                self.broadcaster.announce(handover)
+            return
+        if self.phase is not None and self.phase.order == latest.order \
+                and self.phase.discriminator_version == latest.discriminator_version:
+            return
+        if self.phase is None or latest.order != self.phase.order:
+            self.iteration_steps = 0
+        self.phase = latest
+        # What was queued was collected against another discriminator.
+        self.rejected["wrong_discriminator"] += len(self.queue.take())
+        log.info("explorer phase %s: training %d env steps on segments of discriminator v%d", latest,
+                 self.config.schedule.explorer_steps_per_iteration, latest.discriminator_version)
+
+    def _request(self, needed_steps: int) -> None:
+        """Send the next SegmentRequest unless one is in flight."""
+        if self._pending is not None:
+            return
+        count = min(MAX_SEGMENTS_PER_REQUEST, max(1, math.ceil(needed_steps / self._segment_steps_guess)))
+        request = SegmentRequest(max_segments=count, min_explorer_version=max(0, self.learner.version - self.max_lag),
+                                 sender=self.id, seq=self._request_seq)
+        self._request_seq += 1
+        payload, attachment = request.encode()
+        self.requests += 1
+        try:
+            self._pending = request_async(self.session, self.keys.buffer_segments, payload, attachment,
+                                          timeout=REQUEST_TIMEOUT)
+        except Exception as error:  # noqa: BLE001 - e.g. the session is closing
+            self.request_failures += 1
+            self._log(logging.WARNING, "segment request not sent: %s", error)
+
+    def _receive(self) -> None:
+        """Wait for the request in flight (sending one if none) and queue what it brought."""
+        self._request(self.batch_steps - self.queue.steps_held())
+        pending, self._pending = self._pending, None
+        if pending is None:
+            self.stop_event.wait(NO_BUFFER_BACKOFF)
+            return
+        try:
+            reply_bytes = pending.one()
+            reply = SegmentReply.decode(reply_bytes.payload, reply_bytes.attachment,
+                                        self.config.transport.max_message_bytes)
+        except RequestError as error:
+            self.request_failures += 1
+            self._log(logging.INFO, "no segments from the buffer: %s", error)
+            self.stop_event.wait(NO_BUFFER_BACKOFF)
+            return
+        except WireError as error:
+            self.rejected["bad_reply"] += 1
+            self._log(logging.WARNING, "bad segment reply: %s", error)
+            self.stop_event.wait(NO_BUFFER_BACKOFF)
+            return
+        self.rejected["buffer_stale"] += reply.dropped_stale
+        if reply.status != "ok":
+            self.empty_replies += 1
+            self.stop_event.wait(EMPTY_BACKOFF)
+            return
+        for segment in reply.segments:
+            self._accept(segment)
+
+    def _known(self, version: int) -> bool:
+        return version <= self._known_up_to or any(lo <= version <= hi for lo, hi in self._published_ranges)
+
+    def _accept(self, segment: Segment) -> None:
+        self.segments_received += 1
+        self._segment_steps_guess = max(1, segment.num_steps * segment.num_envs)
+        version = segment.explorer_version
+        if not self._known(version):
+            # Weights this learner never had: a previous run published them after its last
+            # checkpoint and crashed. Their segments are off-policy for us; and while actors hold
+            # that version they ignore ours below it, so jump past it and publish at once.
+            self.rejected["foreign_version"] += 1
+            if version >= self.learner.version:
+                self._log(logging.WARNING, "actors run explorer v%d, which this learner (v%d) never "
+                          "published: publishing its weights as v%d", version, self.learner.version, version + 1)
+                self.learner.version = version + 1
+                self._publish()
+            return
+        if self.alternating and (self.phase is None or segment.discriminator_version != self.phase.discriminator_version):
+            self.rejected["wrong_discriminator"] += 1
+            return
+        self.queue.put(_Queued(segment))
+
+    def _update(self) -> None:
+        taken = self.queue.take(self.batch_steps)
+        if not taken:
+            return
+        version = self.learner.version
+        lags = [version - item.explorer_version for item in taken]
+        steps = sum(item.num_steps for item in taken)
+        # Ask for the next batch now: the reply travels while this update runs.
+        self._request(self.batch_steps - self.queue.steps_held())
+        started = time.perf_counter()
+        stats = self.learner.update([item.rollout() for item in taken])
+        self.update_seconds += time.perf_counter() - started
+        self._publish()
+        self.updates += 1
+        self.segments_used += len(taken)
+        self.last_stats = stats
+        self.last_lag = {"mean": sum(lags) / len(lags), "max": max(lags)}
+        self.lag_total += sum(lags)
+        self.lag_count += len(lags)
+        if self.alternating and self.phase is not None:
+            self.iteration_steps += steps
+            if self.iteration_steps >= self.config.schedule.explorer_steps_per_iteration:
+                self._finish_iteration()
+
+    def _finish_iteration(self) -> None:
+        phase = self.phase
+        self.completed_iteration = phase.iteration
+        handover = discriminator_phase(phase.iteration + 1, phase.discriminator_version,
+                                       explorer_version=self.learner.version)
+        log.info("explorer iteration %d done (%d env steps, v%d): announcing %s", phase.iteration,
+                 self.iteration_steps, self.learner.version, handover)
+        self.phase = None
+        self.iteration_steps = 0
+        self.rejected["wrong_discriminator"] += len(self.queue.take())  # the next phase has another
+        self._checkpoint()  # the hand-over survives a restart
+        self.broadcaster.announce(handover)
+
+    # -- metrics -----------------------------------------------------------------------------------
+    def metrics(self) -> dict[str, Any]:
+        now = time.monotonic()
+        then, updates_then = self._rate_mark
+        self._rate_mark = (now, self.updates)
+        elapsed = now - then
+        stats = self.last_stats
+        queue = self.queue.stats()
+        rejected = {**self.rejected, "stale": queue["dropped_stale"], "queue_full": queue["dropped_full"]}
+        fields: dict[str, Any] = {
+            "version": self.learner.version,
+            "published_version": self.published_version,
+            "waiting_for_discriminator": self.published_version is None,
+            "discriminator_version_seen": self.discriminator_version,
+            "resumed": self.resumed,
+            "updates": self.updates,
+            "updates_total": self.learner.ppo.updates,
+            "updates_per_s": (self.updates - updates_then) / elapsed if elapsed > 0 else None,
+            "env_steps": self.learner.ppo.env_steps,
+            "env_steps_consumed": self.learner.ppo.env_steps,
+            "batch_steps": self.batch_steps,
+            "policy_lag_mean": self.last_lag["mean"],
+            "policy_lag_max": self.last_lag["max"],
+            "policy_lag_mean_total": self.lag_total / self.lag_count if self.lag_count else None,
+            "segments_received": self.segments_received,
+            "segments_used": self.segments_used,
+            "segments_rejected": sum(rejected.values()),
+            "segments_rejected_by_reason": rejected,
+            "segments_queued": len(self.queue),
+            "steps_queued": self.queue.steps_held(),
+            "requests": self.requests,
+            "request_failures": self.request_failures,
+            "empty_replies": self.empty_replies,
+            "update_seconds": round(self.update_seconds, 3),
+            "publish_seconds": round(self.publish_seconds, 3),
+            "checkpoints": self.checkpoints,
+            "schedule": self.config.schedule.mode,
+            "weights_server": self.server.stats() if hasattr(self, "server") else None,
+        }
+        for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+            fields[name] = stats.get(name)
+        fields["learning_rate"] = self.learner.ppo.learning_rate
+        if self.alternating:
+            latest = self.watcher.latest() if hasattr(self, "watcher") else None
+            fields.update({
+                "phase": self.phase.phase if self.phase is not None else "idle",
+                "iteration": self.phase.iteration if self.phase is not None else self.completed_iteration + 1,
+                "iteration_steps": self.iteration_steps,
+                "completed_iteration": self.completed_iteration,
+                "phase_heard": None if latest is None else latest.data(),
+            })
+        return fields
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser)
+    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="intra-op torch threads (default 1: on a small CPU box the actors need the other "
+                             "cores, and oversubscribed torch threads made a smoke update 10x slower)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.torch_threads < 1:
+        print("tandem learner-explorer: error: --torch-threads must be at least 1", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.torch_threads)
+
+    def build(config, instance_id):
+        return ExplorerLearnerService(config, instance_id, metrics_interval=args.metrics_interval)
+
+    return run_service(build, args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tandem learner-explorer", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""The explorer learner service end to end: a real actor feeds a real buffer, the learner pulls.
+
+Router, buffer, actor and learner are real processes (smoke preset). The test stands in for the
+discriminator learner with a real `WeightsServer` (and, for the alternating schedule, the phase
+messages of `common.schedule`), and watches weights notices and metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.checkpoint import read_meta, state_dict_to_bytes
+from common.grid import CURRENT, GRID_SHAPE, UNEXPLORED
+from common.networks import build_discriminator
+from common.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
+from common.transport import MessagePublisher, WeightsServer
+from common.wire import Segment, WeightsNotice
+from tests.services.actor_helpers import (
+    Collector,
+    MetricsWatch,
+    start_actor,
+    start_buffer,
+    start_explorer_learner,
+    start_together,
+    stop_all,
+)
+from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
+
+NUM_CLASSES = 10
+SERVICE = "learner-explorer"
+
+
+def publish_discriminator(server: WeightsServer, version: int) -> None:
+    server.publish(state_dict_to_bytes(build_discriminator("tiny", NUM_CLASSES)), version=version, arch="tiny",
+                   object_set="reference", num_classes=NUM_CLASSES)
+
+
+def test_learner_trains_on_actor_segments_checkpoints_on_sigterm_and_resumes(
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+    endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
+    notices = Collector(zenoh_session, run_keys.weights_notice("explorer"), WeightsNotice.decode)
+    metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
+    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    buffer = actor = learner = None
+    try:
+        buffer, learner, actor = start_together(
+            lambda: start_buffer(endpoint, run_keys, "buf", checkpoints),
+            lambda: start_explorer_learner(endpoint, run_keys, "ppo", checkpoints,
+                                           "--set", "learner.checkpoint_interval=2"),
+            lambda: start_actor(endpoint, run_keys, "act", "--envs", "4"),  # 4 envs x 32 steps: one PPO batch
+        )
+
+        # No discriminator version yet: no explorer weights either (actors random-walk).
+        fields = metrics.wait_for("ppo", lambda f: f.get("uptime_s", 0) > 1.0, 10)
+        assert fields is not None and fields["waiting_for_discriminator"] and fields["version"] == 0
+        assert not notices.items
+
+        publish_discriminator(discriminator, 1)
+        assert notices.wait_for(lambda items: any(n.version == 1 for n in items), 10), "no explorer v1"
+        # Segments flow actor -> buffer -> learner; every update is a new, larger version.
+        fields = metrics.wait_for("ppo", lambda f: f["version"] >= 5, 40)
+        assert fields is not None, metrics.latest("ppo")
+        versions = [n.version for n in notices.items]
+        assert versions == sorted(versions) and versions[-1] >= 4
+        assert fields["updates"] >= 4 and fields["env_steps"] >= 4 * 128
+        assert fields["policy_lag_max"] is not None and 0 <= fields["policy_lag_max"] <= 2
+        for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+            assert isinstance(fields[name], float), name
+        assert 0 < fields["learning_rate"] <= 1e-3
+        assert fields["published_version"] == fields["version"]
+
+        # Periodic checkpoints (every 2 s here) ...
+        assert metrics.wait_for("ppo", lambda f: f["checkpoints"] >= 1, 5)
+        assert (Path(checkpoints) / "explorer.pt").is_file()
+        # ... and on SIGTERM a final one within 10 s, with the version reached.
+        started = time.monotonic()
+        assert learner.stop(timeout=10) == 0
+        assert time.monotonic() - started < 10
+        path = Path(checkpoints) / "explorer.pt"
+        assert path.is_file()
+        saved = read_meta(path)
+        last_published = max(n.version for n in notices.items)
+        assert saved.version == last_published and saved.steps >= 4 * 128
+        learner = None
+
+        # A restart resumes: the saved version is published at once, and training continues above it.
+        count_before = len(notices.items)
+        learner = start_explorer_learner(endpoint, run_keys, "ppo", checkpoints)
+        assert notices.wait_for(lambda items: any(n.version == saved.version for n in items[count_before:]), 5)
+        fields = metrics.wait_for("ppo", lambda f: f.get("resumed") and f["version"] >= saved.version + 1, 30)
+        assert fields is not None, metrics.latest("ppo")
+        assert fields["env_steps"] > saved.steps  # lr annealing continues from the checkpoint's steps
+        assert min(n.version for n in notices.items[count_before:]) >= saved.version
+    finally:
+        stop_all(learner, actor, buffer)
+        for thing in (notices, metrics, discriminator):
+            thing.close()
+
+
+def synthetic_segment(explorer_version: int, steps: int = 32, envs: int = 4) -> Segment:
+    """A valid segment as an actor would send it (blank grids with the finger in a corner)."""
+    obs = np.full((steps, envs, *GRID_SHAPE), UNEXPLORED, np.uint8)
+    obs[:, :, 0, 0, 0] = CURRENT
+    shape = (steps, envs)
+    return Segment(obs=obs, actions=np.zeros(shape, np.int8), logprobs=np.full(shape, -1.386, np.float32),
+                   values=np.zeros(shape, np.float32), rewards=np.zeros(shape, np.float32),
+                   dones=np.zeros(shape, bool), bootstrap_values=np.zeros(envs, np.float32),
+                   bootstrap_dones=np.zeros(envs, bool), explorer_version=explorer_version, discriminator_version=1)
+
+
+def test_segments_of_weights_the_learner_never_had_make_it_publish_past_them(
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+    """Actors still running version 9 of a learner that crashed before checkpointing it: the fresh
+    learner refuses their segments (off-policy for it) and publishes version 10 at once."""
+    endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
+    notices = Collector(zenoh_session, run_keys.weights_notice("explorer"), WeightsNotice.decode)
+    metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
+    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    segments = MessagePublisher(zenoh_session, run_keys.segments, "old-actor")
+    buffer = learner = None
+    try:
+        buffer, learner = start_together(
+            lambda: start_buffer(endpoint, run_keys, "buf", checkpoints),
+            lambda: start_explorer_learner(endpoint, run_keys, "ppo", checkpoints),
+        )
+        publish_discriminator(discriminator, 1)
+        assert notices.wait_for(lambda items: any(n.version == 1 for n in items), 10)
+        segments.publish(synthetic_segment(9))
+        assert notices.wait_for(lambda items: any(n.version == 10 for n in items), 10), metrics.latest("ppo")
+        fields = metrics.wait_for("ppo", lambda f: f["segments_rejected_by_reason"]["foreign_version"] >= 1, 5)
+        assert fields is not None and fields["updates"] == 0 and fields["version"] == 10
+        # Segments of the new version train as usual.
+        for _ in range(2):
+            segments.publish(synthetic_segment(10))
+        fields = metrics.wait_for("ppo", lambda f: f["updates"] >= 1, 20)
+        assert fields is not None and fields["version"] >= 11 and fields["policy_lag_max"] <= 1
+    finally:
+        stop_all(learner, buffer)
+        for thing in (segments, notices, metrics, discriminator):
+            thing.close()
+
+
+def test_alternating_schedule_trains_one_iteration_per_explorer_phase(
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+    endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
+    schedule = ["--set", "schedule.mode=alternating", "--set", "schedule.explorer_steps_per_iteration=512"]
+    metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
+    phases = PhaseWatcher(zenoh_session, run_keys)
+    broadcaster = PhaseBroadcaster(zenoh_session, run_keys, "test-discriminator")
+    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    buffer = actor = learner = None
+    try:
+        buffer, learner, actor = start_together(
+            lambda: start_buffer(endpoint, run_keys, "buf", checkpoints, *schedule),
+            lambda: start_explorer_learner(endpoint, run_keys, "ppo", checkpoints, *schedule),
+            lambda: start_actor(endpoint, run_keys, "act", "--envs", "4", *schedule),
+        )
+
+        # Iteration 0: the discriminator is done with v1; the explorer trains 512 env steps on it.
+        publish_discriminator(discriminator, 1)
+        broadcaster.announce(explorer_phase(0, 1))
+        handover = phases.wait_for(lambda p: p.phase == DISCRIMINATOR and p.iteration == 1, timeout=40)
+        assert handover is not None, (phases.latest(), metrics.latest("ppo"))
+        assert handover.discriminator_version == 1
+        fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 0, 5)
+        assert fields is not None and fields["phase"] == "idle" and fields["updates"] >= 4
+        version_after_0 = fields["version"]
+
+        # Discriminator phase: the explorer waits (no updates) however many segments arrive.
+        time.sleep(2.0)
+        fields = metrics.latest("ppo")
+        assert fields["version"] == version_after_0 and fields["iteration"] == 1
+
+        # Iteration 1 against discriminator v2: only segments of actors running v2 count.
+        publish_discriminator(discriminator, 2)
+        broadcaster.announce(explorer_phase(1, 2))
+        handover = phases.wait_for(lambda p: p.phase == DISCRIMINATOR and p.iteration == 2, timeout=40)
+        assert handover is not None, (phases.latest(), metrics.latest("ppo"))
+        fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 1, 5)
+        assert fields is not None and fields["version"] >= version_after_0 + 4
+        # Segments of discriminator v1, queued in the buffer while the explorer idled, were refused.
+        assert fields["segments_rejected_by_reason"]["wrong_discriminator"] >= 1
+    finally:
+        stop_all(learner, actor, buffer)
+        for thing in (metrics, phases, broadcaster, discriminator):
+            thing.close()
