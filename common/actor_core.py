@@ -26,7 +26,6 @@ from __future__ import annotations
 import itertools
 import math
 import time
-import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -40,6 +39,7 @@ from common.env import FingerVecEnv
 from common.grid import strip_marker
 from common.networks import build_discriminator, build_explorer, resolve_device
 from common.ppo import PolicyActor, Rollout
+from common.wire import episode_id
 
 NO_WEIGHTS = -1  # version of a module that has not received weights yet
 
@@ -93,11 +93,6 @@ class ActorStats:
     started: float = field(default_factory=time.monotonic)
 
 
-def actor_episode_base(actor_id: str) -> int:
-    """Episode ids are unique across actors: a 32-bit hash of the actor id in the high bits."""
-    return (zlib.crc32(actor_id.encode()) & 0x7FFFFFFF) << 32
-
-
 class ActorCore:
     def __init__(self, config: TandemConfig, actor_id: str, sink: ActorSink, seed: int | None = None,
                  device: str | None = None):
@@ -122,8 +117,10 @@ class ActorCore:
         self.explorer_version = NO_WEIGHTS
         self.discriminator_version = NO_WEIGHTS
         self.stats = ActorStats()
-        self._episode_ids = itertools.count(actor_episode_base(actor_id))
+        self._episode_counter = itertools.count()
         self.episode_id = np.zeros(self.num_envs, dtype=np.int64)
+        self._probs = np.full((self.num_envs, self.num_classes), 1.0 / self.num_classes)
+        self._judge_stale = np.ones(self.num_envs, dtype=bool)
         for index in range(self.num_envs):
             self._start_episode(index)
         self._reset_segment()
@@ -143,11 +140,14 @@ class ActorCore:
     def set_discriminator_weights(self, version: int, state_dict: Mapping) -> None:
         self.discriminator.set_weights(state_dict)
         self.discriminator_version = int(version)
+        self._judge_stale[:] = True  # new weights: every cached judgement is out of date
 
     # -- the loop --------------------------------------------------------------------------------
     def _start_episode(self, index: int) -> None:
         self.env.reset(index)
-        self.episode_id[index] = next(self._episode_ids)
+        self._judge_stale[index] = True
+        # Unique across actors: the wire's id mixes a hash of the actor id with a counter.
+        self.episode_id[index] = episode_id(self.actor_id, next(self._episode_counter))
 
     def _reset_segment(self) -> None:
         T, K = self.segment_length, self.num_envs
@@ -166,9 +166,14 @@ class ActorCore:
     def step(self) -> None:
         env, K = self.env, self.num_envs
         grids = env.grids  # (K, 1, 60, 60), the explorer's view
-        # The discriminator judges the grid before the move.
+        # The discriminator judges the grid before the move. Its view changes only when a pixel
+        # does, so it runs only for those envs and the others reuse their last judgement (exact).
         if self.discriminator_version != NO_WEIGHTS:
-            probs = self.discriminator.predict_proba(strip_marker(grids))
+            stale = np.flatnonzero(self._judge_stale)
+            if len(stale):
+                self._probs[stale] = self.discriminator.predict_proba(strip_marker(grids[stale]))
+                self._judge_stale[stale] = False
+            probs = self._probs
             confidence = probs.max(axis=1)
             prediction = probs.argmax(axis=1)
         else:
@@ -186,6 +191,9 @@ class ActorCore:
         else:
             moves = self.rng.integers(4, size=K)
         env.step(moves)
+        for index, episode in enumerate(env.episodes):
+            if episode.view_changed:
+                self._judge_stale[index] = True
         truncated = env.truncated
         ended = confident | truncated
         if learning:

@@ -86,6 +86,7 @@ class FingerEpisode:
         self._readings = 0
         self._flips = np.zeros(0, dtype=bool)
         self.noise_readings = max(_MIN_NOISE_READINGS, self.config.max_actions + 4 * GRID_SIZE * 2)
+        self.view_changed = True
 
     # -- episode lifecycle ---------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, pose: Pose | None = None) -> None:
@@ -109,6 +110,7 @@ class FingerEpisode:
         self.actions = 0
         self.explored = 0
         self.row = self.col = 0
+        self.view_changed = True
         if self.config.start_on_border:
             self._walk_to_border()
         else:
@@ -147,23 +149,33 @@ class FingerEpisode:
 
     # -- acting --------------------------------------------------------------------------------
     def step(self, move: int) -> tuple[bool, bool]:
-        """Apply one move; returns (contact reading, revealed a new pixel)."""
+        """Apply one move; returns (contact reading, revealed a new pixel).
+
+        Also sets `view_changed`: whether the discriminator's view (the grid without the marker)
+        changed, so that callers may reuse its last judgement when it did not (most steps
+        walk over known free cells)."""
         d_row, d_col = _DELTAS[move]
         row, col = self.row, self.col
         new_row, new_col = row + d_row, col + d_col
         self.actions += 1
         if not (0 <= new_row < GRID_SIZE and 0 <= new_col < GRID_SIZE):
+            self.view_changed = False
             return False, False  # a move into a wall: no reading, the finger stays, it still counts
         cells = self._cells
-        revealed = cells[new_row, new_col] == UNEXPLORED
+        previous = cells[new_row, new_col]
+        revealed = previous == UNEXPLORED
         if self.read(new_row, new_col):
             cells[new_row, new_col] = CONTACT
             contact = True
+            self.view_changed = previous != CONTACT
         else:
             cells[row, col] = FREE
             cells[new_row, new_col] = CURRENT
             self.row, self.col = new_row, new_col
             contact = False
+            # The old cell was the marker (free to the discriminator) and stays free; the new
+            # cell reads free to the discriminator unless it was unexplored or contact.
+            self.view_changed = previous == UNEXPLORED or previous == CONTACT
         if revealed:
             self.explored += 1
         return contact, bool(revealed)

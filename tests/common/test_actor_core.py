@@ -83,3 +83,23 @@ def test_a_confident_discriminator_ends_episodes_with_reward_one():
     rollout = sink.segments[0].rollout
     assert rollout.rewards.min() == 1.0 and rollout.dones.all()
     assert all(s.discriminator_version == 1 for s in sink.segments)
+
+
+def test_cached_judgements_equal_judging_every_step():
+    """The discriminator runs only where its view changed; the result must be what judging every
+    env on every step would give."""
+    from common.grid import strip_marker
+
+    core, sink, config = make_core(**{"actor.num_envs": 4, "world.max_actions": 400})
+    discriminator = build_discriminator(config.network.discriminator_arch, 10)
+    core.set_discriminator_weights(1, discriminator.state_dict())
+    core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+    reused = 0
+    for _ in range(200):
+        before = core._judge_stale.copy()
+        core.step()
+        reused += int((~before).sum())
+        fresh = core.discriminator.predict_proba(strip_marker(core.env.grids))
+        stale = core._judge_stale
+        assert np.allclose(core._probs[~stale], fresh[~stale], atol=1e-6)
+    assert reused > 100  # the cache was actually used

@@ -248,3 +248,16 @@ def test_reference_objects_are_felt_by_the_border_walk():
         grid = env.grids[0, 0]
         assert (grid == CONTACT).sum() == 1 and (grid == CURRENT).sum() == 1
     env.close()
+
+
+def test_view_changed_tracks_the_discriminators_view(square_set, cache):
+    from common.grid import strip_marker
+
+    env = make_env(square_set, cache, sensor_noise=0.05)
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        before = strip_marker(env.episode.grid)
+        env.step(int(rng.integers(4)))
+        after = strip_marker(env.episode.grid)
+        assert env.episode.view_changed == (not np.array_equal(before, after))
+    env.close()
