@@ -61,10 +61,12 @@ def _gym_env_steps(seconds: float, max_actions: int = 2000) -> tuple[float, int]
     return steps / elapsed, episodes
 
 
-def _vec_env_steps(seconds: float, num_envs: int = 16) -> float:
+def vec_env_steps(seconds: float, num_envs: int = 16, objects="reference", config=None, **paths) -> float:
+    """Steps/s of FingerVecEnv with random moves, resetting envs at the action limit; the bare
+    env baseline that the actor bench compares against."""
     from common.env import FingerVecEnv
 
-    env = FingerVecEnv(num_envs, "reference", seed=0)
+    env = FingerVecEnv(num_envs, objects, config, seed=0, **paths)
     env.reset_all()
     rng = np.random.default_rng(0)
     batches = rng.integers(0, 4, size=(1000, num_envs))
@@ -99,7 +101,7 @@ def _reset_times(count: int = 200) -> tuple[float, float]:
 def run(out=print, seconds: float = 5.0) -> dict:
     per_call = _bare_closest_points(seconds / 2)
     gym_rate, episodes = _gym_env_steps(seconds)
-    vec_rate = _vec_env_steps(seconds)
+    vec_rate = vec_env_steps(seconds)
     cold, warm = _reset_times()
     figures = {
         "closest_points_us": per_call * 1e6,

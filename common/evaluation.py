@@ -91,6 +91,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> li
     )
     pending = list(trial_ids)
     slot_trial = [-1] * num_envs
+    stale = np.ones(num_envs, dtype=bool)
     records: list[TrialRecord] = []
 
     def start(slot: int) -> None:
@@ -98,21 +99,30 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> li
         slot_trial[slot] = trial
         env.reset(slot, seed=trial_seed(spec.seed, trial))
         explorer.reset(slot)
+        stale[slot] = True
 
     for slot in range(num_envs):
         start(slot)
+    # The discriminator's judgement of a slot is reused until its view changes (a pixel does),
+    # exactly as the actor does: most moves cross known free cells.
+    probs_cache = np.zeros((num_envs, env.object_set.num_classes))
     while True:
         active = np.array([s for s in range(num_envs) if slot_trial[s] >= 0], dtype=np.int64)
         if len(active) == 0:
             break
         grids = env.grids[active]
-        probs = discriminator.predict_proba(strip_marker(grids))
+        judge = active[stale[active]]
+        if len(judge):
+            probs_cache[judge] = discriminator.predict_proba(strip_marker(env.grids[judge]))
+            stale[judge] = False
+        probs = probs_cache[active]
         confidence = probs.max(axis=1)
         prediction = probs.argmax(axis=1)
         moves = explorer.act(grids, env.positions[active], active)
         env.step(moves, active)
         for row, slot in enumerate(active.tolist()):
             episode = env.episodes[slot]
+            stale[slot] = stale[slot] or episode.view_changed
             if confidence[row] > spec.threshold or episode.truncated:
                 trial = slot_trial[slot]
                 records.append(

@@ -56,26 +56,12 @@ def _config(explorer: str, discriminator: str, num_envs: int, max_actions: int):
 
 def bare_env_steps(num_envs: int, seconds: float, max_actions: int = 2000) -> float:
     """Env steps/s of FingerVecEnv with random moves, resetting envs at the action limit."""
-    from common.env import FingerVecEnv
+    from common.bench_env import vec_env_steps
 
     config = _config("tiny", "tiny", num_envs, max_actions)
-    env = FingerVecEnv(num_envs, config.objects.set, config.world, seed=0,
-                       cache_dir=config.objects.resolved_cache_dir(),
-                       reference_dir=config.objects.resolved_reference_dir())
-    env.reset_all()
-    rng = np.random.default_rng(0)
-    batches = rng.integers(0, 4, size=(500, num_envs))
-    steps = 0
-    started = time.perf_counter()
-    while time.perf_counter() - started < seconds:
-        for moves in batches:
-            env.step(moves)
-            for index in np.flatnonzero(env.truncated):
-                env.reset(int(index))
-        steps += len(batches) * num_envs
-    elapsed = time.perf_counter() - started
-    env.close()
-    return steps / elapsed
+    return vec_env_steps(seconds, num_envs, config.objects.set, config.world,
+                         cache_dir=config.objects.resolved_cache_dir(),
+                         reference_dir=config.objects.resolved_reference_dir())
 
 
 def actor_steps(pair: tuple[str, str] | None, num_envs: int, seconds: float, max_actions: int = 2000,

@@ -549,8 +549,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="async: seconds between held-out accuracy measurements")
     parser.add_argument("--eval-samples", type=int, default=2048, help="held-out grids per measurement")
     parser.add_argument("--request-timeout", type=float, default=3.0, help="seconds to wait for the buffer's reply")
-    parser.add_argument("--threads", type=int, default=0,
-                        help="torch intra-op threads on CPU (0: torch's default; 1 when other processes share the cores)")
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="torch intra-op threads on CPU (default 1: actors need the other cores, and "
+                             "oversubscribed threads made a training step 6x slower; 0: torch's default)")
     parser.add_argument("--fetch-grids", type=int, default=2048,
                         help="alternating: grids per request (several batches; async asks one batch at a time)")
 
@@ -560,10 +561,10 @@ def run(args: argparse.Namespace) -> int:
 
     configure_logging(args.log_level)
     config = config_from_args(args)
-    if args.threads > 0:
+    if args.torch_threads > 0:
         import torch
 
-        torch.set_num_threads(args.threads)
+        torch.set_num_threads(args.torch_threads)
     try:
         service = DiscriminatorLearnerService(
             config, args.id, metrics_interval=args.metrics_interval, eval_interval=args.eval_interval,

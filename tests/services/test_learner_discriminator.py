@@ -27,7 +27,7 @@ def start(service: str, router, keys, checkpoint_dir, *extra: str) -> ServicePro
 
 
 def start_learner(router, keys, checkpoint_dir, *extra: str) -> ServiceProcess:
-    return start("learner-discriminator", router, keys, checkpoint_dir, "--threads", "1", *extra)
+    return start("learner-discriminator", router, keys, checkpoint_dir, *extra)
 
 
 class VersionLog:
