@@ -155,6 +155,28 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    """Copy a run's two checkpoints as a model: weights and metadata only, no optimiser state,
+    so that the pair stays small enough to commit and loads anywhere with weights_only."""
+    from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+    source, target = Path(args.checkpoints), Path(args.out)
+    written = []
+    for kind in ("explorer", "discriminator"):
+        path = source / f"{kind}.pt"
+        if not path.is_file():
+            raise UsageError(f"no {kind} checkpoint at {path}")
+        try:
+            module, meta, _ = load_checkpoint(path, kind=kind)
+        except CheckpointError as error:
+            raise UsageError(str(error)) from error
+        meta.extra = {**meta.extra, "exported_from": str(path)}
+        written.append(save_checkpoint(target / f"{kind}.pt", module, meta))
+    for path in written:
+        print(f"{path} ({path.stat().st_size / 1e6:.2f} MB) and {path.with_suffix('.json')}")
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     from common.config import build_config, field_help, to_toml
 
@@ -206,6 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser("bench", help="print benchmark figures")
     bench.add_argument("what", choices=["env", "networks", "icp", "buffer", "actor", "transport", "all"])
     bench.set_defaults(handler=_cmd_bench)
+
+    export = commands.add_parser("export", help="copy a run's checkpoints as a model (weights + metadata)")
+    export.add_argument("checkpoints", help="a run's checkpoint folder, e.g. runs/cpu2/checkpoints")
+    export.add_argument("out", help="model folder, e.g. models/cpu2")
+    export.set_defaults(handler=_cmd_export)
 
     config = commands.add_parser("config", help="print the resolved config as TOML")
     config.add_argument("--preset")

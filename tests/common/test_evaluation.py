@@ -149,3 +149,15 @@ def test_evaluate_summary_is_consistent():
     summary = evaluate(EvalSpec("not-go-back", "icp", trials=3, seed=2, max_actions=50, workers=1))
     assert summary["trials"] == 3
     assert all(r["actions"] == 50 or r["success"] in (True, False) for r in summary["records"])
+
+
+def test_export_copies_weights_and_metadata_without_optimiser_state(tmp_path, checkpoints):
+    from common.checkpoint import read_meta
+
+    source = checkpoints["explorer"].parent
+    assert cli_main(["export", str(source), str(tmp_path / "model")]) == 0
+    for kind in ("explorer", "discriminator"):
+        meta = read_meta(tmp_path / "model" / f"{kind}.pt")
+        assert meta.kind == kind and meta.object_set == "reference"
+        assert json.loads((tmp_path / "model" / f"{kind}.json").read_text())["kind"] == kind
+    assert cli_main(["export", str(tmp_path / "nothing"), str(tmp_path / "m2")]) == 2
