@@ -27,6 +27,8 @@ from common.checkpoint import state_dict_to_bytes
 from common.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, NUM_MOVES, UNEXPLORED, as_grid_batch
 from common.networks import (
     ARCHITECTURES,
+    DISCRIMINATOR_ARCHITECTURES,
+    EXPLORER_ONLY,
     KINDS,
     build_network,
     count_flops,
@@ -120,6 +122,8 @@ def run(
     try:
         for arch in archs:
             for kind in kinds:
+                if kind == "discriminator" and arch in EXPLORER_ONLY:
+                    continue  # an explorer-only architecture
                 torch.manual_seed(0)
                 model = build_network(kind, arch, num_classes)
                 x = torch.from_numpy(synthetic_grids(batch_size, rng, with_marker=kind == "explorer"))
@@ -291,8 +295,57 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="time bound of each measurement")
     parser.add_argument("--archs", default=",".join(ARCHITECTURES), help="comma-separated architectures")
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--accuracy", action="store_true",
+                        help="instead: held-out accuracy of each discriminator for equal training time")
+    parser.add_argument("--accuracy-seconds", type=float, default=90.0, help="training seconds per architecture")
     args = parser.parse_args(argv)
+    if args.accuracy:
+        accuracy_benchmark(seconds_per_arch=args.accuracy_seconds)
+        return
     run(seconds=args.seconds, archs=[a for a in args.archs.split(",") if a], batch_size=args.batch_size)
+
+
+def collect_labelled_grids(explorer: str = "edge", episodes: int = 400, max_actions: int = 150,
+                           noise: float = 0.005, num_envs: int = 16, seed: int = 0):
+    """Real grids for the accuracy comparison: the discriminator's view after every move that
+    revealed a pixel, from `episodes` episodes of `explorer` on the reference objects.
+    Returns (grids, labels, episode_ids)."""
+    from common.config import WorldConfig
+    from common.env import FingerVecEnv
+    from common.explorers import make_explorer
+    from common.grid import strip_marker
+
+    env = FingerVecEnv(num_envs, "reference", WorldConfig(sensor_noise=noise, max_actions=max_actions), seed=seed)
+    policy = make_explorer(explorer, num_envs, seed=seed)
+    env.reset_all()
+    episode_of = np.arange(num_envs)
+    started = num_envs
+    grids, labels, ids = [], [], []
+    while started < episodes + num_envs:
+        env.step(policy.act(env.grids, env.positions))
+        rows = np.flatnonzero(env.revealed)
+        if len(rows):
+            grids.append(strip_marker(env.grids[rows]))
+            labels.append(env.labels[rows])
+            ids.append(episode_of[rows].copy())
+        for index in np.flatnonzero(env.truncated).tolist():
+            env.reset(index)
+            policy.reset(index)
+            episode_of[index] = started
+            started += 1
+    env.close()
+    return np.concatenate(grids), np.concatenate(labels), np.concatenate(ids)
+
+
+def accuracy_benchmark(out=print, seconds_per_arch: float = 90.0, episodes: int = 400) -> list[dict]:
+    """Held-out accuracy of every discriminator architecture for the same wall-clock budget, on
+    grids of edge-following episodes (0.5% noise); whole episodes are held out (1 in 5)."""
+    grids, labels, ids = collect_labelled_grids(episodes=episodes)
+    test = ids % 5 == 0
+    out(f"{len(grids)} grids from {episodes} edge-follower episodes; {int(test.sum())} held out by episode")
+    return compare_accuracy(grids[~test], labels[~test], grids[test], labels[test],
+                            archs=DISCRIMINATOR_ARCHITECTURES, seconds_per_arch=seconds_per_arch,
+                            num_classes=10, device="cpu", out=out)
 
 
 if __name__ == "__main__":
