@@ -20,12 +20,6 @@ from common.config import ConfigError, build_config
 from deploy import launch
 from tests.zenoh_fixtures import REPO_ROOT, free_port
 
-SERVICES_PRESENT = all(
-    (REPO_ROOT / "services" / name / "main.py").is_file()
-    for name in ("actor", "buffer", "learner_discriminator", "learner_explorer")
-)
-
-
 def parse(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     launch.add_arguments(parser)
@@ -267,7 +261,6 @@ def _survivors(run: LauncherRun, logdir: Path) -> list[str]:
     return alive
 
 
-@pytest.mark.skipif(not SERVICES_PRESENT, reason="the four services are not written yet")
 @pytest.mark.timeout(420)
 def test_train_end_to_end_stop_and_resume(tmp_path):
     from common.transport import open_session
@@ -357,7 +350,6 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
         second.kill()
 
 
-@pytest.mark.skipif(not SERVICES_PRESENT, reason="the four services are not written yet")
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux-only")
 @pytest.mark.timeout(240)
 def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
