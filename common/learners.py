@@ -43,6 +43,44 @@ class _Versioned:
         self.version += 1
         return self.version
 
+    # What differs between the two learners' checkpoints: the trainer whose state rides along
+    # (optimiser, counters), the key it is stored under, what counts as "steps", extra metadata.
+    state_key: str
+
+    def _algorithm(self):
+        raise NotImplementedError  # each learner names its trainer
+
+    def _steps(self) -> int:
+        raise NotImplementedError
+
+    def _extra(self) -> dict:
+        return {}
+
+    def save(self, path: str | Path | None = None) -> Path:
+        extra = {**self._extra(), "saved_at": time.time()}
+        return save_checkpoint(
+            path or self.path, self.module, self._meta(self._steps(), extra),
+            extra_state={self.state_key: _plain(self._algorithm().state_dict())},
+        )
+
+    def resume(self, path: str | Path | None = None) -> bool:
+        """Load the checkpoint if there is one (refusing another kind, arch or object set);
+        returns whether it did. The version continues from the checkpoint's."""
+        path = Path(path or self.path)
+        if not path.is_file():
+            return False
+        module, meta, extras = load_checkpoint(
+            path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
+            object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
+            map_location=self.device,
+        )
+        self.module.load_state_dict(module.state_dict())
+        state = (extras.get("extra_state") or {}).get(self.state_key)
+        if state:
+            self._algorithm().load_state_dict(state)
+        self.version = meta.version
+        return True
+
 
 class DiscriminatorLearner(_Versioned):
     kind = "discriminator"
@@ -67,29 +105,16 @@ class DiscriminatorLearner(_Versioned):
         self.last_eval = self.trainer.evaluate(grids, labels)
         return self.last_eval
 
-    def save(self, path: str | Path | None = None) -> Path:
-        extra = {"last_eval": {k: float(v) for k, v in self.last_eval.items()}, "saved_at": time.time()}
-        return save_checkpoint(
-            path or self.path, self.module, self._meta(self.trainer.samples_seen, extra),
-            extra_state={"trainer": _plain(self.trainer.state_dict())},
-        )
+    state_key = "trainer"
 
-    def resume(self, path: str | Path | None = None) -> bool:
-        """Load the checkpoint if there is one; returns whether it did."""
-        path = Path(path or self.path)
-        if not path.is_file():
-            return False
-        module, meta, extras = load_checkpoint(
-            path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
-            object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
-            map_location=self.device,
-        )
-        self.module.load_state_dict(module.state_dict())
-        trainer_state = (extras.get("extra_state") or {}).get("trainer")
-        if trainer_state:
-            self.trainer.load_state_dict(trainer_state)
-        self.version = meta.version
-        return True
+    def _algorithm(self):
+        return self.trainer
+
+    def _steps(self) -> int:
+        return self.trainer.samples_seen
+
+    def _extra(self) -> dict:
+        return {"last_eval": {k: float(v) for k, v in self.last_eval.items()}}
 
 
 class ExplorerLearner(_Versioned):
@@ -115,26 +140,13 @@ class ExplorerLearner(_Versioned):
         self.bump_version()
         return stats
 
-    def save(self, path: str | Path | None = None) -> Path:
-        return save_checkpoint(
-            path or self.path, self.module, self._meta(self.ppo.env_steps, {"saved_at": time.time()}),
-            extra_state={"ppo": _plain(self.ppo.state_dict())},
-        )
+    state_key = "ppo"
 
-    def resume(self, path: str | Path | None = None) -> bool:
-        path = Path(path or self.path)
-        if not path.is_file():
-            return False
-        module, meta, extras = load_checkpoint(
-            path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
-            object_fingerprint=self.object_set.fingerprint(), map_location=self.device,
-        )
-        self.module.load_state_dict(module.state_dict())
-        ppo_state = (extras.get("extra_state") or {}).get("ppo")
-        if ppo_state:
-            self.ppo.load_state_dict(ppo_state)
-        self.version = meta.version
-        return True
+    def _algorithm(self):
+        return self.ppo
+
+    def _steps(self) -> int:
+        return self.ppo.env_steps
 
 
 def _plain(state):
