@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 import torch
 
@@ -124,7 +126,7 @@ def _check_inputs(grids: np.ndarray, positions: np.ndarray, indices: np.ndarray 
 
 
 # ----------------------------------------------------------------------------- base
-class Explorer:
+class Explorer(ABC):
     """Base class: batched act over B environments, per-environment reset."""
 
     name = "explorer"
@@ -147,8 +149,9 @@ class Explorer:
             return np.zeros(0, dtype=np.int64)
         return np.asarray(self._act(grids, positions, indices), dtype=np.int64)
 
+    @abstractmethod
     def _act(self, grids: np.ndarray, positions: np.ndarray, indices: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        """Moves for validated inputs; each explorer's own rule."""
 
     def _random_among(self, allowed: np.ndarray) -> np.ndarray:
         """One uniformly random True column per row of (B, 4) `allowed`; rows with none: any move."""

@@ -12,6 +12,7 @@ is a new, larger version, and a resumed learner continues from the version in it
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from common.networks import build_discriminator, build_explorer, resolve_device
 from common.ppo import PPOLearner, Rollout
 
 
-class _Versioned:
+class _Versioned(ABC):
     kind: str
     module: object
     version: int
@@ -47,11 +48,13 @@ class _Versioned:
     # (optimiser, counters), the key it is stored under, what counts as "steps", extra metadata.
     state_key: str
 
+    @abstractmethod
     def _algorithm(self):
-        raise NotImplementedError  # each learner names its trainer
+        """The trainer whose state_dict rides along in the checkpoint."""
 
+    @abstractmethod
     def _steps(self) -> int:
-        raise NotImplementedError
+        """What the checkpoint's `steps` counts (samples seen, env steps consumed)."""
 
     def _extra(self) -> dict:
         return {}
