@@ -70,12 +70,14 @@ def sample_pose(rng: np.random.Generator, num_classes: int, config: WorldConfig)
 class FingerEpisode:
     """One episode slot: the grid, the finger, and the object it explores, in a shared world."""
 
-    def __init__(self, world, slot: int, grid: np.ndarray | None = None):
+    def __init__(self, world, slot: int, grid: np.ndarray | None = None, finger: np.ndarray | None = None):
         self.world = world
         self.slot = slot
         self.config: WorldConfig = world.config
-        # A vectorised env passes a view into its batch so that no step copies grids around.
+        # A vectorised env passes a view into its batch so that no step copies grids around, and
+        # a one-element view where this episode keeps its finger's flat cell for the batch.
         self.grid = grid if grid is not None else np.full(GRID_SHAPE, UNEXPLORED, dtype=np.uint8)
+        self._finger = finger if finger is not None else np.zeros(1, dtype=np.int64)
         self._cells = self.grid[0]
         self._truth = np.full((GRID_SIZE, GRID_SIZE), -1, dtype=np.int8)  # -1: not yet queried
         self._body: int | None = None
@@ -87,6 +89,11 @@ class FingerEpisode:
         self._flips = np.zeros(0, dtype=bool)
         self.noise_readings = max(_MIN_NOISE_READINGS, self.config.max_actions + 4 * GRID_SIZE * 2)
         self.view_changed = True
+        # The one cell (flat index) whose discriminator-view value the last step changed, and
+        # that value before the step; -1 when nothing changed. Incrementally updated networks
+        # (common.incremental) follow an episode through these instead of re-reading its grid.
+        self.changed_cell = -1
+        self.changed_from = UNEXPLORED
 
     # -- episode lifecycle ---------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, pose: Pose | None = None) -> None:
@@ -111,10 +118,12 @@ class FingerEpisode:
         self.explored = 0
         self.row = self.col = 0
         self.view_changed = True
+        self.changed_cell = -1  # a reset changes many cells: followers must re-read the grid
         if self.config.start_on_border:
             self._walk_to_border()
         else:
             self._cells[0, 0] = CURRENT
+        self._finger[0] = self.row * GRID_SIZE + self.col
 
     def _walk_to_border(self) -> None:
         cells = self._cells
@@ -153,13 +162,15 @@ class FingerEpisode:
 
         Also sets `view_changed`: whether the discriminator's view (the grid without the marker)
         changed, so that callers may reuse its last judgement when it did not (most steps
-        walk over known free cells)."""
+        walk over known free cells). At most one cell of that view changes per step: the cell
+        moved into or touched. `changed_cell` and `changed_from` name it and its old value."""
         d_row, d_col = _DELTAS[move]
         row, col = self.row, self.col
         new_row, new_col = row + d_row, col + d_col
         self.actions += 1
         if not (0 <= new_row < GRID_SIZE and 0 <= new_col < GRID_SIZE):
             self.view_changed = False
+            self.changed_cell = -1
             return False, False  # a move into a wall: no reading, the finger stays, it still counts
         cells = self._cells
         previous = cells[new_row, new_col]
@@ -167,15 +178,22 @@ class FingerEpisode:
         if self.read(new_row, new_col):
             cells[new_row, new_col] = CONTACT
             contact = True
-            self.view_changed = previous != CONTACT
+            changed = previous != CONTACT
         else:
             cells[row, col] = FREE
             cells[new_row, new_col] = CURRENT
             self.row, self.col = new_row, new_col
+            self._finger[0] = new_row * GRID_SIZE + new_col
             contact = False
             # The old cell was the marker (free to the discriminator) and stays free; the new
             # cell reads free to the discriminator unless it was unexplored or contact.
-            self.view_changed = previous == UNEXPLORED or previous == CONTACT
+            changed = previous == UNEXPLORED or previous == CONTACT
+        self.view_changed = changed
+        if changed:
+            self.changed_cell = new_row * GRID_SIZE + new_col
+            self.changed_from = previous
+        else:
+            self.changed_cell = -1
         if revealed:
             self.explored += 1
         return contact, bool(revealed)
@@ -308,11 +326,21 @@ class FingerVecEnv:
         self.object_set = _load_objects(objects, reference_dir)
         self.world = FingerWorld(self.object_set, self.config, cache_dir, reference_dir)
         self.grids = np.full((num_envs, *GRID_SHAPE), UNEXPLORED, dtype=np.uint8)
-        self.episodes = [FingerEpisode(self.world, slot, self.grids[slot]) for slot in range(num_envs)]
+        self.finger_cells = np.zeros(num_envs, dtype=np.int64)  # each finger's flat cell
+        self.episodes = [FingerEpisode(self.world, slot, self.grids[slot], self.finger_cells[slot:slot + 1])
+                         for slot in range(num_envs)]
         seeds = np.random.SeedSequence(seed).spawn(num_envs)
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.contacts = np.zeros(num_envs, dtype=bool)
         self.revealed = np.zeros(num_envs, dtype=bool)
+        # Per slot, after each step: the discriminator-view cell the step changed (-1: none) and
+        # its value before, as FingerEpisode.changed_cell / changed_from.
+        self.changed_cells = np.full(num_envs, -1, dtype=np.int64)
+        self.changed_from = np.full(num_envs, UNEXPLORED, dtype=np.uint8)
+        # Copies of per-episode counters as arrays, kept in step with the episodes, because
+        # callers read them for every slot on every step.
+        self._labels = np.zeros(num_envs, dtype=np.int64)
+        self._actions = np.zeros(num_envs, dtype=np.int64)
 
     def reset(self, index: int, seed: int | None = None, pose: Pose | None = None) -> np.ndarray:
         """Start a new episode in slot `index`; a seed makes that episode reproducible."""
@@ -320,6 +348,9 @@ class FingerVecEnv:
             self.rngs[index] = np.random.default_rng(seed)
         episode = self.episodes[index]
         episode.reset(self.rngs[index], pose)
+        self._labels[index] = episode.pose.label
+        self._actions[index] = episode.actions
+        self.changed_cells[index] = -1
         return self.grids[index]
 
     def reset_all(self) -> np.ndarray:
@@ -332,21 +363,32 @@ class FingerVecEnv:
         (K, 1, 60, 60) grids, updated in place: copy what you keep. `contacts` and `revealed`
         hold the readings of the slots just stepped."""
         contacts, revealed, episodes = self.contacts, self.revealed, self.episodes
+        changed_cells, changed_from = self.changed_cells, self.changed_from
         moves = np.asarray(moves).tolist()
         if any(not 0 <= m < NUM_MOVES for m in moves):
             raise ValueError(f"moves must be in 0..{NUM_MOVES - 1}")
         slots = range(self.num_envs) if indices is None else np.asarray(indices).tolist()
         for index, move in zip(slots, moves):
-            contacts[index], revealed[index] = episodes[index].step(move)
+            episode = episodes[index]
+            contacts[index], revealed[index] = episode.step(move)
+            cell = episode.changed_cell
+            changed_cells[index] = cell
+            if cell >= 0:
+                changed_from[index] = episode.changed_from
+        if indices is None:
+            self._actions += 1
+        else:
+            self._actions[np.asarray(indices)] += 1
         return self.grids
 
     @property
     def positions(self) -> np.ndarray:
-        return np.array([(e.row, e.col) for e in self.episodes], dtype=np.int64)
+        """(K, 2) int64: each finger's (row, col)."""
+        return np.stack(np.divmod(self.finger_cells, GRID_SIZE), axis=1)
 
     @property
     def actions(self) -> np.ndarray:
-        return np.array([e.actions for e in self.episodes], dtype=np.int64)
+        return self._actions.copy()
 
     @property
     def explored(self) -> np.ndarray:
@@ -354,11 +396,16 @@ class FingerVecEnv:
 
     @property
     def labels(self) -> np.ndarray:
-        return np.array([e.pose.label for e in self.episodes], dtype=np.int64)
+        return self._labels.copy()
+
+    @property
+    def view_changed(self) -> np.ndarray:
+        """(K,) bool: the last step changed that slot's discriminator view."""
+        return self.changed_cells >= 0
 
     @property
     def truncated(self) -> np.ndarray:
-        return self.actions >= self.config.max_actions
+        return self._actions >= self.config.max_actions
 
     def close(self) -> None:
         self.world.close()

@@ -11,6 +11,7 @@ import numpy as np
 
 GRID_SIZE = 60
 GRID_SHAPE = (1, GRID_SIZE, GRID_SIZE)
+CELLS_PER_GRID = GRID_SIZE * GRID_SIZE
 
 # Pixel values of the encoding.
 UNEXPLORED = 127

@@ -260,4 +260,40 @@ def test_view_changed_tracks_the_discriminators_view(square_set, cache):
         env.step(int(rng.integers(4)))
         after = strip_marker(env.episode.grid)
         assert env.episode.view_changed == (not np.array_equal(before, after))
+        # The one changed cell, and its value before, are named (incremental nets rely on it).
+        changed = np.flatnonzero(before.reshape(-1) != after.reshape(-1))
+        assert len(changed) <= 1
+        if len(changed):
+            assert env.episode.changed_cell == changed[0]
+            assert env.episode.changed_from == before.reshape(-1)[changed[0]]
+        else:
+            assert env.episode.changed_cell == -1
     env.close()
+
+
+def test_vec_env_arrays_stay_in_step_with_its_episodes(square_set, cache):
+    """changed_cells / changed_from, finger_cells, positions, actions and labels are kept as
+    arrays for speed; they must say what the episodes say, through steps, walls and resets."""
+    from common.grid import strip_marker
+
+    vec = FingerVecEnv(3, square_set, WorldConfig(sensor_noise=0.05, max_actions=60), seed=1, cache_dir=cache)
+    vec.reset_all()
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        before = strip_marker(vec.grids).reshape(3, -1)
+        vec.step(rng.integers(0, 4, 3))
+        after = strip_marker(vec.grids).reshape(3, -1)
+        for index, episode in enumerate(vec.episodes):
+            assert vec.changed_cells[index] == episode.changed_cell
+            if episode.changed_cell >= 0:
+                assert vec.changed_from[index] == before[index, episode.changed_cell]
+                assert after[index, episode.changed_cell] != before[index, episode.changed_cell]
+            assert vec.finger_cells[index] == episode.row * 60 + episode.col
+        assert np.array_equal(vec.view_changed, (before != after).any(axis=1))
+        assert vec.positions.tolist() == [[e.row, e.col] for e in vec.episodes]
+        assert vec.actions.tolist() == [e.actions for e in vec.episodes]
+        assert vec.labels.tolist() == [e.pose.label for e in vec.episodes]
+        for index in np.flatnonzero(vec.truncated).tolist():
+            vec.reset(index)
+            assert vec.changed_cells[index] == -1 and vec.actions[index] == 0
+    vec.close()
