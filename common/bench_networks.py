@@ -28,6 +28,7 @@ from common.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, NUM_MOVES, UNEXPLORE
 from common.networks import (
     ARCHITECTURES,
     DISCRIMINATOR_ARCHITECTURES,
+    DISCRIMINATOR_ONLY,
     EXPLORER_ONLY,
     KINDS,
     build_network,
@@ -122,8 +123,9 @@ def run(
     try:
         for arch in archs:
             for kind in kinds:
-                if kind == "discriminator" and arch in EXPLORER_ONLY:
-                    continue  # an explorer-only architecture
+                if (kind == "discriminator" and arch in EXPLORER_ONLY) or (
+                        kind == "explorer" and arch in DISCRIMINATOR_ONLY):
+                    continue  # an architecture of the other kind only
                 torch.manual_seed(0)
                 model = build_network(kind, arch, num_classes)
                 x = torch.from_numpy(synthetic_grids(batch_size, rng, with_marker=kind == "explorer"))

@@ -131,6 +131,8 @@ class ActorConfig:
     segment_length: int = _f(128, "steps per env in one published PPO segment")
     metrics_interval: float = _f(2.0, "seconds between metrics messages")
     weights_poll: float = _f(0.5, "seconds between checks for newer weights (notices also wake it)")
+    incremental_inference: bool = _f(True, "evaluate 'window' explorers and 'sparse' discriminators with "
+                                           "common.incremental (same outputs, far cheaper); false: torch")
 
 
 @dataclass

@@ -35,6 +35,20 @@ Architectures (`ARCHITECTURES`):
   grid and the finger's absolute cell. The window makes edge-like behaviour translation
   invariant, which a net that must learn it separately at every position of a 60 x 60 grid
   pays for in samples; on a CPU samples are what is short. About 2 MFLOP.
+
+Two more are built so that an actor can run them for a few microseconds per env step
+(`common.incremental` has their actor-side evaluators, which must agree with these modules):
+
+- "window" (explorer only): a CleanRL-sized MLP (two layers of 64, ReLU) over the one-hot
+  11 x 11 window around the finger, the free and contact fractions of each 6 x 6 block of the
+  grid, and the finger's cell. Its overview part is linear in the per-cell states, so an actor
+  keeps it up to date as single cells change instead of recomputing it.
+- "sparse" (discriminator only): a linear layer over the one-hot state of every cell (free or
+  contact; unexplored contributes nothing), then ReLU, fc(128, 128), ReLU, dropout, head. A
+  step changes at most one cell of the discriminator's view, so an actor updates the first
+  layer's output by one row difference (as NNUE chess evaluators do), and a grid costs its
+  revealed cells rather than its 3,600. It has no translation invariance; the objects are
+  centred, so where a contact lies is itself evidence.
 """
 
 from __future__ import annotations
@@ -47,11 +61,17 @@ from torch import nn
 
 from common.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED
 
-ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny", "ego")
-EXPLORER_ONLY: frozenset[str] = frozenset({"ego"})
+ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny", "ego", "window", "sparse")
+EXPLORER_ONLY: frozenset[str] = frozenset({"ego", "window"})
+DISCRIMINATOR_ONLY: frozenset[str] = frozenset({"sparse"})
 DISCRIMINATOR_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in EXPLORER_ONLY)
-EXPLORER_ARCHITECTURES: tuple[str, ...] = ARCHITECTURES
+EXPLORER_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in DISCRIMINATOR_ONLY)
 EGO_WINDOW = 21  # cells; odd, so the finger sits in the middle
+WINDOW = 11  # the "window" explorer's view around the finger, in cells (odd)
+OVERVIEW_BLOCK = 6  # the "window" explorer's overview averages blocks of this many cells a side
+OVERVIEW_BLOCKS = GRID_SIZE // OVERVIEW_BLOCK  # 10 x 10 blocks
+WINDOW_HIDDEN = 64
+SPARSE_HIDDEN = 128
 KINDS: tuple[str, ...] = ("discriminator", "explorer")
 
 
@@ -69,17 +89,18 @@ class GridEncoder(nn.Module):
     """Validates a raw grid batch and turns it into the float input of the first convolution.
 
     mode "scaled": 1 channel, value / 255. mode "onehot": channels (free, unexplored, contact),
-    plus a marker channel between free and unexplored when the marker is kept.
-    strip_marker: the marker counts as free (the discriminator's view).
+    plus a marker channel between free and unexplored when the marker is kept. mode "raw": the
+    validated grid itself, for nets that encode cells their own way.
+    strip_marker: the marker counts as free (the discriminator's view); "raw" leaves that to the net.
     """
 
     def __init__(self, mode: str, strip_marker: bool):
         super().__init__()
-        if mode not in ("scaled", "onehot"):
-            raise ValueError(f"unknown grid encoding {mode!r}; known: scaled, onehot")
+        if mode not in ("scaled", "onehot", "raw"):
+            raise ValueError(f"unknown grid encoding {mode!r}; known: scaled, onehot, raw")
         self.mode = mode
         self.strip_marker = strip_marker
-        if mode == "scaled":
+        if mode in ("scaled", "raw"):
             self.out_channels = 1
         else:
             self.out_channels = 3 if strip_marker else 4
@@ -113,6 +134,8 @@ class GridEncoder(nn.Module):
         if x.dtype != torch.uint8 and not x.dtype.is_floating_point:
             raise TypeError(f"grids must be uint8 (or float holding the same values), got {x.dtype}")
         self._check_values(x)
+        if self.mode == "raw":
+            return x
         marker = x == CURRENT
         if self.mode == "scaled":
             values = x.to(torch.float32)
@@ -211,11 +234,97 @@ class EgocentricTrunk(nn.Module):
         return self.fc(torch.cat((self.local(window), self.overview(x), position), dim=1))
 
 
+def cell_states(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(free, contact) masks of flattened grids, the marker counting as free."""
+    return (flat == FREE) | (flat == CURRENT), flat == CONTACT
+
+
+class WindowTrunk(nn.Module):
+    """Raw grid (B, 1, 60, 60) with the marker -> features (B, 64) of the "window" explorer.
+
+    Input features, in the order `common.incremental` relies on:
+    - the window: for each of its WINDOW x WINDOW cells (row-major around the finger), the
+      one-hot (free, unexplored, contact); a cell off the grid is all zeros. The finger's own
+      cell is free.
+    - the overview: free fraction of each 6 x 6 block, then contact fraction of each block
+      (blocks row-major); unexplored is what is left, so it needs no input of its own.
+    - the finger's (row, col) / 59.
+    Each part has its own first-layer weights; their outputs are summed, then ReLU. (ReLU, not
+    CleanRL's tanh, because on this CPU numpy's tanh costs as much as the layer before it.)
+    """
+
+    def __init__(self, window: int = WINDOW, hidden: int = WINDOW_HIDDEN):
+        super().__init__()
+        if window % 2 != 1:
+            raise ValueError(f"the window must have an odd size, got {window}")
+        self.window = window
+        half = window // 2
+        offsets = torch.arange(-half, half + 1)
+        self.register_buffer("row_offsets", offsets.repeat_interleave(window), persistent=False)
+        self.register_buffer("col_offsets", offsets.repeat(window), persistent=False)
+        self.window_layer = nn.Linear(3 * window * window, hidden)
+        self.overview_layer = nn.Linear(2 * OVERVIEW_BLOCKS * OVERVIEW_BLOCKS, hidden)
+        self.position_layer = nn.Linear(2, hidden)
+        self.hidden_layer = nn.Linear(hidden, hidden)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        batch = x.shape[0]
+        flat = x.reshape(batch, GRID_SIZE * GRID_SIZE)
+        cell = (flat == CURRENT).to(torch.int32).argmax(dim=1)
+        rows, cols = cell // GRID_SIZE, cell % GRID_SIZE
+        r = rows[:, None] + self.row_offsets
+        c = cols[:, None] + self.col_offsets
+        inside = (r >= 0) & (r < GRID_SIZE) & (c >= 0) & (c < GRID_SIZE)
+        index = r.clamp(0, GRID_SIZE - 1) * GRID_SIZE + c.clamp(0, GRID_SIZE - 1)
+        values = torch.gather(flat, 1, index)
+        free, contact = cell_states(values)
+        window = torch.stack((free, values == UNEXPLORED, contact), dim=2) & inside[:, :, None]
+        free_all, contact_all = cell_states(flat)
+        blocks = torch.stack((free_all, contact_all), dim=1).to(torch.float32).reshape(
+            batch, 2, OVERVIEW_BLOCKS, OVERVIEW_BLOCK, OVERVIEW_BLOCKS, OVERVIEW_BLOCK)
+        overview = blocks.sum(dim=(3, 5)).reshape(batch, -1) / (OVERVIEW_BLOCK * OVERVIEW_BLOCK)
+        position = torch.stack((rows, cols), dim=1).to(torch.float32) / (GRID_SIZE - 1)
+        h = torch.relu(self.window_layer(window.reshape(batch, -1).to(torch.float32))
+                       + self.overview_layer(overview) + self.position_layer(position))
+        return torch.relu(self.hidden_layer(h))
+
+
+class SparseCellsTrunk(nn.Module):
+    """Raw grid (B, 1, 60, 60) -> features (B, 128) of the "sparse" discriminator.
+
+    The first layer is linear over 2 x 3600 inputs: every cell's "free" (marker included), then
+    every cell's "contact". Dense here, for training; `common.incremental` evaluates it cell by
+    cell.
+    """
+
+    def __init__(self, hidden: int = SPARSE_HIDDEN, dropout: float = 0.25):
+        super().__init__()
+        self.cells_layer = nn.Linear(2 * GRID_SIZE * GRID_SIZE, hidden)
+        # Default init scales by the 7,200 inputs, but a grid turns on only its revealed cells
+        # (about a hundred): scale by that, so the first layer starts with unit-sized outputs.
+        nn.init.normal_(self.cells_layer.weight, std=1.0 / math.sqrt(100))
+        nn.init.zeros_(self.cells_layer.bias)
+        self.hidden_layer = nn.Linear(hidden, hidden)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        free, contact = cell_states(x.reshape(x.shape[0], GRID_SIZE * GRID_SIZE))
+        h = torch.relu(self.cells_layer(torch.cat((free, contact), dim=1).to(torch.float32)))
+        return self.dropout(torch.relu(self.hidden_layer(h)))
+
+
 def _build_trunk(arch: str, kind: str) -> tuple[GridEncoder, nn.Module, int]:
     strip = kind == "discriminator"
     if arch in EXPLORER_ONLY and kind != "explorer":
         raise ValueError(f"{arch!r} is an explorer architecture; discriminators: "
-                         f"{', '.join(a for a in ARCHITECTURES if a not in EXPLORER_ONLY)}")
+                         f"{', '.join(DISCRIMINATOR_ARCHITECTURES)}")
+    if arch in DISCRIMINATOR_ONLY and kind != "discriminator":
+        raise ValueError(f"{arch!r} is a discriminator architecture; explorers: "
+                         f"{', '.join(EXPLORER_ARCHITECTURES)}")
+    if arch == "window":
+        return GridEncoder("raw", strip_marker=False), WindowTrunk(), WINDOW_HIDDEN
+    if arch == "sparse":
+        return GridEncoder("raw", strip_marker=True), SparseCellsTrunk(), SPARSE_HIDDEN
     if arch == "ego":
         encoder = GridEncoder("onehot", strip_marker=False)
         return encoder, EgocentricTrunk(encoder.out_channels), 128
@@ -254,7 +363,8 @@ class Discriminator(nn.Module):
 def _layer_init(layer: nn.Module, std: float) -> None:
     # CleanRL's PPO init: orthogonal weights with gain `std`, zero bias.
     nn.init.orthogonal_(layer.weight, std)
-    nn.init.constant_(layer.bias, 0.0)
+    if layer.bias is not None:
+        nn.init.constant_(layer.bias, 0.0)
 
 
 class Explorer(nn.Module):

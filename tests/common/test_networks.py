@@ -14,6 +14,7 @@ from common.grid import CONTACT, CURRENT, FREE, UNEXPLORED
 from common.networks import (
     ARCHITECTURES,
     DISCRIMINATOR_ARCHITECTURES,
+    EXPLORER_ARCHITECTURES,
     build_discriminator,
     build_explorer,
     build_network,
@@ -48,10 +49,14 @@ def grids() -> np.ndarray:
 
 
 def test_architecture_names():
-    assert ARCHITECTURES == ("paper", "small", "tiny", "ego")
-    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny")
-    with pytest.raises(ValueError, match="explorer architecture"):
-        build_discriminator("ego", 10)
+    assert ARCHITECTURES == ("paper", "small", "tiny", "ego", "window", "sparse")
+    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny", "sparse")
+    assert EXPLORER_ARCHITECTURES == ("paper", "small", "tiny", "ego", "window")
+    for explorer_only in ("ego", "window"):
+        with pytest.raises(ValueError, match="explorer architecture"):
+            build_discriminator(explorer_only, 10)
+    with pytest.raises(ValueError, match="discriminator architecture"):
+        build_explorer("sparse")
 
 
 @pytest.mark.parametrize("arch", DISCRIMINATOR_ARCHITECTURES)
@@ -65,7 +70,7 @@ def test_discriminator_output(arch, grids):
     assert (net.kind, net.arch, net.num_classes) == ("discriminator", arch, 7)
 
 
-@pytest.mark.parametrize("arch", ARCHITECTURES)
+@pytest.mark.parametrize("arch", EXPLORER_ARCHITECTURES)
 def test_explorer_output(arch, grids):
     net = _net("explorer", arch)
     with torch.no_grad():
@@ -83,6 +88,8 @@ def test_explorer_output(arch, grids):
 def test_uint8_and_float_inputs_agree(arch, kind, grids):
     if kind == "discriminator" and arch not in DISCRIMINATOR_ARCHITECTURES:
         pytest.skip(f"{arch} is an explorer-only architecture")
+    if kind == "explorer" and arch not in EXPLORER_ARCHITECTURES:
+        pytest.skip(f"{arch} is a discriminator-only architecture")
     net = _net(kind, arch)
     x = torch.from_numpy(grids)
     with torch.no_grad():
@@ -104,7 +111,7 @@ def test_discriminator_ignores_marker(arch):
         assert torch.equal(net(torch.from_numpy(stripped)), net(torch.from_numpy(marked)))
 
 
-@pytest.mark.parametrize("arch", ARCHITECTURES)
+@pytest.mark.parametrize("arch", EXPLORER_ARCHITECTURES)
 def test_explorer_sees_marker(arch):
     net = _net("explorer", arch)
     base = np.full((1, 1, 60, 60), FREE, np.uint8)
