@@ -12,6 +12,11 @@ What comes out goes to an `ActorSink`:
 - PPO segments of `segment_length` steps of all K envs, with the bootstrap value;
 - one record per finished episode.
 
+Inference: a "window" explorer and a "sparse" discriminator are evaluated by the numpy
+evaluators of `common.incremental`, which follow each episode's cell changes (same outputs as the
+torch modules, for a microsecond or so per env step); any other architecture runs its torch module
+on the batch. The discriminator runs only for envs whose view changed since its last judgement.
+
 Weights arrive through `set_explorer_weights` / `set_discriminator_weights` with a version.
 Until explorer weights exist the actor moves at random and publishes no PPO segments (there
 is no policy whose log-probabilities they would carry); until discriminator weights exist no
@@ -36,7 +41,14 @@ import torch
 from common.config import TandemConfig
 from common.discriminators import CNNDiscriminator
 from common.env import FingerVecEnv
-from common.grid import strip_marker
+from common.grid import CELLS_PER_GRID, FREE, GRID_SIZE, strip_marker
+from common.incremental import (
+    INCREMENTAL_DISCRIMINATORS,
+    CellChanges,
+    INCREMENTAL_EXPLORERS,
+    IncrementalDiscriminator,
+    IncrementalWindowExplorer,
+)
 from common.networks import build_discriminator, build_explorer, resolve_device
 from common.ppo import PolicyActor, Rollout
 from common.wire import episode_id
@@ -114,13 +126,23 @@ class ActorCore:
         self.discriminator = CNNDiscriminator(
             build_discriminator(config.network.discriminator_arch, self.num_classes).to(self.device), self.device
         )
+        incremental = config.actor.incremental_inference
+        self.fast_explorer = (IncrementalWindowExplorer(self.num_envs, self.policy.module)
+                              if incremental and config.network.explorer_arch in INCREMENTAL_EXPLORERS else None)
+        self.fast_discriminator = (IncrementalDiscriminator(self.num_envs, self.discriminator.module)
+                                   if incremental and config.network.discriminator_arch in INCREMENTAL_DISCRIMINATORS
+                                   else None)
         self.explorer_version = NO_WEIGHTS
         self.discriminator_version = NO_WEIGHTS
         self.stats = ActorStats()
         self._episode_counter = itertools.count()
         self.episode_id = np.zeros(self.num_envs, dtype=np.int64)
-        self._probs = np.full((self.num_envs, self.num_classes), 1.0 / self.num_classes)
+        # The discriminator's last judgement of each env: its most probable object and that
+        # object's probability (all the actor needs from it).
+        self._prediction = np.zeros(self.num_envs, dtype=np.int64)
+        self._confidence = np.full(self.num_envs, 1.0 / self.num_classes)
         self._judge_stale = np.ones(self.num_envs, dtype=bool)
+        self._positions = np.zeros((self.num_envs, 2), dtype=np.int64)  # the fingers' cells now
         for index in range(self.num_envs):
             self._start_episode(index)
         self._reset_segment()
@@ -130,6 +152,9 @@ class ActorCore:
     # -- weights ---------------------------------------------------------------------------------
     def set_explorer_weights(self, version: int, state_dict: Mapping) -> None:
         self.policy.set_weights(state_dict)
+        if self.fast_explorer is not None:
+            self.fast_explorer.load(self.policy.module)
+            self.fast_explorer.rebuild_all(self.env.grids)
         changed = int(version) != self.explorer_version
         self.explorer_version = int(version)
         if changed:
@@ -139,13 +164,23 @@ class ActorCore:
 
     def set_discriminator_weights(self, version: int, state_dict: Mapping) -> None:
         self.discriminator.set_weights(state_dict)
+        if self.fast_discriminator is not None:
+            self.fast_discriminator.load(self.discriminator.module)
+            self.fast_discriminator.rebuild_all(self.env.grids)
         self.discriminator_version = int(version)
         self._judge_stale[:] = True  # new weights: every cached judgement is out of date
 
     # -- the loop --------------------------------------------------------------------------------
     def _start_episode(self, index: int) -> None:
         self.env.reset(index)
+        episode = self.env.episodes[index]
+        self._positions[index] = episode.row, episode.col
         self._judge_stale[index] = True
+        # A reset rewrites the whole grid: incremental sums start again from it.
+        if self.fast_explorer is not None and self.explorer_version != NO_WEIGHTS:
+            self.fast_explorer.rebuild((index,), self.env.grids)
+        if self.fast_discriminator is not None and self.discriminator_version != NO_WEIGHTS:
+            self.fast_discriminator.rebuild((index,), self.env.grids)
         # Unique across actors: the wire's id mixes a hash of the actor id with a counter.
         self.episode_id[index] = episode_id(self.actor_id, next(self._episode_counter))
 
@@ -166,23 +201,31 @@ class ActorCore:
     def step(self) -> None:
         env, K = self.env, self.num_envs
         grids = env.grids  # (K, 1, 60, 60), the explorer's view
+        judging = self.discriminator_version != NO_WEIGHTS
+        learning = self.explorer_version != NO_WEIGHTS
         # The discriminator judges the grid before the move. Its view changes only when a pixel
         # does, so it runs only for those envs and the others reuse their last judgement (exact).
-        if self.discriminator_version != NO_WEIGHTS:
-            stale = np.flatnonzero(self._judge_stale)
+        if judging:
+            stale = self._judge_stale.nonzero()[0]
             if len(stale):
-                self._probs[stale] = self.discriminator.predict_proba(strip_marker(grids[stale]))
+                if self.fast_discriminator is not None:
+                    prediction, confidence = self.fast_discriminator.judge(stale)
+                else:
+                    probs = self.discriminator.predict_proba(strip_marker(grids[stale]))
+                    prediction, confidence = probs.argmax(axis=1), probs.max(axis=1)
+                self._prediction[stale] = prediction
+                self._confidence[stale] = confidence
                 self._judge_stale[stale] = False
-            probs = self._probs
-            confidence = probs.max(axis=1)
-            prediction = probs.argmax(axis=1)
+            confidence, prediction = self._confidence, self._prediction
         else:
             confidence = np.full(K, 1.0 / self.num_classes)
             prediction = self.rng.integers(self.num_classes, size=K)
         confident = confidence > self.threshold
-        learning = self.explorer_version != NO_WEIGHTS
         if learning:
-            moves, logprobs, values = self.policy.act(grids)
+            if self.fast_explorer is not None:
+                moves, logprobs, values = self.fast_explorer.act(self._positions, self.rng)
+            else:
+                moves, logprobs, values = self.policy.act(grids)
             t = self._seg_t
             self._seg_obs[t] = grids
             self._seg_actions[t] = moves
@@ -191,29 +234,27 @@ class ActorCore:
         else:
             moves = self.rng.integers(4, size=K)
         env.step(moves)
-        for index, episode in enumerate(env.episodes):
-            if episode.view_changed:
-                self._judge_stale[index] = True
-        truncated = env.truncated
-        ended = confident | truncated
+        self._positions = positions = env.positions  # after the move; resets below patch theirs
+        follow_discriminator = judging and self.fast_discriminator is not None
+        follow_explorer = learning and self.fast_explorer is not None
+        if follow_discriminator or follow_explorer:
+            changes = CellChanges.of_step(env.changed_cells, env.changed_from, grids)
+            if follow_discriminator:
+                self.fast_discriminator.follow(changes)
+            if follow_explorer:
+                self.fast_explorer.follow(changes)
+        self._judge_stale |= env.view_changed
+        ended = confident | env.truncated
         if learning:
-            self._seg_rewards[t] = confident.astype(np.float32)
+            self._seg_rewards[t] = confident
             self._seg_dones[t] = ended
         # Grids that revealed a new pixel, before any reset overwrites them.
-        revealed = np.flatnonzero(env.revealed)
+        revealed = env.revealed.nonzero()[0]
         if len(revealed):
-            self._queue_grids(revealed, ended)
-        for index in np.flatnonzero(ended).tolist():
-            episode = env.episodes[index]
-            self.sink.episode(EpisodeRecord(
-                episode_id=int(self.episode_id[index]), label=episode.pose.label,
-                prediction=int(prediction[index]), confidence=float(confidence[index]),
-                success=bool(prediction[index] == episode.pose.label), actions=episode.actions,
-                explored=episode.explored, confident=bool(confident[index]),
-                explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
-            ))
-            self.stats.episodes += 1
-            self._start_episode(index)
+            self._queue_grids(revealed, ended, positions)
+        if ended.any():
+            for index in np.flatnonzero(ended).tolist():
+                self._end_episode(index, bool(confident[index]), float(confidence[index]), int(prediction[index]))
         self.stats.env_steps += K
         if learning:
             self._seg_t += 1
@@ -222,14 +263,29 @@ class ActorCore:
         if self._pending_count >= self.grid_batch:
             self.flush_grids()
 
-    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray) -> None:
+    def _end_episode(self, index: int, confident: bool, confidence: float, prediction: int) -> None:
+        episode = self.env.episodes[index]
+        self.sink.episode(EpisodeRecord(
+            episode_id=int(self.episode_id[index]), label=episode.pose.label,
+            prediction=prediction, confidence=confidence, success=prediction == episode.pose.label,
+            actions=episode.actions, explored=episode.explored, confident=confident,
+            explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
+        ))
+        self.stats.episodes += 1
+        self._start_episode(index)
+
+    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray, positions: np.ndarray) -> None:
         env = self.env
+        grids = np.take(env.grids, rows, axis=0)  # a copy; np.take is the fast way to gather rows
+        # The discriminator's view: the marker, at the finger's cell, reads free.
+        fingers = np.take(positions, rows, axis=0)
+        np.put(grids, np.arange(len(rows)) * CELLS_PER_GRID + fingers[:, 0] * GRID_SIZE + fingers[:, 1], FREE)
         self._pending.append((
-            strip_marker(env.grids[rows]),
-            env.labels[rows].astype(np.int16),
-            self.episode_id[rows].copy(),
-            env.actions[rows].astype(np.int32),
-            ended[rows].copy(),
+            grids,
+            np.take(env.labels, rows).astype(np.int16),
+            np.take(self.episode_id, rows),
+            np.take(env.actions, rows).astype(np.int32),
+            np.take(ended, rows),
         ))
         self._pending_count += len(rows)
 
@@ -249,7 +305,10 @@ class ActorCore:
         self.sink.grids(records)
 
     def _emit_segment(self) -> None:
-        bootstrap_values = self.policy.value(self.env.grids).astype(np.float32)
+        if self.fast_explorer is not None:
+            bootstrap_values = self.fast_explorer.forward(self._positions)[1].astype(np.float32)
+        else:
+            bootstrap_values = self.policy.value(self.env.grids).astype(np.float32)
         rollout = Rollout(
             obs=self._seg_obs, actions=self._seg_actions, logprobs=self._seg_logprobs,
             values=self._seg_values, rewards=self._seg_rewards, dones=self._seg_dones,

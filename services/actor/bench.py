@@ -1,12 +1,15 @@
 """Actor speed: env steps/s of one actor process with inference, per network architecture.
 
-Run: `tandem bench actor` (or `python -m services.actor.bench`). Prints a markdown table and
+Run: `tandem bench actor` (or `python -m services.actor.bench`). Prints two markdown tables and
 returns the figures; asserts nothing. Each row is an `ActorCore` (the actor service's whole
 algorithm, without Zenoh) with explorer and discriminator weights set, so that every step runs
-both forward passes over the K envs, publishing to an in-memory sink that only counts. The
-baseline, measured in the same run, is the bare `FingerVecEnv` with K envs and random moves: what
-the actor would reach if inference were free. The cheap architectures are meant to keep at least
-half of it. One intra-op torch thread, as in the service (one actor process per core).
+the explorer over the K envs and the discriminator wherever a view changed, publishing to an
+in-memory sink that only counts. The baseline, measured in the same run and with the same K, is
+the bare `FingerVecEnv` with random moves: what the actor would reach if inference and its own
+bookkeeping were free. The cheap pair ("window" explorer, "sparse" discriminator, evaluated by
+`common.incremental`) is meant to keep at least half of it; the second table shows how that
+share grows with K, as the fixed cost of each numpy call is spread over more envs. One intra-op
+torch thread, as in the service (one actor process per core).
 """
 
 from __future__ import annotations
@@ -21,12 +24,15 @@ from common import networks
 from common.networks import build_discriminator, build_explorer
 
 
+CHEAP_PAIR = ("window", "sparse")
+
+
 def default_pairs() -> list[tuple[str, str]]:
-    """(explorer, discriminator) architectures: each shared one with itself, and each
-    explorer-only architecture with the two cheap discriminators."""
-    explorer_only = sorted(getattr(networks, "EXPLORER_ONLY", ()))
-    shared = [a for a in networks.ARCHITECTURES if a not in explorer_only]
-    return [(a, a) for a in shared] + [(e, d) for e in explorer_only for d in ("small", "tiny") if d in shared]
+    """(explorer, discriminator) architectures: each shared one with itself, each explorer-only
+    CNN with the small discriminator, and the cheap pair."""
+    shared = [a for a in networks.ARCHITECTURES
+              if a not in networks.EXPLORER_ONLY and a not in networks.DISCRIMINATOR_ONLY]
+    return [(a, a) for a in shared] + [("ego", "small"), ("ego", "tiny"), CHEAP_PAIR]
 
 
 class CountingSink:
@@ -47,10 +53,16 @@ class CountingSink:
         self.episode_count += 1
 
 
+def segment_length_for(num_envs: int) -> int:
+    """Segment length that keeps a segment's grids near 15 MB (4,096 steps) for many envs."""
+    return max(16, min(128, 4096 // num_envs))
+
+
 def _config(explorer: str, discriminator: str, num_envs: int, max_actions: int):
     return build_config(overrides=[
         f"network.explorer_arch={explorer}", f"network.discriminator_arch={discriminator}", "network.device=cpu",
         f"actor.num_envs={num_envs}", f"world.max_actions={max_actions}",
+        f"actor.segment_length={segment_length_for(num_envs)}",
     ])
 
 
@@ -92,9 +104,33 @@ def actor_steps(pair: tuple[str, str] | None, num_envs: int, seconds: float, max
 
 
 def run(out=print, seconds: float = 5.0, num_envs: int = 16, pairs: list[tuple[str, str]] | None = None,
-        device: str = "cpu") -> dict:
+        device: str = "cpu", scaling_envs: tuple[int, ...] = (16, 64, 128, 256)) -> dict:
     set_torch_threads(1)
     pairs = default_pairs() if pairs is None else pairs
+    figures = _architecture_table(out, seconds, num_envs, pairs, device)
+    if scaling_envs:
+        out("")
+        figures.update(_scaling_table(out, seconds, scaling_envs, device))
+    return figures
+
+
+def _scaling_table(out, seconds: float, env_counts: tuple[int, ...], device: str) -> dict:
+    explorer, discriminator = CHEAP_PAIR
+    out(f"| envs per actor | bare FingerVecEnv steps/s | ActorCore, no weights | '{explorer}' + "
+        f"'{discriminator}' steps/s | share of bare env |")
+    out("|---|---|---|---|---|")
+    figures = {}
+    for num_envs in env_counts:
+        bare = bare_env_steps(num_envs, seconds)
+        no_weights = actor_steps(None, num_envs, seconds)["steps_per_s"]
+        cheap = actor_steps(CHEAP_PAIR, num_envs, seconds, device=device)["steps_per_s"]
+        figures[f"cheap_pair_{num_envs}_envs"] = {"bare": bare, "no_weights": no_weights, "cheap": cheap}
+        out(f"| {num_envs} | {bare:,.0f} | {no_weights:,.0f} ({no_weights / bare:.0%}) | {cheap:,.0f} "
+            f"| **{cheap / bare:.0%}** |")
+    return figures
+
+
+def _architecture_table(out, seconds: float, num_envs: int, pairs: list[tuple[str, str]], device: str) -> dict:
     bare = bare_env_steps(num_envs, seconds)
     no_weights = actor_steps(None, num_envs, seconds)["steps_per_s"]
     rows = {pair: actor_steps(pair, num_envs, seconds, device=device) for pair in pairs}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from common.actor_core import NO_WEIGHTS, ActorCore
 from common.config import build_config
@@ -101,5 +102,58 @@ def test_cached_judgements_equal_judging_every_step():
         reused += int((~before).sum())
         fresh = core.discriminator.predict_proba(strip_marker(core.env.grids))
         stale = core._judge_stale
-        assert np.allclose(core._probs[~stale], fresh[~stale], atol=1e-6)
+        assert np.allclose(core._confidence[~stale], fresh.max(axis=1)[~stale], atol=1e-6)
+        assert np.array_equal(core._prediction[~stale], fresh.argmax(axis=1)[~stale])
     assert reused > 100  # the cache was actually used
+
+
+def _scrambled_state(module, seed):
+    """Weights big enough that the policy and the judgements are far from uniform."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in module.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.2)
+    return module.state_dict()
+
+
+def test_incremental_inference_gives_what_the_torch_modules_give():
+    """With the cheap pair the actor runs common.incremental, not torch. Its judgements must be
+    the discriminator module's, and the log-probabilities and values in its segments the explorer
+    module's on the very grids the segment carries (PPO's first ratio is then 1)."""
+    from common.grid import strip_marker
+
+    core, sink, config = make_core(**{
+        "actor.num_envs": 5, "world.max_actions": 120, "actor.segment_length": 24, "world.sensor_noise": 0.02,
+        "network.explorer_arch": "window", "network.discriminator_arch": "sparse",
+    })
+    assert core.fast_explorer is not None and core.fast_discriminator is not None
+    explorer = build_explorer("window")
+    discriminator = build_discriminator("sparse", 10)
+    core.set_explorer_weights(1, _scrambled_state(explorer, 0))
+    core.set_discriminator_weights(1, _scrambled_state(discriminator, 1))
+    for _ in range(150):
+        core.step()
+        fresh = core.discriminator.predict_proba(strip_marker(core.env.grids))
+        judged = ~core._judge_stale
+        assert np.allclose(core._confidence[judged], fresh.max(axis=1)[judged], atol=1e-5)
+    assert len(sink.segments) >= 5 and sink.episodes  # episodes ended, envs were reset
+    explorer.eval()
+    for record in sink.segments:
+        rollout = record.rollout
+        obs = rollout.obs.reshape(-1, 1, 60, 60)
+        with torch.no_grad():
+            logits, values = explorer(torch.from_numpy(obs))
+            log_probs = torch.log_softmax(logits, dim=1).numpy()
+        taken = log_probs[np.arange(len(obs)), rollout.actions.reshape(-1)]
+        np.testing.assert_allclose(rollout.logprobs.reshape(-1), taken, atol=1e-4)
+        np.testing.assert_allclose(rollout.values.reshape(-1), values.numpy(), atol=1e-4)
+
+
+def test_incremental_inference_can_be_turned_off():
+    core, _, _ = make_core(**{"network.explorer_arch": "window", "network.discriminator_arch": "sparse",
+                              "actor.incremental_inference": "false"})
+    assert core.fast_explorer is None and core.fast_discriminator is None
+    core.set_explorer_weights(1, build_explorer("window").state_dict())
+    core.set_discriminator_weights(1, build_discriminator("sparse", 10).state_dict())
+    for _ in range(20):
+        core.step()  # the torch path runs the same architectures
