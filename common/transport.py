@@ -384,7 +384,18 @@ class Reply:
 
 
 class RequestError(RuntimeError):
-    """No good reply: nobody answered in time, or every answer was an error."""
+    """No good reply: nobody answered in time, or every answer was an error.
+
+    `not_ready` is True when every answer said the server has nothing to give yet (a
+    `NotReady` reply), which is expected while a deployment starts, not a fault."""
+
+    def __init__(self, message: str, not_ready: bool = False):
+        super().__init__(message)
+        self.not_ready = not_ready
+
+
+# An error reply that starts with this says "nothing to serve yet", not "something went wrong".
+NOT_READY_PREFIX = "not ready: "
 
 
 def _convert_reply(reply: zenoh.Reply) -> Reply:
@@ -429,7 +440,8 @@ class PendingRequest:
                 return reply
         if not replies:
             raise RequestError(f"no reply on {self.key} within {self.timeout} s")
-        raise RequestError(f"{self.key}: " + "; ".join(r.error or "" for r in replies))
+        not_ready = all((r.error or "").startswith(NOT_READY_PREFIX) for r in replies)
+        raise RequestError(f"{self.key}: " + "; ".join(r.error or "" for r in replies), not_ready=not_ready)
 
 
 def request_async(
@@ -479,11 +491,17 @@ def request_one(
     return request_async(session, key, payload, attachment, timeout, **kwargs).one()
 
 
+class NotReady(WireError):
+    """A query handler has nothing to answer with yet (e.g. no weights published so far)."""
+
+
 class QueryServer:
     """A queryable drained by its own thread: `handle(payload, attachment)` -> (payload, attachment).
 
     A WireError from `handle` becomes an error reply with its message; any other exception is
-    logged and becomes an error reply too. The thread never dies on a bad query.
+    logged and becomes an error reply too. A `NotReady` from `handle` ("nothing to serve yet") is
+    neither logged nor counted as an error: its reply starts with NOT_READY_PREFIX and it is
+    counted in `not_ready`. The thread never dies on a bad query.
     """
 
     def __init__(
@@ -501,6 +519,7 @@ class QueryServer:
         self.handle = handle
         self.served = 0
         self.errors = 0
+        self.not_ready = 0
         self._log = _RateLimitedLog(log, log_interval)
         self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity), complete=True)
         self._thread = threading.Thread(target=self._serve, name=f"query:{self.name}", daemon=True)
@@ -525,6 +544,10 @@ class QueryServer:
     def _answer(self, query: zenoh.Query) -> None:
         try:
             payload, attachment = self.handle(_bytes(query.payload), _bytes(query.attachment))
+        except NotReady as error:
+            self.not_ready += 1
+            query.reply_err(f"{NOT_READY_PREFIX}{error}".encode("utf-8"))
+            return
         except WireError as error:
             self.errors += 1
             self._log(logging.WARNING, "%s: bad query: %s", self.name, error)
@@ -539,7 +562,7 @@ class QueryServer:
         self.served += 1
 
     def stats(self) -> dict[str, int]:
-        return {"served": self.served, "errors": self.errors}
+        return {"served": self.served, "errors": self.errors, "not_ready": self.not_ready}
 
     def close(self, timeout: float = 2.0) -> None:
         with contextlib.suppress(Exception):
@@ -558,7 +581,7 @@ class QueryServer:
 # Weights
 
 
-class NoWeightsYet(WireError):
+class NoWeightsYet(NotReady):
     """The weights server has nothing to serve yet."""
 
 
@@ -685,6 +708,7 @@ class WeightsClient:
         self.max_bytes = max_bytes
         self.fetches = 0
         self.fetch_failures = 0
+        self.not_ready = 0  # fetches answered "nothing yet": expected while a deployment starts
         self.last_error: str | None = None
         self._session = session
         self._serve_key = keys.weights_serve(kind)
@@ -760,7 +784,10 @@ class WeightsClient:
             if weights.notice.kind != self.kind:
                 raise WireError(f"asked for {self.kind} weights, got {weights.notice.kind}")
         except (RequestError, WireError, zenoh.ZError) as error:
-            self.fetch_failures += 1
+            if getattr(error, "not_ready", False):
+                self.not_ready += 1
+            else:
+                self.fetch_failures += 1
             self.last_error = str(error)
             if not self._stop.is_set():
                 self._log(logging.INFO, "%s weights not fetched: %s", self.kind, error)
@@ -784,6 +811,7 @@ class WeightsClient:
             "announced": self._announced,
             "fetches": self.fetches,
             "fetch_failures": self.fetch_failures,
+            "not_ready": self.not_ready,
             "notices_rejected": self._notices.rejected,
         }
 

@@ -236,6 +236,23 @@ def test_weights_client_before_server(zenoh_router, zenoh_session, run_keys):
         client.close()
 
 
+def test_weights_not_published_yet_is_not_an_error(zenoh_router, zenoh_session, run_keys):
+    """A server with nothing to serve answers "not ready": the client counts that apart from its
+    failures, and the server apart from its errors, so a starting deployment shows no faults."""
+    with WeightsServer(zenoh_session, run_keys, "explorer", "le") as server:
+        with open_session("client", connect=[zenoh_router.endpoint]) as actor:
+            client = WeightsClient(actor, run_keys, "explorer", poll_interval=0.1)
+            deadline = time.monotonic() + 5
+            while client.stats()["not_ready"] < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            stats = client.stats()
+            assert stats["not_ready"] >= 2 and stats["fetch_failures"] == 0, stats
+            assert server.stats()["errors"] == 0 and server.stats()["not_ready"] >= 2
+            server.publish(b"\x01" * 100, version=1, arch="tiny", object_set="reference", num_classes=10)
+            assert client.wait(1, timeout=2) is not None
+            client.close()
+
+
 def test_membership_sees_a_killed_process_leave(zenoh_router, zenoh_session, run_keys):
     changes = []
     token = declare_alive(zenoh_session, run_keys, "learner", "0")  # keep it: dropping it undeclares
