@@ -140,14 +140,14 @@ class IncrementalDiscriminator(IncrementalEvaluator):
         """Take the module's current weights (the caller rebuilds every env afterwards)."""
         self._check_arch(module)
         trunk = module.trunk
-        weight = _numpy(trunk.cells_layer.weight)  # (H, 2 * 3600): free cells, then contact cells
-        hidden = weight.shape[0]
+        weight = _numpy(trunk.effective_cell_weight())  # (2 * 3600, H): free cells, then contact cells
+        hidden = weight.shape[1]
         table = np.zeros((3, CELLS, hidden))
-        table[0] = weight[:, :CELLS].T
-        table[2] = weight[:, CELLS:].T
+        table[0] = weight[:CELLS]
+        table[2] = weight[CELLS:]
         self.sums = CellSums(self.num_envs, table)
         self._zeros = np.zeros((self.num_envs, hidden), dtype=np.float32)
-        self.first_bias = _rows(self.num_envs, trunk.cells_layer.bias)
+        self.first_bias = _rows(self.num_envs, trunk.bias)
         self.hidden_weight = _numpy(trunk.hidden_layer.weight).T.astype(np.float32)
         self.hidden_bias = _rows(self.num_envs, trunk.hidden_layer.bias)
         self.head_weight = _numpy(module.head.weight).T.astype(np.float32)
