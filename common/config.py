@@ -275,6 +275,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 16},
         "schedule": {"initial_random_grids": 20_000},
     },
+    # The cheap pair, evaluated incrementally (common.incremental): an actor steps 128 envs at
+    # about half the bare env's speed, so far more experience per CPU-second than cpu2, from
+    # smaller nets. Segments of 32 steps keep each one near 15 MB of grids.
+    "fast": {
+        "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
+        "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000},
+        "discriminator": {"batch_size": 128},
+        "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
+        "actor": {"num_envs": 128, "segment_length": 32},
+        "schedule": {"initial_random_grids": 20_000},
+    },
 }
 
 

@@ -685,7 +685,7 @@ class Launcher:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=sorted(PRESETS), help="config preset: smoke, paper or cpu2")
+    parser.add_argument("--preset", choices=sorted(PRESETS), help="config preset: smoke, paper, cpu2 or fast")
     parser.add_argument("--config", help="TOML config file (e.g. deploy/configs/cpu2.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field (repeatable)")
