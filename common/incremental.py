@@ -88,9 +88,16 @@ class CellSums:
         self.sums = np.zeros((num_envs, table.shape[2]), dtype=np.float32)
 
     def rebuild(self, envs: np.ndarray, grids: np.ndarray) -> None:
-        """Recompute the sums of `envs` from their grids (K, 1, 60, 60), e.g. after a reset."""
+        """Recompute the sums of `envs` from their grids (K, 1, 60, 60): after a reset (one env,
+        its revealed cells' rows summed) or new weights (all envs, one dense product)."""
+        envs = np.asarray(envs, dtype=np.int64)
         flat = grids.reshape(len(grids), CELLS)
-        for env in np.asarray(envs).tolist():
+        if len(envs) > 8:
+            states = _STATE_ROW[flat[envs]]
+            indicators = np.concatenate((states == 0, states == 2), axis=1).astype(np.float32)
+            self.sums[envs] = indicators @ np.concatenate((self.table[:CELLS], self.table[2 * CELLS:]))
+            return
+        for env in envs.tolist():
             cells = np.flatnonzero(flat[env] != UNEXPLORED)
             rows = self.table[_STATE_ROW[flat[env, cells]] * CELLS + cells]
             self.sums[env] = rows.sum(axis=0, dtype=np.float64)
@@ -234,11 +241,10 @@ class IncrementalWindowExplorer(IncrementalEvaluator):
         self.load(module)
 
     def rebuild(self, envs, grids: np.ndarray) -> None:
-        envs = np.asarray(envs)
+        envs = np.asarray(envs, dtype=np.int64)
         super().rebuild(envs, grids)
         flat = grids.reshape(len(grids), CELLS)
-        for env in envs.tolist():
-            self._two_hot[env, self._interior] = _TWO_HOT[_STATE_ROW[flat[env]]]
+        self._two_hot[envs[:, None], self._interior[None, :]] = _TWO_HOT[_STATE_ROW[flat[envs]]]
 
     def follow(self, changes: CellChanges) -> None:
         super().follow(changes)

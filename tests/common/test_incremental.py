@@ -142,3 +142,21 @@ def test_changes_of_a_step_name_the_cells_that_changed(env):
         assert old_row != new_row  # a change is from one state to another
         if before.reshape(NUM_ENVS, -1)[env_index, cell] == UNEXPLORED:
             assert old_row // 3600 == 1
+
+
+def test_rebuilding_many_envs_at_once_equals_one_by_one():
+    """New weights rebuild every env with one dense product; a reset rebuilds one env from its
+    revealed cells. Both must give the same sums."""
+    env = FingerVecEnv(12, "reference", WorldConfig(sensor_noise=0.05), seed=5)
+    env.reset_all()
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        env.step(rng.integers(0, 4, 12))
+    for module, evaluator in ((build_discriminator("sparse", 10), IncrementalDiscriminator),
+                              (build_explorer("window"), IncrementalWindowExplorer)):
+        together, one_by_one = evaluator(12, module), evaluator(12, module)
+        together.rebuild_all(env.grids)
+        for index in range(12):
+            one_by_one.rebuild([index], env.grids)
+        np.testing.assert_allclose(together.sums.sums, one_by_one.sums.sums, atol=1e-5)
+    env.close()
