@@ -10,6 +10,7 @@ and the docs read from the same source.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -108,8 +109,8 @@ class DiscriminatorTrainConfig:
     learning_rate: float = _f(1e-3, "Adam learning rate (a fresh Adam each alternating iteration)")
     batch_size: int = _f(64, "samples per gradient step")
     epochs_per_iteration: int = _f(15, "N_d: epochs per alternating iteration (paper: 15)")
-    test_fraction: float = _f(0.2, "share of grids held out for accuracy (authors: 80/20 split)")
-    holdout_capacity: int = _f(20_000, "most held-out grids kept for measuring accuracy")
+    test_fraction: float = _f(0.2, "share of the buffer's episodes whose grids are held out for accuracy "
+                                   "(authors: 80/20 split); they are evicted with the rest, oldest first")
 
 
 @dataclass
@@ -232,11 +233,23 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported type {hint}")
 
 
+# Fields that older config files may still hold: accepted with a warning and ignored, so that a
+# run directory written by an earlier version resumes. Each says what replaced it.
+RETIRED_FIELDS: dict[str, str] = {
+    "discriminator.holdout_capacity": "the held-out split is discriminator.test_fraction of the buffer's "
+                                      "episodes, inside buffer.capacity",
+}
+
+
 def _apply(obj: Any, values: dict[str, Any], prefix: str) -> None:
     hints = get_type_hints(type(obj))
     names = {f.name for f in dataclasses.fields(obj)}
     for key, value in values.items():
         where = f"{prefix}{key}"
+        if where in RETIRED_FIELDS:
+            logging.getLogger("tandem.config").warning("config field '%s' is no longer used: %s",
+                                                       where, RETIRED_FIELDS[where])
+            continue
         if key not in names:
             raise ConfigError(f"unknown config field '{where}'; known: {sorted(names)}")
         current = getattr(obj, key)
@@ -254,7 +267,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "network": {"discriminator_arch": "tiny", "explorer_arch": "tiny"},
         "world": {"max_actions": 300},
         "ppo": {"num_envs": 4, "steps_per_env": 32, "total_steps": 200_000},
-        "discriminator": {"batch_size": 64, "holdout_capacity": 2_000},
+        "discriminator": {"batch_size": 64},
         "buffer": {"capacity": 50_000, "min_size_to_sample": 200, "samples_per_insert": 4.0},
         "actor": {"num_envs": 4, "publish_grids_every": 64, "segment_length": 32, "metrics_interval": 1.0},
         "schedule": {"explorer_steps_per_iteration": 5_000, "initial_random_grids": 500},

@@ -55,3 +55,13 @@ def test_fast_preset_segments_fit_a_message():
 def test_every_field_has_help():
     rows = field_help()
     assert rows and all(help_text for _, _, help_text in rows)
+
+
+def test_retired_fields_in_old_files_are_ignored_with_a_warning(tmp_path, caplog):
+    """A run directory's config.toml from an earlier version still loads."""
+    old = tmp_path / "config.toml"
+    old.write_text("[discriminator]\nholdout_capacity = 20000\nbatch_size = 32\n")
+    with caplog.at_level("WARNING", logger="tandem.config"):
+        config = build_config(toml_path=old)
+    assert config.discriminator.batch_size == 32
+    assert "holdout_capacity" in caplog.text and "test_fraction" in caplog.text
