@@ -123,6 +123,8 @@ class BufferConfig:
     )
     max_policy_lag: int = _f(2, "drop PPO segments whose explorer version lags the current by more")
     segment_queue: int = _f(64, "PPO segments held for the explorer learner")
+    save_interval: float = _f(600.0, "seconds between snapshots of the stored grids to learner.checkpoint_dir "
+                                     "(written beside the service, which keeps running); 0: only at exit")
 
 
 @dataclass

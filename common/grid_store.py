@@ -136,6 +136,21 @@ def _changed_cells(new: np.ndarray, old: np.ndarray) -> np.ndarray:
     return cells[new[cells] != old[cells]]
 
 
+def write_snapshot(arrays: dict[str, np.ndarray], path: str | Path) -> None:
+    """Write a `GridStore.snapshot` to one .npz, atomically (a temporary file, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            np.savez(handle, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 class GridStore:
     """Compact FIFO store of labelled 60x60 grids with uniform sampling; see the module doc."""
 
@@ -676,6 +691,11 @@ class GridStore:
 
     def save(self, path: str | Path) -> None:
         """Write the whole store (grids, metadata, open episodes, counters) to one .npz, atomically."""
+        write_snapshot(self.snapshot(), path)
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Copies of everything `save` writes: take it under the caller's lock (tens of ms for 1e6
+        grids), then `write_snapshot` it outside, while inserts and samples go on."""
         ids = np.arange(self._ctail, self._chead, dtype=np.int64)
         phys = ids % self._ccap if self._ccap else ids
         pool_start = self._live_pool_start()
@@ -703,22 +723,12 @@ class GridStore:
             "s_label": self._s_label[phys],
             "s_ev": self._s_ev[phys],
             "s_dv": self._s_dv[phys],
-            "pool": pool,
+            "pool": pool.copy(),  # a slice of the live pool: copied, unlike the gathers above
             "open_episode": open_ep,
             "open_state": open_state,
             "open_grids": open_grids,
         }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                np.savez(handle, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        return arrays
 
     @classmethod
     def load(cls, path: str | Path, seed: int | None = None) -> "GridStore":

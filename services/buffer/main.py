@@ -33,9 +33,11 @@ inserted/evicted totals, bytes per grid, bytes used, insert and sample rates ove
 interval, limiter stats, rejections per topic with the last reason, sequence gaps and losses,
 segment queue stats and the current explorer version.
 
-Persistence: on exit the store is written to ``<learner.checkpoint_dir>/buffer.npz`` (with
-``buffer.json`` naming its object set) and reloaded on start when the object set matches
-(``--no-persist`` turns both off). 1e6 grids take about 40 MB.
+Persistence: every ``buffer.save_interval`` seconds and on exit the store is written to
+``<learner.checkpoint_dir>/buffer.npz`` (with ``buffer.json`` naming its object set) and reloaded
+on start when the object set matches (``--no-persist`` turns both off); a crash therefore loses
+at most an interval of grids. A periodic save copies the store under the lock (tens of ms for
+1e6 grids) and writes it from a thread, so ingest and sampling go on. 1e6 grids take about 40 MB.
 
     tandem buffer --connect tcp/127.0.0.1:7447 --run default --preset smoke
 """
@@ -54,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from common.grid import GRID_SHAPE
-from common.grid_store import GridStore
+from common.grid_store import GridStore, write_snapshot
 from common.rate_limiter import SampleToInsertRatio
 from common.schedule import MODES
 from common.segment_queue import SegmentQueue
@@ -160,6 +162,11 @@ class BufferService(Service):
         self._evicted_seen = self.store.stats()["evicted_total"]
         self._last_rates = (time.monotonic(), self.store.stats()["inserted_total"], 0)
         self.grid_sub = self.segment_sub = self.notice_sub = None
+        self.saves = 0
+        self.save_errors = 0
+        self.last_save_s: float | None = None
+        self._save_thread: threading.Thread | None = None
+        self._next_save = time.monotonic() + config.buffer.save_interval
 
     # -- persistence -----------------------------------------------------------------------------
     def _load_store(self) -> GridStore | None:
@@ -185,16 +192,39 @@ class BufferService(Service):
         return store
 
     def _save_store(self) -> None:
+        """Write the store: a snapshot taken under the lock, written without it (atomically)."""
         started = time.monotonic()
         with self._lock:
             size = len(self.store)
-            self.store.save(self.store_path)
+            snapshot = self.store.snapshot()
+        copied = time.monotonic() - started
+        write_snapshot(snapshot, self.store_path)
         meta = {"object_set": self.object_set.spec, "fingerprint": self.object_set.fingerprint(),
                 "num_classes": self.num_classes, "size": size, "saved_at": time.time()}
         tmp = self.store_path.with_name(f".{STORE_META_FILE}.tmp-{os.getpid()}")
         tmp.write_text(json.dumps(meta, indent=2) + "\n")
         os.replace(tmp, self.store_path.with_name(STORE_META_FILE))
-        log.info("saved %d grids to %s in %.2f s", size, self.store_path, time.monotonic() - started)
+        self.saves += 1
+        self.last_save_s = time.monotonic() - started
+        log.info("saved %d grids to %s in %.2f s (%.3f s holding the lock)", size, self.store_path,
+                 self.last_save_s, copied)
+
+    def _periodic_save(self) -> None:
+        try:
+            self._save_store()
+        except Exception as error:  # noqa: BLE001 - a failed snapshot must not stop the buffer
+            self.save_errors += 1
+            log.error("periodic save to %s failed: %s", self.store_path, error)
+
+    def tick(self) -> bool:
+        self.stop_event.wait(0.1)
+        interval = self.config.buffer.save_interval
+        if (self.persist and interval > 0 and time.monotonic() >= self._next_save
+                and (self._save_thread is None or not self._save_thread.is_alive())):
+            self._next_save = time.monotonic() + interval
+            self._save_thread = threading.Thread(target=self._periodic_save, name="buffer-save", daemon=True)
+            self._save_thread.start()
+        return True
 
     # -- service ---------------------------------------------------------------------------------
     def setup(self, session) -> None:
@@ -224,6 +254,8 @@ class BufferService(Service):
             for sub in (self.grid_sub, self.segment_sub):
                 if sub is not None:
                     sub.close()
+            if self._save_thread is not None:
+                self._save_thread.join()  # a periodic save in flight; the final one must win
             try:
                 self._save_store()
             except Exception as error:  # noqa: BLE001 - never hang the exit on a failed save
@@ -411,6 +443,7 @@ class BufferService(Service):
             "segment_queue": {**self.segments.stats(), "served": self.segments_served,
                               "requests": self.segment_requests, "below_min_version": self.segments_below_min_version},
             "explorer_version": self.explorer_version,
+            "saves": {"count": self.saves, "errors": self.save_errors, "last_s": self.last_save_s},
         }
 
 

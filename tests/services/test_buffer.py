@@ -254,6 +254,32 @@ def test_store_survives_a_restart(zenoh_router, zenoh_session, run_keys, tmp_pat
         buffer.stop()
 
 
+def test_periodic_snapshot_survives_a_kill(zenoh_router, zenoh_session, run_keys, tmp_path):
+    """With buffer.save_interval set, a buffer that is SIGKILLed (no clean exit, no final save)
+    restarts with the grids of its last snapshot, and kept ingesting while it saved."""
+    buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--set", "buffer.save_interval=0.5")
+    try:
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            source = GridSource()
+            grids = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
+            for _ in range(3):
+                grids.publish(source.batch(100))
+            metrics.wait_for(lambda f: f["size"] == 300, timeout=10)
+            saved = metrics.wait_for(lambda f: f["saves"]["count"] >= 2, timeout=10)
+            assert saved["saves"]["errors"] == 0
+            grids.close()
+        buffer.kill()  # SIGKILL: only a periodic snapshot can have written buffer.npz
+        buffer.wait(5)
+        assert (tmp_path / "buffer.npz").is_file()
+        buffer = start_buffer(zenoh_router, run_keys, tmp_path)
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            fields = metrics.wait_for(lambda f: f["uptime_s"] >= 0, timeout=10)
+            assert fields["size"] == 300
+            assert_labels_match(sample(zenoh_session, run_keys, 128))
+    finally:
+        buffer.stop()
+
+
 def test_capacity_evicts_the_oldest_grids(zenoh_router, zenoh_session, run_keys, tmp_path):
     buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--no-persist", "--set", "buffer.capacity=500")
     try:
