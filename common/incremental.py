@@ -3,7 +3,7 @@
 Why: an env step costs about 7 µs here. A torch forward pass costs tens of microseconds per call
 before it does any arithmetic, and even the tiny CNNs cost tens of microseconds per grid, so with
 torch the networks, not the env, would set an actor's pace. These two nets were designed so that
-an actor can evaluate them for about a microsecond per env step:
+an actor can evaluate them for a few microseconds per env step (docs/benchmarks.md):
 
 - Their big first layers are linear in per-cell states (free, unexplored, contact), with
   unexplored contributing nothing. A step changes at most one cell of an episode's
