@@ -14,7 +14,7 @@ What comes out goes to an `ActorSink`:
 
 Inference: a "window" explorer and a "sparse" discriminator are evaluated by the numpy
 evaluators of `common.incremental`, which follow each episode's cell changes (same outputs as the
-torch modules, for a microsecond or so per env step); any other architecture runs its torch module
+torch modules, for a few microseconds per env step); any other architecture runs its torch module
 on the batch. The discriminator runs only for envs whose view changed since its last judgement.
 
 Weights arrive through `set_explorer_weights` / `set_discriminator_weights` with a version.
@@ -44,8 +44,8 @@ from common.env import FingerVecEnv
 from common.grid import CELLS_PER_GRID, FREE, GRID_SIZE, strip_marker
 from common.incremental import (
     INCREMENTAL_DISCRIMINATORS,
-    CellChanges,
     INCREMENTAL_EXPLORERS,
+    CellChanges,
     IncrementalDiscriminator,
     IncrementalWindowExplorer,
 )

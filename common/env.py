@@ -361,13 +361,18 @@ class FingerVecEnv:
     def step(self, moves: np.ndarray, indices: np.ndarray | None = None) -> np.ndarray:
         """Apply one move per slot (or per slot in `indices`, moves aligned with it). Returns the
         (K, 1, 60, 60) grids, updated in place: copy what you keep. `contacts` and `revealed`
-        hold the readings of the slots just stepped."""
+        hold the readings of the slots just stepped; `changed_cells` is -1 for every slot not
+        stepped, so that followers of cell changes never apply one twice."""
         contacts, revealed, episodes = self.contacts, self.revealed, self.episodes
         changed_cells, changed_from = self.changed_cells, self.changed_from
         moves = np.asarray(moves).tolist()
         if any(not 0 <= m < NUM_MOVES for m in moves):
             raise ValueError(f"moves must be in 0..{NUM_MOVES - 1}")
-        slots = range(self.num_envs) if indices is None else np.asarray(indices).tolist()
+        if indices is None:
+            slots = range(self.num_envs)
+        else:
+            slots = np.asarray(indices).tolist()
+            changed_cells.fill(-1)
         for index, move in zip(slots, moves):
             episode = episodes[index]
             contacts[index], revealed[index] = episode.step(move)

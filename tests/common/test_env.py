@@ -296,4 +296,11 @@ def test_vec_env_arrays_stay_in_step_with_its_episodes(square_set, cache):
         for index in np.flatnonzero(vec.truncated).tolist():
             vec.reset(index)
             assert vec.changed_cells[index] == -1 and vec.actions[index] == 0
+    # Stepping some slots only: the others report no change (not their last step's).
+    while vec.changed_cells[0] < 0:
+        vec.step(rng.integers(0, 4, 3))
+    actions_before = vec.actions
+    vec.step(np.array([1]), indices=np.array([2]))
+    assert vec.changed_cells[0] == -1 and vec.changed_cells[1] == -1
+    assert (vec.actions - actions_before).tolist() == [0, 0, 1]
     vec.close()
