@@ -287,3 +287,38 @@ def test_compare_accuracy_rejects_bad_data():
         compare_accuracy(x, y, x, y, archs=("tiny",), seconds_per_arch=1.0, num_classes=1, out=None)
     with pytest.raises(ValueError, match="known"):
         compare_accuracy(x, y, x, y, archs=("big",), seconds_per_arch=1.0, out=None)
+
+
+def test_window_explorer_sees_the_same_window_wherever_the_finger_is():
+    """The window part of the 'window' explorer's input is the same for two grids that match
+    around the finger; cells off the grid read as no state at all."""
+    net = build_explorer("window").eval()
+    grid = np.full((3, 1, 60, 60), UNEXPLORED, np.uint8)
+    for b, (row, col) in enumerate([(30, 30), (33, 27), (0, 0)]):
+        grid[b, 0, row, col] = CURRENT
+        grid[b, 0, min(row + 1, 59), max(col - 2, 0):col + 3] = CONTACT
+    captured = {}
+    net.trunk.window_layer.register_forward_hook(lambda m, i, o: captured.update(window=i[0]))
+    with torch.no_grad():
+        net(torch.from_numpy(grid))
+    window = captured["window"].reshape(3, 11 * 11, 3)
+    assert torch.equal(window[0], window[1])
+    assert window[0, 60].tolist() == [1.0, 0.0, 0.0]  # the finger's own cell reads free
+    assert window[2, 0].tolist() == [0.0, 0.0, 0.0]  # above-left of (0, 0): off the grid
+    assert int(window[2].sum()) == 36  # only the 6 x 6 on-grid cells have a state
+
+
+def test_sparse_discriminator_ties_weights_within_blocks():
+    """Cells that share every block (here (0, 0) and (0, 1): one 2x2, 4x4 and 6x6 block) have
+    the same first-layer weights, so the net cannot tell a contact at one from the other."""
+    net = build_discriminator("sparse", 10).eval()
+    weight = net.trunk.effective_cell_weight()
+    assert weight.shape == (2 * 3600, 128)
+    assert torch.equal(weight[0], weight[1]) and torch.equal(weight[3600], weight[3601])
+    assert not torch.equal(weight[0], weight[2])  # (0, 2) is in another 2x2 block
+    a = np.full((1, 1, 60, 60), UNEXPLORED, np.uint8)
+    b = a.copy()
+    a[0, 0, 0, 0] = CONTACT
+    b[0, 0, 0, 1] = CONTACT
+    with torch.no_grad():
+        assert torch.equal(net(torch.from_numpy(a)), net(torch.from_numpy(b)))
