@@ -66,6 +66,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         envs_per_worker=args.envs_per_worker,
         sample_pictures=args.pictures_count,
         device=args.device,
+        stochastic=args.stochastic,
     )
     _check_names(spec)
     summary = evaluate(spec)
@@ -95,6 +96,8 @@ def _check_names(spec) -> None:
         raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATOR_NAMES)}")
     if spec.explorer == "ppo" and not spec.explorer_checkpoint:
         raise UsageError("--explorer ppo needs --explorer-checkpoint")
+    if spec.stochastic and spec.explorer != "ppo":
+        raise UsageError("--stochastic applies to --explorer ppo (the others are what they are)")
     if spec.discriminator == "cnn" and not spec.discriminator_checkpoint:
         raise UsageError("--discriminator cnn needs --discriminator-checkpoint")
     for path in (spec.explorer_checkpoint, spec.discriminator_checkpoint):
@@ -216,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--pictures", help="PNG of grids at termination (default beside --json)")
     ev.add_argument("--pictures-count", type=int, default=16, help="trials drawn in the PNG")
     ev.add_argument("--device", default="cpu", help="auto, cpu or cuda")
+    ev.add_argument("--stochastic", action="store_true",
+                    help="ppo: sample moves from the policy as in training, instead of the most probable "
+                         "move with the known-contact rule")
     ev.set_defaults(handler=_cmd_eval)
 
     cl = commands.add_parser("classify", help="name the object in each grid of a .npy array")

@@ -44,6 +44,9 @@ class EvalSpec:
     envs_per_worker: int = 8
     sample_pictures: int = 16
     device: str = "cpu"
+    # ppo only: sample moves from the policy, as in training, instead of its most probable move
+    # with the known-contact rule. A young policy's greedy moves often cycle; sampled ones do not.
+    stochastic: bool = False
 
 
 @dataclass
@@ -87,7 +90,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> li
         discriminator=discriminator,
         checkpoint=spec.explorer_checkpoint,
         device=spec.device,
-        deterministic=True,
+        deterministic=not spec.stochastic,
     )
     pending = list(trial_ids)
     slot_trial = [-1] * num_envs
@@ -191,6 +194,7 @@ def evaluate(spec: EvalSpec, progress=None) -> dict:
             "seed": spec.seed,
             "threshold": spec.threshold,
             "max_actions": spec.max_actions,
+            "stochastic": spec.stochastic,
             "explorer_checkpoint": spec.explorer_checkpoint,
             "discriminator_checkpoint": spec.discriminator_checkpoint,
             "seconds": time.monotonic() - started,

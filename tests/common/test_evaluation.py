@@ -88,6 +88,20 @@ def test_eval_rejects_unknown_names_and_missing_checkpoints(capsys):
     assert cli_main(["eval", "--explorer", "ppo", "--trials", "1"]) == 2
     assert "--explorer-checkpoint" in capsys.readouterr().err
     assert cli_main(["eval", "--discriminator", "cnn", "--trials", "1"]) == 2
+    assert cli_main(["eval", "--explorer", "edge", "--stochastic", "--trials", "1"]) == 2
+    assert "--stochastic applies to --explorer ppo" in capsys.readouterr().err
+
+
+def test_stochastic_evaluation_samples_the_policy(checkpoints):
+    """--stochastic: paired trials of the same policy, sampled instead of greedy. An untrained
+    policy is near uniform, so sampled trials wander (explore more) where greedy ones follow the
+    same preferred move into the known-contact rule."""
+    common = dict(explorer="ppo", discriminator="icp", trials=4, seed=5, max_actions=120, envs_per_worker=4,
+                  explorer_checkpoint=str(checkpoints["explorer"]))
+    greedy = _run_chunk(EvalSpec(**common), [0, 1, 2, 3], keep_grids=set())
+    sampled = _run_chunk(EvalSpec(**common, stochastic=True), [0, 1, 2, 3], keep_grids=set())
+    assert sorted(r.object for r in greedy) == sorted(r.object for r in sampled)  # the same trials
+    assert [r.explored for r in greedy] != [r.explored for r in sampled]
 
 
 def _classify(*args):
