@@ -135,11 +135,12 @@ class ExplorerLearner(_Versioned):
         directory = Path(checkpoint_dir or config.learner.checkpoint_dir)
         self.path = directory / "explorer.pt"
 
-    def update(self, rollouts: list[Rollout], env_steps_total: int | None = None) -> dict:
-        """One PPO update on the union of segments; bumps the version (the weights changed)."""
+    def update(self, rollouts: list[Rollout], env_steps_total: int | None = None, should_stop=None) -> dict:
+        """One PPO update on the union of segments; bumps the version (the weights changed).
+        `should_stop` may cut it short between minibatches (see PPOLearner.update)."""
         steps = sum(r.num_samples for r in rollouts)
         self.ppo.set_progress(env_steps_total if env_steps_total is not None else self.ppo.env_steps + steps)
-        stats = self.ppo.update(rollouts)
+        stats = self.ppo.update(rollouts, should_stop=should_stop)
         self.bump_version()
         return stats
 

@@ -25,7 +25,7 @@ bootstrapped, as in CleanRL.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -340,13 +340,19 @@ class PPOLearner:
             raise ValueError(f"segments disagree on the grid shape: {sorted(shapes)}")
         return {name: np.concatenate(chunks) for name, chunks in parts.items()}
 
-    def update(self, rollout: Rollout | Sequence[Rollout]) -> dict[str, float]:
+    def update(self, rollout: Rollout | Sequence[Rollout],
+               should_stop: Callable[[], bool] | None = None) -> dict[str, float]:
         """One PPO update on the union of the given segments; returns its statistics.
 
         Statistics are means over every minibatch of every epoch: policy_loss, value_loss,
         entropy, approx_kl (the low-variance estimator (ratio - 1) - log ratio), clipfrac (share
         of samples whose ratio left [1 - clip, 1 + clip]); plus explained_variance of the
-        acting values against the returns, the learning_rate used, and num_samples.
+        acting values against the returns, the learning_rate used, num_samples, and
+        `minibatches` done.
+
+        `should_stop`, asked before each minibatch, ends the update early when it returns True
+        (a service asked to stop within seconds, in the middle of an update that takes longer):
+        the minibatches already done stay applied, and `interrupted` is 1.0 in the statistics.
         """
         segments = [rollout] if isinstance(rollout, Rollout) else list(rollout)
         if not segments:
@@ -366,9 +372,13 @@ class PPOLearner:
         totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
         count = 0
         self.module.train(self.train_mode)
+        interrupted = False
         for _epoch in range(cfg.update_epochs):
             order = torch.randperm(num_samples, device=self.device)
             for index in torch.tensor_split(order, num_minibatches):
+                if should_stop is not None and should_stop():
+                    interrupted = True
+                    break
                 logits, new_values = _policy_outputs(self.module, obs[index])
                 distribution = Categorical(logits=logits)
                 new_logprobs = distribution.log_prob(actions[index])
@@ -413,6 +423,8 @@ class PPOLearner:
                 totals["approx_kl"] += float(approx_kl)
                 totals["clipfrac"] += float(clipfrac)
                 count += 1
+            if interrupted:
+                break
 
         self.updates += 1
         self.samples_trained += num_samples
@@ -420,6 +432,8 @@ class PPOLearner:
         stats["explained_variance"] = explained_variance(batch["values"], batch["returns"])
         stats["learning_rate"] = self.learning_rate
         stats["num_samples"] = float(num_samples)
+        stats["minibatches"] = float(count)
+        stats["interrupted"] = float(interrupted)
         return stats
 
     # -- checkpoints ----------------------------------------------------------------------------

@@ -367,7 +367,9 @@ class ExplorerLearnerService(Service):
         # Ask for the next batch now: the reply travels while this update runs.
         self._request(self.batch_steps - self.queue.steps_held())
         started = time.perf_counter()
-        stats = self.learner.update([item.rollout() for item in taken])
+        # A stop request ends the update between minibatches, leaving the launcher's grace period
+        # for the final checkpoint rather than spending it on the rest of a slow update.
+        stats = self.learner.update([item.rollout() for item in taken], should_stop=self.stop_event.is_set)
         self.update_seconds += time.perf_counter() - started
         self._publish()
         self.updates += 1

@@ -218,6 +218,27 @@ def test_update_on_segments_of_different_lengths_and_minibatch_sizes():
         learner.update(broken)
 
 
+def test_an_update_stops_between_minibatches_when_asked():
+    rng = np.random.default_rng(4)
+    module = TinyExplorer()
+    actor = PolicyActor(module, "cpu")
+    segment = bandit_rollout(actor, rng, num_steps=4, num_envs=4)
+    learner = PPOLearner(module, PPOConfig(num_minibatches=4, update_epochs=3))
+    before = [p.detach().clone() for p in module.parameters()]
+    asked = []
+
+    def stop_after_five() -> bool:
+        asked.append(1)
+        return len(asked) > 5
+
+    module.batch_sizes.clear()
+    stats = learner.update(segment, should_stop=stop_after_five)
+    assert stats["interrupted"] == 1.0 and stats["minibatches"] == 5.0
+    assert len(module.batch_sizes) == 5  # of the 12 minibatches, 5 ran
+    assert any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))  # and stay applied
+    assert learner.update(segment)["interrupted"] == 0.0
+
+
 def test_learning_rate_annealing():
     config = PPOConfig(learning_rate=1e-3, total_steps=1000, anneal_lr=True)
     learner = PPOLearner(TinyExplorer(), config)
