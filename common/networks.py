@@ -324,15 +324,35 @@ class SparseCellsTrunk(nn.Module):
         self.bias = nn.Parameter(torch.zeros(hidden))
         self.hidden_layer = nn.Linear(hidden, hidden)
         self.dropout = nn.Dropout(dropout)
+        self._cached_weight: tuple[tuple, torch.Tensor] | None = None
 
     def effective_cell_weight(self) -> torch.Tensor:
         """(2 * 3600, hidden): the first layer's weight of each input, free cells then contact."""
         return sum(weight[getattr(self, f"rows_{index}")] for index, weight in enumerate(self.block_weights))
 
+    def _inference_weight(self) -> torch.Tensor:
+        # Building the effective weight costs more than a small batch's forward pass; without
+        # gradients it is reused until a block weight changes (an optimiser step or a
+        # load_state_dict bumps the tensor's version) or moves.
+        key = tuple((w.data_ptr(), w._version) for w in self.block_weights)
+        if self._cached_weight is None or self._cached_weight[0] != key:
+            self._cached_weight = (key, self.effective_cell_weight())
+        return self._cached_weight[1]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        free, contact = cell_states(x.reshape(x.shape[0], GRID_SIZE * GRID_SIZE))
-        states = torch.cat((free, contact), dim=1).to(torch.float32)
-        h = torch.relu(states @ self.effective_cell_weight() + self.bias)
+        batch = x.shape[0]
+        free, contact = cell_states(x.reshape(batch, GRID_SIZE * GRID_SIZE))
+        states = torch.cat((free, contact), dim=1)
+        if torch.is_grad_enabled():
+            h = states.to(torch.float32) @ self.effective_cell_weight()
+        else:
+            # Inference sums only the revealed cells' rows: a grid reveals a few hundred of its
+            # 3,600 cells. The same sum as the product above, to float rounding (tested).
+            grid_of, inputs = states.nonzero(as_tuple=True)
+            offsets = torch.zeros(batch, dtype=torch.long, device=x.device)
+            offsets[1:] = torch.bincount(grid_of, minlength=batch).cumsum(0)[:-1]
+            h = nn.functional.embedding_bag(inputs, self._inference_weight(), offsets, mode="sum")
+        h = torch.relu(h + self.bias)
         return self.dropout(torch.relu(self.hidden_layer(h)))
 
 

@@ -322,3 +322,24 @@ def test_sparse_discriminator_ties_weights_within_blocks():
     b[0, 0, 0, 1] = CONTACT
     with torch.no_grad():
         assert torch.equal(net(torch.from_numpy(a)), net(torch.from_numpy(b)))
+
+
+def test_sparse_inference_path_equals_the_training_path_and_follows_new_weights(grids):
+    """Without gradients the sparse net sums only revealed cells' rows, from a cached weight;
+    it must equal the dense product, also after an optimiser step and a load_state_dict."""
+    torch.manual_seed(1)
+    net = build_discriminator("sparse", 10).eval()
+    x = torch.from_numpy(grids)
+    optimizer = torch.optim.SGD(net.parameters(), lr=0.5)
+    for _ in range(2):
+        with torch.no_grad():
+            fast = net(x)
+        dense = net(x)
+        assert torch.allclose(fast, dense.detach(), atol=1e-5)
+        optimizer.zero_grad()
+        dense.sum().backward()
+        optimizer.step()  # the cached weight is now stale and must not be used
+    other = build_discriminator("sparse", 10).eval()
+    net.load_state_dict(other.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(net(x), other(x), atol=1e-6)
