@@ -27,6 +27,22 @@ def test_async_schedule_trains_both_modules_and_explorer_waits_for_discriminator
     assert trainer.actor.discriminator_version == trainer.discriminator.version
 
 
+def test_the_cheap_pair_co_trains_with_incremental_inference(tmp_path):
+    """The fast preset's networks through the whole loop: learners train the torch modules, the
+    actor evaluates them incrementally and keeps up with each new version."""
+    config = build_config("smoke", overrides=[
+        "network.explorer_arch=window", "network.discriminator_arch=sparse",
+        "world.max_actions=100", "ppo.num_envs=4", "ppo.steps_per_env=32",
+    ])
+    trainer = InProcessTrainer(config, seed=2, checkpoint_dir=tmp_path, device="cpu")
+    assert trainer.actor.fast_explorer is not None and trainer.actor.fast_discriminator is not None
+    trainer.run(3_000, log=None, publish_every=10)
+    trainer.close()
+    assert trainer.discriminator.version >= 2 and trainer.explorer.version >= 2
+    assert trainer.actor.explorer_version == trainer.explorer.version
+    assert trainer.actor.discriminator_version == trainer.discriminator.version
+
+
 def test_alternating_schedule_follows_algorithm_one(tmp_path):
     config = build_config("smoke", overrides=[
         "schedule.mode=alternating", "schedule.initial_random_grids=200",
