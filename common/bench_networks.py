@@ -1,6 +1,7 @@
 """How fast each network architecture is here, and how well each discriminator learns in a budget.
 
     python -m common.bench_networks [--seconds 3] [--archs paper,small,tiny]
+    python -m common.bench_networks --accuracy [--accuracy-seconds 60] [--archs small,sparse]
 
 `run` prints, for every architecture and both kinds, parameters, MFLOP per forward, checkpoint
 size, and forward and training samples per second at batch 64, once with one torch thread and
@@ -302,7 +303,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--accuracy-seconds", type=float, default=90.0, help="training seconds per architecture")
     args = parser.parse_args(argv)
     if args.accuracy:
-        accuracy_benchmark(seconds_per_arch=args.accuracy_seconds)
+        archs = [a for a in args.archs.split(",") if a] if args.archs != ",".join(ARCHITECTURES) else None
+        accuracy_benchmark(seconds_per_arch=args.accuracy_seconds, archs=archs)
         return
     run(seconds=args.seconds, archs=[a for a in args.archs.split(",") if a], batch_size=args.batch_size)
 
@@ -339,14 +341,20 @@ def collect_labelled_grids(explorer: str = "edge", episodes: int = 400, max_acti
     return np.concatenate(grids), np.concatenate(labels), np.concatenate(ids)
 
 
-def accuracy_benchmark(out=print, seconds_per_arch: float = 90.0, episodes: int = 400) -> list[dict]:
-    """Held-out accuracy of every discriminator architecture for the same wall-clock budget, on
-    grids of edge-following episodes (0.5% noise); whole episodes are held out (1 in 5)."""
+def accuracy_benchmark(out=print, seconds_per_arch: float = 90.0, episodes: int = 400,
+                       archs: Sequence[str] | None = None) -> list[dict]:
+    """Held-out accuracy of each discriminator architecture (default: all) for the same
+    wall-clock budget, on grids of edge-following episodes (0.5% noise); whole episodes are held
+    out (1 in 5)."""
+    archs = list(archs or DISCRIMINATOR_ARCHITECTURES)
+    unknown = [a for a in archs if a not in DISCRIMINATOR_ARCHITECTURES]
+    if unknown:
+        raise ValueError(f"not discriminator architectures: {unknown}; known: {', '.join(DISCRIMINATOR_ARCHITECTURES)}")
     grids, labels, ids = collect_labelled_grids(episodes=episodes)
     test = ids % 5 == 0
     out(f"{len(grids)} grids from {episodes} edge-follower episodes; {int(test.sum())} held out by episode")
     return compare_accuracy(grids[~test], labels[~test], grids[test], labels[test],
-                            archs=DISCRIMINATOR_ARCHITECTURES, seconds_per_arch=seconds_per_arch,
+                            archs=archs, seconds_per_arch=seconds_per_arch,
                             num_classes=10, device="cpu", out=out)
 
 
