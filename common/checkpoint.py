@@ -264,6 +264,21 @@ def _device(map_location: Any) -> torch.device:
     return torch.device(map_location)
 
 
+def _materialise_derived_buffers(module: nn.Module, meta: CheckpointMeta) -> None:
+    """Non-persistent buffers (index tables a network computes when it is built, such as the
+    window explorer's offsets) are in no state dict, so a network built on the meta device still
+    lacks them after loading: take them from one built for real. Only networks that have such
+    buffers pay for that build, and theirs are small."""
+    missing = [name for name, buffer in module.named_buffers() if buffer.is_meta]
+    if not missing:
+        return
+    fresh = dict(build_network(meta.kind, meta.arch, meta.num_classes).named_buffers())
+    for name in missing:
+        owner_name, _, attribute = name.rpartition(".")
+        owner = module.get_submodule(owner_name) if owner_name else module
+        owner._buffers[attribute] = fresh[name]
+
+
 def load_checkpoint(
     path: str | os.PathLike,
     kind: str | None = None,
@@ -293,6 +308,7 @@ def load_checkpoint(
     with torch.device("meta"):
         module = build_network(meta.kind, meta.arch, meta.num_classes)
     _load_weights(module, payload["state_dict"], str(path), assign=True)
+    _materialise_derived_buffers(module, meta)
     if any(t.is_meta for t in [*module.parameters(), *module.buffers()]):
         raise CheckpointError(f"{path}: some of the network's tensors are missing from the checkpoint")
     module.to(device)

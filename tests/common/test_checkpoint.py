@@ -20,7 +20,7 @@ from common.checkpoint import (
     state_dict_from_bytes,
     state_dict_to_bytes,
 )
-from common.networks import build_discriminator, build_explorer
+from common.networks import DISCRIMINATOR_ARCHITECTURES, EXPLORER_ARCHITECTURES, build_discriminator, build_explorer
 
 
 def _meta(kind: str = "discriminator", arch: str = "tiny", **changes) -> CheckpointMeta:
@@ -93,6 +93,27 @@ def test_explorer_round_trip_and_load_into(tmp_path):
     _assert_same_weights(net, target)
     assert target.training  # load_into keeps the module's mode
     assert meta2 == meta
+
+
+@pytest.mark.parametrize("kind, arch", [
+    (kind, arch) for kind, archs in (("discriminator", DISCRIMINATOR_ARCHITECTURES), ("explorer", EXPLORER_ARCHITECTURES))
+    for arch in archs if arch != "paper"  # the paper's nets work the same way and take seconds to build
+])
+def test_every_architecture_round_trips_and_computes_the_same(tmp_path, kind, arch):
+    """Including the nets with index tables built at construction (window, sparse), which no
+    state dict holds: a loaded network must compute exactly what the saved one did."""
+    from common.bench_networks import synthetic_grids
+    import numpy as np
+
+    torch.manual_seed(2)
+    net = (build_discriminator(arch, 10) if kind == "discriminator" else build_explorer(arch)).eval()
+    path = save_checkpoint(tmp_path / f"{kind}.pt", net, _meta(kind, arch))
+    loaded, _, _ = load_checkpoint(path, kind=kind, arch=arch)
+    x = torch.from_numpy(synthetic_grids(4, np.random.default_rng(0), with_marker=kind == "explorer"))
+    with torch.no_grad():
+        expected, got = net(x), loaded(x)
+    for a, b in zip(expected if kind == "explorer" else (expected,), got if kind == "explorer" else (got,)):
+        assert torch.equal(a, b)
 
 
 @pytest.mark.parametrize(
