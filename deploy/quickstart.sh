@@ -12,8 +12,12 @@ tandem train --preset smoke --run "$RUN" --logdir "$LOGDIR" --duration "${DURATI
 tandem eval --explorer ppo --explorer-checkpoint "$LOGDIR/checkpoints/explorer.pt" \
   --discriminator cnn --discriminator-checkpoint "$LOGDIR/checkpoints/discriminator.pt" \
   --max-actions 300 --trials 50 --json "$LOGDIR/eval-smoke.json"
-if [ -f models/cpu2/explorer.pt ]; then
-  tandem eval --explorer ppo --explorer-checkpoint models/cpu2/explorer.pt \
-    --discriminator cnn --discriminator-checkpoint models/cpu2/discriminator.pt \
-    --noise 0.005 --trials 200 --json "$LOGDIR/eval-cpu2-model.json"
-fi
+# The committed model of the best 2-core preset (fast), else the older cpu2 one.
+for MODEL in fast cpu2; do
+  if [ -f "models/$MODEL/explorer.pt" ]; then
+    tandem eval --explorer ppo --explorer-checkpoint "models/$MODEL/explorer.pt" \
+      --discriminator cnn --discriminator-checkpoint "models/$MODEL/discriminator.pt" \
+      --noise 0.005 --trials 200 --json "$LOGDIR/eval-$MODEL-model.json"
+    break
+  fi
+done
