@@ -83,13 +83,12 @@ def test_explorer_output(arch, grids):
     assert (net.kind, net.arch) == ("explorer", arch)
 
 
-@pytest.mark.parametrize("arch", ARCHITECTURES)
-@pytest.mark.parametrize("kind", ["discriminator", "explorer"])
-def test_uint8_and_float_inputs_agree(arch, kind, grids):
-    if kind == "discriminator" and arch not in DISCRIMINATOR_ARCHITECTURES:
-        pytest.skip(f"{arch} is an explorer-only architecture")
-    if kind == "explorer" and arch not in EXPLORER_ARCHITECTURES:
-        pytest.skip(f"{arch} is a discriminator-only architecture")
+KIND_ARCH_PAIRS = [("discriminator", a) for a in DISCRIMINATOR_ARCHITECTURES] + [
+    ("explorer", a) for a in EXPLORER_ARCHITECTURES]
+
+
+@pytest.mark.parametrize("kind, arch", KIND_ARCH_PAIRS)
+def test_uint8_and_float_inputs_agree(kind, arch, grids):
     net = _net(kind, arch)
     x = torch.from_numpy(grids)
     with torch.no_grad():

@@ -47,6 +47,15 @@ def ready_metrics(session, keys) -> MetricsWatcher:
     return watcher
 
 
+def publish_grids(session, keys, batches: int, size: int) -> None:
+    """`batches` GridBatch messages of `size` grids each, from one test actor."""
+    source = GridSource()
+    grids = MessagePublisher(session, keys.grids, "test-actor")
+    for _ in range(batches):
+        grids.publish(source.batch(size))
+    grids.close()
+
+
 def assert_labels_match(reply: SampleReply) -> None:
     assert reply.status == "ok", reply.message
     assert reply.grids.shape == (len(reply.labels), 1, 60, 60)
@@ -234,12 +243,8 @@ def test_store_survives_a_restart(zenoh_router, zenoh_session, run_keys, tmp_pat
     buffer = start_buffer(zenoh_router, run_keys, tmp_path)
     try:
         with ready_metrics(zenoh_session, run_keys) as metrics:
-            source = GridSource()
-            grids = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
-            for _ in range(4):
-                grids.publish(source.batch(150))
+            publish_grids(zenoh_session, run_keys, batches=4, size=150)
             metrics.wait_for(lambda f: f["size"] == 600, timeout=10)
-            grids.close()
         buffer.stop()
         assert buffer.stop_seconds < 10
         assert (tmp_path / "buffer.npz").is_file() and (tmp_path / "buffer.json").is_file()
@@ -260,14 +265,10 @@ def test_periodic_snapshot_survives_a_kill(zenoh_router, zenoh_session, run_keys
     buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--set", "buffer.save_interval=0.5")
     try:
         with ready_metrics(zenoh_session, run_keys) as metrics:
-            source = GridSource()
-            grids = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
-            for _ in range(3):
-                grids.publish(source.batch(100))
+            publish_grids(zenoh_session, run_keys, batches=3, size=100)
             metrics.wait_for(lambda f: f["size"] == 300, timeout=10)
             saved = metrics.wait_for(lambda f: f["saves"]["count"] >= 2, timeout=10)
             assert saved["saves"]["errors"] == 0
-            grids.close()
         buffer.kill()  # SIGKILL: only a periodic snapshot can have written buffer.npz
         buffer.wait(5)
         assert (tmp_path / "buffer.npz").is_file()
