@@ -41,7 +41,7 @@ import torch
 from common.config import TandemConfig
 from common.discriminators import CNNDiscriminator
 from common.env import FingerVecEnv
-from common.grid import CELLS_PER_GRID, FREE, GRID_SIZE, strip_marker
+from common.grid import CELLS_PER_GRID, FREE, strip_marker
 from common.incremental import (
     INCREMENTAL_DISCRIMINATORS,
     INCREMENTAL_EXPLORERS,
@@ -142,7 +142,6 @@ class ActorCore:
         self._prediction = np.zeros(self.num_envs, dtype=np.int64)
         self._confidence = np.full(self.num_envs, 1.0 / self.num_classes)
         self._judge_stale = np.ones(self.num_envs, dtype=bool)
-        self._positions = np.zeros((self.num_envs, 2), dtype=np.int64)  # the fingers' cells now
         for index in range(self.num_envs):
             self._start_episode(index)
         self._reset_segment()
@@ -173,8 +172,6 @@ class ActorCore:
     # -- the loop --------------------------------------------------------------------------------
     def _start_episode(self, index: int) -> None:
         self.env.reset(index)
-        episode = self.env.episodes[index]
-        self._positions[index] = episode.row, episode.col
         self._judge_stale[index] = True
         # A reset rewrites the whole grid: incremental sums start again from it.
         if self.fast_explorer is not None and self.explorer_version != NO_WEIGHTS:
@@ -223,7 +220,7 @@ class ActorCore:
         confident = confidence > self.threshold
         if learning:
             if self.fast_explorer is not None:
-                moves, logprobs, values = self.fast_explorer.act(self._positions, self.rng)
+                moves, logprobs, values = self.fast_explorer.act(env.positions, self.rng)
             else:
                 moves, logprobs, values = self.policy.act(grids)
             t = self._seg_t
@@ -234,7 +231,6 @@ class ActorCore:
         else:
             moves = self.rng.integers(4, size=K)
         env.step(moves)
-        self._positions = positions = env.positions  # after the move; resets below patch theirs
         follow_discriminator = judging and self.fast_discriminator is not None
         follow_explorer = learning and self.fast_explorer is not None
         if follow_discriminator or follow_explorer:
@@ -251,7 +247,7 @@ class ActorCore:
         # Grids that revealed a new pixel, before any reset overwrites them.
         revealed = env.revealed.nonzero()[0]
         if len(revealed):
-            self._queue_grids(revealed, ended, positions)
+            self._queue_grids(revealed, ended)
         if ended.any():
             for index in np.flatnonzero(ended).tolist():
                 self._end_episode(index, bool(confident[index]), float(confidence[index]), int(prediction[index]))
@@ -274,12 +270,11 @@ class ActorCore:
         self.stats.episodes += 1
         self._start_episode(index)
 
-    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray, positions: np.ndarray) -> None:
+    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray) -> None:
         env = self.env
         grids = np.take(env.grids, rows, axis=0)  # a copy; np.take is the fast way to gather rows
         # The discriminator's view: the marker, at the finger's cell, reads free.
-        fingers = np.take(positions, rows, axis=0)
-        np.put(grids, np.arange(len(rows)) * CELLS_PER_GRID + fingers[:, 0] * GRID_SIZE + fingers[:, 1], FREE)
+        np.put(grids, np.arange(len(rows)) * CELLS_PER_GRID + np.take(env.finger_cells, rows), FREE)
         self._pending.append((
             grids,
             np.take(env.labels, rows).astype(np.int16),
@@ -306,7 +301,7 @@ class ActorCore:
 
     def _emit_segment(self) -> None:
         if self.fast_explorer is not None:
-            bootstrap_values = self.fast_explorer.forward(self._positions)[1].astype(np.float32)
+            bootstrap_values = self.fast_explorer.forward(self.env.positions)[1].astype(np.float32)
         else:
             bootstrap_values = self.policy.value(self.env.grids).astype(np.float32)
         rollout = Rollout(

@@ -22,9 +22,8 @@ The policies are the paper's (Sec. IV-C) and its authors':
 
 from __future__ import annotations
 
-from typing import Any, Mapping
-
 from abc import ABC, abstractmethod
+from typing import Any, Mapping
 
 import numpy as np
 import torch

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from common.actor_core import ActorCore, set_torch_threads
 from common.config import build_config
 from common import networks
