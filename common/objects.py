@@ -44,6 +44,11 @@ from common.config import default_cache_dir, default_reference_dir
 DEFAULT_HEIGHT = 0.05
 PYBULLET_MESH_MARGIN = 0.001  # gUrdfDefaultCollisionMargin in Bullet's URDF importer, metres
 REFERENCE_COUNT = 10
+# The authors' object frame. Their simulation (VHACD shapes), ICP templates and robot trials put
+# the origin of objects 0, 4, 5, 6 and 8 4-13 mm away from where `objects/meshes` has it; placed
+# at the same pose, those meshes lie about 1 cm from where the authors' objects lie, more than
+# the +-5 mm pose shift (../shared/reference/README.md). Results are comparable only in this frame.
+REFERENCE_MESHES = Path("objects") / "origin_shifted_meshes"
 
 # Acceptance thresholds for generated polygons, stated for the paper's 10 cm radius and scaled by
 # max_radius / 0.10 so that other radii keep the same proportions. The paper's own 10 polygons
@@ -500,7 +505,7 @@ def load_object_set(spec: str, reference_dir: Path | None = None) -> ObjectSet:
     text = spec.strip()
     if text == "reference":
         root = Path(reference_dir) if reference_dir is not None else default_reference_dir()
-        meshes = root / "objects" / "meshes"
+        meshes = root / REFERENCE_MESHES
         if not meshes.is_dir():
             raise ObjectSetError(
                 f"reference meshes not found at {meshes}; set objects.reference_dir or $TANDEM_REFERENCE"

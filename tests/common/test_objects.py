@@ -22,6 +22,7 @@ from common.objects import (
     convex_decomposition,
     finger_urdf_path,
     generate_polygons,
+    REFERENCE_MESHES,
     load_object_set,
     polygon_defects,
     render_object_set,
@@ -30,7 +31,7 @@ from common.objects import (
 
 REFERENCE = default_reference_dir()
 needs_reference = pytest.mark.skipif(
-    not (REFERENCE / "objects" / "meshes" / "0.obj").is_file(), reason="reference assets not present"
+    not (REFERENCE / REFERENCE_MESHES / "0.obj").is_file(), reason="reference assets not present"
 )
 
 
@@ -41,7 +42,7 @@ def signed_area(coords: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def reference_set() -> ObjectSet:
-    if not (REFERENCE / "objects" / "meshes" / "0.obj").is_file():
+    if not (REFERENCE / REFERENCE_MESHES / "0.obj").is_file():
         pytest.skip("reference assets not present")
     return load_object_set("reference")
 
@@ -65,12 +66,31 @@ def test_reference_set_has_ten_ccw_polygons_matching_the_meshes(reference_set: O
         assert len(polygon) == 8  # every one of the paper's polygons has 8 corners
         assert signed_area(polygon) > 0
         # Read independently of the loader: the mesh's volume over its height is the face area.
-        mesh = trimesh.load(REFERENCE / "objects" / "meshes" / f"{index}.obj", force="mesh")
+        mesh = trimesh.load(REFERENCE / REFERENCE_MESHES / f"{index}.obj", force="mesh")
         assert Polygon(polygon).area == pytest.approx(mesh.volume / 0.05, rel=1e-6)
         # The outline's corners are exactly the mesh's bottom corners.
         bottom = mesh.vertices[np.abs(mesh.vertices[:, 2]) < 1e-9][:, :2]
-        assert sorted(map(tuple, np.round(bottom, 8))) == sorted(map(tuple, np.round(polygon, 8)))
+        # (The shifted meshes were written with float rounding: compare to a nanometre.)
+        distance = np.linalg.norm(bottom[:, None, :] - polygon[None, :, :], axis=2)
+        assert distance.min(axis=1).max() < 1e-9 and distance.min(axis=0).max() < 1e-9
         assert np.linalg.norm(polygon, axis=1).max() <= 0.10
+
+
+# The authors' shift of each object's origin, in mm (../shared/reference/README.md); the other
+# five objects are identical in both frames.
+AUTHORS_ORIGIN_SHIFT_MM = {0: (8.18, -3.63), 4: (-3.38, 8.01), 5: (-9.00, 0.63), 6: (-9.22, -6.15), 8: (-6.92, 10.76)}
+
+
+def test_reference_set_is_in_the_authors_shifted_frame(reference_set: ObjectSet) -> None:
+    from common.objects import _read_reference_polygon
+
+    for index, polygon in enumerate(reference_set.polygons):
+        unshifted = _read_reference_polygon(REFERENCE / "objects" / "meshes" / f"{index}.obj", 0.05)
+        # The same corners, in the same order, moved by one translation.
+        offset = polygon - unshifted
+        assert np.allclose(offset, offset[0], atol=2e-6)  # the files hold micrometre rounding
+        expected = np.array(AUTHORS_ORIGIN_SHIFT_MM.get(index, (0.0, 0.0))) / 1000.0
+        assert np.allclose(offset[0], expected, atol=1e-5), (index, offset[0] * 1000)
 
 
 def test_reference_fingerprint_is_stable_and_short(reference_set: ObjectSet) -> None:
@@ -91,10 +111,10 @@ def test_reference_polygons_pass_the_generator_thresholds(reference_set: ObjectS
 def test_missing_reference_files_raise_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(ObjectSetError, match="reference meshes not found"):
         load_object_set("reference", reference_dir=tmp_path)
-    if not (REFERENCE / "objects" / "meshes").is_dir():
+    if not (REFERENCE / REFERENCE_MESHES).is_dir():
         pytest.skip("reference assets not present")
-    meshes = tmp_path / "objects" / "meshes"
-    shutil.copytree(REFERENCE / "objects" / "meshes", meshes)
+    meshes = tmp_path / REFERENCE_MESHES
+    shutil.copytree(REFERENCE / REFERENCE_MESHES, meshes)
     (meshes / "7.obj").unlink()
     with pytest.raises(ObjectSetError, match=r"7\.obj is missing"):
         load_object_set("reference", reference_dir=tmp_path)
