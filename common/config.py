@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -84,6 +85,16 @@ class EpisodeConfig:
 
 
 @dataclass
+class BayesConfig:
+    """The `bayes` discriminator (common/bayes.py): an exact posterior on a grid of poses."""
+
+    yaws: int = _f(72, "hypothesised yaws per object, the centres of equal arcs of world.yaw_range_deg")
+    shifts: int = _f(5, "hypothesised shifts per axis, the centres of equal bins of world.translate_range")
+    mismatch: float = _f(0.01, "model-mismatch floor: chance that the nearest hypothesis predicts a reading "
+                               "wrongly (the true pose lies between grid points); combined with the sensor noise")
+
+
+@dataclass
 class PPOConfig:
     """The explorer learner; defaults are the authors' hyperparameters."""
 
@@ -144,6 +155,21 @@ class TransportConfig:
     listen: str = _f("tcp/127.0.0.1:7447", "endpoint the router listens on (tcp/0.0.0.0:7447 for several hosts)")
     run: str = _f("default", "run name; every key expression starts with tandem/<run>/")
     max_message_bytes: int = _f(64 * 1024 * 1024, "larger messages are rejected")
+    # Zenoh's own security, all off by default (plain loopback on one machine); `tandem certs`
+    # makes development files for every field below. deploy/README.md says how to turn it on.
+    tls_ca: str = _f("", "TLS: CA certificate (PEM) that verifies the router's certificate (and, with "
+                         "tls_mutual, the clients'); endpoints must then be tls/HOST:PORT")
+    tls_certificate: str = _f("", "TLS: this machine's certificate (PEM): the router's listen certificate; "
+                                  "with tls_mutual also the client certificate of the services")
+    tls_private_key: str = _f("", "TLS: private key (PEM) of tls_certificate")
+    tls_mutual: bool = _f(False, "TLS: the router also demands a client certificate signed by tls_ca (mTLS)")
+    users_file: str = _f("", "router: zenoh user/password dictionary, one user:password a line; when set, "
+                             "every client must log in")
+    credentials_file: str = _f("", "services: user:password lines; each service logs in as the user named "
+                                   "after its role (actor, buffer, learner-explorer, learner-discriminator, evaluator, "
+                                   "observer), or as the file's only user")
+    access_control: bool = _f(False, "router: enforce tandem's access rules by user name (needs users_file): "
+                                     "only learners publish or serve weights, actors publish data and metrics")
 
 
 @dataclass
@@ -169,12 +195,28 @@ class EvalConfig:
 
 
 @dataclass
+class EvaluatorConfig:
+    """`tandem evaluator`: greedy trials of the newest weights during training, as metrics."""
+
+    enabled: bool = _f(True, "`tandem train` starts one evaluator")
+    interval: float = _f(120.0, "seconds from the start of one evaluation to the next (later when one takes "
+                                "longer; skipped while neither weight version changed)")
+    trials: int = _f(100, "paired trials per evaluation (greedy ppo explorer + cnn discriminator, as tandem eval)")
+    seed: int = _f(0, "trial seed, the same every time so that versions compare (0: the first trials of "
+                      "`tandem eval --seed 0`)")
+    envs: int = _f(16, "environments stepped together in the evaluator's one process")
+    nice: int = _f(10, "added to the evaluator's OS niceness, so that actors and learners come first")
+    metrics_interval: float = _f(5.0, "seconds between the evaluator's metrics messages")
+
+
+@dataclass
 class TandemConfig:
     seed: int = _f(0, "base seed of the run")
     world: WorldConfig = field(default_factory=WorldConfig)
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    bayes: BayesConfig = field(default_factory=BayesConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     discriminator: DiscriminatorTrainConfig = field(default_factory=DiscriminatorTrainConfig)
     buffer: BufferConfig = field(default_factory=BufferConfig)
@@ -183,6 +225,7 @@ class TandemConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
 
 
 class ConfigError(ValueError):
@@ -319,6 +362,9 @@ def build_config(
         try:
             with open(toml_path, "rb") as handle:
                 data = tomllib.load(handle)
+        except UnicodeDecodeError as error:
+            raise ConfigError(f"cannot read config {toml_path}: it is not UTF-8 text "
+                              f"(byte {error.start}: {error.reason})") from None
         except (OSError, tomllib.TOMLDecodeError) as error:
             raise ConfigError(f"cannot read config {toml_path}: {error}") from error
         data.pop("preset", None)
@@ -332,6 +378,212 @@ def build_config(
         for part in reversed(parts[:-1]):
             nested = {part: nested}
         _apply(config, nested, "")
+    validate(config)
+    return config
+
+
+# --------------------------------------------------------------------------------------------
+# Validation: one pass over the whole config, before any service starts.
+
+GRID_WIRE_BYTES = 60 * 60 + 2  # one grid and its int16 label on the wire, uncompressed
+MESSAGE_BYTES_RANGE = (1 << 20, 256 << 20)  # at least a batch; at most the zenoh receive limit
+_ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_KEY_FORBIDDEN = set("/*$?#@ \t\r\n")
+_ARCH_NAMES: dict[str, tuple[str, ...]] | None = None
+
+
+def _architecture_names() -> dict[str, tuple[str, ...]]:
+    """{'explorer': names, 'discriminator': names} from common/networks.py, read without importing
+    torch (config is loaded by the launcher and the router, which never need it)."""
+    global _ARCH_NAMES
+    if _ARCH_NAMES is None:
+        import ast
+
+        values: dict[str, Any] = {}
+        try:
+            tree = ast.parse((Path(__file__).with_name("networks.py")).read_text(encoding="utf-8"))
+            for node in tree.body:
+                target = node.target if isinstance(node, ast.AnnAssign) else (
+                    node.targets[0] if isinstance(node, ast.Assign) and len(node.targets) == 1 else None)
+                if not isinstance(target, ast.Name) or node.value is None:
+                    continue
+                if target.id in ("ARCHITECTURES", "EXPLORER_ONLY", "DISCRIMINATOR_ONLY"):
+                    value = node.value
+                    if isinstance(value, ast.Call) and value.args:  # frozenset({...})
+                        value = value.args[0]
+                    values[target.id] = ast.literal_eval(value)
+        except (OSError, SyntaxError, ValueError):
+            values = {}
+        if set(values) != {"ARCHITECTURES", "EXPLORER_ONLY", "DISCRIMINATOR_ONLY"}:
+            from common import networks  # the slow way, when the module is not plain literals
+
+            values = {"ARCHITECTURES": networks.ARCHITECTURES, "EXPLORER_ONLY": networks.EXPLORER_ONLY,
+                      "DISCRIMINATOR_ONLY": networks.DISCRIMINATOR_ONLY}
+        names = tuple(values["ARCHITECTURES"])
+        _ARCH_NAMES = {
+            "explorer": tuple(a for a in names if a not in set(values["DISCRIMINATOR_ONLY"])),
+            "discriminator": tuple(a for a in names if a not in set(values["EXPLORER_ONLY"])),
+        }
+    return _ARCH_NAMES
+
+
+def _check_endpoint(value: Any) -> str | None:
+    if not isinstance(value, str) or "/" not in value:
+        return "must look like PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"
+    protocol, address = value.split("/", 1)
+    if protocol not in _ENDPOINT_PROTOCOLS:
+        return f"unknown protocol {protocol!r}; known: {', '.join(_ENDPOINT_PROTOCOLS)}"
+    if not address.strip():
+        return "has no address after the protocol"
+    return None
+
+
+def _check_object_set(spec: Any) -> str | None:
+    if spec == "reference":
+        return None
+    parts = spec.split(":") if isinstance(spec, str) else []
+    if len(parts) != 3 or parts[0] != "generated":
+        return "must be 'reference' or 'generated:SEED:N'"
+    if not parts[1].isdigit():
+        return "SEED in 'generated:SEED:N' must be a non-negative integer"
+    if not parts[2].isdigit() or int(parts[2]) < 2:
+        return "N in 'generated:SEED:N' must be an integer of at least 2"
+    return None
+
+
+def _check_device(spec: Any) -> str | None:
+    if not isinstance(spec, str):
+        return "must be a string"
+    spec = spec.strip().lower()
+    if spec in ("auto", "cpu", "cuda") or (spec.startswith("cuda:") and spec[5:].isdigit()):
+        return None
+    return "must be 'auto', 'cpu', 'cuda' or 'cuda:N'"
+
+
+def validate(config: TandemConfig) -> TandemConfig:
+    """Check every value's range, the architecture and object-set names, the schedule mode, the
+    endpoints and that the messages a config implies fit its message limit. Raises one
+    `ConfigError` with a line per bad value ("section.field = value: what is wrong")."""
+    problems: list[str] = []
+
+    def bad(name: str, value: Any, why: str) -> None:
+        problems.append(f"{name} = {value!r}: {why}")
+
+    def value_of(name: str) -> Any:
+        obj: Any = config
+        for part in name.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+    def number(name: str, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+               hi_open: bool = False) -> None:
+        value = value_of(name)
+        if isinstance(value, float) and not math.isfinite(value):
+            return None  # reported once, by the finiteness check below
+        if lo is not None and (value <= lo if lo_open else value < lo):
+            return bad(name, value, f"must be {'above' if lo_open else 'at least'} {lo}"
+                       + (f" and {'below' if hi_open else 'at most'} {hi}" if hi is not None else ""))
+        if hi is not None and (value >= hi if hi_open else value > hi):
+            return bad(name, value, f"must be {'below' if hi_open else 'at most'} {hi}"
+                       + (f" and {'above' if lo_open else 'at least'} {lo}" if lo is not None else ""))
+
+    # every float must be finite, whatever its range
+    for dotted, _, _ in field_help():
+        value = value_of(dotted)
+        items = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in items):
+            bad(dotted, value, "must be finite")
+
+    number("seed", 0)
+    number("world.workspace", 0, lo_open=True)
+    number("world.step", 0, lo_open=True)
+    number("world.finger_height", 0, lo_open=True)
+    number("world.object_height", 0, lo_open=True)
+    number("world.translate_range", 0)
+    number("world.sensor_noise", 0, 1)
+    number("world.max_actions", 1)
+    lo, hi = config.world.yaw_range_deg
+    if lo > hi:
+        bad("world.yaw_range_deg", config.world.yaw_range_deg, "the first angle must not exceed the second")
+    if config.world.step >= config.world.workspace > 0:
+        bad("world.step", config.world.step, "must be smaller than world.workspace")
+    why = _check_object_set(config.objects.set)
+    if why:
+        bad("objects.set", config.objects.set, why)
+    archs = _architecture_names()
+    for kind in ("explorer", "discriminator"):
+        name = f"network.{kind}_arch"
+        if value_of(name) not in archs[kind]:
+            bad(name, value_of(name), f"unknown {kind} architecture; known: {', '.join(archs[kind])}")
+    why = _check_device(config.network.device)
+    if why:
+        bad("network.device", config.network.device, why)
+    number("episode.confidence_threshold", 0, 1, lo_open=True)
+    for name in ("ppo.num_envs", "ppo.steps_per_env", "ppo.num_minibatches", "ppo.update_epochs", "ppo.total_steps"):
+        number(name, 1)
+    if config.ppo.num_minibatches > config.ppo.num_envs * config.ppo.steps_per_env >= 1:
+        bad("ppo.num_minibatches", config.ppo.num_minibatches,
+            f"more minibatches than the {config.ppo.num_envs * config.ppo.steps_per_env} samples of a batch")
+    number("ppo.gamma", 0, 1)
+    number("ppo.gae_lambda", 0, 1)
+    for name in ("ppo.clip_coef", "ppo.max_grad_norm", "ppo.learning_rate"):
+        number(name, 0, lo_open=True)
+    for name in ("ppo.ent_coef", "ppo.vf_coef"):
+        number(name, 0)
+    number("discriminator.learning_rate", 0, lo_open=True)
+    number("discriminator.batch_size", 1, 1 << 16)
+    number("discriminator.epochs_per_iteration", 1)
+    number("discriminator.test_fraction", 0, 1, hi_open=True)
+    number("buffer.capacity", 1)
+    number("buffer.min_size_to_sample", 0)
+    if config.buffer.min_size_to_sample > config.buffer.capacity >= 1:
+        bad("buffer.min_size_to_sample", config.buffer.min_size_to_sample,
+            f"exceeds buffer.capacity ({config.buffer.capacity}): sampling would never start")
+    number("buffer.samples_per_insert", 0, lo_open=True)
+    number("buffer.samples_per_insert_tolerance", 0)
+    number("buffer.max_policy_lag", 0)
+    number("buffer.segment_queue", 1)
+    number("buffer.save_interval", 0)
+    for name in ("actor.num_envs", "actor.publish_grids_every", "actor.segment_length"):
+        number(name, 1)
+    for name in ("actor.metrics_interval", "actor.weights_poll"):
+        number(name, 0, lo_open=True)
+    for name in ("transport.router", "transport.listen"):
+        why = _check_endpoint(value_of(name))
+        if why:
+            bad(name, value_of(name), why)
+    run = config.transport.run
+    if not isinstance(run, str) or not run or len(run) > 128 or set(run) & _KEY_FORBIDDEN:
+        bad("transport.run", run, "must be 1-128 characters with none of / * $ ? # @ or whitespace")
+    lo_bytes, hi_bytes = MESSAGE_BYTES_RANGE
+    limit = config.transport.max_message_bytes
+    number("transport.max_message_bytes", lo_bytes, hi_bytes)
+    if lo_bytes <= limit <= hi_bytes:
+        # What the config makes services send must fit the limit it gives them.
+        sizes = {
+            "actor.segment_length x actor.num_envs (one PPO segment)":
+                config.actor.segment_length * config.actor.num_envs * (GRID_WIRE_BYTES + 14),
+            "actor.publish_grids_every (one grid batch)": config.actor.publish_grids_every * (GRID_WIRE_BYTES + 13),
+            "discriminator.batch_size (one sample reply)": config.discriminator.batch_size * GRID_WIRE_BYTES + 4096,
+        }
+        for what, size in sizes.items():
+            if size > limit:
+                bad("transport.max_message_bytes", limit, f"{what} needs {size} bytes")
+    if config.schedule.mode not in ("async", "alternating"):
+        bad("schedule.mode", config.schedule.mode, "must be 'async' or 'alternating'")
+    number("schedule.explorer_steps_per_iteration", 1)
+    number("schedule.initial_random_grids", 0)
+    if not str(config.learner.checkpoint_dir).strip():
+        bad("learner.checkpoint_dir", config.learner.checkpoint_dir, "must name a directory")
+    number("learner.checkpoint_interval", 0, lo_open=True)
+    number("learner.publish_interval", 0, lo_open=True)
+    number("eval.trials", 1)
+    number("eval.seed", 0)
+    number("eval.workers", 0)
+    number("eval.sample_pictures", 0)
+    if problems:
+        raise ConfigError("invalid config:\n  " + "\n  ".join(problems) if len(problems) > 1
+                          else f"invalid config: {problems[0]}")
     return config
 
 

@@ -41,6 +41,15 @@ WEIGHT_KINDS = ("explorer", "discriminator")
 SPLITS = ("train", "holdout")
 REPLY_STATUSES = ("ok", "not_ready", "empty", "error")
 
+# Sane bounds of a PPO segment's numbers: the paper's reward is 0 or 1, so a value (a discounted
+# return) stays within REWARD_BOUND / (1 - gamma); a sampled move of log-probability below
+# LOGPROB_MIN (a chance of e**-100) is never drawn. Anything outside is corrupt or hostile: one
+# reward of 3e38 turned a learner's weights to NaN.
+REWARD_BOUND = 100.0
+VALUE_BOUND = 1e4
+LOGPROB_MIN = -100.0
+MAX_VERSION = 2**53  # weight versions and sequence numbers stay exact in JSON and float64
+
 _COMPRESS_MIN_BYTES = 2048  # below this zstd costs more than it saves
 _COMPRESS_LEVEL = 1  # 3-4 ms per 0.9 MB of grids at level 1; higher levels gain ~1%
 _FORBIDDEN_KEY_CHARS = set("/*$?#@ \t\r\n")
@@ -183,7 +192,7 @@ def _parse_header(attachment: Any, schema: str) -> dict[str, Any]:
     version = header.get("v")
     if "v" not in header:
         raise WireError(f"{schema}: header has no schema version 'v'")
-    if version != SCHEMA_VERSION or isinstance(version, bool):
+    if type(version) is not int or version != SCHEMA_VERSION:  # 1.0 and true are not 1
         raise WireError(f"{schema}: schema version {version!r} is not ours ({SCHEMA_VERSION})")
     return header
 
@@ -244,7 +253,7 @@ def _common_header(schema: str, sender: str, seq: int) -> dict[str, Any]:
 def _common_fields(header: dict[str, Any], schema: str) -> dict[str, Any]:
     return {
         "sender": _get_str(header, "sender", schema, max_len=MAX_ID_LENGTH),
-        "seq": _get_int(header, "seq", schema, lo=0),
+        "seq": _get_int(header, "seq", schema, lo=0, hi=MAX_VERSION),
     }
 
 
@@ -534,8 +543,8 @@ def _grid_fields_decode(header: dict[str, Any], s: str) -> dict[str, Any]:
     return {
         "num_classes": _get_int(header, "num_classes", s, lo=1, hi=32767),
         "object_set": _get_str(header, "object_set", s, max_len=1024),
-        "explorer_version": _get_int(header, "explorer_version", s, lo=0),
-        "discriminator_version": _get_int(header, "discriminator_version", s, lo=0),
+        "explorer_version": _get_int(header, "explorer_version", s, lo=0, hi=MAX_VERSION),
+        "discriminator_version": _get_int(header, "discriminator_version", s, lo=0, hi=MAX_VERSION),
     }
 
 
@@ -632,8 +641,8 @@ class Segment(_Message):
     @staticmethod
     def _decode_meta(header: dict[str, Any], s: str) -> dict[str, Any]:
         meta = _common_fields(header, s)
-        meta["explorer_version"] = _get_int(header, "explorer_version", s, lo=0)
-        meta["discriminator_version"] = _get_int(header, "discriminator_version", s, lo=0)
+        meta["explorer_version"] = _get_int(header, "explorer_version", s, lo=0, hi=MAX_VERSION)
+        meta["discriminator_version"] = _get_int(header, "discriminator_version", s, lo=0, hi=MAX_VERSION)
         return meta
 
     @classmethod
@@ -663,8 +672,12 @@ def _validate_segment(a: dict[str, np.ndarray], s: str) -> None:
         raise WireError(f"{s}: actions must be in [0, {NUM_MOVES}); found [{actions.min()}, {actions.max()}]")
     for name in ("logprobs", "values", "rewards", "bootstrap_values"):
         _check_finite(a[name], name, s)
-    if a["logprobs"].max() > 1e-4:
-        raise WireError(f"{s}: logprobs must be <= 0; found {a['logprobs'].max()}")
+    if a["logprobs"].max() > 1e-4 or a["logprobs"].min() < LOGPROB_MIN:
+        raise WireError(f"{s}: logprobs must be in [{LOGPROB_MIN}, 0]; found [{a['logprobs'].min()}, {a['logprobs'].max()}]")
+    for name, bound in (("rewards", REWARD_BOUND), ("values", VALUE_BOUND), ("bootstrap_values", VALUE_BOUND)):
+        worst = float(np.abs(a[name]).max())
+        if worst > bound:
+            raise WireError(f"{s}: |{name}| must be at most {bound:g}; found {worst:g}")
 
 
 @dataclass(kw_only=True, eq=True)
@@ -722,7 +735,7 @@ class WeightsNotice(_Message):
             raise WireError(f"{schema}: kind must be one of {WEIGHT_KINDS}, got {kind!r}")
         fields.update(
             kind=kind,
-            version=_get_int(header, "version", schema, lo=0),
+            version=_get_int(header, "version", schema, lo=0, hi=MAX_VERSION),
             arch=_get_str(header, "arch", schema, max_len=256),
             object_set=_get_str(header, "object_set", schema, max_len=1024),
             num_classes=_get_int(header, "num_classes", schema, lo=0),

@@ -24,7 +24,7 @@ import threading
 import time
 from typing import Any
 
-from common.config import TandemConfig, build_config
+from common.config import ConfigError, TandemConfig, build_config
 from common.transport import MetricsPublisher, declare_alive, open_client
 from common.wire import Keys
 
@@ -120,7 +120,7 @@ class Service:
         self.install_signal_handlers()
         log.info("%s %s connecting to %s (run %r)", self.name, self.id, self.config.transport.router,
                  self.config.transport.run)
-        with open_client(self.config.transport, wait=30.0) as session:
+        with open_client(self.config.transport, role=self.name, wait=30.0) as session:
             self.session = session
             token = declare_alive(session, self.keys, self.name, self.id)
             self._metrics = MetricsPublisher(session, self.keys, self.name, self.id)
@@ -154,6 +154,10 @@ class Service:
 
 def run_service(service_class, args: argparse.Namespace) -> int:
     configure_logging(args.log_level)
-    config = config_from_args(args)
+    try:
+        config = config_from_args(args)
+    except ConfigError as error:
+        log.error("cannot start: %s", error)
+        return 2
     service = service_class(config, args.id)
     return service.main()

@@ -456,10 +456,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     configure_logging(args.log_level)
-    config = config_from_args(args)
     try:
+        config = config_from_args(args)
         service = BufferService(config, args.id, persist=not args.no_persist, metrics_interval=args.metrics_interval)
-    except ValueError as error:  # a bad object set or schedule mode
+    except ValueError as error:  # a bad config, object set or schedule mode
         log.error("cannot start: %s", error)
         return 2
     return service.main()

@@ -560,7 +560,11 @@ def run(args: argparse.Namespace) -> int:
     from common.checkpoint import CheckpointError
 
     configure_logging(args.log_level)
-    config = config_from_args(args)
+    try:
+        config = config_from_args(args)
+    except ValueError as error:  # a ConfigError: named, one line per bad value
+        log.error("cannot start: %s", error)
+        return 2
     if args.torch_threads > 0:
         import torch
 

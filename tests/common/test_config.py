@@ -65,3 +65,84 @@ def test_retired_fields_in_old_files_are_ignored_with_a_warning(tmp_path, caplog
         config = build_config(toml_path=old)
     assert config.discriminator.batch_size == 32
     assert "holdout_capacity" in caplog.text and "test_fraction" in caplog.text
+
+
+# Issue 10, finding 7: bad configuration was caught late (after the router started), crashed
+# with tracebacks, or was accepted silently. One validation pass in build_config now names it.
+BAD_VALUES = {
+    "buffer.capacity=-1": "buffer.capacity = -1: must be at least 1",
+    "actor.num_envs=0": "actor.num_envs = 0: must be at least 1",
+    "discriminator.batch_size=0": "discriminator.batch_size = 0: must be at least 1",
+    "network.explorer_arch=bogus": "network.explorer_arch = 'bogus': unknown explorer architecture",
+    "network.discriminator_arch=window": "network.discriminator_arch = 'window': unknown discriminator",
+    "transport.max_message_bytes=10": "transport.max_message_bytes = 10: must be at least 1048576",
+    "learner.publish_interval=-1": "learner.publish_interval = -1.0: must be above 0",
+    "ppo.gamma=nan": "ppo.gamma = nan: must be finite",
+    "objects.set=generated:1:1": "objects.set = 'generated:1:1': N in 'generated:SEED:N'",
+    "schedule.mode=sometimes": "schedule.mode = 'sometimes': must be 'async' or 'alternating'",
+    "transport.router=localhost": "transport.router = 'localhost': must look like PROTOCOL/ADDRESS",
+    "buffer.min_size_to_sample=60000": "exceeds buffer.capacity (50000)",
+    "episode.confidence_threshold=0": "episode.confidence_threshold = 0.0: must be above 0",
+}
+
+
+@pytest.mark.parametrize("override", sorted(BAD_VALUES))
+def test_bad_values_are_caught_with_a_one_line_error(override):
+    with pytest.raises(ConfigError) as caught:
+        build_config("smoke", overrides=[override])
+    message = str(caught.value)
+    assert BAD_VALUES[override] in message
+    assert message.count("\n") == 0, message
+
+
+def test_every_bad_value_gets_its_own_line():
+    with pytest.raises(ConfigError) as caught:
+        build_config("smoke", overrides=["buffer.capacity=-1", "actor.num_envs=0", "learner.publish_interval=-1"])
+    lines = str(caught.value).splitlines()
+    assert lines[0] == "invalid config:" and len(lines) == 4
+
+
+def test_messages_the_config_implies_must_fit_its_limit():
+    with pytest.raises(ConfigError, match="one PPO segment"):
+        build_config("fast", overrides=["transport.max_message_bytes=4000000"])
+
+
+def test_toml_that_is_not_utf8_is_a_config_error(tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes("[actor]\n# r\u00e9glages\nnum_envs = 3\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        build_config(toml_path=path)
+
+
+def test_architecture_names_read_without_torch_match_the_networks():
+    from common.config import _architecture_names
+
+    names = _architecture_names()
+    assert names["explorer"] == EXPLORER_ARCHITECTURES
+    assert names["discriminator"] == DISCRIMINATOR_ARCHITECTURES
+
+
+def test_bad_config_stops_train_before_the_router_and_services_without_a_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    logdir = tmp_path / "run"
+    train = subprocess.run(
+        [sys.executable, "-m", "common.cli", "train", "--preset", "smoke", "--logdir", str(logdir),
+         "--set", "buffer.capacity=-1"],
+        cwd=root, capture_output=True, text=True, timeout=60,
+    )
+    assert train.returncode == 2, train.stderr
+    assert "buffer.capacity = -1: must be at least 1" in train.stderr
+    assert "Traceback" not in train.stderr
+    assert not (logdir / "logs" / "router.log").exists()  # nothing was started
+    for service in ("buffer", "actor", "learner-explorer", "learner-discriminator"):
+        run = subprocess.run(
+            [sys.executable, "-m", "common.cli", service, "--preset", "smoke", "--connect", "tcp/127.0.0.1:1",
+             "--set", "actor.num_envs=0"],
+            cwd=root, capture_output=True, text=True, timeout=60,
+        )
+        assert run.returncode == 2, (service, run.stderr)
+        assert "actor.num_envs = 0: must be at least 1" in run.stderr, (service, run.stderr)
+        assert "Traceback" not in run.stderr, (service, run.stderr)

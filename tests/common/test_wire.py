@@ -231,6 +231,51 @@ def test_wrong_schema_and_version():
         GridBatch.decode(payload, _tamper(attachment, v="1"))
 
 
+def test_schema_version_must_be_the_integer_itself():
+    """Issue 10, finding 7: a header with "v": 1.0 (or true) was accepted as version 1."""
+    payload, attachment = make_grid_batch(4).encode()
+    for version in (1.0, True):
+        with pytest.raises(WireError, match="not ours"):
+            GridBatch.decode(payload, _tamper(attachment, v=version))
+    assert len(GridBatch.decode(payload, _tamper(attachment, v=1))) == 4
+
+
+def test_segment_numbers_outside_sane_bounds_are_refused():
+    """Issue 10, finding 2: a segment with rewards of 3e38 passed validation and turned the
+    explorer's weights to NaN. Finite but absurd rewards, values and log-probabilities are
+    refused on both sides of the wire."""
+    segment = make_segment()
+    payload, attachment = segment.encode()
+    raw = bytearray(zstandard.ZstdDecompressor().decompress(payload))
+    rewards_at = segment.obs.nbytes + segment.actions.nbytes + segment.logprobs.nbytes + segment.values.nbytes
+    raw[rewards_at : rewards_at + 4] = np.float32(3e38).tobytes()
+    with pytest.raises(WireError, match=r"\|rewards\| must be at most 100"):
+        Segment.decode(bytes(raw), _tamper(attachment, codec="raw"))
+    cases = {
+        "rewards": (np.float32(3e38), r"\|rewards\| must be at most"),
+        "values": (np.float32(-1e6), r"\|values\| must be at most"),
+        "logprobs": (np.float32(-1e4), r"logprobs must be in \[-100"),
+    }
+    for name, (value, match) in cases.items():
+        array = getattr(segment, name).copy()
+        array[2, 3] = value
+        with pytest.raises(WireError, match=match):
+            segment.replace(**{name: array}).encode()
+    boot = segment.bootstrap_values.copy()
+    boot[0] = 5e4
+    with pytest.raises(WireError, match=r"\|bootstrap_values\| must be at most"):
+        segment.replace(bootstrap_values=boot).encode()
+    # the paper's rewards (0 or 1) and ordinary values and log-probabilities pass
+    ok = segment.replace(rewards=np.ones((8, 4), np.float32), logprobs=np.full((8, 4), -30.0, np.float32))
+    assert Segment.decode(*ok.encode()).rewards.max() == 1.0
+
+
+def test_versions_beyond_the_exact_range_are_refused():
+    payload, attachment = make_grid_batch(4).encode()
+    with pytest.raises(WireError, match="explorer_version.*above"):
+        GridBatch.decode(payload, _tamper(attachment, explorer_version=10**30))
+
+
 @pytest.mark.parametrize("field", ["sender", "seq", "num_classes", "object_set", "explorer_version", "codec", "raw_nbytes", "arrays"])
 def test_missing_header_fields(field):
     payload, attachment = make_grid_batch(4).encode()
@@ -351,7 +396,7 @@ def test_segment_bad_values():
         segment.replace(values=values).encode()
     with pytest.raises(WireError, match="actions must be in"):
         segment.replace(actions=np.full((8, 4), 4, np.int8)).encode()
-    with pytest.raises(WireError, match="logprobs must be <= 0"):
+    with pytest.raises(WireError, match=r"logprobs must be in \[-100.0, 0\]"):
         segment.replace(logprobs=np.ones((8, 4), np.float32)).encode()
     obs = segment.obs.copy()
     obs[0, 0, 0, 0, 0] = 1
