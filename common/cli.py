@@ -25,6 +25,7 @@ SERVICES = {
     ),
     "metrics": ("services.metrics.main", "live table of every service's metrics"),
     "record": ("services.metrics.record", "write the metrics stream to TensorBoard event files"),
+    "evaluator": ("services.evaluator.main", "greedy trials of the newest weights, every so often, as metrics"),
     "train": ("deploy.launch", "start router, buffer, both learners and N actors on this machine"),
 }
 

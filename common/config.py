@@ -581,6 +581,12 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("eval.seed", 0)
     number("eval.workers", 0)
     number("eval.sample_pictures", 0)
+    number("evaluator.interval", 0)
+    number("evaluator.trials", 1)
+    number("evaluator.seed", 0)
+    number("evaluator.envs", 1)
+    number("evaluator.nice", 0, 19)
+    number("evaluator.metrics_interval", 0, lo_open=True)
     if problems:
         raise ConfigError("invalid config:\n  " + "\n  ".join(problems) if len(problems) > 1
                           else f"invalid config: {problems[0]}")

@@ -67,8 +67,11 @@ def trial_seed(seed: int, trial: int) -> int:
     return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
 
 
-def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> list[TrialRecord]:
-    """Run some trials in this process with a vectorised env; returns their records."""
+def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=None) -> list[TrialRecord]:
+    """Run some trials in this process with a vectorised env; returns their records.
+
+    `stop` (a threading.Event, optional) ends the loop early: the trials finished by then are returned.
+    """
     import torch
 
     torch.set_num_threads(1)
@@ -109,7 +112,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int]) -> li
     # The discriminator's judgement of a slot is reused until its view changes (a pixel does),
     # exactly as the actor does: most moves cross known free cells.
     probs_cache = np.zeros((num_envs, env.object_set.num_classes))
-    while True:
+    while stop is None or not stop.is_set():
         active = np.array([s for s in range(num_envs) if slot_trial[s] >= 0], dtype=np.int64)
         if len(active) == 0:
             break
@@ -164,8 +167,11 @@ def summarize(records: list[TrialRecord]) -> dict:
     }
 
 
-def evaluate(spec: EvalSpec, progress=None) -> dict:
-    """Run `spec.trials` paired trials on all cores and return the summary with every record."""
+def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
+    """Run `spec.trials` paired trials on all cores and return the summary with every record.
+
+    `stop` (a threading.Event) ends a one-worker evaluation early, with the trials finished by then.
+    """
     if spec.trials < 1:
         raise ValueError("trials must be at least 1")
     workers = spec.workers or os.cpu_count() or 1
@@ -177,7 +183,7 @@ def evaluate(spec: EvalSpec, progress=None) -> dict:
     started = time.monotonic()
     records: list[TrialRecord] = []
     if workers == 1:
-        records = _run_chunk(spec, chunks[0], keep)
+        records = _run_chunk(spec, chunks[0], keep, stop)
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
             futures = [pool.submit(_run_chunk, spec, chunk, keep) for chunk in chunks]

@@ -1,0 +1,145 @@
+"""The evaluator service against a real router: it evaluates the newest weights as `tandem eval`
+would, publishes the results as metrics, survives bad weights and stops cleanly.
+
+The evaluator runs as a real process (`tandem evaluator`, smoke preset); the test stands in for
+the learners with real `WeightsServer`s and reads the evaluator's metrics with a subscriber.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import psutil
+import torch
+
+from common.checkpoint import CheckpointMeta, save_checkpoint, state_dict_to_bytes
+from common.evaluation import EvalSpec, evaluate
+from common.networks import build_discriminator, build_explorer
+from common.objects import load_object_set
+from common.transport import MessagePublisher, WeightsServer
+from common.config import build_config
+from tests.services.helpers import MetricsWatcher, ServiceProcess
+from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
+
+NUM_CLASSES = 10  # the reference object set
+TRIALS = 6
+
+
+def networks(seed: int):
+    torch.manual_seed(seed)
+    return build_explorer("tiny"), build_discriminator("tiny", NUM_CLASSES)
+
+
+def publish(server: WeightsServer, module, version: int, arch: str = "tiny") -> None:
+    server.publish(state_dict_to_bytes(module), version=version, arch=arch, object_set="reference",
+                   num_classes=NUM_CLASSES)
+
+
+def start_evaluator(endpoint: str, run: str, *extra: str) -> ServiceProcess:
+    return ServiceProcess("evaluator", endpoint, run, "--id", "e1",
+                          "--set", f"evaluator.trials={TRIALS}", "--set", "evaluator.interval=0",
+                          "--set", "evaluator.envs=3", "--set", "evaluator.metrics_interval=0.25", *extra)
+
+
+def eval_here(tmp_path, explorer, discriminator) -> dict:
+    """What `tandem eval` reports for these networks with the evaluator's settings (smoke world)."""
+    object_set = load_object_set("reference")
+    paths = {}
+    for kind, module in (("explorer", explorer), ("discriminator", discriminator)):
+        meta = CheckpointMeta(kind=kind, arch="tiny", object_set="reference",
+                              object_fingerprint=object_set.fingerprint(), num_classes=NUM_CLASSES, version=1, steps=0)
+        paths[kind] = str(save_checkpoint(tmp_path / f"{kind}.pt", module, meta))
+    config = build_config("smoke")
+    spec = EvalSpec(explorer="ppo", discriminator="cnn", objects="reference", noise=config.world.sensor_noise,
+                    trials=TRIALS, seed=config.evaluator.seed, explorer_checkpoint=paths["explorer"],
+                    discriminator_checkpoint=paths["discriminator"],
+                    threshold=config.episode.confidence_threshold, max_actions=config.world.max_actions,
+                    workers=1, envs_per_worker=3, sample_pictures=0, device="cpu")
+    return evaluate(spec)
+
+
+def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_router, zenoh_session, run_keys):
+    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
+    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+    started = time.time() - 600.0  # the run began ten minutes ago
+    evaluator = None
+    try:
+        evaluator = start_evaluator(zenoh_router.endpoint, run_keys.run, "--started", repr(started))
+        fields = watcher.wait_for(lambda f: f["state"] == "waiting for weights", 30)
+        assert fields["evaluations"] == 0 and "greedy_success" not in fields
+        # Its priority is lowered by evaluator.nice (capped at 19, the lowest).
+        assert psutil.Process(evaluator.pid).nice() == min(19, os.nice(0) + build_config("smoke").evaluator.nice)
+
+        explorer, discriminator = networks(1)
+        publish(explorer_server, explorer, 1)
+        publish(discriminator_server, discriminator, 1)
+        fields = watcher.wait_for(lambda f: f["evaluations"] >= 1, 120)
+        expected = eval_here(tmp_path / "v1", explorer, discriminator)
+        assert fields["explorer_version"] == 1 and fields["discriminator_version"] == 1
+        assert fields["greedy_success"] == round(expected["success_rate"], 4)
+        assert fields["greedy_actions"] == round(expected["actions_mean"], 2)
+        assert fields["greedy_explored"] == round(expected["explored_mean"], 2)
+        assert fields["trials"] == TRIALS and fields["seed"] == 0
+        assert fields["elapsed_s"] >= 600.0
+        assert fields["weights_rejected"] == {"explorer": 0, "discriminator": 0}
+
+        # A newer explorer: evaluated with the same discriminator.
+        explorer2, _ = networks(2)
+        publish(explorer_server, explorer2, 2)
+        fields = watcher.wait_for(lambda f: f["evaluations"] >= 2, 120)
+        assert fields["explorer_version"] == 2 and fields["discriminator_version"] == 1
+        expected = eval_here(tmp_path / "v2", explorer2, discriminator)
+        assert fields["greedy_actions"] == round(expected["actions_mean"], 2)
+
+        # Weights of another architecture, undecodable weights and garbage notices are counted,
+        # and it carries on with the next good ones.
+        explorer_server.publish(state_dict_to_bytes(build_explorer("tiny")), version=3, arch="paper",
+                                object_set="reference", num_classes=NUM_CLASSES)
+        discriminator_server.publish(b"not weights", version=2, arch="tiny", object_set="reference",
+                                     num_classes=NUM_CLASSES)
+        noise = MessagePublisher(zenoh_session, run_keys.weights_notice("discriminator"), "junk", reliable=False)
+        noise.put_raw(b"\x00garbage", b"{not json")
+        noise.close()
+        fields = watcher.wait_for(lambda f: f["weights_rejected"] == {"explorer": 1, "discriminator": 1}
+                                  and f["weights_clients"]["discriminator"]["notices_rejected"] >= 1, 30)
+        assert fields["explorer_version"] == 2 and fields["evaluations"] == 2
+        explorer4, discriminator4 = networks(4)
+        publish(explorer_server, explorer4, 4)
+        publish(discriminator_server, discriminator4, 3)
+        fields = watcher.wait_for(lambda f: f["explorer_version"] == 4 and f["discriminator_version"] == 3, 120)
+        assert fields["greedy_actions"] == round(eval_here(tmp_path / "v4", explorer4, discriminator4)["actions_mean"], 2)
+        assert fields["evaluation_errors"] == 0
+        assert evaluator.stop() == 0
+        assert "Traceback" not in evaluator.text()
+    finally:
+        if evaluator is not None:
+            evaluator.kill_quietly()
+        watcher.close()
+        explorer_server.close()
+        discriminator_server.close()
+
+
+def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, zenoh_session, run_keys):
+    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
+    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+    evaluator = None
+    try:
+        # Many long trials: an untrained pair rarely stops before the action limit.
+        evaluator = start_evaluator(zenoh_router.endpoint, run_keys.run, "--set", "evaluator.trials=5000",
+                                    "--set", "world.max_actions=2000")
+        explorer, discriminator = networks(3)
+        publish(explorer_server, explorer, 1)
+        publish(discriminator_server, discriminator, 1)
+        fields = watcher.wait_for(lambda f: f["state"] == "evaluating", 60)
+        assert fields["evaluations"] == 0
+        assert evaluator.stop() == 0  # within ServiceProcess's 10 s
+        assert "Traceback" not in evaluator.text()
+    finally:
+        if evaluator is not None:
+            evaluator.kill_quietly()
+        watcher.close()
+        explorer_server.close()
+        discriminator_server.close()
