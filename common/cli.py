@@ -192,6 +192,12 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_certs(args: argparse.Namespace) -> int:
+    from common.certs import main_certs
+
+    return main_certs(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tandem", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -247,6 +253,17 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("--set", action="append", default=[], help="section.field=value")
     config.add_argument("--fields", action="store_true", help="list every field with its help")
     config.set_defaults(handler=_cmd_config)
+
+    certs = commands.add_parser("certs", help="make a development CA, TLS certificates and passwords for "
+                                              "zenoh's TLS, login and access control")
+    certs.add_argument("--out", default="certs", help="folder to write into (default ./certs)")
+    certs.add_argument("--host", action="append", default=[],
+                       help="a DNS name or IP address the router is reached at (repeatable; localhost and "
+                            "127.0.0.1 are always in)")
+    certs.add_argument("--days", type=int, default=365, help="validity of the certificates")
+    certs.add_argument("--force", action="store_true",
+                       help="replace existing certificates and passwords (an existing CA is kept)")
+    certs.set_defaults(handler=_cmd_certs)
 
     for name, (_, help_text) in SERVICES.items():
         commands.add_parser(name, help=help_text, add_help=False)

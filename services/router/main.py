@@ -4,7 +4,8 @@ Every other service connects to it as a client. It listens on one endpoint (defa
 tcp/127.0.0.1:7447; ``--listen tcp/0.0.0.0:7447`` to serve several hosts), holds the liveliness
 token alive/router/<id>, publishes metrics/router/<id> (uptime, connected sessions, alive
 services) and exits within about a second of SIGINT or SIGTERM. It runs alone in its process:
-a router sharing a process with heavy work stalled large transfers.
+a router sharing a process with heavy work stalled large transfers. The transport section's
+security fields switch on zenoh's TLS, user/password login and access control (deploy/README.md).
 
     python -m services.router.main --listen tcp/127.0.0.1:7447 --run default
 """
@@ -21,7 +22,15 @@ from collections import Counter
 from typing import Any
 
 from common.config import TransportConfig, build_config
-from common.transport import MembershipWatcher, MetricsPublisher, declare_alive, make_config, open_session
+from common.transport import (
+    MembershipWatcher,
+    MetricsPublisher,
+    declare_alive,
+    insecure_listen_warning,
+    make_config,
+    open_session,
+    security_settings,
+)
 from common.wire import Keys
 
 log = logging.getLogger("tandem.router")
@@ -57,16 +66,30 @@ def run_router(
     router_id: str = "router",
     metrics_interval: float = 2.0,
     ready_event: threading.Event | None = None,
+    transport: TransportConfig | None = None,
 ) -> None:
-    """Route until `stop_event` is set; the session is always closed on the way out."""
+    """Route until `stop_event` is set; the session is always closed on the way out.
+
+    `transport` brings the security fields (TLS certificate, user dictionary, access control);
+    without it, or with them empty, the router is plain TCP with no login. The router warns
+    once when it listens beyond loopback without TLS.
+    """
     keys = Keys(run)
-    config = make_config("router", listen=[listen])
+    transport = transport if transport is not None else TransportConfig()
+    warning = insecure_listen_warning(transport, listen)
+    if warning:
+        log.warning("%s", warning)
+    security = security_settings(transport, "router", endpoints=[listen])
+    config = make_config("router", listen=[listen], extra=security)
     started = time.monotonic()
     with open_session(config=config, wait=0.0) as session:
         token = declare_alive(session, keys, "router", router_id)
         metrics = MetricsPublisher(session, keys, "router", router_id)
         watcher = MembershipWatcher(session, keys, debounce=1.0)
-        log.info("router %s listening on %s (run %r, zid %s)", router_id, listen, run, session.info.zid())
+        log.info("router %s listening on %s (run %r, zid %s; TLS %s, login %s, access control %s)", router_id,
+                 listen, run, session.info.zid(), "on" if "transport/link/tls/listen_certificate" in security else "off",
+                 "on" if "transport/auth/usrpwd/dictionary_file" in security else "off",
+                 "on" if "access_control" in security else "off")
         print(f"tandem router ready: listening on {listen}", flush=True)
         if ready_event is not None:
             ready_event.set()
@@ -102,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        run_router(listen, stop, run=run_name, router_id=args.id, metrics_interval=args.metrics_interval)
+        run_router(listen, stop, run=run_name, router_id=args.id, metrics_interval=args.metrics_interval,
+                   transport=config.transport)
     except Exception as error:  # noqa: BLE001 - e.g. the port is taken
         log.error("router failed: %s", error)
         return 1
