@@ -246,7 +246,18 @@ def _check_expected(meta: CheckpointMeta, source: str, **expected: Any) -> None:
             raise CheckpointError(f"{source}: {name} mismatch: expected {want!r}, found {found!r}")
 
 
+def check_finite(state_dict: dict[str, torch.Tensor], source: str) -> None:
+    """Raise CheckpointError naming the tensors of `state_dict` that hold NaN or infinity:
+    such weights are never loaded, wherever they come from (a file, the wire)."""
+    bad = [name for name, tensor in state_dict.items()
+           if isinstance(tensor, torch.Tensor) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
+    if bad:
+        more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+        raise CheckpointError(f"{source}: non-finite weights (NaN or infinity) in {', '.join(bad[:5])}{more}")
+
+
 def _load_weights(module: nn.Module, state_dict: dict[str, torch.Tensor], source: str, assign: bool = False) -> None:
+    check_finite(state_dict, source)
     try:
         module.load_state_dict(state_dict, strict=True, assign=assign)
     except RuntimeError as error:
@@ -364,6 +375,7 @@ def state_dict_from_bytes(data: bytes, map_location: Any = "cpu") -> dict[str, t
         raise CheckpointError(f"weights payload ({len(data)} bytes) is unreadable: {_first_line(error)}") from error
     if not isinstance(state_dict, dict) or not all(isinstance(v, torch.Tensor) for v in state_dict.values()):
         raise CheckpointError("weights payload is not a mapping of names to tensors")
+    check_finite(state_dict, "weights payload")
     return state_dict
 
 

@@ -7,6 +7,11 @@ the algorithm.
 
 Versions: 0 is the freshly initialised network, which is never published; every publication
 is a new, larger version, and a resumed learner continues from the version in its checkpoint.
+
+Finite weights only: `nonfinite()` names the tensors holding NaN or infinity, `save()` refuses to
+write a checkpoint of such weights (`NonFiniteWeights`), and `restore(data)` puts back the last
+good weights (the bytes last published) with a fresh optimiser state, whose moments a NaN
+gradient poisons as well. The services check after every update, before they publish.
 """
 
 from __future__ import annotations
@@ -22,6 +27,15 @@ from common.config import TandemConfig
 from common.discriminator_training import DiscriminatorTrainer
 from common.networks import build_discriminator, build_explorer, resolve_device
 from common.ppo import PPOLearner, Rollout
+
+
+class NonFiniteWeights(ValueError):
+    """A learner's weights (or a loss) hold NaN or infinity: never published, never checkpointed."""
+
+
+def nonfinite_stats(stats: dict) -> list[str]:
+    """Names of the float entries of an update's stats that are NaN or infinite."""
+    return sorted(k for k, v in stats.items() if isinstance(v, float) and not np.isfinite(v))
 
 
 class _Versioned(ABC):
@@ -44,6 +58,24 @@ class _Versioned(ABC):
         self.version += 1
         return self.version
 
+    def nonfinite(self) -> list[str]:
+        """Names of the parameters and buffers that hold NaN or infinity (empty when all finite)."""
+        import torch
+
+        bad = []
+        for name, tensor in self.module.state_dict().items():
+            if torch.is_tensor(tensor) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                bad.append(name)
+        return bad
+
+    def restore(self, data: bytes) -> None:
+        """Load the weights in `data` (checkpoint.state_dict_to_bytes) and forget the optimiser's
+        moments, which the step that broke the weights has poisoned too."""
+        from common.checkpoint import load_state_dict_bytes
+
+        load_state_dict_bytes(self.module, data)
+        self._algorithm().optimizer.state.clear()
+
     # What differs between the two learners' checkpoints: the trainer whose state rides along
     # (optimiser, counters), the key it is stored under, what counts as "steps", extra metadata.
     state_key: str
@@ -60,6 +92,10 @@ class _Versioned(ABC):
         return {}
 
     def save(self, path: str | Path | None = None) -> Path:
+        bad = self.nonfinite()
+        if bad:  # the checkpoint on disk stays the last good one
+            raise NonFiniteWeights(f"{self.kind} v{self.version} has non-finite weights in {', '.join(bad[:5])}: "
+                                   f"checkpoint not written")
         extra = {**self._extra(), "saved_at": time.time()}
         return save_checkpoint(
             path or self.path, self.module, self._meta(self._steps(), extra),

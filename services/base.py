@@ -4,7 +4,8 @@ A service is a small class with one job. It subclasses `Service` and implements
 - `setup(session)`: declare subscribers, queryables, publishers;
 - `tick()`: one turn of its main loop (return quickly; the loop also publishes metrics);
 - `metrics()`: the fields of its metrics message;
-- `teardown()`: final work (checkpoints) before the session closes.
+- `teardown()`: final work (checkpoints) before the session closes; `self.failed` holds the
+  exception that ended the loop, if one did (learners then keep their last checkpoint).
 
 `Service.main()` opens a client session to the router, holds a liveliness token
 `alive/<service>/<id>` for as long as it runs, publishes `metrics/<service>/<id>` every
@@ -76,6 +77,7 @@ class Service:
         self.session = None
         self._metrics: MetricsPublisher | None = None
         self._closables: list[Any] = []
+        self.failed: BaseException | None = None  # the exception that ended the loop, if one did
 
     # -- for subclasses ------------------------------------------------------------------------------
     def setup(self, session) -> None:
@@ -136,6 +138,11 @@ class Service:
                         next_metrics = now + self.metrics_interval
                     if not busy and self.tick_sleep:
                         self.stop_event.wait(self.tick_sleep)
+            except Exception as error:
+                # teardown() sees it: a learner must not checkpoint the state that just failed
+                self.failed = error
+                log.error("%s %s stopping on an error: %s: %s", self.name, self.id, type(error).__name__, error)
+                raise
             finally:
                 log.info("%s %s stopping", self.name, self.id)
                 try:

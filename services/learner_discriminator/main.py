@@ -196,6 +196,11 @@ class DiscriminatorLearnerService(Service):
                         "will be published as v%d", published, self.learner.version, published + 1)
             self.learner.version = published
         self.resumed_version = self.learner.version
+        from common.checkpoint import state_dict_to_bytes
+
+        self._good_weights = state_dict_to_bytes(self.learner.module)  # what non-finite training returns to
+        self.nonfinite_undone = 0  # times a NaN/inf loss or weights were undone instead of published
+        self.last_nonfinite: str | None = None
         if self.resumed:
             log.info("resumed %s at version %d (%d samples seen)", self.learner.path, self.learner.version,
                      self.learner.trainer.samples_seen)
@@ -247,6 +252,10 @@ class DiscriminatorLearnerService(Service):
                  self.mode, self.learner.arch, self.learner.device, self.learner.version)
 
     def teardown(self) -> None:
+        if self.failed is not None:
+            log.error("neither publishing nor checkpointing: the learner stopped on %s; %s keeps the last "
+                      "good checkpoint", type(self.failed).__name__, self.learner.path)
+            return
         if self._trained_since_publish and self.weights is not None:
             try:
                 self._publish(bump=True)
@@ -300,21 +309,40 @@ class DiscriminatorLearnerService(Service):
         grids, labels = reply.grids, reply.labels
         for start in range(0, len(labels), self.batch_size):
             stats = self.learner.train_step(grids[start:start + self.batch_size], labels[start:start + self.batch_size])
+            if not np.isfinite(stats["loss"]):
+                self._undo(f"loss {stats['loss']}")
+                return
             self._losses.append(stats["loss"])
             self._accuracies.append(stats["accuracy"])
             self._trained_since_publish = True
             yield
 
     # -- publication, evaluation, checkpoints --------------------------------------------------------
+    def _undo(self, what: str) -> None:
+        """Training went non-finite: back to the last good weights (the last published), fresh Adam."""
+        self.nonfinite_undone += 1
+        self.last_nonfinite = f"after v{self.learner.version}: {what}"[:300]
+        log.error("discriminator training went non-finite (%s): weights of v%d restored, nothing published",
+                  what, self.learner.version)
+        self.learner.restore(self._good_weights)
+        self._trained_since_publish = False
+
     def _publish(self, bump: bool = True) -> int:
-        if bump:
-            self.learner.bump_version()
         from common.checkpoint import state_dict_to_bytes
 
+        bad = self.learner.nonfinite()
+        if bad:
+            self._undo("weights " + ", ".join(bad[:5]))
+            if self.learner.version < 1 or self.weights.latest() is not None:
+                return self.learner.version  # the good weights are out already (or none ever were)
+        if bump:
+            self.learner.bump_version()
+        data = state_dict_to_bytes(self.learner.module)
         self.weights.publish(
-            state_dict_to_bytes(self.learner.module), version=self.learner.version, arch=self.learner.arch,
+            data, version=self.learner.version, arch=self.learner.arch,
             object_set=self.object_set.spec, num_classes=self.learner.num_classes,
         )
+        self._good_weights = data
         self._trained_since_publish = False
         self.published += 1
         self.last_publish_time = time.time()
@@ -525,6 +553,8 @@ class DiscriminatorLearnerService(Service):
             "waiting_s": round(self.waiting_s, 2),
             "requests": self.train_fetcher.stats() if self._work is not None else {},
             "checkpoints": self.checkpoints,
+            "nonfinite_undone": self.nonfinite_undone,
+            "last_nonfinite": self.last_nonfinite,
             "last_checkpoint_time": self.last_checkpoint_time,
             "device": str(self.learner.device),
             "weights": self.weights.stats() if self.weights is not None else {},

@@ -53,7 +53,7 @@ from typing import Any
 import torch
 
 from common.checkpoint import state_dict_to_bytes
-from common.learners import ExplorerLearner
+from common.learners import ExplorerLearner, nonfinite_stats
 from common.objects import load_object_set
 from common.ppo import Rollout
 from common.schedule import (
@@ -74,10 +74,15 @@ from services.base import Service, add_common_arguments, run_service
 log = logging.getLogger("tandem.learner_explorer")
 
 SCHEDULE_FILE = "explorer_schedule.json"
+VERSION_FILE = "explorer_published.json"  # the highest version ever published, written at each publication
 REQUEST_TIMEOUT = 5.0  # seconds a segment request may take (the buffer answers at once)
 EMPTY_BACKOFF = 0.05  # seconds to wait after an empty reply
 NO_BUFFER_BACKOFF = 0.5  # seconds to wait when no buffer answered
 MAX_SEGMENTS_PER_REQUEST = 64
+# A segment may name a version this learner never published (a previous run published it after
+# its last checkpoint and crashed); the learner then moves past it. Its versions cannot have run
+# further ahead than this: a segment claiming more is refused, not followed.
+MAX_FOREIGN_AHEAD = 100_000
 
 
 class _Queued:
@@ -110,6 +115,7 @@ class ExplorerLearnerService(Service):
         self.learner = ExplorerLearner(config, self.object_set)
         self.checkpoint_dir = Path(config.learner.checkpoint_dir)
         self.schedule_path = self.checkpoint_dir / SCHEDULE_FILE
+        self.version_path = self.checkpoint_dir / VERSION_FILE
         self.resumed = self.learner.resume()
         if self.resumed:
             log.info("resumed explorer v%d (%d env steps) from %s", self.learner.version,
@@ -135,7 +141,18 @@ class ExplorerLearnerService(Service):
         # Versions whose weights this learner knows: up to the resumed one, and those it published.
         self._known_up_to = self.learner.version
         self._published_ranges: list[list[int]] = []
+        # A crash between a publication and the next checkpoint leaves the checkpoint behind the
+        # newest published version: never issue those numbers again (they named other weights);
+        # the checkpoint's weights go out as the next version above them.
+        published = self._read_published_version()
+        if published > self.learner.version:
+            log.warning("explorer v%d was published after the checkpoint (v%d): its weights go out as v%d",
+                        published, self.learner.version, published + 1)
+            self.learner.version = published + 1
         self.updates = 0
+        self.nonfinite_updates = 0  # updates whose loss or weights were NaN/inf: undone, not published
+        self.last_nonfinite: str | None = None
+        self._good_weights = state_dict_to_bytes(self.learner.module)  # what an undone update returns to
         self.last_stats: dict[str, float] = {}
         self.last_lag: dict[str, Any] = {"mean": None, "max": None}
         self.lag_total = 0
@@ -170,6 +187,10 @@ class ExplorerLearnerService(Service):
             self._follow_phase()
 
     def teardown(self) -> None:
+        if self.failed is not None:
+            log.error("not checkpointing: the learner stopped on %s; %s keeps the last good checkpoint",
+                      type(self.failed).__name__, self.learner.path)
+            return
         self._checkpoint()
 
     # -- inputs ------------------------------------------------------------------------------------
@@ -187,6 +208,7 @@ class ExplorerLearnerService(Service):
     def _publish(self) -> None:
         started = time.perf_counter()
         data = state_dict_to_bytes(self.learner.module)
+        self._good_weights = data
         self.server.publish(data, version=self.learner.version, arch=self.learner.arch,
                             object_set=self.object_set.spec, num_classes=self.object_set.num_classes)
         version = self.learner.version
@@ -196,6 +218,7 @@ class ExplorerLearnerService(Service):
         else:
             self._published_ranges.append([version, version])
         self.queue.set_current_version(version)
+        self._write_published_version(version)
         self.publish_seconds += time.perf_counter() - started
 
     def _ensure_published(self) -> bool:
@@ -223,6 +246,22 @@ class ExplorerLearnerService(Service):
         self._next_checkpoint = time.monotonic() + self.config.learner.checkpoint_interval
         log.info("checkpoint v%d written to %s in %.2f s", self.learner.version, self.learner.path,
                  time.perf_counter() - started)
+
+    def _read_published_version(self) -> int:
+        try:
+            version = json.loads(self.version_path.read_text()).get("version", 0)
+        except (OSError, ValueError, AttributeError):
+            return 0
+        return version if isinstance(version, int) and not isinstance(version, bool) and version > 0 else 0
+
+    def _write_published_version(self, version: int) -> None:
+        try:
+            self.version_path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.version_path.with_name(f".{VERSION_FILE}.tmp-{os.getpid()}")
+            tmp.write_text(json.dumps({"version": version, "time": time.time()}) + "\n")
+            os.replace(tmp, self.version_path)
+        except OSError as error:
+            self._log(logging.WARNING, "cannot record published version in %s: %s", self.version_path, error)
 
     def _load_schedule(self) -> None:
         if not self.schedule_path.is_file():
@@ -346,6 +385,10 @@ class ExplorerLearnerService(Service):
             # checkpoint and crashed. Their segments are off-policy for us; and while actors hold
             # that version they ignore ours below it, so jump past it and publish at once.
             self.rejected["foreign_version"] += 1
+            if version > self.learner.version + MAX_FOREIGN_AHEAD:
+                self._log(logging.WARNING, "a segment from %r claims explorer v%d, far beyond this learner's v%d: "
+                          "refused", segment.sender, version, self.learner.version)
+                return
             if version >= self.learner.version:
                 self._log(logging.WARNING, "actors run explorer v%d, which this learner (v%d) never "
                           "published: publishing its weights as v%d", version, self.learner.version, version + 1)
@@ -371,6 +414,15 @@ class ExplorerLearnerService(Service):
         # for the final checkpoint rather than spending it on the rest of a slow update.
         stats = self.learner.update([item.rollout() for item in taken], should_stop=self.stop_event.is_set)
         self.update_seconds += time.perf_counter() - started
+        bad = nonfinite_stats(stats) + self.learner.nonfinite()
+        if bad:
+            # Never publish or checkpoint this: go back to the last good weights, fresh optimiser.
+            self.nonfinite_updates += 1
+            self.last_nonfinite = f"v{self.learner.version}: {', '.join(bad[:5])}"
+            log.error("PPO update gave non-finite %s: undone (weights of v%d restored), not published",
+                      ", ".join(bad[:5]), self.published_version or 0)
+            self.learner.restore(self._good_weights)
+            return
         self._publish()
         self.updates += 1
         self.segments_used += len(taken)
@@ -432,6 +484,8 @@ class ExplorerLearnerService(Service):
             "update_seconds": round(self.update_seconds, 3),
             "publish_seconds": round(self.publish_seconds, 3),
             "checkpoints": self.checkpoints,
+            "nonfinite_updates": self.nonfinite_updates,
+            "last_nonfinite": self.last_nonfinite,
             "schedule": self.config.schedule.mode,
             "weights_server": self.server.stats() if hasattr(self, "server") else None,
         }
