@@ -8,6 +8,8 @@ watches the liveliness tokens ``tandem/<run>/alive/**`` and the weights notices,
 * the buffer's fill and its sample and insert rates;
 * each learner's loss, accuracy and updates/s;
 * weight versions: what each learner published, what the actors use, and the policy lag;
+* the evaluator's last greedy evaluation: success, actions, explored cells, the weight versions
+  it evaluated and the run's minutes when it began;
 * every rejected-message counter any service reports.
 
 Services may add or rename fields: what is found is shown and everything else reads '-'. Rates
@@ -97,6 +99,21 @@ LEARNER_FIELDS: dict[str, tuple[str, ...]] = {
     "env_steps": ("env_steps", "env_steps_total", "ppo.env_steps"),
 }
 
+EVALUATOR_FIELDS: dict[str, tuple[str, ...]] = {
+    "greedy_success": ("greedy_success",),
+    "greedy_actions": ("greedy_actions",),
+    "greedy_actions_std": ("greedy_actions_std",),
+    "greedy_explored": ("greedy_explored",),
+    "explorer_version": ("explorer_version",),
+    "discriminator_version": ("discriminator_version",),
+    "elapsed_s": ("elapsed_s",),
+    "evaluations": ("evaluations",),
+    "trials": ("trials",),
+    "seed": ("seed",),
+    "eval_seconds": ("eval_seconds",),
+    "evaluating_for_s": ("evaluating_for_s",),
+}
+
 # Counters differenced into rates when a service does not report the rate itself.
 ACTOR_RATES = {"steps_per_s": "env_steps", "episodes_per_s": "episodes"}
 BUFFER_RATES = {"inserts_per_s": "inserted", "samples_per_s": "sampled"}
@@ -108,8 +125,10 @@ LEARNER_RATES = {"updates_per_s": "updates"}
 
 
 def role_of(service: str) -> str:
-    """'actor', 'buffer', 'learner_discriminator', 'learner_explorer', 'router' or 'other'."""
+    """'actor', 'buffer', 'learner_discriminator', 'learner_explorer', 'router', 'evaluator' or 'other'."""
     name = service.lower().replace("-", "_")
+    if "evaluator" in name:
+        return "evaluator"
     if "learner" in name or name in ("discriminator", "explorer"):
         if "discriminator" in name:
             return "learner_discriminator"
@@ -250,7 +269,8 @@ def summarize(
     versions: the newest version per weights kind seen in weights notices, optional.
     now: the local time.time() the receive times compare with (default: now).
 
-    Returns a JSON-able dict: "actors", "buffer", "learners", "versions", "rejected" (and
+    Returns a JSON-able dict: "actors", "buffer", "learners", "versions", "evaluator" (the last
+    greedy evaluation, None without an evaluator), "rejected" (and
     "rejected_total"), "dropped", "errors", "services" (one row per service), "alive".
     Missing values are None.
     """
@@ -285,8 +305,11 @@ def summarize(
             "buffer": (BUFFER_FIELDS, BUFFER_RATES),
             "learner_discriminator": (LEARNER_FIELDS, LEARNER_RATES),
             "learner_explorer": (LEARNER_FIELDS, LEARNER_RATES),
+            "evaluator": (EVALUATOR_FIELDS, {}),
         }.get(role, ({}, {}))
         row.update(_extract(flat, table))
+        if role == "evaluator":
+            row["state"] = fields.get("state") if isinstance(fields.get("state"), str) else None
         if rates and (service, ident) in prev_by_key:
             prev_fields, prev_sent, _ = _entry(prev_by_key[(service, ident)])
             prev_flat = flatten(prev_fields)
@@ -375,6 +398,13 @@ def summarize(
             "lag": lag,
         }
 
+    evaluators = [r for r in rows if r["role"] == "evaluator"]
+    evaluator = None
+    if evaluators:  # the freshest one that counts (one runs per deployment)
+        best = min([r for r in evaluators if r["counted"]] or evaluators,
+                   key=lambda r: r["age_s"] if r["age_s"] is not None else 0.0)
+        evaluator = {name: best.get(name) for name in ("service", "id", "alive", "state", *EVALUATOR_FIELDS)}
+
     rejected = {f"{r['service']}/{r['id']}": r["rejected"] for r in rows if r["rejected"]}
     dropped = {f"{r['service']}/{r['id']}": r["dropped"] for r in rows if r["dropped"]}
     errors = {f"{r['service']}/{r['id']}": r["errors"] for r in rows if r["errors"]}
@@ -383,6 +413,7 @@ def summarize(
         "buffer": buffer_summary,
         "learners": learners,
         "versions": version_summary,
+        "evaluator": evaluator,
         "rejected": rejected,
         "rejected_total": sum(sum(v.values()) for v in rejected.values()),
         "dropped": dropped,
@@ -392,7 +423,8 @@ def summarize(
     }
 
 
-_ROLE_ORDER = {"router": 0, "buffer": 1, "learner_discriminator": 2, "learner_explorer": 3, "actor": 4, "other": 5}
+_ROLE_ORDER = {"router": 0, "buffer": 1, "learner_discriminator": 2, "learner_explorer": 3, "actor": 4,
+               "evaluator": 5, "other": 6}
 
 
 # --------------------------------------------------------------------------------------------
@@ -480,6 +512,28 @@ def build_tables(summary: dict[str, Any], run: str = "", endpoint: str = "") -> 
             fmt(entry.get("lag"), "int"),
         )
 
+    evaluator = summary.get("evaluator")
+    greedy = None
+    if evaluator:
+        greedy = Table(show_header=True, header_style="bold", title_justify="left",
+                       title="greedy evaluation (fixed seed, newest weights)")
+        for column in ("success", "actions", "explored", "explorer v", "discriminator v", "at minute", "trials",
+                       "evaluations", "state"):
+            greedy.add_column(column, justify="right" if column != "state" else "left")
+        actions = fmt(evaluator.get("greedy_actions"), "rate")
+        if evaluator.get("greedy_actions_std") is not None:
+            actions += f" ± {fmt(evaluator['greedy_actions_std'], 'rate')}"
+        elapsed = evaluator.get("elapsed_s")
+        state = evaluator.get("state") or "-"
+        if evaluator.get("evaluating_for_s") is not None:
+            state += f" ({fmt(evaluator['evaluating_for_s'], 'int')} s)"
+        greedy.add_row(
+            fmt(evaluator.get("greedy_success"), "pct"), actions, fmt(evaluator.get("greedy_explored"), "rate"),
+            fmt(evaluator.get("explorer_version"), "int"), fmt(evaluator.get("discriminator_version"), "int"),
+            fmt(None if elapsed is None else elapsed / 60.0, "rate"), fmt(evaluator.get("trials"), "int"),
+            fmt(evaluator.get("evaluations"), "int"), state,
+        )
+
     services = Table(show_header=True, header_style="bold", title="services", title_justify="left")
     for column in ("service", "id", "alive", "age s", "uptime s", "key figures", "rejected"):
         services.add_column(column, justify="left" if column in ("service", "id", "key figures") else "right")
@@ -493,7 +547,8 @@ def build_tables(summary: dict[str, Any], run: str = "", endpoint: str = "") -> 
         if not any(r["service"] == service and r["id"] == ident for r in summary["services"]):
             services.add_row(service, ident, "yes", "-", "-", "(no metrics yet)", "-")
 
-    parts = [Columns([overview, store], padding=(0, 4)), learners, services]
+    parts = [Columns([overview, store], padding=(0, 4)), learners, *([greedy] if greedy is not None else []),
+             services]
     nonzero = [(name, {k: v for k, v in values.items() if v})
                for group in (summary["rejected"], summary.get("dropped") or {}, summary.get("errors") or {})
                for name, values in group.items()]
@@ -523,6 +578,11 @@ def _key_figures(row: dict[str, Any]) -> str:
     elif role.startswith("learner"):
         items = [("v", row.get("version"), "int"), ("loss", row.get("loss"), ""),
                  ("acc", row.get("accuracy"), "pct"), ("updates/s", row.get("updates_per_s"), "rate")]
+    elif role == "evaluator":
+        items = [("greedy success", row.get("greedy_success"), "pct"), ("actions", row.get("greedy_actions"), "rate"),
+                 ("explorer v", row.get("explorer_version"), "int"),
+                 ("discriminator v", row.get("discriminator_version"), "int"),
+                 ("evaluations", row.get("evaluations"), "int")]
     else:
         return ""
     return "  ".join(f"{name} {fmt(value, kind)}" for name, value, kind in items if value is not None)

@@ -8,7 +8,10 @@ Every numeric field of every metrics message becomes one scalar tag ``<service>/
   env_steps_total (a counter that survives actor restarts);
 * ``buffers/...``: size, fill, inserts_per_s, samples_per_s, segments_queued;
 * ``learners/<kind>/...``: version, loss, accuracy, updates_per_s (and the PPO losses);
-* ``versions/<kind>/...``: published, actors_min, lag.
+* ``versions/<kind>/...``: published, actors_min, lag;
+* ``evaluator/...``: once per finished greedy evaluation (`tandem evaluator`): greedy_success,
+  greedy_actions, greedy_explored, the explorer and discriminator versions evaluated, elapsed_s
+  (the run's wall time when that evaluation began) and eval_seconds.
 
 The step is whole seconds since the first recording into this log directory (kept in the file
 ``.tandem_record_start``, so a restarted run continues its curves), or with ``--step env_steps``
@@ -17,9 +20,12 @@ the actors' total env steps. Event files are flushed every ``--flush-secs`` and 
     tandem record --logdir runs/demo/tb --connect tcp/HOST:7447 --run demo
     tensorboard --logdir runs/demo/tb
     tandem record --logdir runs/demo/tb --plot docs/training_curves.png    # draw, then exit
+    tandem record --logdir runs/demo/tb --greedy docs/greedy_success.png   # greedy success vs minutes
 
 `plot_curves(logdir, png_path)` draws success rate, episode length, discriminator accuracy and
-the losses against time from the event files (for docs/).
+the losses against time from the event files (for docs/); `plot_greedy(logdir, png_path)` draws
+the evaluator's greedy success and actions against wall-clock minutes and `greedy_table` says
+when it first reached 0.8, 0.9 and 0.95.
 """
 
 from __future__ import annotations
@@ -58,6 +64,17 @@ AGGREGATES: dict[str, tuple[str, ...]] = {
     "buffers/segments_queued": ("buffer", "segments_queued"),
     "rejected/total": ("rejected_total",),
 }
+# Written once per evaluation (a new `evaluations` count), not on every heartbeat of the evaluator.
+EVALUATOR_TAGS: dict[str, str] = {
+    "evaluator/greedy_success": "greedy_success",
+    "evaluator/greedy_actions": "greedy_actions",
+    "evaluator/greedy_explored": "greedy_explored",
+    "evaluator/explorer_version": "explorer_version",
+    "evaluator/discriminator_version": "discriminator_version",
+    "evaluator/elapsed_s": "elapsed_s",
+    "evaluator/eval_seconds": "eval_seconds",
+}
+GREEDY_THRESHOLDS = (0.8, 0.9, 0.95)
 for _kind in ("discriminator", "explorer"):
     for _name in ("version", "loss", "accuracy", "train_accuracy", "updates_per_s", "policy_loss", "value_loss",
                   "entropy"):
@@ -137,6 +154,7 @@ class Recorder:
         self.step_mode = step_mode
         self.start = self._start_time()
         self.env_steps = EnvStepCounter()
+        self._evaluations: dict[tuple[str, str], float] = {}  # the last evaluation count seen per evaluator
         self.writer = SummaryWriter(log_dir=str(self.logdir), flush_secs=max(1, int(flush_secs)))
         self.written = 0
         self._lock = threading.Lock()
@@ -159,7 +177,25 @@ class Recorder:
         """Write one metrics message's scalars; returns how many."""
         wall_time = time.time() if wall_time is None else wall_time
         self.env_steps.observe(service, ident, fields)
-        return self._write(scalars_of(service, ident, fields), wall_time)
+        scalars = scalars_of(service, ident, fields)
+        if role_of(service) == "evaluator":
+            scalars.update(self._new_evaluation(service, ident, fields))
+        return self._write(scalars, wall_time)
+
+    def _new_evaluation(self, service: str, ident: str, fields: dict[str, Any]) -> dict[str, float]:
+        """The evaluator/... scalars when this message reports an evaluation not written yet."""
+        count = number(fields.get("evaluations"))
+        if count is None or count < 1 or number(fields.get("greedy_success")) is None:
+            return {}
+        if self._evaluations.get((service, ident)) == count:
+            return {}
+        self._evaluations[(service, ident)] = count
+        out = {}
+        for tag, name in EVALUATOR_TAGS.items():
+            value = number(fields.get(name))
+            if value is not None:
+                out[tag] = value
+        return out
 
     def record_summary(self, summary: dict[str, Any], wall_time: float | None = None) -> int:
         wall_time = time.time() if wall_time is None else wall_time
@@ -274,6 +310,93 @@ def _steps_look_like_env_steps(scalars: dict[str, list[tuple[float, int, float]]
     return all(abs(step - value) < 1.0 for _, step, value in events[-5:]) and events[-1][2] > 0
 
 
+def greedy_points(scalars: dict[str, list[tuple[float, int, float]]]) -> list[dict[str, float]]:
+    """One {"minutes", "success", "actions", "explorer_version", "discriminator_version"} per
+    recorded evaluation, in order. Minutes are the evaluator's `elapsed_s` (the run's wall time
+    when the evaluation began); after a resume, whose clock starts again, the time of the run
+    before is added, so minutes count training time. Without `elapsed_s` the recorded step is used.
+    """
+    by_event: dict[str, dict[tuple[float, int], float]] = {
+        tag: {(wall, step): value for wall, step, value in scalars.get(tag, [])} for tag in EVALUATOR_TAGS
+    }
+    points = []
+    offset = previous = 0.0
+    for (wall, step), success in sorted(by_event["evaluator/greedy_success"].items()):
+        elapsed = by_event["evaluator/elapsed_s"].get((wall, step))
+        raw = float(step) if elapsed is None else elapsed
+        if raw + offset < previous:  # a resumed run's evaluator counts from its own start
+            offset = previous
+        seconds = raw + offset
+        previous = seconds
+        point = {"minutes": seconds / 60.0, "success": success}
+        for name in ("greedy_actions", "explorer_version", "discriminator_version"):
+            point[name.replace("greedy_", "")] = by_event[f"evaluator/{name}"].get((wall, step))
+        points.append(point)
+    return points
+
+
+def minutes_to_reach(points: list[dict[str, float]], thresholds=GREEDY_THRESHOLDS) -> dict[float, dict | None]:
+    """{threshold: the first point whose greedy success is at least it, or None}."""
+    return {t: next((p for p in points if p["success"] >= t), None) for t in thresholds}
+
+
+def greedy_table(points: list[dict[str, float]], thresholds=GREEDY_THRESHOLDS) -> str:
+    """A Markdown table of the minutes needed to first reach each greedy success threshold."""
+    lines = ["| greedy success | first reached at minute | explorer v | discriminator v | actions |",
+             "|---|---|---|---|---|"]
+
+    def cell(value: Any, digits: int = 0) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    for threshold, point in minutes_to_reach(points, thresholds).items():
+        if point is None:
+            best = max((p["success"] for p in points), default=None)
+            lines.append(f"| >= {threshold:g} | not reached (best {cell(best, 3)}) | - | - | - |")
+        else:
+            lines.append(f"| >= {threshold:g} | {point['minutes']:.1f} | {cell(point.get('explorer_version'))} "
+                         f"| {cell(point.get('discriminator_version'))} | {cell(point.get('actions'), 1)} |")
+    return "\n".join(lines)
+
+
+def plot_greedy(logdir: str | Path, png_path: str | Path, thresholds=GREEDY_THRESHOLDS) -> list[dict[str, float]]:
+    """Greedy success and actions against wall-clock minutes, from the evaluator's recorded
+    metrics under `logdir`, into a PNG; returns the points drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = greedy_points(read_scalars(logdir))
+    figure, (top, bottom) = plt.subplots(2, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
+    minutes = [p["minutes"] for p in points]
+    if points:
+        top.plot(minutes, [p["success"] for p in points], marker="o", markersize=3, linewidth=1.2)
+        actions = [(p["minutes"], p["actions"]) for p in points if p.get("actions") is not None]
+        if actions:
+            bottom.plot(*zip(*actions), marker="o", markersize=3, linewidth=1.2, color="tab:orange")
+    else:
+        top.text(0.5, 0.5, "no evaluations recorded", ha="center", va="center", transform=top.transAxes,
+                 color="gray")
+    for threshold, point in minutes_to_reach(points, thresholds).items():
+        top.axhline(threshold, color="gray", linewidth=0.6, linestyle=":")
+        if point is not None:
+            top.annotate(f"{threshold:g} at {point['minutes']:.0f} min", (point["minutes"], point["success"]),
+                         textcoords="offset points", xytext=(6, -12), fontsize=8)
+    top.set_ylim(0.0, 1.02)
+    top.set_ylabel("greedy success")
+    top.set_title("greedy success (evaluator: fixed seed, newest weights)")
+    bottom.set_ylabel("mean actions")
+    bottom.set_xlabel("wall-clock minutes since the run started")
+    for axis in (top, bottom):
+        axis.grid(True, alpha=0.3)
+    figure.suptitle(f"tandem greedy evaluation: {Path(logdir)}")
+    png_path = Path(png_path)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(png_path, dpi=110)
+    plt.close(figure)
+    return points
+
+
 # --------------------------------------------------------------------------------------------
 # Command
 
@@ -287,6 +410,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flush-secs", type=float, default=5.0, help="seconds between flushes to disk")
     parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: until a signal)")
     parser.add_argument("--plot", metavar="PNG", help="draw the curves already in --logdir into PNG and exit")
+    parser.add_argument("--greedy", metavar="PNG",
+                        help="draw the evaluator's greedy success against minutes into PNG, print the minutes "
+                             "to reach 0.8, 0.9 and 0.95, and exit")
 
 
 def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode: str = "seconds",
@@ -337,9 +463,15 @@ def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode:
 
 def run(args: argparse.Namespace) -> int:
     configure_logging(args.log_level)
-    if args.plot:
-        drawn = plot_curves(args.logdir, args.plot)
-        print(f"curves drawn to {args.plot}: " + (", ".join(f"{t} ({n})" for t, n in drawn.items()) or "no data"))
+    if args.plot or args.greedy:
+        if args.plot:
+            drawn = plot_curves(args.logdir, args.plot)
+            print(f"curves drawn to {args.plot}: "
+                  + (", ".join(f"{t} ({n})" for t, n in drawn.items()) or "no data"))
+        if args.greedy:
+            points = plot_greedy(args.logdir, args.greedy)
+            print(f"greedy success of {len(points)} evaluations drawn to {args.greedy}")
+            print(greedy_table(points))
         return 0
     config = config_from_args(args)
     stop = threading.Event()

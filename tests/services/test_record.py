@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -14,11 +17,15 @@ from services.metrics.record import (
     EnvStepCounter,
     Recorder,
     aggregate_scalars,
+    greedy_points,
+    greedy_table,
+    minutes_to_reach,
     plot_curves,
+    plot_greedy,
     read_scalars,
     scalars_of,
 )
-from tests.zenoh_fixtures import ChildProcess, run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 
 def values(scalars, tag):
@@ -119,6 +126,57 @@ def test_plot_curves_draws_a_png(tmp_path):
     # an empty log directory still gives a picture (panels say "no data")
     empty = plot_curves(tmp_path / "nothing", tmp_path / "empty.png")
     assert empty == {} and (tmp_path / "empty.png").is_file()
+
+
+def test_evaluations_are_written_once_and_plotted_against_minutes(tmp_path):
+    recorder = Recorder(tmp_path / "tb")
+    start = recorder.start
+
+    def heartbeat(second, evaluations, success=None, elapsed=None, versions=(0, 0)):
+        fields = {"state": "waiting", "evaluations": evaluations, "trials": 100}
+        if success is not None:
+            fields.update(greedy_success=success, greedy_actions=200 - 100 * success, greedy_explored=50.0,
+                          explorer_version=versions[0], discriminator_version=versions[1], elapsed_s=elapsed,
+                          eval_seconds=30.0)
+        recorder.record_message("evaluator", "0", fields, wall_time=start + second)
+
+    heartbeat(5, 0)  # no evaluation yet: nothing under evaluator/
+    heartbeat(130, 1, 0.5, 120.0, (3, 4))
+    heartbeat(135, 1, 0.5, 120.0, (3, 4))  # the same evaluation again: not written twice
+    heartbeat(250, 2, 0.85, 240.0, (6, 8))
+    heartbeat(370, 3, 0.8, 360.0, (9, 12))
+    # the run resumes: a new evaluator whose clock starts again; minutes go on from 6
+    heartbeat(900, 1, 0.92, 60.0, (12, 15))
+    heartbeat(1020, 2, 0.96, 180.0, (15, 18))
+    recorder.close()
+
+    scalars = read_scalars(tmp_path / "tb")
+    assert values(scalars, "evaluator/greedy_success") == pytest.approx([0.5, 0.85, 0.8, 0.92, 0.96])
+    assert values(scalars, "evaluator/explorer_version") == [3.0, 6.0, 9.0, 12.0, 15.0]
+    assert len(scalars["evaluator/0/evaluations"]) == 7  # every heartbeat, as for any service
+    points = greedy_points(scalars)
+    assert [p["minutes"] for p in points] == pytest.approx([2.0, 4.0, 6.0, 7.0, 9.0])
+    assert [p["explorer_version"] for p in points] == [3.0, 6.0, 9.0, 12.0, 15.0]
+    reached = minutes_to_reach(points)
+    assert reached[0.8]["minutes"] == pytest.approx(4.0)
+    assert reached[0.9]["minutes"] == pytest.approx(7.0)
+    assert reached[0.95]["minutes"] == pytest.approx(9.0)
+    table = greedy_table(points)
+    assert "| >= 0.8 | 4.0 | 6 | 8 | 115.0 |" in table and "| >= 0.95 | 9.0 | 15 | 18 |" in table
+    assert "not reached (best 0.850)" in greedy_table(points[:3], (0.9,))
+
+    png = tmp_path / "docs" / "greedy.png"
+    assert plot_greedy(tmp_path / "tb", png) == points
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_greedy(tmp_path / "nothing", tmp_path / "empty.png") == [] and (tmp_path / "empty.png").is_file()
+
+    # the command: the picture and the table
+    result = subprocess.run([sys.executable, "-m", "common.cli", "record", "--logdir", str(tmp_path / "tb"),
+                             "--greedy", str(tmp_path / "cli.png")], cwd=REPO_ROOT, capture_output=True, text=True,
+                            timeout=120, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+    assert result.returncode == 0, result.stderr
+    assert "greedy success of 5 evaluations" in result.stdout and "| >= 0.9 | 7.0 |" in result.stdout
+    assert (tmp_path / "cli.png").is_file()
 
 
 def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, run_keys):  # noqa: F811
