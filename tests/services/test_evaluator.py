@@ -7,7 +7,11 @@ the learners with real `WeightsServer`s and reads the evaluator's metrics with a
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
+import threading
 import time
 
 import psutil
@@ -17,10 +21,11 @@ from common.checkpoint import CheckpointMeta, save_checkpoint, state_dict_to_byt
 from common.evaluation import EvalSpec, evaluate
 from common.networks import build_discriminator, build_explorer
 from common.objects import load_object_set
-from common.transport import MessagePublisher, WeightsServer
 from common.config import build_config
+from common.transport import MessagePublisher, WeightsServer
+from services.metrics.record import greedy_points, read_scalars, record
 from tests.services.helpers import MetricsWatcher, ServiceProcess
-from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 NUM_CLASSES = 10  # the reference object set
 TRIALS = 6
@@ -64,6 +69,14 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
     discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
     watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
     started = time.time() - 600.0  # the run began ten minutes ago
+    # `tandem record` into a log directory, as `tandem train` runs it
+    record_config = build_config("smoke", overrides=[f"transport.router={zenoh_router.endpoint}",
+                                                     f"transport.run={run_keys.run}"])
+    stop_record, record_ready = threading.Event(), threading.Event()
+    recorder = threading.Thread(target=record, args=(record_config, tmp_path / "tb", stop_record),
+                                kwargs={"interval": 0.5, "flush_secs": 1.0, "ready": record_ready}, daemon=True)
+    recorder.start()
+    assert record_ready.wait(30)
     evaluator = None
     try:
         evaluator = start_evaluator(zenoh_router.endpoint, run_keys.run, "--started", repr(started))
@@ -93,6 +106,18 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
         expected = eval_here(tmp_path / "v2", explorer2, discriminator)
         assert fields["greedy_actions"] == round(expected["actions_mean"], 2)
 
+        # `tandem metrics` shows it
+        result = subprocess.run(
+            [sys.executable, "-m", "common.cli", "metrics", "--connect", zenoh_router.endpoint, "--run",
+             run_keys.run, "--once", "--json", "--seconds", "2"],
+            cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+            env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+        assert result.returncode == 0, result.stderr
+        shown = json.loads(result.stdout)["summary"]["evaluator"]
+        assert shown["alive"] is True and shown["id"] == "e1"
+        assert shown["explorer_version"] == 2 and shown["discriminator_version"] == 1
+        assert shown["greedy_success"] == fields["greedy_success"] and shown["trials"] == TRIALS
+
         # Weights of another architecture, undecodable weights and garbage notices are counted,
         # and it carries on with the next good ones.
         explorer_server.publish(state_dict_to_bytes(build_explorer("tiny")), version=3, arch="paper",
@@ -113,7 +138,16 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
         assert fields["evaluation_errors"] == 0
         assert evaluator.stop() == 0
         assert "Traceback" not in evaluator.text()
+
+        # `tandem record` wrote each evaluation once (the last one may still have been in flight)
+        stop_record.set()
+        recorder.join(30)
+        points = greedy_points(read_scalars(tmp_path / "tb"))
+        versions = [(p["explorer_version"], p["discriminator_version"]) for p in points]
+        assert versions in ([(1, 1), (2, 1)], [(1, 1), (2, 1), (4, 3)]), versions
+        assert all(p["minutes"] >= 10.0 for p in points)
     finally:
+        stop_record.set()
         if evaluator is not None:
             evaluator.kill_quietly()
         watcher.close()
