@@ -196,7 +196,8 @@ def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
     may subscribe to metrics, weights notices and control messages, watch liveliness, publish its
     own metrics and hold its own liveliness token (under its role's name). On top of that:
     - learner-explorer / learner-discriminator: publish their kind's weights notice, serve and
-      answer their kind's weights queryable, publish control (phase) messages, query the buffer;
+      answer their kind's weights queryable, hold their kind's weights-source liveliness token
+      (alive/weights-<kind>/<id>), publish control (phase) messages, query the buffer;
     - buffer: subscribe to grids and segments, serve and answer the buffer's queryables;
     - actor: publish grids and segments, query the weights queryables;
     - evaluator: query the weights queryables;
@@ -226,8 +227,10 @@ def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
                 _rule(f"{role}-notice", ["put"], [f"{t}/weights/{kind}/notice", f"{t}/control/**"]),
                 _rule(f"{role}-serve", ["declare_queryable", "reply"], [f"{t}/weights/{kind}/serve"]),
                 _rule(f"{role}-pull", ["query"], [f"{t}/buffer/{buffer_key}"]),
+                # the token that names the live source of this kind's weights (common.versions)
+                _rule(f"{role}-source", ["liveliness_token"], [f"{t}/alive/weights-{kind}/*"]),
             ]
-            own += [f"{role}-notice", f"{role}-serve", f"{role}-pull"]
+            own += [f"{role}-notice", f"{role}-serve", f"{role}-pull", f"{role}-source"]
         elif role == "buffer":
             rules += [
                 _rule("buffer-ingest", ["declare_subscriber"], [f"{t}/data/grids", f"{t}/data/segments"]),

@@ -212,6 +212,15 @@ def test_roles_may_do_only_their_own_part(secure_router):
         assert b"fake-learner-metrics" not in metrics
         assert grids.count(b"grid-from-learner") == 0 and grids.count(b"grid-from-observer") == 0
         assert b"grid-from-actor" not in stolen  # (its own put reaches its own session locally)
+        # Only a learner may hold the token that names the live source of its kind's weights.
+        fake_source = actor.liveliness().declare_token(keys.alive("weights-explorer", "rogue"))
+        real_source = learner.liveliness().declare_token(keys.alive("weights-explorer", "real"))
+        time.sleep(0.5)
+        sources = {str(reply.ok.key_expr) for reply in observer.liveliness().get(keys.alive_of("weights-explorer"),
+                                                                                 timeout=2.0) if reply.ok}
+        assert sources == {keys.alive("weights-explorer", "real")}, sources
+        fake_source.undeclare()
+        real_source.undeclare()
         for thing in (fake, real, grid_sub, notice_sub, metrics_sub, steal_sub):
             thing.undeclare()
 
