@@ -33,6 +33,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from common.versions import SOURCE_SERVICE
 from common.wire import (
     DEFAULT_MAX_BYTES,
     Keys,
@@ -652,6 +653,7 @@ def request_async(
     *,
     target: zenoh.QueryTarget | None = None,
     parameters: str | None = None,
+    consolidation: zenoh.ConsolidationMode | None = None,
 ) -> PendingRequest:
     """Send a query and return at once; BLOCK so that large replies are never dropped."""
     selector = f"{key}?{parameters}" if parameters else key
@@ -662,6 +664,8 @@ def request_async(
         kwargs["attachment"] = attachment
     if target is not None:
         kwargs["target"] = target
+    if consolidation is not None:
+        kwargs["consolidation"] = consolidation
     handler = session.get(selector, **kwargs)
     return PendingRequest(handler, key, timeout)
 
@@ -811,6 +815,8 @@ class WeightsServer:
         self._notice_seq = 0
         self._notices = notice_publisher(session, keys.weights_notice(kind))
         self._server = QueryServer(session, keys.weights_serve(kind), self._handle, name=f"weights:{kind}")
+        # Receivers follow versions only from a live source (common.versions): this is its token.
+        self._token = session.liveliness().declare_token(keys.alive(SOURCE_SERVICE[kind], sender))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._republish, name=f"notice:{kind}", daemon=True)
         self._thread.start()
@@ -872,6 +878,8 @@ class WeightsServer:
         self._server.close()
         with contextlib.suppress(Exception):
             self._notices.undeclare()
+        with contextlib.suppress(Exception):
+            self._token.undeclare()
 
     def __enter__(self) -> WeightsServer:
         return self
@@ -887,6 +895,15 @@ class WeightsClient:
     every `poll_interval` seconds while it has none. Fetched weights are checked (schema, size,
     sha256, kind) before they replace the current ones. `latest()` returns (version, bytes) or
     None; `on_update(weights)` runs on the fetch thread after each new version.
+
+    Versions are followed from one live source only (`common.versions.VersionGate`): notices and
+    weights from a sender without a live ``alive/weights-<kind>/<sender>`` token are refused, a
+    second live source is refused and logged, and a source that replaced a gone one is followed
+    even below the version held (a fake number heard once never blocks the genuine ones). The
+    fetch asks every queryable (no consolidation) and takes the source's reply. `accept(weights)`,
+    when given, runs before fetched weights replace the current ones: raising refuses them (for
+    instance non-finite weights), which are counted in ``weights_refused`` while the previous
+    weights stay.
     """
 
     def __init__(
@@ -899,9 +916,17 @@ class WeightsClient:
         timeout: float = 10.0,
         poll_interval: float = 1.0,
         max_bytes: int = DEFAULT_MAX_BYTES,
+        accept: Callable[[Weights], Any] | None = None,
     ) -> None:
+        from common.versions import SOURCE_SERVICE, VersionGate
+
         self.kind = kind
         self.on_update = on_update
+        self.accept = accept
+        self.gate = VersionGate(kind)
+        self.weights_refused = 0
+        self._sources = MembershipWatcher(session, keys, SOURCE_SERVICE[kind])
+        self._source_service = SOURCE_SERVICE[kind]
         self.timeout = timeout
         self.poll_interval = poll_interval
         self.max_bytes = max_bytes
@@ -956,13 +981,15 @@ class WeightsClient:
                 self._cond.wait(remaining)
             return self._latest
 
+    def _live_sources(self) -> set[str]:
+        return {id for _, id in self._sources.members(self._source_service)}
+
     def _on_notice(self, notice: WeightsNotice) -> None:
-        if notice.kind != self.kind:
+        if notice.kind != self.kind or not self.gate.offer(notice.sender, notice.version, self._live_sources()):
             return
-        current = self.version
-        if notice.version > self._announced:
-            self._announced = notice.version
-        if current is None or notice.version > current:
+        self._announced = notice.version
+        latest = self.latest_weights()
+        if latest is None or latest.notice.sender != notice.sender or notice.version > latest.notice.version:
             self._wake.set()
 
     def _fetch_loop(self) -> None:
@@ -978,10 +1005,38 @@ class WeightsClient:
             return
         self.fetches += 1
         try:
-            reply = request_one(self._session, self._serve_key, timeout=self.timeout)
-            weights = Weights.decode(reply.payload, reply.attachment, self.max_bytes)
-            if weights.notice.kind != self.kind:
-                raise WireError(f"asked for {self.kind} weights, got {weights.notice.kind}")
+            # Every server's reply, unconsolidated (zenoh would keep one of several replies on the
+            # same key, and a rogue queryable could win that choice): the source's is taken.
+            pending = request_async(self._session, self._serve_key, timeout=self.timeout,
+                                    target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
+            decoded = []
+            problems = []
+            for reply in pending.result():
+                if not reply.ok:
+                    continue
+                try:
+                    weights = Weights.decode(reply.payload, reply.attachment, self.max_bytes)
+                    if weights.notice.kind != self.kind:
+                        raise WireError(f"asked for {self.kind} weights, got {weights.notice.kind}")
+                except WireError as error:
+                    problems.append(str(error))
+                    continue
+                decoded.append(weights)
+            senders = {w.notice.sender for w in decoded}
+            if decoded and not senders & self._live_sources():
+                # Just started: the tokens' history may still be on its way.
+                self._sources.wait_for(lambda members: any(m[1] in senders for m in members), 1.0)
+            live = self._live_sources()
+            candidates = [w for w in decoded if w.notice.sender in live]
+            problems += [f"weights from {sender!r}, which holds no {self._source_service} token"
+                         for sender in sorted(senders - live)]
+            source = self.gate.source
+            mine = [w for w in candidates if w.notice.sender == source] if source in live else candidates
+            if not mine:
+                pending.one()  # raises the RequestError of no good reply, not-ready included
+                raise WireError("no reply from a live weights source: " + ("; ".join(problems[:3]) or
+                                f"{len(candidates)} from other sources"))
+            weights = max(mine, key=lambda w: w.notice.version)
         except (RequestError, WireError, zenoh.ZError) as error:
             if getattr(error, "not_ready", False):
                 self.not_ready += 1
@@ -991,9 +1046,24 @@ class WeightsClient:
             if not self._stop.is_set():
                 self._log(logging.INFO, "%s weights not fetched: %s", self.kind, error)
             return
+        if not self.gate.offer(weights.notice.sender, weights.notice.version, self._live_sources()):
+            return
         with self._cond:
-            if self._latest is not None and weights.notice.version <= self._latest.notice.version:
+            latest = self._latest
+        if (latest is not None and latest.notice.sender == weights.notice.sender
+                and weights.notice.version <= latest.notice.version):
+            return
+        if self.accept is not None:
+            try:
+                self.accept(weights)
+            except Exception as error:  # noqa: BLE001 - refused: the previous weights stay
+                self.weights_refused += 1
+                self.last_error = f"v{weights.notice.version} refused: {error}"[:500]
+                self._log(logging.ERROR, "%s weights v%d from %r refused, keeping v%s: %s", self.kind,
+                          weights.notice.version, weights.notice.sender,
+                          None if latest is None else latest.notice.version, error)
                 return
+        with self._cond:
             self._latest = weights
             self._cond.notify_all()
         if self._announced > weights.notice.version:
@@ -1012,12 +1082,15 @@ class WeightsClient:
             "fetch_failures": self.fetch_failures,
             "not_ready": self.not_ready,
             "notices_rejected": self._notices.rejected,
+            "weights_refused": self.weights_refused,
+            "gate": self.gate.stats(),
         }
 
     def close(self) -> None:
         self._stop.set()
         self._wake.set()
         self._notices.close()
+        self._sources.close()
         self._thread.join(2.0)  # a fetch in flight ends with the session; the thread is a daemon
 
     def __enter__(self) -> WeightsClient:

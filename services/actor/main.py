@@ -132,7 +132,7 @@ class ActorService(Service):
         for kind in WEIGHT_KINDS:
             # Created after the core exists: the first fetch (at once) may finish before setup does.
             self._clients[kind] = self.closing(WeightsClient(
-                session, self.keys, kind, on_update=self._on_weights,
+                session, self.keys, kind, accept=self._on_weights,
                 poll_interval=self.config.actor.weights_poll, max_bytes=self.config.transport.max_message_bytes,
             ))
         log.info("actor %s: %d envs, objects %r, explorer %s, discriminator %s, seed %d", self.id,
@@ -141,24 +141,24 @@ class ActorService(Service):
 
     # -- weights (fetch thread) ------------------------------------------------------------------
     def _on_weights(self, weights: Weights) -> None:
+        """Decode fetched weights for the step loop; raises (the client then keeps the previous
+        ones and counts the refusal) on another arch, undecodable bytes or non-finite values."""
         notice = weights.notice
         kind = notice.kind
         expected_arch = self.config.network.explorer_arch if kind == "explorer" else self.config.network.discriminator_arch
         if notice.arch != expected_arch:
             self.weights_rejected[kind] += 1
-            log.error("%s weights v%d are arch %r, this actor runs %r: ignored", kind, notice.version,
-                      notice.arch, expected_arch)
-            return
+            raise ValueError(f"{kind} weights v{notice.version} are arch {notice.arch!r}, this actor runs "
+                             f"{expected_arch!r}")
         try:
-            state_dict = state_dict_from_bytes(weights.data)
-        except Exception as error:  # noqa: BLE001 - a bad payload must not kill the fetch thread
+            state_dict = state_dict_from_bytes(weights.data)  # refuses NaN and infinity too
+        except Exception:
             self.weights_rejected[kind] += 1
-            log.error("%s weights v%d undecodable: %s", kind, notice.version, error)
-            return
+            raise
         with self._lock:
-            current = self._pending.get(kind)
-            if current is None or notice.version > current.version:
-                self._pending[kind] = _Decoded(notice.version, state_dict, notice.published_at, time.time())
+            # The client hands over versions in the order it follows them (a new source may start
+            # below the version in use: common.versions), so the latest handed over wins.
+            self._pending[kind] = _Decoded(notice.version, state_dict, notice.published_at, time.time())
 
     def _apply_weights(self) -> None:
         with self._lock:
@@ -168,7 +168,7 @@ class ActorService(Service):
         core = self.core
         for kind, decoded in pending.items():
             in_use = core.explorer_version if kind == "explorer" else core.discriminator_version
-            if decoded.version <= in_use:
+            if decoded.version == in_use:
                 continue
             try:
                 if kind == "explorer":

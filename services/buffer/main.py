@@ -9,7 +9,9 @@ Inputs (pub/sub, BLOCK publishers, each drained by its own thread from a bounded
   tracked so that losses are counted, never silent.
 - ``data/segments``: PPO `Segment` messages, queued in a bounded `SegmentQueue` that drops
   segments whose explorer version lags the current one by more than ``buffer.max_policy_lag``.
-- ``weights/explorer/notice``: the current explorer version (for that lag check).
+- ``weights/explorer/notice``: the current explorer version (for that lag check), followed only
+  from the live explorer weights server (`common.versions.VersionGate`); refusals are counted in
+  the ``explorer_version_gate`` metrics.
 
 Anything malformed, of another schema or version, oversized, or inconsistent with the object set
 is rejected: logged (rate limited), counted per topic with its last reason, and the service goes
@@ -60,7 +62,8 @@ from common.grid_store import GridStore, write_snapshot
 from common.rate_limiter import SampleToInsertRatio
 from common.schedule import MODES
 from common.segment_queue import SegmentQueue
-from common.transport import QueryServer, QueueSubscriber
+from common.transport import MembershipWatcher, QueryServer, QueueSubscriber
+from common.versions import SOURCE_SERVICE, VersionGate
 from common.wire import (
     GridBatch,
     SampleReply,
@@ -151,6 +154,10 @@ class BufferService(Service):
                          "segment_requests": _Rejections()}
         self.explorer_version = 0
         self.notices_rejected = 0
+        # The explorer version for the lag check comes only from the live explorer weights server:
+        # one fake notice far ahead used to make the buffer drop every real segment as stale.
+        self.explorer_gate = VersionGate("explorer")
+        self.explorer_sources: MembershipWatcher | None = None
         self.samples_served = {"train": 0, "holdout": 0}
         self.sample_requests = 0
         self.refused = {"not_ready": 0, "empty": 0, "error": 0}
@@ -238,6 +245,7 @@ class BufferService(Service):
             self._on_segment,
             capacity=64, tracker=self.segment_tracker, name="segments",
         ))
+        self.explorer_sources = self.closing(MembershipWatcher(session, keys, SOURCE_SERVICE["explorer"]))
         self.notice_sub = self.closing(QueueSubscriber(
             session, keys.weights_notice("explorer"), WeightsNotice.decode, self._on_explorer_notice,
             capacity=8, ring=True, name="explorer-notice",
@@ -297,7 +305,10 @@ class BufferService(Service):
         if notice.kind != "explorer":
             self.notices_rejected += 1
             return
-        if notice.version > self.explorer_version:
+        live = {id for _, id in self.explorer_sources.members()} if self.explorer_sources is not None else set()
+        if not self.explorer_gate.offer(notice.sender, notice.version, live):
+            return  # counted (and logged) by the gate, by reason
+        if notice.version != self.explorer_version:
             self.explorer_version = notice.version
             self.segments.set_current_version(notice.version)
 
@@ -443,6 +454,7 @@ class BufferService(Service):
             "segment_queue": {**self.segments.stats(), "served": self.segments_served,
                               "requests": self.segment_requests, "below_min_version": self.segments_below_min_version},
             "explorer_version": self.explorer_version,
+            "explorer_version_gate": self.explorer_gate.stats(),
             "saves": {"count": self.saves, "errors": self.save_errors, "last_s": self.last_save_s},
         }
 

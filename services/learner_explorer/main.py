@@ -67,7 +67,15 @@ from common.schedule import (
     phase_from_dict,
 )
 from common.segment_queue import SegmentQueue
-from common.transport import QueueSubscriber, RequestError, WeightsServer, _RateLimitedLog, request_async
+from common.transport import (
+    MembershipWatcher,
+    QueueSubscriber,
+    RequestError,
+    WeightsServer,
+    _RateLimitedLog,
+    request_async,
+)
+from common.versions import SOURCE_SERVICE, VersionGate
 from common.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
 from services.base import Service, add_common_arguments, run_service
 
@@ -125,6 +133,7 @@ class ExplorerLearnerService(Service):
         self.queue = SegmentQueue(max(config.buffer.segment_queue, 1), self.max_lag, self.learner.version)
         self.published_version: int | None = None
         self.discriminator_version = 0  # the newest the discriminator has announced
+        self.disc_gate = VersionGate("discriminator")
         self._disc_event = threading.Event()
         self._pending = None  # a PendingRequest in flight
         self._request_seq = 0
@@ -172,6 +181,7 @@ class ExplorerLearnerService(Service):
     def setup(self, session) -> None:
         self.server = self.closing(WeightsServer(session, self.keys, "explorer", self.id,
                                                  max_bytes=self.config.transport.max_message_bytes))
+        self.disc_sources = self.closing(MembershipWatcher(session, self.keys, SOURCE_SERVICE["discriminator"]))
         self.disc_notices = self.closing(QueueSubscriber(
             session, self.keys.weights_notice("discriminator"), WeightsNotice.decode, self._on_discriminator_notice,
             capacity=8, ring=True, name="discriminator-notice",
@@ -195,7 +205,10 @@ class ExplorerLearnerService(Service):
 
     # -- inputs ------------------------------------------------------------------------------------
     def _on_discriminator_notice(self, notice: WeightsNotice) -> None:
-        if notice.kind == "discriminator" and notice.version > self.discriminator_version:
+        live = {id for _, id in self.disc_sources.members()}
+        if notice.kind != "discriminator" or not self.disc_gate.offer(notice.sender, notice.version, live):
+            return  # only the live discriminator weights server's versions count (common.versions)
+        if notice.version > self.discriminator_version:
             self.discriminator_version = notice.version
             self._disc_event.set()
 
@@ -462,6 +475,7 @@ class ExplorerLearnerService(Service):
             "published_version": self.published_version,
             "waiting_for_discriminator": self.published_version is None,
             "discriminator_version_seen": self.discriminator_version,
+            "discriminator_version_gate": self.disc_gate.stats(),
             "resumed": self.resumed,
             "updates": self.updates,
             "updates_total": self.learner.ppo.updates,

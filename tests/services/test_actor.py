@@ -184,3 +184,89 @@ def test_actor_stops_cleanly_on_sigterm_and_flushes_its_grids(zenoh_router, zeno
     finally:
         actor.kill()
         grids.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 10: versions that cannot be hijacked (finding 1), non-finite weights (finding 2)
+
+
+class RogueWeights:
+    """What the issue's probe did: a queryable answering weight queries (complete=True, like the
+    genuine one) and notices announcing a version far ahead, from a peer that serves no weights
+    of its own (it holds no ``alive/weights-<kind>`` token)."""
+
+    def __init__(self, session, keys, kind: str, module, version: int = 2_000_000_000, arch: str = "tiny") -> None:
+        from common.transport import QueryServer, notice_publisher
+
+        self.weights = Weights.build(state_dict_to_bytes(module), kind=kind, version=version, arch=arch,
+                                     object_set="reference", num_classes=NUM_CLASSES, sender="rogue")
+        encoded = self.weights.encode()
+        self.server = QueryServer(session, keys.weights_serve(kind), lambda p, a: encoded, name="rogue")
+        self.notices = notice_publisher(session, keys.weights_notice(kind))
+
+    def announce(self) -> None:
+        payload, attachment = self.weights.notice.encode()
+        self.notices.put(payload, attachment=attachment)
+
+    def close(self) -> None:
+        self.server.close()
+        self.notices.undeclare()
+
+
+def _nan_module(module):
+    import torch
+
+    with torch.no_grad():
+        next(module.parameters()).view(-1)[0] = float("nan")
+    return module
+
+
+def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarted_learner(
+        zenoh_router, zenoh_session, run_keys):
+    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "learner-e")
+    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "learner-d")
+    metrics = MetricsWatch(zenoh_session, run_keys, "actor")
+    rogues = []
+    actor = restarted = None
+    try:
+        publish(explorer_server, build_explorer("tiny"), 1)
+        publish(discriminator_server, build_discriminator("tiny", NUM_CLASSES), 5)
+        actor = start_actor(zenoh_router.endpoint, run_keys, "a1", "--envs", "2")
+        assert metrics.wait_for("a1", lambda f: f.get("explorer_version") == 1 and f["discriminator_version"] == 5, 20)
+
+        # Finding 1: a rogue queryable and notices at 2e9, for both kinds. Nothing changes.
+        rogues = [RogueWeights(zenoh_session, run_keys, "explorer", build_explorer("tiny")),
+                  RogueWeights(zenoh_session, run_keys, "discriminator", build_discriminator("tiny", NUM_CLASSES))]
+        for _ in range(3):
+            for rogue in rogues:
+                rogue.announce()
+            time.sleep(0.3)
+        publish(explorer_server, build_explorer("tiny"), 2)  # genuine versions below 2e9 still count
+        fields = metrics.wait_for("a1", lambda f: f["explorer_version"] == 2
+                                  and f["weights_clients"]["explorer"]["gate"]["refused"]["not_live"] >= 1, 10)
+        assert fields is not None, metrics.latest("a1")
+        assert fields["discriminator_version"] == 5
+        gate = fields["weights_clients"]["discriminator"]["gate"]
+        assert gate["source"] == "learner-d" and gate["refused"]["not_live"] >= 1 and "rogue" in gate["last_refused"]
+
+        # Finding 2: NaN weights (here from the genuine server itself) are refused; v2 stays.
+        publish(explorer_server, _nan_module(build_explorer("tiny")), 3)
+        fields = metrics.wait_for("a1", lambda f: f["weights_clients"]["explorer"]["weights_refused"] >= 1, 10)
+        assert fields is not None and fields["explorer_version"] == 2 and fields["weights_rejected"]["explorer"] >= 1
+        publish(explorer_server, build_explorer("tiny"), 4)
+        assert metrics.wait_for("a1", lambda f: f["explorer_version"] == 4, 10)
+
+        # The discriminator learner restarts under another id from an older checkpoint: the actor
+        # follows its lower number once the old source is gone.
+        discriminator_server.close()
+        restarted = WeightsServer(zenoh_session, run_keys, "discriminator", "learner-d2")
+        publish(restarted, build_discriminator("tiny", NUM_CLASSES), 3)
+        fields = metrics.wait_for("a1", lambda f: f["discriminator_version"] == 3, 10)
+        assert fields is not None, metrics.latest("a1")
+        assert fields["weights_clients"]["discriminator"]["gate"]["source"] == "learner-d2"
+        assert actor.process.poll() is None
+    finally:
+        stop_all(actor)
+        for thing in (metrics, explorer_server, discriminator_server, restarted, *rogues):
+            if thing is not None:
+                thing.close()

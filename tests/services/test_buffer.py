@@ -189,6 +189,8 @@ def _notice(version: int) -> WeightsNotice:
 
 def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_path):
     buffer = start_buffer(zenoh_router, run_keys, tmp_path)
+    # The test announces versions as the explorer's weights server would: with its token.
+    token = zenoh_session.liveliness().declare_token(run_keys.alive("weights-explorer", "test-explorer"))
     try:
         with ready_metrics(zenoh_session, run_keys) as metrics:
             notices = notice_publisher(zenoh_session, run_keys.weights_notice("explorer"))
@@ -236,6 +238,44 @@ def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_p
             notices.undeclare()
             segments.close()
     finally:
+        token.undeclare()
+        buffer.stop()
+
+
+def test_a_fake_explorer_notice_does_not_stop_explorer_training(zenoh_router, zenoh_session, run_keys, tmp_path):
+    """Issue 10, finding 3: one 288-byte notice announcing a far-ahead explorer version made the
+    buffer drop every real segment as stale, silently. The buffer now follows only the live
+    explorer weights server's versions; the fake one is refused, counted and logged."""
+    buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--no-persist")
+    token = zenoh_session.liveliness().declare_token(run_keys.alive("weights-explorer", "test-explorer"))
+    try:
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            notices = notice_publisher(zenoh_session, run_keys.weights_notice("explorer"))
+            segments = MessagePublisher(zenoh_session, run_keys.segments, "test-actor")
+            genuine = _notice(4).encode()
+            fake = _notice(2_000_000_000).replace(sender="rogue").encode()
+            fake_too = _notice(2_000_000_000).encode()  # the genuine sender's id, far ahead of its v4
+
+            def seen() -> bool:
+                notices.put(genuine[0], attachment=genuine[1])
+                return (metrics.fields() or {}).get("explorer_version") == 4
+
+            assert wait_until(seen, timeout=10, interval=0.2)
+            for payload, attachment in (fake, fake_too):
+                notices.put(payload, attachment=attachment)
+            fields = metrics.wait_for(lambda f: f["explorer_version_gate"]["refused"]["not_live"] >= 1
+                                      and f["explorer_version_gate"]["refused"]["far_ahead"] >= 1, timeout=10)
+            assert fields["explorer_version"] == 4
+            for seed in range(3):
+                segments.publish(make_segment(seed=seed).replace(explorer_version=4))
+            fields = metrics.wait_for(lambda f: f["segment_queue"]["put_total"] == 3, timeout=10)
+            assert fields["segment_queue"]["dropped_stale_put"] == 0 and fields["segment_queue"]["size"] == 3
+            assert [s.explorer_version for s in take_segments(zenoh_session, run_keys, 3).segments] == [4, 4, 4]
+            notices.undeclare()
+            segments.close()
+        assert "refused v2000000000 from 'rogue' (not_live)" in buffer.text()
+    finally:
+        token.undeclare()
         buffer.stop()
 
 
