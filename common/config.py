@@ -317,6 +317,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 4, "publish_grids_every": 64, "segment_length": 32, "metrics_interval": 1.0},
         "schedule": {"explorer_steps_per_iteration": 5_000, "initial_random_grids": 500},
         "learner": {"checkpoint_interval": 15.0, "publish_interval": 2.0},
+        "evaluator": {"interval": 30.0, "trials": 20, "envs": 4},
     },
     # The paper's settings, for a GPU machine.
     "paper": {

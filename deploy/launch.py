@@ -8,9 +8,10 @@ Every service runs as its own subprocess, ``python -m common.cli <service> --con
    ``<logdir>/checkpoints``; a later ``tandem train --logdir <same>`` without ``--preset`` or
    ``--config`` reuses that file, and the learners resume from their checkpoints;
 2. starts the router and waits for its ready line, then ``tandem record`` (TensorBoard events
-   in ``<logdir>/tb``), the buffer (waiting for it too, so no early grid is lost), both learners
-   and the actors, each writing one log file under ``<logdir>/logs/``;
-3. watches them: an actor (or the recorder) that dies is logged loudly and replaced, with a
+   in ``<logdir>/tb``), the buffer (waiting for it too, so no early grid is lost), both learners,
+   the actors and (unless ``evaluator.enabled`` is false) ``tandem evaluator``, each writing one
+   log file under ``<logdir>/logs/``;
+3. watches them: an actor (or the recorder, or the evaluator) that dies is logged loudly and replaced, with a
    backoff if it keeps crashing; a dead router, buffer or learner is fatal: everything stops
    and the exit status is 1;
 4. on Ctrl-C, SIGTERM, SIGHUP or at ``--duration`` sends SIGTERM in reverse start order (actors
@@ -55,13 +56,15 @@ CONFIG_NAME = "config.toml"
 
 ROUTER, RECORD, BUFFER = "router", "record", "buffer"
 LEARNER_DISCRIMINATOR, LEARNER_EXPLORER, ACTOR = "learner-discriminator", "learner-explorer", "actor"
+EVALUATOR = "evaluator"
 FATAL_SERVICES = (ROUTER, BUFFER, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER)
 # Stop order, by tier: actors first, router last. A tier gets SIGTERM as soon as the one before
 # it has exited or reached its deadline, a share of the grace period counted from the first
 # SIGTERM. The learners get the most: they write their final checkpoints. The buffer saves its
-# store too; actors and the recorder lose nothing that matters.
+# store too; actors, the evaluator (it drops an unfinished evaluation) and the recorder lose
+# nothing that matters.
 STOP_TIERS: list[tuple[tuple[str, ...], float]] = [
-    ((ACTOR,), 0.25),
+    ((ACTOR, EVALUATOR), 0.25),
     ((LEARNER_EXPLORER, LEARNER_DISCRIMINATOR), 0.75),
     ((BUFFER,), 0.86),
     ((RECORD,), 0.91),
@@ -170,6 +173,11 @@ class Plan:
     grace: float
     source: str  # what the config came from, for the banner
     resumed_config: bool = False
+    started: float = field(default_factory=time.time)  # wall clock; the evaluator's elapsed_s counts from it
+
+    @property
+    def evaluator(self) -> bool:
+        return self.config.evaluator.enabled
 
     @property
     def run(self) -> str:
@@ -313,8 +321,13 @@ def actor_spec(plan: Plan, slot: int, instance_id: str | None = None) -> ChildSp
     return ChildSpec(f"actor-{slot}", ACTOR, argv, instance_id, slot=slot, ready_text=f"tandem actor {instance_id} ready")
 
 
+def evaluator_spec(plan: Plan) -> ChildSpec:
+    argv = service_argv(EVALUATOR, plan.config_path, "--id", "0", "--started", repr(plan.started))
+    return ChildSpec(EVALUATOR, EVALUATOR, argv, "0", ready_text="tandem evaluator 0 ready")
+
+
 def build_specs(plan: Plan) -> list[ChildSpec]:
-    """Every child in start order: router, recorder, buffer, learners, actors."""
+    """Every child in start order: router, recorder, buffer, learners, actors, evaluator."""
     specs = [router_spec(plan)]
     if plan.record:
         specs.append(record_spec(plan))
@@ -322,6 +335,8 @@ def build_specs(plan: Plan) -> list[ChildSpec]:
     specs.append(learner_spec(plan, LEARNER_DISCRIMINATOR))
     specs.append(learner_spec(plan, LEARNER_EXPLORER))
     specs.extend(actor_spec(plan, slot) for slot in range(plan.actors))
+    if plan.evaluator:
+        specs.append(evaluator_spec(plan))
     return specs
 
 
@@ -640,10 +655,11 @@ class Launcher:
     def banner(self) -> None:
         plan = self.plan
         config = plan.config
-        logs = ", ".join(f"{s.name}.log" for s in build_specs(plan)[:5]) + (", actor-<i>.log" if plan.actors else "")
+        named = [s.name for s in build_specs(plan) if s.service != ACTOR]
+        logs = ", ".join(f"{name}.log" for name in named) + (", actor-<i>.log" if plan.actors else "")
         lines = [
             f"run {plan.run!r}: router on {plan.listen}, buffer, 2 learners, {plan.actors} actor(s) x "
-            f"{config.actor.num_envs} envs (config: {plan.source})",
+            f"{config.actor.num_envs} envs{', evaluator' if plan.evaluator else ''} (config: {plan.source})",
             f"  config       {plan.config_path}",
             f"  logs         {plan.log_dir}/ ({logs})",
             f"  checkpoints  {plan.checkpoint_dir}",

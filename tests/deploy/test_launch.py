@@ -104,7 +104,7 @@ def test_command_lines(tmp_path):
                                 "--listen", "tcp/127.0.0.1:7555"))
     specs = launch.build_specs(plan)
     assert [s.service for s in specs] == ["router", "record", "buffer", "learner-discriminator",
-                                          "learner-explorer", "actor", "actor", "actor"]
+                                          "learner-explorer", "actor", "actor", "actor", "evaluator"]
     config_path = str(plan.config_path)
     for spec in specs:
         assert spec.argv[:4] == [sys.executable, "-m", "common.cli", spec.service]
@@ -113,14 +113,19 @@ def test_command_lines(tmp_path):
     assert router.argv[6:] == ["--listen", "tcp/127.0.0.1:7555", "--run", "cmd", "--id", "router"]
     assert router.ready_text == "tandem router ready"
     assert specs[1].argv[6:] == ["--logdir", str(plan.tb_dir)]
-    actors = specs[5:]
+    actors = specs[5:8]
     assert [a.name for a in actors] == ["actor-0", "actor-1", "actor-2"]
+    evaluator = specs[8]
+    assert evaluator.argv[6:] == ["--id", "0", "--started", repr(plan.started)]  # elapsed_s counts from the launch
+    assert evaluator.ready_text == "tandem evaluator 0 ready" and not evaluator.fatal
     ids = [a.argv[a.argv.index("--id") + 1] for a in actors]
     assert len(set(ids)) == 3 and all(i.startswith(f"a{n}-") for n, i in enumerate(ids))
     assert launch.actor_spec(plan, 0).instance_id != actors[0].instance_id  # a replacement gets a new id
     assert {s.service for s in specs if s.fatal} == {"router", "buffer", "learner-discriminator", "learner-explorer"}
     assert [tier[0] for tier, _ in launch.STOP_TIERS] == ["actor", "learner-explorer", "buffer", "record", "router"]
-    no_record = launch.build_specs(launch.resolve(parse("--no-record", "--actors", "0", "--logdir", str(tmp_path))))
+    assert launch.STOP_TIERS[0][0] == ("actor", "evaluator")
+    no_record = launch.build_specs(launch.resolve(parse("--no-record", "--actors", "0", "--logdir", str(tmp_path),
+                                                        "--set", "evaluator.enabled=false")))
     assert [s.service for s in no_record] == ["router", "buffer", "learner-discriminator", "learner-explorer"]
 
 
@@ -295,6 +300,10 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
                 return s if ok else None
 
             _wait(flowing, 210, "grids, segments and weight versions flowing", first, logdir)
+            # the evaluator greedily evaluates the learners' weights
+            evaluated = _wait(lambda: (lambda e: e if e and (e.get("evaluations") or 0) >= 1 else None)(
+                watch.summary()["evaluator"]), 240, "a greedy evaluation", first, logdir)
+            assert 0.0 <= evaluated["greedy_success"] <= 1.0 and evaluated["explorer_version"] >= 1
 
             # a killed actor is replaced by a new one
             victim = first.services("actor")[0]
@@ -317,11 +326,12 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
         assert (logdir / "config.toml").is_file()
         assert list((logdir / "tb").glob("events.out.tfevents.*"))
         for name in ("router", "record", "buffer", "learner-discriminator", "learner-explorer", "actor-0", "actor-1",
-                     "launcher"):
+                     "evaluator", "launcher"):
             assert (logdir / "logs" / f"{name}.log").is_file(), name
         stop_lines = [line for line in (logdir / "logs" / "launcher.log").read_text().splitlines() if " stop: " in line]
         order = [line.split(" stop: ")[1].split()[0] for line in stop_lines]
-        assert order == ["actor", "learner-explorer/learner-discriminator", "buffer", "record", "router"], stop_lines
+        assert order == ["actor/evaluator", "learner-explorer/learner-discriminator", "buffer", "record", "router"], \
+            stop_lines
     finally:
         first.kill()
 
