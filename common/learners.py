@@ -34,8 +34,10 @@ class NonFiniteWeights(ValueError):
 
 
 def nonfinite_stats(stats: dict) -> list[str]:
-    """Names of the float entries of an update's stats that are NaN or infinite."""
-    return sorted(k for k, v in stats.items() if isinstance(v, float) and not np.isfinite(v))
+    """Names of an update's losses (``*loss``, entropy, approx_kl) that are NaN or infinite.
+    Diagnostics such as explained_variance are NaN by definition on constant returns: not checked."""
+    return sorted(k for k, v in stats.items() if (k.endswith("loss") or k in ("entropy", "approx_kl"))
+                  and isinstance(v, float) and not np.isfinite(v))
 
 
 class _Versioned(ABC):

@@ -35,11 +35,19 @@ inserted/evicted totals, bytes per grid, bytes used, insert and sample rates ove
 interval, limiter stats, rejections per topic with the last reason, sequence gaps and losses,
 segment queue stats and the current explorer version.
 
-Persistence: every ``buffer.save_interval`` seconds and on exit the store is written to
-``<learner.checkpoint_dir>/buffer.npz`` (with ``buffer.json`` naming its object set) and reloaded
-on start when the object set matches (``--no-persist`` turns both off); a crash therefore loses
-at most an interval of grids. A periodic save copies the store under the lock (tens of ms for
-1e6 grids) and writes it from a thread, so ingest and sampling go on. 1e6 grids take about 40 MB.
+Persistence: every batch the store accepts is appended to a journal
+(``<learner.checkpoint_dir>/buffer.journal.<generation>``, `common.journal`) and flushed to the
+operating system before the next message is read, so a ``kill -9`` loses none of them: on start
+the buffer loads its last snapshot and replays the journal after it. Every ``buffer.save_interval``
+seconds, when the journal passes 256 MB, and on exit the store is written to ``buffer.npz``
+(which names its object set and the journal generation it covers; ``buffer.json`` beside it is
+informational) and the journal files it covers are deleted. What a crash can still lose: the
+batches waiting in the subscriber's queue (up to 64) and those sent while the buffer is down;
+both show up as sequence gaps. A snapshot that cannot be read (truncated, corrupt, of another
+object set) or a corrupt buffer.json is renamed ``<name>.<why>-<time>`` with an error naming
+it, never overwritten. A periodic save copies the store under the lock (tens of ms for 1e6
+grids) and writes it from a thread, so ingest and sampling go on. 1e6 grids take about 40 MB.
+``--no-persist`` turns all of this off.
 
     tandem buffer --connect tcp/127.0.0.1:7447 --run default --preset smoke
 """
@@ -59,6 +67,7 @@ import numpy as np
 
 from common.grid import GRID_SHAPE
 from common.grid_store import GridStore, write_snapshot
+from common.journal import Journal, JournalError, journal_files, keep_aside, read_records
 from common.rate_limiter import SampleToInsertRatio
 from common.schedule import MODES
 from common.segment_queue import SegmentQueue
@@ -81,6 +90,8 @@ log = logging.getLogger("tandem.buffer")
 
 STORE_FILE = "buffer.npz"
 STORE_META_FILE = "buffer.json"
+JOURNAL_NAME = "buffer.journal"  # buffer.journal.<generation>: every accepted batch since the snapshot
+JOURNAL_MAX_BYTES = 256 * 1024 * 1024  # a journal this large makes the next snapshot come early
 _GRID_BYTES = int(np.prod(GRID_SHAPE)) + 2  # a grid and its int16 label on the wire, uncompressed
 
 
@@ -135,12 +146,21 @@ class BufferService(Service):
         self.store_path = self.checkpoint_dir / STORE_FILE
         self._lock = threading.Lock()  # the store is not thread-safe: inserts, samples, stats, save
         self._rng = np.random.default_rng(config.seed)
-        self.store = self._load_store() if persist else None
+        self.files_kept_aside: list[str] = []
+        self.journal: Journal | None = None
+        self.journal_replayed = 0  # batches replayed from the journal at start
+        self.journal_write_errors = 0
+        snapshot_generation = 0
+        self.store = None
+        if persist:
+            self.store, snapshot_generation = self._load_store()
         if self.store is None:
             self.store = GridStore(
                 capacity=buffer.capacity, num_classes=self.num_classes, seed=config.seed,
                 holdout_fraction=config.discriminator.test_fraction,
             )
+        if persist:
+            self.journal = self._replay_journal(snapshot_generation)
         self.limiter = SampleToInsertRatio(
             buffer.samples_per_insert, buffer.min_size_to_sample,
             max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size, buffer.samples_per_insert),
@@ -176,27 +196,84 @@ class BufferService(Service):
         self._next_save = time.monotonic() + config.buffer.save_interval
 
     # -- persistence -----------------------------------------------------------------------------
-    def _load_store(self) -> GridStore | None:
+    def _keep_aside(self, path: Path, why: str, problem: str) -> None:
+        """A file that cannot be used is renamed, never overwritten, and the reason logged."""
+        kept = keep_aside(path, why)
+        self.files_kept_aside.append(str(kept))
+        log.error("%s: %s; kept as %s", path, problem, kept.name)
+
+    def _load_store(self) -> tuple[GridStore | None, int]:
+        """(store, first journal generation it does not cover) from buffer.npz, or (None, 0).
+
+        An unreadable or truncated buffer.npz, or one of another object set, is renamed (kept,
+        never overwritten by the next save) with a clear error, and the buffer starts from the
+        journal alone. buffer.json is informational: the snapshot carries its own object set."""
         path, meta_path = self.store_path, self.store_path.with_name(STORE_META_FILE)
         if not path.is_file():
-            return None
+            return None, 0
+        meta: dict | None = None
+        if meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text(encoding="utf-8"))
+                if not isinstance(meta, dict):
+                    raise ValueError("not a JSON object")
+            except (OSError, ValueError) as error:
+                self._keep_aside(meta_path, "unreadable", f"unreadable metadata ({error}); {path.name} is used as it is")
+                meta = None
         try:
-            meta = json.loads(meta_path.read_text())
-            if meta.get("object_set") != self.object_set.spec or meta.get("fingerprint") != self.object_set.fingerprint():
-                log.warning("%s holds grids of object set %r, not %r: starting empty", path,
-                            meta.get("object_set"), self.object_set.spec)
-                return None
+            with np.load(path, allow_pickle=False) as data:
+                inside = {key: bytes(data[key]).decode("utf-8") for key in ("object_set", "object_fingerprint")
+                          if key in data.files}
+                generation = int(data["journal_generation"]) if "journal_generation" in data.files else 0
+            spec = inside.get("object_set", (meta or {}).get("object_set"))
+            fingerprint = inside.get("object_fingerprint", (meta or {}).get("fingerprint"))
+            if spec is None:
+                self._keep_aside(path, "unverified", "no record of its object set (its buffer.json is unreadable)")
+                return None, 0
+            if spec != self.object_set.spec or fingerprint != self.object_set.fingerprint():
+                self._keep_aside(path, "other-object-set", f"holds grids of object set {spec!r}, not "
+                                 f"{self.object_set.spec!r} (or of another version of it)")
+                return None, 0
             store = GridStore.load(path, seed=self.config.seed)
-        except (OSError, ValueError, KeyError) as error:
-            log.warning("cannot reload %s (%s): starting empty", path, error)
-            return None
+        except Exception as error:  # noqa: BLE001 - a truncated zip, a bad array: keep it, start anew
+            self._keep_aside(path, "unreadable", f"unreadable snapshot ({type(error).__name__}: {error})")
+            return None, 0
         if store.num_classes != self.num_classes:
-            log.warning("%s has %s classes, this object set %d: starting empty", path, store.num_classes, self.num_classes)
-            return None
+            self._keep_aside(path, "other-object-set", f"has {store.num_classes} classes, this object set {self.num_classes}")
+            return None, 0
         store.capacity = int(self.config.buffer.capacity)  # a smaller capacity evicts at the next insert
         store.split_holdout(self.config.discriminator.test_fraction)
         log.info("reloaded %d grids from %s", len(store), path)
-        return store
+        return store, generation
+
+    def _replay_journal(self, snapshot_generation: int) -> Journal:
+        """Insert the batches journalled after the snapshot; open the next journal file."""
+        directory = self.checkpoint_dir
+        files = journal_files(directory, JOURNAL_NAME)
+        replayed = grids = 0
+        for generation, path in files:
+            if generation < snapshot_generation:
+                path.unlink(missing_ok=True)  # covered by the snapshot
+                continue
+            try:
+                for attachment, payload in read_records(path):
+                    try:
+                        batch = self._decode_grids(payload, attachment)
+                        self.store.add(batch.grids, batch.labels, batch.episode_ids, batch.step_indices,
+                                       batch.episode_end, batch.explorer_version, batch.discriminator_version)
+                    except ValueError as error:  # a WireError or a refusal: as when it first came
+                        log.warning("%s: a journalled batch is refused again: %s", path, error)
+                        continue
+                    replayed += 1
+                    grids += len(batch)
+            except (JournalError, OSError) as error:
+                self._keep_aside(path, "unreadable", f"journal replay stopped ({error})")
+        self.journal_replayed = replayed
+        last = max([snapshot_generation, *(g + 1 for g, _ in files)])
+        if replayed:
+            log.info("replayed %d journalled batches (%d grids) after the snapshot: %d grids stored", replayed,
+                     grids, len(self.store))
+        return Journal(directory, JOURNAL_NAME, last)
 
     def _save_store(self) -> None:
         """Write the store: a snapshot taken under the lock, written without it (atomically)."""
@@ -204,13 +281,19 @@ class BufferService(Service):
         with self._lock:
             size = len(self.store)
             snapshot = self.store.snapshot()
+            generation = self.journal.rotate() if self.journal is not None else 0  # what comes after
         copied = time.monotonic() - started
+        snapshot["object_set"] = np.frombuffer(self.object_set.spec.encode("utf-8"), np.uint8)
+        snapshot["object_fingerprint"] = np.frombuffer(self.object_set.fingerprint().encode("utf-8"), np.uint8)
+        snapshot["journal_generation"] = np.array(generation, np.int64)
         write_snapshot(snapshot, self.store_path)
         meta = {"object_set": self.object_set.spec, "fingerprint": self.object_set.fingerprint(),
                 "num_classes": self.num_classes, "size": size, "saved_at": time.time()}
         tmp = self.store_path.with_name(f".{STORE_META_FILE}.tmp-{os.getpid()}")
         tmp.write_text(json.dumps(meta, indent=2) + "\n")
         os.replace(tmp, self.store_path.with_name(STORE_META_FILE))
+        if self.journal is not None:
+            self.journal.remove_before(generation)  # the snapshot holds what they held
         self.saves += 1
         self.last_save_s = time.monotonic() - started
         log.info("saved %d grids to %s in %.2f s (%.3f s holding the lock)", size, self.store_path,
@@ -226,7 +309,8 @@ class BufferService(Service):
     def tick(self) -> bool:
         self.stop_event.wait(0.1)
         interval = self.config.buffer.save_interval
-        if (self.persist and interval > 0 and time.monotonic() >= self._next_save
+        journal_full = self.journal is not None and self.journal.bytes > JOURNAL_MAX_BYTES
+        if (self.persist and (journal_full or (interval > 0 and time.monotonic() >= self._next_save))
                 and (self._save_thread is None or not self._save_thread.is_alive())):
             self._next_save = time.monotonic() + interval
             self._save_thread = threading.Thread(target=self._periodic_save, name="buffer-save", daemon=True)
@@ -267,11 +351,14 @@ class BufferService(Service):
             try:
                 self._save_store()
             except Exception as error:  # noqa: BLE001 - never hang the exit on a failed save
-                log.error("could not save the buffer to %s: %s", self.store_path, error)
+                log.error("could not save the buffer to %s: %s (the journal keeps its grids)", self.store_path, error)
+            if self.journal is not None:
+                self.journal.close()
 
     # -- grids -----------------------------------------------------------------------------------
     def _decode_grids(self, payload: bytes, attachment: bytes) -> GridBatch:
         batch = GridBatch.decode(payload, attachment, self.max_bytes)
+        batch.wire = (attachment, payload)  # what the journal keeps once the store accepts it
         if batch.num_classes != self.num_classes:
             raise WireError(f"GridBatch from {batch.sender!r} has num_classes {batch.num_classes}, "
                             f"this buffer's object set {self.object_set.spec!r} has {self.num_classes}")
@@ -288,6 +375,13 @@ class BufferService(Service):
                     batch.explorer_version, batch.discriminator_version,
                 )
                 evicted = self.store.stats()["evicted_total"]
+                if self.journal is not None:
+                    try:
+                        self.journal.append(*batch.wire)
+                    except OSError as error:  # e.g. a full disk: the grids are stored, not durable
+                        self.journal_write_errors += 1
+                        log.error("journal write failed (%s): grids since the last snapshot may be lost in a crash",
+                                  error)
         except ValueError as error:  # validated before any change: the store is intact
             self.rejected["grids"].add(f"store refused a batch from {batch.sender!r}: {error}")
             log.warning("grids: store refused a batch from %r: %s", batch.sender, error)
@@ -456,6 +550,9 @@ class BufferService(Service):
             "explorer_version": self.explorer_version,
             "explorer_version_gate": self.explorer_gate.stats(),
             "saves": {"count": self.saves, "errors": self.save_errors, "last_s": self.last_save_s},
+            "journal": {**(self.journal.stats() if self.journal is not None else {}), "replayed": self.journal_replayed,
+                        "write_errors": self.journal_write_errors},
+            "files_kept_aside": list(self.files_kept_aside),
         }
 
 

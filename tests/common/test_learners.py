@@ -65,8 +65,9 @@ def test_non_finite_weights_are_never_checkpointed_and_never_load(learner_class,
 
 
 def test_nonfinite_stats_names_the_bad_losses():
-    assert nonfinite_stats({"policy_loss": float("nan"), "value_loss": 1.0, "entropy": float("inf"), "n": 3}) == [
-        "entropy", "policy_loss"]
+    stats = {"policy_loss": float("nan"), "value_loss": 1.0, "entropy": float("inf"), "n": 3,
+             "explained_variance": float("nan")}  # NaN on constant returns: a diagnostic, not a loss
+    assert nonfinite_stats(stats) == ["entropy", "policy_loss"]
 
 
 class _FailingService(Service):

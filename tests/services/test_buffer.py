@@ -342,3 +342,89 @@ def test_capacity_evicts_the_oldest_grids(zenoh_router, zenoh_session, run_keys,
             grids.close()
     finally:
         buffer.stop()
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 10, finding 5: a buffer that loses nothing it accepted, and never overwrites what it
+# could not read.
+
+
+def _restart_size(router, keys, session, checkpoint_dir) -> tuple[ServiceProcess, dict]:
+    buffer = start_buffer(router, keys, checkpoint_dir)
+    with ready_metrics(session, keys) as metrics:
+        fields = metrics.wait_for(lambda f: f["uptime_s"] >= 0, timeout=10)
+    return buffer, fields
+
+
+def test_a_killed_buffer_loses_no_accepted_grid(zenoh_router, zenoh_session, run_keys, tmp_path):
+    """kill -9 with no snapshot written yet (save_interval 600 s): every grid comes back from
+    the journal; a journal record cut short by the kill is dropped, the rest replayed."""
+    buffer = start_buffer(zenoh_router, run_keys, tmp_path)
+    try:
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            publish_grids(zenoh_session, run_keys, batches=5, size=100)
+            fields = metrics.wait_for(lambda f: f["size"] == 500 and f["journal"]["records"] == 5, timeout=10)
+            assert fields["saves"]["count"] == 0
+        buffer.kill()
+        buffer.wait(5)
+        assert not (tmp_path / "buffer.npz").exists()
+        buffer, fields = _restart_size(zenoh_router, run_keys, zenoh_session, tmp_path)
+        assert fields["size"] == 500 and fields["journal"]["replayed"] == 5
+        assert_labels_match(sample(zenoh_session, run_keys, 128))
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            publish_grids(zenoh_session, run_keys, batches=2, size=50)
+            metrics.wait_for(lambda f: f["size"] == 600, timeout=10)
+        buffer.kill()
+        buffer.wait(5)
+        # A write cut short by the kill: half a record at the end of the newest journal file.
+        newest = max(tmp_path.glob("buffer.journal.*"), key=lambda p: int(p.suffix[1:]))
+        with open(newest, "ab") as handle:
+            handle.write(b"TJR1\x10\x00\x00\x00")
+        buffer, fields = _restart_size(zenoh_router, run_keys, zenoh_session, tmp_path)
+        assert fields["size"] == 600 and fields["files_kept_aside"] == []
+        buffer.stop()  # a clean exit snapshots and compacts the journal
+        assert (tmp_path / "buffer.npz").is_file()
+        buffer, fields = _restart_size(zenoh_router, run_keys, zenoh_session, tmp_path)
+        assert fields["size"] == 600 and fields["journal"]["replayed"] == 0
+    finally:
+        buffer.stop()
+
+
+def test_corrupt_metadata_never_costs_the_snapshot(zenoh_router, zenoh_session, run_keys, tmp_path):
+    buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--set", "buffer.save_interval=0.3")
+    try:
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            publish_grids(zenoh_session, run_keys, batches=3, size=100)
+            metrics.wait_for(lambda f: f["size"] == 300 and f["saves"]["count"] >= 2, timeout=10)
+        buffer.stop()
+        (tmp_path / "buffer.json").write_bytes(b"{\x00 not json")
+        for path in tmp_path.glob("buffer.journal.*"):
+            path.unlink()  # only the snapshot can hold the grids now
+        buffer, fields = _restart_size(zenoh_router, run_keys, zenoh_session, tmp_path)
+        assert fields["size"] == 300
+        kept = [p for p in tmp_path.iterdir() if p.name.startswith("buffer.json.unreadable-")]
+        assert len(kept) == 1 and kept[0].read_bytes() == b"{\x00 not json"
+        assert "unreadable metadata" in buffer.text()
+    finally:
+        buffer.stop()
+
+
+def test_a_truncated_snapshot_is_kept_aside_with_a_clear_error(zenoh_router, zenoh_session, run_keys, tmp_path):
+    buffer = start_buffer(zenoh_router, run_keys, tmp_path)
+    try:
+        with ready_metrics(zenoh_session, run_keys) as metrics:
+            publish_grids(zenoh_session, run_keys, batches=2, size=100)
+            metrics.wait_for(lambda f: f["size"] == 200, timeout=10)
+        buffer.stop()
+        snapshot = tmp_path / "buffer.npz"
+        truncated = snapshot.read_bytes()[: snapshot.stat().st_size // 2]
+        snapshot.write_bytes(truncated)
+        buffer, fields = _restart_size(zenoh_router, run_keys, zenoh_session, tmp_path)
+        kept = [p for p in tmp_path.iterdir() if p.name.startswith("buffer.npz.unreadable-")]
+        assert len(kept) == 1 and kept[0].read_bytes() == truncated  # intact, under a new name
+        assert fields["files_kept_aside"] == [str(kept[0])]
+        text = buffer.text()
+        assert "unreadable snapshot (BadZipFile" in text and "Traceback" not in text
+        assert fields["size"] == 0  # its grids are in the kept file, not guessed at
+    finally:
+        buffer.stop()
