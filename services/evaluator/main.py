@@ -104,7 +104,7 @@ class EvaluatorService(Service):
         self._workdir = Path(tempfile.mkdtemp(prefix=f"tandem-evaluator-{os.getpid()}-"))
         for kind in WEIGHT_KINDS:
             self._clients[kind] = self.closing(WeightsClient(
-                session, self.keys, kind, on_update=self._on_weights,
+                session, self.keys, kind, accept=self._on_weights,
                 poll_interval=self.config.actor.weights_poll, max_bytes=self.config.transport.max_message_bytes,
             ))
         self.state = "waiting for weights"
@@ -119,6 +119,9 @@ class EvaluatorService(Service):
         return network.explorer_arch if kind == "explorer" else network.discriminator_arch
 
     def _on_weights(self, weights: Weights) -> None:
+        """Check and decode fetched weights for the next evaluation; raises (the client then keeps
+        the previous ones and counts the refusal) on another arch or object set, or bytes that do
+        not decode (non-finite values included)."""
         from common.checkpoint import state_dict_from_bytes
 
         notice = weights.notice
@@ -138,12 +141,12 @@ class EvaluatorService(Service):
         if problem is not None:
             self.weights_rejected[kind] += 1
             log.error("%s weights v%d rejected: %s", kind, notice.version, problem)
-            return
+            raise ValueError(f"{kind} weights v{notice.version}: {problem}")
         with self._lock:
-            current = self._newest.get(kind)
-            if current is None or notice.version > current.version:
-                self._newest[kind] = _Decoded(notice.version, notice.arch, notice.num_classes, state_dict,
-                                              notice.published_at)
+            # The client hands over versions in the order it follows them (a restarted learner may
+            # start below the old number: common.versions), so the latest handed over wins.
+            self._newest[kind] = _Decoded(notice.version, notice.arch, notice.num_classes, state_dict,
+                                          notice.published_at)
         self._arrived.set()
 
     # -- evaluating (its own thread) -------------------------------------------------------------

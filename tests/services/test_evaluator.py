@@ -144,7 +144,9 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
         recorder.join(30)
         points = greedy_points(read_scalars(tmp_path / "tb"))
         versions = [(p["explorer_version"], p["discriminator_version"]) for p in points]
-        assert versions in ([(1, 1), (2, 1)], [(1, 1), (2, 1), (4, 3)]), versions
+        # explorer v4 and discriminator v3 were published one after the other: either may come first
+        assert versions[:2] == [(1, 1), (2, 1)] and set(versions[2:]) <= {(2, 3), (4, 1), (4, 3)}, versions
+        assert versions == sorted(set(versions)), versions  # each pair once, in order
         assert all(p["minutes"] >= 10.0 for p in points)
     finally:
         stop_record.set()
