@@ -36,6 +36,7 @@ import zenoh
 from common.versions import SOURCE_SERVICE
 from common.wire import (
     DEFAULT_MAX_BYTES,
+    MAX_HEADER_BYTES,
     Keys,
     Metrics,
     SequenceTracker,
@@ -331,7 +332,17 @@ def open_client(transport_config: Any, role: str | None = None,
     endpoint = transport_config.router
     extra = security_settings(transport_config, "client", role or "observer", [endpoint])
     extra.update(kwargs.pop("extra", None) or {})
+    kwargs.setdefault("max_message_bytes", zenoh_message_limit(transport_config))
     return open_session("client", connect=[endpoint], extra=extra, **kwargs)
+
+
+def zenoh_message_limit(transport_config: Any) -> int:
+    """The zenoh receive limit for `transport.max_message_bytes`: a whole message (payload, header
+    and key) of that size fits; anything larger is discarded by zenoh as it arrives, before it is
+    reassembled, so a burst of huge messages cannot grow a process (issue 10, finding 6). Messages
+    between the two limits reach the service, which refuses, counts and logs them."""
+    limit = getattr(transport_config, "max_message_bytes", None) or ZENOH_MAX_MESSAGE_BYTES
+    return min(ZENOH_MAX_MESSAGE_BYTES, int(limit) + MAX_HEADER_BYTES + (1 << 20))
 
 
 def _bytes(zbytes: Any) -> bytes:

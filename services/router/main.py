@@ -30,6 +30,7 @@ from common.transport import (
     make_config,
     open_session,
     security_settings,
+    zenoh_message_limit,
 )
 from common.wire import Keys
 
@@ -80,7 +81,7 @@ def run_router(
     if warning:
         log.warning("%s", warning)
     security = security_settings(transport, "router", endpoints=[listen])
-    config = make_config("router", listen=[listen], extra=security)
+    config = make_config("router", listen=[listen], extra=security, max_message_bytes=zenoh_message_limit(transport))
     started = time.monotonic()
     with open_session(config=config, wait=0.0) as session:
         token = declare_alive(session, keys, "router", router_id)

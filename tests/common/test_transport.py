@@ -332,3 +332,41 @@ def test_router_restart_heals_without_a_membership_flicker(run_keys):
             token.undeclare()
     finally:
         router.kill()
+
+
+def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router, zenoh_session, run_keys):
+    """Issue 10, finding 6: the receive limit of a service's session follows
+    transport.max_message_bytes, so a huge message is discarded by zenoh before it is
+    reassembled, and what follows still arrives. (Between the two limits the service's own
+    decoder refuses, counts and logs: tests/services/test_buffer.py.)"""
+    from common.config import build_config
+    from common.transport import open_client, zenoh_message_limit
+
+    config = build_config("smoke", overrides=[f"transport.router={zenoh_router.endpoint}",
+                                              "transport.max_message_bytes=2000000"])
+    assert zenoh_message_limit(config.transport) == 2_000_000 + 256 * 1024 + (1 << 20)
+    key = f"{run_keys.prefix}/probe/huge"
+    # Across hosts, as a hostile sender would be: no shared memory (on one host zenoh may carry a
+    # large payload as a small shared-memory reference, which this limit does not see; the
+    # service's decoder still refuses it).
+    with open_client(config.transport, wait=5.0, shared_memory=False) as service, \
+            open_session("client", connect=[zenoh_router.endpoint], shared_memory=False) as remote:
+        subscriber = service.declare_subscriber(key, zenoh.handlers.FifoChannel(8))
+        publisher = remote.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.3)
+        for size in (1000, 8_000_000, 2000):
+            publisher.put(b"x" * size)
+        got = []
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            sample = subscriber.handler.try_recv()
+            if sample is None:
+                time.sleep(0.05)
+                continue
+            got.append(len(sample.payload.to_bytes()))
+        time.sleep(0.3)
+        while (sample := subscriber.handler.try_recv()) is not None:
+            got.append(len(sample.payload.to_bytes()))
+        assert got == [1000, 2000]
+        publisher.undeclare()
+        subscriber.undeclare()
