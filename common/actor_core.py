@@ -4,7 +4,8 @@ One `step()` advances every env by one move, following the authors' loop: the di
 judges the grid before the move (marker removed); the explorer picks the move from the grid
 with the marker; the move is made; when the confidence exceeded the threshold, or the episode
 reached its action limit, the episode ends after that move, with reward 1 for a confident end
-(the paper's sparse reward, blind to correctness) and 0 otherwise.
+(the paper's sparse reward, blind to correctness; with `ppo.reward = "correct"`, only for a
+confident end whose prediction is right) and 0 otherwise.
 
 What comes out goes to an `ActorSink`:
 - labelled grids: the discriminator's input after each move that revealed a new pixel, with the
@@ -113,6 +114,7 @@ class ActorCore:
         self.sink = sink
         self.num_envs = config.actor.num_envs
         self.threshold = config.episode.confidence_threshold
+        self.reward_correct_only = config.ppo.reward == "correct"
         self.segment_length = config.actor.segment_length
         self.grid_batch = config.actor.publish_grids_every
         self.device = resolve_device(device or config.network.device)
@@ -242,7 +244,10 @@ class ActorCore:
         self._judge_stale |= env.view_changed
         ended = confident | env.truncated
         if learning:
-            self._seg_rewards[t] = confident
+            if self.reward_correct_only:
+                self._seg_rewards[t] = confident & (prediction == env.labels)
+            else:
+                self._seg_rewards[t] = confident
             self._seg_dones[t] = ended
         # Grids that revealed a new pixel, before any reset overwrites them.
         revealed = env.revealed.nonzero()[0]

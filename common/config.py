@@ -113,6 +113,9 @@ class PPOConfig:
     anneal_lr: bool = _f(True, "anneal the learning rate linearly to 0 over total_steps")
     total_steps: int = _f(50_000_000, "env steps over which lr anneals (the authors trained 47.6M)")
     norm_adv: bool = _f(True, "normalise advantages per minibatch")
+    reward: str = _f("confident", "'confident': the paper's 1 when the discriminator first exceeds the threshold, "
+                                  "right or wrong; 'correct': 1 only when its prediction then is right (the label "
+                                  "is known in training), so the explorer gains nothing from fooling it")
 
 
 @dataclass
@@ -120,6 +123,8 @@ class DiscriminatorTrainConfig:
     learning_rate: float = _f(1e-3, "Adam learning rate (a fresh Adam each alternating iteration)")
     batch_size: int = _f(64, "samples per gradient step")
     epochs_per_iteration: int = _f(15, "N_d: epochs per alternating iteration (paper: 15)")
+    quarter_turns: bool = _f(False, "train on each grid turned by a random multiple of 90 degrees about the "
+                                    "object's centre, an exact symmetry of the task (the paper did not)")
     test_fraction: float = _f(0.2, "share of the buffer's episodes whose grids are held out for accuracy "
                                    "(authors: 80/20 split); they are evicted with the rest, oldest first")
 
@@ -345,6 +350,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 128, "segment_length": 32},
         "schedule": {"initial_random_grids": 20_000},
     },
+    # The recipe that trains best here in two hours on 2 cores: the fast pair, with the
+    # discriminator trained on quarter-turned grids (an exact symmetry: four times the data, and
+    # better calibrated where it stops episodes), and the explorer rewarded only for confident
+    # ends that are right (docs/results.md measures both against the fast preset).
+    "quality": {
+        "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
+        "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000, "reward": "correct"},
+        "discriminator": {"batch_size": 128, "quarter_turns": True},
+        "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
+        "actor": {"num_envs": 128, "segment_length": 32},
+        "schedule": {"initial_random_grids": 20_000},
+    },
 }
 
 
@@ -461,6 +478,9 @@ def _check_device(spec: Any) -> str | None:
     return "must be 'auto', 'cpu', 'cuda' or 'cuda:N'"
 
 
+REWARDS = ("confident", "correct")  # the values of ppo.reward
+
+
 def validate(config: TandemConfig) -> TandemConfig:
     """Check every value's range, the architecture and object-set names, the schedule mode, the
     endpoints and that the messages a config implies fit its message limit. Raises one
@@ -570,6 +590,8 @@ def validate(config: TandemConfig) -> TandemConfig:
         for what, size in sizes.items():
             if size > limit:
                 bad("transport.max_message_bytes", limit, f"{what} needs {size} bytes")
+    if config.ppo.reward not in REWARDS:
+        bad("ppo.reward", config.ppo.reward, f"must be one of {', '.join(map(repr, REWARDS))}")
     if config.schedule.mode not in ("async", "alternating"):
         bad("schedule.mode", config.schedule.mode, "must be 'async' or 'alternating'")
     number("schedule.explorer_steps_per_iteration", 1)

@@ -28,6 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from common.config import DiscriminatorTrainConfig
+from common.grid import quarter_turns
 from common.networks import to_tensor
 
 
@@ -45,6 +46,18 @@ def _module_device(module: nn.Module) -> torch.device:
     for parameter in module.parameters():
         return parameter.device
     return torch.device("cpu")
+
+
+def _turned_randomly(grids: torch.Tensor) -> torch.Tensor:
+    """Each grid turned by a random multiple of 90 degrees about the object's centre: an exact
+    symmetry of the task (`common.grid.quarter_turns`), worth four times the data."""
+    turns = torch.randint(4, (grids.shape[0],))
+    out = grids.clone()
+    for k in (1, 2, 3):
+        chosen = (turns == k).nonzero().flatten().to(grids.device)
+        if len(chosen):
+            out[chosen] = quarter_turns(grids[chosen], k)
+    return out
 
 
 class DiscriminatorTrainer:
@@ -89,6 +102,8 @@ class DiscriminatorTrainer:
     def train_step(self, grids_uint8, labels) -> dict[str, float]:
         """One Adam step on a batch; returns its loss and accuracy (measured before the step)."""
         grids, labels = self._tensors(grids_uint8, labels)
+        if self.config.quarter_turns:
+            grids = _turned_randomly(grids)
         self.module.train()
         logits = self.module(grids)
         loss = F.cross_entropy(logits, labels)

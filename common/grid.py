@@ -81,3 +81,29 @@ def as_grid_batch(array: np.ndarray, allow_marker: bool = True) -> np.ndarray:
             f"grid values must be in {sorted(allowed)} (free, marker, unexplored, contact); found {values}"
         )
     return batch
+
+
+# The object's nominal centre, world (0.15, 0.15), is cell (30, 30): off the middle of the
+# 60-cell grid (29.5) by half a cell, so a plain quarter turn of the grid would move every object
+# half a cell and widen the pose shift beyond what the env samples.
+OBJECT_CENTRE_CELL = 30
+
+
+def quarter_turns(grids, turns: int):
+    """Grids (B, 1, 60, 60), torch uint8, turned `turns` x 90 degrees about the object's nominal
+    centre cell: another sample of the same objects, because object yaw is uniform over the
+    circle and the +-5 mm shift square is symmetric under quarter turns.
+
+    Exact for every cell the object can touch; only the border row and column turned in from
+    outside read UNEXPLORED, and the start walk's diagonal now leaves from another corner (its
+    cells lie far from any object and say nothing about which one it is).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    turns %= 4
+    if turns == 0:
+        return grids
+    side = 2 * OBJECT_CENTRE_CELL + 1  # 61: odd, so cell 30 is its middle and stays put
+    padded = F.pad(grids, (0, side - GRID_SIZE, 0, side - GRID_SIZE), value=UNEXPLORED)
+    return torch.rot90(padded, turns, dims=(2, 3))[:, :, :GRID_SIZE, :GRID_SIZE]

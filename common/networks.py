@@ -270,6 +270,12 @@ class WindowTrunk(nn.Module):
         self.hidden_layer = nn.Linear(hidden, hidden)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.from_inputs(self.inputs(x))
+
+    def inputs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The parameter-free part: (window one-hot (B, 3 * WINDOW^2), overview (B, 200),
+        position (B, 2)), float32. It costs three quarters of a training step, so a PPO update
+        computes it once per batch rather than once per minibatch and epoch."""
         batch = x.shape[0]
         flat = x.reshape(batch, GRID_SIZE * GRID_SIZE)
         cell = (flat == CURRENT).to(torch.int32).argmax(dim=1)
@@ -286,8 +292,11 @@ class WindowTrunk(nn.Module):
             batch, 2, OVERVIEW_BLOCKS, OVERVIEW_BLOCK, OVERVIEW_BLOCKS, OVERVIEW_BLOCK)
         overview = blocks.sum(dim=(3, 5)).reshape(batch, -1) / (OVERVIEW_BLOCK * OVERVIEW_BLOCK)
         position = torch.stack((rows, cols), dim=1).to(torch.float32) / (GRID_SIZE - 1)
-        h = torch.relu(self.window_layer(window.reshape(batch, -1).to(torch.float32))
-                       + self.overview_layer(overview) + self.position_layer(position))
+        return window.reshape(batch, -1).to(torch.float32), overview, position
+
+    def from_inputs(self, inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        window, overview, position = inputs
+        h = torch.relu(self.window_layer(window) + self.overview_layer(overview) + self.position_layer(position))
         return torch.relu(self.hidden_layer(h))
 
 
@@ -432,7 +441,17 @@ class Explorer(nn.Module):
         _layer_init(self.critic, 1.0)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.trunk(self.encoder(x))
+        return self.from_inputs(self.inputs(x))
+
+    def inputs(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """What the parameters see: the encoded grid, or the trunk's own parameter-free inputs
+        where it has them. Depends on the grid only, so it can be computed once and reused
+        while the weights change (`forward(x) == from_inputs(inputs(x))`)."""
+        encoded = self.encoder(x)
+        return self.trunk.inputs(encoded) if hasattr(self.trunk, "inputs") else (encoded,)
+
+    def from_inputs(self, inputs: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.trunk.from_inputs(inputs) if hasattr(self.trunk, "from_inputs") else self.trunk(inputs[0])
         return self.actor(features), self.critic(features).squeeze(-1)
 
 

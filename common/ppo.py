@@ -193,6 +193,20 @@ def _policy_outputs(module: nn.Module, obs: torch.Tensor) -> tuple[torch.Tensor,
     return logits, value.reshape(-1)
 
 
+def _policy_inputs(module: nn.Module, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The explorer's parameter-free inputs (`Explorer.inputs`), or the grids themselves for a
+    module without that split."""
+    return module.inputs(obs) if hasattr(module, "inputs") else (obs,)
+
+
+def _policy_outputs_from(module: nn.Module, inputs: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    if hasattr(module, "from_inputs"):
+        logits, value = module.from_inputs(inputs)
+    else:
+        logits, value = module(inputs[0])
+    return logits, value.reshape(-1)
+
+
 def _as_tensor(grids, device: torch.device) -> torch.Tensor:
     """A uint8 grid batch (numpy or torch) as a tensor on `device`; the network normalises it."""
     if isinstance(grids, torch.Tensor):
@@ -361,7 +375,10 @@ class PPOLearner:
         batch = self._flatten(segments)
         num_samples = len(batch["actions"])
 
-        obs = _as_tensor(batch["obs"], self.device)
+        # The module's parameter-free inputs, once for the whole batch: for the window explorer
+        # they cost three times the rest of a training step (docs/benchmarks.md).
+        with torch.no_grad():
+            inputs = _policy_inputs(self.module, _as_tensor(batch["obs"], self.device))
         actions = torch.as_tensor(batch["actions"], device=self.device)
         old_logprobs = torch.as_tensor(batch["logprobs"], device=self.device)
         old_values = torch.as_tensor(batch["values"], device=self.device)
@@ -379,7 +396,7 @@ class PPOLearner:
                 if should_stop is not None and should_stop():
                     interrupted = True
                     break
-                logits, new_values = _policy_outputs(self.module, obs[index])
+                logits, new_values = _policy_outputs_from(self.module, tuple(part[index] for part in inputs))
                 distribution = Categorical(logits=logits)
                 new_logprobs = distribution.log_prob(actions[index])
                 entropy = distribution.entropy().mean()

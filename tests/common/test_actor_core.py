@@ -86,6 +86,26 @@ def test_a_confident_discriminator_ends_episodes_with_reward_one():
     assert all(s.discriminator_version == 1 for s in sink.segments)
 
 
+def test_the_correct_reward_pays_only_confident_ends_that_are_right():
+    core, sink, config = make_core(**{"actor.num_envs": 8, "actor.segment_length": 8, "ppo.reward": "correct"})
+    discriminator = build_discriminator(config.network.discriminator_arch, 10)
+    state = {k: v * 0 for k, v in discriminator.state_dict().items()}
+    last_bias = [k for k in state if k.endswith("bias")][-1]
+    state[last_bias][3] = 50.0  # always certain of object 3: right only where object 3 lies
+    core.set_discriminator_weights(1, state)
+    core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+    labels = []
+    for _ in range(8):
+        labels.append(core.env.labels)
+        core.step()
+    rollout = sink.segments[0].rollout
+    # Every step ends its episode confidently; it pays 1 exactly where the object is 3.
+    assert rollout.dones.all()
+    np.testing.assert_array_equal(rollout.rewards, (np.array(labels) == 3).astype(np.float32))
+    assert 0 < rollout.rewards.sum() < rollout.rewards.size
+    assert sum(e.success for e in sink.episodes) == rollout.rewards.sum()
+
+
 def test_cached_judgements_equal_judging_every_step():
     """The discriminator runs only where its view changed; the result must be what judging every
     env on every step would give."""

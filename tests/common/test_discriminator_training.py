@@ -10,7 +10,7 @@ import torch
 
 from common.config import DiscriminatorTrainConfig
 from common.discriminator_training import DiscriminatorTrainer, train_test_split
-from common.grid import CONTACT, FREE, GRID_SIZE, UNEXPLORED
+from common.grid import CONTACT, FREE, GRID_SIZE, OBJECT_CENTRE_CELL, UNEXPLORED
 from common.networks import build_discriminator
 
 
@@ -167,6 +167,43 @@ def test_state_dict_round_trip():
     trainer.restore_best()
     resumed.restore_best()
     assert_same_weights(weights_of(trainer.module), weights_of(resumed.module))
+
+
+def ring_grids(rng, n, quadrant):
+    """Class 0: contacts 3-8 cells from the object's centre cell; class 1: 14-22 cells away (a
+    task a quarter turn leaves as it is). Contacts lie only in `quadrant` (row sign, col sign)."""
+    labels = rng.integers(0, 2, size=n)
+    grids = np.full((n, 1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8)
+    for i, label in enumerate(labels):
+        low, high = (3, 8) if label == 0 else (14, 22)
+        radius = rng.uniform(low, high, size=10)
+        angle = rng.uniform(0, np.pi / 2, size=10)
+        rows = (OBJECT_CENTRE_CELL + quadrant[0] * radius * np.cos(angle)).astype(int)
+        cols = (OBJECT_CENTRE_CELL + quadrant[1] * radius * np.sin(angle)).astype(int)
+        grids[i, 0, rows, cols] = CONTACT
+    return grids, labels
+
+
+@pytest.mark.parametrize("turns", [False, True])
+def test_quarter_turns_teach_what_the_other_quadrants_look_like(turns):
+    """Trained on grids whose contacts all lie up and left of the centre, a net with weights of
+    its own per cell knows nothing of the other quadrants; trained on quarter-turned grids it
+    has seen them all, and recognises the opposite quadrant's grids."""
+    rng = np.random.default_rng(0)
+    grids, labels = ring_grids(rng, 1024, (-1, -1))
+    opposite, opposite_labels = ring_grids(rng, 512, (1, 1))
+    torch.manual_seed(0)
+    trainer = DiscriminatorTrainer(build_discriminator("sparse", 2),
+                                   DiscriminatorTrainConfig(quarter_turns=turns, learning_rate=3e-3))
+    for _ in range(200):
+        index = rng.integers(0, len(labels), 64)
+        trainer.train_step(grids[index], labels[index])
+    assert trainer.evaluate(grids, labels)["accuracy"] > 0.9
+    accuracy = trainer.evaluate(opposite, opposite_labels)["accuracy"]
+    if turns:
+        assert accuracy > 0.9
+    else:
+        assert accuracy < 0.75
 
 
 def test_mismatched_labels_are_rejected():

@@ -83,6 +83,23 @@ def test_explorer_output(arch, grids):
     assert (net.kind, net.arch) == ("explorer", arch)
 
 
+@pytest.mark.parametrize("arch", EXPLORER_ARCHITECTURES)
+def test_explorer_from_its_inputs_is_its_forward(arch, grids):
+    """A PPO update computes `inputs` once per batch and trains `from_inputs` on them: the two
+    halves must compose to the forward pass, gradients included."""
+    net = _net("explorer", arch)
+    x = torch.from_numpy(grids)
+    with torch.no_grad():
+        inputs = net.inputs(x)
+    assert all(not part.requires_grad for part in inputs)
+    logits, value = net.from_inputs(inputs)
+    expected_logits, expected_value = net(x)
+    torch.testing.assert_close(logits, expected_logits)
+    torch.testing.assert_close(value, expected_value)
+    (logits.sum() + value.sum()).backward()
+    assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
+
+
 KIND_ARCH_PAIRS = [("discriminator", a) for a in DISCRIMINATOR_ARCHITECTURES] + [
     ("explorer", a) for a in EXPLORER_ARCHITECTURES]
 
