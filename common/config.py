@@ -90,8 +90,12 @@ class BayesConfig:
 
     yaws: int = _f(72, "hypothesised yaws per object, the centres of equal arcs of world.yaw_range_deg")
     shifts: int = _f(5, "hypothesised shifts per axis, the centres of equal bins of world.translate_range")
-    mismatch: float = _f(0.01, "model-mismatch floor: chance that the nearest hypothesis predicts a reading "
-                               "wrongly (the true pose lies between grid points); combined with the sensor noise")
+    yaw_subsamples: int = _f(4, "yaws spread over each hypothesis's arc; its map is the share of its "
+                                "subsampled poses touching each cell")
+    shift_subsamples: int = _f(2, "shifts per axis spread over each hypothesis's bin, likewise")
+    mismatch: float = _f(0.002, "model-mismatch floor: chance that a reading disagrees with the model for "
+                                "reasons it does not know (mesh tessellation, subsampling); combined with the "
+                                "sensor noise")
 
 
 @dataclass

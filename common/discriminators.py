@@ -10,7 +10,9 @@ Two kinds exist, as in the paper:
 * ``"cnn"``: `CNNDiscriminator`, a torch module from `common.networks` (usually loaded from a
   checkpoint), whose softmax is the distribution;
 * ``"icp"``: `common.icp.ICPDiscriminator`, the paper's Edge-ICP / PPO-ICP matcher, which needs no
-  training.
+  training;
+* ``"bayes"``: `common.bayes.BayesDiscriminator`, the exact posterior over objects and poses under
+  the simulator's own model: the limit no discriminator can beat on the same readings.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 
 from common.grid import CURRENT, FREE, GRID_SHAPE, GRID_SIZE, GridFormatError
 
-DISCRIMINATOR_NAMES = ("cnn", "icp")
+DISCRIMINATOR_NAMES = ("cnn", "icp", "bayes")
 
 
 @runtime_checkable
@@ -155,10 +157,12 @@ class CNNDiscriminator:
 
 
 def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None, world: Any = None,
-                       device: Any = "auto") -> Discriminator:
-    """Build a discriminator by name: ``"cnn"`` (from `checkpoint`, required) or ``"icp"``.
+                       device: Any = "auto", options: Mapping[str, Any] | None = None) -> Discriminator:
+    """Build a discriminator by name: ``"cnn"`` (from `checkpoint`, required), ``"icp"`` or ``"bayes"``.
 
     `object_set` is an ObjectSet or its spec string (``"reference"``, ``"generated:SEED:N"``).
+    `options` go to the ``"bayes"`` constructor (yaws, shifts, mismatch; see `common.config.BayesConfig`);
+    `world` gives it the sensor noise and pose prior it must assume.
     """
     key = str(name).strip().lower()
     if key == "cnn":
@@ -176,4 +180,12 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
 
             object_set = load_object_set(object_set)
         return ICPDiscriminator(object_set, world=world)
+    if key == "bayes":
+        from common.bayes import BayesDiscriminator
+
+        if isinstance(object_set, str):
+            from common.objects import load_object_set
+
+            object_set = load_object_set(object_set)
+        return BayesDiscriminator(object_set, world=world, **dict(options or {}))
     raise ValueError(f"unknown discriminator {name!r}; choose one of {', '.join(DISCRIMINATOR_NAMES)}")

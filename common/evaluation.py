@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import WorldConfig
-from common.grid import strip_marker
+from common.grid import GRID_SIZE, MOVE_DELTAS, strip_marker
 
 
 @dataclass
@@ -47,6 +47,8 @@ class EvalSpec:
     # ppo only: sample moves from the policy, as in training, instead of its most probable move
     # with the known-contact rule. A young policy's greedy moves often cycle; sampled ones do not.
     stochastic: bool = False
+    # Settings of the discriminator's constructor (bayes: yaws, shifts, mismatch, sensor_noise).
+    discriminator_options: dict | None = None
 
 
 @dataclass
@@ -83,8 +85,12 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     num_envs = max(1, min(spec.envs_per_worker, len(trial_ids)))
     env = FingerVecEnv(num_envs, spec.objects, world)
     discriminator = make_discriminator(
-        spec.discriminator, env.object_set, checkpoint=spec.discriminator_checkpoint, world=world, device=spec.device
+        spec.discriminator, env.object_set, checkpoint=spec.discriminator_checkpoint, world=world, device=spec.device,
+        options=spec.discriminator_options,
     )
+    # A discriminator that follows readings (bayes) is told of every sensor reading, including the
+    # re-readings of known cells that leave the grid as it was, instead of judging grids.
+    follows = bool(getattr(discriminator, "follows_readings", False))
     explorer = make_explorer(
         spec.explorer,
         num_envs,
@@ -105,6 +111,8 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
         slot_trial[slot] = trial
         env.reset(slot, seed=trial_seed(spec.seed, trial))
         explorer.reset(slot)
+        if follows:
+            discriminator.start_episode(slot, strip_marker(env.grids[slot]))
         stale[slot] = True
 
     for slot in range(num_envs):
@@ -119,13 +127,21 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
         grids = env.grids[active]
         judge = active[stale[active]]
         if len(judge):
-            probs_cache[judge] = discriminator.predict_proba(strip_marker(env.grids[judge]))
+            probs_cache[judge] = (discriminator.episode_proba(judge) if follows
+                                  else discriminator.predict_proba(strip_marker(env.grids[judge])))
             stale[judge] = False
         probs = probs_cache[active]
         confidence = probs.max(axis=1)
         prediction = probs.argmax(axis=1)
-        moves = explorer.act(grids, env.positions[active], active)
+        positions = env.positions[active]
+        moves = explorer.act(grids, positions, active)
         env.step(moves, active)
+        if follows:  # every in-grid move reads its target cell; env.contacts holds the readings
+            targets = positions + MOVE_DELTAS[moves]
+            read = np.all((targets >= 0) & (targets < GRID_SIZE), axis=1)
+            discriminator.observe_readings(active[read], targets[read, 0] * GRID_SIZE + targets[read, 1],
+                                           env.contacts[active[read]])
+            stale[active[read]] = True
         for row, slot in enumerate(active.tolist()):
             episode = env.episodes[slot]
             stale[slot] = stale[slot] or episode.view_changed
@@ -203,6 +219,7 @@ def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
             "stochastic": spec.stochastic,
             "explorer_checkpoint": spec.explorer_checkpoint,
             "discriminator_checkpoint": spec.discriminator_checkpoint,
+            "discriminator_options": spec.discriminator_options,
             "seconds": time.monotonic() - started,
             "records": [
                 {k: v for k, v in asdict(r).items() if k != "final_grid"} for r in records

@@ -13,7 +13,9 @@ The policies are the paper's (Sec. IV-C) and its authors':
   move among all four (the authors' fallback).
 * ``info-gain``: the move to an unexplored neighbour that maximises
   H(p) - (H(p_w) + H(p_b)) / 2 under the discriminator; with no unexplored neighbour, or when all
-  candidates gain the same, a random one (as the authors do).
+  candidates gain the same, a random one (as the authors do). Over the ``bayes`` discriminator,
+  the move whose reading has the largest expected reduction of the object entropy under the
+  posterior, else a step towards the nearest cell whose reading would be informative.
 * ``edge``: contour following, a left-hand wall follower in the manner of the authors' bug-like
   EdgeFollowExplorer, with additions that keep it from circling a false contact forever.
 * ``ppo``: a learned policy network; in evaluation its most probable move, skipping moves into
@@ -191,6 +193,9 @@ class NotGoBackExplorer(Explorer):
 class InfoGainExplorer(Explorer):
     """The paper's Info-gain: argmax_a H(p) - (H(p_w) + H(p_b)) / 2 over moves to unexplored cells.
 
+    Over a discriminator that keeps a posterior per env slot (``bayes``, which offers
+    `reading_information`) it uses that posterior instead of hypothetical grids; see `_act_posterior`.
+
     p is the discriminator's distribution on the current grid (marker stripped), p_w the one if the
     new pixel turns out contact (255; the finger stays) and p_b if free (0; the finger moves there,
     which the discriminator, blind to the marker, sees as the same cell turned 0). All hypothetical
@@ -203,11 +208,15 @@ class InfoGainExplorer(Explorer):
 
     name = "info-gain"
 
+    # Over a posterior: a reading worth less than this (nats of object entropy) is not worth a move.
+    POSTERIOR_MIN_GAIN = 1e-3
+
     def __init__(self, num_envs: int, seed: int | None = None, discriminator: Any = None):
         super().__init__(num_envs, seed)
         if discriminator is None or not hasattr(discriminator, "predict_proba"):
             raise ValueError("explorer 'info-gain' needs a discriminator (an object with predict_proba)")
         self.discriminator = discriminator
+        self.uses_posterior = callable(getattr(discriminator, "reading_information", None))
         self.last_gains: np.ndarray | None = None
 
     def info_gains(self, grids: np.ndarray, positions: np.ndarray) -> np.ndarray:
@@ -250,7 +259,41 @@ class InfoGainExplorer(Explorer):
         gains[rows, moves] = gain
         return gains
 
+    def _act_posterior(self, grids, positions, indices):
+        """Moves over a posterior kept per env slot by the discriminator (index = slot).
+
+        Every in-grid move reads its target cell, known or not, so all four are candidates; the
+        best is the one whose reading has the largest mutual information with the object (its
+        expected reduction of the object entropy). When none is worth `POSTERIOR_MIN_GAIN`, the
+        finger walks, by a shortest path that avoids known contact, to the nearest cell that is
+        (the most informative among the nearest); with no such cell anywhere, a not-go-back move.
+        """
+        model = self.discriminator
+        targets, inside = neighbour_cells(positions)
+        gains = np.full((len(grids), NUM_MOVES), np.nan)
+        moves = np.empty(len(grids), dtype=np.int64)
+        for i in range(len(grids)):
+            slot = int(indices[i])
+            flat = targets[i, :, 0] * GRID_SIZE + targets[i, :, 1]
+            row = np.where(inside[i], model.reading_information(slot, flat), -np.inf)
+            gains[i] = np.where(inside[i], row, np.nan)
+            best = float(row.max())
+            if best > self.POSTERIOR_MIN_GAIN:
+                ties = np.flatnonzero(row >= best - 1e-12)
+                moves[i] = ties[self.rng.integers(len(ties))] if len(ties) > 1 else ties[0]
+                continue
+            cells, cell_gains = model.informative_cells(slot, self.POSTERIOR_MIN_GAIN)
+            move = _first_move_to_best(grids[i, 0], (int(positions[i, 0]), int(positions[i, 1])), cells, cell_gains)
+            if move is None:
+                values = neighbour_values(grids[i:i + 1], positions[i:i + 1])
+                move = int(self._random_among(values == UNEXPLORED)[0])
+            moves[i] = move
+        self.last_gains = gains
+        return moves
+
     def _act(self, grids, positions, indices):
+        if self.uses_posterior:
+            return self._act_posterior(grids, positions, indices)
         gains = self.info_gains(grids, positions)
         self.last_gains = gains
         candidate = ~np.isnan(gains)
@@ -269,6 +312,45 @@ class InfoGainExplorer(Explorer):
             else:
                 moves[i] = options[int(np.argmax(np.where(finite, g, -np.inf)))]
         return moves
+
+
+def _first_move_to_best(grid: np.ndarray, start: tuple[int, int], cells: np.ndarray,
+                        cell_gains: np.ndarray) -> int | None:
+    """First move of a shortest path from `start` to a move that reads one of `cells` (flat).
+
+    Paths avoid cells known to be contact (a path through unexplored cells may be cut short by a
+    contact; the explorer plans again from there). The distance to the nearest target is grown
+    outwards from all targets at once, one numpy dilation per step of distance, until it reaches a
+    neighbour of `start`; of the neighbours reached first, the one with the most informative
+    target among its own neighbours wins. None when no target can be reached.
+    """
+    if len(cells) == 0:
+        return None
+    size = grid.shape[0]
+    passable = grid != CONTACT
+    reached = np.zeros((size, size), dtype=bool)
+    reached.flat[np.asarray(cells, dtype=np.int64)] = True  # a target is read by moving into it
+    gain_map = np.zeros((size, size))
+    gain_map.flat[np.asarray(cells, dtype=np.int64)] = cell_gains
+    targets, inside = neighbour_cells(np.array([start]))
+    targets, inside = targets[0], inside[0]
+    frontier = reached.copy()
+    while frontier.any():
+        hits = [m for m in range(NUM_MOVES) if inside[m] and reached[targets[m, 0], targets[m, 1]]]
+        if hits:
+            def value(move: int) -> float:
+                r, c = targets[move]
+                return float(gain_map[r, c]) if gain_map[r, c] > 0 else float(
+                    gain_map[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2].max())
+            return int(max(hits, key=value))
+        grown = np.zeros_like(frontier)
+        grown[1:] |= frontier[:-1]
+        grown[:-1] |= frontier[1:]
+        grown[:, 1:] |= frontier[:, :-1]
+        grown[:, :-1] |= frontier[:, 1:]
+        frontier = grown & passable & ~reached
+        reached |= frontier
+    return None
 
 
 # ----------------------------------------------------------------------------- edge follower
