@@ -68,8 +68,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         sample_pictures=args.pictures_count,
         device=args.device,
         stochastic=args.stochastic,
+        discriminator_options=_bayes_options(args) if args.discriminator == "bayes" else None,
     )
     _check_names(spec)
+    if spec.discriminator == "bayes":  # build the cached maps once here, not in every worker at once
+        from common.bayes import hypothesis_grid, load_maps
+        from common.config import WorldConfig
+        from common.objects import load_object_set
+
+        options = spec.discriminator_options
+        load_maps(load_object_set(spec.objects), WorldConfig(sensor_noise=spec.noise),
+                  hypothesis_grid(options["yaws"], options["shifts"], options["yaw_subsamples"],
+                                  options["shift_subsamples"]))
     summary = evaluate(spec)
     print(f"{summary['trials']} trials, objects '{spec.objects}', noise {spec.noise}, seed {spec.seed}, "
           f"{summary['seconds']:.1f} s")
@@ -84,6 +94,121 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     saved = save_pictures(summary, pictures)
     if saved:
         print(f"grids at termination of {len(summary['_final_grids'])} trials drawn to {saved}")
+    return 0
+
+
+def _bayes_options(args: argparse.Namespace) -> dict:
+    options = {"yaws": args.bayes_yaws, "shifts": args.bayes_shifts, "yaw_subsamples": args.bayes_yaw_subsamples,
+               "shift_subsamples": args.bayes_shift_subsamples, "mismatch": args.bayes_mismatch}
+    if args.bayes_noise is not None:
+        if not 0.0 < args.bayes_noise < 0.5:
+            raise UsageError("--bayes-noise is a flip probability in (0, 0.5)")
+        options["sensor_noise"] = args.bayes_noise
+    if min(options["yaws"], options["shifts"], options["yaw_subsamples"], options["shift_subsamples"]) < 1:
+        raise UsageError("--bayes-yaws, --bayes-shifts and the subsample counts must be at least 1")
+    if not 0.0 <= options["mismatch"] < 0.5:
+        raise UsageError("--bayes-mismatch is a probability in [0, 0.5)")
+    return options
+
+
+# The paper's Table I (Xu et al. 2022): method -> noise -> (actions, std, explored, std, success).
+PAPER_TABLE_I = {
+    "Random-walk": {0.001: (1427, 654.8, 354.8, 148.9, 0.31), 0.005: (1350, 667.4, 338.3, 148.5, 0.27)},
+    "Not-go-back": {0.001: (684.5, 565.9, 466.6, 320.4, 0.49), 0.005: (621.4, 524.7, 427.9, 293.8, 0.43)},
+    "Info-gain": {0.001: (435.1, 397.5, 341.7, 250.3, 0.45), 0.005: (365.1, 360.6, 291.2, 232.2, 0.42)},
+    "Edge-follower": {0.001: (60.05, 218.6, 33.01, 15.95, 0.91), 0.005: (95.24, 282.5, 32.48, 32.81, 0.75)},
+    "Edge-ICP": {0.001: (136.1, 339.1, 72.29, 16.78, 0.94), 0.005: (400.6, 719.4, 75.63, 41.35, 0.81)},
+    "PPO-ICP": {0.001: (921.2, 679.1, 286.2, 189.6, 0.35), 0.005: (860.4, 698.3, 231.7, 172.4, 0.31)},
+    "All-in-one": {0.001: (28.63, 207.8, 3.827, 6.735, 0.23), 0.005: (66.05, 328.0, 6.229, 15.15, 0.22)},
+    "TANDEM": {0.001: (54.97, 106.5, 44.74, 37.32, 0.96), 0.005: (64.76, 109.3, 49.71, 36.27, 0.95)},
+}
+# Our (explorer, discriminator) -> the paper's method of the same pair. The paper's fixed
+# explorers each used a CNN trained with that explorer; Edge-ICP and PPO-ICP used ICP.
+_PAPER_METHOD = {
+    ("random", "cnn"): "Random-walk", ("not-go-back", "cnn"): "Not-go-back", ("info-gain", "cnn"): "Info-gain",
+    ("edge", "cnn"): "Edge-follower", ("edge", "icp"): "Edge-ICP", ("ppo", "icp"): "PPO-ICP",
+    ("ppo", "cnn"): "TANDEM", ("all-in-one", "none"): "All-in-one",
+}
+_PAPER_EXPLORER_METHOD = {"random": "Random-walk", "not-go-back": "Not-go-back", "info-gain": "Info-gain",
+                          "edge": "Edge-follower", "ppo": "TANDEM", "all-in-one": "All-in-one"}
+_PAPER_DISCRIMINATOR = {"Random-walk": "cnn", "Not-go-back": "cnn", "Info-gain": "cnn", "Edge-follower": "cnn",
+                        "Edge-ICP": "icp", "PPO-ICP": "icp", "TANDEM": "cnn", "All-in-one": "none"}
+
+
+def _paper_row(explorer: str, discriminator: str) -> tuple[str | None, str | None]:
+    """(the paper's method beside this row, a footnote when it is not quite the same method)."""
+    method = _PAPER_METHOD.get((explorer, discriminator))
+    if discriminator == "bayes":
+        return None, ("not in the paper: the Bayes posterior over objects and poses under the simulator's "
+                      "own model, the limit for these readings"
+                      + ("; info-gain over it maximises the expected object-entropy reduction of the "
+                         "posterior, not the paper's CNN formula" if explorer == "info-gain" else ""))
+    if method is not None:
+        return method, None
+    method = _PAPER_EXPLORER_METHOD.get(explorer)
+    if method is None:
+        return None, "not in the paper"
+    return method, (f"the paper's {method} used discriminator '{_PAPER_DISCRIMINATOR[method]}'; "
+                    f"this row uses '{discriminator}', so the paper's figures are for scale only")
+
+
+def _format_noise(noise: float) -> str:
+    return f"{100 * noise:g}%"
+
+
+def table_markdown(summaries: list[dict]) -> str:
+    """Table I in Markdown: one row per eval summary, the paper's figures beside, footnotes below."""
+    lines = ["| method | noise | trials | #actions | #explored pixels | success | EAR "
+             "| paper #actions | paper #explored | paper success |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    notes: list[str] = []
+    for summary in summaries:
+        explorer, discriminator = str(summary["explorer"]), str(summary["discriminator"])
+        noise = float(summary["noise"])
+        method, note = _paper_row(explorer, discriminator)
+        if summary.get("stochastic"):
+            note = "; ".join(filter(None, [note, "moves sampled from the policy (--stochastic), not its most "
+                                                 "probable move as in the paper's evaluation"]))
+        label = f"{method + ' ' if method else ''}(`{explorer}` + `{discriminator}`)"
+        if note:
+            if note not in notes:
+                notes.append(note)
+            label += f" [{notes.index(note) + 1}]"
+        paper = PAPER_TABLE_I.get(method or "", {}).get(round(noise, 6))
+        if paper:
+            actions, actions_std, explored, explored_std, success = paper
+            paper_cells = f"{actions:g} ± {actions_std:g} | {explored:g} ± {explored_std:g} | {success:.2f}"
+        else:
+            paper_cells = "— | — | —"
+        lines.append(
+            f"| {label} | {_format_noise(noise)} | {summary['trials']} "
+            f"| {summary['actions_mean']:.1f} ± {summary['actions_std']:.1f} "
+            f"| {summary['explored_mean']:.1f} ± {summary['explored_std']:.1f} "
+            f"| {summary['success_rate']:.3f} | {summary['ear_mean']:.3f} | {paper_cells} |"
+        )
+    if notes:
+        lines.append("")
+        lines.extend(f"[{i}] {note}." for i, note in enumerate(notes, 1))
+    return "\n".join(lines)
+
+
+def _cmd_table(args: argparse.Namespace) -> int:
+    summaries = []
+    for name in args.runs:
+        path = Path(name)
+        try:
+            summary = json.loads(path.read_text())
+        except OSError as error:
+            raise UsageError(f"cannot read {path}: {error}") from error
+        except json.JSONDecodeError as error:
+            raise UsageError(f"{path} is not JSON: {error}") from error
+        missing = [k for k in ("explorer", "discriminator", "noise", "trials", "actions_mean", "actions_std",
+                               "explored_mean", "explored_std", "success_rate", "ear_mean")
+                   if not isinstance(summary, dict) or k not in summary]
+        if missing:
+            raise UsageError(f"{path} is not a `tandem eval --json` file (no {', '.join(missing)})")
+        summaries.append(summary)
+    print(table_markdown(summaries))
     return 0
 
 
@@ -212,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = commands.add_parser("eval", help="paired trials, reported like the paper's Table I")
     ev.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge or ppo")
     ev.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo")
-    ev.add_argument("--discriminator", default="icp", help="cnn or icp")
+    ev.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
     ev.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
     ev.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
     ev.add_argument("--noise", type=float, default=0.005, help="sensor flip probability")
@@ -229,7 +354,25 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--stochastic", action="store_true",
                     help="ppo: sample moves from the policy as in training, instead of the most probable "
                          "move with the known-contact rule")
+    from common.config import BayesConfig, field_help
+
+    bayes_help = {name: text for name, _, text in field_help(BayesConfig)}
+    bayes = BayesConfig()
+    ev.add_argument("--bayes-yaws", type=int, default=bayes.yaws, help="bayes: " + bayes_help["yaws"])
+    ev.add_argument("--bayes-shifts", type=int, default=bayes.shifts, help="bayes: " + bayes_help["shifts"])
+    ev.add_argument("--bayes-yaw-subsamples", type=int, default=bayes.yaw_subsamples,
+                    help="bayes: " + bayes_help["yaw_subsamples"])
+    ev.add_argument("--bayes-shift-subsamples", type=int, default=bayes.shift_subsamples,
+                    help="bayes: " + bayes_help["shift_subsamples"])
+    ev.add_argument("--bayes-mismatch", type=float, default=bayes.mismatch, help="bayes: " + bayes_help["mismatch"])
+    ev.add_argument("--bayes-noise", type=float,
+                    help="bayes: the flip probability it assumes (default: --noise, the true one)")
     ev.set_defaults(handler=_cmd_eval)
+
+    table = commands.add_parser("table", help="Table I in Markdown from `tandem eval --json` files, "
+                                              "the paper's figures beside")
+    table.add_argument("runs", nargs="+", metavar="RUN.json", help="files written by tandem eval --json")
+    table.set_defaults(handler=_cmd_table)
 
     cl = commands.add_parser("classify", help="name the object in each grid of a .npy array")
     cl.add_argument("--checkpoint", required=True, help="discriminator.pt")
