@@ -243,7 +243,13 @@ def _check_expected(meta: CheckpointMeta, source: str, **expected: Any) -> None:
             continue
         found = getattr(meta, name)
         if found != want:
-            raise CheckpointError(f"{source}: {name} mismatch: expected {want!r}, found {found!r}")
+            why = ""
+            if name == "object_fingerprint":
+                # Same set name, other polygons: e.g. a model trained before the reference set moved
+                # to the authors' object frame. Its weights describe objects that are not these.
+                why = (f" (it was trained on other polygons for object set {meta.object_set!r}, such as the "
+                       "reference set before it moved to the authors' frame; retrain it)")
+            raise CheckpointError(f"{source}: {name} mismatch: expected {want!r}, found {found!r}{why}")
 
 
 def check_finite(state_dict: dict[str, torch.Tensor], source: str) -> None:

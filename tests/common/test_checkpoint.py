@@ -270,3 +270,22 @@ def test_cuda_checkpoint_loads_on_cpu(tmp_path):
         assert torch.allclose(loaded(x), expected, atol=1e-5)
     on_gpu, _, _ = load_checkpoint(path, map_location="auto")
     assert next(on_gpu.parameters()).is_cuda
+
+
+def test_a_model_of_the_reference_set_before_the_frame_fix_is_refused(tmp_path):
+    """The reference polygons moved to the authors' object frame; a discriminator trained on the
+    old polygons has the old fingerprint, and loading it for the current set says why it fails."""
+    from common.config import default_reference_dir
+    from common.discriminators import CNNDiscriminator
+    from common.objects import DEFAULT_HEIGHT, ObjectSet, _read_reference_polygon, load_object_set
+
+    old_meshes = default_reference_dir() / "objects" / "meshes"
+    unshifted = ObjectSet("reference", tuple(_read_reference_polygon(old_meshes / f"{i}.obj", DEFAULT_HEIGHT)
+                                             for i in range(10)), DEFAULT_HEIGHT)
+    current = load_object_set("reference")
+    assert unshifted.fingerprint() != current.fingerprint()
+    meta = CheckpointMeta(kind="discriminator", arch="tiny", object_set="reference",
+                          object_fingerprint=unshifted.fingerprint(), num_classes=10, version=1, steps=0)
+    path = save_checkpoint(tmp_path / "old.pt", build_discriminator("tiny", 10), meta)
+    with pytest.raises(CheckpointError, match="object_fingerprint mismatch.*authors' frame; retrain it"):
+        CNNDiscriminator.from_checkpoint(str(path), current)
