@@ -8,6 +8,7 @@ Services live in `services/<name>/main.py`, each exposing `add_arguments(parser)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -94,6 +95,29 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     saved = save_pictures(summary, pictures)
     if saved:
         print(f"grids at termination of {len(summary['_final_grids'])} trials drawn to {saved}")
+    return 0
+
+
+def _cmd_calibration(args: argparse.Namespace) -> int:
+    from common.calibration import calibration_report, markdown_table, reliability_diagram, write_report
+    from common.evaluation import EvalSpec
+
+    explorers = [name.strip() for name in args.explorers.split(",") if name.strip()]
+    if not explorers:
+        raise UsageError("--explorers names at least one explorer")
+    base = EvalSpec(explorer=explorers[0], discriminator="cnn", objects=args.objects, noise=args.noise,
+                    trials=args.trials, seed=args.seed, explorer_checkpoint=args.explorer_checkpoint,
+                    discriminator_checkpoint=args.discriminator_checkpoint, threshold=args.threshold,
+                    max_actions=args.max_actions, workers=args.workers, sample_pictures=0)
+    for name in explorers:
+        _check_names(dataclasses.replace(base, explorer=name))
+    report = calibration_report(base, explorers, bins=args.bins)
+    print(markdown_table(report))
+    if args.json:
+        write_report(report, Path(args.json))
+        print(f"report written to {args.json}")
+    if args.png:
+        print(f"reliability diagram drawn to {reliability_diagram(report, Path(args.png))}")
     return 0
 
 
@@ -373,6 +397,24 @@ def build_parser() -> argparse.ArgumentParser:
                                               "the paper's figures beside")
     table.add_argument("runs", nargs="+", metavar="RUN.json", help="files written by tandem eval --json")
     table.set_defaults(handler=_cmd_table)
+
+    cal = commands.add_parser("calibration", help="a discriminator's calibration on held-out episodes of "
+                                                  "several explorers: ECE, accuracy above the stop threshold, "
+                                                  "reliability diagram")
+    cal.add_argument("--discriminator-checkpoint", required=True, help="discriminator.pt")
+    cal.add_argument("--explorer-checkpoint", help="explorer.pt, for ppo among --explorers")
+    cal.add_argument("--explorers", default="ppo,edge,not-go-back,random", help="comma-separated explorers")
+    cal.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
+    cal.add_argument("--noise", type=float, default=0.005, help="sensor flip probability")
+    cal.add_argument("--trials", type=int, default=200, help="episodes per explorer")
+    cal.add_argument("--seed", type=int, default=1, help="trial seed (tables use 0: these episodes are others)")
+    cal.add_argument("--threshold", type=float, default=0.98, help="confidence that ends an episode")
+    cal.add_argument("--max-actions", type=int, default=2000)
+    cal.add_argument("--workers", type=int, default=0, help="processes (0: all cores)")
+    cal.add_argument("--bins", type=int, default=15, help="equal-width confidence bins of the ECE and diagram")
+    cal.add_argument("--json", help="write the report here")
+    cal.add_argument("--png", help="draw the reliability diagram here")
+    cal.set_defaults(handler=_cmd_calibration)
 
     cl = commands.add_parser("classify", help="name the object in each grid of a .npy array")
     cl.add_argument("--checkpoint", required=True, help="discriminator.pt")

@@ -49,6 +49,8 @@ class EvalSpec:
     stochastic: bool = False
     # Settings of the discriminator's constructor (bayes: yaws, shifts, mismatch, sensor_noise).
     discriminator_options: dict | None = None
+    # Keep the discriminator's probabilities at every judgement of every trial (common.calibration).
+    keep_judgements: bool = False
 
 
 @dataclass
@@ -62,6 +64,8 @@ class TrialRecord:
     confidence: float
     yaw_deg: float
     final_grid: list | None = field(default=None, repr=False)
+    # (judgements, classes) probabilities, one row per judged grid, when the spec keeps them.
+    judgements: np.ndarray | None = field(default=None, repr=False)
 
 
 def trial_seed(seed: int, trial: int) -> int:
@@ -105,12 +109,14 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     slot_trial = [-1] * num_envs
     stale = np.ones(num_envs, dtype=bool)
     records: list[TrialRecord] = []
+    judged: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
 
     def start(slot: int) -> None:
         trial = pending.pop(0)
         slot_trial[slot] = trial
         env.reset(slot, seed=trial_seed(spec.seed, trial))
         explorer.reset(slot)
+        judged[slot] = []
         if follows:
             discriminator.start_episode(slot, strip_marker(env.grids[slot]))
         stale[slot] = True
@@ -130,6 +136,9 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
             probs_cache[judge] = (discriminator.episode_proba(judge) if follows
                                   else discriminator.predict_proba(strip_marker(env.grids[judge])))
             stale[judge] = False
+            if spec.keep_judgements:
+                for slot in judge.tolist():
+                    judged[slot].append(probs_cache[slot].astype(np.float32))
         probs = probs_cache[active]
         confidence = probs.max(axis=1)
         prediction = probs.argmax(axis=1)
@@ -158,6 +167,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                         confidence=float(confidence[row]),
                         yaw_deg=episode.pose.yaw_deg,
                         final_grid=episode.grid[0].tolist() if trial in keep_grids else None,
+                        judgements=np.stack(judged[slot]) if spec.keep_judgements else None,
                     )
                 )
                 slot_trial[slot] = -1
@@ -222,11 +232,13 @@ def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
             "discriminator_options": spec.discriminator_options,
             "seconds": time.monotonic() - started,
             "records": [
-                {k: v for k, v in asdict(r).items() if k != "final_grid"} for r in records
+                {k: v for k, v in asdict(r).items() if k not in ("final_grid", "judgements")} for r in records
             ],
         }
     )
     summary["_final_grids"] = {r.trial: r for r in records if r.final_grid is not None}
+    if spec.keep_judgements:
+        summary["_judgements"] = [(r.object, r.judgements) for r in records]
     return summary
 
 
