@@ -24,6 +24,17 @@ is no policy whose log-probabilities they would carry); until discriminator weig
 episode ends early, so the first episodes are the paper's random, up-to-2,000-action ones that
 fill the initial buffer.
 
+Modes (common/config.py), besides the paper's co-training:
+- a fixed explorer (`actor.explorer` = random, not-go-back, info-gain, edge) drives the episodes
+  instead of the policy: grids are published as usual, no segments (nothing trains a policy).
+  Info-gain asks the current discriminator, so until its weights exist the moves are random;
+- `episode.discriminator = "icp"` (PPO-ICP): ICP judges the grids instead of a learned
+  discriminator, with the same threshold; no grids are published (nothing trains on them);
+- `episode.discriminator = "all-in-one"`: the explorer has a prediction action per object
+  beside its moves. A prediction ends the episode without a move, with reward 1 only when it
+  names the object; no grids are published. An episode that reaches the action limit ends
+  without a prediction (recorded as -1, a failure).
+
 The actor service (services/actor) and the in-process runner both drive this class.
 """
 
@@ -39,10 +50,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from common.config import TandemConfig
-from common.discriminators import CNNDiscriminator
+from common.config import TandemConfig, all_in_one, trains_discriminator, trains_explorer
+from common.discriminators import CNNDiscriminator, make_discriminator
 from common.env import FingerVecEnv
-from common.grid import CELLS_PER_GRID, FREE, strip_marker
+from common.explorers import make_explorer
+from common.grid import CELLS_PER_GRID, FREE, NUM_MOVES, strip_marker
 from common.incremental import (
     INCREMENTAL_DISCRIMINATORS,
     INCREMENTAL_EXPLORERS,
@@ -55,6 +67,7 @@ from common.ppo import PolicyActor, Rollout
 from common.wire import episode_id
 
 NO_WEIGHTS = -1  # version of a module that has not received weights yet
+NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object
 
 
 @dataclass
@@ -124,15 +137,31 @@ class ActorCore:
         )
         self.num_classes = self.env.object_set.num_classes
         self.rng = np.random.default_rng(seed)
-        self.policy = PolicyActor(build_explorer(config.network.explorer_arch).to(self.device), self.device)
+        self.learns_explorer = trains_explorer(config)
+        self.publishes_grids = trains_discriminator(config)  # only a discriminator learner needs them
+        self.predictions = self.num_classes if all_in_one(config) else 0
+        self.policy = PolicyActor(build_explorer(config.network.explorer_arch, self.predictions).to(self.device),
+                                  self.device)
         self.discriminator = CNNDiscriminator(
             build_discriminator(config.network.discriminator_arch, self.num_classes).to(self.device), self.device
         )
+        # PPO-ICP: ICP ends the episodes; it needs no weights, so it judges from the first step.
+        self.icp = (make_discriminator("icp", self.env.object_set, world=config.world)
+                    if config.episode.discriminator == "icp" else None)
+        # A fixed explorer of its own, seeded apart from the envs and the random moves.
+        self.fixed_explorer = None
+        if not self.learns_explorer:
+            self.fixed_explorer = make_explorer(
+                config.actor.explorer, self.num_envs,
+                seed=None if seed is None else int(np.random.SeedSequence([seed, 0xF1]).generate_state(1)[0]),
+                discriminator=self.discriminator,
+            )
         incremental = config.actor.incremental_inference
         self.fast_explorer = (IncrementalWindowExplorer(self.num_envs, self.policy.module)
                               if incremental and config.network.explorer_arch in INCREMENTAL_EXPLORERS else None)
         self.fast_discriminator = (IncrementalDiscriminator(self.num_envs, self.discriminator.module)
-                                   if incremental and config.network.discriminator_arch in INCREMENTAL_DISCRIMINATORS
+                                   if incremental and self.publishes_grids
+                                   and config.network.discriminator_arch in INCREMENTAL_DISCRIMINATORS
                                    else None)
         self.explorer_version = NO_WEIGHTS
         self.discriminator_version = NO_WEIGHTS
@@ -175,6 +204,8 @@ class ActorCore:
     def _start_episode(self, index: int) -> None:
         self.env.reset(index)
         self._judge_stale[index] = True
+        if self.fixed_explorer is not None:
+            self.fixed_explorer.reset(index)
         # A reset rewrites the whole grid: incremental sums start again from it.
         if self.fast_explorer is not None and self.explorer_version != NO_WEIGHTS:
             self.fast_explorer.rebuild((index,), self.env.grids)
@@ -200,8 +231,11 @@ class ActorCore:
     def step(self) -> None:
         env, K = self.env, self.num_envs
         grids = env.grids  # (K, 1, 60, 60), the explorer's view
-        judging = self.discriminator_version != NO_WEIGHTS
-        learning = self.explorer_version != NO_WEIGHTS
+        if self.icp is not None:
+            judging = True
+        else:
+            judging = self.publishes_grids and self.discriminator_version != NO_WEIGHTS
+        learning = self.learns_explorer and self.explorer_version != NO_WEIGHTS
         # The discriminator judges the grid before the move. Its view changes only when a pixel
         # does, so it runs only for those envs and the others reuse their last judgement (exact).
         if judging:
@@ -210,7 +244,8 @@ class ActorCore:
                 if self.fast_discriminator is not None:
                     prediction, confidence = self.fast_discriminator.judge(stale)
                 else:
-                    probs = self.discriminator.predict_proba(strip_marker(grids[stale]))
+                    judge = self.icp if self.icp is not None else self.discriminator
+                    probs = judge.predict_proba(strip_marker(grids[stale]))
                     prediction, confidence = probs.argmax(axis=1), probs.max(axis=1)
                 self._prediction[stale] = prediction
                 self._confidence[stale] = confidence
@@ -220,6 +255,7 @@ class ActorCore:
             confidence = np.full(K, 1.0 / self.num_classes)
             prediction = self.rng.integers(self.num_classes, size=K)
         confident = confidence > self.threshold
+        predicting = None  # all-in-one: the envs whose action names an object instead of moving
         if learning:
             if self.fast_explorer is not None:
                 moves, logprobs, values = self.fast_explorer.act(env.positions, self.rng)
@@ -230,9 +266,23 @@ class ActorCore:
             self._seg_actions[t] = moves
             self._seg_logprobs[t] = logprobs
             self._seg_values[t] = values
+            if self.predictions:
+                predicting = moves >= NUM_MOVES
+                prediction = np.where(predicting, moves - NUM_MOVES, NO_PREDICTION)
+                confidence = np.where(predicting, np.exp(logprobs), 0.0)  # the policy's belief in it
+                confident = predicting
+        elif self.fixed_explorer is not None and (self.fixed_explorer.name != "info-gain"
+                                                  or self.discriminator_version != NO_WEIGHTS):
+            moves = self.fixed_explorer.act(grids, env.positions)
         else:
-            moves = self.rng.integers(4, size=K)
-        env.step(moves)
+            moves = self.rng.integers(NUM_MOVES, size=K)
+        if predicting is not None and predicting.any():
+            # A prediction is no move: only the others step (the env then reports no change for
+            # the predicting envs, which end below).
+            movers = np.flatnonzero(~predicting)
+            env.step(moves[movers], movers)
+        else:
+            env.step(moves)
         follow_discriminator = judging and self.fast_discriminator is not None
         follow_explorer = learning and self.fast_explorer is not None
         if follow_discriminator or follow_explorer:
@@ -244,15 +294,16 @@ class ActorCore:
         self._judge_stale |= env.view_changed
         ended = confident | env.truncated
         if learning:
-            if self.reward_correct_only:
+            if self.reward_correct_only or self.predictions:  # an all-in-one guess pays only when right
                 self._seg_rewards[t] = confident & (prediction == env.labels)
             else:
                 self._seg_rewards[t] = confident
             self._seg_dones[t] = ended
         # Grids that revealed a new pixel, before any reset overwrites them.
-        revealed = env.revealed.nonzero()[0]
-        if len(revealed):
-            self._queue_grids(revealed, ended)
+        if self.publishes_grids:
+            revealed = env.revealed.nonzero()[0]
+            if len(revealed):
+                self._queue_grids(revealed, ended)
         if ended.any():
             for index in np.flatnonzero(ended).tolist():
                 self._end_episode(index, bool(confident[index]), float(confidence[index]), int(prediction[index]))

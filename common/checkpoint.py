@@ -54,6 +54,9 @@ class CheckpointMeta:
     format_version: int = FORMAT_VERSION
     created: str = ""  # ISO time; filled in at save time when empty
     extra: dict = field(default_factory=dict)  # free-form, JSON-serialisable (metrics, config)
+    # Explorers only: prediction actions beside the 4 moves (an all-in-one explorer's, one per
+    # object; 0 for every other explorer and for checkpoints written before the field existed).
+    predictions: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -86,6 +89,7 @@ _META_TYPES: dict[str, type] = {
     "format_version": int,
     "created": str,
     "extra": dict,
+    "predictions": int,
 }
 
 
@@ -109,6 +113,9 @@ def _check_meta_types(meta: CheckpointMeta, source: str) -> None:
         )
     if meta.format_version < 1:
         raise CheckpointError(f"{source}: invalid format_version {meta.format_version}")
+    if meta.predictions < 0 or (meta.predictions and meta.kind != "explorer"):
+        raise CheckpointError(f"{source}: predictions must be 0, or positive for an explorer; found "
+                              f"{meta.predictions} for a {meta.kind}")
 
 
 def _check_plain(value: Any, where: str) -> None:
@@ -150,9 +157,10 @@ def _atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
-def _check_module_matches(module: nn.Module, kind: Any, arch: Any, num_classes: Any, source: str) -> None:
+def _check_module_matches(module: nn.Module, kind: Any, arch: Any, num_classes: Any, source: str,
+                          predictions: int = 0) -> None:
     """Compare what a module says it is with a checkpoint's metadata."""
-    for name, found in (("kind", kind), ("arch", arch)):
+    for name, found in (("kind", kind), ("arch", arch), ("predictions", predictions)):
         own = getattr(module, name, None)
         if own is not None and own != found:
             raise CheckpointError(f"{source}: {name} mismatch: module is {own!r}, checkpoint has {found!r}")
@@ -188,7 +196,7 @@ def save_checkpoint(
     created = meta.created or datetime.now(timezone.utc).isoformat(timespec="seconds")
     meta = dataclasses.replace(meta, created=created, extra=extra)
     _check_meta_types(meta, str(path))
-    _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, f"saving {path}")
+    _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, f"saving {path}", meta.predictions)
     if extra_state is not None:
         _check_plain(extra_state, "extra_state")
 
@@ -289,7 +297,7 @@ def _materialise_derived_buffers(module: nn.Module, meta: CheckpointMeta) -> Non
     missing = [name for name, buffer in module.named_buffers() if buffer.is_meta]
     if not missing:
         return
-    fresh = dict(build_network(meta.kind, meta.arch, meta.num_classes).named_buffers())
+    fresh = dict(build_network(meta.kind, meta.arch, meta.num_classes, meta.predictions).named_buffers())
     for name in missing:
         owner_name, _, attribute = name.rpartition(".")
         owner = module.get_submodule(owner_name) if owner_name else module
@@ -304,6 +312,7 @@ def load_checkpoint(
     object_fingerprint: str | None = None,
     num_classes: int | None = None,
     map_location: Any = "cpu",
+    predictions: int | None = None,
 ) -> tuple[nn.Module, CheckpointMeta, dict[str, Any]]:
     """Build the network a checkpoint describes and load its weights.
 
@@ -317,13 +326,13 @@ def load_checkpoint(
     meta = CheckpointMeta.from_dict(payload["meta"], str(path))
     _check_expected(
         meta, str(path), kind=kind, arch=arch, object_set=object_set,
-        object_fingerprint=object_fingerprint, num_classes=num_classes,
+        object_fingerprint=object_fingerprint, num_classes=num_classes, predictions=predictions,
     )
     # Built on the meta device, then given the loaded tensors: initialising first would cost
     # seconds for the paper explorer (an orthogonal init of a 50176 x 128 matrix) only to be
     # overwritten.
     with torch.device("meta"):
-        module = build_network(meta.kind, meta.arch, meta.num_classes)
+        module = build_network(meta.kind, meta.arch, meta.num_classes, meta.predictions)
     _load_weights(module, payload["state_dict"], str(path), assign=True)
     _materialise_derived_buffers(module, meta)
     if any(t.is_meta for t in [*module.parameters(), *module.buffers()]):
@@ -358,7 +367,7 @@ def load_into(
         meta, str(path), kind=kind, arch=arch, object_set=object_set,
         object_fingerprint=object_fingerprint, num_classes=num_classes,
     )
-    _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, str(path))
+    _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, str(path), meta.predictions)
     _load_weights(module, payload["state_dict"], str(path))
     return meta, _extras(payload)
 

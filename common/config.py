@@ -82,6 +82,12 @@ class NetworkConfig:
 @dataclass
 class EpisodeConfig:
     confidence_threshold: float = _f(0.98, "the discriminator ends an episode above this confidence")
+    discriminator: str = _f("learned", "what ends an episode: 'learned' (the co-trained CNN discriminator, above "
+                                       "confidence_threshold; the discriminator learner runs), 'icp' (PPO-ICP: the "
+                                       "ICP matcher inside each actor, above the same threshold; no discriminator "
+                                       "learner), 'all-in-one' (the explorer's own prediction actions, one per "
+                                       "object beside its 4 moves; a prediction ends the episode, reward 1 only "
+                                       "when right; no discriminator learner)")
 
 
 @dataclass
@@ -156,6 +162,10 @@ class ActorConfig:
     weights_poll: float = _f(0.5, "seconds between checks for newer weights (notices also wake it)")
     incremental_inference: bool = _f(True, "evaluate 'window' explorers and 'sparse' discriminators with "
                                            "common.incremental (same outputs, far cheaper); false: torch")
+    explorer: str = _f("ppo", "what drives the actors' episodes: 'ppo' (the policy being trained; the explorer "
+                              "learner runs) or a fixed explorer, 'random', 'not-go-back', 'info-gain' (over the "
+                              "current discriminator) or 'edge': then only the discriminator trains, on that "
+                              "explorer's grids, as the authors' train_discriminator_with_fixed_explorer.py")
 
 
 @dataclass
@@ -315,6 +325,13 @@ def _apply(obj: Any, values: dict[str, Any], prefix: str) -> None:
             setattr(obj, key, _coerce(value, hints[key], where))
 
 
+FIXED_EXPLORERS = ("random", "not-go-back", "info-gain", "edge")  # actor.explorer values that need no learner
+ACTOR_EXPLORERS = ("ppo", *FIXED_EXPLORERS)  # the values of actor.explorer
+EPISODE_DISCRIMINATORS = ("learned", "icp", "all-in-one")  # the values of episode.discriminator
+# An all-in-one explorer's actions travel as int8 (common.wire.Segment): 4 moves + one per object.
+MAX_ALL_IN_ONE_OBJECTS = 127 - 4
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Minutes on a laptop: tiny nets, few envs, short buffer; proves the plumbing.
     "smoke": {
@@ -365,6 +382,31 @@ PRESETS: dict[str, dict[str, Any]] = {
         "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
         "actor": {"num_envs": 128, "segment_length": 32},
         "schedule": {"initial_random_grids": 20_000},
+    },
+    # The paper's fixed-explorer baselines (Random-walk, Not-go-back, Info-gain, Edge-follower): a
+    # discriminator trained on the grids of one fixed explorer, no explorer learner. The
+    # discriminator's settings are the quality preset's, so the rows compare with TANDEM's.
+    **{f"fixed-{explorer}": {
+        "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
+        "discriminator": {"batch_size": 128, "quarter_turns": True},
+        "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
+        "actor": {"num_envs": 128, "explorer": explorer},
+    } for explorer in FIXED_EXPLORERS},
+    # The paper's PPO-ICP: the window explorer trained against ICP, which runs inside the actors
+    # (it is judged only when a contact changes, a few ms each); no discriminator learner.
+    "ppo-icp": {
+        "network": {"explorer_arch": "window"},
+        "episode": {"discriminator": "icp"},
+        "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000},
+        "actor": {"num_envs": 128, "segment_length": 32},
+    },
+    # The paper's All-in-one: one window explorer with 4 moves and a prediction per object; a
+    # prediction ends the episode, reward 1 when it is right. No discriminator learner.
+    "all-in-one": {
+        "network": {"explorer_arch": "window"},
+        "episode": {"discriminator": "all-in-one"},
+        "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000},
+        "actor": {"num_envs": 128, "segment_length": 32},
     },
 }
 
@@ -485,6 +527,33 @@ def _check_device(spec: Any) -> str | None:
 REWARDS = ("confident", "correct")  # the values of ppo.reward
 
 
+def trains_explorer(config: TandemConfig) -> bool:
+    """Whether this config trains a PPO explorer (the explorer learner runs, actors send segments)."""
+    return config.actor.explorer == "ppo"
+
+
+def trains_discriminator(config: TandemConfig) -> bool:
+    """Whether this config trains a discriminator (its learner runs, actors send labelled grids)."""
+    return config.episode.discriminator == "learned"
+
+
+def trained_kinds(config: TandemConfig) -> tuple[str, ...]:
+    """The weight kinds a run with this config trains, hence publishes: what actors and the
+    evaluator fetch, and which learners `tandem train` starts."""
+    return tuple(kind for kind, trained in (("explorer", trains_explorer(config)),
+                                            ("discriminator", trains_discriminator(config))) if trained)
+
+
+def all_in_one(config: TandemConfig) -> bool:
+    """Whether the explorer predicts the object itself (the paper's All-in-one baseline)."""
+    return config.episode.discriminator == "all-in-one"
+
+
+def _object_count(spec: str) -> int:
+    """Objects in a valid object-set spec, without loading it: the reference set has 10."""
+    return 10 if spec == "reference" else int(spec.split(":")[2])
+
+
 def validate(config: TandemConfig) -> TandemConfig:
     """Check every value's range, the architecture and object-set names, the schedule mode, the
     endpoints and that the messages a config implies fit its message limit. Raises one
@@ -598,6 +667,23 @@ def validate(config: TandemConfig) -> TandemConfig:
         bad("ppo.reward", config.ppo.reward, f"must be one of {', '.join(map(repr, REWARDS))}")
     if config.schedule.mode not in ("async", "alternating"):
         bad("schedule.mode", config.schedule.mode, "must be 'async' or 'alternating'")
+    if config.actor.explorer not in ACTOR_EXPLORERS:
+        bad("actor.explorer", config.actor.explorer, f"must be one of {', '.join(map(repr, ACTOR_EXPLORERS))}")
+    if config.episode.discriminator not in EPISODE_DISCRIMINATORS:
+        bad("episode.discriminator", config.episode.discriminator,
+            f"must be one of {', '.join(map(repr, EPISODE_DISCRIMINATORS))}")
+    elif config.actor.explorer in FIXED_EXPLORERS and not trains_discriminator(config):
+        bad("episode.discriminator", config.episode.discriminator,
+            f"with the fixed explorer {config.actor.explorer!r} nothing would train; a fixed explorer trains the "
+            "'learned' discriminator (to measure it with ICP, use tandem eval)")
+    elif all_in_one(config) and _check_object_set(config.objects.set) is None \
+            and _object_count(config.objects.set) > MAX_ALL_IN_ONE_OBJECTS:
+        bad("episode.discriminator", config.episode.discriminator,
+            f"an all-in-one explorer predicts at most {MAX_ALL_IN_ONE_OBJECTS} objects; {config.objects.set!r} has more")
+    if config.schedule.mode == "alternating" and not (trains_explorer(config) and trains_discriminator(config)):
+        bad("schedule.mode", config.schedule.mode, "alternating hands over between the two learners; with "
+            f"actor.explorer = {config.actor.explorer!r} and episode.discriminator = "
+            f"{config.episode.discriminator!r} only one trains: use 'async'")
     number("schedule.explorer_steps_per_iteration", 1)
     number("schedule.initial_random_grids", 0)
     if not str(config.learner.checkpoint_dir).strip():

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from common.grid import CONTACT, CURRENT, FREE, GRID_SIZE, NUM_MOVES, UNEXPLORED
+from common.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED
 from common.networks import OVERVIEW_BLOCK, OVERVIEW_BLOCKS, WINDOW
 
 CELLS = GRID_SIZE * GRID_SIZE
@@ -289,7 +289,9 @@ class IncrementalWindowExplorer(IncrementalEvaluator):
         self._zeros = np.zeros((self.num_envs, hidden), dtype=np.float32)
         self.hidden_weight = f32(trunk.hidden_layer.weight).T.copy()
         self.hidden_bias = _rows(self.num_envs, trunk.hidden_layer.bias)
-        # Actor and critic heads as one (H, 5) product: logits in columns 0-3, the value in 4.
+        # Actor and critic heads as one (H, A + 1) product: logits in columns 0 to A-1 (A = 4
+        # moves, plus an all-in-one explorer's predictions), the value in column A.
+        self.num_actions = int(module.actor.weight.shape[0])
         self.head_weight = np.vstack((f32(module.actor.weight), f32(module.critic.weight))).T.copy()
         self.head_bias = _rows(self.num_envs, torch.cat((module.actor.bias, module.critic.bias)))
 
@@ -302,7 +304,7 @@ class IncrementalWindowExplorer(IncrementalEvaluator):
         return items.view(np.float32), cells
 
     def forward(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(move logits (K, 4), values (K,)) for all K envs, whose fingers are at `positions`
+        """(action logits (K, A), values (K,)) for all K envs, whose fingers are at `positions`
         (K, 2); their grids are the ones followed since the last rebuild."""
         features, cells = self._window_features(positions)
         h = features @ self.window_weight
@@ -315,16 +317,17 @@ class IncrementalWindowExplorer(IncrementalEvaluator):
         np.maximum(h, zeros, out=h)
         out = h @ self.head_weight
         out += self.head_bias[:len(h)]
-        return np.ascontiguousarray(out[:, :NUM_MOVES]), out[:, NUM_MOVES]
+        return np.ascontiguousarray(out[:, :self.num_actions]), out[:, self.num_actions]
 
     def act(self, positions: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Sampled moves (K,) int64, their log-probabilities (K,) float32 and values (K,) float32."""
+        """Sampled actions (K,) int64 (moves 0-3, then an all-in-one explorer's predictions), their
+        log-probabilities (K,) float32 and values (K,) float32."""
         logits, values = self.forward(positions)
         # Inverse-CDF sampling, one uniform per env: fewer numpy calls than Gumbel-max.
         logits -= logits.max(axis=1, keepdims=True)
         cumulative = np.exp(logits).cumsum(axis=1)
         total = cumulative[:, -1]
         draws = rng.random(len(logits), dtype=np.float32) * total
-        moves = np.minimum((cumulative < draws[:, None]).sum(axis=1), NUM_MOVES - 1)
-        chosen = np.take(logits, np.arange(0, logits.size, NUM_MOVES) + moves) - np.log(total)
+        moves = np.minimum((cumulative < draws[:, None]).sum(axis=1), self.num_actions - 1)
+        chosen = np.take(logits, np.arange(0, logits.size, self.num_actions) + moves) - np.log(total)
         return moves, chosen.astype(np.float32), values.astype(np.float32)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from common.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
-from common.config import TandemConfig
+from common.config import TandemConfig, all_in_one
 from common.discriminator_training import DiscriminatorTrainer
 from common.networks import build_discriminator, build_explorer, resolve_device
 from common.ppo import PPOLearner, Rollout
@@ -50,7 +50,7 @@ class _Versioned(ABC):
         return CheckpointMeta(
             kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
             object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
-            version=self.version, steps=steps, extra=extra,
+            version=self.version, steps=steps, extra=extra, predictions=getattr(self.module, "predictions", 0),
         )
 
     def weights(self) -> dict:
@@ -113,7 +113,7 @@ class _Versioned(ABC):
         module, meta, extras = load_checkpoint(
             path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
             object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
-            map_location=self.device,
+            map_location=self.device, predictions=getattr(self.module, "predictions", None),
         )
         self.module.load_state_dict(module.state_dict())
         state = (extras.get("extra_state") or {}).get(self.state_key)
@@ -167,7 +167,8 @@ class ExplorerLearner(_Versioned):
         self.num_classes = object_set.num_classes
         self.arch = config.network.explorer_arch
         self.device = resolve_device(device or config.network.device)
-        self.module = build_explorer(self.arch).to(self.device)
+        # An all-in-one explorer (episode.discriminator) also names the object: one action each.
+        self.module = build_explorer(self.arch, self.num_classes if all_in_one(config) else 0).to(self.device)
         self.ppo = PPOLearner(self.module, config.ppo, self.device)
         self.version = 0
         directory = Path(checkpoint_dir or config.learner.checkpoint_dir)

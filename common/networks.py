@@ -420,18 +420,27 @@ def _layer_init(layer: nn.Module, std: float) -> None:
 
 
 class Explorer(nn.Module):
-    """Grid (with marker) -> (move logits (B, 4), state value (B,))."""
+    """Grid (with marker) -> (action logits (B, 4 + predictions), state value (B,)).
+
+    Actions 0-3 are the moves. An all-in-one explorer (the paper's baseline that needs no
+    discriminator) has `predictions` more, one per object: action 4 + k says "object k" and ends
+    the episode. The trunk is the same either way; only the actor head is wider.
+    """
 
     kind = "explorer"
 
-    def __init__(self, arch: str):
+    def __init__(self, arch: str, predictions: int = 0):
         super().__init__()
         _check_arch(arch)
+        if isinstance(predictions, bool) or not isinstance(predictions, (int, np.integer)) or predictions < 0:
+            raise ValueError(f"predictions must be a non-negative integer, got {predictions!r}")
         self.arch = arch
         # The explorer does not depend on the object set's size; kept for a uniform interface.
         self.num_classes = None
+        self.predictions = int(predictions)
+        self.num_actions = NUM_MOVES + self.predictions
         self.encoder, self.trunk, hidden = _build_trunk(arch, self.kind)
-        self.actor = nn.Linear(hidden, NUM_MOVES)
+        self.actor = nn.Linear(hidden, self.num_actions)
         self.critic = nn.Linear(hidden, 1)
         for module in self.trunk.modules():
             if isinstance(module, (nn.Conv2d, nn.Linear)):
@@ -460,19 +469,20 @@ def build_discriminator(arch: str, num_classes: int) -> Discriminator:
     return Discriminator(arch, num_classes)
 
 
-def build_explorer(arch: str) -> Explorer:
-    """A freshly initialised explorer; forward(x) -> (logits (B, 4), value (B,))."""
-    return Explorer(arch)
+def build_explorer(arch: str, predictions: int = 0) -> Explorer:
+    """A freshly initialised explorer; forward(x) -> (logits (B, 4 + predictions), value (B,))."""
+    return Explorer(arch, predictions)
 
 
-def build_network(kind: str, arch: str, num_classes: int | None = None) -> nn.Module:
-    """Either kind by name; num_classes is required for a discriminator and ignored otherwise."""
+def build_network(kind: str, arch: str, num_classes: int | None = None, predictions: int = 0) -> nn.Module:
+    """Either kind by name; num_classes is required for a discriminator and ignored otherwise;
+    predictions (an all-in-one explorer's prediction actions) only applies to an explorer."""
     if kind == "discriminator":
         if num_classes is None:
             raise ValueError("a discriminator needs num_classes")
         return build_discriminator(arch, num_classes)
     if kind == "explorer":
-        return build_explorer(arch)
+        return build_explorer(arch, predictions)
     raise ValueError(f"unknown network kind {kind!r}; known: {', '.join(KINDS)}")
 
 

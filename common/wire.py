@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import numpy as np
 import zstandard
 
-from common.grid import CONTACT, ENCODING_VALUES, FREE, GRID_SHAPE, NUM_MOVES, UNEXPLORED
+from common.grid import CONTACT, ENCODING_VALUES, FREE, GRID_SHAPE, UNEXPLORED
 
 SCHEMA_VERSION = 1
 
@@ -584,7 +584,7 @@ class Segment(_Message):
     """A PPO rollout segment of E envs x T steps, actor -> buffer -> explorer learner.
 
     obs (T, E, 1, 60, 60) uint8 in the explorer's view (with the marker); actions (T, E) int8 in
-    [0, 4); logprobs, values, rewards (T, E) float32, finite (logprobs <= 0); dones (T, E) bool,
+    [0, 4) (moves), or [0, 4 + N) for an all-in-one explorer of N objects; logprobs, values, rewards (T, E) float32, finite (logprobs <= 0); dones (T, E) bool,
     True where the step ended an episode; bootstrap_values (E,) float32 is the value of the obs
     after the last step and bootstrap_dones (E,) bool whether that obs starts a new episode.
     """
@@ -668,8 +668,10 @@ def _validate_segment(a: dict[str, np.ndarray], s: str) -> None:
     _check_bool(a["bootstrap_dones"], "bootstrap_dones", s)
     _check_grid_values(obs, _EXPLORER_VALUES, "obs", s)
     actions = a["actions"]
-    if actions.min() < 0 or actions.max() >= NUM_MOVES:
-        raise WireError(f"{s}: actions must be in [0, {NUM_MOVES}); found [{actions.min()}, {actions.max()}]")
+    # Moves are 0-3; an all-in-one explorer's predictions follow them (4 + object), up to int8's
+    # limit. The explorer learner refuses actions its own network does not have.
+    if actions.min() < 0:
+        raise WireError(f"{s}: actions must be non-negative; found {actions.min()}")
     for name in ("logprobs", "values", "rewards", "bootstrap_values"):
         _check_finite(a[name], name, s)
     if a["logprobs"].max() > 1e-4 or a["logprobs"].min() < LOGPROB_MIN:

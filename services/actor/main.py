@@ -39,7 +39,7 @@ import numpy as np
 
 from common.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord, set_torch_threads
 from common.checkpoint import state_dict_from_bytes
-from common.config import TandemConfig
+from common.config import TandemConfig, trained_kinds
 from common.transport import MessagePublisher, WeightsClient
 from common.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
 from services.base import Service, add_common_arguments, run_service
@@ -129,15 +129,15 @@ class ActorService(Service):
         self.core = ActorCore(self.config, self.id, self, seed=self.seed)
         self.object_set = self.core.env.object_set.spec
         self._rate_mark = (time.monotonic(), 0, 0)
-        for kind in WEIGHT_KINDS:
+        for kind in trained_kinds(self.config):  # a fixed explorer or ICP needs no weights
             # Created after the core exists: the first fetch (at once) may finish before setup does.
             self._clients[kind] = self.closing(WeightsClient(
                 session, self.keys, kind, accept=self._on_weights,
                 poll_interval=self.config.actor.weights_poll, max_bytes=self.config.transport.max_message_bytes,
             ))
-        log.info("actor %s: %d envs, objects %r, explorer %s, discriminator %s, seed %d", self.id,
-                 self.core.num_envs, self.object_set, self.config.network.explorer_arch,
-                 self.config.network.discriminator_arch, self.seed)
+        log.info("actor %s: %d envs, objects %r, explorer %s (%s), discriminator %s (%s), seed %d", self.id,
+                 self.core.num_envs, self.object_set, self.config.actor.explorer, self.config.network.explorer_arch,
+                 self.config.episode.discriminator, self.config.network.discriminator_arch, self.seed)
 
     # -- weights (fetch thread) ------------------------------------------------------------------
     def _on_weights(self, weights: Weights) -> None:

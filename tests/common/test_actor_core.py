@@ -7,7 +7,9 @@ import torch
 
 from common.actor_core import NO_WEIGHTS, ActorCore
 from common.config import build_config
-from common.grid import CURRENT, UNEXPLORED
+from common.grid import CURRENT, MOVE_DELTAS, UNEXPLORED, strip_marker
+from common.icp import ICPDiscriminator
+from common.icp import outline_grid as icp_outline_grid
 from common.networks import build_discriminator, build_explorer
 
 
@@ -177,3 +179,149 @@ def test_incremental_inference_can_be_turned_off():
     core.set_discriminator_weights(1, build_discriminator("sparse", 10).state_dict())
     for _ in range(20):
         core.step()  # the torch path runs the same architectures
+
+
+# -- the paper's baselines (issue 8): fixed explorers, PPO-ICP, All-in-one ------------------------
+
+
+def test_a_fixed_explorer_drives_episodes_publishes_grids_and_no_segments():
+    """The edge follower moves the fingers (its moves, not random ones: it never walks into a
+    known contact while a free way exists), grids go out for the discriminator, no segments."""
+    core, sink, config = make_core(**{"actor.explorer": "edge", "world.max_actions": 60, "actor.num_envs": 3})
+    assert core.fixed_explorer is not None and core.fixed_explorer.name == "edge"
+    # Even weights arriving for the explorer (there is no learner, but a stray source) are not used.
+    core.set_explorer_weights(2, build_explorer(config.network.explorer_arch).state_dict())
+    twin = ActorCore(config, "test-actor", CollectingSink(), seed=0, device="cpu").fixed_explorer
+    checked = 0
+    for _ in range(130):
+        grids, positions, episodes = core.env.grids.copy(), core.env.positions, core.episode_id.copy()
+        target = positions + MOVE_DELTAS[twin.act(grids, positions)]
+        core.step()
+        restarted = core.episode_id != episodes
+        for k in np.flatnonzero(~restarted):
+            # The finger made the edge follower's move: it is there, or it stayed (blocked).
+            now = tuple(core.env.positions[k])
+            assert now == tuple(target[k]) or now == tuple(positions[k])
+            checked += now == tuple(target[k])
+        for k in np.flatnonzero(restarted):  # a new episode: the twin forgets its heading too
+            twin.reset(int(k))
+    assert checked > 100
+    core.flush_grids()
+    assert not sink.segments
+    assert sink.grid_batches and sum(len(b.labels) for b in sink.grid_batches) > 0
+    assert sink.episodes and all(e.actions == 60 for e in sink.episodes)  # no discriminator weights yet
+
+
+def test_info_gain_waits_for_discriminator_weights_then_asks_it():
+    core, sink, config = make_core(**{"actor.explorer": "info-gain", "actor.num_envs": 2})
+    for _ in range(5):
+        core.step()  # random moves: no discriminator to ask yet
+    assert core.fixed_explorer.last_gains is None
+    core.set_discriminator_weights(1, build_discriminator(config.network.discriminator_arch, 10).state_dict())
+    for _ in range(5):
+        core.step()
+    assert core.fixed_explorer.last_gains is not None and core.fixed_explorer.last_gains.shape == (2, 4)
+
+
+def test_ppo_icp_judges_with_icp_and_publishes_segments_but_no_grids():
+    core, sink, config = make_core(**{"episode.discriminator": "icp", "actor.num_envs": 4,
+                                      "actor.segment_length": 8, "world.max_actions": 300})
+    assert core.icp is not None
+    core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+    for _ in range(40):
+        core.step()
+    # Every judgement the actor holds is ICP's, on the grid as it is now.
+    fresh = ~core._judge_stale
+    probs = ICPDiscriminator(core.env.object_set).predict_proba(strip_marker(core.env.grids[fresh]))
+    np.testing.assert_allclose(core._confidence[fresh], probs.max(axis=1))
+    # Show env 0 the complete outline of its object: ICP is then sure, and the episode ends
+    # after that step, paid 1.
+    episode = core.env.episodes[0]
+    pose = episode.pose
+    shift = (pose.x - config.world.object_center[0], pose.y - config.world.object_center[1])
+    outline = icp_outline_grid(core.env.object_set.polygons[pose.label], np.radians(pose.yaw_deg), shift)
+    outline[np.unravel_index(core.env.finger_cells[0], outline.shape)] = CURRENT
+    core.env.grids[0, 0] = outline
+    core._judge_stale[0] = True
+    finished = len(sink.episodes)
+    t = core._seg_t
+    core.step()
+    ended = sink.episodes[finished:]
+    assert [e.confident for e in ended if e.label == pose.label and e.confidence == 1.0] == [True]
+    assert core._seg_rewards[t, 0] == 1.0 and core._seg_dones[t, 0]
+    for _ in range(40):
+        core.step()
+    core.flush_grids()
+    assert not sink.grid_batches  # no discriminator learner: nothing trains on grids
+    assert sink.segments and all(s.discriminator_version == NO_WEIGHTS for s in sink.segments)
+
+
+def _all_in_one_weights(explorer, predict: int | None, label_bias: float = 30.0):
+    """Weights that always take one action: `predict` (an object) or, with None, move right."""
+    state = {k: v.clone() for k, v in explorer.state_dict().items()}
+    state["actor.weight"].zero_()
+    state["actor.bias"].fill_(-label_bias)
+    state["actor.bias"][1 if predict is None else 4 + predict] = label_bias
+    return state
+
+
+def test_all_in_one_prediction_ends_the_episode_with_reward_only_when_right():
+    core, sink, config = make_core(**{"episode.discriminator": "all-in-one", "actor.num_envs": 6,
+                                      "actor.segment_length": 4})
+    assert core.predictions == 10 and core.policy.module.num_actions == 14
+    assert core.fast_discriminator is None
+    explorer = build_explorer(config.network.explorer_arch, 10)
+    core.set_explorer_weights(1, _all_in_one_weights(explorer, predict=3))
+    labels = core.env.labels
+    actions_before = core.env.actions
+    for _ in range(4):
+        core.step()
+    core.flush_grids()
+    assert not sink.grid_batches
+    # Every step of every env was a prediction of object 3: an episode of no moves each time.
+    assert len(sink.episodes) == 4 * 6 and all(e.actions == 0 and e.prediction == 3 for e in sink.episodes)
+    assert (actions_before == 0).all()
+    rollout = sink.segments[0].rollout
+    assert (rollout.actions == 4 + 3).all() and rollout.dones.all()
+    assert (rollout.rewards[0] == (labels == 3)).all()  # reward 1 exactly where the guess was right
+    for episode in sink.episodes:
+        assert episode.success == (episode.label == 3) and episode.confident
+
+
+def test_all_in_one_moves_until_the_action_limit_without_a_prediction():
+    core, sink, config = make_core(**{"episode.discriminator": "all-in-one", "actor.num_envs": 2,
+                                      "actor.segment_length": 10, "world.max_actions": 20})
+    explorer = build_explorer(config.network.explorer_arch, 10)
+    core.set_explorer_weights(1, _all_in_one_weights(explorer, predict=None))
+    for _ in range(20):
+        core.step()
+    assert len(sink.episodes) == 2
+    assert all(e.actions == 20 and e.prediction == -1 and not e.success and not e.confident for e in sink.episodes)
+    rollouts = [s.rollout for s in sink.segments]
+    assert all((r.actions == 1).all() and not r.rewards.any() for r in rollouts)
+    assert rollouts[-1].dones[-1].all() and not rollouts[0].dones.any()
+
+
+def test_all_in_one_window_explorer_runs_incrementally_like_torch():
+    """The fast preset's window explorer with 14 actions: the actor's numpy evaluator samples the
+    same actions the torch module would (a scrambled net, so every action is likely)."""
+    core, sink, config = make_core(**{"episode.discriminator": "all-in-one", "network.explorer_arch": "window",
+                                      "network.discriminator_arch": "sparse", "actor.num_envs": 4,
+                                      "actor.segment_length": 8})
+    assert core.fast_explorer is not None
+    explorer = build_explorer("window", 10)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for parameter in explorer.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.3)
+    core.set_explorer_weights(1, explorer.state_dict())
+    for _ in range(16):
+        core.step()
+    rollout = sink.segments[0].rollout
+    with torch.no_grad():
+        logits, values = explorer(torch.from_numpy(rollout.obs.reshape(-1, 1, 60, 60).copy()))
+        logprobs = torch.log_softmax(logits, dim=1).numpy()
+    actions = rollout.actions.reshape(-1)
+    np.testing.assert_allclose(rollout.logprobs.reshape(-1), logprobs[np.arange(len(actions)), actions], atol=1e-4)
+    np.testing.assert_allclose(rollout.values.reshape(-1), values.numpy(), atol=1e-4)
+    assert actions.max() < 14 and (actions >= 4).any()

@@ -394,8 +394,10 @@ def test_segment_bad_values():
     values[0, 0] = np.inf
     with pytest.raises(WireError, match="NaN or infinity"):
         segment.replace(values=values).encode()
-    with pytest.raises(WireError, match="actions must be in"):
-        segment.replace(actions=np.full((8, 4), 4, np.int8)).encode()
+    with pytest.raises(WireError, match="actions must be non-negative"):
+        segment.replace(actions=np.full((8, 4), -1, np.int8)).encode()
+    # An all-in-one explorer's predictions (4 + object) travel too; the learner checks its own range.
+    segment.replace(actions=np.full((8, 4), 13, np.int8)).encode()
     with pytest.raises(WireError, match=r"logprobs must be in \[-100.0, 0\]"):
         segment.replace(logprobs=np.ones((8, 4), np.float32)).encode()
     obs = segment.obs.copy()
