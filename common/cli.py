@@ -49,13 +49,15 @@ def _cmd_objects(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from common.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
     from common.evaluation import TABLE_HEADER, EvalSpec, evaluate, save_pictures, table_row, write_json
 
     if not 0.0 <= args.noise <= 1.0:
         raise UsageError("--noise is a probability in [0, 1]")
     spec = EvalSpec(
         explorer=args.explorer,
-        discriminator=args.discriminator,
+        # An all-in-one explorer names the object itself: there is no discriminator to choose.
+        discriminator=NO_DISCRIMINATOR if args.explorer == ALL_IN_ONE else args.discriminator,
         objects=args.objects,
         noise=args.noise,
         trials=args.trials,
@@ -237,17 +239,18 @@ def _cmd_table(args: argparse.Namespace) -> int:
 
 
 def _check_names(spec) -> None:
+    from common.all_in_one import ALL_IN_ONE
     from common.discriminators import DISCRIMINATOR_NAMES
     from common.explorers import EXPLORER_NAMES
 
-    if spec.explorer not in EXPLORER_NAMES:
-        raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join(EXPLORER_NAMES)}")
-    if spec.discriminator not in DISCRIMINATOR_NAMES:
+    if spec.explorer not in (*EXPLORER_NAMES, ALL_IN_ONE):
+        raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join((*EXPLORER_NAMES, ALL_IN_ONE))}")
+    if spec.explorer != ALL_IN_ONE and spec.discriminator not in DISCRIMINATOR_NAMES:
         raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATOR_NAMES)}")
-    if spec.explorer == "ppo" and not spec.explorer_checkpoint:
-        raise UsageError("--explorer ppo needs --explorer-checkpoint")
-    if spec.stochastic and spec.explorer != "ppo":
-        raise UsageError("--stochastic applies to --explorer ppo (the others are what they are)")
+    if spec.explorer in ("ppo", ALL_IN_ONE) and not spec.explorer_checkpoint:
+        raise UsageError(f"--explorer {spec.explorer} needs --explorer-checkpoint")
+    if spec.stochastic and spec.explorer not in ("ppo", ALL_IN_ONE):
+        raise UsageError("--stochastic applies to --explorer ppo or all-in-one (the others are what they are)")
     if spec.discriminator == "cnn" and not spec.discriminator_checkpoint:
         raise UsageError("--discriminator cnn needs --discriminator-checkpoint")
     for path in (spec.explorer_checkpoint, spec.discriminator_checkpoint):
@@ -359,8 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     show.set_defaults(handler=_cmd_objects)
 
     ev = commands.add_parser("eval", help="paired trials, reported like the paper's Table I")
-    ev.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge or ppo")
-    ev.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo")
+    ev.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge, ppo or all-in-one "
+                                                       "(a policy that also names the object: no --discriminator)")
+    ev.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo or all-in-one")
     ev.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
     ev.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
     ev.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")

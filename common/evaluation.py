@@ -78,6 +78,12 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
 
     `stop` (a threading.Event, optional) ends the loop early: the trials finished by then are returned.
     """
+    from common.all_in_one import ALL_IN_ONE
+
+    if spec.explorer == ALL_IN_ONE:  # a loop of its own: no discriminator, a prediction ends the trial
+        from common.all_in_one import run_chunk
+
+        return run_chunk(spec, trial_ids, keep_grids, stop)
     import torch
 
     torch.set_num_threads(1)
