@@ -220,7 +220,8 @@ class EvaluatorConfig:
     enabled: bool = _f(True, "`tandem train` starts one evaluator")
     interval: float = _f(120.0, "seconds from the start of one evaluation to the next (later when one takes "
                                 "longer; skipped while neither weight version changed)")
-    trials: int = _f(100, "paired trials per evaluation (greedy ppo explorer + cnn discriminator, as tandem eval)")
+    trials: int = _f(100, "paired trials per evaluation (greedy ppo explorer + cnn discriminator, as tandem eval; "
+                                 "with a fixed explorer, ICP or all-in-one: what the actors use)")
     seed: int = _f(0, "trial seed, the same every time so that versions compare (0: the first trials of "
                       "`tandem eval --seed 0`)")
     envs: int = _f(16, "environments stepped together in the evaluator's one process")

@@ -8,7 +8,8 @@ Every service runs as its own subprocess, ``python -m common.cli <service> --con
    ``<logdir>/checkpoints``; a later ``tandem train --logdir <same>`` without ``--preset`` or
    ``--config`` reuses that file, and the learners resume from their checkpoints;
 2. starts the router and waits for its ready line, then ``tandem record`` (TensorBoard events
-   in ``<logdir>/tb``), the buffer (waiting for it too, so no early grid is lost), both learners,
+   in ``<logdir>/tb``), the buffer (waiting for it too, so no early grid is lost), the learners
+   (both, or the one the config trains: `learner_services`),
    the actors and (unless ``evaluator.enabled`` is false) ``tandem evaluator``, each writing one
    log file under ``<logdir>/logs/``;
 3. watches them: an actor (or the recorder, or the evaluator) that dies is logged loudly and replaced, with a
@@ -47,7 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from common.config import PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, to_toml
+from common.config import PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, to_toml, trained_kinds
 
 log = logging.getLogger("tandem.train")
 
@@ -326,14 +327,22 @@ def evaluator_spec(plan: Plan) -> ChildSpec:
     return ChildSpec(EVALUATOR, EVALUATOR, argv, "0", ready_text="tandem evaluator 0 ready")
 
 
+LEARNER_OF_KIND = {"discriminator": LEARNER_DISCRIMINATOR, "explorer": LEARNER_EXPLORER}
+
+
+def learner_services(config: TandemConfig) -> list[str]:
+    """The learners this config trains with: both for co-training; the discriminator's alone
+    with a fixed explorer (actor.explorer); the explorer's alone for PPO-ICP and All-in-one."""
+    return [LEARNER_OF_KIND[kind] for kind in ("discriminator", "explorer") if kind in trained_kinds(config)]
+
+
 def build_specs(plan: Plan) -> list[ChildSpec]:
     """Every child in start order: router, recorder, buffer, learners, actors, evaluator."""
     specs = [router_spec(plan)]
     if plan.record:
         specs.append(record_spec(plan))
     specs.append(buffer_spec(plan))
-    specs.append(learner_spec(plan, LEARNER_DISCRIMINATOR))
-    specs.append(learner_spec(plan, LEARNER_EXPLORER))
+    specs.extend(learner_spec(plan, service) for service in learner_services(plan.config))
     specs.extend(actor_spec(plan, slot) for slot in range(plan.actors))
     if plan.evaluator:
         specs.append(evaluator_spec(plan))
@@ -657,9 +666,11 @@ class Launcher:
         config = plan.config
         named = [s.name for s in build_specs(plan) if s.service != ACTOR]
         logs = ", ".join(f"{name}.log" for name in named) + (", actor-<i>.log" if plan.actors else "")
+        learners = learner_services(config)
         lines = [
-            f"run {plan.run!r}: router on {plan.listen}, buffer, 2 learners, {plan.actors} actor(s) x "
-            f"{config.actor.num_envs} envs{', evaluator' if plan.evaluator else ''} (config: {plan.source})",
+            f"run {plan.run!r}: router on {plan.listen}, buffer, {' and '.join(learners)}, {plan.actors} actor(s) x "
+            f"{config.actor.num_envs} envs (explorer {config.actor.explorer}, episodes ended by "
+            f"{config.episode.discriminator}){', evaluator' if plan.evaluator else ''} (config: {plan.source})",
             f"  config       {plan.config_path}",
             f"  logs         {plan.log_dir}/ ({logs})",
             f"  checkpoints  {plan.checkpoint_dir}",

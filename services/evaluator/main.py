@@ -12,6 +12,9 @@ trains. The evaluator
   explorer and the `cnn` discriminator, seed `evaluator.seed`, the run's sensor noise, action
   limit and confidence threshold, one worker, `evaluator.envs` envs. The same seed every time,
   so two versions meet the same objects, poses and noise, and the figures compare;
+- evaluates what the run trains, with what its actors use (`evaluated_methods`): a fixed
+  explorer (`actor.explorer`) with the newest `cnn` discriminator; `ppo` with `icp` for PPO-ICP;
+  the `all-in-one` explorer alone. It then fetches only the kind that is trained;
 - publishes, beside the heartbeat fields, the last evaluation: greedy success, mean actions and
   explored cells, the weight versions evaluated, and `elapsed_s`, the run's wall time when the
   evaluation began (from `--started`, which `tandem train` sets to its own start; otherwise the
@@ -39,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import TandemConfig
+from common.config import TandemConfig, all_in_one, trained_kinds
 from common.transport import WeightsClient
 from common.wire import WEIGHT_KINDS, Weights
 from services.base import Service, add_common_arguments, run_service
@@ -56,6 +59,16 @@ class _Decoded:
     num_classes: int
     state_dict: dict
     published_at: float
+
+
+def evaluated_methods(config: TandemConfig) -> tuple[str, str]:
+    """(explorer, discriminator) as `tandem eval` names them, for what this config trains."""
+    from common.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
+
+    if all_in_one(config):
+        return ALL_IN_ONE, NO_DISCRIMINATOR
+    discriminator = "icp" if config.episode.discriminator == "icp" else "cnn"
+    return config.actor.explorer, discriminator
 
 
 class EvaluatorService(Service):
@@ -81,6 +94,8 @@ class EvaluatorService(Service):
         self._workdir: Path | None = None
         self.object_set = config.objects.set
         self.fingerprint = ""
+        self.kinds = trained_kinds(config)  # the weights to fetch: only what the run trains
+        self.explorer, self.discriminator = evaluated_methods(config)
 
     # -- setup -----------------------------------------------------------------------------------
     def setup(self, session) -> None:
@@ -102,7 +117,7 @@ class EvaluatorService(Service):
         self.fingerprint = object_set.fingerprint()
         self._num_classes = object_set.num_classes
         self._workdir = Path(tempfile.mkdtemp(prefix=f"tandem-evaluator-{os.getpid()}-"))
-        for kind in WEIGHT_KINDS:
+        for kind in self.kinds:
             self._clients[kind] = self.closing(WeightsClient(
                 session, self.keys, kind, accept=self._on_weights,
                 poll_interval=self.config.actor.weights_poll, max_bytes=self.config.transport.max_message_bytes,
@@ -110,8 +125,9 @@ class EvaluatorService(Service):
         self.state = "waiting for weights"
         self._thread = threading.Thread(target=self._evaluate_loop, name="evaluate", daemon=True)
         self._thread.start()
-        log.info("evaluator %s: %d trials, seed %d, every %.0f s, objects %r, niceness %s", self.id,
-                 self.settings.trials, self.settings.seed, self.settings.interval, self.object_set, self.niceness)
+        log.info("evaluator %s: %s + %s, %d trials, seed %d, every %.0f s, objects %r, niceness %s", self.id,
+                 self.explorer, self.discriminator, self.settings.trials, self.settings.seed, self.settings.interval,
+                 self.object_set, self.niceness)
 
     # -- weights (fetch threads) -----------------------------------------------------------------
     def _expected_arch(self, kind: str) -> str:
@@ -155,12 +171,12 @@ class EvaluatorService(Service):
         next_due = 0.0
         while not self.stop_event.is_set():
             with self._lock:
-                pair = {kind: self._newest.get(kind) for kind in WEIGHT_KINDS}
+                pair = {kind: self._newest.get(kind) for kind in self.kinds}
             if any(decoded is None for decoded in pair.values()):
                 self.state = "waiting for weights"
                 self._wait_for_weights()
                 continue
-            versions = (pair["explorer"].version, pair["discriminator"].version)
+            versions = tuple(pair[kind].version if kind in pair else 0 for kind in ("explorer", "discriminator"))
             if versions == evaluated:
                 self.state = "waiting for new weights"
                 self._wait_for_weights()
@@ -201,11 +217,14 @@ class EvaluatorService(Service):
         from common.checkpoint import CheckpointMeta, save_checkpoint
         from common.networks import build_network
 
-        module = build_network(kind, decoded.arch, decoded.num_classes if kind == "discriminator" else None)
+        predictions = self._num_classes if kind == "explorer" and all_in_one(self.config) else 0
+        module = build_network(kind, decoded.arch, decoded.num_classes if kind == "discriminator" else None,
+                               predictions)
         module.load_state_dict(decoded.state_dict)
         meta = CheckpointMeta(kind=kind, arch=decoded.arch, object_set=self.object_set,
                               object_fingerprint=self.fingerprint, num_classes=self._num_classes,
-                              version=decoded.version, steps=0, extra={"source": "evaluator"})
+                              version=decoded.version, steps=0, extra={"source": "evaluator"},
+                              predictions=predictions)
         return save_checkpoint(self._workdir / f"{kind}.pt", module, meta)
 
     def _evaluate(self, pair: dict[str, _Decoded]) -> dict[str, Any] | None:
@@ -214,13 +233,14 @@ class EvaluatorService(Service):
         began = time.time()
         self.progress_started = began
         self.state = "evaluating"
-        explorer = self._checkpoint("explorer", pair["explorer"])
-        discriminator = self._checkpoint("discriminator", pair["discriminator"])
+        explorer = self._checkpoint("explorer", pair["explorer"]) if "explorer" in pair else None
+        discriminator = self._checkpoint("discriminator", pair["discriminator"]) if "discriminator" in pair else None
         world = self.config.world
         spec = EvalSpec(
-            explorer="ppo", discriminator="cnn", objects=self.object_set, noise=world.sensor_noise,
-            trials=self.settings.trials, seed=self.settings.seed, explorer_checkpoint=str(explorer),
-            discriminator_checkpoint=str(discriminator), threshold=self.config.episode.confidence_threshold,
+            explorer=self.explorer, discriminator=self.discriminator, objects=self.object_set,
+            noise=world.sensor_noise, trials=self.settings.trials, seed=self.settings.seed,
+            explorer_checkpoint=explorer and str(explorer), discriminator_checkpoint=discriminator and str(discriminator),
+            threshold=self.config.episode.confidence_threshold,
             max_actions=world.max_actions, workers=1, envs_per_worker=self.settings.envs, sample_pictures=0,
             device="cpu",
         )
@@ -234,8 +254,9 @@ class EvaluatorService(Service):
             "explored_mean": summary["explored_mean"],
             "ear_mean": summary["ear_mean"],
             "trials": summary["trials"],
-            "explorer_version": pair["explorer"].version,
-            "discriminator_version": pair["discriminator"].version,
+            # 0: the kind this run does not train (a fixed explorer, ICP, all-in-one's own predictions)
+            "explorer_version": pair["explorer"].version if "explorer" in pair else 0,
+            "discriminator_version": pair["discriminator"].version if "discriminator" in pair else 0,
             "elapsed_s": max(0.0, began - self.run_started),
             "finished_at": time.time(),
             "seconds": time.time() - began,
@@ -266,6 +287,7 @@ class EvaluatorService(Service):
 
         fields: dict[str, Any] = {
             "state": self.state,
+            "method": f"{self.explorer} + {self.discriminator}",
             "evaluations": self.evaluations,
             "trials": self.settings.trials,
             "seed": self.settings.seed,

@@ -9,7 +9,8 @@ second, and the bytes from a queryable.
 First weights: the fresh network (version 0) is never published. The learner listens to the
 discriminator's weight notices and publishes version 1 only once the discriminator has published
 a version, as `common.inprocess` does: until then actors random-walk and fill the buffer, the
-paper's initial random buffer. A resumed learner publishes its resumed version at once.
+paper's initial random buffer. A resumed learner publishes its resumed version at once, and so
+does a fresh one when no discriminator is trained (`episode.discriminator` icp or all-in-one).
 
 Data: `SegmentRequest` queries to the buffer's ``buffer/segments`` queryable, asking only for
 segments with ``explorer_version >= version - buffer.max_policy_lag``. Segments wait in a local
@@ -53,6 +54,7 @@ from typing import Any
 import torch
 
 from common.checkpoint import state_dict_to_bytes
+from common.config import trains_discriminator
 from common.learners import ExplorerLearner, nonfinite_stats
 from common.objects import load_object_set
 from common.ppo import Rollout
@@ -121,6 +123,9 @@ class ExplorerLearnerService(Service):
         self.alternating = config.schedule.mode == "alternating"
         self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
         self.learner = ExplorerLearner(config, self.object_set)
+        # Moves, plus an all-in-one explorer's predictions: a segment with other actions is refused.
+        self.num_actions = self.learner.module.num_actions
+        self.waits_for_discriminator = trains_discriminator(config)
         self.checkpoint_dir = Path(config.learner.checkpoint_dir)
         self.schedule_path = self.checkpoint_dir / SCHEDULE_FILE
         self.version_path = self.checkpoint_dir / VERSION_FILE
@@ -146,7 +151,8 @@ class ExplorerLearnerService(Service):
         self.segments_received = 0
         self.segments_used = 0
         # segments refused here (the local queue counts its own stale and overflow drops)
-        self.rejected = {"buffer_stale": 0, "wrong_discriminator": 0, "foreign_version": 0, "bad_reply": 0}
+        self.rejected = {"buffer_stale": 0, "wrong_discriminator": 0, "foreign_version": 0, "bad_reply": 0,
+                         "bad_actions": 0}
         # Versions whose weights this learner knows: up to the resumed one, and those it published.
         self._known_up_to = self.learner.version
         self._published_ranges: list[list[int]] = []
@@ -235,14 +241,17 @@ class ExplorerLearnerService(Service):
         self.publish_seconds += time.perf_counter() - started
 
     def _ensure_published(self) -> bool:
-        """Publish version 1 once the discriminator has a version; True once weights are out."""
+        """Publish version 1 once the discriminator has a version (at once when no discriminator
+        is trained: PPO-ICP, All-in-one); True once weights are out."""
         if self.published_version is not None:
             return True
-        if self.discriminator_version < 1:
+        if self.waits_for_discriminator and self.discriminator_version < 1:
             return False
         if self.learner.version == 0:
             self.learner.bump_version()
-        log.info("discriminator v%d exists: publishing explorer v%d", self.discriminator_version, self.learner.version)
+        log.info("%s: publishing explorer v%d", f"discriminator v{self.discriminator_version} exists"
+                 if self.waits_for_discriminator else f"episodes ended by {self.config.episode.discriminator}",
+                 self.learner.version)
         self._publish()
         return True
 
@@ -391,6 +400,13 @@ class ExplorerLearnerService(Service):
 
     def _accept(self, segment: Segment) -> None:
         self.segments_received += 1
+        if int(segment.actions.max()) >= self.num_actions:
+            # From actors of another config (all-in-one predictions for a 4-move explorer, or
+            # another object count): PPO cannot score actions its policy does not have.
+            self.rejected["bad_actions"] += 1
+            self._log(logging.WARNING, "a segment from %r has action %d; this explorer has %d actions: refused",
+                      segment.sender, int(segment.actions.max()), self.num_actions)
+            return
         self._segment_steps_guess = max(1, segment.num_steps * segment.num_envs)
         version = segment.explorer_version
         if not self._known(version):
