@@ -146,3 +146,29 @@ def test_bad_config_stops_train_before_the_router_and_services_without_a_traceba
         assert run.returncode == 2, (service, run.stderr)
         assert "actor.num_envs = 0: must be at least 1" in run.stderr, (service, run.stderr)
         assert "Traceback" not in run.stderr, (service, run.stderr)
+
+
+def test_baseline_modes_say_what_trains():
+    from common.config import trained_kinds
+
+    assert trained_kinds(build_config("fast")) == ("explorer", "discriminator")  # the paper's co-training
+    assert trained_kinds(build_config("fixed-edge")) == ("discriminator",)
+    assert trained_kinds(build_config("ppo-icp")) == ("explorer",)
+    assert trained_kinds(build_config("all-in-one")) == ("explorer",)
+    config = build_config(overrides=["actor.explorer=info-gain"])
+    assert config.actor.explorer == "info-gain" and config.episode.discriminator == "learned"
+    defaults = build_config()
+    assert (defaults.actor.explorer, defaults.episode.discriminator) == ("ppo", "learned")
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["actor.explorer=walk"], "actor.explorer = 'walk': must be one of 'ppo', 'random'"),
+    (["episode.discriminator=cnn"], "episode.discriminator = 'cnn': must be one of 'learned', 'icp', 'all-in-one'"),
+    (["actor.explorer=edge", "episode.discriminator=icp"], "nothing would train"),
+    (["actor.explorer=random", "episode.discriminator=all-in-one"], "nothing would train"),
+    (["episode.discriminator=all-in-one", "objects.set=generated:1:200"], "predicts at most 123 objects"),
+    (["actor.explorer=edge", "schedule.mode=alternating"], "only one trains: use 'async'"),
+])
+def test_baseline_modes_refuse_what_cannot_train(overrides, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        build_config(overrides=overrides)

@@ -47,10 +47,12 @@ def _torch_outputs(explorer, discriminator, grids):
         return logits.numpy(), values.numpy(), torch.softmax(discriminator(x).double(), dim=1).numpy()
 
 
-def test_evaluators_follow_real_episodes_exactly(env):
+@pytest.mark.parametrize("predictions", [0, 10])
+def test_evaluators_follow_real_episodes_exactly(env, predictions):
     """Along episodes with walls, noise flips and resets, the running sums give the torch
-    modules' outputs, to float32 rounding."""
-    explorer = _scrambled(build_explorer("window"), 0.2, seed=0)
+    modules' outputs, to float32 rounding; for an all-in-one explorer (10 prediction actions
+    beside the moves) too."""
+    explorer = _scrambled(build_explorer("window", predictions), 0.2, seed=0)
     discriminator = _scrambled(build_discriminator("sparse", 10), 0.2, seed=1)
     fast_explorer = IncrementalWindowExplorer(NUM_ENVS, explorer)
     fast_discriminator = IncrementalDiscriminator(NUM_ENVS, discriminator)
@@ -62,6 +64,7 @@ def test_evaluators_follow_real_episodes_exactly(env):
         if step % 7 == 0:
             logits, values, probs = _torch_outputs(explorer, discriminator, env.grids)
             fast_logits, fast_values = fast_explorer.forward(env.positions)
+            assert fast_logits.shape == (NUM_ENVS, 4 + predictions)
             np.testing.assert_allclose(fast_logits, logits, atol=2e-4, rtol=1e-4)
             np.testing.assert_allclose(fast_values, values, atol=2e-4, rtol=1e-4)
             np.testing.assert_allclose(fast_discriminator.predict_proba(np.arange(NUM_ENVS)), probs, atol=1e-5)
@@ -82,8 +85,9 @@ def test_evaluators_follow_real_episodes_exactly(env):
     assert resets >= NUM_ENVS  # every slot went through at least one reset
 
 
-def test_sampled_moves_follow_the_policy(env):
-    explorer = _scrambled(build_explorer("window"), 0.3, seed=2)
+@pytest.mark.parametrize("predictions", [0, 10])
+def test_sampled_moves_follow_the_policy(env, predictions):
+    explorer = _scrambled(build_explorer("window", predictions), 0.3, seed=2)
     fast = IncrementalWindowExplorer(NUM_ENVS, explorer)
     fast.rebuild_all(env.grids)
     positions = env.positions
@@ -92,7 +96,7 @@ def test_sampled_moves_follow_the_policy(env):
         - logits.max(1, keepdims=True)
     rng = np.random.default_rng(1)
     draws = 4000
-    counts = np.zeros((NUM_ENVS, 4))
+    counts = np.zeros((NUM_ENVS, 4 + predictions))
     for _ in range(draws):
         moves, chosen, values = fast.act(positions, rng)
         counts[np.arange(NUM_ENVS), moves] += 1
