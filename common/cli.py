@@ -312,16 +312,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    """Copy a run's two checkpoints as a model: weights and metadata only, no optimiser state,
-    so that the pair stays small enough to commit and loads anywhere with weights_only."""
+    """Copy a run's checkpoints as a model: weights and metadata only, no optimiser state,
+    so that the pair stays small enough to commit and loads anywhere with weights_only. A run
+    that trains one network (a fixed explorer's discriminator, PPO-ICP, All-in-one) has one."""
     from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
     source, target = Path(args.checkpoints), Path(args.out)
+    kinds = [kind for kind in ("explorer", "discriminator") if (source / f"{kind}.pt").is_file()]
+    if not kinds:
+        raise UsageError(f"no explorer.pt or discriminator.pt checkpoint in {source}")
     written = []
-    for kind in ("explorer", "discriminator"):
+    for kind in kinds:
         path = source / f"{kind}.pt"
-        if not path.is_file():
-            raise UsageError(f"no {kind} checkpoint at {path}")
         try:
             module, meta, _ = load_checkpoint(path, kind=kind)
         except CheckpointError as error:

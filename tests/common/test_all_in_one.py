@@ -95,3 +95,11 @@ def test_tandem_eval_runs_an_all_in_one_checkpoint(tmp_path, capsys):
     assert summary["explorer"] == "all-in-one" and summary["discriminator"] == "none"
     assert summary["success_rate"] == np.mean([r["object"] == 1 for r in summary["records"]])
     assert cli_main(["eval", "--explorer", "all-in-one", "--trials", "1"]) == 2  # needs its checkpoint
+
+
+def test_export_of_a_run_that_trains_only_the_explorer(tmp_path, capsys):
+    source = tmp_path / "checkpoints"
+    _checkpoint(source / "explorer.pt", {4: 1.0})
+    assert cli_main(["export", str(source), str(tmp_path / "model")]) == 0
+    _module, meta, _ = load_checkpoint(tmp_path / "model" / "explorer.pt", kind="explorer")
+    assert meta.predictions == 10 and not (tmp_path / "model" / "discriminator.pt").exists()
