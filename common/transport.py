@@ -936,6 +936,9 @@ class WeightsClient:
         self.accept = accept
         self.gate = VersionGate(kind)
         self.weights_refused = 0
+        # (sender, version) of the last weights `accept` refused: a refused version is not
+        # fetched again (its notice is re-sent every second); the next newer one is.
+        self._refused: tuple[str, int] | None = None
         self._sources = MembershipWatcher(session, keys, SOURCE_SERVICE[kind])
         self._source_service = SOURCE_SERVICE[kind]
         self.timeout = timeout
@@ -999,6 +1002,8 @@ class WeightsClient:
         if notice.kind != self.kind or not self.gate.offer(notice.sender, notice.version, self._live_sources()):
             return
         self._announced = notice.version
+        if self._refused == (notice.sender, notice.version):
+            return
         latest = self.latest_weights()
         if latest is None or latest.notice.sender != notice.sender or notice.version > latest.notice.version:
             self._wake.set()
@@ -1064,10 +1069,13 @@ class WeightsClient:
         if (latest is not None and latest.notice.sender == weights.notice.sender
                 and weights.notice.version <= latest.notice.version):
             return
+        if self._refused == (weights.notice.sender, weights.notice.version):
+            return
         if self.accept is not None:
             try:
                 self.accept(weights)
             except Exception as error:  # noqa: BLE001 - refused: the previous weights stay
+                self._refused = (weights.notice.sender, weights.notice.version)
                 self.weights_refused += 1
                 self.last_error = f"v{weights.notice.version} refused: {error}"[:500]
                 self._log(logging.ERROR, "%s weights v%d from %r refused, keeping v%s: %s", self.kind,

@@ -30,7 +30,7 @@ def _save(tmp_path, module, kind, num_classes, object_set="reference", name="ck.
 
 
 def test_names():
-    assert DISCRIMINATOR_NAMES == ("cnn", "icp")
+    assert DISCRIMINATOR_NAMES == ("cnn", "icp", "bayes")
 
 
 def test_cnn_rows_sum_to_one_and_batches():
