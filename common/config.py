@@ -372,14 +372,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 128, "segment_length": 32},
         "schedule": {"initial_random_grids": 20_000},
     },
-    # The recipe that trains best here in two hours on 2 cores: the fast pair, with the
-    # discriminator trained on quarter-turned grids (an exact symmetry: four times the data, and
-    # better calibrated where it stops episodes), and the explorer rewarded only for confident
-    # ends that are right (docs/results.md measures both against the fast preset).
+    # The fast pair with the explorer rewarded only for confident ends that are right, so that
+    # it gains nothing from grids that fool the discriminator. Quarter-turned training grids
+    # (discriminator.quarter_turns) were measured here too and left off: the discriminator grew
+    # confident so much later that episodes stayed 3-5 times longer for the first 30 minutes
+    # and the explorer did not learn (docs/results.md).
     "quality": {
         "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
         "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000, "reward": "correct"},
-        "discriminator": {"batch_size": 128, "quarter_turns": True},
+        "discriminator": {"batch_size": 128},
         "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
         "actor": {"num_envs": 128, "segment_length": 32},
         "schedule": {"initial_random_grids": 20_000},
@@ -389,7 +390,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # discriminator's settings are the quality preset's, so the rows compare with TANDEM's.
     **{f"fixed-{explorer}": {
         "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
-        "discriminator": {"batch_size": 128, "quarter_turns": True},
+        "discriminator": {"batch_size": 128},
         "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
         "actor": {"num_envs": 128, "explorer": explorer},
     } for explorer in FIXED_EXPLORERS},
