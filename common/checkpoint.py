@@ -157,6 +157,24 @@ def _atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
+def write_json_atomically(path: str | os.PathLike, data: Any) -> None:
+    """`data` as JSON at `path`, which readers see whole or not at all (a learner's small state
+    files: published versions, the schedule)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, lambda handle: handle.write((json.dumps(data, indent=2) + "\n").encode()))
+
+
+def read_published_version(path: str | os.PathLike) -> int:
+    """The version recorded by `write_json_atomically(path, {"version": v, ...})`; 0 when the
+    file is missing or holds no positive integer version (a learner then starts from its own)."""
+    try:
+        version = json.loads(Path(path).read_text()).get("version", 0)
+    except (OSError, ValueError, AttributeError):
+        return 0
+    return version if isinstance(version, int) and not isinstance(version, bool) and version > 0 else 0
+
+
 def _check_module_matches(module: nn.Module, kind: Any, arch: Any, num_classes: Any, source: str,
                           predictions: int = 0) -> None:
     """Compare what a module says it is with a checkpoint's metadata."""

@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -60,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from common.checkpoint import read_published_version, write_json_atomically
 from common.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
@@ -189,7 +189,7 @@ class DiscriminatorLearnerService(Service):
         # A crash between a publication and the next checkpoint leaves a checkpoint older than the
         # newest published version: its weights then go out as a new version above that one, so
         # that a version never names two sets of weights and never goes back.
-        published = self._read_published_version()
+        published = read_published_version(self.version_path)
         self._skip_ahead = published > self.learner.version
         if self._skip_ahead:
             log.warning("version %d was published after the checkpoint (v%d) was written: its weights "
@@ -350,20 +350,10 @@ class DiscriminatorLearnerService(Service):
         log.info("published discriminator v%d", self.learner.version)
         return self.learner.version
 
-    def _read_published_version(self) -> int:
-        try:
-            version = json.loads(self.version_path.read_text()).get("version", 0)
-        except (OSError, ValueError, AttributeError):
-            return 0
-        return version if isinstance(version, int) and not isinstance(version, bool) and version > 0 else 0
-
     @staticmethod
     def _write_json(path: Path, data: dict) -> None:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-            tmp.write_text(json.dumps(data, indent=2) + "\n")
-            os.replace(tmp, path)
+            write_json_atomically(path, data)
         except OSError as error:
             log.warning("cannot write %s: %s", path, error)
 

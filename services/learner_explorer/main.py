@@ -44,7 +44,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 import threading
 import time
@@ -53,7 +52,7 @@ from typing import Any
 
 import torch
 
-from common.checkpoint import state_dict_to_bytes
+from common.checkpoint import read_published_version, state_dict_to_bytes, write_json_atomically
 from common.config import trains_discriminator
 from common.learners import ExplorerLearner, nonfinite_stats
 from common.objects import load_object_set
@@ -159,7 +158,7 @@ class ExplorerLearnerService(Service):
         # A crash between a publication and the next checkpoint leaves the checkpoint behind the
         # newest published version: never issue those numbers again (they named other weights);
         # the checkpoint's weights go out as the next version above them.
-        published = self._read_published_version()
+        published = read_published_version(self.version_path)
         if published > self.learner.version:
             log.warning("explorer v%d was published after the checkpoint (v%d): its weights go out as v%d",
                         published, self.learner.version, published + 1)
@@ -269,19 +268,9 @@ class ExplorerLearnerService(Service):
         log.info("checkpoint v%d written to %s in %.2f s", self.learner.version, self.learner.path,
                  time.perf_counter() - started)
 
-    def _read_published_version(self) -> int:
-        try:
-            version = json.loads(self.version_path.read_text()).get("version", 0)
-        except (OSError, ValueError, AttributeError):
-            return 0
-        return version if isinstance(version, int) and not isinstance(version, bool) and version > 0 else 0
-
     def _write_published_version(self, version: int) -> None:
         try:
-            self.version_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.version_path.with_name(f".{VERSION_FILE}.tmp-{os.getpid()}")
-            tmp.write_text(json.dumps({"version": version, "time": time.time()}) + "\n")
-            os.replace(tmp, self.version_path)
+            write_json_atomically(self.version_path, {"version": version, "time": time.time()})
         except OSError as error:
             self._log(logging.WARNING, "cannot record published version in %s: %s", self.version_path, error)
 
@@ -302,10 +291,7 @@ class ExplorerLearnerService(Service):
         data = {"completed_iteration": self.completed_iteration, "iteration_steps": self.iteration_steps,
                 "phase": None if self.phase is None else self.phase.data(), "version": self.learner.version,
                 "saved_at": time.time()}
-        self.schedule_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.schedule_path.with_name(f".{SCHEDULE_FILE}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-        os.replace(tmp, self.schedule_path)
+        write_json_atomically(self.schedule_path, data)
 
     # -- the loop ----------------------------------------------------------------------------------
     def tick(self) -> bool:
