@@ -12,9 +12,13 @@ Every service runs as its own subprocess, ``python -m common.cli <service> --con
    (both, or the one the config trains: `learner_services`),
    the actors and (unless ``evaluator.enabled`` is false) ``tandem evaluator``, each writing one
    log file under ``<logdir>/logs/``;
-3. watches them: an actor (or the recorder, or the evaluator) that dies is logged loudly and replaced, with a
-   backoff if it keeps crashing; a dead router, buffer or learner is fatal: everything stops
-   and the exit status is 1;
+3. watches them: any service but the router that dies is logged loudly and replaced, with a
+   backoff if it keeps crashing: an actor, the recorder or the evaluator, and also the buffer
+   (it reloads its snapshot and replays its journal) and a learner (it resumes from its
+   checkpoint and continues its version numbers); training pauses meanwhile, since the others
+   wait for the buffer's replies and keep the last weights. A dead router, or a buffer or
+   learner that dies `ESSENTIAL_CRASH_LIMIT` times within `ESSENTIAL_CRASH_WINDOW_S`, is fatal:
+   everything stops and the exit status is 1;
 4. on Ctrl-C, SIGTERM, SIGHUP or at ``--duration`` sends SIGTERM in reverse start order (actors
    first, router last; the learners write their final checkpoints then) and SIGKILLs whatever
    is left after the grace period, all within 10 s. A second Ctrl-C kills at once.
@@ -58,7 +62,11 @@ CONFIG_NAME = "config.toml"
 ROUTER, RECORD, BUFFER = "router", "record", "buffer"
 LEARNER_DISCRIMINATOR, LEARNER_EXPLORER, ACTOR = "learner-discriminator", "learner-explorer", "actor"
 EVALUATOR = "evaluator"
-FATAL_SERVICES = (ROUTER, BUFFER, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER)
+FATAL_SERVICES = (ROUTER,)  # everything talks through it: its death stops the run
+# Restarted like actors, but a crash loop is fatal: the run cannot train without them.
+ESSENTIAL_SERVICES = (BUFFER, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER)
+ESSENTIAL_CRASH_LIMIT = 5
+ESSENTIAL_CRASH_WINDOW_S = 600.0
 # Stop order, by tier: actors first, router last. A tier gets SIGTERM as soon as the one before
 # it has exited or reached its deadline, a share of the grace period counted from the first
 # SIGTERM. The learners get the most: they write their final checkpoints. The buffer saves its
@@ -418,6 +426,7 @@ class Launcher:
         self.stop_reason = ""
         self.exit_code = 0
         self.restarts: dict[str, list[float]] = {}
+        self.deaths: dict[str, list[float]] = {}  # monotonic times each child name died unexpectedly
         self._pending_restarts: list[tuple[float, ChildSpec]] = []
         self._signals = 0
         self.pid = os.getpid()
@@ -540,8 +549,14 @@ class Launcher:
             message = (f"{child.spec.name} ({child.spec.service} {child.spec.instance_id}, pid {child.pid}) died "
                        f"unexpectedly with status {code} after {uptime:.0f} s; last lines of {child.log_path}:\n"
                        f"{tail(child.log_path)}")
-            if child.spec.fatal:
-                self.shout(message + f"\n{child.spec.service} is essential: stopping everything")
+            now = time.monotonic()
+            deaths = [t for t in self.deaths.get(child.spec.name, []) if now - t < ESSENTIAL_CRASH_WINDOW_S] + [now]
+            self.deaths[child.spec.name] = deaths
+            crash_loop = child.spec.service in ESSENTIAL_SERVICES and len(deaths) >= ESSENTIAL_CRASH_LIMIT
+            if child.spec.fatal or crash_loop:
+                why = (f"it died {len(deaths)} times in {ESSENTIAL_CRASH_WINDOW_S:.0f} s" if crash_loop
+                       else f"{child.spec.service} is essential")
+                self.shout(message + f"\n{why}: stopping everything")
                 self.exit_code = 1
                 self.stop_reason = f"{child.spec.name} died"
                 self.stop_requested.set()
