@@ -28,6 +28,7 @@ SERVICES = {
     "record": ("services.metrics.record", "write the metrics stream to TensorBoard event files"),
     "evaluator": ("services.evaluator.main", "greedy trials of the newest weights, every so often, as metrics"),
     "train": ("deploy.launch", "start router, buffer, both learners and N actors on this machine"),
+    "soak": ("deploy.soak", "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts"),
 }
 
 
