@@ -85,6 +85,7 @@ def rss_mb(process: Any) -> float | None:
 def buffer_fields(snapshot: dict[str, Any]) -> dict[str, Any]:
     fields = next((entry["fields"] for (service, _), entry in snapshot["latest"].items() if service == "buffer"), {})
     return {
+        "pid": fields.get("pid"),
         "size": fields.get("size"),
         "inserted_total": fields.get("inserted_total"),
         "seq": fields.get("seq"),
@@ -149,10 +150,17 @@ def summary_markdown(result: dict[str, Any]) -> str:
         if values:
             lines.append(f"| {name} | {values[0]:.0f} | {values[-1]:.0f} | {max(values):.0f} |")
     last = samples[-1] if samples else {"buffer": {}, "versions": {}, "restarts": 0}
-    lines += ["", "| buffer counter | grids | segments |", "| --- | ---: | ---: |"]
-    seq = last["buffer"].get("seq") or {}
+    # a restarted buffer counts afresh: add up the last counters of each buffer process
+    per_process: dict[Any, dict[str, Any]] = {}
+    for s in samples:
+        if s["buffer"].get("seq"):
+            per_process[s["buffer"].get("pid")] = s["buffer"]["seq"]
+    lines += ["", f"| buffer counter (summed over {len(per_process)} buffer process(es)) | grids | segments |",
+              "| --- | ---: | ---: |"]
     for key in ("received", "gaps", "lost", "late", "duplicates", "restarts"):
-        lines.append(f"| {key} | {(seq.get('grids') or {}).get(key)} | {(seq.get('segments') or {}).get(key)} |")
+        total = {topic: sum(((seq.get(topic) or {}).get(key) or 0) for seq in per_process.values())
+                 for topic in ("grids", "segments")}
+        lines.append(f"| {key} | {total['grids']} | {total['segments']} |")
     first_versions = next((s["versions"] for s in samples if s["versions"]), {})
     lines += ["", f"buffer size {last['buffer'].get('size')}, inserted {last['buffer'].get('inserted_total')}; "
               f"weight versions {first_versions} -> {last['versions']}; launcher restarts {last['restarts']}; "
