@@ -1,6 +1,6 @@
 """RSS of a router and a buffer after a burst of oversized messages (issue 10, finding 6).
 
-``python -m common.bench_oversize [count_huge [huge_mb [count_between]]]`` starts its own
+``python -m common.bench_oversize [count_huge [huge_mb [count_between [reconnects]]]]`` starts its own
 ``tandem router`` and ``tandem buffer --no-persist`` (preset smoke, so
 ``transport.max_message_bytes`` is 64 MiB, on a free loopback port), then, from a client with
 shared memory off (as a sender on another host would be), publishes on the grids key:
@@ -11,7 +11,9 @@ shared memory off (as a sender on another host would be), publishes on the grids
    8): they reach the buffer, whose decoder refuses, counts and logs them;
 
 and prints the RSS of both processes before, right after each burst and 10 s later, with the
-buffer's rejected-grids counter from its metrics.
+buffer's rejected-grids counter from its metrics. Then `reconnects` fresh client sessions each
+send one 10 MiB message (under the limit) and leave, with the RSS after each: what the router
+keeps per session that sent a large message.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ def _start(argv: list[str], log: Path, ready: str) -> subprocess.Popen:
     return process
 
 
-def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, out=print) -> dict[str, dict[str, float]]:
+def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, reconnects: int = 4, out=print) -> dict[str, dict[str, float]]:
     import psutil
     import zenoh
 
@@ -105,6 +107,14 @@ def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, out=pri
             time.sleep(10)
             measure("10 s later ")
             publisher.undeclare()
+            # Not oversized: fresh sessions that each send one large message (as a restarted
+            # learner does with its weights) and leave, to see what the router keeps per session.
+            message = os.urandom(10 << 20)
+            for n in range(reconnects):
+                with open_session("client", connect=[endpoint], shared_memory=False) as fresh:
+                    fresh.put(keys.grids, message, congestion_control=zenoh.CongestionControl.BLOCK)
+                    time.sleep(1.0)
+                measure(f"session {n + 1} sent 10 MiB and left")
     finally:
         for process in (buffer, router):
             if process is not None:
@@ -118,4 +128,4 @@ def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, out=pri
 
 
 if __name__ == "__main__":
-    run(*(int(a) for a in sys.argv[1:4]))
+    run(*(int(a) for a in sys.argv[1:5]))
