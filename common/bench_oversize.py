@@ -48,6 +48,19 @@ def _start(argv: list[str], log: Path, ready: str) -> subprocess.Popen:
     return process
 
 
+def _grid_header() -> bytes:
+    """The attachment (header) of a real one-grid GridBatch of the reference set."""
+    import numpy as np
+
+    from common.grid import GRID_SHAPE
+    from common.wire import GridBatch
+
+    batch = GridBatch(grids=np.zeros((1,) + GRID_SHAPE, np.uint8), labels=np.zeros(1, np.int64),
+                      episode_ids=np.ones(1, np.int64), step_indices=np.zeros(1, np.int64),
+                      episode_end=np.zeros(1, bool), num_classes=10, sender="bench-oversize", seq=0)
+    return batch.encode()[1]
+
+
 def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, reconnects: int = 4, out=print) -> dict[str, dict[str, float]]:
     import psutil
     import zenoh
@@ -100,8 +113,9 @@ def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, reconne
             time.sleep(10)
             measure("10 s later")
             between = os.urandom(limit + (zenoh_limit - limit) // 2)
+            header = _grid_header()  # a real GridBatch header: the refusal is for the size
             for _ in range(count_between):
-                publisher.put(between)
+                publisher.put(between, attachment=header)
             measure(f"after {count_between} x {len(between) / 2**20:.1f} MiB")
             del between
             time.sleep(10)
@@ -112,7 +126,7 @@ def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, reconne
             message = os.urandom(10 << 20)
             for n in range(reconnects):
                 with open_session("client", connect=[endpoint], shared_memory=False) as fresh:
-                    fresh.put(keys.grids, message, congestion_control=zenoh.CongestionControl.BLOCK)
+                    fresh.put(keys.grids, message, attachment=header, congestion_control=zenoh.CongestionControl.BLOCK)
                     time.sleep(1.0)
                 measure(f"session {n + 1} sent 10 MiB and left")
     finally:

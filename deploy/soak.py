@@ -77,9 +77,10 @@ def processes(launcher_pid: int) -> dict[str, Any]:
 
 def rss_mb(process: Any) -> float | None:
     try:
-        return process.memory_info().rss / 2**20
+        rss = process.memory_info().rss
     except Exception:  # noqa: BLE001 - it just died
         return None
+    return rss / 2**20 if rss else None  # 0: a zombie, just killed
 
 
 def buffer_fields(snapshot: dict[str, Any]) -> dict[str, Any]:
