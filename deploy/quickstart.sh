@@ -12,8 +12,8 @@ tandem train --preset smoke --run "$RUN" --logdir "$LOGDIR" --duration "${DURATI
 tandem eval --explorer ppo --explorer-checkpoint "$LOGDIR/checkpoints/explorer.pt" \
   --discriminator cnn --discriminator-checkpoint "$LOGDIR/checkpoints/discriminator.pt" \
   --max-actions 300 --trials 50 --json "$LOGDIR/eval-smoke.json"
-# The committed model of the best 2-core preset (fast), else the older cpu2 one.
-for MODEL in fast cpu2; do
+# The committed model of the best 2-core preset.
+for MODEL in quality; do
   if [ -f "models/$MODEL/explorer.pt" ]; then
     tandem eval --explorer ppo --explorer-checkpoint "models/$MODEL/explorer.pt" \
       --discriminator cnn --discriminator-checkpoint "models/$MODEL/discriminator.pt" \
