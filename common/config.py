@@ -374,9 +374,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # The fast pair with the explorer rewarded only for confident ends that are right, so that
     # it gains nothing from grids that fool the discriminator. Quarter-turned training grids
-    # (discriminator.quarter_turns) were measured here too and left off: the discriminator grew
+    # (discriminator.quarter_turns) were tried too and left off: the discriminator grew
     # confident so much later that episodes stayed 3-5 times longer for the first 30 minutes
-    # and the explorer did not learn (docs/results.md).
+    # and the explorer did not learn (docs/results.md; that run also shared its CPU with other
+    # work, so the comparison is not clean).
     "quality": {
         "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
         "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000, "reward": "correct"},

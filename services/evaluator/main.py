@@ -50,6 +50,18 @@ from services.base import Service, add_common_arguments, run_service
 log = logging.getLogger("tandem.evaluator")
 
 
+def _lower_session_group_priority(niceness: int) -> None:
+    """Where Linux schedules by autogroup (one group per session, the default on most distros),
+    a process's nice value only ranks it within its own session, and `tandem train` starts each
+    service in a session of its own: the group's nice must be lowered too, or the evaluator takes
+    a full share of the CPU from the actors and learners. Nothing to do elsewhere."""
+    try:
+        with open("/proc/self/autogroup", "w") as handle:
+            handle.write(str(niceness))
+    except OSError:
+        pass
+
+
 @dataclass
 class _Decoded:
     """Weights fetched and decoded on a fetch thread, waiting for the next evaluation."""
@@ -109,6 +121,7 @@ class EvaluatorService(Service):
         if self.settings.nice:
             try:
                 self.niceness = os.nice(int(self.settings.nice))
+                _lower_session_group_priority(self.niceness)
             except OSError as error:
                 log.warning("could not lower this process's priority: %s", error)
         else:
