@@ -499,7 +499,7 @@ class ICPDiscriminator:
         if not (grids.dtype == np.uint8 and grids.ndim == 4 and grids.shape[1:] == GRID_SHAPE):
             grids = as_grid_batch(grids)  # raises, naming what is wrong
         size = grids.shape[-1]
-        masks = grids.reshape(len(grids), -1) == CONTACT
+        masks = grids.reshape(len(grids), size * size) == CONTACT  # explicit: a batch may be empty
         out = np.empty((len(grids), self.num_classes), dtype=np.float64)
         for b, mask in enumerate(masks):
             key = np.packbits(mask).tobytes()

@@ -250,3 +250,9 @@ def test_a_decision_is_fast(objects, icp):
     mean_ms = 1e3 * (time.process_time() - start) / len(clouds)
     print(f"\nICP decision: {mean_ms:.2f} ms CPU on average over {len(clouds)} clouds of 10-{max(map(len, clouds))} points")
     assert mean_ms < 50.0
+
+
+def test_an_empty_batch_gives_no_rows(icp):
+    # The actor asks only for the envs whose view changed, which may be none.
+    out = icp.predict_proba(np.zeros((0, 1, 60, 60), dtype=np.uint8))
+    assert out.shape == (0, icp.num_classes)
