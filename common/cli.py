@@ -72,6 +72,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         sample_pictures=args.pictures_count,
         device=args.device,
         stochastic=args.stochastic,
+        escape_loops=not args.no_loop_escape,
         discriminator_options=_bayes_options(args) if args.discriminator == "bayes" else None,
     )
     _check_names(spec)
@@ -89,6 +90,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
           f"{summary['seconds']:.1f} s")
     print(TABLE_HEADER)
     print(table_row(summary))
+    print(f"median actions {summary['actions_median']:.0f}; {summary['truncated']} trials ended by the "
+          f"{spec.max_actions}-action cap"
+          + (f"; {summary['trials_with_loop_escapes']} greedy trials drew moves to leave a cycle"
+             if spec.explorer == "ppo" and spec.escape_loops and not spec.stochastic else ""))
     if args.json:
         write_json(summary, Path(args.json))
         print(f"records written to {args.json}")
@@ -193,6 +198,8 @@ def table_markdown(summaries: list[dict]) -> str:
         explorer, discriminator = str(summary["explorer"]), str(summary["discriminator"])
         noise = float(summary["noise"])
         method, note = _paper_row(explorer, discriminator)
+        if explorer == "ppo" and not summary.get("stochastic") and summary.get("escape_loops") is False:
+            note = "; ".join(filter(None, [note, "greedy moves kept in cycles (--no-loop-escape)"]))
         if summary.get("stochastic"):
             note = "; ".join(filter(None, [note, "moves sampled from the policy (--stochastic), not its most "
                                                  "probable move as in the paper's evaluation"]))
@@ -250,6 +257,8 @@ def _check_names(spec) -> None:
         raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATOR_NAMES)}")
     if spec.explorer in ("ppo", ALL_IN_ONE) and not spec.explorer_checkpoint:
         raise UsageError(f"--explorer {spec.explorer} needs --explorer-checkpoint")
+    if spec.stochastic and not spec.escape_loops:
+        raise UsageError("--no-loop-escape applies to greedy moves; --stochastic samples every move")
     if spec.stochastic and spec.explorer not in ("ppo", ALL_IN_ONE):
         raise UsageError("--stochastic applies to --explorer ppo or all-in-one (the others are what they are)")
     if spec.discriminator == "cnn" and not spec.discriminator_checkpoint:
@@ -385,6 +394,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--stochastic", action="store_true",
                     help="ppo: sample moves from the policy as in training, instead of the most probable "
                          "move with the known-contact rule")
+    ev.add_argument("--no-loop-escape", action="store_true",
+                    help="ppo: keep the most probable move even where an observation comes back within "
+                         "an episode (a cycle until the action cap); by default such a move is drawn "
+                         "from the policy")
     from common.config import BayesConfig, field_help
 
     bayes_help = {name: text for name, _, text in field_help(BayesConfig)}

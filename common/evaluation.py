@@ -47,6 +47,9 @@ class EvalSpec:
     # ppo only: sample moves from the policy, as in training, instead of its most probable move
     # with the known-contact rule. A young policy's greedy moves often cycle; sampled ones do not.
     stochastic: bool = False
+    # ppo, greedy only: where an observation comes back within an episode (a certain cycle for a
+    # policy that sees only the grid), draw that move from the policy instead (PPOExplorer).
+    escape_loops: bool = True
     # Settings of the discriminator's constructor (bayes: yaws, shifts, mismatch, sensor_noise).
     discriminator_options: dict | None = None
     # Keep the discriminator's probabilities at every judgement of every trial (common.calibration).
@@ -66,6 +69,8 @@ class TrialRecord:
     final_grid: list | None = field(default=None, repr=False)
     # (judgements, classes) probabilities, one row per judged grid, when the spec keeps them.
     judgements: np.ndarray | None = field(default=None, repr=False)
+    truncated: bool = False  # ended by the action cap, not by a confident judgement
+    loop_escapes: int = 0  # ppo moves drawn because an observation came back (EvalSpec.escape_loops)
 
 
 def trial_seed(seed: int, trial: int) -> int:
@@ -110,7 +115,9 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
         checkpoint=spec.explorer_checkpoint,
         device=spec.device,
         deterministic=not spec.stochastic,
+        escape_loops=spec.escape_loops if spec.explorer == "ppo" else None,
     )
+    loop_escapes = getattr(explorer, "loop_escapes", None)
     pending = list(trial_ids)
     slot_trial = [-1] * num_envs
     stale = np.ones(num_envs, dtype=bool)
@@ -174,6 +181,8 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                         yaw_deg=episode.pose.yaw_deg,
                         final_grid=episode.grid[0].tolist() if trial in keep_grids else None,
                         judgements=np.stack(judged[slot]) if spec.keep_judgements else None,
+                        truncated=bool(episode.truncated and confidence[row] <= spec.threshold),
+                        loop_escapes=int(loop_escapes[slot]) if loop_escapes is not None else 0,
                     )
                 )
                 slot_trial[slot] = -1
@@ -196,6 +205,9 @@ def summarize(records: list[TrialRecord]) -> dict:
         "explored_mean": float(explored.mean()) if len(records) else math.nan,
         "explored_std": float(explored.std()) if len(records) else math.nan,
         "ear_mean": float(ear.mean()) if len(records) else math.nan,
+        "actions_median": float(np.median(actions)) if len(records) else math.nan,
+        "truncated": int(sum(r.truncated for r in records)),
+        "trials_with_loop_escapes": int(sum(r.loop_escapes > 0 for r in records)),
     }
 
 
@@ -233,6 +245,7 @@ def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
             "threshold": spec.threshold,
             "max_actions": spec.max_actions,
             "stochastic": spec.stochastic,
+            "escape_loops": spec.escape_loops,
             "explorer_checkpoint": spec.explorer_checkpoint,
             "discriminator_checkpoint": spec.discriminator_checkpoint,
             "discriminator_options": spec.discriminator_options,

@@ -19,11 +19,13 @@ The policies are the paper's (Sec. IV-C) and its authors':
 * ``edge``: contour following, a left-hand wall follower in the manner of the authors' bug-like
   EdgeFollowExplorer, with additions that keep it from circling a false contact forever.
 * ``ppo``: a learned policy network; in evaluation its most probable move, skipping moves into
-  known contact cells and off the grid (the authors' rule).
+  known contact cells and off the grid (the authors' rule), and drawn from the policy where an
+  observation comes back (a greedy cycle).
 """
 
 from __future__ import annotations
 
+import hashlib
 from abc import ABC, abstractmethod
 from typing import Any, Mapping
 
@@ -582,13 +584,19 @@ class PPOExplorer(Explorer):
     four are ruled out it takes the most probable in-grid move, which asks the sensor again.
     `deterministic=False` samples from the softmax as is (training); pass `skip_blocked=True` to
     apply the same replacement rule to a sampled move.
+
+    `escape_loops` (on by default when deterministic): the policy sees only the grid with its
+    marker, so a greedy policy that meets an observation it has already met in this episode is
+    certain to repeat what followed, a cycle that only the action cap ends. Such an episode
+    draws its move from the policy's softmax instead (what training does at every step), and
+    goes back to the most probable move as soon as the observation is new.
     """
 
     name = "ppo"
 
     def __init__(self, num_envs: int, seed: int | None = None, module: torch.nn.Module | None = None,
                  checkpoint: str | None = None, device: Any = "auto", deterministic: bool = True,
-                 skip_blocked: bool | None = None):
+                 skip_blocked: bool | None = None, escape_loops: bool | None = None):
         super().__init__(num_envs, seed)
         from common.networks import resolve_device
 
@@ -605,6 +613,11 @@ class PPOExplorer(Explorer):
         self.module.eval()
         self.deterministic = bool(deterministic)
         self.skip_blocked = self.deterministic if skip_blocked is None else bool(skip_blocked)
+        self.escape_loops = self.deterministic if escape_loops is None else bool(escape_loops)
+        # Digests of the observations each environment met in its episode (escape_loops only).
+        self._seen: list[set[bytes]] = [set() for _ in range(self.num_envs)]
+        # Per environment, the moves of this episode drawn because an observation came back.
+        self.loop_escapes = np.zeros(self.num_envs, dtype=np.int64)
         self.last_probs: np.ndarray | None = None
         self.last_values: np.ndarray | None = None
 
@@ -615,6 +628,22 @@ class PPOExplorer(Explorer):
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
         self.set_weights(state_dict)
+
+    def reset(self, index: int) -> None:
+        super().reset(index)
+        self._seen[int(index)].clear()
+        self.loop_escapes[int(index)] = 0
+
+    def _repeated(self, grids: np.ndarray, indices: np.ndarray) -> np.ndarray:
+        """(B,) bool: which rows show an observation their environment already met this episode
+        (and remember the new ones). A 16-byte digest stands for the 3,600-byte grid."""
+        repeated = np.zeros(len(grids), dtype=bool)
+        for row, index in enumerate(indices):
+            digest = hashlib.blake2b(grids[row].tobytes(), digest_size=16).digest()
+            seen = self._seen[int(index)]
+            repeated[row] = digest in seen
+            seen.add(digest)
+        return repeated
 
     def policy(self, grids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(move probabilities (B, 4) float64, values (B,) float64) for a batch of grids with marker."""
@@ -630,12 +659,15 @@ class PPOExplorer(Explorer):
         probs, values = self.policy(grids)
         self.last_probs, self.last_values = probs, values
         b = len(grids)
-        if self.deterministic:
-            moves = probs.argmax(axis=1)
-        else:
-            cdf = np.cumsum(probs, axis=1)
-            u = self.rng.random(b) * cdf[:, -1]
-            moves = np.minimum((u[:, None] >= cdf).sum(axis=1), NUM_MOVES - 1)
+        sample = np.full(b, not self.deterministic)
+        if self.deterministic and self.escape_loops:
+            sample = self._repeated(grids, indices)
+            np.add.at(self.loop_escapes, indices[sample], 1)
+        moves = probs.argmax(axis=1)
+        if sample.any():
+            cdf = np.cumsum(probs[sample], axis=1)
+            u = self.rng.random(len(cdf)) * cdf[:, -1]
+            moves[sample] = np.minimum((u[:, None] >= cdf).sum(axis=1), NUM_MOVES - 1)
         if not self.skip_blocked:
             return moves
         vals = neighbour_values(grids, positions)
@@ -659,10 +691,11 @@ def canonical_explorer_name(name: str) -> str:
 
 def make_explorer(name: str, num_envs: int, seed: int | None = None, discriminator: Any = None,
                   checkpoint: str | None = None, device: Any = "auto", deterministic: bool = True,
-                  module: torch.nn.Module | None = None) -> Explorer:
+                  module: torch.nn.Module | None = None, escape_loops: bool | None = None) -> Explorer:
     """Build an explorer by name (EXPLORER_NAMES; 'random-walk', 'info', 'edge-follower' also work).
 
-    'info-gain' needs `discriminator`; 'ppo' needs `checkpoint` (an explorer checkpoint) or `module`.
+    'info-gain' needs `discriminator`; 'ppo' needs `checkpoint` (an explorer checkpoint) or `module`
+    (`escape_loops`: see PPOExplorer).
     """
     key = canonical_explorer_name(name)
     if key == "random":
@@ -674,4 +707,4 @@ def make_explorer(name: str, num_envs: int, seed: int | None = None, discriminat
     if key == "edge":
         return EdgeFollowerExplorer(num_envs, seed=seed)
     return PPOExplorer(num_envs, module=module, checkpoint=checkpoint, seed=seed, device=device,
-                       deterministic=deterministic)
+                       deterministic=deterministic, escape_loops=escape_loops)

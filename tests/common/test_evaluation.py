@@ -11,7 +11,7 @@ import pytest
 
 from common.checkpoint import CheckpointMeta, save_checkpoint
 from common.cli import main as cli_main
-from common.evaluation import EvalSpec, _run_chunk, evaluate, trial_seed
+from common.evaluation import EvalSpec, _run_chunk, evaluate, summarize, trial_seed
 from common.networks import build_discriminator, build_explorer
 from common.objects import load_object_set
 
@@ -48,6 +48,25 @@ def test_a_full_episode_for_each_explorer(explorer, checkpoints):
         assert 0 <= record.prediction < 10 and 0 <= record.object < 10
         # An episode ends by confidence or at the action limit, never otherwise.
         assert record.confidence > 0.98 or record.actions == 150
+        assert record.truncated == (record.confidence <= 0.98)
+        if explorer != "ppo":
+            assert record.loop_escapes == 0
+
+
+def test_greedy_ppo_escapes_its_cycles_and_says_so(checkpoints):
+    """An untrained greedy policy cycles; with the escape it draws moves there, and the records
+    and summary say how often each happened."""
+    common = dict(explorer="ppo", discriminator="icp", trials=2, seed=3, max_actions=150, envs_per_worker=2,
+                  explorer_checkpoint=str(checkpoints["explorer"]))
+    plain = _run_chunk(EvalSpec(**common, escape_loops=False), [0, 1], keep_grids=set())
+    escaping = _run_chunk(EvalSpec(**common), [0, 1], keep_grids=set())
+    assert all(r.loop_escapes == 0 for r in plain)
+    assert sum(r.loop_escapes for r in escaping) > 0
+    assert max(r.explored for r in escaping) > max(r.explored for r in plain)
+    summary = summarize(escaping)
+    assert summary["trials_with_loop_escapes"] == sum(r.loop_escapes > 0 for r in escaping)
+    assert summary["truncated"] == sum(r.truncated for r in escaping)
+    assert summary["actions_median"] == float(np.median([r.actions for r in escaping]))
 
 
 def test_trials_are_paired_across_methods():

@@ -353,6 +353,36 @@ def test_ppo_deterministic_skips_known_contact_and_walls():
     np.testing.assert_allclose(explorer.last_probs.sum(axis=1), 1.0)
 
 
+def test_ppo_greedy_draws_a_move_when_an_observation_comes_back():
+    # The policy sees only the grid with its marker: a greedy policy that meets the same
+    # observation again would repeat itself forever, so that move is drawn from its softmax.
+    policy = FixedPolicy([1.0, 0.9, 0.8, 0.7])  # up is the most probable, not by much
+    explorer = PPOExplorer(2, module=policy, device="cpu", deterministic=True, seed=3)
+    grid = np.full((1, 1, 60, 60), UNEXPLORED, np.uint8)
+    grid[0, 0, 30, 30] = CURRENT
+    at = np.array([[30, 30]])
+    moves = [int(explorer.act(grid, at, np.array([0]))[0]) for _ in range(60)]
+    assert moves[0] == 0  # the first time: the most probable move
+    assert set(moves[1:]) == {0, 1, 2, 3}  # after that, drawn
+    assert explorer.loop_escapes.tolist() == [59, 0]
+    # the other environment has not met this observation: its most probable move
+    assert explorer.act(grid, at, np.array([1]))[0] == 0
+    # a new observation in the same episode: the most probable move again
+    other = grid.copy()
+    other[0, 0, 31, 30] = FREE
+    assert explorer.act(other, at, np.array([0]))[0] == 0
+    # a new episode forgets what the last one met
+    explorer.reset(0)
+    assert explorer.loop_escapes[0] == 0 and explorer.act(grid, at, np.array([0]))[0] == 0
+    # the plain greedy policy, for comparison, repeats itself
+    plain = PPOExplorer(1, module=policy, device="cpu", deterministic=True, escape_loops=False)
+    assert {int(plain.act(grid, at)[0]) for _ in range(20)} == {0}
+    assert plain.loop_escapes.tolist() == [0]
+    # sampling (training) draws every move anyway and keeps no memory
+    sampled = PPOExplorer(1, module=policy, device="cpu", deterministic=False, seed=0)
+    assert not sampled.escape_loops
+
+
 def test_ppo_set_weights_and_sampling():
     explorer = PPOExplorer(2, module=FixedPolicy([0.0, 0.0, 0.0, 0.0]), device="cpu",
                            deterministic=False, seed=5)
