@@ -67,6 +67,50 @@ def calibration_summary(probabilities: np.ndarray, labels: np.ndarray, threshold
     }
 
 
+def rescaled(probabilities: np.ndarray, temperature: float) -> np.ndarray:
+    """The probabilities a temperature `temperature` gives: softmax(log p / T), row by row (the
+    softmax of logits / T, as log p differs from the logits by a constant per row)."""
+    logits = np.log(np.clip(np.asarray(probabilities, dtype=np.float64), 1e-300, None)) / float(temperature)
+    logits -= logits.max(axis=1, keepdims=True)
+    weights = np.exp(logits)
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def fit_temperature(probabilities: np.ndarray, labels: np.ndarray, low: float = 0.2, high: float = 20.0) -> float:
+    """The temperature T in [low, high] that minimises the negative log-likelihood of `labels`
+    under softmax(log p / T): temperature scaling (Guo et al., 2017), one parameter fitted on
+    held-out grids, which leaves every prediction as it was and changes only how sure it is.
+    The NLL is convex in 1/T, so a golden-section search over 1/T finds the minimum."""
+    probabilities = np.asarray(probabilities, dtype=np.float64)
+    labels = np.asarray(labels, dtype=np.int64)
+    if probabilities.ndim != 2 or len(probabilities) != len(labels) or len(labels) == 0:
+        raise ValueError(f"need (M, N) probabilities and M labels, M >= 1; got {probabilities.shape}, {labels.shape}")
+    if not 0 < low < high:
+        raise ValueError(f"need 0 < low < high, got {low}, {high}")
+    log_p = np.log(np.clip(probabilities, 1e-300, None))
+    rows = np.arange(len(labels))
+
+    def nll(beta: float) -> float:
+        z = beta * log_p
+        top = z.max(axis=1)
+        return float(np.mean(top + np.log(np.exp(z - top[:, None]).sum(axis=1)) - z[rows, labels]))
+
+    a, b = 1.0 / high, 1.0 / low
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = nll(c), nll(d)
+    for _ in range(80):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = nll(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = nll(d)
+    return float(2.0 / (a + b))
+
+
 def judged_grids(spec: EvalSpec) -> tuple[np.ndarray, np.ndarray, dict]:
     """Run `spec`'s trials keeping every judgement: (probabilities (M, N), labels (M,), the
     trials' own summary without them)."""
@@ -89,6 +133,7 @@ def calibration_report(base: EvalSpec, explorers: list[str], bins: int = DEFAULT
         row = calibration_summary(probabilities, labels, threshold=base.threshold, bins=bins)
         row["episodes"] = {key: trials[key] for key in ("trials", "success_rate", "actions_mean", "actions_std",
                                                         "explored_mean")}
+        row["_grids"] = (probabilities, labels)  # for fit_temperature; not written to JSON
         report["explorers"][name] = row
         if out is not None:
             out(f"{name}: {row['grids']} grids, accuracy {row['accuracy']:.3f}, ECE {row['ece']:.3f}, "
@@ -143,5 +188,33 @@ def reliability_diagram(report: dict, path: Path) -> Path:
 
 
 def write_report(report: dict, path: Path) -> None:
+    """The report as JSON, without the judged grids themselves (keys starting with '_')."""
+    public = {**report, "explorers": {name: {k: v for k, v in row.items() if not k.startswith("_")}
+                                      for name, row in report["explorers"].items()}}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(report, indent=1))
+    Path(path).write_text(json.dumps(public, indent=1))
+
+
+def write_tempered(checkpoint: Path, out: Path, report: dict, fit_on: str, bins: int = DEFAULT_BINS) -> dict:
+    """Fit a temperature on the grids `fit_on` judged in `report` and write `checkpoint`'s
+    discriminator with it to `out`. The new temperature multiplies the checkpoint's own (the
+    grids were judged at that one). Returns the fit and the same grids' figures before and after
+    (the grids are the episodes' of the old temperature: a new one also moves where they stop)."""
+    from common.checkpoint import load_checkpoint, save_checkpoint
+
+    if fit_on not in report["explorers"]:
+        raise ValueError(f"no judged grids of '{fit_on}' in the report; explorers: {', '.join(report['explorers'])}")
+    probabilities, labels = report["explorers"][fit_on]["_grids"]
+    scale = fit_temperature(probabilities, labels)
+    module, meta, _extra = load_checkpoint(checkpoint, kind="discriminator", map_location="cpu")
+    old = meta.temperature
+    meta.temperature = float(old * scale)
+    meta.extra = {**meta.extra, "temperature_fitted_on": {
+        "explorer": fit_on, "grids": int(len(labels)), "seed": report["seed"], "trials": report["trials"],
+        "noise": report["noise"], "from_checkpoint": str(checkpoint)}}
+    written = save_checkpoint(Path(out), module, meta)
+    threshold = report["threshold"]
+    return {"checkpoint": str(written), "fitted_on": fit_on, "old_temperature": old,
+            "temperature": meta.temperature,
+            "before": calibration_summary(probabilities, labels, threshold=threshold, bins=bins),
+            "after": calibration_summary(rescaled(probabilities, scale), labels, threshold=threshold, bins=bins)}

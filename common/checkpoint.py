@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
 import os
 import pickle
 import threading
@@ -57,6 +58,10 @@ class CheckpointMeta:
     # Explorers only: prediction actions beside the 4 moves (an all-in-one explorer's, one per
     # object; 0 for every other explorer and for checkpoints written before the field existed).
     predictions: int = 0
+    # Discriminators only: the softmax temperature its probabilities are read at (logits / T).
+    # Learners write 1; `tandem temperature` fits one on held-out episodes so that confidence means
+    # what it says where the stop rule reads it (1 for checkpoints written before the field existed).
+    temperature: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -90,6 +95,7 @@ _META_TYPES: dict[str, type] = {
     "created": str,
     "extra": dict,
     "predictions": int,
+    "temperature": float,
 }
 
 
@@ -106,6 +112,8 @@ def _check_meta_types(meta: CheckpointMeta, source: str) -> None:
         raise CheckpointError(f"{source}: unknown arch {meta.arch!r}; known: {', '.join(ARCHITECTURES)}")
     if meta.num_classes < 1:
         raise CheckpointError(f"{source}: num_classes must be positive, found {meta.num_classes}")
+    if not (math.isfinite(meta.temperature) and meta.temperature > 0):
+        raise CheckpointError(f"{source}: temperature must be a positive finite number, found {meta.temperature}")
     if meta.format_version > FORMAT_VERSION:
         raise CheckpointError(
             f"{source}: format_version {meta.format_version} is newer than this code's {FORMAT_VERSION}; "

@@ -119,6 +119,8 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
                     max_actions=args.max_actions, workers=args.workers, sample_pictures=0)
     for name in explorers:
         _check_names(dataclasses.replace(base, explorer=name))
+    if args.fit_on and args.fit_on not in explorers:
+        raise UsageError(f"--fit-on {args.fit_on} is not among --explorers {','.join(explorers)}")
     report = calibration_report(base, explorers, bins=args.bins)
     print(markdown_table(report))
     if args.json:
@@ -126,6 +128,18 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
         print(f"report written to {args.json}")
     if args.png:
         print(f"reliability diagram drawn to {reliability_diagram(report, Path(args.png))}")
+    if args.fit_temperature:
+        from common.calibration import write_tempered
+
+        fit = write_tempered(Path(args.discriminator_checkpoint), Path(args.fit_temperature), report,
+                             args.fit_on or explorers[0], bins=args.bins)
+        before, after = fit["before"], fit["after"]
+        print(f"temperature {fit['old_temperature']:.4g} -> {fit['temperature']:.4g}, fitted on "
+              f"{before['grids']} grids of '{fit['fitted_on']}', written to {fit['checkpoint']}; on those grids "
+              f"ECE {before['ece']:.3f} -> {after['ece']:.3f}, accuracy at confidence >= {args.threshold} "
+              f"{before['confident_accuracy']:.3f} ({before['confident_share']:.3f} of grids) -> "
+              f"{after['confident_accuracy']:.3f} ({after['confident_share']:.3f}); run calibration on "
+              f"the new checkpoint for its own episodes")
     return 0
 
 
@@ -434,6 +448,11 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--bins", type=int, default=15, help="equal-width confidence bins of the ECE and diagram")
     cal.add_argument("--json", help="write the report here")
     cal.add_argument("--png", help="draw the reliability diagram here")
+    cal.add_argument("--fit-temperature", metavar="OUT.pt",
+                     help="fit a softmax temperature on the judged grids (temperature scaling: minimum "
+                          "NLL) and write the discriminator with it here")
+    cal.add_argument("--fit-on", help="explorer whose grids the temperature is fitted on (default: the first "
+                                      "of --explorers)")
     cal.set_defaults(handler=_cmd_calibration)
 
     cl = commands.add_parser("classify", help="name the object in each grid of a .npy array")

@@ -87,6 +87,8 @@ class CNNDiscriminator:
                 num_classes = int(self._logits(probe).shape[-1])
         self.num_classes = int(num_classes)
         self.meta = None  # CheckpointMeta when loaded from a checkpoint
+        # Probabilities are softmax(logits / temperature); a checkpoint's own temperature is used.
+        self.temperature = 1.0
 
     # ------------------------------------------------------------------ weights
     def set_weights(self, state_dict: Mapping[str, Any]) -> None:
@@ -124,7 +126,7 @@ class CNNDiscriminator:
             with torch.no_grad():
                 for start in range(0, n, self.batch_size):
                     chunk = to_tensor(np.ascontiguousarray(batch[start:start + self.batch_size]), self.device)
-                    logits = self._logits(chunk).double()
+                    logits = self._logits(chunk).double() / self.temperature
                     out[start:start + len(chunk)] = torch.softmax(logits, dim=-1).cpu().numpy()
         finally:
             if was_training:
@@ -153,6 +155,7 @@ class CNNDiscriminator:
         )
         disc = cls(module, device=device, num_classes=getattr(meta, "num_classes", None))
         disc.meta = meta
+        disc.temperature = float(meta.temperature)
         return disc
 
 

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from common.calibration import calibration_summary
-from common.checkpoint import CheckpointMeta, save_checkpoint
+from common.calibration import calibration_summary, fit_temperature, rescaled
+from common.checkpoint import CheckpointError, CheckpointMeta, load_checkpoint, save_checkpoint
 from common.cli import main as cli_main
+from common.discriminators import CNNDiscriminator
 from common.evaluation import EvalSpec, evaluate
 from common.networks import build_discriminator, build_explorer
 from common.objects import load_object_set
@@ -44,6 +45,29 @@ def test_a_perfectly_calibrated_set_has_no_error():
 def test_summary_rejects_mismatched_input():
     with pytest.raises(ValueError, match="probabilities"):
         calibration_summary(np.zeros((3, 2)), np.zeros(2))
+
+
+def test_temperature_scaling_recovers_the_temperature_that_made_the_data():
+    # Labels drawn from softmax(z / 3): probabilities read at T = 1 (softmax z) are over-confident,
+    # and the fit must find T = 3, which also makes them calibrated.
+    rng = np.random.default_rng(1)
+    logits = rng.normal(scale=6.0, size=(40_000, 5))
+    true = rescaled(logits_to_p(logits), 3.0)
+    labels = (rng.uniform(size=(len(true), 1)) > np.cumsum(true, axis=1)).sum(axis=1)
+    raw = logits_to_p(logits)
+    temperature = fit_temperature(raw, labels)
+    assert temperature == pytest.approx(3.0, rel=0.05)
+    before, after = calibration_summary(raw, labels), calibration_summary(rescaled(raw, temperature), labels)
+    assert after["ece"] < 0.02 < before["ece"]
+    # The predictions stay as they were; only the confidence moves.
+    assert np.array_equal(rescaled(raw, temperature).argmax(axis=1), raw.argmax(axis=1))
+    with pytest.raises(ValueError, match="probabilities"):
+        fit_temperature(raw[:3], labels[:2])
+
+
+def logits_to_p(logits):
+    z = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return z / z.sum(axis=1, keepdims=True)
 
 
 @pytest.fixture(scope="module")
@@ -97,3 +121,40 @@ def test_calibration_command_refuses_ppo_without_a_checkpoint(checkpoints, capsy
                      "--explorers", "ppo", "--trials", "1"])
     assert code == 2
     assert "--explorer ppo needs --explorer-checkpoint" in capsys.readouterr().err
+
+
+def test_fit_temperature_writes_a_discriminator_that_reads_at_it(checkpoints, tmp_path, capsys):
+    out = tmp_path / "tempered" / "discriminator.pt"
+    code = cli_main(["calibration", "--discriminator-checkpoint", str(checkpoints["discriminator"]),
+                     "--explorers", "edge", "--trials", "2", "--max-actions", "30", "--workers", "1",
+                     "--fit-temperature", str(out)])
+    assert code == 0
+    assert "temperature 1 ->" in capsys.readouterr().out
+    _module, meta, _ = load_checkpoint(out, kind="discriminator")
+    assert meta.temperature > 0 and meta.extra["temperature_fitted_on"]["explorer"] == "edge"
+    assert json.loads(out.with_suffix(".json").read_text())["temperature"] == meta.temperature
+    # The loaded discriminator reads its probabilities at that temperature: softmax(logits / T).
+    plain = CNNDiscriminator.from_checkpoint(str(checkpoints["discriminator"]), device="cpu")
+    tempered = CNNDiscriminator.from_checkpoint(str(out), device="cpu")
+    assert plain.temperature == 1.0 and tempered.temperature == meta.temperature
+    grid = np.full((2, 1, 60, 60), 127, np.uint8)
+    grid[1, 0, 20:30, 20:30] = 255
+    np.testing.assert_allclose(tempered.predict_proba(grid), rescaled(plain.predict_proba(grid), meta.temperature),
+                               rtol=1e-6, atol=1e-9)
+    # --fit-on must name an explorer that was run.
+    assert cli_main(["calibration", "--discriminator-checkpoint", str(checkpoints["discriminator"]),
+                     "--explorers", "edge", "--trials", "1", "--fit-on", "random",
+                     "--fit-temperature", str(out)]) == 2
+
+
+def test_a_checkpoint_with_a_bad_temperature_is_refused(checkpoints, tmp_path):
+    module, meta, _ = load_checkpoint(checkpoints["discriminator"], kind="discriminator")
+    meta.temperature = -1.0
+    with pytest.raises(CheckpointError, match="temperature must be a positive finite number"):
+        save_checkpoint(tmp_path / "bad.pt", module, meta)
+    stored = {**meta.to_dict(), "temperature": float("nan")}
+    with pytest.raises(CheckpointError, match="temperature must be a positive finite number"):
+        CheckpointMeta.from_dict(stored)
+    # A checkpoint written before the field existed reads at temperature 1.
+    del stored["temperature"]
+    assert CheckpointMeta.from_dict(stored).temperature == 1.0
