@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -95,6 +96,26 @@ def make_config(
     return config
 
 
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
+
+
+def zenoh_error_text(error: BaseException) -> str:
+    """A ZError's message without the Rust source location zenoh appends (of no use to a user)."""
+    return _RUST_LOCATION.sub("", str(error)).strip()
+
+
+class RouterUnreachable(ConnectionError):
+    """A client session found no router at its endpoints: the user starts one or fixes the address."""
+
+    def __init__(self, endpoints: list[str], waited: float, error: BaseException) -> None:
+        self.endpoints = list(endpoints)
+        self.reason = zenoh_error_text(error)  # zenoh's own words, for logs
+        super().__init__(
+            f"cannot reach the router at {', '.join(self.endpoints)} (no answer for {waited:.0f} s): start it "
+            f"with `tandem router` (or everything with `tandem train`), or check --connect / transport.router"
+        )
+
+
 @contextlib.contextmanager
 def open_session(
     mode: str = "client",
@@ -120,9 +141,11 @@ def open_session(
             break
         except zenoh.ZError as error:
             if time.monotonic() >= deadline:
+                if mode == "client" and connect:
+                    raise RouterUnreachable(connect, wait, error) from error
                 raise
             if not warned:
-                log.warning("cannot open a zenoh session (%s); retrying for up to %.0f s", error, wait)
+                log.warning("cannot open a zenoh session (%s); retrying for up to %.0f s", zenoh_error_text(error), wait)
                 warned = True
             time.sleep(0.2)
     try:

@@ -726,8 +726,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             session_context = open_client(config.transport, wait=10.0)
             session = session_context.__enter__()
-        except Exception as error:  # noqa: BLE001 - no router answers
-            print(f"tandem metrics: cannot reach the router at {endpoint}: {error}", file=sys.stderr)
+        except Exception as error:  # noqa: BLE001 - no router answers (RouterUnreachable says what to do)
+            print(f"tandem metrics: error: {error}", file=sys.stderr)
             return 1
         try:
             with MetricsWatcher(session, keys) as watcher:

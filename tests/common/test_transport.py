@@ -18,6 +18,7 @@ from common.transport import (
     QueryServer,
     QueueSubscriber,
     RequestError,
+    RouterUnreachable,
     WeightsClient,
     WeightsServer,
     declare_alive,
@@ -58,10 +59,16 @@ def test_make_config():
 
 def test_open_session_without_router_raises_after_waiting():
     started = time.monotonic()
-    with pytest.raises(zenoh.ZError):
-        with open_session("client", connect=[f"tcp/127.0.0.1:{free_port()}"], wait=0.5):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(RouterUnreachable) as caught:
+        with open_session("client", connect=[endpoint], wait=0.5):
             pass
     assert 0.4 < time.monotonic() - started < 5
+    # What to do, not where in zenoh's Rust sources it failed.
+    message = str(caught.value)
+    assert endpoint in message and "`tandem router`" in message and "--connect" in message
+    assert ".rs:" not in message and ".rs:" not in caught.value.reason and caught.value.reason
+    assert isinstance(caught.value.__cause__, zenoh.ZError)
 
 
 def test_messages_cross_the_router(zenoh_router, zenoh_session, run_keys):
