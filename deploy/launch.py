@@ -79,6 +79,11 @@ STOP_TIERS: list[tuple[tuple[str, ...], float]] = [
     ((RECORD,), 0.91),
     ((ROUTER,), 0.96),
 ]
+# Told to stop with the first tier, awaited in its own: the recorder's exit is the slowest of
+# the light services (it closes its TensorBoard writer, then an interpreter that loaded torch),
+# and on a busy machine its own share of the grace period was too short for it, while what it
+# would record during the others' shutdown does not matter.
+EARLY_SIGTERM = (RECORD,)
 READY_TIMEOUT_S = {ROUTER: 30.0, BUFFER: 90.0}
 RESTART_BACKOFF_S = (1.0, 30.0)  # first delay, cap; doubles per crash within RESTART_WINDOW_S
 RESTART_WINDOW_S = 60.0
@@ -619,12 +624,15 @@ class Launcher:
         for child in self.children:
             child.stopping = True
         tiers = [(services, began + share * grace) for services, share in STOP_TIERS]
+        for child in self.children:
+            if child.spec.service in EARLY_SIGTERM and child.poll() is None:
+                child.signal_group(signal.SIGTERM)
         for services, deadline in tiers:
             members = [c for c in self.children if c.spec.service in services]
             if not members:
                 continue
             for child in members:
-                if child.poll() is None:
+                if child.poll() is None and child.spec.service not in EARLY_SIGTERM:
                     child.signal_group(signal.SIGTERM)
             tier_began = time.monotonic()
             while time.monotonic() < deadline and not self.kill_now.is_set():
@@ -637,14 +645,21 @@ class Launcher:
             if self.kill_now.is_set():
                 break
         survivors = [c for c in self.children if c.poll() is None]
-        for child in survivors:
-            self.shout(f"{child.spec.name} (pid {child.pid}) did not stop in time: SIGKILL")
         for child in self.children:
             child.signal_group(signal.SIGKILL)  # survivors and anything left in their groups
         hard_deadline = began + grace + 0.4
         for child in self.children:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 child.process.wait(max(0.05, hard_deadline - time.monotonic()))
+        for child in survivors:
+            code = child.poll()
+            if code == 0:  # it finished its exit between the last look and the SIGKILL: a clean stop
+                continue
+            message = f"{child.spec.name} (pid {child.pid}) did not stop within the grace period: killed"
+            if child.spec.service in (*ESSENTIAL_SERVICES, *FATAL_SERVICES):
+                self.shout(message)
+            else:  # an actor, the evaluator or the recorder loses nothing that matters
+                self.say(message)
         self.kill_adopted()
         for child in self.children:
             child.close_log()
