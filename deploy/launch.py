@@ -19,9 +19,13 @@ Every service runs as its own subprocess, ``python -m common.cli <service> --con
    wait for the buffer's replies and keep the last weights. A dead router, or a buffer or
    learner that dies `ESSENTIAL_CRASH_LIMIT` times within `ESSENTIAL_CRASH_WINDOW_S`, is fatal:
    everything stops and the exit status is 1;
-4. on Ctrl-C, SIGTERM, SIGHUP or at ``--duration`` sends SIGTERM in reverse start order (actors
-   first, router last; the learners write their final checkpoints then) and SIGKILLs whatever
-   is left after the grace period, all within 10 s. A second Ctrl-C kills at once.
+4. meanwhile shows a progress line (``deploy.progress``: elapsed and remaining time, env steps/s,
+   weight versions, recent success and episode length, buffer fill), redrawn on a terminal and
+   printed every minute into a log;
+5. on Ctrl-C, SIGTERM, SIGHUP or at ``--duration`` sends SIGTERM in reverse start order (actors
+   first, router last; the learners write their final checkpoints then; the recorder is told
+   with the actors, as it is slow to exit) and SIGKILLs whatever is left after the grace period,
+   all within 10 s. A second Ctrl-C kills at once.
 
 No orphans: each child gets its own session (process group, signalled as a group), is told by
 ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` to die with the launcher even if the launcher is SIGKILLed,
@@ -436,16 +440,39 @@ class Launcher:
         self._signals = 0
         self.pid = os.getpid()
         self.subreaper = False
+        self.progress: Any = None  # deploy.progress.Progress while the services run
 
     # -- messages --------------------------------------------------------------------------------
     def say(self, message: str) -> None:
-        print(f"tandem train: {message}", file=self.out, flush=True)
+        text = f"tandem train: {message}"
+        if self.progress is None or not self.progress.print_above(text):
+            print(text, file=self.out, flush=True)
         log.info(message)
 
     def shout(self, message: str) -> None:
         banner = "!" * 78
-        print(f"{banner}\ntandem train: {message}\n{banner}", file=sys.stderr, flush=True)
+        text = f"{banner}\ntandem train: {message}\n{banner}"
+        # Above the live line when there is one: the terminal shows stdout and stderr alike.
+        if self.progress is None or not self.progress.print_above(text):
+            print(text, file=sys.stderr, flush=True)
         log.error(message)
+
+    def start_progress(self) -> None:
+        """The live progress line (deploy.progress); the run goes on without it if it fails."""
+        from deploy.progress import Progress
+
+        progress = Progress(self.plan.config.transport, self.out, self.plan.duration)
+        try:
+            progress.open()
+        except Exception as error:  # noqa: BLE001 - a missing progress line must not stop training
+            self.say(f"no progress line ({error}); `tandem metrics` shows the same figures")
+            return
+        self.progress = progress
+
+    def stop_progress(self) -> None:
+        if self.progress is not None:
+            progress, self.progress = self.progress, None
+            progress.close()
 
     # -- signals ---------------------------------------------------------------------------------
     def install_signal_handlers(self) -> dict[int, Any]:
@@ -599,9 +626,11 @@ class Launcher:
                     os.waitpid(process.pid, os.WNOHANG)
 
     def watch(self) -> None:
-        started = time.monotonic()
+        started = self.progress.started if self.progress is not None else time.monotonic()  # one clock for both
         last_reap = 0.0
         while not self.stop_requested.is_set():
+            if self.progress is not None:
+                self.progress.update()
             if self.plan.duration is not None and time.monotonic() - started >= self.plan.duration:
                 self.stop_reason = f"--duration {self.plan.duration:g} s reached"
                 self.stop_requested.set()
@@ -723,6 +752,7 @@ class Launcher:
             self.banner()
             if self.start_all():
                 self.say(f"all {len(self.children)} services started")
+                self.start_progress()
                 self.watch()
             if self.stop_reason:
                 self.say(f"stopping ({self.stop_reason})")
@@ -730,6 +760,7 @@ class Launcher:
             self.shout(f"launcher failed: {type(error).__name__}: {error}")
             self.exit_code = 1
         finally:
+            self.stop_progress()  # its session closes while the router still answers
             self.stop_all()
             for sig, handler in previous.items():
                 with contextlib.suppress(ValueError, OSError):

@@ -364,6 +364,9 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
         assert code == 0, first.text()[-3000:]
         assert elapsed < 10.5, f"stopping took {elapsed:.1f} s"
         assert not _survivors(first, logdir), _survivors(first, logdir)
+        text = first.text()
+        assert "env steps/s" in text and "explorer v" in text  # the progress line, plain in a log
+        assert "did not stop within the grace period" not in text  # a clean stop is not called a failure
         assert len(first.descendants) >= 8  # router, record, buffer, 2 learners, 2 actors + the replacement
         for name in ("explorer.pt", "discriminator.pt"):
             assert (logdir / "checkpoints" / name).is_file()

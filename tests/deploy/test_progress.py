@@ -1,0 +1,78 @@
+"""deploy.progress: the progress line of `tandem train`, from the services' metrics over a real router."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import pytest
+
+from common.config import TransportConfig
+from common.transport import MetricsPublisher
+from deploy.progress import Progress, clock, progress_line
+from services.metrics.main import summarize
+from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
+
+pytestmark = pytest.mark.timeout(120)
+
+ACTOR = {"envs": 128, "env_steps": 50_000, "steps_per_s": 1234.4, "episodes": 900, "success_rate": 0.75,
+         "episode_length": 61.0, "episode_window": 100, "explorer_version": 6, "discriminator_version": 11}
+BUFFER = {"size": 250_000, "capacity": 1_000_000, "fill": 0.25}
+
+
+def test_the_line_holds_time_speed_versions_success_and_fill():
+    now = time.time()
+    entry = lambda fields: {"fields": fields, "time": now, "received": now}  # noqa: E731
+    summary = summarize({("actor", "a0"): entry(ACTOR), ("buffer", "0"): entry(BUFFER),
+                         ("learner-explorer", "0"): entry({"version": 7}),
+                         ("learner-discriminator", "0"): entry({"version": 12})}, now=now)
+    line = progress_line(summary, 75.0, 600.0)
+    assert line == ("0:01:15 elapsed, 0:08:45 left | 1,234 env steps/s | explorer v7, discriminator v12 | "
+                    "success 75.0%, episode length 61.0 (last 100) | buffer 25.0% full")
+    assert progress_line(summary, 75.0, None).startswith("0:01:15 elapsed (Ctrl-C stops) |")
+    assert progress_line(None, 3.0, None).endswith("waiting for the services' metrics")
+    assert "explorer v-" in progress_line(summarize({}, now=now), 1.0, None)  # nothing published yet
+    assert clock(3 * 3600 + 62) == "3:01:02"
+
+
+def test_plain_lines_from_metrics_over_the_router(zenoh_router, zenoh_session, run_keys):
+    """Not a terminal: the line is printed as it comes due, with what the services published."""
+    out = io.StringIO()
+    progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
+                        interactive=None, log_interval=0.2, first_line=0.2)
+    assert progress.interactive is False  # a StringIO is no terminal
+    publishers = [MetricsPublisher(zenoh_session, run_keys, service, ident)
+                  for service, ident in (("actor", "a0"), ("buffer", "0"), ("learner-explorer", "0"),
+                                         ("learner-discriminator", "0"))]
+    fields = [ACTOR, BUFFER, {"version": 7}, {"version": 12}]
+    progress.open(wait=5.0)
+    try:
+        def printed() -> bool:
+            for publisher, message in zip(publishers, fields):
+                publisher.publish(message)
+            progress.update()
+            return "explorer v7, discriminator v12" in out.getvalue()
+
+        assert wait_until(printed, 30, interval=0.3), out.getvalue()
+        line = out.getvalue().splitlines()[-1]
+        assert line.startswith("tandem train: 0:00:") and "1,234 env steps/s" in line
+        assert "success 75.0%" in line and "buffer 25.0% full" in line
+        assert progress.print_above("a message") is False  # no live line: the launcher prints itself
+    finally:
+        progress.close()
+        for publisher in publishers:
+            publisher.close()
+
+
+def test_a_terminal_gets_a_live_line_with_messages_above_it(zenoh_router, run_keys):
+    out = io.StringIO()
+    progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, None,
+                        interactive=True)
+    progress.open(wait=5.0)
+    try:
+        assert progress.print_above("tandem train: restarted actor-0") is True
+        progress.update(time.monotonic() + 5.0)  # due: redrawn in place
+    finally:
+        progress.close()
+    text = out.getvalue()
+    assert "tandem train: restarted actor-0" in text and "waiting for the services' metrics" in text
