@@ -259,6 +259,33 @@ def _check_names(spec) -> None:
             raise UsageError(f"checkpoint not found: {path}")
 
 
+CLASSIFY_INPUT = ("classify reads one array saved by numpy.save: (60, 60), (N, 60, 60) or (N, 1, 60, 60) "
+                  "integers 0 (free), 63 (finger), 127 (unexplored), 255 (contact)")
+
+
+def _not_npy(path: Path) -> str | None:
+    """What a file is when it is not a .npy file, judged by its first bytes; None for a .npy file.
+
+    np.load takes whatever lacks the .npy and .npz magic for pickled data, and would say so
+    of a text file too.
+    """
+    with path.open("rb") as handle:
+        head = handle.read(4096)
+    if head.startswith(b"\x93NUMPY"):
+        return None
+    if not head:
+        return "empty"
+    if head.startswith(b"PK\x03\x04"):
+        return "a zip archive (an .npz of several arrays? save the one array with numpy.save)"
+    if head.startswith(b"\x80"):
+        return "pickled Python data"
+    if b"\x00" not in head:
+        text = head.decode("utf-8", "replace")
+        if sum(ch.isprintable() or ch.isspace() for ch in text) >= 0.95 * len(text):
+            return "a text file"
+    return "a binary file without the .npy header"
+
+
 def _cmd_classify(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -269,12 +296,13 @@ def _cmd_classify(args: argparse.Namespace) -> int:
     path = Path(args.file)
     if not path.is_file():
         raise UsageError(f"no such file: {path}")
+    what = _not_npy(path)
+    if what is not None:
+        raise UsageError(f"{path} is {what}, not a .npy array; {CLASSIFY_INPUT}")
     try:
         array = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as error:
-        raise UsageError(f"{path} is not a .npy array: {error}") from error
-    if not isinstance(array, np.ndarray):
-        raise UsageError(f"{path} holds {type(array).__name__}, not one array")
+        raise UsageError(f"{path} is not a .npy array numpy can read ({error}); {CLASSIFY_INPUT}") from error
     try:
         batch = as_grid_batch(array, allow_marker=True)
     except GridFormatError as error:

@@ -19,6 +19,7 @@ FREE = 0
 CONTACT = 255
 CURRENT = 63  # the finger's cell; the explorer sees it, the discriminator sees FREE instead
 ENCODING_VALUES = (FREE, CURRENT, UNEXPLORED, CONTACT)
+VALUE_NAMES = {FREE: "free", CURRENT: "finger", UNEXPLORED: "unexplored", CONTACT: "contact"}
 
 # Moves, as (d_row, d_col): 0 up = r-1, 1 right = c+1, 2 down = r+1, 3 left = c-1.
 UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
@@ -57,30 +58,35 @@ class GridFormatError(ValueError):
 def as_grid_batch(array: np.ndarray, allow_marker: bool = True) -> np.ndarray:
     """Validate `array` and return it as an (N, 1, 60, 60) uint8 batch.
 
-    Accepts (60, 60), (1, 60, 60) and (N, 1, 60, 60). Raises GridFormatError naming what is
-    wrong: the shape, the dtype, or values outside the encoding.
+    Accepts (60, 60), (N, 60, 60) and (N, 1, 60, 60) (so (1, 60, 60) is one grid either way),
+    of any integer dtype whose values are those of the encoding: an int64 array written by
+    code that never thought of uint8 holds the same grids. Raises GridFormatError naming what
+    is wrong: the shape, the dtype, or values outside the encoding (and where the first one is).
     """
     array = np.asarray(array)
-    if array.dtype != np.uint8:
-        raise GridFormatError(f"grids must be uint8, got {array.dtype}")
+    if not np.issubdtype(array.dtype, np.integer):
+        raise GridFormatError(f"grids must hold integers (uint8 or another integer type), got {array.dtype}")
     if array.shape == (GRID_SIZE, GRID_SIZE):
         batch = array.reshape(1, *GRID_SHAPE)
-    elif array.shape == GRID_SHAPE:
-        batch = array.reshape(1, *GRID_SHAPE)
+    elif array.ndim == 3 and array.shape[1:] == (GRID_SIZE, GRID_SIZE):
+        batch = array.reshape(len(array), *GRID_SHAPE)
     elif array.ndim == 4 and array.shape[1:] == GRID_SHAPE:
         batch = array
     else:
         raise GridFormatError(
-            f"grid array must have shape (60, 60), (1, 60, 60) or (N, 1, 60, 60); got {array.shape}"
+            f"grid array must have shape (60, 60), (N, 60, 60) or (N, 1, 60, 60); got {array.shape}"
         )
     allowed = ENCODING_VALUES if allow_marker else (FREE, UNEXPLORED, CONTACT)
-    bad = ~np.isin(batch, allowed)
+    bad = ~np.isin(batch, allowed)  # before any cast: 256 or -1 must not wrap to a valid value
     if bad.any():
-        values = sorted(int(v) for v in np.unique(batch[bad])[:8])
+        values = [int(v) for v in np.unique(batch[bad])]
+        shown = ", ".join(map(str, values[:8])) + (f" and {len(values) - 8} more" if len(values) > 8 else "")
+        grid, _, row, col = (int(i) for i in np.argwhere(bad)[0])
         raise GridFormatError(
-            f"grid values must be in {sorted(allowed)} (free, marker, unexplored, contact); found {values}"
+            f"grid values must be {', '.join(f'{v} ({VALUE_NAMES[v]})' for v in sorted(allowed))}; found {shown} "
+            f"({int(bad.sum())} cells, the first in grid {grid} at row {row}, column {col})"
         )
-    return batch
+    return batch.astype(np.uint8, copy=False)
 
 
 # The object's nominal centre, world (0.15, 0.15), is cell (30, 30): off the middle of the

@@ -123,20 +123,27 @@ def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints):
     data = json.loads(result.stdout)
     assert len(data["predictions"]) == 3 and len(data["confidences"]) == 3
     assert all(0 <= c <= 1 for c in data["confidences"])
-    # (60, 60) and (1, 60, 60) are single grids.
-    for shape in ((60, 60), (1, 60, 60)):
-        np.save(path, np.full(shape, 127, dtype=np.uint8))
+    # (60, 60) is one grid, (N, 60, 60) a batch without the channel axis, of any integer type
+    # holding the encoding's values.
+    for array, count in ((np.full((60, 60), 127, dtype=np.uint8), 1), (np.full((1, 60, 60), 127, dtype=np.uint8), 1),
+                         (np.full((3, 60, 60), 127, dtype=np.int64), 3), (grids.astype(np.int32), 3)):
+        np.save(path, array)
         result = _classify("--checkpoint", checkpoints["discriminator"], path, "--json")
-        assert result.returncode == 0 and len(json.loads(result.stdout)["predictions"]) == 1
+        assert result.returncode == 0, result.stderr
+        assert len(json.loads(result.stdout)["predictions"]) == count
 
 
 @pytest.mark.parametrize(
     "array, message",
     [
-        (np.full((60, 61), 127, dtype=np.uint8), "shape"),
-        (np.full((2, 60, 60), 127, dtype=np.uint8), "shape"),
-        (np.full((60, 60), 127, dtype=np.float32), "uint8"),
-        (np.full((60, 60), 5, dtype=np.uint8), "values"),
+        (np.full((60, 61), 127, dtype=np.uint8), "shape (60, 60), (N, 60, 60) or (N, 1, 60, 60); got (60, 61)"),
+        (np.full((2, 2, 60, 60), 127, dtype=np.uint8), "got (2, 2, 60, 60)"),
+        (np.full((60, 60), 127, dtype=np.float32), "integers (uint8 or another integer type), got float32"),
+        (np.full((60, 60), 5, dtype=np.uint8), "found 5 (3600 cells, the first in grid 0 at row 0, column 0)"),
+        # Out of range for uint8: refused as it is, not wrapped around to a valid value.
+        (np.pad(np.full((1, 60, 59), 127, dtype=np.int64), ((0, 0), (0, 0), (0, 1)), constant_values=383),
+         "found 383 (60 cells, the first in grid 0 at row 0, column 59)"),
+        (np.full((60, 60), -129, dtype=np.int16), "found -129"),
     ],
 )
 def test_classify_rejects_bad_arrays(tmp_path, checkpoints, array, message):
@@ -151,7 +158,13 @@ def test_classify_rejects_non_npy_missing_file_and_wrong_checkpoint(tmp_path, ch
     text = tmp_path / "grids.npy"
     text.write_text("not an array")
     result = _classify("--checkpoint", checkpoints["discriminator"], text)
-    assert result.returncode != 0 and "not a .npy" in result.stderr
+    # np.load itself would call it pickled data: say what it is and what is read instead.
+    assert result.returncode == 2 and "is a text file, not a .npy array" in result.stderr
+    assert "numpy.save" in result.stderr and "pickle" not in result.stderr
+    archive = tmp_path / "grids.npz"
+    np.savez(archive, a=np.full((60, 60), 127, dtype=np.uint8))
+    result = _classify("--checkpoint", checkpoints["discriminator"], archive)
+    assert result.returncode == 2 and "is a zip archive (an .npz" in result.stderr
     result = _classify("--checkpoint", checkpoints["discriminator"], tmp_path / "missing.npy")
     assert result.returncode != 0 and "no such file" in result.stderr
     np.save(text, np.full((60, 60), 127, dtype=np.uint8))
