@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import WorldConfig
-from common.grid import GRID_SIZE, MOVE_DELTAS, strip_marker
+from common.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
 
 
 @dataclass
@@ -260,8 +260,26 @@ def table_row(summary: dict) -> str:
 TABLE_HEADER = "| method | #actions | #explored pixels | success rate | EAR |\n|---|---|---|---|---|"
 
 
-def save_pictures(summary: dict, path: Path) -> Path | None:
-    """A montage of the grids at termination for the sampled trials."""
+# How the pictures show each cell: the finger's marker must stand out from free space and
+# contact, which a grey ramp over the encoded values (63 next to 0) did not do.
+PICTURE_COLOURS = {UNEXPLORED: ("unexplored", (0.62, 0.62, 0.62)), FREE: ("free", (1.0, 1.0, 1.0)),
+                   CONTACT: ("contact", (0.0, 0.0, 0.0)), CURRENT: ("finger", (0.85, 0.1, 0.1))}
+
+
+def picture_title(summary: dict) -> str:
+    """What was evaluated: the pair, its checkpoints (the pair alone does not say which weights), the
+    object set, noise and seed."""
+    lines = [f"{summary['explorer']} + {summary['discriminator']}: objects {summary.get('objects', '?')}, "
+             f"noise {summary['noise']}, seed {summary.get('seed', '?')}"]
+    for kind in ("explorer", "discriminator"):
+        checkpoint = summary.get(f"{kind}_checkpoint")
+        if checkpoint:
+            lines.append(f"{kind} checkpoint {checkpoint}")
+    return "\n".join(lines)
+
+
+def pictures_figure(summary: dict):
+    """The montage of `save_pictures` as a matplotlib figure; None without sampled grids."""
     grids = summary.get("_final_grids") or {}
     if not grids:
         return None
@@ -269,23 +287,43 @@ def save_pictures(summary: dict, path: Path) -> Path | None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
+    colours = np.zeros((256, 3))
+    for value, (_, colour) in PICTURE_COLOURS.items():
+        colours[value] = colour
     records = [grids[t] for t in sorted(grids)]
     columns = min(4, len(records))
     rows = math.ceil(len(records) / columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(3 * columns, 3.2 * rows), squeeze=False)
-    for axis in axes.flat:
+    # Constrained layout keeps the title, the panel titles and the legend apart.
+    figure, axes = plt.subplots(rows, columns, figsize=(3 * columns, 3.2 * rows + 1.2), squeeze=False,
+                                layout="constrained")
+    for axis in axes.flat[len(records):]:
         axis.axis("off")
     for axis, record in zip(axes.flat, records):
-        axis.imshow(np.array(record.final_grid, dtype=np.uint8), cmap="gray", vmin=0, vmax=255)
+        axis.imshow(colours[np.array(record.final_grid, dtype=np.uint8)], interpolation="nearest")
+        axis.set_xticks([])  # a frame without ticks: free cells are white, like the page
+        axis.set_yticks([])
         mark = "ok" if record.success else "WRONG"
         axis.set_title(
             f"#{record.trial} obj {record.object} -> {record.prediction} ({mark})\n"
             f"{record.actions} actions, conf {record.confidence:.2f}",
             fontsize=8,
         )
-    figure.suptitle(f"{summary['explorer']} + {summary['discriminator']}, noise {summary['noise']}")
-    figure.tight_layout()
+    figure.suptitle(picture_title(summary), fontsize=9)
+    figure.legend(handles=[Patch(facecolor=colour, edgecolor="0.3", label=name)
+                           for name, colour in PICTURE_COLOURS.values()],
+                  loc="outside lower center", ncol=len(PICTURE_COLOURS), fontsize=8, frameon=False)
+    return figure
+
+
+def save_pictures(summary: dict, path: Path) -> Path | None:
+    """A montage of the grids at termination for the sampled trials."""
+    figure = pictures_figure(summary)
+    if figure is None:
+        return None
+    import matplotlib.pyplot as plt
+
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=80)
     plt.close(figure)

@@ -188,3 +188,30 @@ def test_export_copies_weights_and_metadata_without_optimiser_state(tmp_path, ch
         assert meta.kind == kind and meta.object_set == "reference"
         assert json.loads((tmp_path / "model" / f"{kind}.json").read_text())["kind"] == kind
     assert cli_main(["export", str(tmp_path / "nothing"), str(tmp_path / "m2")]) == 2
+
+
+def test_the_pictures_say_what_was_evaluated_and_what_the_colours_mean(tmp_path):
+    from common.evaluation import TrialRecord, pictures_figure, save_pictures
+    from common.grid import CONTACT, CURRENT, FREE, UNEXPLORED
+
+    grid = np.full((60, 60), UNEXPLORED, dtype=np.uint8)
+    grid[:20, :20] = FREE
+    grid[20, 10:30] = CONTACT
+    grid[19, 15] = CURRENT
+    records = {t: TrialRecord(trial=t, object=t, prediction=t, success=True, actions=40, explored=30,
+                              confidence=0.99, yaw_deg=0.0, final_grid=grid.tolist()) for t in range(6)}
+    summary = {"explorer": "ppo", "discriminator": "cnn", "objects": "reference", "noise": 0.005, "seed": 0,
+               "explorer_checkpoint": "models/quality/explorer.pt",
+               "discriminator_checkpoint": "models/quality/discriminator.pt", "_final_grids": records}
+    figure = pictures_figure(summary)
+    figure.canvas.draw()
+    title = figure.get_suptitle()
+    assert "models/quality/explorer.pt" in title and "models/quality/discriminator.pt" in title
+    assert [text.get_text() for text in figure.legends[0].get_texts()] == ["unexplored", "free", "contact", "finger"]
+    renderer = figure.canvas.get_renderer()
+    title_box = figure._suptitle.get_window_extent(renderer)
+    first_row = [axis.title.get_window_extent(renderer) for axis in figure.axes[:4]]
+    assert all(title_box.y0 >= box.y1 for box in first_row)  # the title sits above the panels' titles
+    legend_box = figure.legends[0].get_window_extent(renderer)
+    assert all(legend_box.y1 <= axis.get_window_extent(renderer).y0 for axis in figure.axes)  # and the legend below
+    assert save_pictures(summary, tmp_path / "eval.png").stat().st_size > 1000
