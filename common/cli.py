@@ -9,27 +9,52 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
+import os
 import sys
 from pathlib import Path
 
-# command -> module with add_arguments(parser) and run(args)
+# command -> what it does; `_service_module` names the module with add_arguments(parser) and run(args)
 SERVICES = {
-    "router": ("services.router.main", "a Zenoh router session (no external binary)"),
-    "actor": ("services.actor.main", "K PyBullet envs; publishes grids, PPO segments and metrics"),
-    "buffer": ("services.buffer.main", "stores labelled grids and PPO segments, serves samples"),
-    "learner-explorer": ("services.learner_explorer.main", "PPO learner; publishes explorer weights"),
-    "learner-discriminator": (
-        "services.learner_discriminator.main",
-        "CNN learner; publishes discriminator weights",
-    ),
-    "metrics": ("services.metrics.main", "live table of every service's metrics"),
-    "record": ("services.metrics.record", "write the metrics stream to TensorBoard event files"),
-    "evaluator": ("services.evaluator.main", "greedy trials of the newest weights, every so often, as metrics"),
-    "train": ("deploy.launch", "start router, buffer, both learners and N actors on this machine"),
-    "soak": ("deploy.soak", "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts"),
+    "router": "a Zenoh router session (no external binary)",
+    "actor": "K PyBullet envs; publishes grids, PPO segments and metrics",
+    "buffer": "stores labelled grids and PPO segments, serves samples",
+    "learner-explorer": "PPO learner; publishes explorer weights",
+    "learner-discriminator": "CNN learner; publishes discriminator weights",
+    "metrics": "live table of every service's metrics",
+    "record": "write the metrics stream to TensorBoard event files",
+    "evaluator": "greedy trials of the newest weights, every so often, as metrics",
+    "train": "start router, buffer, both learners and N actors on this machine",
+    "soak": "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts",
 }
+
+
+def _service_module(command: str):
+    """The module of a service command. Imported here, only when invoked (so `tandem eval`
+    never loads zenoh), by plain import statements that tools following imports can see."""
+    if command == "router":
+        from services.router import main as module
+    elif command == "actor":
+        from services.actor import main as module
+    elif command == "buffer":
+        from services.buffer import main as module
+    elif command == "learner-explorer":
+        from services.learner_explorer import main as module
+    elif command == "learner-discriminator":
+        from services.learner_discriminator import main as module
+    elif command == "metrics":
+        from services.metrics import main as module
+    elif command == "record":
+        from services.metrics import record as module
+    elif command == "evaluator":
+        from services.evaluator import main as module
+    elif command == "train":
+        from deploy import launch as module
+    elif command == "soak":
+        from deploy import soak as module
+    else:
+        raise KeyError(command)
+    return module
 
 
 class UsageError(Exception):
@@ -322,19 +347,29 @@ def _cmd_classify(args: argparse.Namespace) -> int:
     return 0
 
 
+BENCHMARKS = ("env", "networks", "icp", "buffer", "actor")
+
+
+def _benchmark(target: str):
+    """The function that prints one benchmark's figures, imported only when asked for."""
+    if target == "env":
+        from common.bench_env import run
+    elif target == "networks":
+        from common.bench_networks import run
+    elif target == "icp":
+        from common.icp import benchmark as run
+    elif target == "buffer":
+        from common.bench_buffer import run
+    elif target == "actor":
+        from services.actor.bench import run
+    else:
+        raise KeyError(target)
+    return run
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
-    targets = ["env", "networks", "icp", "buffer", "actor", "transport"] if args.what == "all" else [args.what]
-    modules = {
-        "env": "common.bench_env",
-        "networks": "common.bench_networks",
-        "icp": "common.icp",
-        "buffer": "common.bench_buffer",
-        "actor": "services.actor.bench",
-        "transport": "services.bench_transport",
-    }
-    for target in targets:
-        module = importlib.import_module(modules[target])
-        runner = getattr(module, "run", None) or getattr(module, "benchmark")
+    for target in BENCHMARKS if args.what == "all" else [args.what]:
+        runner = _benchmark(target)
         print(f"## {target}")
         runner()
     return 0
@@ -365,13 +400,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
-    from common.config import build_config, field_help, to_toml
+    from common.config import build_config, display_floats, field_help, to_toml
 
     if args.fields:
         for name, default, help_text in field_help():
-            print(f"{name} = {default!r}\n    {help_text}")
+            print(f"{name} = {display_floats(default)!r}\n    {help_text}")
         return 0
-    print(to_toml(build_config(args.preset, args.config, args.set)))
+    print(to_toml(build_config(args.preset, args.config, args.set), for_display=True))
     return 0
 
 
@@ -379,6 +414,18 @@ def _cmd_certs(args: argparse.Namespace) -> int:
     from common.certs import main_certs
 
     return main_certs(args)
+
+
+DEVICE_HELP = "torch device of the networks: auto (CUDA when present), cpu, cuda or cuda:N"
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each option's default, except where there is none to show (None, a flag's False)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -392,7 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--out", help="PNG path (default objects-<set>.png)")
     show.set_defaults(handler=_cmd_objects)
 
-    ev = commands.add_parser("eval", help="paired trials, reported like the paper's Table I")
+    ev = commands.add_parser("eval", help="paired trials, reported like the paper's Table I",
+                             formatter_class=DefaultsHelpFormatter)
     ev.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge, ppo or all-in-one "
                                                        "(a policy that also names the object: no --discriminator)")
     ev.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo or all-in-one")
@@ -400,20 +448,20 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
     ev.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
     ev.add_argument("--noise", type=float, default=0.005, help="sensor flip probability")
-    ev.add_argument("--trials", type=int, default=1000)
+    ev.add_argument("--trials", type=int, default=1000, help="episodes, each from its own seeded start")
     ev.add_argument("--seed", type=int, default=0, help="same seed, same objects/poses/noise for every method")
     ev.add_argument("--json", help="write the summary and per-trial records here")
     ev.add_argument("--threshold", type=float, default=0.98, help="confidence that ends an episode")
-    ev.add_argument("--max-actions", type=int, default=2000)
+    ev.add_argument("--max-actions", type=int, default=2000, help="moves after which a trial ends undecided")
     ev.add_argument("--workers", type=int, default=0, help="processes (0: all cores)")
     ev.add_argument("--envs-per-worker", type=int, default=8, help="envs batched in one process")
     ev.add_argument("--pictures", help="PNG of grids at termination (default beside --json)")
     ev.add_argument("--pictures-count", type=int, default=16, help="trials drawn in the PNG")
-    ev.add_argument("--device", default="cpu", help="auto, cpu or cuda")
+    ev.add_argument("--device", default="cpu", help=DEVICE_HELP)
     ev.add_argument("--stochastic", action="store_true",
                     help="ppo: sample moves from the policy as in training, instead of the most probable "
                          "move with the known-contact rule")
-    from common.config import BayesConfig, field_help
+    from common.config import BayesConfig, field_help, preset_help
 
     bayes_help = {name: text for name, _, text in field_help(BayesConfig)}
     bayes = BayesConfig()
@@ -435,7 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cal = commands.add_parser("calibration", help="a discriminator's calibration on held-out episodes of "
                                                   "several explorers: ECE, accuracy above the stop threshold, "
-                                                  "reliability diagram")
+                                                  "reliability diagram", formatter_class=DefaultsHelpFormatter)
     cal.add_argument("--discriminator-checkpoint", required=True, help="discriminator.pt")
     cal.add_argument("--explorer-checkpoint", help="explorer.pt, for ppo among --explorers")
     cal.add_argument("--explorers", default="ppo,edge,not-go-back,random", help="comma-separated explorers")
@@ -444,22 +492,24 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--trials", type=int, default=200, help="episodes per explorer")
     cal.add_argument("--seed", type=int, default=1, help="trial seed (tables use 0: these episodes are others)")
     cal.add_argument("--threshold", type=float, default=0.98, help="confidence that ends an episode")
-    cal.add_argument("--max-actions", type=int, default=2000)
+    cal.add_argument("--max-actions", type=int, default=2000, help="moves after which an episode ends undecided")
     cal.add_argument("--workers", type=int, default=0, help="processes (0: all cores)")
     cal.add_argument("--bins", type=int, default=15, help="equal-width confidence bins of the ECE and diagram")
     cal.add_argument("--json", help="write the report here")
     cal.add_argument("--png", help="draw the reliability diagram here")
     cal.set_defaults(handler=_cmd_calibration)
 
-    cl = commands.add_parser("classify", help="name the object in each grid of a .npy array")
+    cl = commands.add_parser("classify", help="name the object in each grid of a .npy array",
+                             formatter_class=DefaultsHelpFormatter)
     cl.add_argument("--checkpoint", required=True, help="discriminator.pt")
-    cl.add_argument("file", help=".npy uint8 array: (60, 60), (1, 60, 60) or (N, 1, 60, 60)")
+    cl.add_argument("file", help="a .npy array of grids, (60, 60), (N, 60, 60) or (N, 1, 60, 60), of integers "
+                                 "0 (free), 63 (finger), 127 (unexplored), 255 (contact)")
     cl.add_argument("--json", action="store_true", help="print {predictions, confidences}")
-    cl.add_argument("--device", default="cpu")
+    cl.add_argument("--device", default="cpu", help=DEVICE_HELP)
     cl.set_defaults(handler=_cmd_classify)
 
     bench = commands.add_parser("bench", help="print benchmark figures")
-    bench.add_argument("what", choices=["env", "networks", "icp", "buffer", "actor", "transport", "all"])
+    bench.add_argument("what", choices=[*BENCHMARKS, "all"])
     bench.set_defaults(handler=_cmd_bench)
 
     export = commands.add_parser("export", help="copy a run's checkpoints as a model (weights + metadata)")
@@ -468,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.set_defaults(handler=_cmd_export)
 
     config = commands.add_parser("config", help="print the resolved config as TOML")
-    config.add_argument("--preset")
+    config.add_argument("--preset", help=preset_help())
     config.add_argument("--config", help="TOML file")
     config.add_argument("--set", action="append", default=[], help="section.field=value")
     config.add_argument("--fields", action="store_true", help="list every field with its help")
@@ -485,26 +535,68 @@ def build_parser() -> argparse.ArgumentParser:
                        help="replace existing certificates and passwords (an existing CA is kept)")
     certs.set_defaults(handler=_cmd_certs)
 
-    for name, (_, help_text) in SERVICES.items():
+    for name, help_text in SERVICES.items():
         commands.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _run(argv: list[str]) -> int:
     if argv and argv[0] in SERVICES:
-        module_name, help_text = SERVICES[argv[0]]
-        module = importlib.import_module(module_name)
-        parser = argparse.ArgumentParser(prog=f"tandem {argv[0]}", description=help_text)
+        module = _service_module(argv[0])
+        parser = argparse.ArgumentParser(prog=f"tandem {argv[0]}", description=SERVICES[argv[0]])
         module.add_arguments(parser)
         return int(module.run(parser.parse_args(argv[1:])) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
+    return int(args.handler(args) or 0)
+
+
+def _user_error(error: Exception) -> tuple[str, int] | None:
+    """(one line, exit status) for an error the user can fix by changing the command, its files or
+    its router; None for anything else, which keeps its traceback because it is a bug.
+
+    The error classes are imported here, after the fact: a command that never loaded torch or
+    zenoh does not load them only to be able to catch their errors.
+    """
+    from common.config import ConfigError
+
+    if isinstance(error, (UsageError, ConfigError)):
+        return str(error), 2
+    if isinstance(error, FileNotFoundError):
+        return (f"no such file: {error.filename}" if error.filename else str(error)), 2
+    from common.checkpoint import CheckpointError
+
+    if isinstance(error, CheckpointError):  # wrong kind, object set or architecture; unreadable
+        return str(error), 2
+    from common.transport import RouterUnreachable, SecurityConfigError
+
+    if isinstance(error, SecurityConfigError):
+        return str(error), 2
+    if isinstance(error, RouterUnreachable):
+        return str(error), 1
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = f"tandem {argv[0]}" if argv and not argv[0].startswith("-") else "tandem"
     try:
-        return int(args.handler(args) or 0)
-    except UsageError as error:
-        print(f"tandem {args.command}: error: {error}", file=sys.stderr)
-        return 2
+        code = _run(argv)
+        sys.stdout.flush()  # a reader that went away shows here, where it is handled, not at exit
+        return code
+    except BrokenPipeError:
+        # `tandem config | head`: the reader has all it wanted. The Python docs' recipe (signal
+        # module, "Note on SIGPIPE"): point stdout at /dev/null, as Python flushes it again at exit.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+    except Exception as error:
+        found = _user_error(error)
+        if found is None:
+            raise
+        message, code = found
+        print(f"{command}: error: {message}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

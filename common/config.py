@@ -414,6 +414,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def preset_help() -> str:
+    """The --preset help of every command, listing PRESETS as defined (none left out, none stale)."""
+    return f"config preset: {', '.join(PRESETS)}"
+
+
 def build_config(
     preset: str | None = None,
     toml_path: str | Path | None = None,
@@ -713,8 +718,24 @@ def to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def to_toml(config: TandemConfig) -> str:
-    return tomli_w.dumps(to_dict(config))
+def to_toml(config: TandemConfig, *, for_display: bool = False) -> str:
+    """The config as TOML; `for_display` prints floats short (`display_floats`), for people.
+    Files that services load keep every bit (the default)."""
+    data = to_dict(config)
+    return tomli_w.dumps(display_floats(data) if for_display else data)
+
+
+def display_floats(value: Any) -> Any:
+    """`value` with every float in it (also in dicts, lists, tuples) rounded to 12 significant
+    digits, for display: the finger height 0.05 + 0.05 + 0.0185 * 0.25 is stored as
+    0.10462500000000001 and shown as 0.104625."""
+    if isinstance(value, float):
+        return float(f"{value:.12g}")
+    if isinstance(value, dict):
+        return {key: display_floats(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(display_floats(item) for item in value)
+    return value
 
 
 def field_help(config_type: type = TandemConfig, prefix: str = "") -> list[tuple[str, Any, str]]:

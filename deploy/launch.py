@@ -56,7 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from common.config import PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, to_toml, trained_kinds
+from common.config import (PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, preset_help, to_toml,
+                           trained_kinds)
 
 log = logging.getLogger("tandem.train")
 
@@ -773,7 +774,7 @@ class Launcher:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=sorted(PRESETS), help="config preset: smoke, paper, cpu2 or fast")
+    parser.add_argument("--preset", choices=sorted(PRESETS), metavar="PRESET", help=preset_help())
     parser.add_argument("--config", help="TOML config file (e.g. deploy/configs/cpu2.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field (repeatable)")

@@ -25,7 +25,7 @@ import threading
 import time
 from typing import Any
 
-from common.config import ConfigError, TandemConfig, build_config
+from common.config import ConfigError, TandemConfig, build_config, preset_help
 from common.transport import MetricsPublisher, declare_alive, open_client
 from common.wire import Keys
 
@@ -33,7 +33,7 @@ log = logging.getLogger("tandem.service")
 
 
 def add_common_arguments(parser: argparse.ArgumentParser, default_id: str | None = None) -> None:
-    parser.add_argument("--preset", help="config preset: smoke, paper or cpu2")
+    parser.add_argument("--preset", help=preset_help())
     parser.add_argument("--config", help="TOML config file (every parameter; see `tandem config --fields`)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field (repeatable)")

@@ -1,11 +1,18 @@
-"""`tandem table`: Table I in Markdown from real `tandem eval --json` files, and its bad input."""
+"""`tandem table` (Table I from real `tandem eval --json` files), and what every command does with bad
+input, pipes and --help."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
 
 from common.cli import main as cli_main
 from common.cli import table_markdown
+from tests.zenoh_fixtures import REPO_ROOT
 
 BAYES_COARSE = ["--bayes-yaws", "12", "--bayes-shifts", "1", "--bayes-yaw-subsamples", "1",
                 "--bayes-shift-subsamples", "1"]
@@ -59,3 +66,128 @@ def test_table_refuses_what_is_not_an_eval_file(tmp_path, capsys):
     other.write_text(json.dumps({"explorer": "edge"}))
     assert cli_main(["table", str(other)]) == 2
     assert "not a `tandem eval --json` file" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------
+# What a new user meets (issue 9): one-line errors, pipes, help texts, short floats, imports
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--preset", "nope"], "unknown preset 'nope'"),
+    (["--set", "world.bad=1"], "unknown config field 'world.bad'"),
+    (["--set", "world.step=abc"], "world.step: expected a number, got 'abc'"),
+    (["--config", "/nonexistent/tandem.toml"], "cannot read config /nonexistent/tandem.toml"),
+])
+def test_config_errors_are_one_line_and_status_2(args, message, capsys):
+    assert cli_main(["config", *args]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.startswith(f"tandem config: error: {message}") and captured.err.count("\n") == 1
+
+
+def test_service_config_errors_are_one_line_too(capsys):
+    assert cli_main(["metrics", "--preset", "nope", "--once", "--seconds", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tandem metrics: error: unknown preset 'nope'") and err.count("\n") == 1
+
+
+def test_a_reader_that_stops_early_is_no_error():
+    """`tandem config | head`: the reader closes the pipe before tandem writes; no BrokenPipeError."""
+    process = subprocess.Popen([sys.executable, "-m", "common.cli", "config", "--preset", "smoke"], cwd=REPO_ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process.stdout.close()  # long before the interpreter has started and written anything
+    err = process.stderr.read()
+    assert process.wait(120) == 1  # the status Python's own recipe gives a broken pipe
+    assert err == ""
+
+
+def test_no_router_says_what_to_do(capsys, caplog):
+    from tests.zenoh_fixtures import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    assert cli_main(["metrics", "--connect", endpoint, "--once", "--seconds", "0"]) == 1
+    err = capsys.readouterr().err
+    assert f"tandem metrics: error: cannot reach the router at {endpoint}" in err
+    assert "`tandem router`" in err and "--connect" in err
+    assert ".rs:" not in err and ".rs:" not in caplog.text  # zenoh's Rust source location, nor in the warning
+    assert "retrying" in caplog.text
+
+
+@pytest.fixture(scope="module")
+def discriminator_checkpoint(tmp_path_factory):
+    """An untrained but real discriminator checkpoint of the tiny architecture."""
+    from common.checkpoint import CheckpointMeta, save_checkpoint
+    from common.networks import build_discriminator
+    from common.objects import load_object_set
+
+    objects = load_object_set("reference")
+    meta = CheckpointMeta(kind="discriminator", arch="tiny", object_set="reference",
+                          object_fingerprint=objects.fingerprint(), num_classes=10, version=1, steps=0)
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "discriminator.pt", build_discriminator("tiny", 10), meta)
+
+
+def test_eval_with_the_wrong_kind_of_checkpoint_says_so_in_one_line(discriminator_checkpoint, capsys):
+    """Two workers: the error is raised in a worker process and comes back through concurrent.futures."""
+    code = cli_main(["eval", "--explorer", "ppo", "--explorer-checkpoint", str(discriminator_checkpoint),
+                     "--trials", "2", "--workers", "2", "--pictures-count", "0"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err == (f"tandem eval: error: {discriminator_checkpoint}: kind mismatch: expected 'explorer', "
+                   f"found 'discriminator'\n")
+
+
+def _help(*argv: str) -> str:
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        cli_main([*argv, "--help"])
+    return " ".join(out.getvalue().split())
+
+
+def test_help_lists_every_preset_and_the_defaults(monkeypatch):
+    from common.config import PRESETS
+
+    monkeypatch.setenv("COLUMNS", "1000")  # argparse would wrap 'fixed-not-go-back' at its hyphens
+
+    for command in ("config", "train", "actor", "metrics"):
+        text = _help(command)
+        assert all(name in text for name in PRESETS), (command, text)
+    evaluation = _help("eval")
+    assert "(default: 1000)" in evaluation and "(default: edge)" in evaluation and "(default: 0.005)" in evaluation
+    assert "(default: None)" not in evaluation and "(default: False)" not in evaluation
+    classify = _help("classify")
+    assert "--device DEVICE torch device" in classify and "(default: cpu)" in classify
+
+
+def test_config_prints_floats_short_and_keeps_them_exact(capsys):
+    from common.config import TandemConfig, to_toml
+
+    height = TandemConfig().world.finger_height
+    assert repr(height) == "0.10462500000000001"  # 0.05 + 0.05 + 0.0185 * 0.25: what is stored, unchanged
+    assert cli_main(["config"]) == 0
+    out = capsys.readouterr().out
+    assert "finger_height = 0.104625\n" in out and "0.10462500000000001" not in out
+    assert "finger_height = 0.10462500000000001" in to_toml(TandemConfig())  # files keep every bit
+    assert cli_main(["config", "--fields"]) == 0
+    assert "world.finger_height = 0.104625\n" in capsys.readouterr().out
+
+
+def test_commands_are_dispatched_by_import_statements():
+    """Every service and benchmark module is named in an import statement of common/cli.py, so that
+    tools that follow imports see the whole program, and each resolves to what the CLI calls."""
+    import ast
+
+    import common.cli as cli
+
+    tree = ast.parse(Path(cli.__file__).read_text())
+    imported = {f"{node.module}.{alias.name}" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+                for alias in node.names}
+    assert "importlib" not in {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import)
+                               for alias in node.names}
+    for command in cli.SERVICES:
+        module = cli._service_module(command)
+        assert module.__name__ in imported and callable(module.add_arguments) and callable(module.run)
+    for target in cli.BENCHMARKS:
+        assert callable(cli._benchmark(target))
