@@ -44,9 +44,10 @@ def progress_line(summary: dict[str, Any] | None, elapsed: float, duration: floa
     actors, buffer, versions = summary["actors"], summary["buffer"], summary["versions"]
     weights = ", ".join(f"{kind} v{fmt(versions.get(kind, {}).get('published'), 'int')}"
                         for kind in ("explorer", "discriminator"))
+    fill = "buffer -" if buffer.get("fill") is None else f"buffer {fmt(buffer['fill'], 'pct')} full"
     return (f"{when} | {fmt(actors.get('steps_per_s'), 'rate')} env steps/s | {weights} | "
             f"success {fmt(actors.get('success_rate'), 'pct')}, episode length "
-            f"{fmt(actors.get('episode_length'), 'rate')} (last 100) | buffer {fmt(buffer.get('fill'), 'pct')} full")
+            f"{fmt(actors.get('episode_length'), 'rate')} (last 100) | {fill}")
 
 
 class Progress:

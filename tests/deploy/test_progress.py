@@ -31,7 +31,8 @@ def test_the_line_holds_time_speed_versions_success_and_fill():
                     "success 75.0%, episode length 61.0 (last 100) | buffer 25.0% full")
     assert progress_line(summary, 75.0, None).startswith("0:01:15 elapsed (Ctrl-C stops) |")
     assert progress_line(None, 3.0, None).endswith("waiting for the services' metrics")
-    assert "explorer v-" in progress_line(summarize({}, now=now), 1.0, None)  # nothing published yet
+    nothing = progress_line(summarize({}, now=now), 1.0, None)  # nothing published yet
+    assert "explorer v-, discriminator v-" in nothing and nothing.endswith("| buffer -")
     assert clock(3 * 3600 + 62) == "3:01:02"
 
 
