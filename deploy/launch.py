@@ -19,9 +19,13 @@ Every service runs as its own subprocess, ``python -m common.cli <service> --con
    wait for the buffer's replies and keep the last weights. A dead router, or a buffer or
    learner that dies `ESSENTIAL_CRASH_LIMIT` times within `ESSENTIAL_CRASH_WINDOW_S`, is fatal:
    everything stops and the exit status is 1;
-4. on Ctrl-C, SIGTERM, SIGHUP or at ``--duration`` sends SIGTERM in reverse start order (actors
-   first, router last; the learners write their final checkpoints then) and SIGKILLs whatever
-   is left after the grace period, all within 10 s. A second Ctrl-C kills at once.
+4. meanwhile shows a progress line (``deploy.progress``: elapsed and remaining time, env steps/s,
+   weight versions, recent success and episode length, buffer fill), redrawn on a terminal and
+   printed every minute into a log;
+5. on Ctrl-C, SIGTERM, SIGHUP or at ``--duration`` sends SIGTERM in reverse start order (actors
+   first, router last; the learners write their final checkpoints then; the recorder is told
+   with the actors, as it is slow to exit) and SIGKILLs whatever is left after the grace period,
+   all within 10 s. A second Ctrl-C kills at once.
 
 No orphans: each child gets its own session (process group, signalled as a group), is told by
 ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` to die with the launcher even if the launcher is SIGKILLed,
@@ -52,7 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from common.config import PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, to_toml, trained_kinds
+from common.config import (PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, preset_help, to_toml,
+                           trained_kinds)
 
 log = logging.getLogger("tandem.train")
 
@@ -79,6 +84,11 @@ STOP_TIERS: list[tuple[tuple[str, ...], float]] = [
     ((RECORD,), 0.91),
     ((ROUTER,), 0.96),
 ]
+# Told to stop with the first tier, awaited in its own: the recorder's exit is the slowest of
+# the light services (it closes its TensorBoard writer, then an interpreter that loaded torch),
+# and on a busy machine its own share of the grace period was too short for it, while what it
+# would record during the others' shutdown does not matter.
+EARLY_SIGTERM = (RECORD,)
 READY_TIMEOUT_S = {ROUTER: 30.0, BUFFER: 90.0}
 RESTART_BACKOFF_S = (1.0, 30.0)  # first delay, cap; doubles per crash within RESTART_WINDOW_S
 RESTART_WINDOW_S = 60.0
@@ -431,16 +441,39 @@ class Launcher:
         self._signals = 0
         self.pid = os.getpid()
         self.subreaper = False
+        self.progress: Any = None  # deploy.progress.Progress while the services run
 
     # -- messages --------------------------------------------------------------------------------
     def say(self, message: str) -> None:
-        print(f"tandem train: {message}", file=self.out, flush=True)
+        text = f"tandem train: {message}"
+        if self.progress is None or not self.progress.print_above(text):
+            print(text, file=self.out, flush=True)
         log.info(message)
 
     def shout(self, message: str) -> None:
         banner = "!" * 78
-        print(f"{banner}\ntandem train: {message}\n{banner}", file=sys.stderr, flush=True)
+        text = f"{banner}\ntandem train: {message}\n{banner}"
+        # Above the live line when there is one: the terminal shows stdout and stderr alike.
+        if self.progress is None or not self.progress.print_above(text):
+            print(text, file=sys.stderr, flush=True)
         log.error(message)
+
+    def start_progress(self) -> None:
+        """The live progress line (deploy.progress); the run goes on without it if it fails."""
+        from deploy.progress import Progress
+
+        progress = Progress(self.plan.config.transport, self.out, self.plan.duration)
+        try:
+            progress.open()
+        except Exception as error:  # noqa: BLE001 - a missing progress line must not stop training
+            self.say(f"no progress line ({error}); `tandem metrics` shows the same figures")
+            return
+        self.progress = progress
+
+    def stop_progress(self) -> None:
+        if self.progress is not None:
+            progress, self.progress = self.progress, None
+            progress.close()
 
     # -- signals ---------------------------------------------------------------------------------
     def install_signal_handlers(self) -> dict[int, Any]:
@@ -594,9 +627,11 @@ class Launcher:
                     os.waitpid(process.pid, os.WNOHANG)
 
     def watch(self) -> None:
-        started = time.monotonic()
+        started = self.progress.started if self.progress is not None else time.monotonic()  # one clock for both
         last_reap = 0.0
         while not self.stop_requested.is_set():
+            if self.progress is not None:
+                self.progress.update()
             if self.plan.duration is not None and time.monotonic() - started >= self.plan.duration:
                 self.stop_reason = f"--duration {self.plan.duration:g} s reached"
                 self.stop_requested.set()
@@ -619,12 +654,15 @@ class Launcher:
         for child in self.children:
             child.stopping = True
         tiers = [(services, began + share * grace) for services, share in STOP_TIERS]
+        for child in self.children:
+            if child.spec.service in EARLY_SIGTERM and child.poll() is None:
+                child.signal_group(signal.SIGTERM)
         for services, deadline in tiers:
             members = [c for c in self.children if c.spec.service in services]
             if not members:
                 continue
             for child in members:
-                if child.poll() is None:
+                if child.poll() is None and child.spec.service not in EARLY_SIGTERM:
                     child.signal_group(signal.SIGTERM)
             tier_began = time.monotonic()
             while time.monotonic() < deadline and not self.kill_now.is_set():
@@ -637,14 +675,21 @@ class Launcher:
             if self.kill_now.is_set():
                 break
         survivors = [c for c in self.children if c.poll() is None]
-        for child in survivors:
-            self.shout(f"{child.spec.name} (pid {child.pid}) did not stop in time: SIGKILL")
         for child in self.children:
             child.signal_group(signal.SIGKILL)  # survivors and anything left in their groups
         hard_deadline = began + grace + 0.4
         for child in self.children:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 child.process.wait(max(0.05, hard_deadline - time.monotonic()))
+        for child in survivors:
+            code = child.poll()
+            if code == 0:  # it finished its exit between the last look and the SIGKILL: a clean stop
+                continue
+            message = f"{child.spec.name} (pid {child.pid}) did not stop within the grace period: killed"
+            if child.spec.service in (*ESSENTIAL_SERVICES, *FATAL_SERVICES):
+                self.shout(message)
+            else:  # an actor, the evaluator or the recorder loses nothing that matters
+                self.say(message)
         self.kill_adopted()
         for child in self.children:
             child.close_log()
@@ -708,6 +753,7 @@ class Launcher:
             self.banner()
             if self.start_all():
                 self.say(f"all {len(self.children)} services started")
+                self.start_progress()
                 self.watch()
             if self.stop_reason:
                 self.say(f"stopping ({self.stop_reason})")
@@ -715,6 +761,7 @@ class Launcher:
             self.shout(f"launcher failed: {type(error).__name__}: {error}")
             self.exit_code = 1
         finally:
+            self.stop_progress()  # its session closes while the router still answers
             self.stop_all()
             for sig, handler in previous.items():
                 with contextlib.suppress(ValueError, OSError):
@@ -727,7 +774,7 @@ class Launcher:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=sorted(PRESETS), help="config preset: smoke, paper, cpu2 or fast")
+    parser.add_argument("--preset", choices=sorted(PRESETS), metavar="PRESET", help=preset_help())
     parser.add_argument("--config", help="TOML config file (e.g. deploy/configs/cpu2.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field (repeatable)")

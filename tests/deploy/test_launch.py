@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import signal
 import subprocess
@@ -267,6 +268,48 @@ def _survivors(run: LauncherRun, logdir: Path) -> list[str]:
     return alive
 
 
+IGNORES_SIGTERM = ("import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('ready', flush=True); "
+                   "time.sleep(120)")
+EXITS_ON_SIGTERM = ("import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: sys.exit(0)); "
+                    "print('ready', flush=True); time.sleep(120)")
+
+
+@pytest.mark.timeout(240)
+def test_stop_tells_the_recorder_first_and_keeps_the_banner_for_what_matters(tmp_path, capsys, monkeypatch):
+    """Real children that stop on SIGTERM or ignore it: the recorder is told to stop before anyone
+    else (and once); a killed actor is reported in a plain line, a killed buffer with the banner."""
+    out = io.StringIO()
+    launcher = launch.Launcher(launch.resolve(parse("--logdir", str(tmp_path), "--actors", "0", "--grace", "1")),
+                               out=out)
+    scripts = {"actor": IGNORES_SIGTERM, "learner-explorer": EXITS_ON_SIGTERM, "buffer": IGNORES_SIGTERM,
+               "record": EXITS_ON_SIGTERM}
+    try:
+        for service, script in scripts.items():
+            name = "actor-0" if service == "actor" else service
+            child = launcher.spawn(launch.ChildSpec(name, service, [sys.executable, "-c", script], "0",
+                                                    ready_text="ready"))
+            assert launcher.wait_ready(child, 90), launch.tail(child.log_path)
+        signals: list[tuple[str, int]] = []
+        signal_group = launch.Child.signal_group
+
+        def recorded(child, sig):
+            signals.append((child.spec.name, sig))
+            signal_group(child, sig)
+
+        monkeypatch.setattr(launch.Child, "signal_group", recorded)
+        launcher.stop_all()
+    finally:
+        for child in launcher.children:
+            child.process.kill()
+    terms = [name for name, sig in signals if sig == signal.SIGTERM]
+    assert terms == ["record", "actor-0", "learner-explorer", "buffer"]
+    printed, err = out.getvalue(), capsys.readouterr().err
+    assert "actor-0 (pid" in printed and "did not stop within the grace period: killed" in printed
+    assert "!" * 78 in err and "buffer (pid" in err and "actor-0" not in err
+    assert "record" not in err and "learner-explorer" not in err  # they stopped: nothing to report
+    assert "exit statuses: actor-0=-9, learner-explorer=0, buffer=-9, record=0" in printed
+
+
 @pytest.mark.timeout(420)
 def test_train_end_to_end_stop_and_resume(tmp_path):
     from common.transport import open_session
@@ -321,6 +364,9 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
         assert code == 0, first.text()[-3000:]
         assert elapsed < 10.5, f"stopping took {elapsed:.1f} s"
         assert not _survivors(first, logdir), _survivors(first, logdir)
+        text = first.text()
+        assert "env steps/s" in text and "explorer v" in text  # the progress line, plain in a log
+        assert "did not stop within the grace period" not in text  # a clean stop is not called a failure
         assert len(first.descendants) >= 8  # router, record, buffer, 2 learners, 2 actors + the replacement
         for name in ("explorer.pt", "discriminator.pt"):
             assert (logdir / "checkpoints" / name).is_file()
