@@ -23,7 +23,6 @@ import io
 import json
 import os
 import pickle
-import threading
 import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -33,6 +32,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from common.journal import write_atomically
 from common.networks import ARCHITECTURES, KINDS, build_network, resolve_device
 
 FORMAT_VERSION = 1
@@ -143,26 +143,10 @@ def _cpu_state_dict(module: nn.Module) -> dict[str, torch.Tensor]:
     return {name: tensor.detach().cpu() for name, tensor in module.state_dict().items()}
 
 
-def _atomic_write(path: Path, write) -> None:
-    # Unique per process and thread, so that concurrent savers never write into one temp file.
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)  # readers see the old file or the new one, never half of one
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def write_json_atomically(path: str | os.PathLike, data: Any) -> None:
     """`data` as JSON at `path`, which readers see whole or not at all (a learner's small state
     files: published versions, the schedule)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda handle: handle.write((json.dumps(data, indent=2) + "\n").encode()))
+    write_atomically(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_published_version(path: str | os.PathLike) -> int:
@@ -224,10 +208,8 @@ def save_checkpoint(
     if extra_state is not None:
         payload["extra_state"] = extra_state
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda handle: torch.save(payload, handle))
-    sidecar = json.dumps(meta.to_dict(), indent=2, sort_keys=True) + "\n"
-    _atomic_write(path.with_suffix(".json"), lambda handle: handle.write(sidecar.encode("utf-8")))
+    write_atomically(path, lambda handle: torch.save(payload, handle))
+    write_atomically(path.with_suffix(".json"), json.dumps(meta.to_dict(), indent=2, sort_keys=True) + "\n")
     return path
 
 

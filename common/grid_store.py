@@ -52,14 +52,13 @@ The store is not thread-safe; the buffer service serialises calls.
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
 from common.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, UNEXPLORED
+from common.journal import write_atomically
 
 CELLS = GRID_SIZE * GRID_SIZE
 FORMAT_VERSION = 1
@@ -137,18 +136,8 @@ def _changed_cells(new: np.ndarray, old: np.ndarray) -> np.ndarray:
 
 
 def write_snapshot(arrays: dict[str, np.ndarray], path: str | Path) -> None:
-    """Write a `GridStore.snapshot` to one .npz, atomically (a temporary file, then a rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write a `GridStore.snapshot` to one .npz, atomically (`common.journal.write_atomically`)."""
+    write_atomically(path, lambda handle: np.savez(handle, **arrays))
 
 
 class GridStore:

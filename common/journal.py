@@ -16,6 +16,12 @@ process being killed (not a power cut: that needs fsync, which `sync()` does, an
 at each snapshot). A record cut short at the end of a file is what a kill mid-write leaves: it is
 dropped with a warning. A record whose checksum fails is corruption: replay of that file stops
 there, and the file is kept under a new name rather than deleted.
+
+Whole files (`write_atomically`): a temporary sibling, fsynced, then renamed over the target, so
+readers see the old file or the new one and never half of one. Every state file of the services is
+written so: checkpoints and their sidecars, a learner's published version and schedule, the
+buffer's snapshot and its ``buffer.json``. It lives here, beside the journal, because this module
+needs nothing but the standard library (the buffer does not import torch).
 """
 
 from __future__ import annotations
@@ -24,16 +30,44 @@ import logging
 import os
 import re
 import struct
+import threading
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 log = logging.getLogger("tandem.journal")
 
 MAGIC = b"TJR1"
 _HEADER = struct.Struct("<4sIII")
 MAX_RECORD_BYTES = 1 << 30
+
+
+def write_atomically(path: str | os.PathLike, data: bytes | str | Callable[[BinaryIO], None], *,
+                     fsync: bool = True) -> Path:
+    """Write `path` whole or not at all: `data` (bytes, text as UTF-8, or a function that writes
+    into the open binary file) goes to a temporary sibling, which is flushed, fsynced (unless
+    `fsync` is False) and renamed over `path`. The parent folder is made when missing. On any
+    error the temporary file is removed and `path` is left as it was. Returns `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Unique per process and thread, so that concurrent writers never write into one temp file.
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
+    try:
+        with open(tmp, "wb") as handle:
+            if callable(data):
+                data(handle)
+            else:
+                handle.write(data.encode("utf-8") if isinstance(data, str) else data)
+            handle.flush()
+            if fsync:
+                os.fsync(handle.fileno())
+        os.replace(tmp, path)  # readers see the old file or the new one, never half of one
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
 
 
 class JournalError(ValueError):

@@ -57,7 +57,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import threading
 import time
 from pathlib import Path
@@ -67,7 +66,7 @@ import numpy as np
 
 from common.grid import GRID_SHAPE
 from common.grid_store import GridStore, write_snapshot
-from common.journal import Journal, JournalError, journal_files, keep_aside, read_records
+from common.journal import Journal, JournalError, journal_files, keep_aside, read_records, write_atomically
 from common.rate_limiter import SampleToInsertRatio
 from common.schedule import MODES
 from common.segment_queue import SegmentQueue
@@ -289,9 +288,7 @@ class BufferService(Service):
         write_snapshot(snapshot, self.store_path)
         meta = {"object_set": self.object_set.spec, "fingerprint": self.object_set.fingerprint(),
                 "num_classes": self.num_classes, "size": size, "saved_at": time.time()}
-        tmp = self.store_path.with_name(f".{STORE_META_FILE}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(meta, indent=2) + "\n")
-        os.replace(tmp, self.store_path.with_name(STORE_META_FILE))
+        write_atomically(self.store_path.with_name(STORE_META_FILE), json.dumps(meta, indent=2) + "\n")
         if self.journal is not None:
             self.journal.remove_before(generation)  # the snapshot holds what they held
         self.saves += 1
