@@ -35,6 +35,14 @@ def _int_attr(segment: Any, name: str) -> int:
     return int(value)
 
 
+def oldest_fresh_version(current_version: int, max_lag: int) -> int:
+    """The policy-lag rule, in weight versions: a segment collected with explorer version ``v`` is
+    fresh while ``v >= current_version - max_lag`` (it lags by ``max_lag`` versions at the most).
+    The queues here and in the buffer drop segments below it; the explorer learner asks the
+    buffer for none below it. Never below 0, the first version."""
+    return max(0, int(current_version) - int(max_lag))
+
+
 class SegmentQueue:
     def __init__(self, capacity: int = 64, max_lag: int = 2, current_version: int = 0) -> None:
         if int(capacity) < 1:
@@ -59,14 +67,15 @@ class SegmentQueue:
     def from_config(cls, config: BufferConfig, current_version: int = 0) -> "SegmentQueue":
         return cls(capacity=config.segment_queue, max_lag=config.max_policy_lag, current_version=current_version)
 
-    def _stale(self, segment: Any) -> bool:
-        return self._current - segment.explorer_version > self.max_lag
+    def stale(self, segment: Any) -> bool:
+        """Whether `segment` breaks the policy-lag rule at the current version."""
+        return segment.explorer_version < oldest_fresh_version(self._current, self.max_lag)
 
     def _prune(self) -> int:
         """Discard every stale segment in place; returns how many."""
-        if not any(self._stale(s) for s in self._queue):
+        if not any(self.stale(s) for s in self._queue):
             return 0
-        kept = deque(s for s in self._queue if not self._stale(s))
+        kept = deque(s for s in self._queue if not self.stale(s))
         dropped = len(self._queue) - len(kept)
         self._queue = kept
         self._steps_held = sum(s.num_steps for s in kept)
@@ -90,7 +99,7 @@ class SegmentQueue:
             raise ValueError(f"segment.num_steps must be >= 0, got {steps}")
         with self._lock:
             self._put_total += 1
-            if self._stale(segment):
+            if self.stale(segment):
                 self._dropped_stale_put += 1
                 return False
             if len(self._queue) >= self.capacity:

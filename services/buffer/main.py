@@ -416,7 +416,7 @@ class BufferService(Service):
         while len(chosen) < request.max_segments:
             if self._segment_carry is not None:
                 item, self._segment_carry = self._segment_carry, None
-                if self.explorer_version - item.explorer_version > self.segments.max_lag:
+                if self.segments.stale(item):
                     continue  # went stale while carried
             else:
                 taken = self.segments.take(1)

@@ -67,7 +67,7 @@ from common.schedule import (
     discriminator_phase,
     phase_from_dict,
 )
-from common.segment_queue import SegmentQueue
+from common.segment_queue import SegmentQueue, oldest_fresh_version
 from common.transport import (
     MembershipWatcher,
     QueueSubscriber,
@@ -340,7 +340,8 @@ class ExplorerLearnerService(Service):
         if self._pending is not None:
             return
         count = min(MAX_SEGMENTS_PER_REQUEST, max(1, math.ceil(needed_steps / self._segment_steps_guess)))
-        request = SegmentRequest(max_segments=count, min_explorer_version=max(0, self.learner.version - self.max_lag),
+        request = SegmentRequest(max_segments=count,
+                                 min_explorer_version=oldest_fresh_version(self.learner.version, self.max_lag),
                                  sender=self.id, seq=self._request_seq)
         self._request_seq += 1
         payload, attachment = request.encode()

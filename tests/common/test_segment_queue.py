@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.config import BufferConfig
-from common.segment_queue import SegmentQueue
+from common.segment_queue import SegmentQueue, oldest_fresh_version
 
 
 @dataclass
@@ -119,3 +119,10 @@ def test_validation_and_config():
     queue = SegmentQueue.from_config(config, current_version=3)
     assert queue.capacity == config.segment_queue and queue.max_lag == config.max_policy_lag
     assert queue.current_version == 3
+
+
+def test_the_policy_lag_rule():
+    """One rule for the queue, the buffer's carried segment and the learner's request floor."""
+    assert oldest_fresh_version(5, 2) == 3 and oldest_fresh_version(1, 2) == 0 and oldest_fresh_version(4, 0) == 4
+    queue = SegmentQueue(capacity=4, max_lag=2, current_version=5)
+    assert queue.stale(Segment(2)) and not queue.stale(Segment(3)) and not queue.stale(Segment(6))
