@@ -63,7 +63,7 @@ from common.incremental import (
     IncrementalWindowExplorer,
 )
 from common.networks import build_discriminator, build_explorer, resolve_device
-from common.ppo import PolicyActor, Rollout
+from common.ppo import PolicyActor, Rollout, confidence_reward
 from common.wire import episode_id
 
 NO_WEIGHTS = -1  # version of a module that has not received weights yet
@@ -294,10 +294,9 @@ class ActorCore:
         self._judge_stale |= env.view_changed
         ended = confident | env.truncated
         if learning:
-            if self.reward_correct_only or self.predictions:  # an all-in-one guess pays only when right
-                self._seg_rewards[t] = confident & (prediction == env.labels)
-            else:
-                self._seg_rewards[t] = confident
+            # An all-in-one guess pays only when right.
+            correct = prediction == env.labels if self.reward_correct_only or self.predictions else None
+            self._seg_rewards[t] = confidence_reward(confident, correct)
             self._seg_dones[t] = ended
         # Grids that revealed a new pixel, before any reset overwrites them.
         if self.publishes_grids:

@@ -342,36 +342,6 @@ def load_checkpoint(
     return module, meta, _extras(payload)
 
 
-def load_into(
-    module: nn.Module,
-    path: str | os.PathLike,
-    kind: str | None = None,
-    arch: str | None = None,
-    object_set: str | None = None,
-    object_fingerprint: str | None = None,
-    num_classes: int | None = None,
-    map_location: Any = None,
-) -> tuple[CheckpointMeta, dict[str, Any]]:
-    """Load a checkpoint's weights into an existing module, with load_checkpoint's checks.
-
-    kind, arch and num_classes default to what the module says it is. The module keeps its
-    device and its train/eval mode. Returns (metadata, optimizer/extra_state dict).
-    """
-    path = Path(path)
-    if map_location is None:
-        parameter = next(module.parameters(), None)
-        map_location = parameter.device if parameter is not None else torch.device("cpu")
-    payload = _load_payload(path, map_location=_device(map_location))
-    meta = CheckpointMeta.from_dict(payload["meta"], str(path))
-    _check_expected(
-        meta, str(path), kind=kind, arch=arch, object_set=object_set,
-        object_fingerprint=object_fingerprint, num_classes=num_classes,
-    )
-    _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, str(path), meta.predictions)
-    _load_weights(module, payload["state_dict"], str(path))
-    return meta, _extras(payload)
-
-
 def state_dict_to_bytes(module: nn.Module) -> bytes:
     """The module's weights as bytes for the wire (CPU tensors, so any receiver can load them)."""
     buffer = io.BytesIO()

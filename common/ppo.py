@@ -44,17 +44,20 @@ MIN_LR_FRACTION = 0.01
 # --- the paper's reward -----------------------------------------------------------------------------
 
 
-def confidence_reward(confidences: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """The explorer's sparse reward: 1 and episode end where confidence > threshold, else 0.
+def confidence_reward(confident: np.ndarray, correct: np.ndarray | None = None) -> np.ndarray:
+    """The explorer's sparse reward for one step of each env: 1 where the episode ended
+    confidently, else 0 (float32); the actor pays it (`common.actor_core`).
 
-    `confidences` is the discriminator's largest class probability, per environment, on the grid
-    before the move. The reward does not depend on whether the prediction is right. Because the
-    episode ends at the first crossing, the reward is paid once, at the step where the
-    confidence first exceeds the threshold.
+    `confident` is where the discriminator's largest class probability, on the grid before the
+    move, exceeded ``episode.confidence_threshold`` (for an all-in-one explorer: where its action
+    named an object). With `correct` (``ppo.reward = "correct"``, and every all-in-one guess) the
+    reward is paid only where the prediction is also right; without it, the paper's reward, blind
+    to correctness. Because the episode ends at the first confident step, it is paid once.
     """
-    confidences = np.asarray(confidences, dtype=np.float64)
-    dones = confidences > threshold
-    return dones.astype(np.float32), dones
+    rewarded = np.asarray(confident, dtype=bool)
+    if correct is not None:
+        rewarded = rewarded & np.asarray(correct, dtype=bool)
+    return rewarded.astype(np.float32)
 
 
 # --- data ----------------------------------------------------------------------------------------
@@ -107,23 +110,6 @@ class Rollout:
                 raise ValueError(f"rollout field '{name}' has shape {actual}, expected {shape}")
         if self.obs.ndim != 5:
             raise ValueError(f"obs must be (T, E, C, H, W), got shape {self.obs.shape}")
-
-    @staticmethod
-    def concatenate(segments: Sequence["Rollout"]) -> "Rollout":
-        """Segments of the same E joined along time (e.g. consecutive ones of one actor)."""
-        if not segments:
-            raise ValueError("no segments to concatenate")
-        last = segments[-1]
-        return Rollout(
-            obs=np.concatenate([s.obs for s in segments]),
-            actions=np.concatenate([s.actions for s in segments]),
-            logprobs=np.concatenate([s.logprobs for s in segments]),
-            values=np.concatenate([s.values for s in segments]),
-            rewards=np.concatenate([s.rewards for s in segments]),
-            dones=np.concatenate([s.dones for s in segments]),
-            bootstrap_values=last.bootstrap_values,
-            bootstrap_dones=last.bootstrap_dones,
-        )
 
 
 # --- advantages -----------------------------------------------------------------------------------

@@ -13,7 +13,6 @@ from common.checkpoint import (
     CheckpointError,
     CheckpointMeta,
     load_checkpoint,
-    load_into,
     load_state_dict_bytes,
     read_meta,
     save_checkpoint,
@@ -80,19 +79,14 @@ def test_sidecar_json(saved):
     assert sorted(p.name for p in path.parent.iterdir()) == ["disc.json", "disc.pt"]
 
 
-def test_explorer_round_trip_and_load_into(tmp_path):
+def test_explorer_round_trip(tmp_path):
     torch.manual_seed(1)
     net = build_explorer("small")
     path = save_checkpoint(tmp_path / "exp.pt", net, _meta("explorer", "small"))
     loaded, meta, extras = load_checkpoint(path, kind="explorer", arch="small", object_set="generated:1:10",
                                            object_fingerprint="f00d", num_classes=10)
     _assert_same_weights(net, loaded)
-    assert extras == {}
-    target = build_explorer("small").train()
-    meta2, _ = load_into(target, path, object_fingerprint="f00d")
-    _assert_same_weights(net, target)
-    assert target.training  # load_into keeps the module's mode
-    assert meta2 == meta
+    assert extras == {} and meta.kind == "explorer" and meta.arch == "small"
 
 
 @pytest.mark.parametrize("kind, arch", [
@@ -134,38 +128,6 @@ def test_load_checkpoint_mismatch_names_both_values(saved, field, expected, foun
     assert field in message and repr(expected) in message and repr(found) in message
 
 
-@pytest.mark.parametrize(
-    "field, expected, found",
-    [
-        ("object_set", "reference", "generated:1:10"),
-        ("object_fingerprint", "beef", "f00d"),
-        ("num_classes", 7, 10),
-    ],
-)
-def test_load_into_mismatch_names_both_values(saved, field, expected, found):
-    _, _, path = saved
-    with pytest.raises(CheckpointError) as info:
-        load_into(build_discriminator("tiny", 10), path, **{field: expected})
-    message = str(info.value)
-    assert repr(expected) in message and repr(found) in message
-
-
-def test_load_into_wrong_module(saved):
-    _, _, path = saved
-    cases = [
-        (build_discriminator("small", 10), "'small'", "'tiny'"),  # architecture
-        (build_explorer("tiny"), "'explorer'", "'discriminator'"),  # kind
-        (build_discriminator("tiny", 7), "7", "10"),  # number of classes
-    ]
-    for module, own, stored in cases:
-        before = {k: v.clone() for k, v in module.state_dict().items()}
-        with pytest.raises(CheckpointError) as info:
-            load_into(module, path)
-        assert own in str(info.value) and stored in str(info.value)
-        for key, value in module.state_dict().items():
-            assert torch.equal(value, before[key])  # refused before any weight was touched
-
-
 def test_save_refuses_inconsistent_meta(tmp_path):
     with pytest.raises(CheckpointError, match="'small'.*'tiny'"):
         save_checkpoint(tmp_path / "x.pt", build_discriminator("small", 10), _meta())
@@ -204,8 +166,6 @@ def test_corrupt_and_foreign_files(tmp_path, saved):
         for loader in (read_meta, load_checkpoint):
             with pytest.raises(CheckpointError, match=str(bad.name)):
                 loader(bad)
-        with pytest.raises(CheckpointError):
-            load_into(build_discriminator("tiny", 10), bad)
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
 

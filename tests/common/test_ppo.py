@@ -73,11 +73,12 @@ def _seed():
 # --- reward ----------------------------------------------------------------------------------------
 
 
-def test_confidence_reward_is_one_exactly_above_threshold():
-    rewards, dones = confidence_reward(np.array([0.5, 0.98, 0.981, 1.0]), 0.98)
-    assert rewards.dtype == np.float32 and dones.dtype == bool
+def test_confidence_reward_pays_confident_ends_and_with_correct_only_right_ones():
+    confident = np.array([0.5, 0.98, 0.981, 1.0]) > 0.98  # as the actor decides
+    rewards = confidence_reward(confident)
+    assert rewards.dtype == np.float32
     np.testing.assert_array_equal(rewards, [0, 0, 1, 1])
-    np.testing.assert_array_equal(dones, [False, False, True, True])
+    np.testing.assert_array_equal(confidence_reward(confident, np.array([True, True, False, True])), [0, 0, 0, 1])
 
 
 # --- GAE -----------------------------------------------------------------------------------------
