@@ -694,7 +694,7 @@ class WeightsNotice(_Message):
     num_classes: int
     nbytes: int
     sha256: str
-    published_at: float = 0.0  # wall-clock time.time() of publication; 0.0: unknown (older senders)
+    published_at: float = 0.0  # wall-clock time.time() of publication (WeightsServer stamps it)
     sender: str = ""
     seq: int = 0
 
@@ -743,12 +743,10 @@ class WeightsNotice(_Message):
             num_classes=_get_int(header, "num_classes", schema, lo=0),
             nbytes=_get_int(header, "nbytes", schema, lo=0),
             sha256=_check_sha(_get_str(header, "sha256", schema, max_len=64), schema),
+            published_at=_get(header, "published_at", float, schema),
         )
-        if "published_at" in header:  # absent in headers from senders before it existed
-            published_at = _get(header, "published_at", float, schema)
-            if published_at < 0:
-                raise WireError(f"{schema}: published_at {published_at} is negative")
-            fields["published_at"] = published_at
+        if fields["published_at"] < 0:
+            raise WireError(f"{schema}: published_at {fields['published_at']} is negative")
         return fields
 
     def encode(self) -> tuple[bytes, bytes]:
@@ -1176,24 +1174,6 @@ class Control(_Message):
             time=_get(header, "time", float, s),
             **meta,
         )
-
-
-MESSAGE_TYPES: dict[str, type] = {
-    cls.SCHEMA: cls
-    for cls in (GridBatch, Segment, WeightsNotice, Weights, SampleRequest, SampleReply, SegmentRequest, SegmentReply, Metrics, Control)
-}
-
-
-def schema_of(attachment: Any) -> str | None:
-    """The schema name an attachment claims, or None when it is not a readable header."""
-    try:
-        raw = _to_bytes(attachment, "attachment")
-        if not raw or len(raw) > MAX_HEADER_BYTES:
-            return None
-        header = json.loads(raw.decode("utf-8"))
-    except (WireError, ValueError, RecursionError):
-        return None
-    return header.get("schema") if isinstance(header, dict) and isinstance(header.get("schema"), str) else None
 
 
 # --------------------------------------------------------------------------------------------

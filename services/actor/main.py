@@ -181,8 +181,6 @@ class ActorService(Service):
                 continue
             self.weights_applied[kind] += 1
             now = time.time()
-            if decoded.published_at <= 0:
-                continue  # an older publisher that does not stamp its weights
             if decoded.published_at >= self.started_wall:
                 self._last_latency = max(0.0, now - decoded.published_at)
                 self._latency[kind].add(self._last_latency)

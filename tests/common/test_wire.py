@@ -11,7 +11,6 @@ import zstandard
 
 from common.grid import CURRENT, GRID_SHAPE
 from common.wire import (
-    MESSAGE_TYPES,
     SCHEMA_VERSION,
     Control,
     GridBatch,
@@ -27,7 +26,6 @@ from common.wire import (
     WeightsNotice,
     WireError,
     episode_id,
-    schema_of,
 )
 
 
@@ -173,13 +171,6 @@ def test_metrics_and_control_round_trip():
     assert abs(back.time - metrics.time) < 1e-6
     control = Control(what="phase", data={"phase": "discriminator", "iteration": 3})
     assert Control.decode(*control.encode()).data == {"phase": "discriminator", "iteration": 3}
-
-
-def test_schema_of_and_registry():
-    _, attachment = make_grid_batch(2).encode()
-    assert schema_of(attachment) == "tandem.GridBatch"
-    assert schema_of(b"\xff garbage") is None
-    assert MESSAGE_TYPES["tandem.Segment"] is Segment
 
 
 # ------------------------------------------------------------------------------------------

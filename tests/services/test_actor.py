@@ -32,7 +32,7 @@ def publish(server: WeightsServer, module, version: int, arch: str = "tiny") -> 
 # published_at on the wire
 
 
-def test_published_at_travels_with_notice_and_weights_and_defaults_for_old_senders():
+def test_published_at_travels_with_notice_and_weights_and_is_required():
     data = b"weights"
     weights = Weights.build(data, kind="explorer", version=3, arch="tiny", object_set="reference", num_classes=10,
                             published_at=1234.5)
@@ -40,13 +40,14 @@ def test_published_at_travels_with_notice_and_weights_and_defaults_for_old_sende
     assert decoded.notice.published_at == 1234.5
     notice = WeightsNotice.decode(*weights.notice.encode())
     assert notice.published_at == 1234.5 and notice == weights.notice
-    # A header without the field (a sender from before it existed) decodes with 0.0: unknown.
+    # Every sender stamps it: a header without the field is not one of ours.
     import json
 
     payload, attachment = weights.notice.encode()
     header = json.loads(attachment)
     del header["published_at"]
-    assert WeightsNotice.decode(payload, json.dumps(header).encode()).published_at == 0.0
+    with pytest.raises(WireError, match="published_at"):
+        WeightsNotice.decode(payload, json.dumps(header).encode())
     for bad in (-1.0, float("nan"), "soon", True):
         with pytest.raises(WireError):
             weights.notice.replace(published_at=bad).encode()
@@ -199,7 +200,8 @@ class RogueWeights:
         from common.transport import QueryServer, notice_publisher
 
         self.weights = Weights.build(state_dict_to_bytes(module), kind=kind, version=version, arch=arch,
-                                     object_set="reference", num_classes=NUM_CLASSES, sender="rogue")
+                                     object_set="reference", num_classes=NUM_CLASSES, sender="rogue",
+                                     published_at=time.time())
         encoded = self.weights.encode()
         self.server = QueryServer(session, keys.weights_serve(kind), lambda p, a: encoded, name="rogue")
         self.notices = notice_publisher(session, keys.weights_notice(kind))
