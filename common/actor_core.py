@@ -66,7 +66,7 @@ from common.networks import build_discriminator, build_explorer, resolve_device
 from common.ppo import PolicyActor, Rollout, confidence_reward
 from common.wire import episode_id
 
-NO_WEIGHTS = -1  # version of a module that has not received weights yet
+NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
 NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object
 
 

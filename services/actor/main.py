@@ -49,11 +49,6 @@ log = logging.getLogger("tandem.actor")
 EPISODE_WINDOW = 100  # episodes over which success rate, length and confident-end rate are taken
 
 
-def wire_version(version: int) -> int:
-    """ActorCore says NO_WEIGHTS (-1) before any weights; on the wire that is version 0."""
-    return max(0, int(version))
-
-
 @dataclass
 class _Decoded:
     """Weights fetched and decoded on the fetch thread, waiting for the step loop."""
@@ -208,8 +203,8 @@ class ActorService(Service):
             grids=records.grids, labels=records.labels, episode_ids=records.episode_ids,
             step_indices=records.step_indices, episode_end=records.episode_end,
             num_classes=self.core.num_classes, object_set=self.object_set,
-            explorer_version=wire_version(records.explorer_version),
-            discriminator_version=wire_version(records.discriminator_version),
+            explorer_version=records.explorer_version,
+            discriminator_version=records.discriminator_version,
         )
         try:
             self.grid_publisher.publish(batch)
@@ -225,8 +220,8 @@ class ActorService(Service):
             obs=rollout.obs, actions=rollout.actions, logprobs=rollout.logprobs, values=rollout.values,
             rewards=rollout.rewards, dones=rollout.dones, bootstrap_values=rollout.bootstrap_values,
             bootstrap_dones=rollout.bootstrap_dones,
-            explorer_version=wire_version(record.explorer_version),
-            discriminator_version=wire_version(record.discriminator_version),
+            explorer_version=record.explorer_version,
+            discriminator_version=record.discriminator_version,
         )
         try:
             self.segment_publisher.publish(segment)
@@ -266,8 +261,8 @@ class ActorService(Service):
             "grid_batches_published": self.grid_batches_published,
             "segments_published": self.segments_published,
             "publish_errors": self.publish_errors,
-            "explorer_version": core.explorer_version,  # -1: none yet (random explorer)
-            "discriminator_version": core.discriminator_version,  # -1: none yet (no early ends)
+            "explorer_version": core.explorer_version,  # NO_WEIGHTS (0): none yet (random explorer)
+            "discriminator_version": core.discriminator_version,  # NO_WEIGHTS (0): none yet (no early ends)
             "weight_latency_last_s": None if self._last_latency is None else round(self._last_latency, 4),
             "weight_latency_mean_s": (
                 round(sum(lat.total for lat in latencies) / all_count, 4) if all_count else None

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from common.actor_core import NO_WEIGHTS
 from common.checkpoint import state_dict_to_bytes
 from common.grid import CURRENT, GRID_SHAPE
 from common.networks import build_discriminator, build_explorer
@@ -85,7 +86,7 @@ def test_actor_publishes_grids_then_versioned_segments_and_picks_up_new_weights(
         assert first.grids.shape[1:] == GRID_SHAPE and not (first.grids == CURRENT).any()
         assert first.explorer_version == 0 and first.discriminator_version == 0
         fields = metrics.wait_for("a1", lambda f: f.get("grids_published", 0) >= 3 * 64, 10)
-        assert fields is not None and fields["envs"] == 3 and fields["explorer_version"] == -1
+        assert fields is not None and fields["envs"] == 3 and fields["explorer_version"] == NO_WEIGHTS
         assert fields["segments_published"] == 0 and not segments.items
         assert fields["grids_published"] >= 3 * 64 and fields["steps_per_s"] > 0
 
