@@ -85,11 +85,8 @@ class InProcessTrainer:
         self.store = GridStore(
             capacity=buffer.capacity, seed=seed, holdout_fraction=config.discriminator.test_fraction,
         )
-        self.limiter = SampleToInsertRatio(
-            buffer.samples_per_insert, buffer.min_size_to_sample,
-            max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size, buffer.samples_per_insert),
-        )
-        self.segments = SegmentQueue(buffer.segment_queue, buffer.max_policy_lag)
+        self.limiter = SampleToInsertRatio.from_config(config)
+        self.segments = SegmentQueue.from_config(buffer)
         self.sink = LocalSink(self.store, self.limiter, self.segments)
         self.actor = ActorCore(config, f"inprocess-{seed}", self.sink, seed=seed, device=device)
         self.store.num_classes = self.actor.num_classes

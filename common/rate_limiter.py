@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import threading
 
-from common.config import BufferConfig
+from common.config import TandemConfig
 
 
 class SampleToInsertRatio:
@@ -73,8 +73,14 @@ class SampleToInsertRatio:
         self._samples_refused = 0
 
     @classmethod
-    def from_config(cls, config: BufferConfig, **kwargs) -> "SampleToInsertRatio":
-        return cls(config.samples_per_insert, config.min_size_to_sample, config.samples_per_insert_tolerance, **kwargs)
+    def from_config(cls, config: TandemConfig, **kwargs) -> "SampleToInsertRatio":
+        """The limiter of the buffer and of the in-process runner: ``buffer.*``, with the window
+        (``samples_per_insert_tolerance``) widened to at least one discriminator batch and to
+        ``samples_per_insert`` (see the module doc: a narrower one could block both sides)."""
+        buffer = config.buffer
+        error_buffer = max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size,
+                           buffer.samples_per_insert)
+        return cls(buffer.samples_per_insert, buffer.min_size_to_sample, error_buffer, **kwargs)
 
     # the balance is "sample credit": spi * inserts - samples (- forgiven credit); Reverb's diff
     def _credit(self, extra_inserts: int = 0, extra_samples: int = 0) -> float:

@@ -160,13 +160,10 @@ class BufferService(Service):
             )
         if persist:
             self.journal = self._replay_journal(snapshot_generation)
-        self.limiter = SampleToInsertRatio(
-            buffer.samples_per_insert, buffer.min_size_to_sample,
-            max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size, buffer.samples_per_insert),
-        )
+        self.limiter = SampleToInsertRatio.from_config(config)
         if len(self.store):
             self.limiter.on_insert(len(self.store))
-        self.segments = SegmentQueue(buffer.segment_queue, buffer.max_policy_lag)
+        self.segments = SegmentQueue.from_config(buffer)
         self.grid_tracker = SequenceTracker()
         self.segment_tracker = SequenceTracker()
         self.rejected = {"grids": _Rejections(), "segments": _Rejections(), "sample_requests": _Rejections(),

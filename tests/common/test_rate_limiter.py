@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import BufferConfig
+from common.config import TandemConfig
 from common.rate_limiter import SampleToInsertRatio
 
 
@@ -122,9 +122,10 @@ def test_parameters_and_config():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError):
             limiter.on_insert(bad)
-    config = BufferConfig()
+    config = TandemConfig()
+    config.buffer.samples_per_insert_tolerance = 1.0  # narrower than a batch: widened to one
     limiter = SampleToInsertRatio.from_config(config)
-    assert limiter.samples_per_insert == config.samples_per_insert
-    assert limiter.min_size_to_sample == config.min_size_to_sample
-    assert limiter.error_buffer == config.samples_per_insert_tolerance
+    assert limiter.samples_per_insert == config.buffer.samples_per_insert
+    assert limiter.min_size_to_sample == config.buffer.min_size_to_sample
+    assert limiter.error_buffer == max(config.discriminator.batch_size, config.buffer.samples_per_insert)
     assert set(limiter.stats()) >= {"inserts", "samples", "insert_overrun", "samples_refused", "balance"}
