@@ -71,7 +71,7 @@ from common.schedule import (
     explorer_phase,
     phase_from_dict,
 )
-from common.transport import RequestError, WeightsServer, request_async
+from common.transport import RequestError, WeightsServer, _RateLimitedLog, request_async
 from common.wire import SampleReply, SampleRequest, WireError
 from services.base import Service, add_common_arguments, configure_logging, config_from_args
 
@@ -222,7 +222,7 @@ class DiscriminatorLearnerService(Service):
         self.not_ready = 0
         self.no_reply = 0
         self.waiting_s = 0.0
-        self._last_warning = -float("inf")
+        self._warn = _RateLimitedLog(log, 10.0)  # backing off repeats the same problem
         self._losses: deque = deque(maxlen=100)
         self._accuracies: deque = deque(maxlen=100)
         self._rate_mark = (time.monotonic(), self.learner.trainer.updates, self.learner.trainer.samples_seen)
@@ -287,22 +287,15 @@ class DiscriminatorLearnerService(Service):
         """Record what a reply says about the buffer; True when it carries grids."""
         if isinstance(reply, str):
             self.no_reply += 1
-            self._warn(f"no batch from the buffer: {reply}")
+            self._warn(logging.WARNING, "no batch from the buffer: %s", reply)
             return False
         self.buffer_size, self.holdout_size, self.inserted_total = reply.buffer_size, reply.holdout_size, reply.inserted_total
         if reply.status != "ok":
             self.not_ready += 1
             if reply.status != "not_ready":  # not_ready is the limiter doing its job
-                self._warn(f"the buffer refused a batch ({reply.status}): {reply.message}")
+                self._warn(logging.WARNING, "the buffer refused a batch (%s): %s", reply.status, reply.message)
             return False
         return True
-
-    def _warn(self, message: str, interval: float = 10.0) -> None:
-        """A warning at most every `interval` seconds (backing off repeats the same problem)."""
-        now = time.monotonic()
-        if now - self._last_warning >= interval:
-            self._last_warning = now
-            log.warning("%s", message)
 
     def _train_on(self, reply: SampleReply) -> Iterator[None]:
         """Train on a reply of one or more batches, one step per batch_size grids."""
