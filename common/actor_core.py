@@ -377,8 +377,3 @@ class ActorCore:
 def steps_per_second(stats: ActorStats) -> float:
     elapsed = time.monotonic() - stats.started
     return stats.env_steps / elapsed if elapsed > 0 else math.nan
-
-
-def set_torch_threads(threads: int = 1) -> None:
-    """Actors run one process per core; one intra-op thread each avoids oversubscription."""
-    torch.set_num_threads(max(1, threads))

@@ -43,6 +43,33 @@ def add_common_arguments(parser: argparse.ArgumentParser, default_id: str | None
     parser.add_argument("--log-level", default=os.environ.get("TANDEM_LOG_LEVEL", "INFO"))
 
 
+def add_torch_threads_argument(parser: argparse.ArgumentParser, why: str) -> None:
+    """``--torch-threads N``, default 1 (`why` says why); 0 keeps torch's default, one thread per
+    core; anything else is refused by argparse (exit 2, with the reason)."""
+    def threads(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = -1
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= 0 (0: torch's default), got {text!r}")
+        return value
+
+    parser.add_argument("--torch-threads", type=threads, default=1, metavar="N",
+                        help=f"torch intra-op threads on CPU (default 1: {why}; 0: torch's default, one per core)")
+
+
+def set_torch_threads(threads: int = 1) -> None:
+    """Torch's intra-op threads: `threads` of them, or torch's own default for 0. Services run
+    beside each other, one process per core: one thread each avoids oversubscription."""
+    if isinstance(threads, bool) or int(threads) != threads or threads < 0:
+        raise ValueError(f"torch threads must be a whole number >= 0 (0: torch's default), got {threads!r}")
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(int(threads))
+
+
 def config_from_args(args: argparse.Namespace) -> TandemConfig:
     overrides = list(args.set or [])
     if getattr(args, "connect", None):

@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import time
 
-from common.actor_core import ActorCore, set_torch_threads
+from common.actor_core import ActorCore
 from common.config import build_config
 from common import networks
 from common.networks import build_discriminator, build_explorer
+from services.base import set_torch_threads
 
 
 CHEAP_PAIR = ("window", "sparse")

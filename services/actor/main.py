@@ -37,12 +37,12 @@ from typing import Any
 
 import numpy as np
 
-from common.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord, set_torch_threads
+from common.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
 from common.checkpoint import state_dict_from_bytes
 from common.config import TandemConfig, trained_kinds
 from common.transport import MessagePublisher, WeightsClient
 from common.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
-from services.base import Service, add_common_arguments, run_service
+from services.base import Service, add_common_arguments, run_service, set_torch_threads
 
 log = logging.getLogger("tandem.actor")
 

@@ -73,7 +73,14 @@ from common.schedule import (
 )
 from common.transport import RequestError, WeightsServer, _RateLimitedLog, request_async
 from common.wire import SampleReply, SampleRequest, WireError
-from services.base import Service, add_common_arguments, configure_logging, config_from_args
+from services.base import (
+    Service,
+    add_common_arguments,
+    add_torch_threads_argument,
+    configure_logging,
+    config_from_args,
+    set_torch_threads,
+)
 
 log = logging.getLogger("tandem.learner_discriminator")
 
@@ -562,9 +569,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="async: seconds between held-out accuracy measurements")
     parser.add_argument("--eval-samples", type=int, default=2048, help="held-out grids per measurement")
     parser.add_argument("--request-timeout", type=float, default=3.0, help="seconds to wait for the buffer's reply")
-    parser.add_argument("--torch-threads", type=int, default=1,
-                        help="torch intra-op threads on CPU (default 1: actors need the other cores, and "
-                             "oversubscribed threads made a training step 6x slower; 0: torch's default)")
+    add_torch_threads_argument(parser, "actors need the other cores, and oversubscribed threads made a training "
+                                       "step 6x slower")
     parser.add_argument("--fetch-grids", type=int, default=2048,
                         help="alternating: grids per request (several batches; async asks one batch at a time)")
 
@@ -578,10 +584,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:  # a ConfigError: named, one line per bad value
         log.error("cannot start: %s", error)
         return 2
-    if args.torch_threads > 0:
-        import torch
-
-        torch.set_num_threads(args.torch_threads)
+    set_torch_threads(args.torch_threads)
     try:
         service = DiscriminatorLearnerService(
             config, args.id, metrics_interval=args.metrics_interval, eval_interval=args.eval_interval,

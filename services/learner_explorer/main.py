@@ -50,8 +50,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from common.checkpoint import read_published_version, state_dict_to_bytes, write_json_atomically
 from common.config import trains_discriminator
 from common.learners import ExplorerLearner, nonfinite_stats
@@ -78,7 +76,7 @@ from common.transport import (
 )
 from common.versions import SOURCE_SERVICE, VersionGate
 from common.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
-from services.base import Service, add_common_arguments, run_service
+from services.base import Service, add_common_arguments, add_torch_threads_argument, run_service, set_torch_threads
 
 log = logging.getLogger("tandem.learner_explorer")
 
@@ -524,16 +522,12 @@ class ExplorerLearnerService(Service):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
-    parser.add_argument("--torch-threads", type=int, default=1,
-                        help="intra-op torch threads (default 1: on a small CPU box the actors need the other "
-                             "cores, and oversubscribed torch threads made a smoke update 10x slower)")
+    add_torch_threads_argument(parser, "on a small CPU box the actors need the other cores, and oversubscribed "
+                                       "torch threads made a smoke update 10x slower")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.torch_threads < 1:
-        print("tandem learner-explorer: error: --torch-threads must be at least 1", file=sys.stderr)
-        return 2
-    torch.set_num_threads(args.torch_threads)
+    set_torch_threads(args.torch_threads)
 
     def build(config, instance_id):
         return ExplorerLearnerService(config, instance_id, metrics_interval=args.metrics_interval)

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from common.checkpoint import read_meta, state_dict_to_bytes
 from common.grid import CURRENT, GRID_SHAPE, UNEXPLORED
@@ -187,3 +188,19 @@ def test_alternating_schedule_trains_one_iteration_per_explorer_phase(
         stop_all(learner, actor, buffer)
         for thing in (metrics, phases, broadcaster, discriminator):
             thing.close()
+
+
+@pytest.mark.parametrize("module", ["services.learner_explorer.main", "services.learner_discriminator.main"])
+def test_torch_threads_option_is_the_same_in_both_learners(module, capsys):
+    """0 keeps torch's default in both learners; a negative count is refused by both, exit 2."""
+    import argparse
+    import importlib
+
+    parser = argparse.ArgumentParser()
+    importlib.import_module(module).add_arguments(parser)
+    assert parser.parse_args([]).torch_threads == 1
+    assert parser.parse_args(["--torch-threads", "0"]).torch_threads == 0
+    for bad in ("-1", "two"):
+        with pytest.raises(SystemExit) as exited:
+            parser.parse_args(["--torch-threads", bad])
+        assert exited.value.code == 2 and "must be a whole number >= 0" in capsys.readouterr().err
