@@ -41,7 +41,6 @@ The actor service (services/actor) and the in-process runner both drive this cla
 from __future__ import annotations
 
 import itertools
-import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -372,8 +371,3 @@ class ActorCore:
     def close(self) -> None:
         self.flush_grids()
         self.env.close()
-
-
-def steps_per_second(stats: ActorStats) -> float:
-    elapsed = time.monotonic() - stats.started
-    return stats.env_steps / elapsed if elapsed > 0 else math.nan

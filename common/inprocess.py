@@ -22,7 +22,6 @@ then actors random-walk and fill the buffer, as in the paper.
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -212,18 +211,3 @@ class InProcessTrainer:
 
     def close(self) -> None:
         self.actor.close()
-
-
-def run_inprocess(config: TandemConfig, env_steps: int, seed: int = 0, log=print) -> list[dict]:
-    import torch
-
-    torch.set_num_threads(1)  # small nets: a second thread only waits for a busy core
-    trainer = InProcessTrainer(config, seed=seed)
-    started = time.monotonic()
-    try:
-        history = trainer.run(env_steps, log)
-    finally:
-        trainer.close()
-    if log:
-        log({"seconds": time.monotonic() - started})
-    return history

@@ -170,20 +170,18 @@ class SampleToInsertRatio:
         with self._lock:
             self._deletes += n
 
-    def balance(self) -> float:
+    def _balance(self) -> float:
         """samples - spi * (inserts - min_size), less forgiven credit: negative = learner behind."""
-        with self._lock:
-            return -(self._credit() - self.samples_per_insert * self.min_size_to_sample)
+        return -(self._credit() - self.samples_per_insert * self.min_size_to_sample)
 
     def stats(self) -> dict:
         with self._lock:
-            offset = self.samples_per_insert * self.min_size_to_sample
             return {
                 "inserts": self._inserts,
                 "samples": self._samples,
                 "deletes": self._deletes,
                 "size": self._size(),
-                "balance": -(self._credit() - offset),
+                "balance": self._balance(),
                 "insert_overrun": self._insert_overrun,
                 "forgiven_samples": self._forgiven,
                 "sample_overrun": self._sample_overrun,

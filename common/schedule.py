@@ -124,11 +124,6 @@ def explorer_phase(iteration: int, discriminator_version: int, **extra: Any) -> 
     return Phase(EXPLORER, int(iteration), int(discriminator_version), dict(extra))
 
 
-def phase_message(phase: str, iteration: int, discriminator_version: int, **extra: Any) -> Control:
-    """The Control message announcing a phase."""
-    return Phase(phase, iteration, discriminator_version, dict(extra)).to_control()
-
-
 def parse_phase(control: Control) -> Phase:
     """The Phase a Control message announces; WireError when it is not a valid phase message."""
     if not isinstance(control, Control):

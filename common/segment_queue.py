@@ -87,10 +87,6 @@ class SegmentQueue:
         with self._lock:
             self._current = int(version)
 
-    @property
-    def current_version(self) -> int:
-        return self._current
-
     def put(self, segment: Any) -> bool:
         """Queue `segment`; returns False when it was dropped as stale."""
         _int_attr(segment, "explorer_version")

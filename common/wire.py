@@ -131,10 +131,6 @@ class Keys:
         """(service, id) of an alive/<service>/<id> key, or None for any other key."""
         return self._parse_two(key, "alive")
 
-    def parse_metrics(self, key: str) -> tuple[str, str] | None:
-        """(service, id) of a metrics/<service>/<id> key, or None for any other key."""
-        return self._parse_two(key, "metrics")
-
     def __repr__(self) -> str:
         return f"Keys({self.run!r})"
 
@@ -1238,16 +1234,6 @@ class SequenceTracker:
             return "restart"
         self.duplicates += 1
         return "duplicate"
-
-    def forget(self, sender: str) -> None:
-        """Drop a sender's state (it left); its missing numbers stay counted in `gaps`."""
-        state = self._senders.pop(sender, None)
-        if state is not None:
-            self.lost -= len(state.missing)
-
-    @property
-    def senders(self) -> list[str]:
-        return sorted(self._senders)
 
     def stats(self) -> dict[str, int]:
         return {

@@ -30,7 +30,7 @@ def test_window_boundaries_are_exact():
     assert limiter.can_sample(5) and not limiter.can_sample(6)
     assert limiter.try_sample(5)
     assert not limiter.try_sample(1)
-    assert limiter.balance() == 5.0
+    assert limiter.stats()["balance"] == 5.0
     limiter.on_insert(1)  # each insert buys samples_per_insert samples
     assert limiter.max_samples_now() == 2
     assert limiter.try_sample(2) and not limiter.can_sample(1)
@@ -70,7 +70,7 @@ def test_inserts_running_ahead_are_counted_and_forgiven():
     assert stats["forgiven_samples"] == 202.0
     # the learner may sample, but only across the window: the backlog was forgiven
     assert limiter.can_sample(1)
-    assert limiter.balance() == -6.0
+    assert limiter.stats()["balance"] == -6.0
     assert limiter.max_samples_now() == 12
     assert limiter.try_sample(12) and not limiter.can_sample(1)
     # after catching up the usual ratio applies

@@ -118,7 +118,7 @@ def test_validation_and_config():
     config = BufferConfig()
     queue = SegmentQueue.from_config(config, current_version=3)
     assert queue.capacity == config.segment_queue and queue.max_lag == config.max_policy_lag
-    assert queue.current_version == 3
+    assert queue.stats()["current_version"] == 3
 
 
 def test_the_policy_lag_rule():

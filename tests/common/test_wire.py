@@ -531,7 +531,6 @@ def test_keys():
     assert keys.control("phase") == "tandem/exp1/control/phase"
     assert keys.parse_alive("tandem/exp1/alive/actor/7") == ("actor", "7")
     assert keys.parse_alive("tandem/other/alive/actor/7") is None
-    assert keys.parse_metrics("tandem/exp1/metrics/router/r0") == ("router", "r0")
     for bad in ("", "a/b", "a*", "$x", "a b"):
         with pytest.raises(WireError):
             Keys(bad)
