@@ -41,7 +41,6 @@ The actor service (services/actor) and the in-process runner both drive this cla
 from __future__ import annotations
 
 import itertools
-import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -63,10 +62,10 @@ from common.incremental import (
     IncrementalWindowExplorer,
 )
 from common.networks import build_discriminator, build_explorer, resolve_device
-from common.ppo import PolicyActor, Rollout
+from common.ppo import PolicyActor, Rollout, confidence_reward
 from common.wire import episode_id
 
-NO_WEIGHTS = -1  # version of a module that has not received weights yet
+NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
 NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object
 
 
@@ -294,10 +293,9 @@ class ActorCore:
         self._judge_stale |= env.view_changed
         ended = confident | env.truncated
         if learning:
-            if self.reward_correct_only or self.predictions:  # an all-in-one guess pays only when right
-                self._seg_rewards[t] = confident & (prediction == env.labels)
-            else:
-                self._seg_rewards[t] = confident
+            # An all-in-one guess pays only when right.
+            correct = prediction == env.labels if self.reward_correct_only or self.predictions else None
+            self._seg_rewards[t] = confidence_reward(confident, correct)
             self._seg_dones[t] = ended
         # Grids that revealed a new pixel, before any reset overwrites them.
         if self.publishes_grids:
@@ -373,13 +371,3 @@ class ActorCore:
     def close(self) -> None:
         self.flush_grids()
         self.env.close()
-
-
-def steps_per_second(stats: ActorStats) -> float:
-    elapsed = time.monotonic() - stats.started
-    return stats.env_steps / elapsed if elapsed > 0 else math.nan
-
-
-def set_torch_threads(threads: int = 1) -> None:
-    """Actors run one process per core; one intra-op thread each avoids oversubscription."""
-    torch.set_num_threads(max(1, threads))

@@ -24,7 +24,6 @@ import json
 import math
 import os
 import pickle
-import threading
 import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -34,6 +33,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from common.journal import write_atomically
 from common.networks import ARCHITECTURES, KINDS, build_network, resolve_device
 
 FORMAT_VERSION = 1
@@ -151,26 +151,10 @@ def _cpu_state_dict(module: nn.Module) -> dict[str, torch.Tensor]:
     return {name: tensor.detach().cpu() for name, tensor in module.state_dict().items()}
 
 
-def _atomic_write(path: Path, write) -> None:
-    # Unique per process and thread, so that concurrent savers never write into one temp file.
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)  # readers see the old file or the new one, never half of one
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def write_json_atomically(path: str | os.PathLike, data: Any) -> None:
     """`data` as JSON at `path`, which readers see whole or not at all (a learner's small state
     files: published versions, the schedule)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda handle: handle.write((json.dumps(data, indent=2) + "\n").encode()))
+    write_atomically(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_published_version(path: str | os.PathLike) -> int:
@@ -232,10 +216,8 @@ def save_checkpoint(
     if extra_state is not None:
         payload["extra_state"] = extra_state
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda handle: torch.save(payload, handle))
-    sidecar = json.dumps(meta.to_dict(), indent=2, sort_keys=True) + "\n"
-    _atomic_write(path.with_suffix(".json"), lambda handle: handle.write(sidecar.encode("utf-8")))
+    write_atomically(path, lambda handle: torch.save(payload, handle))
+    write_atomically(path.with_suffix(".json"), json.dumps(meta.to_dict(), indent=2, sort_keys=True) + "\n")
     return path
 
 
@@ -366,36 +348,6 @@ def load_checkpoint(
     module.to(device)
     module.eval()  # an actor or evaluator that forgets eval() would otherwise run with dropout
     return module, meta, _extras(payload)
-
-
-def load_into(
-    module: nn.Module,
-    path: str | os.PathLike,
-    kind: str | None = None,
-    arch: str | None = None,
-    object_set: str | None = None,
-    object_fingerprint: str | None = None,
-    num_classes: int | None = None,
-    map_location: Any = None,
-) -> tuple[CheckpointMeta, dict[str, Any]]:
-    """Load a checkpoint's weights into an existing module, with load_checkpoint's checks.
-
-    kind, arch and num_classes default to what the module says it is. The module keeps its
-    device and its train/eval mode. Returns (metadata, optimizer/extra_state dict).
-    """
-    path = Path(path)
-    if map_location is None:
-        parameter = next(module.parameters(), None)
-        map_location = parameter.device if parameter is not None else torch.device("cpu")
-    payload = _load_payload(path, map_location=_device(map_location))
-    meta = CheckpointMeta.from_dict(payload["meta"], str(path))
-    _check_expected(
-        meta, str(path), kind=kind, arch=arch, object_set=object_set,
-        object_fingerprint=object_fingerprint, num_classes=num_classes,
-    )
-    _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, str(path), meta.predictions)
-    _load_weights(module, payload["state_dict"], str(path))
-    return meta, _extras(payload)
 
 
 def state_dict_to_bytes(module: nn.Module) -> bytes:

@@ -22,7 +22,6 @@ then actors random-walk and fill the buffer, as in the paper.
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -85,11 +84,8 @@ class InProcessTrainer:
         self.store = GridStore(
             capacity=buffer.capacity, seed=seed, holdout_fraction=config.discriminator.test_fraction,
         )
-        self.limiter = SampleToInsertRatio(
-            buffer.samples_per_insert, buffer.min_size_to_sample,
-            max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size, buffer.samples_per_insert),
-        )
-        self.segments = SegmentQueue(buffer.segment_queue, buffer.max_policy_lag)
+        self.limiter = SampleToInsertRatio.from_config(config)
+        self.segments = SegmentQueue.from_config(buffer)
         self.sink = LocalSink(self.store, self.limiter, self.segments)
         self.actor = ActorCore(config, f"inprocess-{seed}", self.sink, seed=seed, device=device)
         self.store.num_classes = self.actor.num_classes
@@ -215,18 +211,3 @@ class InProcessTrainer:
 
     def close(self) -> None:
         self.actor.close()
-
-
-def run_inprocess(config: TandemConfig, env_steps: int, seed: int = 0, log=print) -> list[dict]:
-    import torch
-
-    torch.set_num_threads(1)  # small nets: a second thread only waits for a busy core
-    trainer = InProcessTrainer(config, seed=seed)
-    started = time.monotonic()
-    try:
-        history = trainer.run(env_steps, log)
-    finally:
-        trainer.close()
-    if log:
-        log({"seconds": time.monotonic() - started})
-    return history

@@ -37,21 +37,16 @@ from typing import Any
 
 import numpy as np
 
-from common.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord, set_torch_threads
+from common.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
 from common.checkpoint import state_dict_from_bytes
 from common.config import TandemConfig, trained_kinds
 from common.transport import MessagePublisher, WeightsClient
 from common.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
-from services.base import Service, add_common_arguments, run_service
+from services.base import Service, add_common_arguments, run_service, set_torch_threads
 
 log = logging.getLogger("tandem.actor")
 
 EPISODE_WINDOW = 100  # episodes over which success rate, length and confident-end rate are taken
-
-
-def wire_version(version: int) -> int:
-    """ActorCore says NO_WEIGHTS (-1) before any weights; on the wire that is version 0."""
-    return max(0, int(version))
 
 
 @dataclass
@@ -181,8 +176,6 @@ class ActorService(Service):
                 continue
             self.weights_applied[kind] += 1
             now = time.time()
-            if decoded.published_at <= 0:
-                continue  # an older publisher that does not stamp its weights
             if decoded.published_at >= self.started_wall:
                 self._last_latency = max(0.0, now - decoded.published_at)
                 self._latency[kind].add(self._last_latency)
@@ -210,8 +203,8 @@ class ActorService(Service):
             grids=records.grids, labels=records.labels, episode_ids=records.episode_ids,
             step_indices=records.step_indices, episode_end=records.episode_end,
             num_classes=self.core.num_classes, object_set=self.object_set,
-            explorer_version=wire_version(records.explorer_version),
-            discriminator_version=wire_version(records.discriminator_version),
+            explorer_version=records.explorer_version,
+            discriminator_version=records.discriminator_version,
         )
         try:
             self.grid_publisher.publish(batch)
@@ -227,8 +220,8 @@ class ActorService(Service):
             obs=rollout.obs, actions=rollout.actions, logprobs=rollout.logprobs, values=rollout.values,
             rewards=rollout.rewards, dones=rollout.dones, bootstrap_values=rollout.bootstrap_values,
             bootstrap_dones=rollout.bootstrap_dones,
-            explorer_version=wire_version(record.explorer_version),
-            discriminator_version=wire_version(record.discriminator_version),
+            explorer_version=record.explorer_version,
+            discriminator_version=record.discriminator_version,
         )
         try:
             self.segment_publisher.publish(segment)
@@ -268,8 +261,8 @@ class ActorService(Service):
             "grid_batches_published": self.grid_batches_published,
             "segments_published": self.segments_published,
             "publish_errors": self.publish_errors,
-            "explorer_version": core.explorer_version,  # -1: none yet (random explorer)
-            "discriminator_version": core.discriminator_version,  # -1: none yet (no early ends)
+            "explorer_version": core.explorer_version,  # NO_WEIGHTS (0): none yet (random explorer)
+            "discriminator_version": core.discriminator_version,  # NO_WEIGHTS (0): none yet (no early ends)
             "weight_latency_last_s": None if self._last_latency is None else round(self._last_latency, 4),
             "weight_latency_mean_s": (
                 round(sum(lat.total for lat in latencies) / all_count, 4) if all_count else None

@@ -71,9 +71,16 @@ from common.schedule import (
     explorer_phase,
     phase_from_dict,
 )
-from common.transport import RequestError, WeightsServer, request_async
+from common.transport import RequestError, WeightsServer, _RateLimitedLog, request_async
 from common.wire import SampleReply, SampleRequest, WireError
-from services.base import Service, add_common_arguments, configure_logging, config_from_args
+from services.base import (
+    Service,
+    add_common_arguments,
+    add_torch_threads_argument,
+    configure_logging,
+    config_from_args,
+    set_torch_threads,
+)
 
 log = logging.getLogger("tandem.learner_discriminator")
 
@@ -222,7 +229,7 @@ class DiscriminatorLearnerService(Service):
         self.not_ready = 0
         self.no_reply = 0
         self.waiting_s = 0.0
-        self._last_warning = -float("inf")
+        self._warn = _RateLimitedLog(log, 10.0)  # backing off repeats the same problem
         self._losses: deque = deque(maxlen=100)
         self._accuracies: deque = deque(maxlen=100)
         self._rate_mark = (time.monotonic(), self.learner.trainer.updates, self.learner.trainer.samples_seen)
@@ -287,22 +294,15 @@ class DiscriminatorLearnerService(Service):
         """Record what a reply says about the buffer; True when it carries grids."""
         if isinstance(reply, str):
             self.no_reply += 1
-            self._warn(f"no batch from the buffer: {reply}")
+            self._warn(logging.WARNING, "no batch from the buffer: %s", reply)
             return False
         self.buffer_size, self.holdout_size, self.inserted_total = reply.buffer_size, reply.holdout_size, reply.inserted_total
         if reply.status != "ok":
             self.not_ready += 1
             if reply.status != "not_ready":  # not_ready is the limiter doing its job
-                self._warn(f"the buffer refused a batch ({reply.status}): {reply.message}")
+                self._warn(logging.WARNING, "the buffer refused a batch (%s): %s", reply.status, reply.message)
             return False
         return True
-
-    def _warn(self, message: str, interval: float = 10.0) -> None:
-        """A warning at most every `interval` seconds (backing off repeats the same problem)."""
-        now = time.monotonic()
-        if now - self._last_warning >= interval:
-            self._last_warning = now
-            log.warning("%s", message)
 
     def _train_on(self, reply: SampleReply) -> Iterator[None]:
         """Train on a reply of one or more batches, one step per batch_size grids."""
@@ -569,9 +569,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="async: seconds between held-out accuracy measurements")
     parser.add_argument("--eval-samples", type=int, default=2048, help="held-out grids per measurement")
     parser.add_argument("--request-timeout", type=float, default=3.0, help="seconds to wait for the buffer's reply")
-    parser.add_argument("--torch-threads", type=int, default=1,
-                        help="torch intra-op threads on CPU (default 1: actors need the other cores, and "
-                             "oversubscribed threads made a training step 6x slower; 0: torch's default)")
+    add_torch_threads_argument(parser, "actors need the other cores, and oversubscribed threads made a training "
+                                       "step 6x slower")
     parser.add_argument("--fetch-grids", type=int, default=2048,
                         help="alternating: grids per request (several batches; async asks one batch at a time)")
 
@@ -585,10 +584,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:  # a ConfigError: named, one line per bad value
         log.error("cannot start: %s", error)
         return 2
-    if args.torch_threads > 0:
-        import torch
-
-        torch.set_num_threads(args.torch_threads)
+    set_torch_threads(args.torch_threads)
     try:
         service = DiscriminatorLearnerService(
             config, args.id, metrics_interval=args.metrics_interval, eval_interval=args.eval_interval,

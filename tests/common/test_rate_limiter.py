@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import BufferConfig
+from common.config import TandemConfig
 from common.rate_limiter import SampleToInsertRatio
 
 
@@ -30,7 +30,7 @@ def test_window_boundaries_are_exact():
     assert limiter.can_sample(5) and not limiter.can_sample(6)
     assert limiter.try_sample(5)
     assert not limiter.try_sample(1)
-    assert limiter.balance() == 5.0
+    assert limiter.stats()["balance"] == 5.0
     limiter.on_insert(1)  # each insert buys samples_per_insert samples
     assert limiter.max_samples_now() == 2
     assert limiter.try_sample(2) and not limiter.can_sample(1)
@@ -70,7 +70,7 @@ def test_inserts_running_ahead_are_counted_and_forgiven():
     assert stats["forgiven_samples"] == 202.0
     # the learner may sample, but only across the window: the backlog was forgiven
     assert limiter.can_sample(1)
-    assert limiter.balance() == -6.0
+    assert limiter.stats()["balance"] == -6.0
     assert limiter.max_samples_now() == 12
     assert limiter.try_sample(12) and not limiter.can_sample(1)
     # after catching up the usual ratio applies
@@ -122,9 +122,10 @@ def test_parameters_and_config():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError):
             limiter.on_insert(bad)
-    config = BufferConfig()
+    config = TandemConfig()
+    config.buffer.samples_per_insert_tolerance = 1.0  # narrower than a batch: widened to one
     limiter = SampleToInsertRatio.from_config(config)
-    assert limiter.samples_per_insert == config.samples_per_insert
-    assert limiter.min_size_to_sample == config.min_size_to_sample
-    assert limiter.error_buffer == config.samples_per_insert_tolerance
+    assert limiter.samples_per_insert == config.buffer.samples_per_insert
+    assert limiter.min_size_to_sample == config.buffer.min_size_to_sample
+    assert limiter.error_buffer == max(config.discriminator.batch_size, config.buffer.samples_per_insert)
     assert set(limiter.stats()) >= {"inserts", "samples", "insert_overrun", "samples_refused", "balance"}
