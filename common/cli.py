@@ -62,7 +62,7 @@ class UsageError(Exception):
 
 
 def _cmd_objects(args: argparse.Namespace) -> int:
-    from common.objects import ObjectSetError, load_object_set, render_object_set
+    from common.sim.objects import ObjectSetError, load_object_set, render_object_set
 
     try:
         object_set = load_object_set(args.set)
@@ -75,8 +75,8 @@ def _cmd_objects(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from common.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
-    from common.evaluation import TABLE_HEADER, EvalSpec, evaluate, save_pictures, table_row, write_json
+    from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
+    from common.evaluation.trials import TABLE_HEADER, EvalSpec, evaluate, save_pictures, table_row, write_json
 
     if not 0.0 <= args.noise <= 1.0:
         raise UsageError("--noise is a probability in [0, 1]")
@@ -102,9 +102,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     )
     _check_names(spec)
     if spec.discriminator == "bayes":  # build the cached maps once here, not in every worker at once
-        from common.bayes import hypothesis_grid, load_maps
+        from common.agents.bayes import hypothesis_grid, load_maps
         from common.config import WorldConfig
-        from common.objects import load_object_set
+        from common.sim.objects import load_object_set
 
         options = spec.discriminator_options
         load_maps(load_object_set(spec.objects), WorldConfig(sensor_noise=spec.noise),
@@ -132,8 +132,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibration(args: argparse.Namespace) -> int:
-    from common.calibration import calibration_report, markdown_table, reliability_diagram, write_report
-    from common.evaluation import EvalSpec
+    from common.evaluation.calibration import calibration_report, markdown_table, reliability_diagram, write_report
+    from common.evaluation.trials import EvalSpec
 
     explorers = [name.strip() for name in args.explorers.split(",") if name.strip()]
     if not explorers:
@@ -154,7 +154,7 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
     if args.png:
         print(f"reliability diagram drawn to {reliability_diagram(report, Path(args.png))}")
     if args.fit_temperature:
-        from common.calibration import write_tempered
+        from common.evaluation.calibration import write_tempered
 
         fit = write_tempered(Path(args.discriminator_checkpoint), Path(args.fit_temperature), report,
                              args.fit_on or explorers[0], bins=args.bins)
@@ -286,9 +286,9 @@ def _cmd_table(args: argparse.Namespace) -> int:
 
 
 def _check_names(spec) -> None:
-    from common.all_in_one import ALL_IN_ONE
-    from common.discriminators import DISCRIMINATOR_NAMES
-    from common.explorers import EXPLORER_NAMES
+    from common.evaluation.all_in_one import ALL_IN_ONE
+    from common.agents.discriminators import DISCRIMINATOR_NAMES
+    from common.agents.explorers import EXPLORER_NAMES
 
     if spec.explorer not in (*EXPLORER_NAMES, ALL_IN_ONE):
         raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join((*EXPLORER_NAMES, ALL_IN_ONE))}")
@@ -337,9 +337,9 @@ def _not_npy(path: Path) -> str | None:
 def _cmd_classify(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from common.checkpoint import CheckpointError
-    from common.discriminators import CNNDiscriminator
-    from common.grid import GridFormatError, as_grid_batch, strip_marker
+    from common.nets.checkpoint import CheckpointError
+    from common.agents.discriminators import CNNDiscriminator
+    from common.sim.grid import GridFormatError, as_grid_batch, strip_marker
 
     path = Path(args.file)
     if not path.is_file():
@@ -376,13 +376,13 @@ BENCHMARKS = ("env", "networks", "icp", "buffer", "actor")
 def _benchmark(target: str):
     """The function that prints one benchmark's figures, imported only when asked for."""
     if target == "env":
-        from common.bench_env import run
+        from common.bench.env import run
     elif target == "networks":
-        from common.bench_networks import run
+        from common.bench.networks import run
     elif target == "icp":
-        from common.icp import benchmark as run
+        from common.agents.icp import benchmark as run
     elif target == "buffer":
-        from common.bench_buffer import run
+        from common.bench.buffer import run
     elif target == "actor":
         from services.actor.bench import run
     else:
@@ -402,7 +402,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     """Copy a run's checkpoints as a model: weights and metadata only, no optimiser state,
     so that the pair stays small enough to commit and loads anywhere with weights_only. A run
     that trains one network (a fixed explorer's discriminator, PPO-ICP, All-in-one) has one."""
-    from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from common.nets.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
     source, target = Path(args.checkpoints), Path(args.out)
     kinds = [kind for kind in ("explorer", "discriminator") if (source / f"{kind}.pt").is_file()]
@@ -434,7 +434,7 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_certs(args: argparse.Namespace) -> int:
-    from common.certs import main_certs
+    from common.transport.certs import main_certs
 
     return main_certs(args)
 
@@ -596,11 +596,11 @@ def _user_error(error: Exception) -> tuple[str, int] | None:
         return str(error), 2
     if isinstance(error, FileNotFoundError):
         return (f"no such file: {error.filename}" if error.filename else str(error)), 2
-    from common.checkpoint import CheckpointError
+    from common.nets.checkpoint import CheckpointError
 
     if isinstance(error, CheckpointError):  # wrong kind, object set or architecture; unreadable
         return str(error), 2
-    from common.transport import RouterUnreachable, SecurityConfigError
+    from common.transport.zenoh_io import RouterUnreachable, SecurityConfigError
 
     if isinstance(error, SecurityConfigError):
         return str(error), 2

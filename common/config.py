@@ -92,7 +92,7 @@ class EpisodeConfig:
 
 @dataclass
 class BayesConfig:
-    """The `bayes` discriminator (common/bayes.py): an exact posterior on a grid of poses."""
+    """The `bayes` discriminator (common/agents/bayes.py): an exact posterior on a grid of poses."""
 
     yaws: int = _f(72, "hypothesised yaws per object, the centres of equal arcs of world.yaw_range_deg")
     shifts: int = _f(5, "hypothesised shifts per axis, the centres of equal bins of world.translate_range")
@@ -161,7 +161,7 @@ class ActorConfig:
     metrics_interval: float = _f(2.0, "seconds between metrics messages")
     weights_poll: float = _f(0.5, "seconds between checks for newer weights (notices also wake it)")
     incremental_inference: bool = _f(True, "evaluate 'window' explorers and 'sparse' discriminators with "
-                                           "common.incremental (same outputs, far cheaper); false: torch")
+                                           "common.nets.incremental (same outputs, far cheaper); false: torch")
     explorer: str = _f("ppo", "what drives the actors' episodes: 'ppo' (the policy being trained; the explorer "
                               "learner runs) or a fixed explorer, 'random', 'not-go-back', 'info-gain' (over the "
                               "current discriminator) or 'edge': then only the discriminator trains, on that "
@@ -329,7 +329,7 @@ def _apply(obj: Any, values: dict[str, Any], prefix: str) -> None:
 FIXED_EXPLORERS = ("random", "not-go-back", "info-gain", "edge")  # actor.explorer values that need no learner
 ACTOR_EXPLORERS = ("ppo", *FIXED_EXPLORERS)  # the values of actor.explorer
 EPISODE_DISCRIMINATORS = ("learned", "icp", "all-in-one")  # the values of episode.discriminator
-# An all-in-one explorer's actions travel as int8 (common.wire.Segment): 4 moves + one per object.
+# An all-in-one explorer's actions travel as int8 (common.transport.wire.Segment): 4 moves + one per object.
 MAX_ALL_IN_ONE_OBJECTS = 127 - 4
 
 
@@ -361,7 +361,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 16},
         "schedule": {"initial_random_grids": 20_000},
     },
-    # The cheap pair, evaluated incrementally (common.incremental): an actor steps 128 envs at
+    # The cheap pair, evaluated incrementally (common.nets.incremental): an actor steps 128 envs at
     # about half the bare env's speed, so far more experience per CPU-second than cpu2, from
     # smaller nets. Segments of 32 steps keep each one near 15 MB of grids.
     "fast": {
@@ -465,7 +465,7 @@ _ARCH_NAMES: dict[str, tuple[str, ...]] | None = None
 
 
 def _architecture_names() -> dict[str, tuple[str, ...]]:
-    """{'explorer': names, 'discriminator': names} from common/networks.py, read without importing
+    """{'explorer': names, 'discriminator': names} from common/nets/networks.py, read without importing
     torch (config is loaded by the launcher and the router, which never need it)."""
     global _ARCH_NAMES
     if _ARCH_NAMES is None:
@@ -473,7 +473,7 @@ def _architecture_names() -> dict[str, tuple[str, ...]]:
 
         values: dict[str, Any] = {}
         try:
-            tree = ast.parse((Path(__file__).with_name("networks.py")).read_text(encoding="utf-8"))
+            tree = ast.parse((Path(__file__).parent.joinpath("nets", "networks.py")).read_text(encoding="utf-8"))
             for node in tree.body:
                 target = node.target if isinstance(node, ast.AnnAssign) else (
                     node.targets[0] if isinstance(node, ast.Assign) and len(node.targets) == 1 else None)
@@ -487,7 +487,7 @@ def _architecture_names() -> dict[str, tuple[str, ...]]:
         except (OSError, SyntaxError, ValueError):
             values = {}
         if set(values) != {"ARCHITECTURES", "EXPLORER_ONLY", "DISCRIMINATOR_ONLY"}:
-            from common import networks  # the slow way, when the module is not plain literals
+            from common.nets import networks  # the slow way, when the module is not plain literals
 
             values = {"ARCHITECTURES": networks.ARCHITECTURES, "EXPLORER_ONLY": networks.EXPLORER_ONLY,
                       "DISCRIMINATOR_ONLY": networks.DISCRIMINATOR_ONLY}

@@ -71,8 +71,8 @@ class Progress:
 
     def open(self, wait: float = 10.0) -> None:
         """Connect to the router and start listening; raises if the router cannot be reached."""
-        from common.transport import open_client
-        from common.wire import Keys
+        from common.transport.zenoh_io import open_client
+        from common.transport.wire import Keys
         from services.metrics.main import MetricsWatcher
 
         try:

@@ -26,8 +26,8 @@ import time
 from typing import Any
 
 from common.config import ConfigError, TandemConfig, build_config, preset_help
-from common.transport import MetricsPublisher, declare_alive, open_client
-from common.wire import Keys
+from common.transport.zenoh_io import MetricsPublisher, declare_alive, open_client
+from common.transport.wire import Keys
 
 log = logging.getLogger("tandem.service")
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from common.transport import open_session
-from common.wire import Keys
+from common.transport.zenoh_io import open_session
+from common.transport.wire import Keys
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -125,8 +125,8 @@ class RouterProcess(ChildProcess):
 
 TOKEN_HOLDER = """
 import sys, time
-from common.transport import open_session, declare_alive
-from common.wire import Keys
+from common.transport.zenoh_io import open_session, declare_alive
+from common.transport.wire import Keys
 endpoint, run, service, ident = sys.argv[1:5]
 with open_session("client", connect=[endpoint]) as session:
     token = declare_alive(session, Keys(run), service, ident)

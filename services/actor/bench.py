@@ -7,7 +7,7 @@ the explorer over the K envs and the discriminator wherever a view changed, publ
 in-memory sink that only counts. The baseline, measured in the same run and with the same K, is
 the bare `FingerVecEnv` with random moves: what the actor would reach if inference and its own
 bookkeeping were free. The cheap pair ("window" explorer, "sparse" discriminator, evaluated by
-`common.incremental`) is meant to keep at least half of it; the second table shows how that
+`common.nets.incremental`) is meant to keep at least half of it; the second table shows how that
 share grows with K, as the fixed cost of each numpy call is spread over more envs. One intra-op
 torch thread, as in the service (one actor process per core).
 """
@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import time
 
-from common.actor_core import ActorCore
+from common.training.actor_core import ActorCore
 from common.config import build_config
-from common import networks
-from common.networks import build_discriminator, build_explorer
+from common.nets import networks
+from common.nets.networks import build_discriminator, build_explorer
 from services.base import set_torch_threads
 
 
@@ -67,7 +67,7 @@ def _config(explorer: str, discriminator: str, num_envs: int, max_actions: int):
 
 def bare_env_steps(num_envs: int, seconds: float, max_actions: int = 2000) -> float:
     """Env steps/s of FingerVecEnv with random moves, resetting envs at the action limit."""
-    from common.bench_env import vec_env_steps
+    from common.bench.env import vec_env_steps
 
     config = _config("tiny", "tiny", num_envs, max_actions)
     return vec_env_steps(seconds, num_envs, config.objects.set, config.world,

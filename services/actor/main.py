@@ -1,6 +1,6 @@
 """`tandem actor`: K PyBullet envs in one process, publishing grids and PPO segments over Zenoh.
 
-The algorithm is `common.actor_core.ActorCore` (the authors' episode loop, batched inference over
+The algorithm is `common.training.actor_core.ActorCore` (the authors' episode loop, batched inference over
 K envs). This service is the transport around it:
 
 - a sink that publishes labelled grids as `GridBatch` on keys.grids and PPO segments as
@@ -37,11 +37,11 @@ from typing import Any
 
 import numpy as np
 
-from common.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
-from common.checkpoint import state_dict_from_bytes
+from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
+from common.nets.checkpoint import state_dict_from_bytes
 from common.config import TandemConfig, trained_kinds
-from common.transport import MessagePublisher, WeightsClient
-from common.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
+from common.transport.zenoh_io import MessagePublisher, WeightsClient
+from common.transport.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
 from services.base import Service, add_common_arguments, run_service, set_torch_threads
 
 log = logging.getLogger("tandem.actor")
@@ -152,7 +152,7 @@ class ActorService(Service):
             raise
         with self._lock:
             # The client hands over versions in the order it follows them (a new source may start
-            # below the version in use: common.versions), so the latest handed over wins.
+            # below the version in use: common.transport.versions), so the latest handed over wins.
             self._pending[kind] = _Decoded(notice.version, state_dict, notice.published_at, time.time())
 
     def _apply_weights(self) -> None:

@@ -10,7 +10,7 @@ Inputs (pub/sub, BLOCK publishers, each drained by its own thread from a bounded
 - ``data/segments``: PPO `Segment` messages, queued in a bounded `SegmentQueue` that drops
   segments whose explorer version lags the current one by more than ``buffer.max_policy_lag``.
 - ``weights/explorer/notice``: the current explorer version (for that lag check), followed only
-  from the live explorer weights server (`common.versions.VersionGate`); refusals are counted in
+  from the live explorer weights server (`common.transport.versions.VersionGate`); refusals are counted in
   the ``explorer_version_gate`` metrics.
 
 Anything malformed, of another schema or version, oversized, or inconsistent with the object set
@@ -21,7 +21,7 @@ Outputs (queryables):
 - ``buffer/sample``: `SampleRequest` -> `SampleReply` with a batch drawn uniformly (with
   replacement) from the requested split, with the buffer's size, held-out size and inserted
   total. In async mode train-split requests pass the sample-to-insert limiter
-  (`SampleToInsertRatio`, the same parameters as `common.inprocess`); a refused request gets
+  (`SampleToInsertRatio`, the same parameters as `common.training.inprocess`); a refused request gets
   ``status="not_ready"`` and the reason. Held-out requests are never rate limited. In
   alternating mode (``schedule.mode``) the discriminator trains whole epochs on the buffer as it
   is, as inprocess does, so no request is rate limited. A request with a seed is drawn with that
@@ -36,7 +36,7 @@ interval, limiter stats, rejections per topic with the last reason, sequence gap
 segment queue stats and the current explorer version.
 
 Persistence: every batch the store accepts is appended to a journal
-(``<learner.checkpoint_dir>/buffer.journal.<generation>``, `common.journal`) and flushed to the
+(``<learner.checkpoint_dir>/buffer.journal.<generation>``, `common.replay.journal`) and flushed to the
 operating system before the next message is read, so a ``kill -9`` loses none of them: on start
 the buffer loads its last snapshot and replays the journal after it. Every ``buffer.save_interval``
 seconds, when the journal passes 256 MB, and on exit the store is written to ``buffer.npz``
@@ -64,15 +64,16 @@ from typing import Any
 
 import numpy as np
 
-from common.grid import GRID_SHAPE
-from common.grid_store import GridStore, write_snapshot
-from common.journal import Journal, JournalError, journal_files, keep_aside, read_records, write_atomically
-from common.rate_limiter import SampleToInsertRatio
-from common.schedule import MODES
-from common.segment_queue import SegmentQueue
-from common.transport import MembershipWatcher, QueryServer, QueueSubscriber
-from common.versions import SOURCE_SERVICE, VersionGate
-from common.wire import (
+from common.sim.grid import GRID_SHAPE
+from common.replay.grid_store import GridStore, write_snapshot
+from common.files import write_atomically
+from common.replay.journal import Journal, JournalError, journal_files, keep_aside, read_records
+from common.replay.rate_limiter import SampleToInsertRatio
+from common.transport.schedule import MODES
+from common.replay.segment_queue import SegmentQueue
+from common.transport.zenoh_io import MembershipWatcher, QueryServer, QueueSubscriber
+from common.transport.versions import SOURCE_SERVICE, VersionGate
+from common.transport.wire import (
     GridBatch,
     SampleReply,
     SampleRequest,
@@ -130,7 +131,7 @@ class BufferService(Service):
     def __init__(self, config, instance_id: str | None = None, *, persist: bool = True,
                  metrics_interval: float = 2.0) -> None:
         super().__init__(config, instance_id)
-        from common.objects import load_object_set
+        from common.sim.objects import load_object_set
 
         if config.schedule.mode not in MODES:
             raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")

@@ -8,7 +8,7 @@ trains. The evaluator
   against the run's architectures and object set, and decodes it on the fetch thread;
 - every `evaluator.interval` seconds, when either version changed since the last evaluation,
   writes the pair as checkpoints into a private temporary directory and runs
-  `common.evaluation.evaluate` on them: `evaluator.trials` paired trials of the greedy `ppo`
+  `common.evaluation.trials.evaluate` on them: `evaluator.trials` paired trials of the greedy `ppo`
   explorer and the `cnn` discriminator, seed `evaluator.seed`, the run's sensor noise, action
   limit and confidence threshold, one worker, `evaluator.envs` envs. The same seed every time,
   so two versions meet the same objects, poses and noise, and the figures compare;
@@ -43,8 +43,8 @@ from pathlib import Path
 from typing import Any
 
 from common.config import TandemConfig, all_in_one, trained_kinds
-from common.transport import WeightsClient
-from common.wire import WEIGHT_KINDS, Weights
+from common.transport.zenoh_io import WeightsClient
+from common.transport.wire import WEIGHT_KINDS, Weights
 from services.base import Service, add_common_arguments, run_service
 
 log = logging.getLogger("tandem.evaluator")
@@ -75,7 +75,7 @@ class _Decoded:
 
 def evaluated_methods(config: TandemConfig) -> tuple[str, str]:
     """(explorer, discriminator) as `tandem eval` names them, for what this config trains."""
-    from common.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
+    from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
 
     if all_in_one(config):
         return ALL_IN_ONE, NO_DISCRIMINATOR
@@ -113,7 +113,7 @@ class EvaluatorService(Service):
     def setup(self, session) -> None:
         import torch
 
-        from common.objects import load_object_set
+        from common.sim.objects import load_object_set
 
         if self.settings.trials < 1:
             raise ValueError(f"evaluator.trials must be at least 1, got {self.settings.trials}")
@@ -151,7 +151,7 @@ class EvaluatorService(Service):
         """Check and decode fetched weights for the next evaluation; raises (the client then keeps
         the previous ones and counts the refusal) on another arch or object set, or bytes that do
         not decode (non-finite values included)."""
-        from common.checkpoint import state_dict_from_bytes
+        from common.nets.checkpoint import state_dict_from_bytes
 
         notice = weights.notice
         kind = notice.kind
@@ -173,7 +173,7 @@ class EvaluatorService(Service):
             raise ValueError(f"{kind} weights v{notice.version}: {problem}")
         with self._lock:
             # The client hands over versions in the order it follows them (a restarted learner may
-            # start below the old number: common.versions), so the latest handed over wins.
+            # start below the old number: common.transport.versions), so the latest handed over wins.
             self._newest[kind] = _Decoded(notice.version, notice.arch, notice.num_classes, state_dict,
                                           notice.published_at)
         self._arrived.set()
@@ -227,8 +227,8 @@ class EvaluatorService(Service):
 
     def _checkpoint(self, kind: str, decoded: _Decoded) -> Path:
         """The decoded weights as a checkpoint file, for `tandem eval`'s loaders."""
-        from common.checkpoint import CheckpointMeta, save_checkpoint
-        from common.networks import build_network
+        from common.nets.checkpoint import CheckpointMeta, save_checkpoint
+        from common.nets.networks import build_network
 
         predictions = self._num_classes if kind == "explorer" and all_in_one(self.config) else 0
         module = build_network(kind, decoded.arch, decoded.num_classes if kind == "discriminator" else None,
@@ -241,7 +241,7 @@ class EvaluatorService(Service):
         return save_checkpoint(self._workdir / f"{kind}.pt", module, meta)
 
     def _evaluate(self, pair: dict[str, _Decoded]) -> dict[str, Any] | None:
-        from common.evaluation import EvalSpec, evaluate
+        from common.evaluation.trials import EvalSpec, evaluate
 
         began = time.time()
         self.progress_started = began

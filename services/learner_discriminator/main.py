@@ -22,10 +22,10 @@ Schedules (``schedule.mode``):
   (``split="holdout"``, never rate limited); checkpoint every ``learner.checkpoint_interval``
   seconds (publishing first when the weights changed, so a version always names one set of
   weights) and on exit.
-- ``alternating`` (paper Alg. 1): the phase protocol of `common.schedule` (read its docstring;
+- ``alternating`` (paper Alg. 1): the phase protocol of `common.transport.schedule` (read its docstring;
   that is the one description of it). In short: announce ``("discriminator", i, v)``; wait until
   the buffer holds ``schedule.initial_random_grids`` grids; then, as
-  `common.inprocess.InProcessTrainer._train_discriminator_epochs`, a fresh Adam on the previous
+  `common.training.inprocess.InProcessTrainer._train_discriminator_epochs`, a fresh Adam on the previous
   weights, ``discriminator.epochs_per_iteration`` epochs of (train-split size // batch size)
   sampled batches each, measuring held-out accuracy after every epoch and keeping the best epoch;
   bump and publish the weights; announce ``("explorer", i, v')`` (re-sent every second); wait for
@@ -59,8 +59,8 @@ from typing import Any
 
 import numpy as np
 
-from common.checkpoint import read_published_version, write_json_atomically
-from common.schedule import (
+from common.nets.checkpoint import read_published_version, write_json_atomically
+from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
     MODES,
@@ -71,8 +71,8 @@ from common.schedule import (
     explorer_phase,
     phase_from_dict,
 )
-from common.transport import RequestError, WeightsServer, _RateLimitedLog, request_async
-from common.wire import SampleReply, SampleRequest, WireError
+from common.transport.zenoh_io import RequestError, WeightsServer, _RateLimitedLog, request_async
+from common.transport.wire import SampleReply, SampleRequest, WireError
 from services.base import (
     Service,
     add_common_arguments,
@@ -175,8 +175,8 @@ class DiscriminatorLearnerService(Service):
                  eval_interval: float = 30.0, eval_samples: int = 2048, request_timeout: float = 3.0,
                  fetch_grids: int = 2048) -> None:
         super().__init__(config, instance_id)
-        from common.learners import DiscriminatorLearner
-        from common.objects import load_object_set
+        from common.training.learners import DiscriminatorLearner
+        from common.sim.objects import load_object_set
 
         if config.schedule.mode not in MODES:
             raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
@@ -203,7 +203,7 @@ class DiscriminatorLearnerService(Service):
                         "will be published as v%d", published, self.learner.version, published + 1)
             self.learner.version = published
         self.resumed_version = self.learner.version
-        from common.checkpoint import state_dict_to_bytes
+        from common.nets.checkpoint import state_dict_to_bytes
 
         self._good_weights = state_dict_to_bytes(self.learner.module)  # what non-finite training returns to
         self.nonfinite_undone = 0  # times a NaN/inf loss or weights were undone instead of published
@@ -328,7 +328,7 @@ class DiscriminatorLearnerService(Service):
         self._trained_since_publish = False
 
     def _publish(self, bump: bool = True) -> int:
-        from common.checkpoint import state_dict_to_bytes
+        from common.nets.checkpoint import state_dict_to_bytes
 
         bad = self.learner.nonfinite()
         if bad:
@@ -576,7 +576,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.checkpoint import CheckpointError
+    from common.nets.checkpoint import CheckpointError
 
     configure_logging(args.log_level)
     try:

@@ -1,6 +1,6 @@
 """`tandem learner-explorer`: the PPO learner; pulls segments from the buffer, publishes weights.
 
-State is `common.learners.ExplorerLearner` (network, PPO trainer, a version that only grows,
+State is `common.training.learners.ExplorerLearner` (network, PPO trainer, a version that only grows,
 checkpoint/resume), the same object the in-process runner drives. On start it resumes from
 ``<learner.checkpoint_dir>/explorer.pt`` when there is one: versions continue, never restart at
 0. Weights go out through a `WeightsServer` (kind "explorer"): a small notice, re-sent every
@@ -8,7 +8,7 @@ second, and the bytes from a queryable.
 
 First weights: the fresh network (version 0) is never published. The learner listens to the
 discriminator's weight notices and publishes version 1 only once the discriminator has published
-a version, as `common.inprocess` does: until then actors random-walk and fill the buffer, the
+a version, as `common.training.inprocess` does: until then actors random-walk and fill the buffer, the
 paper's initial random buffer. A resumed learner publishes its resumed version at once, and so
 does a fresh one when no discriminator is trained (`episode.discriminator` icp or all-in-one).
 
@@ -25,7 +25,7 @@ moves its version past theirs, so that its next weights replace them).
 
 Schedules (``schedule.mode``):
 - async: update whenever a batch is ready.
-- alternating: the phase protocol of `common.schedule` (read its docstring). On
+- alternating: the phase protocol of `common.transport.schedule` (read its docstring). On
   ``("explorer", i, v)`` the learner trains on segments with ``discriminator_version == v``
   until ``schedule.explorer_steps_per_iteration`` env steps were consumed, then announces
   ``("discriminator", i + 1, v)`` (re-published every second by a `PhaseBroadcaster`) and idles.
@@ -50,12 +50,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.checkpoint import read_published_version, state_dict_to_bytes, write_json_atomically
+from common.nets.checkpoint import read_published_version, state_dict_to_bytes, write_json_atomically
 from common.config import trains_discriminator
-from common.learners import ExplorerLearner, nonfinite_stats
-from common.objects import load_object_set
-from common.ppo import Rollout
-from common.schedule import (
+from common.training.learners import ExplorerLearner, nonfinite_stats
+from common.sim.objects import load_object_set
+from common.training.ppo import Rollout
+from common.transport.schedule import (
     EXPLORER,
     MODES,
     LISTEN_ON_START,
@@ -65,8 +65,8 @@ from common.schedule import (
     discriminator_phase,
     phase_from_dict,
 )
-from common.segment_queue import SegmentQueue, oldest_fresh_version
-from common.transport import (
+from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
+from common.transport.zenoh_io import (
     MembershipWatcher,
     QueueSubscriber,
     RequestError,
@@ -74,8 +74,8 @@ from common.transport import (
     _RateLimitedLog,
     request_async,
 )
-from common.versions import SOURCE_SERVICE, VersionGate
-from common.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
+from common.transport.versions import SOURCE_SERVICE, VersionGate
+from common.transport.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
 from services.base import Service, add_common_arguments, add_torch_threads_argument, run_service, set_torch_threads
 
 log = logging.getLogger("tandem.learner_explorer")
@@ -210,7 +210,7 @@ class ExplorerLearnerService(Service):
     def _on_discriminator_notice(self, notice: WeightsNotice) -> None:
         live = {id for _, id in self.disc_sources.members()}
         if notice.kind != "discriminator" or not self.disc_gate.offer(notice.sender, notice.version, live):
-            return  # only the live discriminator weights server's versions count (common.versions)
+            return  # only the live discriminator weights server's versions count (common.transport.versions)
         if notice.version > self.discriminator_version:
             self.discriminator_version = notice.version
             self._disc_event.set()

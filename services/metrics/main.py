@@ -618,8 +618,8 @@ class MetricsWatcher:
         watch_alive: bool = True,
         listener: Any = None,
     ) -> None:
-        from common.transport import MembershipWatcher, QueueSubscriber
-        from common.wire import WEIGHT_KINDS, Metrics, WeightsNotice
+        from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber
+        from common.transport.wire import WEIGHT_KINDS, Metrics, WeightsNotice
 
         self.keys = keys
         self.rate_window = rate_window
@@ -709,8 +709,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.transport import open_client
-    from common.wire import Keys
+    from common.transport.zenoh_io import open_client
+    from common.transport.wire import Keys
 
     configure_logging(args.log_level if not args.once else "WARNING")
     config = config_from_args(args)

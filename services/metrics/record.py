@@ -419,8 +419,8 @@ def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode:
            interval: float = 2.0, flush_secs: float = 5.0, seconds: float = 0.0,
            ready: threading.Event | None = None) -> dict[str, Any]:
     """Record until `stop` is set (or `seconds` passed); returns counts. Always closes the writer."""
-    from common.transport import open_client
-    from common.wire import Keys
+    from common.transport.zenoh_io import open_client
+    from common.transport.wire import Keys
     from services.metrics.main import MetricsWatcher
 
     keys = Keys(config.transport.run)

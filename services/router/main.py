@@ -22,7 +22,7 @@ from collections import Counter
 from typing import Any
 
 from common.config import TransportConfig, build_config
-from common.transport import (
+from common.transport.zenoh_io import (
     MembershipWatcher,
     MetricsPublisher,
     declare_alive,
@@ -32,7 +32,7 @@ from common.transport import (
     security_settings,
     zenoh_message_limit,
 )
-from common.wire import Keys
+from common.transport.wire import Keys
 
 log = logging.getLogger("tandem.router")
 

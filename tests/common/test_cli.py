@@ -116,9 +116,9 @@ def test_no_router_says_what_to_do(capsys, caplog):
 @pytest.fixture(scope="module")
 def discriminator_checkpoint(tmp_path_factory):
     """An untrained but real discriminator checkpoint of the tiny architecture."""
-    from common.checkpoint import CheckpointMeta, save_checkpoint
-    from common.networks import build_discriminator
-    from common.objects import load_object_set
+    from common.nets.checkpoint import CheckpointMeta, save_checkpoint
+    from common.nets.networks import build_discriminator
+    from common.sim.objects import load_object_set
 
     objects = load_object_set("reference")
     meta = CheckpointMeta(kind="discriminator", arch="tiny", object_set="reference",

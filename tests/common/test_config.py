@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from common.config import PRESETS, ConfigError, build_config, field_help, to_toml
-from common.networks import DISCRIMINATOR_ARCHITECTURES, EXPLORER_ARCHITECTURES
+from common.nets.networks import DISCRIMINATOR_ARCHITECTURES, EXPLORER_ARCHITECTURES
 
 CONFIGS = Path(__file__).resolve().parents[2] / "deploy" / "configs"
 

@@ -19,8 +19,8 @@ import uuid
 
 import pytest
 
-from common.transport import open_session
-from common.wire import Keys
+from common.transport.zenoh_io import open_session
+from common.transport.wire import Keys
 from services.metrics.main import MetricsWatcher
 from tests.deploy.test_launch import LauncherRun, _survivors, _wait
 from tests.zenoh_fixtures import free_port

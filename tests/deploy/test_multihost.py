@@ -82,8 +82,8 @@ def _snapshot(host: str, endpoint: str, run: str, security: list[str]) -> dict:
 PROBE = """
 import json, sys, time
 from common.config import build_config
-from common.transport import open_client, request
-from common.wire import Keys
+from common.transport.zenoh_io import open_client, request
+from common.transport.wire import Keys
 mode, role, run, *overrides = sys.argv[1:]
 keys = Keys(run)
 transport = build_config(overrides=overrides).transport
@@ -127,7 +127,7 @@ def _probe(host: str, mode: str, role: str, run: str, security: list[str], log=N
 def _security(tmp_path, address: str, endpoint: str) -> tuple[list[str], dict]:
     """--set arguments that switch on TLS, login and access control, and the files behind them.
     Each host gets only what it needs: the actors' host the CA and the actor's password."""
-    from common.certs import write_dev_pki
+    from common.transport.certs import write_dev_pki
 
     files = write_dev_pki(tmp_path / "pki", [address])
     tls = [f"transport.tls_ca={files['ca']}", f"transport.router={endpoint}"]

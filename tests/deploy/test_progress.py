@@ -8,7 +8,7 @@ import time
 import pytest
 
 from common.config import TransportConfig
-from common.transport import MetricsPublisher
+from common.transport.zenoh_io import MetricsPublisher
 from deploy.progress import Progress, clock, progress_line
 from services.metrics.main import summarize
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures

@@ -12,8 +12,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from common.transport import QueueSubscriber
-from common.wire import Keys, Metrics
+from common.transport.zenoh_io import QueueSubscriber
+from common.transport.wire import Keys, Metrics
 from tests.zenoh_fixtures import ChildProcess
 
 STARTUP_TIMEOUT = 60.0  # torch + pybullet imports on a loaded 2-core machine

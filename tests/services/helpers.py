@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from common.grid import GRID_SHAPE
-from common.transport import QueueSubscriber
-from common.wire import GridBatch, Keys, Metrics, episode_id
+from common.sim.grid import GRID_SHAPE
+from common.transport.zenoh_io import QueueSubscriber
+from common.transport.wire import GridBatch, Keys, Metrics, episode_id
 from tests.zenoh_fixtures import ChildProcess
 
 STOP_TIMEOUT_S = 10.0

@@ -12,12 +12,12 @@ import time
 import numpy as np
 import pytest
 
-from common.actor_core import NO_WEIGHTS
-from common.checkpoint import state_dict_to_bytes
-from common.grid import CURRENT, GRID_SHAPE
-from common.networks import build_discriminator, build_explorer
-from common.transport import MembershipWatcher, WeightsServer
-from common.wire import GridBatch, Segment, Weights, WeightsNotice, WireError
+from common.training.actor_core import NO_WEIGHTS
+from common.nets.checkpoint import state_dict_to_bytes
+from common.sim.grid import CURRENT, GRID_SHAPE
+from common.nets.networks import build_discriminator, build_explorer
+from common.transport.zenoh_io import MembershipWatcher, WeightsServer
+from common.transport.wire import GridBatch, Segment, Weights, WeightsNotice, WireError
 from tests.services.actor_helpers import Collector, MetricsWatch, start_actor, stop_all
 from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
 
@@ -198,7 +198,7 @@ class RogueWeights:
     of its own (it holds no ``alive/weights-<kind>`` token)."""
 
     def __init__(self, session, keys, kind: str, module, version: int = 2_000_000_000, arch: str = "tiny") -> None:
-        from common.transport import QueryServer, notice_publisher
+        from common.transport.zenoh_io import QueryServer, notice_publisher
 
         self.weights = Weights.build(state_dict_to_bytes(module), kind=kind, version=version, arch=arch,
                                      object_set="reference", num_classes=NUM_CLASSES, sender="rogue",

@@ -8,15 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from common.transport import MessagePublisher, notice_publisher, request, request_one
-from common.wire import (
+from common.transport.zenoh_io import MessagePublisher, notice_publisher, request, request_one
+from common.transport.wire import (
     SampleReply,
     SampleRequest,
     SegmentReply,
     SegmentRequest,
     WeightsNotice,
 )
-from tests.common.test_wire import make_segment
+from tests.common.transport.test_wire import make_segment
 from tests.services.helpers import GridSource, MetricsWatcher, ServiceProcess, grid_label
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 

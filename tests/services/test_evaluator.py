@@ -17,12 +17,12 @@ import time
 import psutil
 import torch
 
-from common.checkpoint import CheckpointMeta, save_checkpoint, state_dict_to_bytes
-from common.evaluation import EvalSpec, evaluate
-from common.networks import build_discriminator, build_explorer
-from common.objects import load_object_set
+from common.nets.checkpoint import CheckpointMeta, save_checkpoint, state_dict_to_bytes
+from common.evaluation.trials import EvalSpec, evaluate
+from common.nets.networks import build_discriminator, build_explorer
+from common.sim.objects import load_object_set
 from common.config import build_config
-from common.transport import MessagePublisher, WeightsServer
+from common.transport.zenoh_io import MessagePublisher, WeightsServer
 from services.metrics.record import greedy_points, read_scalars, record
 from tests.services.helpers import MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401

@@ -1,7 +1,7 @@
 """The discriminator learner service against a real buffer process and router.
 
 The test plays the actors (publishing labelled grids into the buffer) and, in alternating mode,
-the explorer learner's side of the phase protocol (common.schedule).
+the explorer learner's side of the phase protocol (common.transport.schedule).
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import time
 
 import pytest
 
-from common.checkpoint import load_state_dict_bytes, read_meta
-from common.networks import build_discriminator
-from common.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
-from common.transport import MessagePublisher, WeightsClient
+from common.nets.checkpoint import load_state_dict_bytes, read_meta
+from common.nets.networks import build_discriminator
+from common.transport.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
+from common.transport.zenoh_io import MessagePublisher, WeightsClient
 from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 

@@ -2,7 +2,7 @@
 
 Router, buffer, actor and learner are real processes (smoke preset). The test stands in for the
 discriminator learner with a real `WeightsServer` (and, for the alternating schedule, the phase
-messages of `common.schedule`), and watches weights notices and metrics.
+messages of `common.transport.schedule`), and watches weights notices and metrics.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.checkpoint import read_meta, state_dict_to_bytes
-from common.grid import CURRENT, GRID_SHAPE, UNEXPLORED
-from common.networks import build_discriminator
-from common.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
-from common.transport import MessagePublisher, WeightsServer
-from common.wire import Segment, WeightsNotice
+from common.nets.checkpoint import read_meta, state_dict_to_bytes
+from common.sim.grid import CURRENT, GRID_SHAPE, UNEXPLORED
+from common.nets.networks import build_discriminator
+from common.transport.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
+from common.transport.zenoh_io import MessagePublisher, WeightsServer
+from common.transport.wire import Segment, WeightsNotice
 from tests.services.actor_helpers import (
     Collector,
     MetricsWatch,

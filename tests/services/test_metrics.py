@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from common.transport import MetricsPublisher, declare_alive
+from common.transport.zenoh_io import MetricsPublisher, declare_alive
 from services.metrics.main import counters, flatten, fmt, render_text, role_of, summarize
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
 

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from common.transport import MetricsPublisher, declare_alive
+from common.transport.zenoh_io import MetricsPublisher, declare_alive
 from services.metrics.main import summarize
 from services.metrics.record import (
     START_FILE,

@@ -1,0 +1,523 @@
+"""The Bayes limit: an exact posterior over (object, yaw, x shift, y shift) from the readings.
+
+The simulator's model is known: the polygons, the contact radius PyBullet realises
+(`common.sim.world.contact_radius`), the pose prior (`WorldConfig`: yaw uniform in `yaw_range_deg`,
+shift uniform within +-`translate_range`/2 of `object_center`) and the flip probability p. So the
+posterior over the object given the readings is computable, and no discriminator can do better on
+the same readings. This module computes it on a grid of hypotheses:
+
+* **Hypotheses.** `yaws` yaws x `shifts` x `shifts` shifts x every object, each the centre of its
+  cell of the pose prior (yaws at the centres of `yaws` equal arcs, shifts at the centres of
+  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform.
+* **Predicted contact maps.** For hypothesis h, cell (r, c) is in contact when the finger's axis
+  there, the world point (r * step, c * step), lies within the polygon grown by the contact
+  radius (inside it, or within the radius of its outline). Cells whose prediction is the same
+  under every hypothesis tell hypotheses nothing and are dropped; the others ("informative
+  cells") are kept as an (informative cells, hypotheses) bool matrix. Maps are computed once per
+  object set, world geometry and resolution and cached under ``<cache_dir>/bayes/``, built
+  atomically like the meshes.
+* **Update.** A reading r at cell k multiplies hypothesis h's likelihood by 1 - q where the map
+  agrees with r and by q where it does not. q is the sensor's flip probability p combined with a
+  model-mismatch floor f, the chance that the nearest hypothesis on the grid predicts the cell
+  wrongly although it is the right object (the true pose lies between grid points):
+  q = p (1 - f) + f (1 - p). Dropping what is the same for every hypothesis, a contact reading
+  adds L = log((1 - q) / q) to the log-likelihood of each hypothesis predicting contact there and
+  a free reading subtracts it: one vector add per reading, kept per env slot.
+* **Output.** The object posterior is the marginal over poses; `predict_proba` returns it, so the
+  0.98 stop rule of the evaluation applies unchanged.
+
+Every in-grid move reads the sensor (a move into a known cell too), so the readings are more than
+the grid shows: an env slot followed through `start_episode` and `observe_readings` (what
+`common.evaluation.trials` does for a discriminator that has them) gets every reading; `predict_proba`
+on bare grids counts each revealed cell as one reading of what it shows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.config import BayesConfig, WorldConfig
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
+
+_MAPS_VERSION = "bayes-maps-v1"  # bump when what the cache holds, or how it is computed, changes
+_MAPS_FILE = "maps.npz"
+
+
+@dataclass(frozen=True)
+class HypothesisGrid:
+    """The poses every object is tried at: `yaws` yaws times `shifts` x `shifts` shifts.
+
+    Each hypothesis stands for its cell of the pose prior; its map is averaged over
+    `yaw_subsamples` x `shift_subsamples` x `shift_subsamples` poses spread evenly in that cell.
+    """
+
+    yaws: int
+    shifts: int
+    yaw_subsamples: int = 1
+    shift_subsamples: int = 1
+
+    def __post_init__(self) -> None:
+        if min(self.yaws, self.shifts, self.yaw_subsamples, self.shift_subsamples) < 1:
+            raise ValueError(f"a hypothesis grid needs at least 1 of everything, got {self}")
+        if self.levels > 255:
+            raise ValueError(f"at most 255 subsamples per hypothesis (counts are uint8), got {self.levels}")
+
+    @property
+    def poses_per_object(self) -> int:
+        return self.yaws * self.shifts * self.shifts
+
+    @property
+    def levels(self) -> int:
+        """Subsampled poses per hypothesis: its map counts how many of them touch each cell."""
+        return self.yaw_subsamples * self.shift_subsamples * self.shift_subsamples
+
+    def yaw_values_deg(self, world: WorldConfig) -> np.ndarray:
+        low, high = world.yaw_range_deg
+        return low + (np.arange(self.yaws) + 0.5) * (high - low) / self.yaws
+
+    def shift_values(self, world: WorldConfig) -> np.ndarray:
+        half = world.translate_range / 2
+        return -half + (np.arange(self.shifts) + 0.5) * (2 * half / self.shifts)
+
+    def poses(self, world: WorldConfig) -> np.ndarray:
+        """(poses_per_object, 3): yaw in degrees, x shift, y shift in metres, in hypothesis order."""
+        yaw, dx, dy = np.meshgrid(self.yaw_values_deg(world), self.shift_values(world),
+                                  self.shift_values(world), indexing="ij")
+        return np.stack([yaw.ravel(), dx.ravel(), dy.ravel()], axis=1)
+
+    def subsample_offsets(self, world: WorldConfig) -> np.ndarray:
+        """(levels, 3): offsets (degrees, metres, metres) from a hypothesis to its subsampled poses."""
+        low, high = world.yaw_range_deg
+        yaw_width = (high - low) / self.yaws
+        shift_width = world.translate_range / self.shifts
+        yaw = ((np.arange(self.yaw_subsamples) + 0.5) / self.yaw_subsamples - 0.5) * yaw_width
+        shift = ((np.arange(self.shift_subsamples) + 0.5) / self.shift_subsamples - 0.5) * shift_width
+        a, b, c = np.meshgrid(yaw, shift, shift, indexing="ij")
+        return np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)
+
+    def key(self) -> str:
+        return f"{self.yaws}x{self.shifts}x{self.shifts}-sub{self.yaw_subsamples}x{self.shift_subsamples}"
+
+
+def hypothesis_grid(yaws: int | None = None, shifts: int | None = None, yaw_subsamples: int | None = None,
+                    shift_subsamples: int | None = None) -> HypothesisGrid:
+    """A grid from the given sizes, `BayesConfig`'s defaults for the rest."""
+    defaults = BayesConfig()
+    pick = lambda value, default: int(default if value is None else value)  # noqa: E731
+    return HypothesisGrid(pick(yaws, defaults.yaws), pick(shifts, defaults.shifts),
+                          pick(yaw_subsamples, defaults.yaw_subsamples),
+                          pick(shift_subsamples, defaults.shift_subsamples))
+
+
+# ----------------------------------------------------------------------------- geometry
+def _contact_within(points: np.ndarray, polygon: np.ndarray, radius: float) -> np.ndarray:
+    """(...,) bool: which (..., 2) points lie inside `polygon` or within `radius` of its outline."""
+    a = polygon
+    b = np.roll(polygon, -1, axis=0)
+    x, y = points[..., 0], points[..., 1]
+    inside = np.zeros(points.shape[:-1], dtype=bool)
+    nearest = np.full(points.shape[:-1], np.inf)
+    for (ax, ay), (bx, by) in zip(a, b):
+        ex, ey = bx - ax, by - ay
+        px, py = x - ax, y - ay
+        t = np.clip((px * ex + py * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+        np.minimum(nearest, (px - t * ex) ** 2 + (py - t * ey) ** 2, out=nearest)
+        # Even-odd rule: count crossings of the ray from the point towards +x.
+        straddles = (ay > y) != (by > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            crossing_x = ax + (y - ay) * ex / np.where(ey == 0, 1.0, ey)
+        inside ^= straddles & (x < crossing_x)
+    return inside | (nearest <= radius * radius)
+
+
+def contact_map(polygon: np.ndarray, x: float, y: float, yaw_deg: float, radius: float,
+                world: WorldConfig) -> np.ndarray:
+    """(60, 60) bool: the cells predicted in contact with `polygon` placed at (x, y, yaw)."""
+    cells = _cell_centres(world)
+    local = _to_object_frame(cells.reshape(-1, 2), np.array([x, y]), math.radians(yaw_deg))
+    return _contact_within(local, polygon, radius).reshape(GRID_SIZE, GRID_SIZE)
+
+
+def _cell_centres(world: WorldConfig) -> np.ndarray:
+    """(60, 60, 2): the world (x, y) of the finger's axis at every cell; x along rows."""
+    index = np.arange(GRID_SIZE) * world.step
+    rows, cols = np.meshgrid(index, index, indexing="ij")
+    return np.stack([rows, cols], axis=-1)
+
+
+def _to_object_frame(points: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
+    """World points -> the frame of an object at `origin` turned by `yaw` (radians)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = points - origin
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float):
+    """(informative cells, (hypotheses, cells) uint8 counts, always-contact cells).
+
+    A hypothesis's count at a cell is how many of its `grid.levels` subsampled poses put the cell
+    in contact; cells where every hypothesis counts 0, or every one counts all, are not informative.
+    """
+    poses = grid.poses(world)
+    offsets = grid.subsample_offsets(world)
+    centre = np.asarray(world.object_center, dtype=np.float64)
+    # Only cells some hypothesis can reach are computed; the rest are free under all of them.
+    reach = max(float(np.linalg.norm(p, axis=1).max()) for p in object_set.polygons)
+    reach += radius + math.hypot(world.translate_range / 2, world.translate_range / 2) + world.step
+    cells = _cell_centres(world).reshape(-1, 2)
+    window = np.flatnonzero(np.linalg.norm(cells - centre, axis=1) <= reach)
+    points = cells[window]
+    counts = np.zeros((object_set.num_classes * len(poses), len(window)), dtype=np.uint8)
+    for label, polygon in enumerate(object_set.polygons):
+        for index, (yaw, dx, dy) in enumerate(poses):
+            # All subsampled poses of one hypothesis in one batch of points.
+            local = np.stack([
+                _to_object_frame(points, centre + (dx + ox, dy + oy), math.radians(yaw + oyaw))
+                for oyaw, ox, oy in offsets
+            ])
+            counts[label * len(poses) + index] = _contact_within(local, polygon, radius).sum(axis=0)
+    varies = (counts.max(axis=0) > 0) & (counts.min(axis=0) < grid.levels)
+    always = window[counts.min(axis=0) == grid.levels]
+    return window[varies], np.ascontiguousarray(counts[:, varies]), always
+
+
+def _maps_key(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float) -> str:
+    """Cache directory name: the object set's key plus a hash of everything the maps depend on."""
+    parts = [
+        _MAPS_VERSION, object_set.fingerprint(), grid.key(), f"r={radius:.7f}",
+        f"step={world.step:.6f}", f"c={world.object_center[0]:.6f},{world.object_center[1]:.6f}",
+        f"t={world.translate_range:.6f}", f"yaw={world.yaw_range_deg[0]:.4f},{world.yaw_range_deg[1]:.4f}",
+    ]
+    digest = hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
+    return f"{object_set.cache_dir_name()}-{grid.key()}-{digest}"
+
+
+def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid | None = None,
+              cache_dir: Path | None = None):
+    """(informative cells, (hypotheses, cells) uint8 counts, always-contact cells), from the cache.
+
+    Built on first use (a minute for the default grid) in a temporary directory renamed into
+    place, with the meshes' helper, so concurrent evaluation workers never read a half-written file.
+    """
+    from common.sim.objects import _COMPLETE_MARKER, _build_atomically, _checked_cache_dir
+    from common.sim.world import contact_radius
+
+    world = world or WorldConfig()
+    grid = grid or hypothesis_grid()
+    radius = contact_radius(world)
+    final = _checked_cache_dir(cache_dir) / "bayes" / _maps_key(object_set, world, grid, radius)
+
+    def write(directory: Path) -> None:
+        cells, counts, always = _compute_maps(object_set, world, grid, radius)
+        np.savez_compressed(directory / _MAPS_FILE, cells=cells, always=always, counts=counts)
+        manifest = {"version": _MAPS_VERSION, "spec": object_set.spec, "fingerprint": object_set.fingerprint(),
+                    "grid": grid.key(), "contact_radius": radius,
+                    "hypotheses": int(counts.shape[0]), "informative_cells": int(counts.shape[1])}
+        # Written last: _build_atomically takes its presence to mean the build is complete.
+        (directory / _COMPLETE_MARKER).write_text(json.dumps(manifest, indent=1))
+
+    _build_atomically(final, write)
+    with np.load(final / _MAPS_FILE) as data:
+        return data["cells"].astype(np.int64), data["counts"], data["always"].astype(np.int64)
+
+
+# ----------------------------------------------------------------------------- the discriminator
+def flip_rate(sensor_noise: float, mismatch: float) -> float:
+    """q: a reading disagrees with the model when exactly one of a sensor flip and a model
+    mismatch happens."""
+    p, f = float(sensor_noise), float(mismatch)
+    return p * (1.0 - f) + f * (1.0 - p)
+
+
+def _object_entropy(mass: np.ndarray) -> np.ndarray:
+    """Entropy (nats) over the last axis of unnormalised non-negative masses."""
+    total = mass.sum(axis=-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = np.where(total > 0, mass / total, 0.0)
+        terms = np.where(p > 0, -p * np.log(np.where(p > 0, p, 1.0)), 0.0)
+    return terms.sum(axis=-1)
+
+
+class BayesDiscriminator:
+    """The exact posterior on a grid of hypotheses; see the module docstring.
+
+    Two ways in: `predict_proba(grids)` (the `Discriminator` protocol; each revealed cell is one
+    reading of what it shows), and per env slot `start_episode(slot, grid)` then
+    `observe_readings(slots, cells, readings)` after every step, with `episode_proba(slots)` the
+    object posterior of each followed slot. The explorer `info-gain` asks `reading_information`
+    and `informative_cells` of a followed slot.
+    """
+
+    follows_readings = True
+
+    def __init__(self, object_set, world: WorldConfig | None = None, yaws: int | None = None,
+                 shifts: int | None = None, yaw_subsamples: int | None = None, shift_subsamples: int | None = None,
+                 mismatch: float | None = None, sensor_noise: float | None = None, cache_dir: Path | None = None):
+        self.world = world or WorldConfig()
+        self.grid = hypothesis_grid(yaws, shifts, yaw_subsamples, shift_subsamples)
+        self.mismatch = float(BayesConfig().mismatch if mismatch is None else mismatch)
+        if not 0.0 <= self.mismatch < 0.5:
+            raise ValueError(f"mismatch must be in [0, 0.5), got {self.mismatch}")
+        self.object_set = object_set
+        self.num_classes = int(object_set.num_classes)
+        # The flip probability it assumes: the world's unless told otherwise (to measure what a
+        # wrong sensor model costs).
+        self.sensor_noise = float(self.world.sensor_noise if sensor_noise is None else sensor_noise)
+        self.q = flip_rate(self.sensor_noise, self.mismatch)
+        if not 0.0 < self.q < 0.5:
+            raise ValueError(f"sensor noise and mismatch give a flip rate of {self.q}; it must lie in (0, 0.5)")
+        cells, counts, always = load_maps(object_set, self.world, self.grid, cache_dir)
+        self.cells = cells  # flat indices of the informative cells
+        self.always_contact = always
+        self.counts_by_hypothesis = counts  # (hypotheses, cells): a hypothesis's whole map is contiguous
+        self.counts_by_cell = np.ascontiguousarray(counts.T)  # (cells, hypotheses): so is one reading's row
+        self.num_hypotheses = counts.shape[0]
+        self.poses_per_object = self.grid.poses_per_object
+        # Flat cell -> row of counts_by_cell, -1 for cells that say the same under every hypothesis.
+        self.cell_row = np.full(GRID_SIZE * GRID_SIZE, -1, dtype=np.int64)
+        self.cell_row[cells] = np.arange(len(cells))
+        levels = self.grid.levels
+        with np.errstate(divide="ignore"):
+            self._log_share = np.log(np.arange(levels + 1) / levels)  # log of the share of touching poses
+            self._log_rest = np.log1p(-np.arange(levels + 1) / levels)
+        self._log_agree, self._log_flip = math.log1p(-self.q), math.log(self.q)
+        self._tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._log = np.zeros((0, self.num_hypotheses))  # per followed slot: log-likelihood up to a constant
+        self._reads = np.zeros((0, len(cells), 2), dtype=np.int32)  # per slot and cell: contact, free readings
+        self._posterior: dict[int, np.ndarray] = {}  # per followed slot, until its next reading
+
+    def _cell_tables(self, contact_reads: int, free_reads: int) -> tuple[np.ndarray, np.ndarray]:
+        """(log-likelihood, P(truly contact)) of a cell's readings so far, by a hypothesis's count there.
+
+        A hypothesis whose share s of subsampled poses touch the cell explains c contact and f
+        free readings by s (1-q)^c q^f + (1-s) q^c (1-q)^f: the cell's truth is fixed within an
+        episode, so its readings are independent only given that truth, and reading one cell
+        again counts as evidence about the sensor, not again about the pose."""
+        key = (contact_reads, free_reads)
+        tables = self._tables.get(key)
+        if tables is None:
+            if_contact = self._log_share + contact_reads * self._log_agree + free_reads * self._log_flip
+            if_free = self._log_rest + contact_reads * self._log_flip + free_reads * self._log_agree
+            log_likelihood = np.logaddexp(if_contact, if_free)
+            tables = self._tables[key] = (log_likelihood, np.exp(if_contact - log_likelihood))
+        return tables
+
+    # ------------------------------------------------------------------ grids as evidence
+    def _grid_log_likelihood(self, grid: np.ndarray) -> np.ndarray:
+        return self._grid_evidence(grid)[0]
+
+    def _grid_evidence(self, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(log-likelihood, rows read contact, rows read free) of a grid, each revealed cell one reading."""
+        flat = np.asarray(grid).reshape(-1)
+        rows = self.cell_row
+        contact = rows[(flat == CONTACT) & (rows >= 0)]
+        free = rows[((flat == FREE) | (flat == CURRENT)) & (rows >= 0)]
+        by_cell = self.counts_by_cell
+        log = (self._cell_tables(1, 0)[0][by_cell[contact]].sum(axis=0)
+               + self._cell_tables(0, 1)[0][by_cell[free]].sum(axis=0))
+        return np.broadcast_to(log, (self.num_hypotheses,)).astype(np.float64), contact, free
+
+    def predict_proba(self, grids: np.ndarray) -> np.ndarray:
+        from common.agents.discriminators import _as_batch
+
+        batch = _as_batch(grids)
+        out = np.empty((len(batch), self.num_classes))
+        for i, grid in enumerate(batch):
+            out[i] = self._marginal(self._grid_log_likelihood(grid))
+        return out
+
+    # ------------------------------------------------------------------ followed slots
+    def _ensure(self, slot: int) -> None:
+        if slot >= len(self._log):
+            grown = np.zeros((slot + 1, self.num_hypotheses))
+            grown[:len(self._log)] = self._log
+            self._log = grown
+            reads = np.zeros((slot + 1, *self._reads.shape[1:]), dtype=self._reads.dtype)
+            reads[:len(self._reads)] = self._reads
+            self._reads = reads
+
+    def start_episode(self, slot: int, grid: np.ndarray) -> None:
+        """Slot `slot` began an episode whose grid (after the start-on-border walk) is `grid`.
+
+        Every revealed cell of that walk was read exactly once (its cells are distinct; the
+        start cell, never read, is free under every hypothesis), so the grid is its readings."""
+        slot = int(slot)
+        self._ensure(slot)
+        self._log[slot], contact, free = self._grid_evidence(grid)
+        self._reads[slot] = 0
+        self._reads[slot, contact, 0] = 1
+        self._reads[slot, free, 1] = 1
+        self._posterior.pop(slot, None)
+
+    def observe_readings(self, slots: np.ndarray, cells: np.ndarray, readings: np.ndarray) -> None:
+        """One reading per row: slot `slots[i]` read cell `cells[i]` (flat) as `readings[i]` (contact).
+
+        One vector add per reading: the change of the cell's log-likelihood, looked up by each
+        hypothesis's count there."""
+        rows = self.cell_row[np.asarray(cells, dtype=np.int64)]
+        for slot, row, contact in zip(np.asarray(slots).tolist(), rows.tolist(), np.asarray(readings).tolist()):
+            if row < 0:
+                continue  # the same under every hypothesis
+            self._ensure(slot)
+            reads = self._reads[slot, row]
+            before = self._cell_tables(int(reads[0]), int(reads[1]))[0]
+            reads[0 if contact else 1] += 1
+            after = self._cell_tables(int(reads[0]), int(reads[1]))[0]
+            self._log[slot] += (after - before)[self.counts_by_cell[row]]
+            self._posterior.pop(slot, None)
+
+    def posterior(self, slot: int) -> np.ndarray:
+        """(hypotheses,) normalised posterior of a followed slot."""
+        slot = int(slot)
+        cached = self._posterior.get(slot)
+        if cached is None:
+            log = self._log[slot]
+            weights = np.exp(log - log.max())
+            cached = self._posterior[slot] = weights / weights.sum()
+        return cached
+
+    def _marginal(self, log: np.ndarray) -> np.ndarray:
+        weights = np.exp(log - log.max())
+        mass = weights.reshape(self.num_classes, self.poses_per_object).sum(axis=1)
+        return mass / mass.sum()
+
+    def episode_proba(self, slots: np.ndarray) -> np.ndarray:
+        """(len(slots), num_classes) object posterior of each followed slot."""
+        return np.stack([self.posterior(s).reshape(self.num_classes, -1).sum(axis=1)
+                         for s in np.asarray(slots).reshape(-1)])
+
+    def map_pose(self, slot: int) -> tuple[int, float, float, float]:
+        """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
+        index = int(np.argmax(self._log[int(slot)]))
+        label, pose = divmod(index, self.poses_per_object)
+        yaw, dx, dy = self.grid.poses(self.world)[pose]
+        return label, float(yaw), self.world.object_center[0] + float(dx), self.world.object_center[1] + float(dy)
+
+    # ------------------------------------------------------------------ for the explorer
+    def reading_information(self, slot: int, cells: np.ndarray) -> np.ndarray:
+        """Expected reduction of the object entropy (nats) from one reading at each flat cell.
+
+        The mutual information between the object and the reading, under the slot's posterior and
+        the sensor model; 0 for cells that say the same under every hypothesis."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1)
+        rows = self.cell_row[cells]
+        gains = np.zeros(len(cells))
+        known = rows >= 0
+        if not known.any():
+            return gains
+        weights = self.posterior(slot).reshape(self.num_classes, self.poses_per_object)
+        touching = np.empty((int(known.sum()), self.num_classes))
+        for i, row in enumerate(rows[known].tolist()):
+            reads = self._reads[int(slot), row] if int(slot) < len(self._reads) else (0, 0)
+            truly_contact = self._cell_tables(int(reads[0]), int(reads[1]))[1]
+            share = truly_contact[self.counts_by_cell[row]].reshape(self.num_classes, self.poses_per_object)
+            touching[i] = (share * weights).sum(axis=1)
+        gains[known] = self._information(weights.sum(axis=1), touching)
+        return gains
+
+    def _information(self, object_mass: np.ndarray, touching: np.ndarray) -> np.ndarray:
+        """I(object; reading) per cell, from each object's mass and its mass-weighted probability
+        that the cell is truly in contact, (objects,) and (cells, objects)."""
+        q = self.q
+        p_contact = q * object_mass + (1.0 - 2.0 * q) * touching  # joint P(reading contact, object)
+        p_free = object_mass - p_contact
+        expected = (p_contact.sum(axis=1) * _object_entropy(p_contact)
+                    + p_free.sum(axis=1) * _object_entropy(p_free))
+        return _object_entropy(object_mass[None, :])[0] - expected
+
+    def informative_cells(self, slot: int, min_gain: float, max_hypotheses: int = 256) -> tuple[np.ndarray, np.ndarray]:
+        """(flat cells, gains) of every cell not yet read whose reading is worth more than `min_gain` nats.
+
+        Computed over the most probable hypotheses only (at most `max_hypotheses`, fewer when
+        fewer hold all but 1e-6 of the mass), in float32: the explorer uses it to choose where to
+        head, not to judge, and it must stay within a step's few milliseconds."""
+        weights = self.posterior(slot)
+        if max_hypotheses < len(weights):
+            candidates = np.argpartition(-weights, max_hypotheses)[:max_hypotheses]
+        else:
+            candidates = np.arange(len(weights))
+        order = candidates[np.argsort(-weights[candidates])]
+        held = int(np.searchsorted(np.cumsum(weights[order]), 1.0 - 1e-6)) + 1
+        kept = np.sort(order[:held])
+        labels = kept // self.poses_per_object
+        # Kept is sorted, so each object's hypotheses are one run: sum the runs. (No BLAS: its
+        # threads fight the evaluation's processes for the cores and make this 30 times slower.)
+        present, starts = np.unique(labels, return_index=True)
+        kept_weights = weights[kept].astype(np.float32)
+        weighted = self.counts_by_hypothesis[kept] * kept_weights[:, None]
+        touching = np.zeros((len(self.cells), self.num_classes))
+        touching[:, present] = np.add.reduceat(weighted, starts, axis=0).T / self.grid.levels  # (cells, objects)
+        object_mass = np.zeros(self.num_classes)
+        object_mass[present] = np.add.reduceat(kept_weights.astype(np.float64), starts)
+        gains = self._information(object_mass, touching)
+        unread = self._reads[int(slot)].sum(axis=1) == 0
+        chosen = np.flatnonzero((gains > min_gain) & unread)
+        return self.cells[chosen], gains[chosen]
+
+
+# ----------------------------------------------------------------------------- agreement with PyBullet
+def measure_agreement(objects="reference", poses: int = 20, seed: int = 0, yaws: int | None = None,
+                      shifts: int | None = None) -> dict:
+    """How the geometric maps agree with PyBullet's true contact, on random poses of the prior.
+
+    For each pose: the map at the exact pose, and the map of the nearest hypothesis on the grid,
+    both against `FingerWorld.contact_map` (every cell's PyBullet query). Returns cell counts:
+    disagreements over all cells and over cells in contact in either map (the object's cells).
+    """
+    from common.sim.env import sample_pose
+    from common.sim.objects import load_object_set
+    from common.sim.world import FingerWorld, contact_radius
+
+    world = WorldConfig()
+    object_set = load_object_set(objects) if isinstance(objects, str) else objects
+    radius = contact_radius(world)
+    grid = hypothesis_grid(yaws, shifts)
+    yaw_values, shift_values = grid.yaw_values_deg(world), grid.shift_values(world)
+    finger_world = FingerWorld(object_set, world)
+    rng = np.random.default_rng(seed)
+    totals = {"poses": poses, "cells": 0, "exact_wrong": 0, "nearest_wrong": 0, "contact_cells": 0,
+              "exact_wrong_contact": 0, "nearest_wrong_contact": 0}
+    try:
+        for _ in range(poses):
+            pose = sample_pose(rng, object_set.num_classes, world)
+            body = finger_world.body(0, pose.label)
+            finger_world.place(body, pose.x, pose.y, pose.yaw_deg)
+            truth = finger_world.contact_map(body)
+            finger_world.park(body)
+            polygon = object_set.polygons[pose.label]
+            exact = contact_map(polygon, pose.x, pose.y, pose.yaw_deg, radius, world)
+            yaw_step = (world.yaw_range_deg[1] - world.yaw_range_deg[0]) / grid.yaws
+            near_yaw = yaw_values[int((pose.yaw_deg - world.yaw_range_deg[0]) // yaw_step) % grid.yaws]
+            near_x = shift_values[np.argmin(np.abs(shift_values - (pose.x - world.object_center[0])))]
+            near_y = shift_values[np.argmin(np.abs(shift_values - (pose.y - world.object_center[1])))]
+            nearest = contact_map(polygon, world.object_center[0] + near_x, world.object_center[1] + near_y,
+                                  near_yaw, radius, world)
+            either = truth | exact | nearest
+            totals["cells"] += truth.size
+            totals["contact_cells"] += int(either.sum())
+            totals["exact_wrong"] += int((exact != truth).sum())
+            totals["nearest_wrong"] += int((nearest != truth).sum())
+            totals["exact_wrong_contact"] += int((exact != truth)[either].sum())
+            totals["nearest_wrong_contact"] += int((nearest != truth)[either].sum())
+    finally:
+        finger_world.close()
+    return totals
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="agreement of the Bayes contact maps with PyBullet")
+    parser.add_argument("--poses", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--yaws", type=int)
+    parser.add_argument("--shifts", type=int)
+    options = parser.parse_args()
+    print(json.dumps(measure_agreement(poses=options.poses, seed=options.seed, yaws=options.yaws,
+                                       shifts=options.shifts), indent=1))

@@ -1,0 +1,8 @@
+"""The simulated world: the occupancy-grid encoding, the object sets, the PyBullet finger, the env.
+
+`grid` (cell codes, moves, shapes) is the vocabulary every other room speaks and imports nothing;
+`objects` builds and caches the object meshes; `world` is one PyBullet finger among objects;
+`env` is the gymnasium env and its vectorised form over `world`.
+
+May import: `common.config` and modules of this room. Never torch networks, agents, transport.
+"""

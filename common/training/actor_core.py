@@ -1,0 +1,373 @@
+"""The actor's algorithm, without any transport: K envs, batched explorer and discriminator.
+
+One `step()` advances every env by one move, following the authors' loop: the discriminator
+judges the grid before the move (marker removed); the explorer picks the move from the grid
+with the marker; the move is made; when the confidence exceeded the threshold, or the episode
+reached its action limit, the episode ends after that move, with reward 1 for a confident end
+(the paper's sparse reward, blind to correctness; with `ppo.reward = "correct"`, only for a
+confident end whose prediction is right) and 0 otherwise.
+
+What comes out goes to an `ActorSink`:
+- labelled grids: the discriminator's input after each move that revealed a new pixel, with the
+  true label (the authors pushed only those), batched;
+- PPO segments of `segment_length` steps of all K envs, with the bootstrap value;
+- one record per finished episode.
+
+Inference: a "window" explorer and a "sparse" discriminator are evaluated by the numpy
+evaluators of `common.nets.incremental`, which follow each episode's cell changes (same outputs as the
+torch modules, for a few microseconds per env step); any other architecture runs its torch module
+on the batch. The discriminator runs only for envs whose view changed since its last judgement.
+
+Weights arrive through `set_explorer_weights` / `set_discriminator_weights` with a version.
+Until explorer weights exist the actor moves at random and publishes no PPO segments (there
+is no policy whose log-probabilities they would carry); until discriminator weights exist no
+episode ends early, so the first episodes are the paper's random, up-to-2,000-action ones that
+fill the initial buffer.
+
+Modes (common/config.py), besides the paper's co-training:
+- a fixed explorer (`actor.explorer` = random, not-go-back, info-gain, edge) drives the episodes
+  instead of the policy: grids are published as usual, no segments (nothing trains a policy).
+  Info-gain asks the current discriminator, so until its weights exist the moves are random;
+- `episode.discriminator = "icp"` (PPO-ICP): ICP judges the grids instead of a learned
+  discriminator, with the same threshold; no grids are published (nothing trains on them);
+- `episode.discriminator = "all-in-one"`: the explorer has a prediction action per object
+  beside its moves. A prediction ends the episode without a move, with reward 1 only when it
+  names the object; no grids are published. An episode that reaches the action limit ends
+  without a prediction (recorded as -1, a failure).
+
+The actor service (services/actor) and the in-process runner both drive this class.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from common.config import TandemConfig, all_in_one, trains_discriminator, trains_explorer
+from common.agents.discriminators import CNNDiscriminator, make_discriminator
+from common.sim.env import FingerVecEnv
+from common.agents.explorers import make_explorer
+from common.sim.grid import CELLS_PER_GRID, FREE, NUM_MOVES, strip_marker
+from common.nets.incremental import (
+    INCREMENTAL_DISCRIMINATORS,
+    INCREMENTAL_EXPLORERS,
+    CellChanges,
+    IncrementalDiscriminator,
+    IncrementalWindowExplorer,
+)
+from common.nets.networks import build_discriminator, build_explorer, resolve_device
+from common.training.ppo import PolicyActor, Rollout, confidence_reward
+from common.transport.wire import episode_id
+
+NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
+NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object
+
+
+@dataclass
+class GridRecords:
+    """Labelled grids, the discriminator's input (marker removed), ready to publish."""
+
+    grids: np.ndarray  # (N, 1, 60, 60) uint8
+    labels: np.ndarray  # (N,) int16
+    episode_ids: np.ndarray  # (N,) int64
+    step_indices: np.ndarray  # (N,) int32
+    episode_end: np.ndarray  # (N,) bool
+    explorer_version: int
+    discriminator_version: int
+
+
+@dataclass
+class EpisodeRecord:
+    episode_id: int
+    label: int
+    prediction: int
+    confidence: float
+    success: bool
+    actions: int
+    explored: int
+    confident: bool  # ended by the discriminator (else by the action limit)
+    explorer_version: int
+    discriminator_version: int
+
+
+@dataclass
+class SegmentRecord:
+    rollout: Rollout
+    explorer_version: int
+    discriminator_version: int
+
+
+class ActorSink(Protocol):
+    def grids(self, records: GridRecords) -> None: ...
+    def segment(self, record: SegmentRecord) -> None: ...
+    def episode(self, record: EpisodeRecord) -> None: ...
+
+
+@dataclass
+class ActorStats:
+    env_steps: int = 0
+    episodes: int = 0
+    grids: int = 0
+    segments: int = 0
+    started: float = field(default_factory=time.monotonic)
+
+
+class ActorCore:
+    def __init__(self, config: TandemConfig, actor_id: str, sink: ActorSink, seed: int | None = None,
+                 device: str | None = None):
+        self.config = config
+        self.actor_id = actor_id
+        self.sink = sink
+        self.num_envs = config.actor.num_envs
+        self.threshold = config.episode.confidence_threshold
+        self.reward_correct_only = config.ppo.reward == "correct"
+        self.segment_length = config.actor.segment_length
+        self.grid_batch = config.actor.publish_grids_every
+        self.device = resolve_device(device or config.network.device)
+        self.env = FingerVecEnv(
+            self.num_envs, config.objects.set, config.world, seed=seed,
+            cache_dir=config.objects.resolved_cache_dir(), reference_dir=config.objects.resolved_reference_dir(),
+        )
+        self.num_classes = self.env.object_set.num_classes
+        self.rng = np.random.default_rng(seed)
+        self.learns_explorer = trains_explorer(config)
+        self.publishes_grids = trains_discriminator(config)  # only a discriminator learner needs them
+        self.predictions = self.num_classes if all_in_one(config) else 0
+        self.policy = PolicyActor(build_explorer(config.network.explorer_arch, self.predictions).to(self.device),
+                                  self.device)
+        self.discriminator = CNNDiscriminator(
+            build_discriminator(config.network.discriminator_arch, self.num_classes).to(self.device), self.device
+        )
+        # PPO-ICP: ICP ends the episodes; it needs no weights, so it judges from the first step.
+        self.icp = (make_discriminator("icp", self.env.object_set, world=config.world)
+                    if config.episode.discriminator == "icp" else None)
+        # A fixed explorer of its own, seeded apart from the envs and the random moves.
+        self.fixed_explorer = None
+        if not self.learns_explorer:
+            self.fixed_explorer = make_explorer(
+                config.actor.explorer, self.num_envs,
+                seed=None if seed is None else int(np.random.SeedSequence([seed, 0xF1]).generate_state(1)[0]),
+                discriminator=self.discriminator,
+            )
+        incremental = config.actor.incremental_inference
+        self.fast_explorer = (IncrementalWindowExplorer(self.num_envs, self.policy.module)
+                              if incremental and config.network.explorer_arch in INCREMENTAL_EXPLORERS else None)
+        self.fast_discriminator = (IncrementalDiscriminator(self.num_envs, self.discriminator.module)
+                                   if incremental and self.publishes_grids
+                                   and config.network.discriminator_arch in INCREMENTAL_DISCRIMINATORS
+                                   else None)
+        self.explorer_version = NO_WEIGHTS
+        self.discriminator_version = NO_WEIGHTS
+        self.stats = ActorStats()
+        self._episode_counter = itertools.count()
+        self.episode_id = np.zeros(self.num_envs, dtype=np.int64)
+        # The discriminator's last judgement of each env: its most probable object and that
+        # object's probability (all the actor needs from it).
+        self._prediction = np.zeros(self.num_envs, dtype=np.int64)
+        self._confidence = np.full(self.num_envs, 1.0 / self.num_classes)
+        self._judge_stale = np.ones(self.num_envs, dtype=bool)
+        for index in range(self.num_envs):
+            self._start_episode(index)
+        self._reset_segment()
+        self._pending: list[tuple] = []  # grids waiting to be batched
+        self._pending_count = 0
+
+    # -- weights ---------------------------------------------------------------------------------
+    def set_explorer_weights(self, version: int, state_dict: Mapping) -> None:
+        self.policy.set_weights(state_dict)
+        if self.fast_explorer is not None:
+            self.fast_explorer.load(self.policy.module)
+            self.fast_explorer.rebuild_all(self.env.grids)
+        changed = int(version) != self.explorer_version
+        self.explorer_version = int(version)
+        if changed:
+            # Steps already in the segment were made by the previous policy: start a fresh one so
+            # that a segment's version says exactly which weights produced every step in it.
+            self._reset_segment()
+
+    def set_discriminator_weights(self, version: int, state_dict: Mapping) -> None:
+        self.discriminator.set_weights(state_dict)
+        if self.fast_discriminator is not None:
+            self.fast_discriminator.load(self.discriminator.module)
+            self.fast_discriminator.rebuild_all(self.env.grids)
+        self.discriminator_version = int(version)
+        self._judge_stale[:] = True  # new weights: every cached judgement is out of date
+
+    # -- the loop --------------------------------------------------------------------------------
+    def _start_episode(self, index: int) -> None:
+        self.env.reset(index)
+        self._judge_stale[index] = True
+        if self.fixed_explorer is not None:
+            self.fixed_explorer.reset(index)
+        # A reset rewrites the whole grid: incremental sums start again from it.
+        if self.fast_explorer is not None and self.explorer_version != NO_WEIGHTS:
+            self.fast_explorer.rebuild((index,), self.env.grids)
+        if self.fast_discriminator is not None and self.discriminator_version != NO_WEIGHTS:
+            self.fast_discriminator.rebuild((index,), self.env.grids)
+        # Unique across actors: the wire's id mixes a hash of the actor id with a counter.
+        self.episode_id[index] = episode_id(self.actor_id, next(self._episode_counter))
+
+    def _reset_segment(self) -> None:
+        T, K = self.segment_length, self.num_envs
+        self._seg_obs = np.zeros((T, K, 1, 60, 60), dtype=np.uint8)
+        self._seg_actions = np.zeros((T, K), dtype=np.int64)
+        self._seg_logprobs = np.zeros((T, K), dtype=np.float32)
+        self._seg_values = np.zeros((T, K), dtype=np.float32)
+        self._seg_rewards = np.zeros((T, K), dtype=np.float32)
+        self._seg_dones = np.zeros((T, K), dtype=bool)
+        self._seg_t = 0
+        # A segment carries the versions in force at its first step. The explorer version never
+        # changes within a segment (see set_explorer_weights); the discriminator's may in the
+        # async schedule, and the alternating schedule discards segments begun before its switch.
+        self._seg_versions = (self.explorer_version, self.discriminator_version)
+
+    def step(self) -> None:
+        env, K = self.env, self.num_envs
+        grids = env.grids  # (K, 1, 60, 60), the explorer's view
+        if self.icp is not None:
+            judging = True
+        else:
+            judging = self.publishes_grids and self.discriminator_version != NO_WEIGHTS
+        learning = self.learns_explorer and self.explorer_version != NO_WEIGHTS
+        # The discriminator judges the grid before the move. Its view changes only when a pixel
+        # does, so it runs only for those envs and the others reuse their last judgement (exact).
+        if judging:
+            stale = self._judge_stale.nonzero()[0]
+            if len(stale):
+                if self.fast_discriminator is not None:
+                    prediction, confidence = self.fast_discriminator.judge(stale)
+                else:
+                    judge = self.icp if self.icp is not None else self.discriminator
+                    probs = judge.predict_proba(strip_marker(grids[stale]))
+                    prediction, confidence = probs.argmax(axis=1), probs.max(axis=1)
+                self._prediction[stale] = prediction
+                self._confidence[stale] = confidence
+                self._judge_stale[stale] = False
+            confidence, prediction = self._confidence, self._prediction
+        else:
+            confidence = np.full(K, 1.0 / self.num_classes)
+            prediction = self.rng.integers(self.num_classes, size=K)
+        confident = confidence > self.threshold
+        predicting = None  # all-in-one: the envs whose action names an object instead of moving
+        if learning:
+            if self.fast_explorer is not None:
+                moves, logprobs, values = self.fast_explorer.act(env.positions, self.rng)
+            else:
+                moves, logprobs, values = self.policy.act(grids)
+            t = self._seg_t
+            self._seg_obs[t] = grids
+            self._seg_actions[t] = moves
+            self._seg_logprobs[t] = logprobs
+            self._seg_values[t] = values
+            if self.predictions:
+                predicting = moves >= NUM_MOVES
+                prediction = np.where(predicting, moves - NUM_MOVES, NO_PREDICTION)
+                confidence = np.where(predicting, np.exp(logprobs), 0.0)  # the policy's belief in it
+                confident = predicting
+        elif self.fixed_explorer is not None and (self.fixed_explorer.name != "info-gain"
+                                                  or self.discriminator_version != NO_WEIGHTS):
+            moves = self.fixed_explorer.act(grids, env.positions)
+        else:
+            moves = self.rng.integers(NUM_MOVES, size=K)
+        if predicting is not None and predicting.any():
+            # A prediction is no move: only the others step (the env then reports no change for
+            # the predicting envs, which end below).
+            movers = np.flatnonzero(~predicting)
+            env.step(moves[movers], movers)
+        else:
+            env.step(moves)
+        follow_discriminator = judging and self.fast_discriminator is not None
+        follow_explorer = learning and self.fast_explorer is not None
+        if follow_discriminator or follow_explorer:
+            changes = CellChanges.of_step(env.changed_cells, env.changed_from, grids)
+            if follow_discriminator:
+                self.fast_discriminator.follow(changes)
+            if follow_explorer:
+                self.fast_explorer.follow(changes)
+        self._judge_stale |= env.view_changed
+        ended = confident | env.truncated
+        if learning:
+            # An all-in-one guess pays only when right.
+            correct = prediction == env.labels if self.reward_correct_only or self.predictions else None
+            self._seg_rewards[t] = confidence_reward(confident, correct)
+            self._seg_dones[t] = ended
+        # Grids that revealed a new pixel, before any reset overwrites them.
+        if self.publishes_grids:
+            revealed = env.revealed.nonzero()[0]
+            if len(revealed):
+                self._queue_grids(revealed, ended)
+        if ended.any():
+            for index in np.flatnonzero(ended).tolist():
+                self._end_episode(index, bool(confident[index]), float(confidence[index]), int(prediction[index]))
+        self.stats.env_steps += K
+        if learning:
+            self._seg_t += 1
+            if self._seg_t == self.segment_length:
+                self._emit_segment()
+        if self._pending_count >= self.grid_batch:
+            self.flush_grids()
+
+    def _end_episode(self, index: int, confident: bool, confidence: float, prediction: int) -> None:
+        episode = self.env.episodes[index]
+        self.sink.episode(EpisodeRecord(
+            episode_id=int(self.episode_id[index]), label=episode.pose.label,
+            prediction=prediction, confidence=confidence, success=prediction == episode.pose.label,
+            actions=episode.actions, explored=episode.explored, confident=confident,
+            explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
+        ))
+        self.stats.episodes += 1
+        self._start_episode(index)
+
+    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray) -> None:
+        env = self.env
+        grids = np.take(env.grids, rows, axis=0)  # a copy; np.take is the fast way to gather rows
+        # The discriminator's view: the marker, at the finger's cell, reads free.
+        np.put(grids, np.arange(len(rows)) * CELLS_PER_GRID + np.take(env.finger_cells, rows), FREE)
+        self._pending.append((
+            grids,
+            np.take(env.labels, rows).astype(np.int16),
+            np.take(self.episode_id, rows),
+            np.take(env.actions, rows).astype(np.int32),
+            np.take(ended, rows),
+        ))
+        self._pending_count += len(rows)
+
+    def flush_grids(self) -> None:
+        if not self._pending:
+            return
+        parts = list(zip(*self._pending))
+        records = GridRecords(
+            grids=np.concatenate(parts[0]), labels=np.concatenate(parts[1]),
+            episode_ids=np.concatenate(parts[2]), step_indices=np.concatenate(parts[3]),
+            episode_end=np.concatenate(parts[4]),
+            explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
+        )
+        self._pending.clear()
+        self._pending_count = 0
+        self.stats.grids += len(records.labels)
+        self.sink.grids(records)
+
+    def _emit_segment(self) -> None:
+        if self.fast_explorer is not None:
+            bootstrap_values = self.fast_explorer.forward(self.env.positions)[1].astype(np.float32)
+        else:
+            bootstrap_values = self.policy.value(self.env.grids).astype(np.float32)
+        rollout = Rollout(
+            obs=self._seg_obs, actions=self._seg_actions, logprobs=self._seg_logprobs,
+            values=self._seg_values, rewards=self._seg_rewards, dones=self._seg_dones,
+            bootstrap_values=bootstrap_values, bootstrap_dones=self._seg_dones[-1].copy(),
+        )
+        explorer_version, discriminator_version = self._seg_versions
+        self._reset_segment()
+        self.stats.segments += 1
+        self.sink.segment(SegmentRecord(rollout, explorer_version, discriminator_version))
+
+    def close(self) -> None:
+        self.flush_grids()
+        self.env.close()

@@ -1,0 +1,213 @@
+"""Co-training in one process, without Zenoh: the same components as the services, wired directly.
+
+For debugging and unit tests, as Acme keeps its single-process runner next to its distributed
+one. Data flow and decisions mirror the services exactly:
+
+    ActorCore --grids--> GridStore --samples (SampleToInsertRatio)--> DiscriminatorLearner
+              --segments--> SegmentQueue (lag check) --------------> ExplorerLearner
+    learners --versioned weights--> ActorCore
+
+Schedules:
+- async: after every actor step, the discriminator learner takes as many steps as the
+  sample-to-insert limiter allows, and the explorer learner updates whenever a full PPO batch
+  of fresh segments is queued.
+- alternating (the paper's Alg. 1): once the initial random buffer is full, the discriminator
+  trains `epochs_per_iteration` epochs (keeping its best held-out epoch) while the explorer
+  waits; then the explorer trains `explorer_steps_per_iteration` env steps against the frozen
+  discriminator, pushing grids to the buffer; repeat.
+
+The explorer's first weights are published only after the discriminator's first, so that until
+then actors random-walk and fill the buffer, as in the paper.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
+from common.config import TandemConfig
+from common.replay.grid_store import GridStore
+from common.training.learners import DiscriminatorLearner, ExplorerLearner
+from common.replay.rate_limiter import SampleToInsertRatio
+from common.replay.segment_queue import SegmentQueue
+
+
+@dataclass
+class LocalSink:
+    store: GridStore
+    limiter: SampleToInsertRatio
+    segments: SegmentQueue
+    episodes: deque = field(default_factory=lambda: deque(maxlen=100))
+
+    def grids(self, records: GridRecords) -> None:
+        stored = self.store.add(
+            records.grids, records.labels, records.episode_ids, records.step_indices,
+            records.episode_end, records.explorer_version, records.discriminator_version,
+        )
+        self.limiter.on_insert(stored)
+
+    def segment(self, record: SegmentRecord) -> None:
+        self.segments.put(_QueuedSegment(record))
+
+    def episode(self, record: EpisodeRecord) -> None:
+        self.episodes.append(record)
+
+
+class _QueuedSegment:
+    """What the SegmentQueue needs to see of a segment: its explorer version and its size."""
+
+    def __init__(self, record: SegmentRecord):
+        self.record = record
+        self.explorer_version = record.explorer_version
+        self.discriminator_version = record.discriminator_version
+        self.num_steps = record.rollout.num_samples
+
+
+def summarize_episodes(episodes) -> dict:
+    if not episodes:
+        return {"episodes": 0}
+    return {
+        "episodes": len(episodes),
+        "success_rate": float(np.mean([e.success for e in episodes])),
+        "episode_length": float(np.mean([e.actions for e in episodes])),
+        "confident_rate": float(np.mean([e.confident for e in episodes])),
+    }
+
+
+class InProcessTrainer:
+    def __init__(self, config: TandemConfig, seed: int = 0, checkpoint_dir=None, device: str | None = None):
+        self.config = config
+        buffer = config.buffer
+        self.store = GridStore(
+            capacity=buffer.capacity, seed=seed, holdout_fraction=config.discriminator.test_fraction,
+        )
+        self.limiter = SampleToInsertRatio.from_config(config)
+        self.segments = SegmentQueue.from_config(buffer)
+        self.sink = LocalSink(self.store, self.limiter, self.segments)
+        self.actor = ActorCore(config, f"inprocess-{seed}", self.sink, seed=seed, device=device)
+        self.store.num_classes = self.actor.num_classes
+        object_set = self.actor.env.object_set
+        self.discriminator = DiscriminatorLearner(config, object_set, checkpoint_dir, device)
+        self.explorer = ExplorerLearner(config, object_set, checkpoint_dir, device)
+        self.rng = np.random.default_rng(seed)
+        self.ppo_batch = config.ppo.num_envs * config.ppo.steps_per_env
+        self.history: list[dict] = []
+        self._disc_steps_since_publish = 0
+
+    # -- publication: what the services do over Zenoh ------------------------------------------------
+    def publish_discriminator(self) -> None:
+        self.discriminator.bump_version()
+        self.actor.set_discriminator_weights(self.discriminator.version, self.discriminator.weights())
+        if self.explorer.version == 0:
+            # First discriminator weights: now the explorer's rewards mean something.
+            self.publish_explorer(bump=True)
+
+    def publish_explorer(self, bump: bool = False) -> None:
+        if bump:
+            self.explorer.bump_version()
+        self.segments.set_current_version(self.explorer.version)
+        self.actor.set_explorer_weights(self.explorer.version, self.explorer.weights())
+
+    # -- learner steps ---------------------------------------------------------------------------------
+    def discriminator_step(self) -> dict | None:
+        batch = self.config.discriminator.batch_size
+        if not self.limiter.try_sample(batch):
+            return None
+        sample = self.store.sample(batch, self.rng, split="train")
+        return self.discriminator.train_step(sample["grids"], sample["labels"])
+
+    def explorer_update(self, required_discriminator: int | None = None) -> dict | None:
+        if self.explorer.version == 0 or self.segments.steps_held() < self.ppo_batch:
+            return None
+        taken = self.segments.take(self.ppo_batch)
+        rollouts = [
+            s.record.rollout for s in taken
+            if required_discriminator is None or s.discriminator_version == required_discriminator
+        ]
+        if not rollouts:
+            return None
+        stats = self.explorer.update(rollouts)
+        self.publish_explorer()
+        return stats
+
+    def holdout_accuracy(self, count: int = 2048) -> float | None:
+        if self.store.split_size("holdout") == 0:
+            return None
+        sample = self.store.sample(count, self.rng, split="holdout")
+        return self.discriminator.evaluate(sample["grids"], sample["labels"])["accuracy"]
+
+    # -- schedules -------------------------------------------------------------------------------------
+    def run(self, env_steps: int, log=None, publish_every: int = 50) -> list[dict]:
+        if self.config.schedule.mode == "alternating":
+            return self._run_alternating(env_steps, log)
+        return self._run_async(env_steps, log, publish_every)
+
+    def _report(self, log, **extra) -> None:
+        row = {
+            "env_steps": self.actor.stats.env_steps,
+            "buffer": len(self.store),
+            "explorer_version": self.explorer.version,
+            "discriminator_version": self.discriminator.version,
+            **summarize_episodes(self.sink.episodes),
+            **extra,
+        }
+        self.history.append(row)
+        if log:
+            log(row)
+
+    def _run_async(self, env_steps: int, log, publish_every: int) -> list[dict]:
+        next_report = 0
+        while self.actor.stats.env_steps < env_steps:
+            self.actor.step()
+            while (stats := self.discriminator_step()) is not None:
+                self._disc_steps_since_publish += 1
+                if self._disc_steps_since_publish >= publish_every:
+                    self._disc_steps_since_publish = 0
+                    self.publish_discriminator()
+            self.explorer_update()
+            if self.actor.stats.env_steps >= next_report:
+                self._report(log, holdout_accuracy=self.holdout_accuracy())
+                next_report += max(1000, env_steps // 20)
+        self.actor.flush_grids()
+        self._report(log, holdout_accuracy=self.holdout_accuracy())
+        return self.history
+
+    def _run_alternating(self, env_steps: int, log) -> list[dict]:
+        schedule = self.config.schedule
+        # The initial buffer, collected by the random explorer with episodes up to max_actions.
+        while len(self.store) < schedule.initial_random_grids and self.actor.stats.env_steps < env_steps:
+            self.actor.step()
+        self.actor.flush_grids()
+        while self.actor.stats.env_steps < env_steps:
+            self._train_discriminator_epochs(self.config.discriminator.epochs_per_iteration)
+            self.publish_discriminator()
+            frozen = self.discriminator.version
+            target = self.actor.stats.env_steps + schedule.explorer_steps_per_iteration
+            while self.actor.stats.env_steps < min(target, env_steps):
+                self.actor.step()
+                self.explorer_update(required_discriminator=frozen)
+            self.actor.flush_grids()
+            self._report(log, holdout_accuracy=self.holdout_accuracy())
+        return self.history
+
+    def _train_discriminator_epochs(self, epochs: int) -> None:
+        """The authors' iteration: fresh Adam, previous weights, keep the best held-out epoch."""
+        trainer = self.discriminator.trainer
+        trainer.reset_optimizer()
+        trainer.clear_best()
+        batch = self.config.discriminator.batch_size
+        steps_per_epoch = max(1, self.store.split_size("train") // batch)
+        for _ in range(epochs):
+            for _ in range(steps_per_epoch):
+                sample = self.store.sample(batch, self.rng, split="train")
+                self.discriminator.train_step(sample["grids"], sample["labels"])
+            accuracy = self.holdout_accuracy()
+            if accuracy is not None:
+                trainer.snapshot_best(accuracy)
+        trainer.restore_best()
+
+    def close(self) -> None:
+        self.actor.close()

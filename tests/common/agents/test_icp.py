@@ -1,0 +1,258 @@
+"""The ICP discriminator (Edge-ICP / PPO-ICP baselines): geometry, decisions, memoisation, speed."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Polygon
+
+from common.config import WorldConfig
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED, GridFormatError
+from common.agents.icp import OUTLINE_DEPTH_CELLS, ICPDiscriminator, grid_to_points, model_curve
+from common.sim.objects import load_object_set
+from common.sim.world import contact_radius
+
+WORLD = WorldConfig()
+STEP = WORLD.step
+
+
+@pytest.fixture(scope="module")
+def objects():
+    return load_object_set("reference")
+
+
+@pytest.fixture(scope="module")
+def icp(objects):
+    return ICPDiscriminator(objects, WORLD)
+
+
+def posed_polygon(polygon: np.ndarray, yaw: float, shift: np.ndarray) -> Polygon:
+    """World placement: p_world = R(yaw) p + (0.15 + dx, 0.15 + dy)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    rotation = np.array([[c, -s], [s, c]])
+    return Polygon(polygon @ rotation.T + np.asarray(WORLD.object_center) + shift)
+
+
+def outline_grid(placed: Polygon) -> np.ndarray:
+    """(1, 60, 60) grid: contact cells a finger can feel (contact with a free 4-neighbour) = 255,
+    every other cell free. A cell is contact when its centre is within the contact radius of the
+    placed polygon, the test PyBullet's geometry reduces to for an extruded polygon."""
+    rows, cols = np.meshgrid(np.arange(GRID_SIZE), np.arange(GRID_SIZE), indexing="ij")
+    centres = shapely.points(rows.ravel() * STEP, cols.ravel() * STEP)
+    touching = (shapely.distance(placed, centres) <= contact_radius(WORLD)).reshape(GRID_SIZE, GRID_SIZE)
+    free = np.pad(~touching, 1, constant_values=True)
+    felt = touching & (free[:-2, 1:-1] | free[2:, 1:-1] | free[1:-1, :-2] | free[1:-1, 2:])
+    grid = np.full((1, GRID_SIZE, GRID_SIZE), FREE, dtype=np.uint8)
+    grid[0][felt] = CONTACT
+    return grid
+
+
+def random_pose(rng: np.random.Generator) -> tuple[float, np.ndarray]:
+    return float(rng.uniform(0.0, 2.0 * math.pi)), rng.uniform(-0.005, 0.005, size=2)
+
+
+def test_grid_to_points_uses_cell_centres_in_world_metres():
+    grid = np.full((1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8)
+    grid[0, 3, 7] = CONTACT
+    grid[0, 59, 0] = CONTACT
+    grid[0, 10, 10] = FREE
+    points = grid_to_points(grid)
+    assert points.shape == (2, 2)
+    np.testing.assert_allclose(sorted(map(tuple, points)), [(0.015, 0.035), (0.295, 0.0)])
+    assert grid_to_points(grid[0], step=0.01).tolist() == [[0.03, 0.07], [0.59, 0.0]]
+    assert grid_to_points(np.zeros((GRID_SIZE, GRID_SIZE), dtype=np.uint8)).shape == (0, 2)
+
+
+def test_model_curve_sits_inside_the_reach_of_the_finger(objects):
+    # The model is where outline cell centres lie: the boundary of the reach region (the polygon
+    # dilated by the contact radius) eroded by the mean outline depth. Every point of it is that
+    # depth inside the reach boundary, and within the reach of the polygon; along straight parts
+    # exactly reach - inset from it.
+    reach = contact_radius(WORLD)
+    inset = OUTLINE_DEPTH_CELLS * STEP
+    assert 0.44 * STEP < inset < 0.46 * STEP
+    for polygon in objects.polygons[:3]:
+        rings = model_curve(polygon, reach, inset)
+        assert len(rings) == 1
+        points = shapely.points(rings[0])
+        reach_boundary = Polygon(polygon).buffer(reach, quad_segs=64).exterior
+        np.testing.assert_allclose(shapely.distance(reach_boundary, points), inset, atol=2e-5)
+        distance = shapely.distance(Polygon(polygon), points)
+        assert distance.max() <= reach + 1e-6
+        assert np.median(distance) == pytest.approx(reach - inset, abs=1e-4)
+
+
+def test_outline_cells_lie_at_the_predicted_depth(objects):
+    # The inset is the mean depth of outline cells below the reach boundary, (s/2) E[m^2]/E[m].
+    rng = np.random.default_rng(3)
+    depths = []
+    for label in range(len(objects.polygons)):
+        placed = posed_polygon(objects.polygons[label], *random_pose(rng))
+        points = grid_to_points(outline_grid(placed))
+        reach_boundary = placed.buffer(contact_radius(WORLD), quad_segs=32).exterior
+        depths.append(shapely.distance(reach_boundary, shapely.points(points)))
+    depths = np.concatenate(depths)
+    assert depths.max() <= STEP + 1e-9
+    assert depths.mean() == pytest.approx(OUTLINE_DEPTH_CELLS * STEP, abs=0.15e-3)
+
+
+def test_names_the_true_object_from_a_complete_outline(objects, icp):
+    rng = np.random.default_rng(0)
+    times = []
+    for trial in range(10):
+        label = trial % len(objects.polygons)
+        yaw, shift = random_pose(rng)
+        grid = outline_grid(posed_polygon(objects.polygons[label], yaw, shift))
+        points = grid_to_points(grid)
+        assert len(points) >= 40
+        start = time.process_time()
+        errors = icp.match_errors(points)
+        times.append(time.process_time() - start)
+        probs = icp.predict_proba(grid[None])[0]
+        assert errors.shape == (objects.num_classes,)
+        assert errors.argmin() == label
+        # A complete outline fits its own model to about a quarter cell, and no other within
+        # the threshold.
+        assert errors[label] < 0.0016
+        assert probs[label] == probs.max() == 1.0, (label, np.round(errors * 1e3, 2))
+    print(f"\nICP on complete outlines: {1e3 * np.mean(times):.2f} ms CPU per decision")
+
+
+def test_partial_outline_keeps_the_true_object_among_the_matches(objects, icp):
+    # A run of 30 outline cells, what an edge follower has after about 30 contacts: the true
+    # object must be among the matches (others may match too).
+    rng = np.random.default_rng(1)
+    for trial in range(4):
+        label = (3 * trial + 1) % len(objects.polygons)
+        placed = posed_polygon(objects.polygons[label], *random_pose(rng))
+        points = grid_to_points(outline_grid(placed))
+        centre = points.mean(axis=0)
+        order = np.argsort(np.arctan2(*(points - centre).T[::-1]))
+        run = np.roll(points[order], -int(rng.integers(len(points))), axis=0)[:30]
+        errors = icp.match_errors(run)
+        assert errors[label] <= icp.error_threshold
+        grid = np.full((1, 1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8)
+        cells = np.rint(run / STEP).astype(int)
+        grid[0, 0, cells[:, 0], cells[:, 1]] = CONTACT
+        probs = icp.predict_proba(grid)[0]
+        assert probs[label] == probs.max() > 1.0 / objects.num_classes
+
+
+def test_too_few_points_or_no_match_give_the_uniform_distribution(objects, icp):
+    n = objects.num_classes
+    empty = np.full((1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8)
+    four = empty.copy()
+    four[0, [20, 20, 21, 21], [30, 31, 31, 32]] = CONTACT
+    # Contact cells scattered over the whole workspace lie on no object's outline.
+    scattered = empty.copy()
+    rng = np.random.default_rng(2)
+    scattered[0, rng.integers(0, GRID_SIZE, 40), rng.integers(0, GRID_SIZE, 40)] = CONTACT
+    assert icp.match_errors(grid_to_points(scattered)).min() > icp.error_threshold
+    probs = icp.predict_proba(np.stack([empty, four, scattered]))
+    np.testing.assert_allclose(probs, np.full((3, n), 1.0 / n))
+    # min_points is a parameter: with it at 4 the four cells are aligned (short runs fit many
+    # objects, but the result is a proper distribution either way).
+    loose = ICPDiscriminator(objects, WORLD, min_points=4)
+    row = loose.predict_proba(four[None])[0]
+    assert row.sum() == pytest.approx(1.0)
+    assert np.count_nonzero(row) >= 1
+
+
+def test_rows_are_distributions_over_matched_objects(objects, icp):
+    rng = np.random.default_rng(4)
+    grids = []
+    for label in (2, 5, 7):
+        grids.append(outline_grid(posed_polygon(objects.polygons[label], *random_pose(rng))))
+    short = np.full((1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8)
+    short[0, 10, 20:33] = CONTACT  # a 6 cm straight run: many objects have such an edge
+    grids.append(short)
+    probs = icp.predict_proba(np.stack(grids))
+    assert probs.shape == (4, objects.num_classes) and probs.dtype == np.float64
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0)
+    for row in probs:
+        nonzero = row[row > 0]
+        np.testing.assert_allclose(nonzero, 1.0 / len(nonzero))  # equal among matches
+    assert probs[:3].argmax(axis=1).tolist() == [2, 5, 7]
+    # predict returns (prediction, max probability, probabilities).
+    prediction, confidence, same = icp.predict(np.stack(grids))
+    assert prediction[:3].tolist() == [2, 5, 7]
+    np.testing.assert_allclose(confidence, probs.max(axis=1))
+    np.testing.assert_allclose(same, probs)
+
+
+def test_results_are_memoised_on_the_contact_mask(objects):
+    icp = ICPDiscriminator(objects, WORLD)
+    rng = np.random.default_rng(5)
+    grid = outline_grid(posed_polygon(objects.polygons[4], *random_pose(rng)))
+    first = icp.predict_proba(grid[None])
+    assert len(icp._cache) == 1
+    # Free, unexplored and marker cells do not change the contact mask, so nothing is recomputed.
+    later = grid.copy()
+    later[0, :5, :5] = UNEXPLORED
+    later[0, 0, 0] = CURRENT
+    start = time.perf_counter()
+    again = icp.predict_proba(np.stack([later, grid]))
+    elapsed = time.perf_counter() - start
+    assert len(icp._cache) == 1
+    np.testing.assert_array_equal(again, np.concatenate([first, first]))
+    assert elapsed < 0.005
+    # A new contact cell is a new decision.
+    more = grid.copy()
+    more[0, 0, 59] = CONTACT
+    icp.predict_proba(more[None])
+    assert len(icp._cache) == 2
+    # Returned rows are copies: changing them does not touch the cache.
+    again[0, :] = 0.0
+    np.testing.assert_array_equal(icp.predict_proba(grid[None]), first)
+    # One grid may come without the batch axis; arrays that are not grids are refused.
+    np.testing.assert_array_equal(icp.predict_proba(grid), first)
+    np.testing.assert_array_equal(icp.predict_proba(grid[0]), first)
+    with pytest.raises(GridFormatError):
+        icp.predict_proba(grid.astype(np.float32))
+    with pytest.raises(GridFormatError):
+        icp.predict_proba(grid[:, :30])
+
+
+def test_thresholds_and_orientations_are_parameters(objects):
+    rng = np.random.default_rng(6)
+    grid = outline_grid(posed_polygon(objects.polygons[8], *random_pose(rng)))
+    points = grid_to_points(grid)
+    strict = ICPDiscriminator(objects, WORLD, error_threshold=1e-4)
+    n = objects.num_classes
+    np.testing.assert_allclose(strict.predict_proba(grid[None]), np.full((1, n), 1.0 / n))
+    coarse = ICPDiscriminator(objects, WORLD, num_orientations=12)
+    assert coarse.num_classes == n
+    assert coarse.match_errors(points).argmin() == 8
+    # Aligning every hypothesis to convergence finds the same best fit as the screened default.
+    exhaustive = ICPDiscriminator(objects, WORLD, screen_iterations=0, stop_at_match=False, max_iterations=30)
+    default = ICPDiscriminator(objects, WORLD)
+    assert default.match_errors(points)[8] == pytest.approx(exhaustive.match_errors(points)[8], abs=1e-4)
+
+
+def test_a_decision_is_fast(objects, icp):
+    # Target: under 5 ms per decision on one core for clouds of 10-150 points. The bound asserted
+    # is loose so that a loaded CI machine does not flake; the mean is printed.
+    rng = np.random.default_rng(7)
+    clouds = []
+    for trial in range(6):
+        placed = posed_polygon(objects.polygons[trial], *random_pose(rng))
+        points = grid_to_points(outline_grid(placed))
+        for size in (10, 40, len(points)):
+            clouds.append(points[rng.permutation(len(points))[:size]])
+    icp.match_errors(clouds[0])
+    start = time.process_time()
+    for cloud in clouds:
+        icp.match_errors(cloud)
+    mean_ms = 1e3 * (time.process_time() - start) / len(clouds)
+    print(f"\nICP decision: {mean_ms:.2f} ms CPU on average over {len(clouds)} clouds of 10-{max(map(len, clouds))} points")
+    assert mean_ms < 50.0
+
+
+def test_an_empty_batch_gives_no_rows(icp):
+    # The actor asks only for the envs whose view changed, which may be none.
+    out = icp.predict_proba(np.zeros((0, 1, 60, 60), dtype=np.uint8))
+    assert out.shape == (0, icp.num_classes)

@@ -1,0 +1,236 @@
+"""`tandem eval` and `tandem classify`: full episodes of every explorer, the JSON schema, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from common.nets.checkpoint import CheckpointMeta, save_checkpoint
+from common.cli import main as cli_main
+from common.evaluation.trials import EvalSpec, _run_chunk, evaluate, summarize, trial_seed
+from common.nets.networks import build_discriminator, build_explorer
+from common.sim.objects import load_object_set
+
+RECORD_KEYS = {"object", "prediction", "success", "actions", "explored"}
+SUMMARY_KEYS = {
+    "trials", "success_rate", "actions_mean", "actions_std", "explored_mean", "explored_std", "ear_mean", "records",
+}
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Untrained but real checkpoints of the tiny architecture for the reference set."""
+    directory = tmp_path_factory.mktemp("ckpt")
+    objects = load_object_set("reference")
+    paths = {}
+    for kind, module in (("discriminator", build_discriminator("tiny", 10)), ("explorer", build_explorer("tiny"))):
+        meta = CheckpointMeta(kind=kind, arch="tiny", object_set="reference",
+                              object_fingerprint=objects.fingerprint(), num_classes=10, version=1, steps=0)
+        paths[kind] = save_checkpoint(directory / f"{kind}.pt", module, meta)
+    return paths
+
+
+@pytest.mark.parametrize("explorer", ["random", "not-go-back", "info-gain", "edge", "ppo"])
+def test_a_full_episode_for_each_explorer(explorer, checkpoints):
+    spec = EvalSpec(
+        explorer=explorer, discriminator="icp", trials=2, seed=3, max_actions=150, envs_per_worker=2,
+        explorer_checkpoint=str(checkpoints["explorer"]) if explorer == "ppo" else None,
+    )
+    records = _run_chunk(spec, [0, 1], keep_grids=set())
+    assert sorted(r.trial for r in records) == [0, 1]
+    for record in records:
+        assert 1 <= record.actions <= 150
+        assert 0 <= record.explored <= record.actions
+        assert 0 <= record.prediction < 10 and 0 <= record.object < 10
+        # An episode ends by confidence or at the action limit, never otherwise.
+        assert record.confidence > 0.98 or record.actions == 150
+        assert record.truncated == (record.confidence <= 0.98)
+        if explorer != "ppo":
+            assert record.loop_escapes == 0
+
+
+def test_greedy_ppo_escapes_its_cycles_and_says_so(checkpoints):
+    """An untrained greedy policy cycles; with the escape it draws moves there, and the records
+    and summary say how often each happened."""
+    common = dict(explorer="ppo", discriminator="icp", trials=2, seed=3, max_actions=150, envs_per_worker=2,
+                  explorer_checkpoint=str(checkpoints["explorer"]))
+    plain = _run_chunk(EvalSpec(**common, escape_loops=False), [0, 1], keep_grids=set())
+    escaping = _run_chunk(EvalSpec(**common), [0, 1], keep_grids=set())
+    assert all(r.loop_escapes == 0 for r in plain)
+    assert sum(r.loop_escapes for r in escaping) > 0
+    assert max(r.explored for r in escaping) > max(r.explored for r in plain)
+    summary = summarize(escaping)
+    assert summary["trials_with_loop_escapes"] == sum(r.loop_escapes > 0 for r in escaping)
+    assert summary["truncated"] == sum(r.truncated for r in escaping)
+    assert summary["actions_median"] == float(np.median([r.actions for r in escaping]))
+
+
+def test_trials_are_paired_across_methods():
+    """Equal seeds give every method the same objects and poses."""
+    a = _run_chunk(EvalSpec("random", "icp", trials=3, seed=5, max_actions=20), [0, 1, 2], set())
+    b = _run_chunk(EvalSpec("edge", "icp", trials=3, seed=5, max_actions=20), [0, 1, 2], set())
+    assert [(r.object, r.yaw_deg) for r in sorted(a, key=lambda r: r.trial)] == [
+        (r.object, r.yaw_deg) for r in sorted(b, key=lambda r: r.trial)
+    ]
+    assert trial_seed(5, 0) != trial_seed(5, 1) and trial_seed(5, 0) != trial_seed(6, 0)
+
+
+def test_eval_json_schema(tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    code = cli_main([
+        "eval", "--explorer", "edge", "--discriminator", "icp", "--objects", "reference", "--noise", "0.001",
+        "--trials", "4", "--seed", "1", "--json", str(out), "--workers", "2", "--max-actions", "300",
+    ])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| edge + icp |" in printed and "±" in printed
+    data = json.loads(out.read_text())
+    assert SUMMARY_KEYS <= set(data)
+    assert data["trials"] == 4 and len(data["records"]) == 4
+    for record in data["records"]:
+        assert RECORD_KEYS <= set(record)
+        assert isinstance(record["success"], bool)
+        assert isinstance(record["actions"], int) and isinstance(record["explored"], int)
+    assert data["success_rate"] == pytest.approx(np.mean([r["success"] for r in data["records"]]))
+    assert data["actions_mean"] == pytest.approx(np.mean([r["actions"] for r in data["records"]]))
+    assert data["ear_mean"] == pytest.approx(np.mean([r["explored"] / r["actions"] for r in data["records"]]))
+    assert out.with_suffix(".png").stat().st_size > 1000  # pictures of grids at termination
+
+
+def test_eval_rejects_unknown_names_and_missing_checkpoints(capsys):
+    assert cli_main(["eval", "--explorer", "teleport", "--trials", "1"]) == 2
+    assert "unknown explorer" in capsys.readouterr().err
+    assert cli_main(["eval", "--explorer", "ppo", "--trials", "1"]) == 2
+    assert "--explorer-checkpoint" in capsys.readouterr().err
+    assert cli_main(["eval", "--discriminator", "cnn", "--trials", "1"]) == 2
+    assert cli_main(["eval", "--explorer", "edge", "--stochastic", "--trials", "1"]) == 2
+    assert "--stochastic applies to --explorer ppo" in capsys.readouterr().err
+
+
+def test_stochastic_evaluation_samples_the_policy(checkpoints):
+    """--stochastic: paired trials of the same policy, sampled instead of greedy. An untrained
+    policy is near uniform, so sampled trials wander (explore more) where greedy ones follow the
+    same preferred move into the known-contact rule."""
+    common = dict(explorer="ppo", discriminator="icp", trials=4, seed=5, max_actions=120, envs_per_worker=4,
+                  explorer_checkpoint=str(checkpoints["explorer"]))
+    greedy = _run_chunk(EvalSpec(**common), [0, 1, 2, 3], keep_grids=set())
+    sampled = _run_chunk(EvalSpec(**common, stochastic=True), [0, 1, 2, 3], keep_grids=set())
+    assert sorted(r.object for r in greedy) == sorted(r.object for r in sampled)  # the same trials
+    assert [r.explored for r in greedy] != [r.explored for r in sampled]
+
+
+def _classify(*args):
+    return subprocess.run([sys.executable, "-m", "common.cli", "classify", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints):
+    grids = np.full((3, 1, 60, 60), 127, dtype=np.uint8)
+    grids[:, 0, 10, 10] = 63  # the marker is accepted and removed
+    grids[1, 0, 20:25, 30] = 255
+    path = tmp_path / "grids.npy"
+    np.save(path, grids)
+    result = _classify("--checkpoint", checkpoints["discriminator"], path)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 3 and all("class" in line and "confidence" in line for line in lines)
+    result = _classify("--checkpoint", checkpoints["discriminator"], path, "--json")
+    data = json.loads(result.stdout)
+    assert len(data["predictions"]) == 3 and len(data["confidences"]) == 3
+    assert all(0 <= c <= 1 for c in data["confidences"])
+    # (60, 60) is one grid, (N, 60, 60) a batch without the channel axis, of any integer type
+    # holding the encoding's values.
+    for array, count in ((np.full((60, 60), 127, dtype=np.uint8), 1), (np.full((1, 60, 60), 127, dtype=np.uint8), 1),
+                         (np.full((3, 60, 60), 127, dtype=np.int64), 3), (grids.astype(np.int32), 3)):
+        np.save(path, array)
+        result = _classify("--checkpoint", checkpoints["discriminator"], path, "--json")
+        assert result.returncode == 0, result.stderr
+        assert len(json.loads(result.stdout)["predictions"]) == count
+
+
+@pytest.mark.parametrize(
+    "array, message",
+    [
+        (np.full((60, 61), 127, dtype=np.uint8), "shape (60, 60), (N, 60, 60) or (N, 1, 60, 60); got (60, 61)"),
+        (np.full((2, 2, 60, 60), 127, dtype=np.uint8), "got (2, 2, 60, 60)"),
+        (np.full((60, 60), 127, dtype=np.float32), "integers (uint8 or another integer type), got float32"),
+        (np.full((60, 60), 5, dtype=np.uint8), "found 5 (3600 cells, the first in grid 0 at row 0, column 0)"),
+        # Out of range for uint8: refused as it is, not wrapped around to a valid value.
+        (np.pad(np.full((1, 60, 59), 127, dtype=np.int64), ((0, 0), (0, 0), (0, 1)), constant_values=383),
+         "found 383 (60 cells, the first in grid 0 at row 0, column 59)"),
+        (np.full((60, 60), -129, dtype=np.int16), "found -129"),
+    ],
+)
+def test_classify_rejects_bad_arrays(tmp_path, checkpoints, array, message):
+    path = tmp_path / "bad.npy"
+    np.save(path, array)
+    result = _classify("--checkpoint", checkpoints["discriminator"], path)
+    assert result.returncode != 0
+    assert message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_classify_rejects_non_npy_missing_file_and_wrong_checkpoint(tmp_path, checkpoints):
+    text = tmp_path / "grids.npy"
+    text.write_text("not an array")
+    result = _classify("--checkpoint", checkpoints["discriminator"], text)
+    # np.load itself would call it pickled data: say what it is and what is read instead.
+    assert result.returncode == 2 and "is a text file, not a .npy array" in result.stderr
+    assert "numpy.save" in result.stderr and "pickle" not in result.stderr
+    archive = tmp_path / "grids.npz"
+    np.savez(archive, a=np.full((60, 60), 127, dtype=np.uint8))
+    result = _classify("--checkpoint", checkpoints["discriminator"], archive)
+    assert result.returncode == 2 and "is a zip archive (an .npz" in result.stderr
+    result = _classify("--checkpoint", checkpoints["discriminator"], tmp_path / "missing.npy")
+    assert result.returncode != 0 and "no such file" in result.stderr
+    np.save(text, np.full((60, 60), 127, dtype=np.uint8))
+    result = _classify("--checkpoint", checkpoints["explorer"], text)  # an explorer is no discriminator
+    assert result.returncode != 0 and "kind" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_evaluate_summary_is_consistent():
+    summary = evaluate(EvalSpec("not-go-back", "icp", trials=3, seed=2, max_actions=50, workers=1))
+    assert summary["trials"] == 3
+    assert all(r["actions"] == 50 or r["success"] in (True, False) for r in summary["records"])
+
+
+def test_export_copies_weights_and_metadata_without_optimiser_state(tmp_path, checkpoints):
+    from common.nets.checkpoint import read_meta
+
+    source = checkpoints["explorer"].parent
+    assert cli_main(["export", str(source), str(tmp_path / "model")]) == 0
+    for kind in ("explorer", "discriminator"):
+        meta = read_meta(tmp_path / "model" / f"{kind}.pt")
+        assert meta.kind == kind and meta.object_set == "reference"
+        assert json.loads((tmp_path / "model" / f"{kind}.json").read_text())["kind"] == kind
+    assert cli_main(["export", str(tmp_path / "nothing"), str(tmp_path / "m2")]) == 2
+
+
+def test_the_pictures_say_what_was_evaluated_and_what_the_colours_mean(tmp_path):
+    from common.evaluation.trials import TrialRecord, pictures_figure, save_pictures
+    from common.sim.grid import CONTACT, CURRENT, FREE, UNEXPLORED
+
+    grid = np.full((60, 60), UNEXPLORED, dtype=np.uint8)
+    grid[:20, :20] = FREE
+    grid[20, 10:30] = CONTACT
+    grid[19, 15] = CURRENT
+    records = {t: TrialRecord(trial=t, object=t, prediction=t, success=True, actions=40, explored=30,
+                              confidence=0.99, yaw_deg=0.0, final_grid=grid.tolist()) for t in range(6)}
+    summary = {"explorer": "ppo", "discriminator": "cnn", "objects": "reference", "noise": 0.005, "seed": 0,
+               "explorer_checkpoint": "models/quality/explorer.pt",
+               "discriminator_checkpoint": "models/quality/discriminator.pt", "_final_grids": records}
+    figure = pictures_figure(summary)
+    figure.canvas.draw()
+    title = figure.get_suptitle()
+    assert "models/quality/explorer.pt" in title and "models/quality/discriminator.pt" in title
+    assert [text.get_text() for text in figure.legends[0].get_texts()] == ["unexplored", "free", "contact", "finger"]
+    renderer = figure.canvas.get_renderer()
+    title_box = figure._suptitle.get_window_extent(renderer)
+    first_row = [axis.title.get_window_extent(renderer) for axis in figure.axes[:4]]
+    assert all(title_box.y0 >= box.y1 for box in first_row)  # the title sits above the panels' titles
+    legend_box = figure.legends[0].get_window_extent(renderer)
+    assert all(legend_box.y1 <= axis.get_window_extent(renderer).y0 for axis in figure.axes)  # and the legend below
+    assert save_pictures(summary, tmp_path / "eval.png").stat().st_size > 1000

@@ -1,0 +1,27 @@
+"""VersionGate: which weight versions a receiver follows (issue 10, findings 1 and 3)."""
+
+from __future__ import annotations
+
+from common.transport.versions import VersionGate
+
+
+def test_follows_one_live_source_and_refuses_the_rest_by_reason():
+    gate = VersionGate("explorer", max_ahead=1000)
+    assert not gate.offer("rogue", 2_000_000_000, live={"learner"})  # no token: not a source
+    assert gate.offer("learner", 3, live={"learner"})
+    assert gate.offer("learner", 4, live={"learner"}) and gate.version == 4
+    assert not gate.offer("learner", 3, live={"learner"})  # a late duplicate
+    assert not gate.offer("learner", 5000, live={"learner"})  # far ahead of what it announced
+    assert not gate.offer("other", 9, live={"learner", "other"})  # a second live source
+    assert gate.offer("learner", 5, live={"learner", "other"}) and gate.version == 5
+    stats = gate.stats()
+    assert stats["refused"] == {"not_live": 1, "second_source": 1, "far_ahead": 1, "older": 1}
+    assert stats["source"] == "learner" and "other" in stats["last_refused"]
+
+
+def test_a_new_source_is_followed_below_the_old_number_once_the_old_one_is_gone():
+    gate = VersionGate("discriminator")
+    assert gate.offer("learner-1", 2_000_000_000, live={"learner-1"})
+    assert not gate.offer("learner-2", 7, live={"learner-1", "learner-2"})
+    assert gate.offer("learner-2", 7, live={"learner-2"})  # learner-1's token is gone
+    assert gate.version == 7 and gate.source == "learner-2" and gate.stats()["source_changes"] == 2

@@ -1,0 +1,564 @@
+"""Schemas of common.transport.wire: every message round-trips; every malformed variant raises WireError."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import zstandard
+
+from common.sim.grid import CURRENT, GRID_SHAPE
+from common.transport.wire import (
+    SCHEMA_VERSION,
+    Control,
+    GridBatch,
+    Keys,
+    Metrics,
+    SampleReply,
+    SampleRequest,
+    Segment,
+    SegmentReply,
+    SegmentRequest,
+    SequenceTracker,
+    Weights,
+    WeightsNotice,
+    WireError,
+    episode_id,
+)
+
+
+def realistic_grids(n: int, seed: int = 0, marker: bool = False) -> np.ndarray:
+    """Mostly unexplored, a free walk and a contact blob, like the world's grids."""
+    rng = np.random.default_rng(seed)
+    grids = np.full((n, *GRID_SHAPE), 127, np.uint8)
+    for i in range(n):
+        r0, c0 = rng.integers(10, 40, size=2)
+        grids[i, 0, r0 : r0 + 15, c0 : c0 + 12] = 255
+        walk = rng.integers(0, 60, size=(40, 2))
+        grids[i, 0, walk[:, 0], walk[:, 1]] = 0
+        if marker:
+            grids[i, 0, walk[0, 0], walk[0, 1]] = CURRENT
+    return grids
+
+
+def make_grid_batch(n: int = 32, seed: int = 0) -> GridBatch:
+    rng = np.random.default_rng(seed)
+    return GridBatch(
+        grids=realistic_grids(n, seed),
+        labels=rng.integers(0, 10, n).astype(np.int16),
+        episode_ids=np.array([episode_id("actor-1", i // 8) for i in range(n)], np.int64),
+        step_indices=(np.arange(n) % 8).astype(np.int32),
+        episode_end=(np.arange(n) % 8) == 7,
+        num_classes=10,
+        object_set="reference",
+        explorer_version=3,
+        discriminator_version=5,
+        sender="actor-1",
+        seq=7,
+    )
+
+
+def make_segment(t: int = 8, e: int = 4, seed: int = 0) -> Segment:
+    rng = np.random.default_rng(seed)
+    return Segment(
+        obs=realistic_grids(t * e, seed, marker=True).reshape(t, e, *GRID_SHAPE),
+        actions=rng.integers(0, 4, (t, e)).astype(np.int8),
+        logprobs=-rng.random((t, e)).astype(np.float32),
+        values=rng.normal(size=(t, e)).astype(np.float32),
+        rewards=rng.normal(size=(t, e)).astype(np.float32),
+        dones=rng.random((t, e)) < 0.1,
+        bootstrap_values=rng.normal(size=e).astype(np.float32),
+        bootstrap_dones=np.zeros(e, bool),
+        explorer_version=2,
+        discriminator_version=4,
+        sender="actor-2",
+        seq=11,
+    )
+
+
+def weights_msg(data: bytes = b"\x01\x02" * 1000, version: int = 4) -> Weights:
+    return Weights.build(data, kind="discriminator", version=version, arch="tiny", object_set="reference", num_classes=10, sender="ld")
+
+
+# ------------------------------------------------------------------------------------------
+# Round trips
+
+
+def test_grid_batch_round_trip_and_compression():
+    batch = make_grid_batch(256)
+    payload, attachment = batch.encode()
+    header = json.loads(attachment)
+    assert header["schema"] == "tandem.GridBatch" and header["v"] == SCHEMA_VERSION
+    assert header["codec"] == "zstd" and len(payload) < batch.grids.nbytes / 5
+    back = GridBatch.decode(payload, attachment)
+    for name in ("grids", "labels", "episode_ids", "step_indices", "episode_end"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(batch, name))
+        assert getattr(back, name).dtype == getattr(batch, name).dtype
+    assert (back.num_classes, back.object_set, back.explorer_version, back.discriminator_version) == (10, "reference", 3, 5)
+    assert (back.sender, back.seq, len(back)) == ("actor-1", 7, 256)
+    assert back.grids.flags.writeable
+
+
+def test_empty_grid_batch_round_trips():
+    batch = make_grid_batch(0)
+    back = GridBatch.decode(*batch.encode())
+    assert len(back) == 0 and back.grids.shape == (0, *GRID_SHAPE)
+
+
+def test_lossless_dtype_conversion_on_encode():
+    batch = make_grid_batch(4).replace(labels=[1, 2, 3, 4], step_indices=[0, 1, 2, 3], episode_end=[0, 0, 0, 1])
+    back = GridBatch.decode(*batch.encode())
+    assert back.labels.dtype == np.int16 and back.episode_end.tolist() == [False, False, False, True]
+    with pytest.raises(WireError, match="without loss"):
+        make_grid_batch(4).replace(labels=np.array([1, 2, 3, 40000])).encode()
+
+
+def test_segment_round_trip():
+    segment = make_segment()
+    back = Segment.decode(*segment.encode())
+    for name in ("obs", "actions", "logprobs", "values", "rewards", "dones", "bootstrap_values", "bootstrap_dones"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(segment, name))
+        assert getattr(back, name).dtype == getattr(segment, name).dtype
+    assert (back.num_steps, back.num_envs, back.explorer_version, back.sender, back.seq) == (8, 4, 2, "actor-2", 11)
+
+
+def test_weights_and_notice_round_trip():
+    data = np.random.default_rng(0).bytes(100_000)
+    weights = weights_msg(data)
+    payload, attachment = weights.encode()
+    assert payload == data  # weights are sent raw: they do not compress
+    back = Weights.decode(payload, attachment)
+    assert back.data == data and back.notice == weights.notice
+    assert back.notice.sha256 == hashlib.sha256(data).hexdigest() and back.notice.nbytes == len(data)
+    notice_back = WeightsNotice.decode(*weights.notice.encode())
+    assert notice_back == weights.notice
+
+
+def test_requests_and_replies_round_trip():
+    request = SampleRequest(batch_size=64, split="holdout", seed=9, sender="ld", seq=2)
+    assert SampleRequest.decode(*request.encode()) == request
+    assert SampleRequest.decode(*SampleRequest(batch_size=1).encode()).seed is None
+
+    reply = SampleReply(grids=realistic_grids(16), labels=np.arange(16, dtype=np.int16) % 10, num_classes=10, split="train", buffer_size=500, holdout_size=100, inserted_total=600, sender="buffer")
+    back = SampleReply.decode(*reply.encode())
+    np.testing.assert_array_equal(back.grids, reply.grids)
+    np.testing.assert_array_equal(back.labels, reply.labels)
+    assert (back.status, back.buffer_size, back.holdout_size, back.inserted_total) == ("ok", 500, 100, 600)
+    refusal = SampleReply.decode(*SampleReply.refusal("not_ready", "200 of 1000 grids", num_classes=10).encode())
+    assert refusal.status == "not_ready" and len(refusal) == 0 and "200" in refusal.message
+
+    seg_request = SegmentRequest(max_segments=3, min_explorer_version=5, sender="le", seq=1)
+    assert SegmentRequest.decode(*seg_request.encode()) == seg_request
+
+    segments = [make_segment(8, 4, seed=1), make_segment(4, 2, seed=2).replace(sender="actor-9", seq=99)]
+    seg_reply = SegmentReply(segments=segments, queued=7, dropped_stale=2, sender="buffer")
+    back = SegmentReply.decode(*seg_reply.encode())
+    assert [s.sender for s in back.segments] == ["actor-2", "actor-9"] and [s.seq for s in back.segments] == [11, 99]
+    np.testing.assert_array_equal(back.segments[1].obs, segments[1].obs)
+    np.testing.assert_array_equal(back.segments[0].rewards, segments[0].rewards)
+    assert (back.queued, back.dropped_stale) == (7, 2)
+    empty = SegmentReply.decode(*SegmentReply(status="empty", message="no segments").encode())
+    assert empty.segments == [] and empty.status == "empty"
+
+
+def test_metrics_and_control_round_trip():
+    metrics = Metrics(service="actor", id="3", fields={"fps": np.float32(12.5), "loss": float("nan"), "n": np.int64(4), "nested": {"a": [1, 2]}}, seq=5)
+    back = Metrics.decode(*metrics.encode())
+    assert back.service == "actor" and back.id == "3" and back.seq == 5 and back.sender == "actor/3"
+    assert back.fields == {"fps": 12.5, "loss": None, "n": 4, "nested": {"a": [1, 2]}}
+    assert abs(back.time - metrics.time) < 1e-6
+    control = Control(what="phase", data={"phase": "discriminator", "iteration": 3})
+    assert Control.decode(*control.encode()).data == {"phase": "discriminator", "iteration": 3}
+
+
+# ------------------------------------------------------------------------------------------
+# Malformed input
+
+
+def _tamper(attachment: bytes, **changes) -> bytes:
+    header = json.loads(attachment)
+    for key, value in changes.items():
+        if value is _DELETE:
+            header.pop(key, None)
+        else:
+            header[key] = value
+    return json.dumps(header).encode()
+
+
+_DELETE = object()
+
+
+@pytest.mark.parametrize(
+    "attachment, match",
+    [
+        (b"", "missing header"),
+        (None, "missing header"),
+        (b"\xff\xfe\x00garbage", "not valid JSON"),
+        (b"{not json", "not valid JSON"),
+        (b"[1, 2, 3]", "JSON object"),
+        (b'{"schema": "tandem.GridBatch", "v": NaN}', "NaN"),
+        (b"x" * 300_000, "exceeds"),
+        (b"[" * 100_000 + b"]" * 100_000, "JSON"),
+    ],
+)
+def test_garbage_headers(attachment, match):
+    with pytest.raises(WireError, match=match):
+        GridBatch.decode(b"payload", attachment)
+
+
+def test_wrong_schema_and_version():
+    payload, attachment = make_grid_batch(4).encode()
+    with pytest.raises(WireError, match="wrong schema"):
+        Segment.decode(payload, attachment)
+    with pytest.raises(WireError, match="wrong schema"):
+        GridBatch.decode(payload, _tamper(attachment, schema="tandem.Other"))
+    with pytest.raises(WireError, match="no schema version"):
+        GridBatch.decode(payload, _tamper(attachment, v=_DELETE))
+    with pytest.raises(WireError, match="version 2 is not ours"):
+        GridBatch.decode(payload, _tamper(attachment, v=SCHEMA_VERSION + 1))
+    with pytest.raises(WireError, match="not ours"):
+        GridBatch.decode(payload, _tamper(attachment, v="1"))
+
+
+def test_schema_version_must_be_the_integer_itself():
+    """Issue 10, finding 7: a header with "v": 1.0 (or true) was accepted as version 1."""
+    payload, attachment = make_grid_batch(4).encode()
+    for version in (1.0, True):
+        with pytest.raises(WireError, match="not ours"):
+            GridBatch.decode(payload, _tamper(attachment, v=version))
+    assert len(GridBatch.decode(payload, _tamper(attachment, v=1))) == 4
+
+
+def test_segment_numbers_outside_sane_bounds_are_refused():
+    """Issue 10, finding 2: a segment with rewards of 3e38 passed validation and turned the
+    explorer's weights to NaN. Finite but absurd rewards, values and log-probabilities are
+    refused on both sides of the wire."""
+    segment = make_segment()
+    payload, attachment = segment.encode()
+    raw = bytearray(zstandard.ZstdDecompressor().decompress(payload))
+    rewards_at = segment.obs.nbytes + segment.actions.nbytes + segment.logprobs.nbytes + segment.values.nbytes
+    raw[rewards_at : rewards_at + 4] = np.float32(3e38).tobytes()
+    with pytest.raises(WireError, match=r"\|rewards\| must be at most 100"):
+        Segment.decode(bytes(raw), _tamper(attachment, codec="raw"))
+    cases = {
+        "rewards": (np.float32(3e38), r"\|rewards\| must be at most"),
+        "values": (np.float32(-1e6), r"\|values\| must be at most"),
+        "logprobs": (np.float32(-1e4), r"logprobs must be in \[-100"),
+    }
+    for name, (value, match) in cases.items():
+        array = getattr(segment, name).copy()
+        array[2, 3] = value
+        with pytest.raises(WireError, match=match):
+            segment.replace(**{name: array}).encode()
+    boot = segment.bootstrap_values.copy()
+    boot[0] = 5e4
+    with pytest.raises(WireError, match=r"\|bootstrap_values\| must be at most"):
+        segment.replace(bootstrap_values=boot).encode()
+    # the paper's rewards (0 or 1) and ordinary values and log-probabilities pass
+    ok = segment.replace(rewards=np.ones((8, 4), np.float32), logprobs=np.full((8, 4), -30.0, np.float32))
+    assert Segment.decode(*ok.encode()).rewards.max() == 1.0
+
+
+def test_versions_beyond_the_exact_range_are_refused():
+    payload, attachment = make_grid_batch(4).encode()
+    with pytest.raises(WireError, match="explorer_version.*above"):
+        GridBatch.decode(payload, _tamper(attachment, explorer_version=10**30))
+
+
+@pytest.mark.parametrize("field", ["sender", "seq", "num_classes", "object_set", "explorer_version", "codec", "raw_nbytes", "arrays"])
+def test_missing_header_fields(field):
+    payload, attachment = make_grid_batch(4).encode()
+    with pytest.raises(WireError, match=field):
+        GridBatch.decode(payload, _tamper(attachment, **{field: _DELETE}))
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"seq": -1}, "below 0"),
+        ({"seq": "3"}, "must be int"),
+        ({"seq": True}, "boolean"),
+        ({"num_classes": 0}, "below 1"),
+        ({"codec": "lz4"}, "unknown codec"),
+        ({"raw_nbytes": 12}, "disagrees"),
+        ({"sender": "x" * 500}, "longer"),
+    ],
+)
+def test_bad_header_values(changes, match):
+    payload, attachment = make_grid_batch(4).encode()
+    with pytest.raises(WireError, match=match):
+        GridBatch.decode(payload, _tamper(attachment, **changes))
+
+
+def _specs(attachment: bytes) -> list[dict]:
+    return json.loads(attachment)["arrays"]
+
+
+def test_bad_shapes_and_dtypes():
+    payload, attachment = make_grid_batch(4).encode()
+    specs = _specs(attachment)
+
+    wrong_dtype = [dict(s) for s in specs]
+    wrong_dtype[1]["dtype"] = "<u2"  # labels declared uint16: same size, wrong type
+    with pytest.raises(WireError, match="'labels' must be int16"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=wrong_dtype))
+
+    big_endian = [dict(s) for s in specs]
+    big_endian[1]["dtype"] = ">i2"
+    with pytest.raises(WireError, match="'labels' must be int16"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=big_endian))
+
+    object_dtype = [dict(s) for s in specs]
+    object_dtype[1]["dtype"] = "|O"
+    with pytest.raises(WireError, match="not allowed"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=object_dtype))
+
+    reshaped = [dict(s) for s in specs]
+    reshaped[0]["shape"] = [4, 60, 60, 1]
+    with pytest.raises(WireError, match=r"\(N, 1, 60, 60\)"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=reshaped))
+
+    # labels one shorter, episode ids one longer: the byte total still matches the payload
+    shifted = [dict(s) for s in specs]
+    shifted[1]["shape"] = [3]
+    shifted[4]["shape"] = [6]
+    with pytest.raises(WireError, match="'labels' must have shape"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=shifted, raw_nbytes=json.loads(attachment)["raw_nbytes"]))
+
+    negative = [dict(s) for s in specs]
+    negative[0]["shape"] = [-4, 1, 60, 60]
+    with pytest.raises(WireError, match="invalid shape"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=negative))
+
+    renamed = [dict(s) for s in specs]
+    renamed[2]["name"] = "episode_id"
+    with pytest.raises(WireError, match="unexpected arrays|missing"):
+        GridBatch.decode(payload, _tamper(attachment, arrays=renamed))
+
+    with pytest.raises(WireError, match="shape"):
+        make_grid_batch(4).replace(labels=np.zeros(3, np.int16)).encode()
+    with pytest.raises(WireError, match="must be uint8"):
+        make_grid_batch(4).replace(grids=np.zeros((4, 1, 60, 60), np.float32)).encode()
+
+
+def test_bad_values_rejected_on_both_sides():
+    batch = make_grid_batch(4)
+    marked = batch.grids.copy()
+    marked[0, 0, 5, 5] = CURRENT  # the discriminator's view has no marker
+    with pytest.raises(WireError, match="values must be in"):
+        batch.replace(grids=marked).encode()
+    with pytest.raises(WireError, match="labels must be in"):
+        batch.replace(labels=np.array([0, 1, 2, 10], np.int16)).encode()
+    with pytest.raises(WireError, match="labels must be in"):
+        batch.replace(labels=np.array([0, -1, 2, 3], np.int16)).encode()
+
+    # Tamper with raw payloads to check the receiving side independently of encode().
+    raw = make_grid_batch(4).replace(grids=np.zeros((4, 1, 60, 60), np.uint8))
+    payload, attachment = raw.encode()
+    raw_payload = bytearray(zstandard.ZstdDecompressor().decompress(payload))
+    raw_header = _tamper(attachment, codec="raw")
+    assert len(GridBatch.decode(bytes(raw_payload), raw_header)) == 4
+    bad = bytearray(raw_payload)
+    bad[100] = 63
+    with pytest.raises(WireError, match=r"found \[63\]"):
+        GridBatch.decode(bytes(bad), raw_header)
+    bad = bytearray(raw_payload)
+    labels_at = 4 * 3600
+    bad[labels_at : labels_at + 2] = np.int16(99).tobytes()
+    with pytest.raises(WireError, match="labels must be in"):
+        GridBatch.decode(bytes(bad), raw_header)
+    bad = bytearray(raw_payload)
+    bad[-1] = 2  # episode_end bool holding a 2
+    with pytest.raises(WireError, match="other than 0 and 1"):
+        GridBatch.decode(bytes(bad), raw_header)
+
+
+def test_segment_bad_values():
+    segment = make_segment()
+    rewards = segment.rewards.copy()
+    rewards[1, 1] = np.nan
+    with pytest.raises(WireError, match="NaN"):
+        segment.replace(rewards=rewards).encode()
+    values = segment.values.copy()
+    values[0, 0] = np.inf
+    with pytest.raises(WireError, match="NaN or infinity"):
+        segment.replace(values=values).encode()
+    with pytest.raises(WireError, match="actions must be non-negative"):
+        segment.replace(actions=np.full((8, 4), -1, np.int8)).encode()
+    # An all-in-one explorer's predictions (4 + object) travel too; the learner checks its own range.
+    segment.replace(actions=np.full((8, 4), 13, np.int8)).encode()
+    with pytest.raises(WireError, match=r"logprobs must be in \[-100.0, 0\]"):
+        segment.replace(logprobs=np.ones((8, 4), np.float32)).encode()
+    obs = segment.obs.copy()
+    obs[0, 0, 0, 0, 0] = 1
+    with pytest.raises(WireError, match="values must be in"):
+        segment.replace(obs=obs).encode()
+    with pytest.raises(WireError, match="bootstrap_values"):
+        segment.replace(bootstrap_values=np.zeros(3, np.float32)).encode()
+
+    # A NaN smuggled into the payload is caught on receipt.
+    payload, attachment = segment.encode()
+    raw = bytearray(zstandard.ZstdDecompressor().decompress(payload))
+    offset = segment.obs.nbytes + segment.actions.nbytes + segment.logprobs.nbytes  # values start here
+    raw[offset : offset + 4] = np.float32(np.nan).tobytes()
+    with pytest.raises(WireError, match="'values' contains NaN"):
+        Segment.decode(bytes(raw), _tamper(attachment, codec="raw"))
+
+
+def test_oversized_payloads_and_zstd_bombs():
+    batch = make_grid_batch(64)
+    payload, attachment = batch.encode()
+    with pytest.raises(WireError, match="exceeds the limit"):
+        GridBatch.decode(payload, attachment, max_bytes=len(payload) - 1)
+    # compressed payload fits, but what it declares to decompress to does not
+    with pytest.raises(WireError, match="exceed the limit"):
+        GridBatch.decode(payload, attachment, max_bytes=len(payload) + 10)
+    with pytest.raises(WireError, match="exceed the limit"):
+        batch.encode(max_bytes=1000)
+
+    # Bomb 1: a tiny frame that inflates to 200 MB, behind a header declaring 4 grids.
+    small = make_grid_batch(4)
+    _, small_header = small.encode()
+    bomb = zstandard.ZstdCompressor(level=1).compress(bytes(200_000_000))
+    assert len(bomb) < 100_000
+    with pytest.raises(WireError, match="zstd frame holds 200000000 bytes"):
+        GridBatch.decode(bomb, small_header)
+    # Bomb 2: the same without a content size in the frame: decompression stops at the cap.
+    streamed = zstandard.ZstdCompressor(level=1, write_content_size=False).compress(bytes(200_000_000))
+    with pytest.raises(WireError, match="more than the"):
+        GridBatch.decode(streamed, small_header)
+    # Bomb 3: the header itself declares a huge shape.
+    huge = _specs(small_header)
+    huge[0]["shape"] = [2_000_000, 1, 60, 60]
+    with pytest.raises(WireError, match="exceed the limit"):
+        GridBatch.decode(bomb, _tamper(small_header, arrays=huge))
+
+
+def test_truncated_corrupt_and_padded_payloads():
+    payload, attachment = make_grid_batch(8).encode()
+    with pytest.raises(WireError, match="corrupt zstd|not a zstd|decompresses"):
+        GridBatch.decode(payload[: len(payload) // 2], attachment)
+    with pytest.raises(WireError, match="not a zstd frame|corrupt"):
+        GridBatch.decode(b"\x00" * 64, attachment)
+    with pytest.raises(WireError, match="more than"):
+        GridBatch.decode(payload + zstandard.ZstdCompressor().compress(b"extra"), attachment)
+    raw_header = _tamper(attachment, codec="raw")
+    raw = zstandard.ZstdDecompressor().decompress(payload)
+    with pytest.raises(WireError, match="payload has"):
+        GridBatch.decode(raw[:-1], raw_header)
+    with pytest.raises(WireError, match="payload has"):
+        GridBatch.decode(raw + b"\x00", raw_header)
+    with pytest.raises(WireError, match="must be bytes"):
+        GridBatch.decode(12345, attachment)
+
+
+def test_weights_verification():
+    weights = weights_msg()
+    payload, attachment = weights.encode()
+    with pytest.raises(WireError, match="payload has"):
+        Weights.decode(payload[:-1], attachment)
+    tampered = bytearray(payload)
+    tampered[0] ^= 0xFF
+    with pytest.raises(WireError, match="sha256"):
+        Weights.decode(bytes(tampered), attachment)
+    with pytest.raises(WireError, match="sha256 must be"):
+        Weights.decode(payload, _tamper(attachment, sha256="abc"))
+    with pytest.raises(WireError, match="kind must be"):
+        Weights.decode(payload, _tamper(attachment, kind="critic"))
+    with pytest.raises(WireError, match="exceeds the limit"):
+        Weights.decode(payload, attachment, max_bytes=100)
+    with pytest.raises(WireError, match="wrong schema"):
+        WeightsNotice.decode(payload, attachment)
+    with pytest.raises(WireError, match="no payload"):
+        WeightsNotice.decode(b"x", weights.notice.encode()[1])
+    with pytest.raises(WireError, match="sha256"):
+        Weights(notice=weights.notice, data=b"\x00" * weights.notice.nbytes).encode()
+
+
+def test_request_and_reply_validation():
+    _, attachment = SampleRequest(batch_size=8).encode()
+    with pytest.raises(WireError, match="above"):
+        SampleRequest.decode(b"", _tamper(attachment, batch_size=10**9))
+    with pytest.raises(WireError, match="split"):
+        SampleRequest.decode(b"", _tamper(attachment, split="test"))
+    with pytest.raises(WireError, match="batch_size"):
+        SampleRequest(batch_size=0).encode()
+    with pytest.raises(WireError, match="carries no grids"):
+        SampleReply(grids=realistic_grids(2), labels=np.zeros(2, np.int16), num_classes=3, status="not_ready").encode()
+    with pytest.raises(WireError, match="at least one grid"):
+        SampleReply.refusal("ok", "", num_classes=3).encode()
+    with pytest.raises(WireError, match="status must be"):
+        SampleReply.refusal("maybe", "", num_classes=3).encode()
+    payload, attachment = SegmentReply(segments=[make_segment(2, 2)]).encode()
+    with pytest.raises(WireError, match="at least one segment"):
+        SegmentReply.decode(payload, _tamper(attachment, segments=[]))
+    items = json.loads(attachment)["segments"]
+    items[0]["explorer_version"] = -3
+    with pytest.raises(WireError, match="explorer_version"):
+        SegmentReply.decode(payload, _tamper(attachment, segments=items))
+
+
+def test_metrics_validation():
+    payload, attachment = Metrics(service="buffer", id="0", fields={"a": 1}).encode()
+    with pytest.raises(WireError, match="not valid JSON"):
+        Metrics.decode(b"{oops", attachment)
+    with pytest.raises(WireError, match="NaN"):
+        Metrics.decode(b'{"service":"a","id":"b","time":1.0,"fields":{"x":NaN}}', attachment)
+    with pytest.raises(WireError, match="'fields' is missing"):
+        Metrics.decode(b'{"service":"a","id":"b","time":1.0}', attachment)
+    with pytest.raises(WireError, match="exceeds"):
+        Metrics.decode(b" " * (Metrics.MAX_BYTES + 1), attachment)
+    with pytest.raises(WireError, match="not JSON"):
+        Metrics(service="a", id="b", fields={"x": object()}).encode()
+
+
+# ------------------------------------------------------------------------------------------
+# Keys, ids and sequence numbers
+
+
+def test_keys():
+    keys = Keys("exp1")
+    assert keys.grids == "tandem/exp1/data/grids"
+    assert keys.segments == "tandem/exp1/data/segments"
+    assert keys.weights_notice("explorer") == "tandem/exp1/weights/explorer/notice"
+    assert keys.weights_serve("discriminator") == "tandem/exp1/weights/discriminator/serve"
+    assert keys.buffer_sample == "tandem/exp1/buffer/sample"
+    assert keys.buffer_segments == "tandem/exp1/buffer/segments"
+    assert keys.metrics("actor", "3") == "tandem/exp1/metrics/actor/3"
+    assert keys.alive("buffer", "0") == "tandem/exp1/alive/buffer/0"
+    assert keys.control("phase") == "tandem/exp1/control/phase"
+    assert keys.parse_alive("tandem/exp1/alive/actor/7") == ("actor", "7")
+    assert keys.parse_alive("tandem/other/alive/actor/7") is None
+    for bad in ("", "a/b", "a*", "$x", "a b"):
+        with pytest.raises(WireError):
+            Keys(bad)
+    with pytest.raises(WireError, match="kind"):
+        keys.weights_notice("critic")
+    with pytest.raises(WireError):
+        keys.alive("actor", "a/b")
+
+
+def test_episode_ids_are_unique_across_actors():
+    ids = {episode_id(f"actor-{a}", c) for a in range(50) for c in range(200)}
+    assert len(ids) == 50 * 200
+    assert all(0 <= i < 2**63 for i in ids)
+
+
+def test_sequence_tracker():
+    tracker = SequenceTracker()
+    assert tracker.observe("a", 0) == "first"
+    assert tracker.observe("a", 1) == "ok"
+    assert tracker.observe("a", 4) == "gap"  # 2 and 3 missing
+    assert tracker.stats()["lost"] == 2 and tracker.gaps == 1
+    assert tracker.observe("a", 2) == "late"
+    assert tracker.observe("a", 2) == "duplicate"
+    assert tracker.observe("a", 4) == "duplicate"
+    assert tracker.stats()["lost"] == 1 and tracker.late == 1 and tracker.duplicates == 2
+    assert tracker.observe("b", 10) == "first"  # another sender, its own numbering
+    assert tracker.observe("b", 11) == "ok"
+    assert tracker.observe("a", 0) == "restart"
+    assert tracker.stats()["lost"] == 0 and tracker.restarts == 1
+    assert tracker.observe("a", 1) == "ok"
+    assert tracker.stats()["senders"] == 2 and tracker.received == 10
