@@ -8,6 +8,7 @@ import uuid
 
 import pytest
 
+from common.training.actor_core import NO_WEIGHTS
 from deploy import launch
 from tests.deploy.test_launch import LauncherRun, _survivors, _wait, parse
 from tests.zenoh_fixtures import free_port
@@ -68,7 +69,7 @@ def test_train_a_baseline_end_to_end(preset, tmp_path):
                     else None
 
             summary = _wait(trained, 150, f"actors on {kind} v2+ and a greedy evaluation", run, logdir)
-            assert summary["versions"][other]["actors_min"] in (None, -1)  # nothing publishes that kind
+            assert summary["versions"][other]["actors_min"] in (None, NO_WEIGHTS)  # nothing publishes that kind
             buffer = next(r for r in summary["services"] if r["role"] == "buffer")
             if kind == "discriminator":  # a fixed explorer: labelled grids, no PPO segments
                 assert (buffer.get("inserted") or 0) > 0 and not summary["actors"]["segments"]

@@ -91,7 +91,8 @@ try:
     session_context = open_client(transport, role=role, wait=0.0)
     session = session_context.__enter__()
 except Exception as error:
-    print(json.dumps({"opened": False, "error": str(error)[:300]}), flush=True)
+    # zenoh's own words (RouterUnreachable keeps them as .reason): refused by the router, not by us
+    print(json.dumps({"opened": False, "error": str(getattr(error, "reason", error))[:300]}), flush=True)
     sys.exit(0)
 serve = keys.weights_serve("explorer")
 if mode == "serve":

@@ -13,12 +13,12 @@ import time
 import uuid
 
 import pytest
-import zenoh
 
 from common.transport.certs import write_dev_pki
 from common.config import TransportConfig, build_config
 from common.transport.zenoh_io import (
     ROLES,
+    RouterUnreachable,
     SecurityConfigError,
     access_control,
     insecure_listen_warning,
@@ -138,19 +138,19 @@ def test_secure_router_says_what_is_on(secure_router):
 def test_clients_without_valid_credentials_or_tls_are_refused(secure_router, tmp_path):
     config, files, _ = secure_router
     endpoint = config.transport.router
-    with pytest.raises(zenoh.ZError):  # TLS, but no user at all
+    with pytest.raises(RouterUnreachable):  # TLS, but no user at all
         with open_client(_client(config.transport, credentials_file=""), wait=0.0):
             pass
     wrong = tmp_path / "wrong.txt"
     wrong.write_text("actor:not-the-password\n")
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(RouterUnreachable):
         with open_client(_client(config.transport, credentials_file=str(wrong)), role="actor", wait=0.0):
             pass
-    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+    with pytest.raises(RouterUnreachable):  # plain TCP to the TLS port
         with open_session("client", connect=["tcp/" + endpoint.split("/", 1)[1]], wait=0.0):
             pass
     other_ca = write_dev_pki(tmp_path / "other")["ca"]
-    with pytest.raises(zenoh.ZError):  # a router this CA did not sign is not trusted
+    with pytest.raises(RouterUnreachable):  # a router this CA did not sign is not trusted
         with open_client(_client(config.transport, tls_ca=str(other_ca)), role="actor", wait=0.0):
             pass
     with open_client(config.transport, role="actor", wait=5.0) as session:
