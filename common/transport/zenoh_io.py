@@ -374,7 +374,7 @@ def _bytes(zbytes: Any) -> bytes:
     return zbytes.to_bytes()
 
 
-class _RateLimitedLog:
+class RateLimitedLog:
     """Logs at most one message per `interval` seconds and says how many it held back."""
 
     def __init__(self, logger: logging.Logger, interval: float = 5.0) -> None:
@@ -524,7 +524,7 @@ class QueueSubscriber(Generic[T]):
         self.handler_errors = 0
         self.bytes = 0
         self.last_reject_reason: str | None = None
-        self._log = _RateLimitedLog(log, log_interval)
+        self._log = RateLimitedLog(log, log_interval)
         channel = zenoh.handlers.RingChannel(capacity) if ring else zenoh.handlers.FifoChannel(capacity)
         self._subscriber = session.declare_subscriber(key, channel)
         self._closed = threading.Event()
@@ -757,7 +757,7 @@ class QueryServer:
         self.served = 0
         self.errors = 0
         self.not_ready = 0
-        self._log = _RateLimitedLog(log, log_interval)
+        self._log = RateLimitedLog(log, log_interval)
         self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity), complete=True)
         self._thread = threading.Thread(target=self._serve, name=f"query:{self.name}", daemon=True)
         self._thread.start()
@@ -978,7 +978,7 @@ class WeightsClient:
         self._announced = -1
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._log = _RateLimitedLog(log, 5.0)
+        self._log = RateLimitedLog(log, 5.0)
         self._notices = QueueSubscriber(
             session,
             keys.weights_notice(kind),

@@ -71,7 +71,7 @@ from common.transport.schedule import (
     explorer_phase,
     phase_from_dict,
 )
-from common.transport.zenoh_io import RequestError, WeightsServer, _RateLimitedLog, request_async
+from common.transport.zenoh_io import RateLimitedLog, RequestError, WeightsServer, request_async
 from common.transport.wire import SampleReply, SampleRequest, WireError
 from services.base import (
     Service,
@@ -229,7 +229,7 @@ class DiscriminatorLearnerService(Service):
         self.not_ready = 0
         self.no_reply = 0
         self.waiting_s = 0.0
-        self._warn = _RateLimitedLog(log, 10.0)  # backing off repeats the same problem
+        self._warn = RateLimitedLog(log, 10.0)  # backing off repeats the same problem
         self._losses: deque = deque(maxlen=100)
         self._accuracies: deque = deque(maxlen=100)
         self._rate_mark = (time.monotonic(), self.learner.trainer.updates, self.learner.trainer.samples_seen)

@@ -69,9 +69,9 @@ from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
 from common.transport.zenoh_io import (
     MembershipWatcher,
     QueueSubscriber,
+    RateLimitedLog,
     RequestError,
     WeightsServer,
-    _RateLimitedLog,
     request_async,
 )
 from common.transport.versions import SOURCE_SERVICE, VersionGate
@@ -140,7 +140,7 @@ class ExplorerLearnerService(Service):
         self._pending = None  # a PendingRequest in flight
         self._request_seq = 0
         self._segment_steps_guess = max(1, config.actor.segment_length * config.actor.num_envs)
-        self._log = _RateLimitedLog(log, 10.0)
+        self._log = RateLimitedLog(log, 10.0)
         # counters
         self.requests = 0
         self.request_failures = 0
