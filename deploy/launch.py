@@ -58,6 +58,7 @@ from typing import Any, TextIO
 
 from common.config import (PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, preset_help, to_toml,
                            trained_kinds)
+from common.files import write_atomically
 
 log = logging.getLogger("tandem.train")
 
@@ -278,11 +279,7 @@ def write_config(plan: Plan) -> Path:
     plan.logdir.mkdir(parents=True, exist_ok=True)
     for directory in (plan.log_dir, plan.checkpoint_dir):
         directory.mkdir(parents=True, exist_ok=True)
-    text = to_toml(plan.config)
-    tmp = plan.config_path.with_suffix(".toml.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, plan.config_path)
-    return plan.config_path
+    return write_atomically(plan.config_path, to_toml(plan.config))
 
 
 # --------------------------------------------------------------------------------------------
