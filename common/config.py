@@ -126,6 +126,13 @@ class PPOConfig:
     reward: str = _f("confident", "'confident': the paper's 1 when the discriminator first exceeds the threshold, "
                                   "right or wrong; 'correct': 1 only when its prediction then is right (the label "
                                   "is known in training), so the explorer gains nothing from fooling it")
+    teacher: str = _f("", "kickstart the explorer from a fixed explorer ('edge'): the actors "
+                          "record that explorer's move in every state the policy visits, and each PPO update adds "
+                          "teacher_coef x the cross-entropy of the policy against it, fading to 0 over "
+                          "teacher_updates updates (Schmitt et al. 2018, kickstarting); '' is the paper's PPO")
+    teacher_coef: float = _f(1.0, "weight of the teacher's cross-entropy at explorer version 0")
+    teacher_updates: int = _f(600, "explorer versions over which the teacher's weight fades linearly to 0; "
+                                   "from then on the actors stop asking it and the loss is plain PPO")
 
 
 @dataclass
@@ -386,6 +393,19 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 128, "segment_length": 32},
         "schedule": {"initial_random_grids": 20_000},
     },
+    # The quality preset with the explorer kickstarted by the edge follower: for its first
+    # versions PPO also imitates the follower's move in the states the policy visits, fading out.
+    # Contour following is what the from-scratch runs took 50-80 minutes to discover, or never
+    # did (docs/results.md); here it is there from the first minutes.
+    "kickstart": {
+        "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
+        "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000, "reward": "correct",
+                "teacher": "edge", "teacher_coef": 1.0, "teacher_updates": 600},
+        "discriminator": {"batch_size": 128},
+        "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
+        "actor": {"num_envs": 128, "segment_length": 32},
+        "schedule": {"initial_random_grids": 20_000},
+    },
     # The paper's fixed-explorer baselines (Random-walk, Not-go-back, Info-gain, Edge-follower): a
     # discriminator trained on the grids of one fixed explorer, no explorer learner. The
     # discriminator's settings are the quality preset's, so the rows compare with TANDEM's.
@@ -533,6 +553,18 @@ def _check_device(spec: Any) -> str | None:
 
 
 REWARDS = ("confident", "correct")  # the values of ppo.reward
+# Fixed explorers that can teach a policy (ppo.teacher): deterministic (one move to imitate, not
+# a sample of a distribution), cheap, and able to follow moves that someone else made.
+TEACHERS = ("edge",)
+
+
+def teacher_weight(config: PPOConfig, explorer_version: int) -> float:
+    """The weight of the teacher's cross-entropy for the update that makes `explorer_version` + 1
+    (and whether the actors acting with `explorer_version` ask the teacher at all: only while it
+    is above 0). Linear from ppo.teacher_coef at version 0 to 0 at ppo.teacher_updates."""
+    if not config.teacher or config.teacher_updates <= 0:
+        return 0.0
+    return config.teacher_coef * max(0.0, 1.0 - explorer_version / config.teacher_updates)
 
 
 def trains_explorer(config: TandemConfig) -> bool:
@@ -673,6 +705,12 @@ def validate(config: TandemConfig) -> TandemConfig:
                 bad("transport.max_message_bytes", limit, f"{what} needs {size} bytes")
     if config.ppo.reward not in REWARDS:
         bad("ppo.reward", config.ppo.reward, f"must be one of {', '.join(map(repr, REWARDS))}")
+    if config.ppo.teacher and config.ppo.teacher not in TEACHERS:
+        bad("ppo.teacher", config.ppo.teacher, f"must be '' or one of {', '.join(map(repr, TEACHERS))}")
+    elif config.ppo.teacher and all_in_one(config):
+        bad("ppo.teacher", config.ppo.teacher, "a fixed explorer only moves; an all-in-one explorer also predicts")
+    number("ppo.teacher_coef", 0)
+    number("ppo.teacher_updates", 0)
     if config.schedule.mode not in ("async", "alternating"):
         bad("schedule.mode", config.schedule.mode, "must be 'async' or 'alternating'")
     if config.actor.explorer not in ACTOR_EXPLORERS:

@@ -156,6 +156,10 @@ class Explorer(ABC):
     def _act(self, grids: np.ndarray, positions: np.ndarray, indices: np.ndarray) -> np.ndarray:
         """Moves for validated inputs; each explorer's own rule."""
 
+    def observe(self, moves: np.ndarray, indices: np.ndarray | None = None) -> None:
+        """The moves actually made after the last `act`, when another explorer drove (a teacher
+        asked for its move in the states a learning policy visits). Stateless rules ignore it."""
+
     def _random_among(self, allowed: np.ndarray) -> np.ndarray:
         """One uniformly random True column per row of (B, 4) `allowed`; rows with none: any move."""
         keys = self.rng.random(allowed.shape)
@@ -409,6 +413,17 @@ class EdgeFollowerExplorer(Explorer):
     def reset(self, index: int) -> None:
         super().reset(index)
         self._states[int(index)] = _EdgeState()
+
+    def observe(self, moves: np.ndarray, indices: np.ndarray | None = None) -> None:
+        """Take the move made as the heading: the left-hand rule continues from where the finger
+        went, not from where it would have gone. A plan it no longer stands on is dropped by
+        `_planned_move` (each planned move is tied to the position it is made from)."""
+        moves = np.asarray(moves, dtype=np.int64).reshape(-1)
+        indices = np.arange(self.num_envs) if indices is None else np.asarray(indices, dtype=np.int64).reshape(-1)
+        if len(moves) != len(indices):
+            raise ValueError(f"{len(moves)} moves for {len(indices)} environments")
+        for env, move in zip(indices.tolist(), moves.tolist()):
+            self._states[env].heading = int(move)
 
     def _act(self, grids, positions, indices):
         values = neighbour_values(grids, positions)

@@ -30,6 +30,9 @@ Modes (common/config.py), besides the paper's co-training:
   Info-gain asks the current discriminator, so until its weights exist the moves are random;
 - `episode.discriminator = "icp"` (PPO-ICP): ICP judges the grids instead of a learned
   discriminator, with the same threshold; no grids are published (nothing trains on them);
+- `ppo.teacher` (kickstarting): while the explorer version is below `ppo.teacher_updates`, the
+  teacher (a fixed explorer, told the moves the policy actually made) names its move in every
+  state the policy visits; segments carry it in `teacher_actions` for the learner's imitation loss;
 - `episode.discriminator = "all-in-one"`: the explorer has a prediction action per object
   beside its moves. A prediction ends the episode without a move, with reward 1 only when it
   names the object; no grids are published. An episode that reaches the action limit ends
@@ -49,7 +52,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from common.config import TandemConfig, all_in_one, trains_discriminator, trains_explorer
+from common.config import TandemConfig, all_in_one, teacher_weight, trains_discriminator, trains_explorer
 from common.agents.discriminators import CNNDiscriminator, make_discriminator
 from common.sim.env import FingerVecEnv
 from common.agents.explorers import make_explorer
@@ -62,7 +65,7 @@ from common.nets.incremental import (
     IncrementalWindowExplorer,
 )
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
-from common.training.ppo import PolicyActor, Rollout, confidence_reward
+from common.training.ppo import NO_TEACHER, PolicyActor, Rollout, confidence_reward
 from common.transport.wire import episode_id
 
 NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
@@ -155,6 +158,13 @@ class ActorCore:
                 seed=None if seed is None else int(np.random.SeedSequence([seed, 0xF1]).generate_state(1)[0]),
                 discriminator=self.discriminator,
             )
+        # Kickstarting: a fixed explorer of its own names its move in the policy's states.
+        self.teacher = None
+        if self.learns_explorer and config.ppo.teacher:
+            self.teacher = make_explorer(
+                config.ppo.teacher, self.num_envs,
+                seed=None if seed is None else int(np.random.SeedSequence([seed, 0x7E]).generate_state(1)[0]),
+            )
         incremental = config.actor.incremental_inference
         self.fast_explorer = (IncrementalWindowExplorer(self.num_envs, self.policy.module)
                               if incremental and config.network.explorer_arch in INCREMENTAL_EXPLORERS else None)
@@ -205,6 +215,8 @@ class ActorCore:
         self._judge_stale[index] = True
         if self.fixed_explorer is not None:
             self.fixed_explorer.reset(index)
+        if self.teacher is not None:
+            self.teacher.reset(index)
         # A reset rewrites the whole grid: incremental sums start again from it.
         if self.fast_explorer is not None and self.explorer_version != NO_WEIGHTS:
             self.fast_explorer.rebuild((index,), self.env.grids)
@@ -221,6 +233,7 @@ class ActorCore:
         self._seg_values = np.zeros((T, K), dtype=np.float32)
         self._seg_rewards = np.zeros((T, K), dtype=np.float32)
         self._seg_dones = np.zeros((T, K), dtype=bool)
+        self._seg_teacher = np.full((T, K), NO_TEACHER, dtype=np.int64)
         self._seg_t = 0
         # A segment carries the versions in force at its first step. The explorer version never
         # changes within a segment (see set_explorer_weights); the discriminator's may in the
@@ -261,6 +274,9 @@ class ActorCore:
             else:
                 moves, logprobs, values = self.policy.act(grids)
             t = self._seg_t
+            if self.teacher is not None and teacher_weight(self.config.ppo, self.explorer_version) > 0:
+                self._seg_teacher[t] = self.teacher.act(grids, env.positions)
+                self.teacher.observe(moves)  # it follows where the policy went, not where it would have
             self._seg_obs[t] = grids
             self._seg_actions[t] = moves
             self._seg_logprobs[t] = logprobs
@@ -362,6 +378,7 @@ class ActorCore:
             obs=self._seg_obs, actions=self._seg_actions, logprobs=self._seg_logprobs,
             values=self._seg_values, rewards=self._seg_rewards, dones=self._seg_dones,
             bootstrap_values=bootstrap_values, bootstrap_dones=self._seg_dones[-1].copy(),
+            teacher_actions=self._seg_teacher if self.teacher is not None else None,
         )
         explorer_version, discriminator_version = self._seg_versions
         self._reset_segment()

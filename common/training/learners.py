@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from common.nets.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
-from common.config import TandemConfig, all_in_one
+from common.config import TandemConfig, all_in_one, teacher_weight
 from common.training.discriminator import DiscriminatorTrainer
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
 from common.training.ppo import PPOLearner, Rollout
@@ -176,10 +176,12 @@ class ExplorerLearner(_Versioned):
 
     def update(self, rollouts: list[Rollout], env_steps_total: int | None = None, should_stop=None) -> dict:
         """One PPO update on the union of segments; bumps the version (the weights changed).
-        `should_stop` may cut it short between minibatches (see PPOLearner.update)."""
+        `should_stop` may cut it short between minibatches (see PPOLearner.update). While the
+        version is below ppo.teacher_updates the update also imitates the teacher (kickstarting)."""
         steps = sum(r.num_samples for r in rollouts)
         self.ppo.set_progress(env_steps_total if env_steps_total is not None else self.ppo.env_steps + steps)
-        stats = self.ppo.update(rollouts, should_stop=should_stop)
+        stats = self.ppo.update(rollouts, should_stop=should_stop,
+                                teacher_weight=teacher_weight(self.config.ppo, self.version))
         self.bump_version()
         return stats
 

@@ -39,6 +39,7 @@ from common.nets.networks import to_tensor
 # The annealed learning rate never falls below this fraction of the initial one, so that a run
 # that goes past total_steps (or a resumed one) keeps learning a little instead of freezing.
 MIN_LR_FRACTION = 0.01
+NO_TEACHER = -1  # a step for which no teacher move was recorded (Rollout.teacher_actions)
 
 
 # --- the paper's reward -----------------------------------------------------------------------------
@@ -75,6 +76,8 @@ class Rollout:
     dones: np.ndarray  # (T, E) bool: the episode ended after action t
     bootstrap_values: np.ndarray  # (E,) float32: value of the grid after the last step
     bootstrap_dones: np.ndarray  # (E,) bool: that grid starts a new episode
+    # (T, E) int: the teacher's move in obs[t] (ppo.teacher), NO_TEACHER where none was asked.
+    teacher_actions: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
@@ -104,6 +107,8 @@ class Rollout:
             "bootstrap_values": (e,),
             "bootstrap_dones": (e,),
         }
+        if self.teacher_actions is not None:
+            expected["teacher_actions"] = (t, e)
         for name, shape in expected.items():
             actual = tuple(np.shape(getattr(self, name)))
             if actual != shape:
@@ -316,7 +321,8 @@ class PPOLearner:
 
     def _flatten(self, segments: Sequence[Rollout]) -> dict[str, np.ndarray]:
         """GAE per segment, then every segment's (T, E) fields flattened and joined."""
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "logprobs", "values", "advantages", "returns")}
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "logprobs", "values", "advantages",
+                                                              "returns", "teacher_actions")}
         for segment in segments:
             segment.validate()
             advantages, returns = compute_gae(
@@ -335,13 +341,16 @@ class PPOLearner:
             parts["values"].append(np.asarray(segment.values, dtype=np.float32).reshape(n))
             parts["advantages"].append(advantages.reshape(n))
             parts["returns"].append(returns.reshape(n))
+            teacher = (np.full(n, NO_TEACHER, dtype=np.int64) if segment.teacher_actions is None
+                       else np.asarray(segment.teacher_actions, dtype=np.int64).reshape(n))
+            parts["teacher_actions"].append(teacher)
         shapes = {p.shape[1:] for p in parts["obs"]}
         if len(shapes) != 1:
             raise ValueError(f"segments disagree on the grid shape: {sorted(shapes)}")
         return {name: np.concatenate(chunks) for name, chunks in parts.items()}
 
     def update(self, rollout: Rollout | Sequence[Rollout],
-               should_stop: Callable[[], bool] | None = None) -> dict[str, float]:
+               should_stop: Callable[[], bool] | None = None, teacher_weight: float = 0.0) -> dict[str, float]:
         """One PPO update on the union of the given segments; returns its statistics.
 
         Statistics are means over every minibatch of every epoch: policy_loss, value_loss,
@@ -353,6 +362,11 @@ class PPOLearner:
         `should_stop`, asked before each minibatch, ends the update early when it returns True
         (a service asked to stop within seconds, in the middle of an update that takes longer):
         the minibatches already done stay applied, and `interrupted` is 1.0 in the statistics.
+
+        `teacher_weight` > 0 (kickstarting, ``ppo.teacher``) adds that weight times the mean
+        cross-entropy of the policy against the teacher's recorded moves, over the minibatch's
+        steps that have one; `teacher_loss` and `teacher_agreement` (the share of those steps
+        whose most probable move is the teacher's) are then in the statistics.
         """
         segments = [rollout] if isinstance(rollout, Rollout) else list(rollout)
         if not segments:
@@ -370,9 +384,13 @@ class PPOLearner:
         old_values = torch.as_tensor(batch["values"], device=self.device)
         advantages = torch.as_tensor(batch["advantages"], device=self.device)
         returns = torch.as_tensor(batch["returns"], device=self.device)
+        teacher_actions = torch.as_tensor(batch["teacher_actions"], device=self.device)
+        kickstart = teacher_weight > 0 and bool((teacher_actions != NO_TEACHER).any())
 
         num_minibatches = max(1, min(cfg.num_minibatches, num_samples))
         totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+        if kickstart:
+            totals.update(teacher_loss=0.0, teacher_agreement=0.0)
         count = 0
         self.module.train(self.train_mode)
         interrupted = False
@@ -415,6 +433,18 @@ class PPOLearner:
                     value_loss = 0.5 * ((new_values - mb_returns) ** 2).mean()
 
                 loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss
+                if kickstart:
+                    # On-policy distillation: the states are the student's own, the targets
+                    # the teacher's moves in them, so nothing is off-policy for PPO's ratio.
+                    taught = teacher_actions[index]
+                    has_teacher = taught != NO_TEACHER
+                    if bool(has_teacher.any()):
+                        teacher_loss = nn.functional.cross_entropy(logits[has_teacher], taught[has_teacher])
+                        loss = loss + teacher_weight * teacher_loss
+                        with torch.no_grad():
+                            agreement = (logits[has_teacher].argmax(dim=1) == taught[has_teacher]).float().mean()
+                        totals["teacher_loss"] += float(teacher_loss.detach())
+                        totals["teacher_agreement"] += float(agreement)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.module.parameters(), cfg.max_grad_norm)
@@ -437,6 +467,7 @@ class PPOLearner:
         stats["num_samples"] = float(num_samples)
         stats["minibatches"] = float(count)
         stats["interrupted"] = float(interrupted)
+        stats["teacher_weight"] = float(teacher_weight if kickstart else 0.0)
         return stats
 
     # -- checkpoints ----------------------------------------------------------------------------

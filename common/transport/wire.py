@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import numpy as np
 import zstandard
 
-from common.sim.grid import CONTACT, ENCODING_VALUES, FREE, GRID_SHAPE, UNEXPLORED
+from common.sim.grid import CONTACT, ENCODING_VALUES, FREE, GRID_SHAPE, NUM_MOVES, UNEXPLORED
 
 SCHEMA_VERSION = 1
 
@@ -572,6 +572,7 @@ _SEGMENT_ARRAYS: tuple[tuple[str, str], ...] = (
     ("dones", "bool"),
     ("bootstrap_values", "float32"),
     ("bootstrap_dones", "bool"),
+    ("teacher_actions", "int8"),
 )
 
 
@@ -583,6 +584,8 @@ class Segment(_Message):
     [0, 4) (moves), or [0, 4 + N) for an all-in-one explorer of N objects; logprobs, values, rewards (T, E) float32, finite (logprobs <= 0); dones (T, E) bool,
     True where the step ended an episode; bootstrap_values (E,) float32 is the value of the obs
     after the last step and bootstrap_dones (E,) bool whether that obs starts a new episode.
+    teacher_actions (T, E) int8 is the kickstarting teacher's move in each obs (ppo.teacher), -1
+    where none was asked; None when encoding means -1 throughout.
     """
 
     SCHEMA: ClassVar[str] = "tandem.Segment"
@@ -594,6 +597,7 @@ class Segment(_Message):
     dones: np.ndarray
     bootstrap_values: np.ndarray
     bootstrap_dones: np.ndarray
+    teacher_actions: np.ndarray | None = None
     explorer_version: int = 0
     discriminator_version: int = 0
     sender: str = ""
@@ -609,7 +613,10 @@ class Segment(_Message):
 
     def _arrays(self) -> list[tuple[str, np.ndarray]]:
         s = self.SCHEMA
-        arrays = [(name, _as_array(getattr(self, name), dtype, name, s)) for name, dtype in _SEGMENT_ARRAYS]
+        values = {name: getattr(self, name) for name, _ in _SEGMENT_ARRAYS}
+        if values["teacher_actions"] is None:
+            values["teacher_actions"] = np.full(np.shape(self.actions), -1, dtype=np.int8)
+        arrays = [(name, _as_array(values[name], dtype, name, s)) for name, dtype in _SEGMENT_ARRAYS]
         _validate_segment(dict(arrays), s)
         return arrays
 
@@ -656,7 +663,7 @@ def _validate_segment(a: dict[str, np.ndarray], s: str) -> None:
     if obs.ndim != 5 or obs.shape[2:] != GRID_SHAPE or obs.shape[0] < 1 or obs.shape[1] < 1:
         raise WireError(f"{s}: 'obs' must have shape (T, E, 1, 60, 60) with T, E >= 1, got {obs.shape}")
     t, e = obs.shape[:2]
-    for name in ("actions", "logprobs", "values", "rewards", "dones"):
+    for name in ("actions", "logprobs", "values", "rewards", "dones", "teacher_actions"):
         _check_shape(a[name], (t, e), name, s)
     for name in ("bootstrap_values", "bootstrap_dones"):
         _check_shape(a[name], (e,), name, s)
@@ -668,6 +675,10 @@ def _validate_segment(a: dict[str, np.ndarray], s: str) -> None:
     # limit. The explorer learner refuses actions its own network does not have.
     if actions.min() < 0:
         raise WireError(f"{s}: actions must be non-negative; found {actions.min()}")
+    teacher = a["teacher_actions"]
+    if teacher.min() < -1 or teacher.max() >= NUM_MOVES:
+        raise WireError(f"{s}: teacher_actions must be moves in [0, {NUM_MOVES}) or -1 for none; "
+                        f"found [{teacher.min()}, {teacher.max()}]")
     for name in ("logprobs", "values", "rewards", "bootstrap_values"):
         _check_finite(a[name], name, s)
     if a["logprobs"].max() > 1e-4 or a["logprobs"].min() < LOGPROB_MIN:

@@ -219,7 +219,7 @@ class ActorService(Service):
         segment = Segment(
             obs=rollout.obs, actions=rollout.actions, logprobs=rollout.logprobs, values=rollout.values,
             rewards=rollout.rewards, dones=rollout.dones, bootstrap_values=rollout.bootstrap_values,
-            bootstrap_dones=rollout.bootstrap_dones,
+            bootstrap_dones=rollout.bootstrap_dones, teacher_actions=rollout.teacher_actions,
             explorer_version=record.explorer_version,
             discriminator_version=record.discriminator_version,
         )

@@ -106,7 +106,8 @@ class _Queued:
     def rollout(self) -> Rollout:
         s = self.segment
         return Rollout(obs=s.obs, actions=s.actions, logprobs=s.logprobs, values=s.values, rewards=s.rewards,
-                       dones=s.dones, bootstrap_values=s.bootstrap_values, bootstrap_dones=s.bootstrap_dones)
+                       dones=s.dones, bootstrap_values=s.bootstrap_values, bootstrap_dones=s.bootstrap_dones,
+                       teacher_actions=s.teacher_actions)
 
 
 class ExplorerLearnerService(Service):
@@ -504,7 +505,8 @@ class ExplorerLearnerService(Service):
             "schedule": self.config.schedule.mode,
             "weights_server": self.server.stats() if hasattr(self, "server") else None,
         }
-        for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+        for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
+                     "teacher_weight", "teacher_loss", "teacher_agreement"):
             fields[name] = stats.get(name)
         fields["learning_rate"] = self.learner.ppo.learning_rate
         if self.alternating:
