@@ -417,7 +417,10 @@ class EdgeFollowerExplorer(Explorer):
     def observe(self, moves: np.ndarray, indices: np.ndarray | None = None) -> None:
         """Take the move made as the heading: the left-hand rule continues from where the finger
         went, not from where it would have gone. A plan it no longer stands on is dropped by
-        `_planned_move` (each planned move is tied to the position it is made from)."""
+        `_planned_move` (each planned move is tied to the position it is made from). A detour
+        can turn it round: the rule reads the way back to the outline as the other direction of
+        travel, and it re-treads known contact until its patience sends it to the unexplored part
+        (tests/common/agents/test_explorers.py)."""
         moves = np.asarray(moves, dtype=np.int64).reshape(-1)
         indices = np.arange(self.num_envs) if indices is None else np.asarray(indices, dtype=np.int64).reshape(-1)
         if len(moves) != len(indices):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import PRESETS, ConfigError, build_config, field_help, to_toml
+from common.config import PRESETS, ConfigError, build_config, field_help, teacher_weight, to_toml
 from common.nets.networks import DISCRIMINATOR_ARCHITECTURES, EXPLORER_ARCHITECTURES
 
 CONFIGS = Path(__file__).resolve().parents[2] / "deploy" / "configs"
@@ -168,7 +168,17 @@ def test_baseline_modes_say_what_trains():
     (["actor.explorer=random", "episode.discriminator=all-in-one"], "nothing would train"),
     (["episode.discriminator=all-in-one", "objects.set=generated:1:200"], "predicts at most 123 objects"),
     (["actor.explorer=edge", "schedule.mode=alternating"], "only one trains: use 'async'"),
+    (["ppo.teacher=info-gain"], "ppo.teacher = 'info-gain': must be '' or one of 'edge'"),
+    (["ppo.teacher=edge", "episode.discriminator=all-in-one"], "an all-in-one explorer also predicts"),
+    (["ppo.teacher_updates=-1"], "ppo.teacher_updates = -1: must be at least 0"),
 ])
 def test_baseline_modes_refuse_what_cannot_train(overrides, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
         build_config(overrides=overrides)
+
+
+def test_the_teachers_weight_fades_linearly_to_nothing():
+    config = build_config("kickstart").ppo
+    assert (config.teacher, config.teacher_coef, config.teacher_updates) == ("edge", 1.0, 600)
+    assert [teacher_weight(config, v) for v in (0, 150, 300, 600, 5000)] == [1.0, 0.75, 0.5, 0.0, 0.0]
+    assert teacher_weight(build_config("quality").ppo, 0) == 0.0  # no teacher: plain PPO

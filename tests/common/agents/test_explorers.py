@@ -296,6 +296,29 @@ def test_edge_follower_starts_without_border_walk_and_seeks_the_object():
     assert _revealed(world, mask) >= 0.9
 
 
+def test_edge_follower_as_a_teacher_follows_the_moves_someone_else_made():
+    """Kickstarting asks the follower for its move in states a learning policy chose: told the
+    move actually made (`observe`), it takes it as its heading and goes on from there. A detour
+    can turn it round (the left-hand rule reads the way back as the other direction of travel);
+    it then re-treads known contact until its patience sends it on to the unexplored outline."""
+    mask = square_mask()
+    world = MaskWorld(mask)
+    explorer = EdgeFollowerExplorer(1)
+    detour = {30: 2, 70: 1, 71: 1}  # the "policy" pulls the finger away twice
+    revealed = []
+    for step in range(600):
+        suggested = int(explorer.act(world.grid[None], np.array([world.pos]), np.array([0]))[0])
+        made = detour.get(step, suggested)
+        world.step(made)
+        explorer.observe(np.array([made]), np.array([0]))
+        assert explorer._states[0].heading == made
+        revealed.append(_revealed(world, mask))
+    assert revealed[100] < revealed[300] and revealed[-1] >= 0.9
+    assert (world.grid[0][~mask] != CONTACT).all()
+    with pytest.raises(ValueError, match="2 moves for 1 environments"):
+        explorer.observe(np.array([0, 1]), np.array([0]))
+
+
 def test_edge_follower_escapes_a_false_contact():
     # The border walk meets a flipped reading at (10, 10), far from the square; the authors'
     # follower would circle that pixel forever.

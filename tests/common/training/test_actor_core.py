@@ -325,3 +325,30 @@ def test_all_in_one_window_explorer_runs_incrementally_like_torch():
     np.testing.assert_allclose(rollout.logprobs.reshape(-1), logprobs[np.arange(len(actions)), actions], atol=1e-4)
     np.testing.assert_allclose(rollout.values.reshape(-1), values.numpy(), atol=1e-4)
     assert actions.max() < 14 and (actions >= 4).any()
+
+
+def test_a_teacher_names_its_move_in_the_policys_states_until_its_weight_fades():
+    core, sink, config = make_core(**{"actor.num_envs": 3, "actor.segment_length": 16, "ppo.teacher": "edge",
+                                      "ppo.teacher_updates": 5})
+    explorer = build_explorer(config.network.explorer_arch)
+    core.set_explorer_weights(4, explorer.state_dict())
+    for _ in range(32):
+        core.step()
+    taught = sink.segments[-1].rollout
+    taught.validate()
+    assert taught.teacher_actions.shape == (16, 3)
+    assert ((taught.teacher_actions >= 0) & (taught.teacher_actions < 4)).all()
+    # The policy acts (its moves are sampled, not the teacher's): they differ somewhere.
+    assert (taught.teacher_actions != taught.actions).any()
+    core.set_explorer_weights(5, explorer.state_dict())  # version 5 of 5: the teacher's weight is 0
+    for _ in range(16):
+        core.step()
+    assert (sink.segments[-1].rollout.teacher_actions == -1).all()
+
+
+def test_without_a_teacher_segments_carry_no_teacher_moves():
+    core, sink, config = make_core(**{"actor.num_envs": 2, "actor.segment_length": 8})
+    core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+    for _ in range(8):
+        core.step()
+    assert sink.segments[0].rollout.teacher_actions is None

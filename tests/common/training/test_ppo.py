@@ -291,3 +291,47 @@ def test_update_with_networks_tiny_explorer():
     learner = PPOLearner(module, PPOConfig(num_minibatches=2, update_epochs=1))
     stats = learner.update(bandit_rollout(actor, rng, num_steps=4, num_envs=2))
     assert np.isfinite(stats["policy_loss"]) and np.isfinite(stats["value_loss"])
+
+
+def test_kickstarting_pulls_the_policy_to_the_teachers_moves_and_reports_it():
+    """With no reward at all, the teacher's cross-entropy alone makes its move the policy's."""
+    rng = np.random.default_rng(3)
+    module = TinyExplorer()
+    actor = PolicyActor(module, "cpu")
+    learner = PPOLearner(module, PPOConfig(learning_rate=3e-3, ent_coef=0.0, anneal_lr=False))
+    probe = random_grids(rng, 32)
+    before = probability_of(actor, probe, 1)
+    for _ in range(8):
+        rollout = bandit_rollout(actor, rng)
+        rollout.rewards[:] = 0.0
+        rollout.teacher_actions = np.full(rollout.actions.shape, 1, dtype=np.int64)
+        rollout.teacher_actions[0] = -1  # steps without a teacher move are left out of the loss
+        stats = learner.update(rollout, teacher_weight=1.0)
+    assert probability_of(actor, probe, 1) > max(0.6, before + 0.3)
+    assert stats["teacher_weight"] == 1.0 and stats["teacher_agreement"] > 0.9
+    assert 0.0 < stats["teacher_loss"] < 1.0
+
+
+def test_without_teacher_weight_or_moves_the_update_is_plain_ppo():
+    rng = np.random.default_rng(4)
+    rollout = bandit_rollout(PolicyActor(TinyExplorer(), "cpu"), rng)
+    results = []
+    for weight, teacher in ((0.0, np.ones(rollout.actions.shape, dtype=np.int64)), (1.0, None)):
+        torch.manual_seed(0)
+        module = TinyExplorer()
+        learner = PPOLearner(module, PPOConfig(anneal_lr=False))
+        stats = learner.update(dataclasses.replace(rollout, teacher_actions=teacher), teacher_weight=weight)
+        assert stats["teacher_weight"] == 0.0 and "teacher_loss" not in stats
+        results.append([p.detach().clone() for p in module.parameters()])
+    torch.manual_seed(0)
+    module = TinyExplorer()
+    PPOLearner(module, PPOConfig(anneal_lr=False)).update(rollout)
+    for params in results:
+        assert all(torch.equal(a, b) for a, b in zip(params, module.parameters()))
+
+
+def test_a_rollout_with_teacher_moves_of_the_wrong_shape_is_refused():
+    rollout = bandit_rollout(PolicyActor(TinyExplorer(), "cpu"), np.random.default_rng(5))
+    rollout.teacher_actions = np.zeros((3, 3), dtype=np.int64)
+    with pytest.raises(ValueError, match="teacher_actions"):
+        rollout.validate()

@@ -122,6 +122,14 @@ def test_segment_round_trip():
         np.testing.assert_array_equal(getattr(back, name), getattr(segment, name))
         assert getattr(back, name).dtype == getattr(segment, name).dtype
     assert (back.num_steps, back.num_envs, back.explorer_version, back.sender, back.seq) == (8, 4, 2, "actor-2", 11)
+    # No teacher (the paper's PPO): every step says so.
+    assert back.teacher_actions.dtype == np.int8 and (back.teacher_actions == -1).all()
+
+
+def test_segment_carries_the_teachers_moves():
+    teacher = np.random.default_rng(1).integers(-1, 4, (8, 4))
+    back = Segment.decode(*make_segment().replace(teacher_actions=teacher).encode())
+    np.testing.assert_array_equal(back.teacher_actions, teacher)
 
 
 def test_weights_and_notice_round_trip():
@@ -387,6 +395,10 @@ def test_segment_bad_values():
         segment.replace(values=values).encode()
     with pytest.raises(WireError, match="actions must be non-negative"):
         segment.replace(actions=np.full((8, 4), -1, np.int8)).encode()
+    with pytest.raises(WireError, match=r"teacher_actions must be moves in \[0, 4\) or -1"):
+        segment.replace(teacher_actions=np.full((8, 4), 4, np.int8)).encode()
+    with pytest.raises(WireError, match="teacher_actions"):
+        segment.replace(teacher_actions=np.zeros((8, 3), np.int8)).encode()
     # An all-in-one explorer's predictions (4 + object) travel too; the learner checks its own range.
     segment.replace(actions=np.full((8, 4), 13, np.int8)).encode()
     with pytest.raises(WireError, match=r"logprobs must be in \[-100.0, 0\]"):
