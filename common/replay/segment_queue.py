@@ -1,7 +1,8 @@
 """The explorer learner's queue of PPO rollout segments, bounded and with a policy-lag limit.
 
-A segment is any object with integer attributes ``explorer_version`` (the explorer weights that
-acted) and ``num_steps`` (environment steps it holds). The queue
+A segment is a `common.transport.wire.Segment`, or anything with integer attributes
+``explorer_version`` (the explorer weights that acted) and ``num_samples`` (the env steps it
+holds, T x E). The queue
 
 * is FIFO and bounded: putting into a full queue first discards stale segments, then the oldest
   (``dropped_full``);
@@ -13,6 +14,7 @@ acted) and ``num_steps`` (environment steps it holds). The queue
   kept;
 * ``take(max_steps)`` pops the oldest segments whose steps add up to at most ``max_steps``; a
   single segment larger than ``max_steps`` is returned alone rather than blocking the queue.
+  ``take(max_segments=n)`` pops up to n segments whatever their size (the buffer's replies).
 
 ``set_current_version`` only records the version; stale segments are discarded lazily at the next
 put or take. Thread-safe: every method takes an internal lock.
@@ -78,7 +80,7 @@ class SegmentQueue:
         kept = deque(s for s in self._queue if not self.stale(s))
         dropped = len(self._queue) - len(kept)
         self._queue = kept
-        self._steps_held = sum(s.num_steps for s in kept)
+        self._steps_held = sum(s.num_samples for s in kept)
         return dropped
 
     def set_current_version(self, version: int) -> None:
@@ -90,9 +92,9 @@ class SegmentQueue:
     def put(self, segment: Any) -> bool:
         """Queue `segment`; returns False when it was dropped as stale."""
         _int_attr(segment, "explorer_version")
-        steps = _int_attr(segment, "num_steps")
+        steps = _int_attr(segment, "num_samples")
         if steps < 0:
-            raise ValueError(f"segment.num_steps must be >= 0, got {steps}")
+            raise ValueError(f"segment.num_samples must be >= 0, got {steps}")
         with self._lock:
             self._put_total += 1
             if self.stale(segment):
@@ -102,23 +104,25 @@ class SegmentQueue:
                 self._dropped_stale_queued += self._prune()
             while len(self._queue) >= self.capacity:
                 oldest = self._queue.popleft()
-                self._steps_held -= oldest.num_steps
+                self._steps_held -= oldest.num_samples
                 self._dropped_full += 1
             self._queue.append(segment)
             self._steps_held += steps
             self._accepted += 1
             return True
 
-    def take(self, max_steps: int | None = None) -> list:
-        """Pop the oldest fresh segments, at most `max_steps` steps in all (None: every one)."""
-        if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1):
-            raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}")
+    def take(self, max_steps: int | None = None, max_segments: int | None = None) -> list:
+        """Pop the oldest fresh segments, at most `max_steps` env steps and at most
+        `max_segments` segments in all (None: no such limit)."""
+        for name, limit in (("max_steps", max_steps), ("max_segments", max_segments)):
+            if limit is not None and (isinstance(limit, bool) or int(limit) != limit or limit < 1):
+                raise ValueError(f"{name} must be a positive integer or None, got {limit!r}")
         with self._lock:
             self._dropped_stale_queued += self._prune()
             taken: list = []
             total = 0
-            while self._queue:
-                steps = self._queue[0].num_steps
+            while self._queue and (max_segments is None or len(taken) < max_segments):
+                steps = self._queue[0].num_samples
                 if max_steps is not None and taken and total + steps > max_steps:
                     break
                 taken.append(self._queue.popleft())

@@ -10,7 +10,8 @@ confident end whose prediction is right) and 0 otherwise.
 What comes out goes to an `ActorSink`:
 - labelled grids: the discriminator's input after each move that revealed a new pixel, with the
   true label (the authors pushed only those), batched;
-- PPO segments of `segment_length` steps of all K envs, with the bootstrap value;
+- PPO segments of `segment_length` steps of all K envs, with the bootstrap value, as the
+  wire's `Segment` (the one record of a segment, in process too);
 - one record per finished episode.
 
 Inference: a "window" explorer and a "sparse" discriminator are evaluated by the numpy
@@ -65,8 +66,8 @@ from common.nets.incremental import (
     IncrementalWindowExplorer,
 )
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
-from common.training.ppo import NO_TEACHER, PolicyActor, Rollout, confidence_reward
-from common.transport.wire import episode_id
+from common.training.ppo import PolicyActor, confidence_reward
+from common.transport.wire import NO_TEACHER, Segment, episode_id
 
 NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
 NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object
@@ -99,16 +100,9 @@ class EpisodeRecord:
     discriminator_version: int
 
 
-@dataclass
-class SegmentRecord:
-    rollout: Rollout
-    explorer_version: int
-    discriminator_version: int
-
-
 class ActorSink(Protocol):
     def grids(self, records: GridRecords) -> None: ...
-    def segment(self, record: SegmentRecord) -> None: ...
+    def segment(self, segment: Segment) -> None: ...
     def episode(self, record: EpisodeRecord) -> None: ...
 
 
@@ -374,16 +368,17 @@ class ActorCore:
             bootstrap_values = self.fast_explorer.forward(self.env.positions)[1].astype(np.float32)
         else:
             bootstrap_values = self.policy.value(self.env.grids).astype(np.float32)
-        rollout = Rollout(
+        explorer_version, discriminator_version = self._seg_versions
+        segment = Segment(
             obs=self._seg_obs, actions=self._seg_actions, logprobs=self._seg_logprobs,
             values=self._seg_values, rewards=self._seg_rewards, dones=self._seg_dones,
             bootstrap_values=bootstrap_values, bootstrap_dones=self._seg_dones[-1].copy(),
             teacher_actions=self._seg_teacher if self.teacher is not None else None,
+            explorer_version=explorer_version, discriminator_version=discriminator_version,
         )
-        explorer_version, discriminator_version = self._seg_versions
         self._reset_segment()
         self.stats.segments += 1
-        self.sink.segment(SegmentRecord(rollout, explorer_version, discriminator_version))
+        self.sink.segment(segment)
 
     def close(self) -> None:
         self.flush_grids()

@@ -27,12 +27,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
+from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords
 from common.config import TandemConfig
 from common.replay.grid_store import GridStore
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
 from common.replay.rate_limiter import SampleToInsertRatio
 from common.replay.segment_queue import SegmentQueue
+from common.transport.wire import Segment
 
 
 @dataclass
@@ -49,21 +50,11 @@ class LocalSink:
         )
         self.limiter.on_insert(stored)
 
-    def segment(self, record: SegmentRecord) -> None:
-        self.segments.put(_QueuedSegment(record))
+    def segment(self, segment: Segment) -> None:
+        self.segments.put(segment)
 
     def episode(self, record: EpisodeRecord) -> None:
         self.episodes.append(record)
-
-
-class _QueuedSegment:
-    """What the SegmentQueue needs to see of a segment: its explorer version and its size."""
-
-    def __init__(self, record: SegmentRecord):
-        self.record = record
-        self.explorer_version = record.explorer_version
-        self.discriminator_version = record.discriminator_version
-        self.num_steps = record.rollout.num_samples
 
 
 def summarize_episodes(episodes) -> dict:
@@ -123,13 +114,11 @@ class InProcessTrainer:
         if self.explorer.version == 0 or self.segments.steps_held() < self.ppo_batch:
             return None
         taken = self.segments.take(self.ppo_batch)
-        rollouts = [
-            s.record.rollout for s in taken
-            if required_discriminator is None or s.discriminator_version == required_discriminator
-        ]
-        if not rollouts:
+        segments = [s for s in taken
+                    if required_discriminator is None or s.discriminator_version == required_discriminator]
+        if not segments:
             return None
-        stats = self.explorer.update(rollouts)
+        stats = self.explorer.update(segments)
         self.publish_explorer()
         return stats
 

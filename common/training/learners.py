@@ -26,7 +26,8 @@ from common.nets.checkpoint import CheckpointMeta, load_checkpoint, save_checkpo
 from common.config import TandemConfig, all_in_one, teacher_weight
 from common.training.discriminator import DiscriminatorTrainer
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
-from common.training.ppo import PPOLearner, Rollout
+from common.training.ppo import PPOLearner
+from common.transport.wire import Segment
 
 
 class NonFiniteWeights(ValueError):
@@ -174,13 +175,13 @@ class ExplorerLearner(_Versioned):
         directory = Path(checkpoint_dir or config.learner.checkpoint_dir)
         self.path = directory / "explorer.pt"
 
-    def update(self, rollouts: list[Rollout], env_steps_total: int | None = None, should_stop=None) -> dict:
+    def update(self, segments: list[Segment], env_steps_total: int | None = None, should_stop=None) -> dict:
         """One PPO update on the union of segments; bumps the version (the weights changed).
         `should_stop` may cut it short between minibatches (see PPOLearner.update). While the
         version is below ppo.teacher_updates the update also imitates the teacher (kickstarting)."""
-        steps = sum(r.num_samples for r in rollouts)
+        steps = sum(s.num_samples for s in segments)
         self.ppo.set_progress(env_steps_total if env_steps_total is not None else self.ppo.env_steps + steps)
-        stats = self.ppo.update(rollouts, should_stop=should_stop,
+        stats = self.ppo.update(segments, should_stop=should_stop,
                                 teacher_weight=teacher_weight(self.config.ppo, self.version))
         self.bump_version()
         return stats

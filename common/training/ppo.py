@@ -1,13 +1,14 @@
 """The explorer's reinforcement learning: the paper's sparse reward, GAE and clipped PPO.
 
-No transport here. Actors use `PolicyActor` to pick moves for a batch of grids and hand the
-steps they took to a learner as `Rollout` segments; `PPOLearner.update` turns one or more
-segments into one PPO update. The in-process runner and the distributed services call the same
+No transport here, only its record: actors use `PolicyActor` to pick moves for a batch of
+grids and hand the steps they took to a learner as `common.transport.wire.Segment`s, the one
+record of a segment from the actor's loop to the update (over Zenoh or in process);
+`PPOLearner.update` turns one or more segments into one PPO update. The in-process runner and the distributed services call the same
 classes. The update follows the usual clipped-PPO recipe (as in CleanRL's ppo.py): GAE
 advantages, then `update_epochs` passes of `num_minibatches` minibatches with a clipped ratio
 loss, an optionally clipped value loss, an entropy bonus and gradient-norm clipping.
 
-Time-major conventions, for T steps of E environments:
+Time-major conventions of a Segment, for T steps of E environments:
 
 - ``obs[t]`` is the grid the explorer saw when it chose ``actions[t]``; ``logprobs[t]`` and
   ``values[t]`` are the acting policy's log-probability of that action and its value estimate.
@@ -18,6 +19,8 @@ Time-major conventions, for T steps of E environments:
 - ``bootstrap_values`` is the value estimate of the grid after the last step, ``obs[T]``, and
   ``bootstrap_dones`` says whether that grid starts a new episode. With consistent data
   ``bootstrap_dones == dones[T - 1]``; the two are OR-ed, so either one stops the bootstrap.
+- ``teacher_actions[t]`` is the kickstarting teacher's move in ``obs[t]`` (``ppo.teacher``), or
+  ``NO_TEACHER``; None when no teacher was asked.
 
 A truncated episode (action limit) is treated like a terminated one: its last step is not
 bootstrapped, as in CleanRL.
@@ -26,8 +29,6 @@ bootstrapped, as in CleanRL.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 import torch.nn as nn
@@ -35,11 +36,11 @@ from torch.distributions import Categorical
 
 from common.config import PPOConfig
 from common.nets.networks import to_tensor
+from common.transport.wire import NO_TEACHER, Segment
 
 # The annealed learning rate never falls below this fraction of the initial one, so that a run
 # that goes past total_steps (or a resumed one) keeps learning a little instead of freezing.
 MIN_LR_FRACTION = 0.01
-NO_TEACHER = -1  # a step for which no teacher move was recorded (Rollout.teacher_actions)
 
 
 # --- the paper's reward -----------------------------------------------------------------------------
@@ -59,62 +60,6 @@ def confidence_reward(confident: np.ndarray, correct: np.ndarray | None = None) 
     if correct is not None:
         rewarded = rewarded & np.asarray(correct, dtype=bool)
     return rewarded.astype(np.float32)
-
-
-# --- data ----------------------------------------------------------------------------------------
-
-
-@dataclass
-class Rollout:
-    """One segment of T steps from E environments, time-major (see the module docstring)."""
-
-    obs: np.ndarray  # (T, E, 1, 60, 60) uint8, the explorer's view (marker included)
-    actions: np.ndarray  # (T, E) int
-    logprobs: np.ndarray  # (T, E) float32
-    values: np.ndarray  # (T, E) float32
-    rewards: np.ndarray  # (T, E) float32
-    dones: np.ndarray  # (T, E) bool: the episode ended after action t
-    bootstrap_values: np.ndarray  # (E,) float32: value of the grid after the last step
-    bootstrap_dones: np.ndarray  # (E,) bool: that grid starts a new episode
-    # (T, E) int: the teacher's move in obs[t] (ppo.teacher), NO_TEACHER where none was asked.
-    teacher_actions: np.ndarray | None = None
-
-    @property
-    def num_steps(self) -> int:
-        return int(self.actions.shape[0])
-
-    @property
-    def num_envs(self) -> int:
-        return int(self.actions.shape[1])
-
-    @property
-    def num_samples(self) -> int:
-        return self.num_steps * self.num_envs
-
-    def validate(self) -> None:
-        """Raise ValueError naming the first field whose shape disagrees with (T, E)."""
-        if self.actions.ndim != 2:
-            raise ValueError(f"actions must be (T, E), got shape {self.actions.shape}")
-        t, e = self.actions.shape
-        if t == 0 or e == 0:
-            raise ValueError(f"a rollout needs at least one step and one env, got (T, E) = ({t}, {e})")
-        expected = {
-            "obs": (t, e) + tuple(self.obs.shape[2:]),
-            "logprobs": (t, e),
-            "values": (t, e),
-            "rewards": (t, e),
-            "dones": (t, e),
-            "bootstrap_values": (e,),
-            "bootstrap_dones": (e,),
-        }
-        if self.teacher_actions is not None:
-            expected["teacher_actions"] = (t, e)
-        for name, shape in expected.items():
-            actual = tuple(np.shape(getattr(self, name)))
-            if actual != shape:
-                raise ValueError(f"rollout field '{name}' has shape {actual}, expected {shape}")
-        if self.obs.ndim != 5:
-            raise ValueError(f"obs must be (T, E, C, H, W), got shape {self.obs.shape}")
 
 
 # --- advantages -----------------------------------------------------------------------------------
@@ -267,7 +212,7 @@ class PolicyActor:
 
 
 class PPOLearner:
-    """Clipped PPO on rollouts; counts its updates and the env steps it was told about.
+    """Clipped PPO on segments; counts its updates and the env steps it was told about.
 
     `env_steps` is what `set_progress` was last given (the learner cannot know how many steps
     actors took in total, e.g. when stale segments are dropped); it drives lr annealing.
@@ -319,12 +264,11 @@ class PPOLearner:
 
     # -- the update -----------------------------------------------------------------------------
 
-    def _flatten(self, segments: Sequence[Rollout]) -> dict[str, np.ndarray]:
+    def _flatten(self, segments: Sequence[Segment]) -> dict[str, np.ndarray]:
         """GAE per segment, then every segment's (T, E) fields flattened and joined."""
         parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "logprobs", "values", "advantages",
                                                               "returns", "teacher_actions")}
         for segment in segments:
-            segment.validate()
             advantages, returns = compute_gae(
                 segment.rewards,
                 segment.values,
@@ -349,7 +293,7 @@ class PPOLearner:
             raise ValueError(f"segments disagree on the grid shape: {sorted(shapes)}")
         return {name: np.concatenate(chunks) for name, chunks in parts.items()}
 
-    def update(self, rollout: Rollout | Sequence[Rollout],
+    def update(self, segments: Segment | Sequence[Segment],
                should_stop: Callable[[], bool] | None = None, teacher_weight: float = 0.0) -> dict[str, float]:
         """One PPO update on the union of the given segments; returns its statistics.
 
@@ -368,9 +312,9 @@ class PPOLearner:
         steps that have one; `teacher_loss` and `teacher_agreement` (the share of those steps
         whose most probable move is the teacher's) are then in the statistics.
         """
-        segments = [rollout] if isinstance(rollout, Rollout) else list(rollout)
+        segments = [segments] if isinstance(segments, Segment) else list(segments)
         if not segments:
-            raise ValueError("update needs at least one rollout segment")
+            raise ValueError("update needs at least one segment")
         cfg = self.config
         batch = self._flatten(segments)
         num_samples = len(batch["actions"])

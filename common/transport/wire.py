@@ -563,6 +563,9 @@ def episode_id(actor_id: str, counter: int) -> int:
     return (high << 31) | (int(counter) & 0x7FFFFFFF)
 
 
+NO_TEACHER = -1  # Segment.teacher_actions where no teacher move was asked
+
+
 _SEGMENT_ARRAYS: tuple[tuple[str, str], ...] = (
     ("obs", "uint8"),
     ("actions", "int8"),
@@ -578,14 +581,16 @@ _SEGMENT_ARRAYS: tuple[tuple[str, str], ...] = (
 
 @dataclass(kw_only=True, eq=False)
 class Segment(_Message):
-    """A PPO rollout segment of E envs x T steps, actor -> buffer -> explorer learner.
+    """A PPO rollout segment of E envs x T steps, actor -> buffer -> explorer learner: the one
+    record of it from the actor's loop (common.training.actor_core) to the PPO update
+    (common.training.ppo, whose docstring gives the time-major conventions), in process too.
 
     obs (T, E, 1, 60, 60) uint8 in the explorer's view (with the marker); actions (T, E) int8 in
     [0, 4) (moves), or [0, 4 + N) for an all-in-one explorer of N objects; logprobs, values, rewards (T, E) float32, finite (logprobs <= 0); dones (T, E) bool,
     True where the step ended an episode; bootstrap_values (E,) float32 is the value of the obs
     after the last step and bootstrap_dones (E,) bool whether that obs starts a new episode.
     teacher_actions (T, E) int8 is the kickstarting teacher's move in each obs (ppo.teacher), -1
-    where none was asked; None when encoding means -1 throughout.
+    where none was asked (NO_TEACHER); None means none throughout.
     """
 
     SCHEMA: ClassVar[str] = "tandem.Segment"
@@ -611,11 +616,16 @@ class Segment(_Message):
     def num_envs(self) -> int:
         return int(np.shape(self.obs)[1])
 
+    @property
+    def num_samples(self) -> int:
+        """Env steps it holds, T x E: what a PPO update and the segment queues count."""
+        return self.num_steps * self.num_envs
+
     def _arrays(self) -> list[tuple[str, np.ndarray]]:
         s = self.SCHEMA
         values = {name: getattr(self, name) for name, _ in _SEGMENT_ARRAYS}
         if values["teacher_actions"] is None:
-            values["teacher_actions"] = np.full(np.shape(self.actions), -1, dtype=np.int8)
+            values["teacher_actions"] = np.full(np.shape(self.actions), NO_TEACHER, dtype=np.int8)
         arrays = [(name, _as_array(values[name], dtype, name, s)) for name, dtype in _SEGMENT_ARRAYS]
         _validate_segment(dict(arrays), s)
         return arrays

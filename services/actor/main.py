@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords, SegmentRecord
+from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords
 from common.nets.checkpoint import state_dict_from_bytes
 from common.config import TandemConfig, trained_kinds
 from common.transport.zenoh_io import MessagePublisher, WeightsClient
@@ -214,15 +214,7 @@ class ActorService(Service):
         self.grids_published += len(batch)
         self.grid_batches_published += 1
 
-    def segment(self, record: SegmentRecord) -> None:
-        rollout = record.rollout
-        segment = Segment(
-            obs=rollout.obs, actions=rollout.actions, logprobs=rollout.logprobs, values=rollout.values,
-            rewards=rollout.rewards, dones=rollout.dones, bootstrap_values=rollout.bootstrap_values,
-            bootstrap_dones=rollout.bootstrap_dones, teacher_actions=rollout.teacher_actions,
-            explorer_version=record.explorer_version,
-            discriminator_version=record.discriminator_version,
-        )
+    def segment(self, segment: Segment) -> None:
         try:
             self.segment_publisher.publish(segment)
         except Exception:

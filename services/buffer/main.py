@@ -95,19 +95,6 @@ JOURNAL_MAX_BYTES = 256 * 1024 * 1024  # a journal this large makes the next sna
 _GRID_BYTES = int(np.prod(GRID_SHAPE)) + 2  # a grid and its int16 label on the wire, uncompressed
 
 
-class _QueuedSegment:
-    """What the SegmentQueue sees of a segment. Its unit is one segment (num_steps = 1), so that
-    ``take(n)`` returns up to n segments; the env steps it holds are kept beside it."""
-
-    __slots__ = ("segment", "explorer_version", "num_steps", "env_steps")
-
-    def __init__(self, segment: Segment) -> None:
-        self.segment = segment
-        self.explorer_version = segment.explorer_version
-        self.num_steps = 1
-        self.env_steps = segment.num_steps * segment.num_envs
-
-
 class _Rejections:
     """Rejected messages of one topic or queryable: how many, and the last one's reason."""
 
@@ -181,7 +168,7 @@ class BufferService(Service):
         self.segments_served = 0
         self.segment_requests = 0
         self.segments_below_min_version = 0
-        self._segment_carry: _QueuedSegment | None = None  # taken but did not fit in a reply
+        self._segment_carry: Segment | None = None  # taken but did not fit in a reply
         self._dropped_stale_reported = 0
         self._evicted_seen = self.store.stats()["evicted_total"]
         self._last_rates = (time.monotonic(), self.store.stats()["inserted_total"], 0)
@@ -388,7 +375,7 @@ class BufferService(Service):
 
     # -- segments --------------------------------------------------------------------------------
     def _on_segment(self, segment: Segment) -> None:
-        self.segments.put(_QueuedSegment(segment))
+        self.segments.put(segment)
 
     def _on_explorer_notice(self, notice: WeightsNotice) -> None:
         if notice.kind != "explorer":
@@ -417,18 +404,18 @@ class BufferService(Service):
                 if self.segments.stale(item):
                     continue  # went stale while carried
             else:
-                taken = self.segments.take(1)
+                taken = self.segments.take(max_segments=1)
                 if not taken:
                     break
                 item = taken[0]
             if item.explorer_version < request.min_explorer_version:
                 self.segments_below_min_version += 1
                 continue
-            size = item.env_steps * (int(np.prod(GRID_SHAPE)) + 18)
+            size = item.num_samples * (int(np.prod(GRID_SHAPE)) + 18)
             if chosen and nbytes + size > budget:
                 self._segment_carry = item
                 break
-            chosen.append(item.segment)
+            chosen.append(item)
             nbytes += size
         stats = self.segments.stats()
         dropped = stats["dropped_stale"] - self._dropped_stale_reported

@@ -54,7 +54,6 @@ from common.nets.checkpoint import read_published_version, state_dict_to_bytes, 
 from common.config import trains_discriminator
 from common.training.learners import ExplorerLearner, nonfinite_stats
 from common.sim.objects import load_object_set
-from common.training.ppo import Rollout
 from common.transport.schedule import (
     EXPLORER,
     MODES,
@@ -90,24 +89,6 @@ MAX_SEGMENTS_PER_REQUEST = 64
 # its last checkpoint and crashed); the learner then moves past it. Its versions cannot have run
 # further ahead than this: a segment claiming more is refused, not followed.
 MAX_FOREIGN_AHEAD = 100_000
-
-
-class _Queued:
-    """A wire Segment as the local SegmentQueue sees it: num_steps counts env steps (T x E)."""
-
-    __slots__ = ("segment", "explorer_version", "discriminator_version", "num_steps")
-
-    def __init__(self, segment: Segment) -> None:
-        self.segment = segment
-        self.explorer_version = segment.explorer_version
-        self.discriminator_version = segment.discriminator_version
-        self.num_steps = segment.num_steps * segment.num_envs
-
-    def rollout(self) -> Rollout:
-        s = self.segment
-        return Rollout(obs=s.obs, actions=s.actions, logprobs=s.logprobs, values=s.values, rewards=s.rewards,
-                       dones=s.dones, bootstrap_values=s.bootstrap_values, bootstrap_dones=s.bootstrap_dones,
-                       teacher_actions=s.teacher_actions)
 
 
 class ExplorerLearnerService(Service):
@@ -393,7 +374,7 @@ class ExplorerLearnerService(Service):
             self._log(logging.WARNING, "a segment from %r has action %d; this explorer has %d actions: refused",
                       segment.sender, int(segment.actions.max()), self.num_actions)
             return
-        self._segment_steps_guess = max(1, segment.num_steps * segment.num_envs)
+        self._segment_steps_guess = max(1, segment.num_samples)
         version = segment.explorer_version
         if not self._known(version):
             # Weights this learner never had: a previous run published them after its last
@@ -413,7 +394,7 @@ class ExplorerLearnerService(Service):
         if self.alternating and (self.phase is None or segment.discriminator_version != self.phase.discriminator_version):
             self.rejected["wrong_discriminator"] += 1
             return
-        self.queue.put(_Queued(segment))
+        self.queue.put(segment)
 
     def _update(self) -> None:
         taken = self.queue.take(self.batch_steps)
@@ -421,13 +402,13 @@ class ExplorerLearnerService(Service):
             return
         version = self.learner.version
         lags = [version - item.explorer_version for item in taken]
-        steps = sum(item.num_steps for item in taken)
+        steps = sum(item.num_samples for item in taken)
         # Ask for the next batch now: the reply travels while this update runs.
         self._request(self.batch_steps - self.queue.steps_held())
         started = time.perf_counter()
         # A stop request ends the update between minibatches, leaving the launcher's grace period
         # for the final checkpoint rather than spending it on the rest of a slow update.
-        stats = self.learner.update([item.rollout() for item in taken], should_stop=self.stop_event.is_set)
+        stats = self.learner.update(taken, should_stop=self.stop_event.is_set)
         self.update_seconds += time.perf_counter() - started
         bad = nonfinite_stats(stats) + self.learner.nonfinite()
         if bad:

@@ -14,7 +14,7 @@ from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
 @dataclass
 class Segment:
     explorer_version: int
-    num_steps: int = 128
+    num_samples: int = 128
     tag: str = ""
 
 
@@ -126,3 +126,14 @@ def test_the_policy_lag_rule():
     assert oldest_fresh_version(5, 2) == 3 and oldest_fresh_version(1, 2) == 0 and oldest_fresh_version(4, 0) == 4
     queue = SegmentQueue(capacity=4, max_lag=2, current_version=5)
     assert queue.stale(Segment(2)) and not queue.stale(Segment(3)) and not queue.stale(Segment(6))
+
+
+def test_take_by_count_ignores_the_segments_sizes():
+    """The buffer replies with up to n segments, whatever steps each holds."""
+    queue = SegmentQueue(capacity=10, max_lag=2)
+    for k, size in enumerate((10, 500, 3)):
+        queue.put(Segment(explorer_version=0, num_samples=size, tag=str(k)))
+    assert [s.tag for s in queue.take(max_segments=2)] == ["0", "1"]
+    assert queue.steps_held() == 3 and queue.stats()["taken_steps"] == 510
+    with pytest.raises(ValueError, match="max_segments"):
+        queue.take(max_segments=0)

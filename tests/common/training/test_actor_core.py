@@ -11,6 +11,7 @@ from common.sim.grid import CURRENT, MOVE_DELTAS, UNEXPLORED, strip_marker
 from common.agents.icp import ICPDiscriminator
 from common.agents.icp import outline_grid as icp_outline_grid
 from common.nets.networks import build_discriminator, build_explorer
+from common.transport.wire import Segment
 
 
 class CollectingSink:
@@ -20,8 +21,8 @@ class CollectingSink:
     def grids(self, records):
         self.grid_batches.append(records)
 
-    def segment(self, record):
-        self.segments.append(record)
+    def segment(self, segment):
+        self.segments.append(segment)
 
     def episode(self, record):
         self.episodes.append(record)
@@ -61,13 +62,12 @@ def test_with_weights_publishes_versioned_segments_with_bootstrap():
     for _ in range(40):
         core.step()
     assert len(sink.segments) == 2
-    record = sink.segments[0]
-    rollout = record.rollout
-    rollout.validate()
-    assert record.explorer_version == 4
-    assert rollout.obs.shape == (16, 3, 1, 60, 60) and rollout.bootstrap_values.shape == (3,)
-    assert (rollout.obs == CURRENT).reshape(16 * 3, -1).sum(axis=1).min() == 1  # explorer's view
-    assert np.allclose(np.exp(rollout.logprobs) <= 1.0, True)
+    segment = sink.segments[0]
+    segment = Segment.decode(*segment.encode())  # what the actor makes is what the wire accepts
+    assert segment.explorer_version == 4
+    assert segment.obs.shape == (16, 3, 1, 60, 60) and segment.bootstrap_values.shape == (3,)
+    assert (segment.obs == CURRENT).reshape(16 * 3, -1).sum(axis=1).min() == 1  # explorer's view
+    assert np.allclose(np.exp(segment.logprobs) <= 1.0, True)
 
 
 def test_a_confident_discriminator_ends_episodes_with_reward_one():
@@ -83,8 +83,8 @@ def test_a_confident_discriminator_ends_episodes_with_reward_one():
         core.step()
     # Every step is judged confident: each episode is one action long, rewarded 1.
     assert all(e.actions == 1 and e.confident and e.prediction == 3 for e in sink.episodes)
-    rollout = sink.segments[0].rollout
-    assert rollout.rewards.min() == 1.0 and rollout.dones.all()
+    segment = sink.segments[0]
+    assert segment.rewards.min() == 1.0 and segment.dones.all()
     assert all(s.discriminator_version == 1 for s in sink.segments)
 
 
@@ -100,12 +100,12 @@ def test_the_correct_reward_pays_only_confident_ends_that_are_right():
     for _ in range(8):
         labels.append(core.env.labels)
         core.step()
-    rollout = sink.segments[0].rollout
+    segment = sink.segments[0]
     # Every step ends its episode confidently; it pays 1 exactly where the object is 3.
-    assert rollout.dones.all()
-    np.testing.assert_array_equal(rollout.rewards, (np.array(labels) == 3).astype(np.float32))
-    assert 0 < rollout.rewards.sum() < rollout.rewards.size
-    assert sum(e.success for e in sink.episodes) == rollout.rewards.sum()
+    assert segment.dones.all()
+    np.testing.assert_array_equal(segment.rewards, (np.array(labels) == 3).astype(np.float32))
+    assert 0 < segment.rewards.sum() < segment.rewards.size
+    assert sum(e.success for e in sink.episodes) == segment.rewards.sum()
 
 
 def test_cached_judgements_equal_judging_every_step():
@@ -160,15 +160,14 @@ def test_incremental_inference_gives_what_the_torch_modules_give():
         assert np.allclose(core._confidence[judged], fresh.max(axis=1)[judged], atol=1e-5)
     assert len(sink.segments) >= 5 and sink.episodes  # episodes ended, envs were reset
     explorer.eval()
-    for record in sink.segments:
-        rollout = record.rollout
-        obs = rollout.obs.reshape(-1, 1, 60, 60)
+    for segment in sink.segments:
+        obs = segment.obs.reshape(-1, 1, 60, 60)
         with torch.no_grad():
             logits, values = explorer(torch.from_numpy(obs))
             log_probs = torch.log_softmax(logits, dim=1).numpy()
-        taken = log_probs[np.arange(len(obs)), rollout.actions.reshape(-1)]
-        np.testing.assert_allclose(rollout.logprobs.reshape(-1), taken, atol=1e-4)
-        np.testing.assert_allclose(rollout.values.reshape(-1), values.numpy(), atol=1e-4)
+        taken = log_probs[np.arange(len(obs)), segment.actions.reshape(-1)]
+        np.testing.assert_allclose(segment.logprobs.reshape(-1), taken, atol=1e-4)
+        np.testing.assert_allclose(segment.values.reshape(-1), values.numpy(), atol=1e-4)
 
 
 def test_incremental_inference_can_be_turned_off():
@@ -281,9 +280,9 @@ def test_all_in_one_prediction_ends_the_episode_with_reward_only_when_right():
     # Every step of every env was a prediction of object 3: an episode of no moves each time.
     assert len(sink.episodes) == 4 * 6 and all(e.actions == 0 and e.prediction == 3 for e in sink.episodes)
     assert (actions_before == 0).all()
-    rollout = sink.segments[0].rollout
-    assert (rollout.actions == 4 + 3).all() and rollout.dones.all()
-    assert (rollout.rewards[0] == (labels == 3)).all()  # reward 1 exactly where the guess was right
+    segment = sink.segments[0]
+    assert (segment.actions == 4 + 3).all() and segment.dones.all()
+    assert (segment.rewards[0] == (labels == 3)).all()  # reward 1 exactly where the guess was right
     for episode in sink.episodes:
         assert episode.success == (episode.label == 3) and episode.confident
 
@@ -297,9 +296,9 @@ def test_all_in_one_moves_until_the_action_limit_without_a_prediction():
         core.step()
     assert len(sink.episodes) == 2
     assert all(e.actions == 20 and e.prediction == -1 and not e.success and not e.confident for e in sink.episodes)
-    rollouts = [s.rollout for s in sink.segments]
-    assert all((r.actions == 1).all() and not r.rewards.any() for r in rollouts)
-    assert rollouts[-1].dones[-1].all() and not rollouts[0].dones.any()
+    made = [s for s in sink.segments]
+    assert all((r.actions == 1).all() and not r.rewards.any() for r in made)
+    assert made[-1].dones[-1].all() and not made[0].dones.any()
 
 
 def test_all_in_one_window_explorer_runs_incrementally_like_torch():
@@ -317,13 +316,13 @@ def test_all_in_one_window_explorer_runs_incrementally_like_torch():
     core.set_explorer_weights(1, explorer.state_dict())
     for _ in range(16):
         core.step()
-    rollout = sink.segments[0].rollout
+    segment = sink.segments[0]
     with torch.no_grad():
-        logits, values = explorer(torch.from_numpy(rollout.obs.reshape(-1, 1, 60, 60).copy()))
+        logits, values = explorer(torch.from_numpy(segment.obs.reshape(-1, 1, 60, 60).copy()))
         logprobs = torch.log_softmax(logits, dim=1).numpy()
-    actions = rollout.actions.reshape(-1)
-    np.testing.assert_allclose(rollout.logprobs.reshape(-1), logprobs[np.arange(len(actions)), actions], atol=1e-4)
-    np.testing.assert_allclose(rollout.values.reshape(-1), values.numpy(), atol=1e-4)
+    actions = segment.actions.reshape(-1)
+    np.testing.assert_allclose(segment.logprobs.reshape(-1), logprobs[np.arange(len(actions)), actions], atol=1e-4)
+    np.testing.assert_allclose(segment.values.reshape(-1), values.numpy(), atol=1e-4)
     assert actions.max() < 14 and (actions >= 4).any()
 
 
@@ -334,8 +333,7 @@ def test_a_teacher_names_its_move_in_the_policys_states_until_its_weight_fades()
     core.set_explorer_weights(4, explorer.state_dict())
     for _ in range(32):
         core.step()
-    taught = sink.segments[-1].rollout
-    taught.validate()
+    taught = Segment.decode(*sink.segments[-1].encode())
     assert taught.teacher_actions.shape == (16, 3)
     assert ((taught.teacher_actions >= 0) & (taught.teacher_actions < 4)).all()
     # The policy acts (its moves are sampled, not the teacher's): they differ somewhere.
@@ -343,7 +341,7 @@ def test_a_teacher_names_its_move_in_the_policys_states_until_its_weight_fades()
     core.set_explorer_weights(5, explorer.state_dict())  # version 5 of 5: the teacher's weight is 0
     for _ in range(16):
         core.step()
-    assert (sink.segments[-1].rollout.teacher_actions == -1).all()
+    assert (sink.segments[-1].teacher_actions == -1).all()
 
 
 def test_without_a_teacher_segments_carry_no_teacher_moves():
@@ -351,4 +349,4 @@ def test_without_a_teacher_segments_carry_no_teacher_moves():
     core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
     for _ in range(8):
         core.step()
-    assert sink.segments[0].rollout.teacher_actions is None
+    assert sink.segments[0].teacher_actions is None

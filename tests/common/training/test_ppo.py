@@ -12,11 +12,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from common.config import PPOConfig
+from common.transport.wire import Segment
 from common.training.ppo import (
     MIN_LR_FRACTION,
     PolicyActor,
     PPOLearner,
-    Rollout,
     compute_gae,
     confidence_reward,
     explained_variance,
@@ -44,12 +44,12 @@ def random_grids(rng, *shape):
     return rng.choice(np.array([0, 63, 127, 255], dtype=np.uint8), size=(*shape, 1, 60, 60))
 
 
-def bandit_rollout(actor: PolicyActor, rng, num_steps=16, num_envs=4) -> Rollout:
+def bandit_segment(actor: PolicyActor, rng, num_steps=16, num_envs=4) -> Segment:
     """One-step episodes: action 2 earns 1, every other action 0."""
     obs = random_grids(rng, num_steps, num_envs)
     actions, logprobs, values = actor.act(obs.reshape(-1, 1, 60, 60))
     actions = actions.reshape(num_steps, num_envs)
-    return Rollout(
+    return Segment(
         obs=obs,
         actions=actions,
         logprobs=logprobs.reshape(num_steps, num_envs),
@@ -160,7 +160,7 @@ def test_ppo_learns_the_bandit():
     probe = random_grids(rng, 32)
     before = probability_of(actor, probe, 2)
     for _ in range(8):
-        stats = learner.update(bandit_rollout(actor, rng))
+        stats = learner.update(bandit_segment(actor, rng))
     after = probability_of(actor, probe, 2)
     assert before < 0.4
     assert after > 0.6, (before, after)
@@ -177,17 +177,17 @@ def test_clipping_statistics_are_sane():
     actor = PolicyActor(module, "cpu")
     # One epoch of one minibatch: the policy is still the acting one, so the ratio is exactly 1.
     fresh = PPOLearner(module, PPOConfig(update_epochs=1, num_minibatches=1))
-    stats = fresh.update(bandit_rollout(actor, rng))
+    stats = fresh.update(bandit_segment(actor, rng))
     assert stats["clipfrac"] == 0.0
     assert abs(stats["approx_kl"]) < 1e-6
     # A large step size and many passes move the policy past the clip range.
     eager = PPOLearner(module, PPOConfig(update_epochs=10, num_minibatches=4, learning_rate=5e-2, anneal_lr=False))
-    stats = eager.update(bandit_rollout(actor, rng))
+    stats = eager.update(bandit_segment(actor, rng))
     assert 0.0 < stats["clipfrac"] <= 1.0
     assert stats["approx_kl"] > 0.0
     assert stats["entropy"] <= np.log(4) + 1e-6
     # Stale log-probabilities (every ratio e > 1 + clip) are all clipped on the first minibatch.
-    stale = bandit_rollout(actor, rng)
+    stale = bandit_segment(actor, rng)
     stale.logprobs = stale.logprobs - 1.0
     stats = PPOLearner(module, PPOConfig(update_epochs=1, num_minibatches=1)).update(stale)
     assert stats["clipfrac"] == 1.0
@@ -197,7 +197,7 @@ def test_update_on_segments_of_different_lengths_and_minibatch_sizes():
     rng = np.random.default_rng(2)
     module = TinyExplorer()
     actor = PolicyActor(module, "cpu")
-    segments = [bandit_rollout(actor, rng, num_steps=3, num_envs=2), bandit_rollout(actor, rng, num_steps=2, num_envs=2)]
+    segments = [bandit_segment(actor, rng, num_steps=3, num_envs=2), bandit_segment(actor, rng, num_steps=2, num_envs=2)]
     learner = PPOLearner(module, PPOConfig(num_minibatches=4, update_epochs=2))
 
     # GAE runs per segment: the flattened advantages are each segment's own, joined.
@@ -213,17 +213,12 @@ def test_update_on_segments_of_different_lengths_and_minibatch_sizes():
     assert stats["num_samples"] == 10.0
     assert module.batch_sizes == [3, 3, 2, 2] * 2  # 10 samples in 4 minibatches, 2 epochs
 
-    broken = bandit_rollout(actor, rng)
-    broken.rewards = broken.rewards[:-1]
-    with pytest.raises(ValueError, match="rewards"):
-        learner.update(broken)
-
 
 def test_an_update_stops_between_minibatches_when_asked():
     rng = np.random.default_rng(4)
     module = TinyExplorer()
     actor = PolicyActor(module, "cpu")
-    segment = bandit_rollout(actor, rng, num_steps=4, num_envs=4)
+    segment = bandit_segment(actor, rng, num_steps=4, num_envs=4)
     learner = PPOLearner(module, PPOConfig(num_minibatches=4, update_epochs=3))
     before = [p.detach().clone() for p in module.parameters()]
     asked = []
@@ -250,7 +245,7 @@ def test_learning_rate_annealing():
     learner.set_progress(5000)
     assert learner.learning_rate == pytest.approx(MIN_LR_FRACTION * 1e-3)
     rng = np.random.default_rng(3)
-    stats = learner.update(bandit_rollout(PolicyActor(learner.module), rng, num_steps=2, num_envs=2))
+    stats = learner.update(bandit_segment(PolicyActor(learner.module), rng, num_steps=2, num_envs=2))
     assert stats["learning_rate"] == pytest.approx(MIN_LR_FRACTION * 1e-3)
 
     constant = PPOLearner(TinyExplorer(), dataclasses.replace(config, anneal_lr=False))
@@ -262,8 +257,8 @@ def test_state_dict_round_trip_resumes_counters_weights_and_optimizer():
     rng = np.random.default_rng(4)
     config = PPOConfig(total_steps=10_000)
     learner = PPOLearner(TinyExplorer(), config)
-    learner.update(bandit_rollout(PolicyActor(learner.module), rng, num_steps=4, num_envs=2))
-    learner.update(bandit_rollout(PolicyActor(learner.module), rng, num_steps=4, num_envs=2))
+    learner.update(bandit_segment(PolicyActor(learner.module), rng, num_steps=4, num_envs=2))
+    learner.update(bandit_segment(PolicyActor(learner.module), rng, num_steps=4, num_envs=2))
     learner.set_progress(4000)
 
     buffer = io.BytesIO()
@@ -289,7 +284,7 @@ def test_update_with_networks_tiny_explorer():
     module = networks.build_explorer("tiny")
     actor = PolicyActor(module, "cpu")
     learner = PPOLearner(module, PPOConfig(num_minibatches=2, update_epochs=1))
-    stats = learner.update(bandit_rollout(actor, rng, num_steps=4, num_envs=2))
+    stats = learner.update(bandit_segment(actor, rng, num_steps=4, num_envs=2))
     assert np.isfinite(stats["policy_loss"]) and np.isfinite(stats["value_loss"])
 
 
@@ -302,7 +297,7 @@ def test_kickstarting_pulls_the_policy_to_the_teachers_moves_and_reports_it():
     probe = random_grids(rng, 32)
     before = probability_of(actor, probe, 1)
     for _ in range(8):
-        rollout = bandit_rollout(actor, rng)
+        rollout = bandit_segment(actor, rng)
         rollout.rewards[:] = 0.0
         rollout.teacher_actions = np.full(rollout.actions.shape, 1, dtype=np.int64)
         rollout.teacher_actions[0] = -1  # steps without a teacher move are left out of the loss
@@ -314,7 +309,7 @@ def test_kickstarting_pulls_the_policy_to_the_teachers_moves_and_reports_it():
 
 def test_without_teacher_weight_or_moves_the_update_is_plain_ppo():
     rng = np.random.default_rng(4)
-    rollout = bandit_rollout(PolicyActor(TinyExplorer(), "cpu"), rng)
+    rollout = bandit_segment(PolicyActor(TinyExplorer(), "cpu"), rng)
     results = []
     for weight, teacher in ((0.0, np.ones(rollout.actions.shape, dtype=np.int64)), (1.0, None)):
         torch.manual_seed(0)
@@ -328,10 +323,3 @@ def test_without_teacher_weight_or_moves_the_update_is_plain_ppo():
     PPOLearner(module, PPOConfig(anneal_lr=False)).update(rollout)
     for params in results:
         assert all(torch.equal(a, b) for a, b in zip(params, module.parameters()))
-
-
-def test_a_rollout_with_teacher_moves_of_the_wrong_shape_is_refused():
-    rollout = bandit_rollout(PolicyActor(TinyExplorer(), "cpu"), np.random.default_rng(5))
-    rollout.teacher_actions = np.zeros((3, 3), dtype=np.int64)
-    with pytest.raises(ValueError, match="teacher_actions"):
-        rollout.validate()
