@@ -345,6 +345,13 @@ class GridStore:
 
     # ------------------------------------------------------------------ public API
 
+    def add_batch(self, batch) -> int:
+        """Store a `common.transport.wire.GridBatch` (the one record of labelled grids, from the
+        actor's loop to here, in process too; this room does not import the wire, so any object
+        with its fields will do); returns how many grids were stored, as `add`."""
+        return self.add(batch.grids, batch.labels, batch.episode_ids, batch.step_indices, batch.episode_end,
+                        batch.explorer_version, batch.discriminator_version)
+
     def add(
         self,
         grids: np.ndarray,

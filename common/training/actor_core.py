@@ -9,7 +9,8 @@ confident end whose prediction is right) and 0 otherwise.
 
 What comes out goes to an `ActorSink`:
 - labelled grids: the discriminator's input after each move that revealed a new pixel, with the
-  true label (the authors pushed only those), batched;
+  true label (the authors pushed only those), batched as the wire's `GridBatch`, the one record
+  of them up to the buffer's store (in process too);
 - PPO segments of `segment_length` steps of all K envs, with the bootstrap value, as the
   wire's `Segment` (the one record of a segment, in process too);
 - one record per finished episode.
@@ -67,23 +68,10 @@ from common.nets.incremental import (
 )
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
 from common.training.ppo import PolicyActor, confidence_reward
-from common.transport.wire import NO_TEACHER, Segment, episode_id
+from common.transport.wire import NO_TEACHER, GridBatch, Segment, episode_id
 
 NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
 NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object
-
-
-@dataclass
-class GridRecords:
-    """Labelled grids, the discriminator's input (marker removed), ready to publish."""
-
-    grids: np.ndarray  # (N, 1, 60, 60) uint8
-    labels: np.ndarray  # (N,) int16
-    episode_ids: np.ndarray  # (N,) int64
-    step_indices: np.ndarray  # (N,) int32
-    episode_end: np.ndarray  # (N,) bool
-    explorer_version: int
-    discriminator_version: int
 
 
 @dataclass
@@ -101,7 +89,7 @@ class EpisodeRecord:
 
 
 class ActorSink(Protocol):
-    def grids(self, records: GridRecords) -> None: ...
+    def grids(self, batch: GridBatch) -> None: ...
     def segment(self, segment: Segment) -> None: ...
     def episode(self, record: EpisodeRecord) -> None: ...
 
@@ -352,16 +340,17 @@ class ActorCore:
         if not self._pending:
             return
         parts = list(zip(*self._pending))
-        records = GridRecords(
+        batch = GridBatch(
             grids=np.concatenate(parts[0]), labels=np.concatenate(parts[1]),
             episode_ids=np.concatenate(parts[2]), step_indices=np.concatenate(parts[3]),
-            episode_end=np.concatenate(parts[4]),
+            episode_end=np.concatenate(parts[4]), num_classes=self.num_classes,
+            object_set=self.env.object_set.spec,
             explorer_version=self.explorer_version, discriminator_version=self.discriminator_version,
         )
         self._pending.clear()
         self._pending_count = 0
-        self.stats.grids += len(records.labels)
-        self.sink.grids(records)
+        self.stats.grids += len(batch)
+        self.sink.grids(batch)
 
     def _emit_segment(self) -> None:
         if self.fast_explorer is not None:

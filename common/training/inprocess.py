@@ -27,13 +27,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords
+from common.training.actor_core import ActorCore, EpisodeRecord
 from common.config import TandemConfig
 from common.replay.grid_store import GridStore
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
 from common.replay.rate_limiter import SampleToInsertRatio
 from common.replay.segment_queue import SegmentQueue
-from common.transport.wire import Segment
+from common.transport.wire import GridBatch, Segment
 
 
 @dataclass
@@ -43,11 +43,8 @@ class LocalSink:
     segments: SegmentQueue
     episodes: deque = field(default_factory=lambda: deque(maxlen=100))
 
-    def grids(self, records: GridRecords) -> None:
-        stored = self.store.add(
-            records.grids, records.labels, records.episode_ids, records.step_indices,
-            records.episode_end, records.explorer_version, records.discriminator_version,
-        )
+    def grids(self, batch: GridBatch) -> None:
+        stored = self.store.add_batch(batch)
         self.limiter.on_insert(stored)
 
     def segment(self, segment: Segment) -> None:

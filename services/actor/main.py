@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from common.training.actor_core import ActorCore, EpisodeRecord, GridRecords
+from common.training.actor_core import ActorCore, EpisodeRecord
 from common.nets.checkpoint import state_dict_from_bytes
 from common.config import TandemConfig, trained_kinds
 from common.transport.zenoh_io import MessagePublisher, WeightsClient
@@ -198,14 +198,7 @@ class ActorService(Service):
                 log.warning("closing the actor core: %s", error)
 
     # -- the sink ActorCore calls ----------------------------------------------------------------
-    def grids(self, records: GridRecords) -> None:
-        batch = GridBatch(
-            grids=records.grids, labels=records.labels, episode_ids=records.episode_ids,
-            step_indices=records.step_indices, episode_end=records.episode_end,
-            num_classes=self.core.num_classes, object_set=self.object_set,
-            explorer_version=records.explorer_version,
-            discriminator_version=records.discriminator_version,
-        )
+    def grids(self, batch: GridBatch) -> None:
         try:
             self.grid_publisher.publish(batch)
         except Exception:

@@ -243,8 +243,7 @@ class BufferService(Service):
                 for attachment, payload in read_records(path):
                     try:
                         batch = self._decode_grids(payload, attachment)
-                        self.store.add(batch.grids, batch.labels, batch.episode_ids, batch.step_indices,
-                                       batch.episode_end, batch.explorer_version, batch.discriminator_version)
+                        self.store.add_batch(batch)
                     except ValueError as error:  # a WireError or a refusal: as when it first came
                         log.warning("%s: a journalled batch is refused again: %s", path, error)
                         continue
@@ -352,10 +351,7 @@ class BufferService(Service):
     def _on_grids(self, batch: GridBatch) -> None:
         try:
             with self._lock:
-                stored = self.store.add(
-                    batch.grids, batch.labels, batch.episode_ids, batch.step_indices, batch.episode_end,
-                    batch.explorer_version, batch.discriminator_version,
-                )
+                stored = self.store.add_batch(batch)
                 evicted = self.store.stats()["evicted_total"]
                 if self.journal is not None:
                     try:

@@ -11,15 +11,15 @@ from common.sim.grid import CURRENT, MOVE_DELTAS, UNEXPLORED, strip_marker
 from common.agents.icp import ICPDiscriminator
 from common.agents.icp import outline_grid as icp_outline_grid
 from common.nets.networks import build_discriminator, build_explorer
-from common.transport.wire import Segment
+from common.transport.wire import GridBatch, Segment
 
 
 class CollectingSink:
     def __init__(self):
         self.grid_batches, self.segments, self.episodes = [], [], []
 
-    def grids(self, records):
-        self.grid_batches.append(records)
+    def grids(self, batch):
+        self.grid_batches.append(batch)
 
     def segment(self, segment):
         self.segments.append(segment)
@@ -42,6 +42,10 @@ def test_without_weights_moves_at_random_and_publishes_grids_but_no_segments():
     assert core.explorer_version == NO_WEIGHTS and not sink.segments
     # No discriminator weights: every episode runs to the action limit.
     assert sink.episodes and all(e.actions == 50 and not e.confident for e in sink.episodes)
+    # What the actor makes is what the wire accepts, unchanged.
+    back = GridBatch.decode(*sink.grid_batches[0].encode())
+    np.testing.assert_array_equal(back.grids, sink.grid_batches[0].grids)
+    assert (back.object_set, back.num_classes) == ("reference", 10)
     grids = np.concatenate([b.grids for b in sink.grid_batches])
     assert grids.dtype == np.uint8 and grids.shape[1:] == (1, 60, 60)
     assert not (grids == CURRENT).any()  # the discriminator's view
