@@ -43,7 +43,11 @@ def take_segments(session, keys, max_segments: int, min_version: int = 0) -> Seg
 def ready_metrics(session, keys) -> MetricsWatcher:
     watcher = MetricsWatcher(session, keys, "buffer")
     watcher.wait_for(lambda f: "size" in f, timeout=10)
-    time.sleep(0.2)  # let our publishers learn the buffer's subscriptions
+    # Our session knows the buffer's subscriptions once a publisher of each key matches them;
+    # every publisher the test declares later in this session then sees them too.
+    for key in (keys.grids, keys.segments, keys.weights_notice("explorer")):
+        with MessagePublisher(session, key, "probe") as probe:
+            assert probe.wait_for_subscribers(10), key
     return watcher
 
 

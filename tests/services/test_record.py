@@ -190,7 +190,8 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
     actor = MetricsPublisher(zenoh_session, run_keys, "actor", "a7")
     learner = MetricsPublisher(zenoh_session, run_keys, "learner-explorer", "0")
     try:
-        time.sleep(0.5)  # the recorder's subscriber is declared; pub/sub keeps no history
+        # Pub/sub keeps no history: publish once the recorder's subscription has reached us.
+        assert actor.wait_for_subscribers(10) and learner.wait_for_subscribers(10)
         published = []
         for index in range(12):
             steps = 100 * (index + 1)

@@ -27,6 +27,8 @@ from common.transport.zenoh_io import (
     request,
     request_async,
     request_one,
+    wait_for_matching,
+    wait_for_queryable,
 )
 from common.transport.wire import GridBatch, Metrics, SampleReply, SampleRequest, Segment, SequenceTracker
 from tests.common.transport.test_wire import make_grid_batch, make_segment, realistic_grids
@@ -79,10 +81,11 @@ def test_messages_cross_the_router(zenoh_router, zenoh_session, run_keys):
         QueueSubscriber(zenoh_session, run_keys.segments, Segment.decode, segments.append),
         QueueSubscriber(zenoh_session, run_keys.metrics_all, Metrics.decode, metrics.append, ring=True),
     ):
-        time.sleep(0.2)  # let the subscriptions reach the router
         grid_pub = MessagePublisher(other, run_keys.grids, "actor-1")
         segment_pub = MessagePublisher(other, run_keys.segments, "actor-1")
         metrics_pub = MetricsPublisher(other, run_keys, "actor", "1")
+        # The subscriptions have reached the router and come back to the other session.
+        assert all(p.wait_for_subscribers(5) for p in (grid_pub, segment_pub, metrics_pub))
         batch = make_grid_batch(64)
         assert grid_pub.publish(batch) == 0 and grid_pub.publish(batch) == 1
         segment_pub.publish(make_segment())
@@ -100,8 +103,8 @@ def test_queue_subscriber_counts_garbage_and_keeps_delivering(zenoh_router, zeno
     tracker = SequenceTracker()
     sub = QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, got.append, tracker=tracker, log_interval=0.0)
     with open_session("client", connect=[zenoh_router.endpoint]) as other:
-        time.sleep(0.2)
         raw = other.declare_publisher(run_keys.grids, congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_for_matching(raw, 5)
         good_payload, good_header = make_grid_batch(8).replace(sender="a", seq=0).encode()
         bomb = __import__("zstandard").ZstdCompressor().compress(bytes(50_000_000))
         with caplog.at_level(logging.WARNING, logger="tandem.transport"):
@@ -137,8 +140,8 @@ def test_handler_errors_do_not_kill_the_subscriber(zenoh_session, run_keys):
             raise RuntimeError("boom")
 
     with QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, flaky) as sub:
-        time.sleep(0.1)
         publisher = MessagePublisher(zenoh_session, run_keys.grids, "a")
+        assert publisher.wait_for_subscribers(5)
         publisher.publish(make_grid_batch(2))
         publisher.publish(make_grid_batch(2))
         assert wait_until(lambda: len(seen) == 2, 5)
@@ -157,8 +160,8 @@ def test_block_publishing_5000_grids_loses_none(zenoh_router, zenoh_session, run
     base = make_grid_batch(250)
     with QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, slow_consumer, capacity=2, tracker=tracker) as sub:
         with open_session("client", connect=[zenoh_router.endpoint]) as actor:
-            time.sleep(0.2)
             publisher = MessagePublisher(actor, run_keys.grids, "actor-7")
+            assert publisher.wait_for_subscribers(5)
             started = time.perf_counter()
             for _ in range(20):
                 publisher.publish(base)
@@ -180,7 +183,7 @@ def test_request_reply_and_error_replies(zenoh_router, zenoh_session, run_keys):
 
     with QueryServer(zenoh_session, run_keys.buffer_sample, handle) as server:
         with open_session("client", connect=[zenoh_router.endpoint]) as learner:
-            time.sleep(0.2)
+            assert wait_for_queryable(learner, run_keys.buffer_sample, 5)
             reply = request_one(learner, run_keys.buffer_sample, *SampleRequest(batch_size=32, seed=3).encode(), timeout=5)
             sample = SampleReply.decode(reply.payload, reply.attachment)
             assert len(sample) == 32 and sample.status == "ok"
@@ -234,8 +237,8 @@ def test_weights_client_before_server(zenoh_router, zenoh_session, run_keys):
     updates = []
     with open_session("client", connect=[zenoh_router.endpoint]) as actor:
         client = WeightsClient(actor, run_keys, "discriminator", on_update=lambda w: updates.append(w.notice.version), poll_interval=0.2)
-        time.sleep(0.3)
-        assert client.latest() is None and client.stats()["fetch_failures"] >= 1
+        assert wait_until(lambda: client.stats()["fetch_failures"] >= 1, 5)
+        assert client.latest() is None
         with WeightsServer(zenoh_session, run_keys, "discriminator", "ld") as server:
             server.publish(b"\x07" * 5000, version=4, arch="tiny", object_set="reference", num_classes=10)
             assert client.wait(4, timeout=1.5) is not None
@@ -377,3 +380,16 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
         assert got == [1000, 2000]
         publisher.undeclare()
         subscriber.undeclare()
+
+
+def test_waiting_for_a_match_is_what_zenoh_reports(zenoh_router, zenoh_session, run_keys):
+    """Publishers and queriers learn of subscribers and queryables through the router; a wait on
+    zenoh's matching status replaces guessing how long that takes."""
+    with open_session("client", connect=[zenoh_router.endpoint]) as other:
+        publisher = MessagePublisher(other, run_keys.grids, "a")
+        assert not publisher.wait_for_subscribers(0.2)  # nobody subscribes yet
+        assert not wait_for_queryable(other, run_keys.buffer_sample, 0.2)
+        with QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, lambda m: None), \
+                QueryServer(zenoh_session, run_keys.buffer_sample, lambda p, a: (b"", b"")):
+            assert publisher.wait_for_subscribers(5)
+            assert wait_for_queryable(other, run_keys.buffer_sample, 5)
