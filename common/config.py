@@ -158,6 +158,7 @@ class BufferConfig:
     segment_queue: int = _f(64, "PPO segments held for the explorer learner")
     save_interval: float = _f(600.0, "seconds between snapshots of the stored grids to learner.checkpoint_dir "
                                      "(written beside the service, which keeps running); 0: only at exit")
+    metrics_interval: float = _f(2.0, "seconds between the buffer's metrics messages")
 
 
 @dataclass
@@ -180,6 +181,7 @@ class TransportConfig:
     router: str = _f("tcp/127.0.0.1:7447", "endpoint every service connects to")
     listen: str = _f("tcp/127.0.0.1:7447", "endpoint the router listens on (tcp/0.0.0.0:7447 for several hosts)")
     run: str = _f("default", "run name; every key expression starts with tandem/<run>/")
+    router_metrics_interval: float = _f(2.0, "seconds between the router's metrics messages")
     max_message_bytes: int = _f(64 * 1024 * 1024, "larger messages are rejected")
     # Zenoh's own security, all off by default (plain loopback on one machine); `tandem certs`
     # makes development files for every field below. deploy/README.md says how to turn it on.
@@ -210,6 +212,12 @@ class LearnerConfig:
     checkpoint_dir: str = _f("runs/default/checkpoints", "where the learners checkpoint and resume")
     checkpoint_interval: float = _f(60.0, "seconds between periodic checkpoints")
     publish_interval: float = _f(5.0, "seconds between weight publications")
+    metrics_interval: float = _f(2.0, "seconds between each learner's metrics messages")
+    request_timeout: float = _f(3.0, "seconds the discriminator learner waits for the buffer's sample reply")
+    holdout_interval: float = _f(30.0, "async: seconds between the discriminator's held-out accuracy measurements")
+    holdout_samples: int = _f(2048, "held-out grids per accuracy measurement")
+    fetch_grids: int = _f(2048, "alternating: grids per sample request (several batches; async asks one batch "
+                                "at a time)")
 
 
 @dataclass
@@ -678,6 +686,7 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("buffer.max_policy_lag", 0)
     number("buffer.segment_queue", 1)
     number("buffer.save_interval", 0)
+    number("buffer.metrics_interval", 0, lo_open=True)
     for name in ("actor.num_envs", "actor.publish_grids_every", "actor.segment_length"):
         number(name, 1)
     for name in ("actor.metrics_interval", "actor.weights_poll"):
@@ -736,6 +745,11 @@ def validate(config: TandemConfig) -> TandemConfig:
         bad("learner.checkpoint_dir", config.learner.checkpoint_dir, "must name a directory")
     number("learner.checkpoint_interval", 0, lo_open=True)
     number("learner.publish_interval", 0, lo_open=True)
+    for name in ("learner.metrics_interval", "learner.request_timeout", "learner.holdout_interval",
+                 "transport.router_metrics_interval"):
+        number(name, 0, lo_open=True)
+    number("learner.holdout_samples", 1)
+    number("learner.fetch_grids", 1)
     number("eval.trials", 1)
     number("eval.seed", 0)
     number("eval.workers", 0)

@@ -25,7 +25,7 @@ import threading
 import time
 from typing import Any
 
-from common.config import ConfigError, TandemConfig, build_config, preset_help
+from common.config import ConfigError, TandemConfig, build_config, display_floats, field_help, preset_help
 from common.transport.zenoh_io import MetricsPublisher, declare_alive, open_client
 from common.transport.wire import Keys
 
@@ -41,6 +41,28 @@ def add_common_arguments(parser: argparse.ArgumentParser, default_id: str | None
     parser.add_argument("--run", help="run name (overrides transport.run)")
     parser.add_argument("--id", default=default_id, help="this instance's id (default: host-pid)")
     parser.add_argument("--log-level", default=os.environ.get("TANDEM_LOG_LEVEL", "INFO"))
+
+
+def add_config_flags(parser: argparse.ArgumentParser, *fields: str | tuple[str, str]) -> None:
+    """A flag per config field, named after it ('learner.metrics_interval' -> --metrics-interval,
+    or a (flag, field) pair), its help and default the field's own (common/config.py). A value
+    given overrides the field as `--set learner.metrics_interval=...` would (`config_from_args`):
+    the config is where every setting lives, and the flag is only a shorter way to reach it."""
+    rows = {name: (default, text) for name, default, text in field_help()}
+    for item in fields:
+        flag, dotted = item if isinstance(item, tuple) else ("--" + item.split(".")[-1].replace("_", "-"), item)
+        default, text = rows[dotted]
+        parser.add_argument(flag, dest=f"{_CONFIG_FLAG}{dotted}", type=type(default), default=None, metavar="VALUE",
+                            help=f"{text} (sets {dotted}; default {display_floats(default)})")
+
+
+_CONFIG_FLAG = "config_flag:"  # dest prefix of add_config_flags' flags
+
+
+def config_flag_overrides(args: argparse.Namespace) -> list[str]:
+    """`--set`-style overrides of the add_config_flags flags that were given."""
+    return [f"{dest[len(_CONFIG_FLAG):]}={value}" for dest, value in vars(args).items()
+            if dest.startswith(_CONFIG_FLAG) and value is not None]
 
 
 def add_torch_threads_argument(parser: argparse.ArgumentParser, why: str) -> None:
@@ -71,7 +93,7 @@ def set_torch_threads(threads: int = 1) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TandemConfig:
-    overrides = list(args.set or [])
+    overrides = list(args.set or []) + config_flag_overrides(args)
     if getattr(args, "connect", None):
         overrides.append(f"transport.router={args.connect}")
     if getattr(args, "run", None):

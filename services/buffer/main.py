@@ -30,7 +30,7 @@ Outputs (queryables):
   segments (oldest first; ones below ``min_explorer_version`` are dropped and counted), or
   ``status="empty"``.
 
-Metrics (``metrics/buffer/<id>``, every ``--metrics-interval`` seconds): size, capacity, fill,
+Metrics (``metrics/buffer/<id>``, every ``buffer.metrics_interval`` seconds): size, capacity, fill,
 inserted/evicted totals, bytes per grid, bytes used, insert and sample rates over the last
 interval, limiter stats, rejections per topic with the last reason, sequence gaps and losses,
 segment queue stats and the current explorer version.
@@ -84,7 +84,7 @@ from common.transport.wire import (
     WeightsNotice,
     WireError,
 )
-from services.base import Service, add_common_arguments, config_from_args, configure_logging
+from services.base import Service, add_common_arguments, add_config_flags, config_from_args, configure_logging
 
 log = logging.getLogger("tandem.buffer")
 
@@ -115,14 +115,13 @@ class _Rejections:
 class BufferService(Service):
     name = "buffer"
 
-    def __init__(self, config, instance_id: str | None = None, *, persist: bool = True,
-                 metrics_interval: float = 2.0) -> None:
+    def __init__(self, config, instance_id: str | None = None, *, persist: bool = True) -> None:
         super().__init__(config, instance_id)
         from common.sim.objects import load_object_set
 
         if config.schedule.mode not in MODES:
             raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
-        self.metrics_interval = metrics_interval
+        self.metrics_interval = config.buffer.metrics_interval
         self.persist = persist
         self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
         self.num_classes = self.object_set.num_classes
@@ -536,7 +535,7 @@ class BufferService(Service):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
+    add_config_flags(parser, "buffer.metrics_interval")
     parser.add_argument("--no-persist", action="store_true",
                         help="neither reload nor save <learner.checkpoint_dir>/buffer.npz")
 
@@ -545,7 +544,7 @@ def run(args: argparse.Namespace) -> int:
     configure_logging(args.log_level)
     try:
         config = config_from_args(args)
-        service = BufferService(config, args.id, persist=not args.no_persist, metrics_interval=args.metrics_interval)
+        service = BufferService(config, args.id, persist=not args.no_persist)
     except ValueError as error:  # a bad config, object set or schedule mode
         log.error("cannot start: %s", error)
         return 2

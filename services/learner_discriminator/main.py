@@ -18,7 +18,7 @@ is too small or the sample/insert ratio says wait) or no reply backs off briefly
 Schedules (``schedule.mode``):
 - ``async`` (default): train a batch whenever the buffer grants one; every
   ``learner.publish_interval`` seconds, if it trained since, bump the version and publish; every
-  ``--eval-interval`` seconds measure accuracy on ``--eval-samples`` held-out grids
+  ``learner.holdout_interval`` seconds measure accuracy on ``learner.holdout_samples`` held-out grids
   (``split="holdout"``, never rate limited); checkpoint every ``learner.checkpoint_interval``
   seconds (publishing first when the weights changed, so a version always names one set of
   weights) and on exit.
@@ -76,6 +76,7 @@ from common.transport.wire import SampleReply, SampleRequest, WireError
 from services.base import (
     Service,
     add_common_arguments,
+    add_config_flags,
     add_torch_threads_argument,
     configure_logging,
     config_from_args,
@@ -171,20 +172,19 @@ class SampleFetcher:
 class DiscriminatorLearnerService(Service):
     name = "learner-discriminator"
 
-    def __init__(self, config, instance_id: str | None = None, *, metrics_interval: float = 2.0,
-                 eval_interval: float = 30.0, eval_samples: int = 2048, request_timeout: float = 3.0,
-                 fetch_grids: int = 2048) -> None:
+    def __init__(self, config, instance_id: str | None = None) -> None:
         super().__init__(config, instance_id)
         from common.training.learners import DiscriminatorLearner
         from common.sim.objects import load_object_set
 
         if config.schedule.mode not in MODES:
             raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
-        self.metrics_interval = metrics_interval
-        self.eval_interval = eval_interval
-        self.eval_samples = int(eval_samples)
-        self.request_timeout = request_timeout
-        self.fetch_grids = int(fetch_grids)
+        settings = config.learner
+        self.metrics_interval = settings.metrics_interval
+        self.eval_interval = settings.holdout_interval
+        self.eval_samples = int(settings.holdout_samples)
+        self.request_timeout = settings.request_timeout
+        self.fetch_grids = int(settings.fetch_grids)
         self.mode = config.schedule.mode
         self.batch_size = int(config.discriminator.batch_size)
         self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
@@ -564,15 +564,10 @@ class DiscriminatorLearnerService(Service):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
-    parser.add_argument("--eval-interval", type=float, default=30.0,
-                        help="async: seconds between held-out accuracy measurements")
-    parser.add_argument("--eval-samples", type=int, default=2048, help="held-out grids per measurement")
-    parser.add_argument("--request-timeout", type=float, default=3.0, help="seconds to wait for the buffer's reply")
+    add_config_flags(parser, "learner.metrics_interval", "learner.holdout_interval", "learner.holdout_samples",
+                     "learner.request_timeout", "learner.fetch_grids")
     add_torch_threads_argument(parser, "actors need the other cores, and oversubscribed threads made a training "
                                        "step 6x slower")
-    parser.add_argument("--fetch-grids", type=int, default=2048,
-                        help="alternating: grids per request (several batches; async asks one batch at a time)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -586,10 +581,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     set_torch_threads(args.torch_threads)
     try:
-        service = DiscriminatorLearnerService(
-            config, args.id, metrics_interval=args.metrics_interval, eval_interval=args.eval_interval,
-            eval_samples=args.eval_samples, request_timeout=args.request_timeout, fetch_grids=args.fetch_grids,
-        )
+        service = DiscriminatorLearnerService(config, args.id)
     except (CheckpointError, ValueError) as error:
         log.error("cannot start: %s", error)
         return 2

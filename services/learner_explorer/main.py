@@ -75,7 +75,8 @@ from common.transport.zenoh_io import (
 )
 from common.transport.versions import SOURCE_SERVICE, VersionGate
 from common.transport.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
-from services.base import Service, add_common_arguments, add_torch_threads_argument, run_service, set_torch_threads
+from services.base import (Service, add_common_arguments, add_config_flags, add_torch_threads_argument, run_service,
+                           set_torch_threads)
 
 log = logging.getLogger("tandem.learner_explorer")
 
@@ -94,11 +95,11 @@ MAX_FOREIGN_AHEAD = 100_000
 class ExplorerLearnerService(Service):
     name = "learner-explorer"
 
-    def __init__(self, config, instance_id: str | None = None, *, metrics_interval: float = 2.0) -> None:
+    def __init__(self, config, instance_id: str | None = None) -> None:
         super().__init__(config, instance_id)
         if config.schedule.mode not in MODES:
             raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
-        self.metrics_interval = metrics_interval
+        self.metrics_interval = config.learner.metrics_interval
         self.alternating = config.schedule.mode == "alternating"
         self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
         self.learner = ExplorerLearner(config, self.object_set)
@@ -504,7 +505,7 @@ class ExplorerLearnerService(Service):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
+    add_config_flags(parser, "learner.metrics_interval")
     add_torch_threads_argument(parser, "on a small CPU box the actors need the other cores, and oversubscribed "
                                        "torch threads made a smoke update 10x slower")
 
@@ -513,7 +514,7 @@ def run(args: argparse.Namespace) -> int:
     set_torch_threads(args.torch_threads)
 
     def build(config, instance_id):
-        return ExplorerLearnerService(config, instance_id, metrics_interval=args.metrics_interval)
+        return ExplorerLearnerService(config, instance_id)
 
     return run_service(build, args)
 

@@ -22,6 +22,7 @@ from collections import Counter
 from typing import Any
 
 from common.config import TransportConfig, build_config
+from services.base import add_config_flags, config_flag_overrides
 from common.transport.zenoh_io import (
     MembershipWatcher,
     MetricsPublisher,
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", default=None, help=f"endpoint to listen on (default {defaults.listen}; tcp/0.0.0.0:PORT for several hosts)")
     parser.add_argument("--run", default=None, help=f"run name; keys live under tandem/<run>/ (default {defaults.run!r})")
     parser.add_argument("--id", default="router", help="this router's id in metrics and liveliness keys")
-    parser.add_argument("--metrics-interval", type=float, default=2.0, help="seconds between metrics messages")
+    add_config_flags(parser, ("--metrics-interval", "transport.router_metrics_interval"))
     parser.add_argument("--preset", default=None, help="config preset (transport.listen and transport.run are read)")
     parser.add_argument("--config", default=None, help="TOML config file")
     parser.add_argument("--set", action="append", default=[], help="section.field=value override")
@@ -115,7 +116,7 @@ def run_router(
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    config = build_config(args.preset, args.config, args.set)
+    config = build_config(args.preset, args.config, list(args.set) + config_flag_overrides(args))
     listen = args.listen or config.transport.listen
     run_name = args.run or config.transport.run
     stop = threading.Event()
@@ -126,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        run_router(listen, stop, run=run_name, router_id=args.id, metrics_interval=args.metrics_interval,
+        run_router(listen, stop, run=run_name, router_id=args.id, metrics_interval=config.transport.router_metrics_interval,
                    transport=config.transport)
     except Exception as error:  # noqa: BLE001 - e.g. the port is taken
         log.error("router failed: %s", error)

@@ -55,7 +55,7 @@ def test_async_learner_publishes_versions_checkpoints_and_resumes(zenoh_router, 
     feeder = None
     try:
         learner = start_learner(zenoh_router, run_keys, checkpoints, "--set", "learner.publish_interval=1.0",
-                                "--eval-interval", "2", "--eval-samples", "512")
+                                "--holdout-interval", "2", "--holdout-samples", "512")
         metrics = MetricsWatcher(zenoh_session, run_keys, "learner-discriminator")
         versions = VersionLog(zenoh_session, run_keys)
         metrics.wait_for(lambda f: f["version"] == 0, timeout=10)
