@@ -16,7 +16,7 @@ def parser_with(*fields):
 
 def test_a_config_flag_sets_its_field_and_says_so_in_its_help():
     parser = parser_with("learner.metrics_interval", ("--metrics-every", "buffer.metrics_interval"))
-    text = parser.format_help()
+    text = " ".join(parser.format_help().split())  # argparse wraps lines
     assert "--metrics-interval" in text and "sets learner.metrics_interval; default 2.0" in text
     assert "--metrics-every" in text and "sets buffer.metrics_interval" in text
     config = config_from_args(parser.parse_args(["--metrics-interval", "0.25", "--metrics-every", "4"]))
