@@ -404,11 +404,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The quality preset with the explorer kickstarted by the edge follower: for its first
     # versions PPO also imitates the follower's move in the states the policy visits, fading out.
     # Contour following is what the from-scratch runs took 50-80 minutes to discover, or never
-    # did (docs/results.md); here it is there from the first minutes.
+    # did (docs/results.md); here it is there from the first minutes. The teacher, not the
+    # entropy bonus, makes the early exploration, so the bonus is CleanRL's 0.01: at the
+    # paper's 0.05 the policy's entropy rose from 0.1 to 0.85 once the teacher had faded, and
+    # greedy success fell from 0.93-0.98 to 0.90-0.92.
     "kickstart": {
         "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
         "ppo": {"num_envs": 128, "steps_per_env": 32, "total_steps": 100_000_000, "reward": "correct",
-                "teacher": "edge", "teacher_coef": 1.0, "teacher_updates": 600},
+                "ent_coef": 0.01, "teacher": "edge", "teacher_coef": 1.0, "teacher_updates": 600},
         "discriminator": {"batch_size": 128},
         "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
         "actor": {"num_envs": 128, "segment_length": 32},
