@@ -13,7 +13,8 @@ payload's size is checked before decompressing, and decompression is capped at t
 declared shapes imply (a zstd bomb stops there). Sizes in the header are never trusted: the
 decompressed length must equal what the shapes and dtypes imply.
 
-Keys live under ``tandem/<run>/``; see `Keys`.
+Keys live under ``tandem/<run>/``; see `Keys`. What each service may say in its `Metrics` is
+declared in `common.transport.metrics_schema`, one record per service.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import numpy as np
 import zstandard
 
 from common.sim.grid import CONTACT, ENCODING_VALUES, FREE, GRID_SHAPE, NUM_MOVES, UNEXPLORED
+from common.transport import metrics_schema
 
 SCHEMA_VERSION = 1
 
@@ -1104,10 +1106,14 @@ def _json_safe(value: Any, depth: int = 0) -> Any:
 
 @dataclass(kw_only=True)
 class Metrics(_Message):
-    """One service's metrics: a flat or nested JSON dict of fields.
+    """One service's metrics: a JSON dict of the fields its record in `metrics_schema` declares.
 
     NaN and infinity are sent as null. The payload is the JSON (service, id, time, fields);
-    the attachment is the usual small header.
+    the attachment is the usual small header. Encoding refuses a field the service's record does
+    not declare, or one of the wrong type (and a service without a record beyond the common
+    fields). Decoding keeps the fields that follow the record and leaves out the others, each
+    named in `problems` (not on the wire), for the reader to log and count: one odd field does
+    not cost the whole message.
     """
 
     SCHEMA: ClassVar[str] = "tandem.Metrics"
@@ -1118,6 +1124,7 @@ class Metrics(_Message):
     time: float = field(default_factory=time.time)
     sender: str = ""
     seq: int = 0
+    problems: tuple[str, ...] = ()  # what decoding left out, and why
 
     def encode(self) -> tuple[bytes, bytes]:
         s = self.SCHEMA
@@ -1128,7 +1135,11 @@ class Metrics(_Message):
         for name in ("service", "id"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise WireError(f"{s}: {name} must be a non-empty string")
-        body = {"service": self.service, "id": self.id, "time": _json_safe(self.time), "fields": _json_safe(self.fields)}
+        fields = _json_safe(self.fields)
+        _, problems = metrics_schema.record_of(self.service).check(fields)
+        if problems:
+            raise WireError(f"{s}: {self.service} metrics: " + "; ".join(problems))
+        body = {"service": self.service, "id": self.id, "time": _json_safe(self.time), "fields": fields}
         payload = json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")
         if len(payload) > self.MAX_BYTES:
             raise WireError(f"{s}: {len(payload)} bytes of metrics exceed {self.MAX_BYTES}")
@@ -1150,12 +1161,16 @@ class Metrics(_Message):
             raise WireError(f"{s}: payload is not valid JSON: {error}") from None
         if not isinstance(body, dict):
             raise WireError(f"{s}: payload must be a JSON object")
-        fields = _get(body, "fields", dict, s)
+        service = _get_str(body, "service", s, max_len=MAX_ID_LENGTH, allow_empty=False)
+        fields, problems = metrics_schema.record_of(service).check(_get(body, "fields", dict, s))
+        if service not in metrics_schema.RECORDS:
+            problems.insert(0, f"service {service!r} has no declared metrics record (only the common fields count)")
         return cls(
-            service=_get_str(body, "service", s, max_len=MAX_ID_LENGTH, allow_empty=False),
+            service=service,
             id=_get_str(body, "id", s, max_len=MAX_ID_LENGTH, allow_empty=False),
             time=_get(body, "time", float, s),
             fields=fields,
+            problems=tuple(problems),
             **meta,
         )
 

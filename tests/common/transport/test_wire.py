@@ -172,10 +172,12 @@ def test_requests_and_replies_round_trip():
 
 
 def test_metrics_and_control_round_trip():
-    metrics = Metrics(service="actor", id="3", fields={"fps": np.float32(12.5), "loss": float("nan"), "n": np.int64(4), "nested": {"a": [1, 2]}}, seq=5)
+    metrics = Metrics(service="actor", id="3", fields={"steps_per_s": np.float32(12.5), "success_rate": float("nan"),
+                                                       "env_steps": np.int64(4), "weights_applied": {"a": [1, 2]}}, seq=5)
     back = Metrics.decode(*metrics.encode())
     assert back.service == "actor" and back.id == "3" and back.seq == 5 and back.sender == "actor/3"
-    assert back.fields == {"fps": 12.5, "loss": None, "n": 4, "nested": {"a": [1, 2]}}
+    assert back.fields == {"steps_per_s": 12.5, "success_rate": None, "env_steps": 4, "weights_applied": {"a": [1, 2]}}
+    assert back.problems == ()
     assert abs(back.time - metrics.time) < 1e-6
     control = Control(what="phase", data={"phase": "discriminator", "iteration": 3})
     assert Control.decode(*control.encode()).data == {"phase": "discriminator", "iteration": 3}
@@ -513,7 +515,7 @@ def test_request_and_reply_validation():
 
 
 def test_metrics_validation():
-    payload, attachment = Metrics(service="buffer", id="0", fields={"a": 1}).encode()
+    payload, attachment = Metrics(service="buffer", id="0", fields={"size": 1}).encode()
     with pytest.raises(WireError, match="not valid JSON"):
         Metrics.decode(b"{oops", attachment)
     with pytest.raises(WireError, match="NaN"):

@@ -89,12 +89,12 @@ def test_messages_cross_the_router(zenoh_router, zenoh_session, run_keys):
         batch = make_grid_batch(64)
         assert grid_pub.publish(batch) == 0 and grid_pub.publish(batch) == 1
         segment_pub.publish(make_segment())
-        metrics_pub.publish({"fps": 10.0})
+        metrics_pub.publish({"steps_per_s": 10.0})
         assert wait_until(lambda: len(grids) == 2 and len(segments) == 1 and len(metrics) == 1, 5)
         np.testing.assert_array_equal(grids[1].grids, batch.grids)
         assert [g.seq for g in grids] == [0, 1] and grids[0].sender == "actor-1"
         np.testing.assert_array_equal(segments[0].obs, make_segment().obs)
-        assert metrics[0].fields == {"fps": 10.0} and metrics[0].service == "actor"
+        assert metrics[0].fields == {"steps_per_s": 10.0} and metrics[0].service == "actor"
         assert grid_sub.stats()["accepted"] == 2 and grid_pub.stats()["sent"] == 2
 
 
