@@ -26,6 +26,7 @@ import time
 from typing import Any
 
 from common.config import ConfigError, TandemConfig, build_config, display_floats, field_help, preset_help
+from common.transport.metrics_schema import COMMON as COMMON_METRICS
 from common.transport.zenoh_io import MetricsPublisher, declare_alive, open_client
 from common.transport.wire import Keys
 
@@ -138,6 +139,8 @@ class Service:
         return True
 
     def metrics(self) -> dict[str, Any]:
+        """This service's fields, built with its record in `common.transport.metrics_schema`
+        (``RECORD.build(...)``): a field that is not declared there is refused."""
         return {}
 
     def teardown(self) -> None:
@@ -149,15 +152,19 @@ class Service:
         return thing
 
     # -- the loop --------------------------------------------------------------------------------
-    def publish_metrics(self) -> None:
-        if self._metrics is None:
-            return
-        fields = {"uptime_s": round(time.monotonic() - self.started, 1), "pid": os.getpid()}
+    def collect_metrics(self) -> dict[str, Any]:
+        """What one metrics message carries: the common fields and `metrics()`."""
+        fields = COMMON_METRICS.build(uptime_s=round(time.monotonic() - self.started, 1), pid=os.getpid())
         try:
             fields.update(self.metrics())
         except Exception as error:  # a metrics bug must not take the service down
             log.exception("%s/%s: metrics failed: %s", self.name, self.id, error)
-        self._metrics.publish(fields)
+        return fields
+
+    def publish_metrics(self) -> None:
+        if self._metrics is None:
+            return
+        self._metrics.publish(self.collect_metrics())
 
     def request_stop(self, *_: Any) -> None:
         self.stop_event.set()

@@ -39,6 +39,7 @@ import numpy as np
 
 from common.training.actor_core import ActorCore, EpisodeRecord
 from common.nets.checkpoint import state_dict_from_bytes
+from common.transport.metrics_schema import ACTOR as ACTOR_METRICS
 from common.config import TandemConfig, trained_kinds
 from common.transport.zenoh_io import MessagePublisher, WeightsClient
 from common.transport.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
@@ -223,7 +224,7 @@ class ActorService(Service):
     def metrics(self) -> dict[str, Any]:
         core = self.core
         if core is None:
-            return {"state": "starting"}
+            return ACTOR_METRICS.build(state="starting")
         now = time.monotonic()
         last_time, last_steps, last_episodes = self._rate_mark
         elapsed = now - last_time
@@ -259,7 +260,7 @@ class ActorService(Service):
             "weights_clients": {kind: client.stats() for kind, client in self._clients.items()},
             "publishers": {"grids": self.grid_publisher.stats(), "segments": self.segment_publisher.stats()},
         }
-        return fields
+        return ACTOR_METRICS.build(**fields)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -69,6 +69,7 @@ from common.replay.grid_store import GridStore, write_snapshot
 from common.files import write_atomically
 from common.replay.journal import Journal, JournalError, journal_files, keep_aside, read_records
 from common.replay.rate_limiter import SampleToInsertRatio
+from common.transport.metrics_schema import BUFFER as BUFFER_METRICS
 from common.transport.schedule import MODES
 from common.replay.segment_queue import SegmentQueue
 from common.transport.zenoh_io import MembershipWatcher, QueryServer, QueueSubscriber
@@ -499,7 +500,7 @@ class BufferService(Service):
         self._last_rates = (now, store["inserted_total"], served)
         limiter = self.limiter.stats()
         achieved = limiter["samples"] / limiter["inserts"] if limiter["inserts"] else 0.0
-        return {
+        return BUFFER_METRICS.build(**{
             "size": store["size"],
             "capacity": store["capacity"],
             "fill": store["size"] / store["capacity"],
@@ -530,7 +531,7 @@ class BufferService(Service):
             "journal": {**(self.journal.stats() if self.journal is not None else {}), "replayed": self.journal_replayed,
                         "write_errors": self.journal_write_errors},
             "files_kept_aside": list(self.files_kept_aside),
-        }
+        })
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import TandemConfig, all_in_one, trained_kinds
+from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
 from common.transport.zenoh_io import WeightsClient
 from common.transport.wire import WEIGHT_KINDS, Weights
 from services.base import Service, add_common_arguments, run_service
@@ -328,7 +329,7 @@ class EvaluatorService(Service):
                 "eval_seconds": round(last["seconds"], 1),
                 "evaluated_at": last["finished_at"],
             })
-        return fields
+        return EVALUATOR_METRICS.build(**fields)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from common.nets.checkpoint import read_published_version, write_json_atomically
+from common.transport.metrics_schema import LEARNER_DISCRIMINATOR as LEARNER_DISCRIMINATOR_METRICS
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
@@ -559,7 +560,7 @@ class DiscriminatorLearnerService(Service):
                 iterations_done=self.iterations_done,
                 phase_heard=self.watcher.stats() if self.watcher is not None else None,
             )
-        return fields
+        return LEARNER_DISCRIMINATOR_METRICS.build(**fields)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

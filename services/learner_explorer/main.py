@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from common.nets.checkpoint import read_published_version, state_dict_to_bytes, write_json_atomically
+from common.transport.metrics_schema import LEARNER_EXPLORER as LEARNER_EXPLORER_METRICS
 from common.config import trains_discriminator
 from common.training.learners import ExplorerLearner, nonfinite_stats
 from common.sim.objects import load_object_set
@@ -500,7 +501,7 @@ class ExplorerLearnerService(Service):
                 "completed_iteration": self.completed_iteration,
                 "phase_heard": None if latest is None else latest.data(),
             })
-        return fields
+        return LEARNER_EXPLORER_METRICS.build(**fields)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -22,6 +22,7 @@ from collections import Counter
 from typing import Any
 
 from common.config import TransportConfig, build_config
+from common.transport.metrics_schema import ROUTER as ROUTER_METRICS
 from services.base import add_config_flags, config_flag_overrides
 from common.transport.zenoh_io import (
     MembershipWatcher,
@@ -98,14 +99,12 @@ def run_router(
         try:
             while not stop_event.is_set():
                 alive = Counter(service for service, _ in watcher.members())
-                metrics.publish(
-                    {
-                        "uptime_s": round(time.monotonic() - started, 1),
-                        "listen": listen,
-                        "transports": _transport_counts(session),
-                        "alive": dict(alive),
-                    }
-                )
+                metrics.publish(ROUTER_METRICS.build(
+                    uptime_s=round(time.monotonic() - started, 1),
+                    listen=listen,
+                    transports=_transport_counts(session),
+                    alive=dict(alive),
+                ))
                 stop_event.wait(metrics_interval)
         finally:
             watcher.close()
