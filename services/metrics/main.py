@@ -12,9 +12,12 @@ watches the liveliness tokens ``tandem/<run>/alive/**`` and the weights notices,
   it evaluated and the run's minutes when it began;
 * every rejected-message counter any service reports.
 
-Services may add or rename fields: what is found is shown and everything else reads '-'. Rates
-are taken from a service's own ``*_per_s`` fields when it reports them, else derived from its
-counters between two of its messages.
+Values are read by the names that each service's record in `common.transport.metrics_schema`
+declares, one name per value; what a service has not sent yet reads '-'. A received field that
+its record does not declare, or one of the wrong type, is left out when the message is decoded,
+logged and counted (``watcher.invalid_fields`` in the summary); the rest of the message is used.
+Rates are the services' own (``steps_per_s``, ``insert_rate``, ``updates_per_s``...); where one
+is null, it is derived from the counter beside it between two messages.
 
     tandem metrics --connect tcp/HOST:7447 --run NAME              # live table, Ctrl-C to quit
     tandem metrics --run NAME --once --seconds 5 --json             # one snapshot for scripts
@@ -38,6 +41,7 @@ import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from common.transport import metrics_schema
 from services.base import add_common_arguments, config_from_args, configure_logging
 
 log = logging.getLogger("tandem.metrics")
@@ -46,78 +50,50 @@ RATE_WINDOW_S = 15.0  # counters are differenced over about this long
 STALE_AFTER_S = 15.0  # without liveliness information, older metrics are not counted
 EPISODE_WINDOW = 100  # actors report success and length over their last 100 episodes
 
-# Candidate field names, most specific first. A name with dots is a path into nested fields.
-ACTOR_FIELDS: dict[str, tuple[str, ...]] = {
-    "envs": ("envs", "num_envs", "envs_alive", "actor.num_envs"),
-    "steps_per_s": ("env_steps_per_s", "steps_per_s", "env_steps_per_sec", "steps_per_sec", "sps",
-                    "rates.env_steps_per_s", "rates.steps_per_s"),
-    "episodes_per_s": ("episodes_per_s", "episodes_per_sec", "rates.episodes_per_s"),
-    "env_steps": ("env_steps", "env_steps_total", "steps", "steps_total", "stats.env_steps"),
-    "episodes": ("episodes", "episodes_total", "episodes_done", "stats.episodes"),
-    "success_rate": ("success_rate_100", "success_rate_last_100", "recent_success_rate", "success_rate",
-                     "success_100", "episodes_last_100.success_rate", "last_100.success_rate", "window.success_rate"),
-    "episode_length": ("episode_length_100", "episode_length_last_100", "recent_episode_length",
-                       "episode_length", "mean_episode_length", "episode_len", "ep_len",
-                       "episodes_last_100.episode_length", "last_100.episode_length", "window.episode_length"),
-    "window": ("episode_window", "episodes_window", "window_episodes", "recent_episodes", "episodes_in_window",
-               "episodes_last_100.episodes", "last_100.episodes", "window.episodes"),
-    "grids": ("grids", "grids_total", "grids_sent", "grids_published", "stats.grids"),
-    "segments": ("segments", "segments_total", "segments_sent", "segments_published", "stats.segments"),
-    "explorer_version": ("explorer_version", "versions.explorer", "weights.explorer.version",
-                         "weights.explorer", "explorer.version"),
-    "discriminator_version": ("discriminator_version", "versions.discriminator",
-                              "weights.discriminator.version", "weights.discriminator", "discriminator.version"),
-}
-BUFFER_FIELDS: dict[str, tuple[str, ...]] = {
-    "size": ("size", "buffer_size", "grids", "store.size", "grid_store.size", "store_size", "grids_stored"),
-    "capacity": ("capacity", "store.capacity", "grid_store.capacity", "buffer_capacity"),
-    "fill": ("fill", "fill_fraction", "fill_ratio"),
-    "inserts_per_s": ("inserts_per_s", "insert_rate", "grids_per_s", "inserted_per_s", "insert_per_s",
-                      "rates.inserts_per_s"),
-    "samples_per_s": ("samples_per_s", "sample_rate", "sampled_per_s", "sample_per_s", "rates.samples_per_s"),
-    "inserted": ("inserted_total", "inserts", "inserted", "grids_inserted", "store.inserted_total",
-                 "grid_store.inserted_total", "rate_limiter.inserts", "limiter.inserts"),
-    "sampled": ("samples_total", "sampled_total", "samples", "sampled", "samples_served", "rate_limiter.samples",
-                "limiter.samples"),
-    "segments_queued": ("segment_queue.size", "segments_queued", "segments.size", "queued_segments",
-                        "segment_queue_size", "queued"),
-    "segments_in": ("segments_received", "segments_in", "segment_queue.put_total", "segments.put_total",
-                    "segments_total"),
-    "segments_out": ("segments_served", "segments_taken", "segment_queue.taken_segments", "segments.taken_segments"),
-}
-LEARNER_FIELDS: dict[str, tuple[str, ...]] = {
-    "version": ("version", "published_version", "weights_version", "weights.version"),
-    "loss": ("loss", "train_loss", "train.loss", "last.loss", "mean_loss"),
-    "accuracy": ("holdout_accuracy", "test_accuracy", "eval_accuracy", "eval.accuracy", "holdout.accuracy",
-                 "accuracy", "last_eval.accuracy"),
-    "train_accuracy": ("train_accuracy", "train.accuracy"),
-    "policy_loss": ("policy_loss", "ppo.policy_loss", "last.policy_loss", "update.policy_loss"),
-    "value_loss": ("value_loss", "ppo.value_loss", "last.value_loss", "update.value_loss"),
-    "entropy": ("entropy", "ppo.entropy", "last.entropy", "update.entropy"),
-    "updates_per_s": ("updates_per_s", "updates_per_sec", "update_rate", "rates.updates_per_s"),
-    "updates": ("updates", "updates_total", "steps", "gradient_steps", "train_steps", "iterations"),
-    "env_steps": ("env_steps", "env_steps_total", "ppo.env_steps"),
-}
+# What the table shows, by the names each service's record in common.transport.metrics_schema
+# declares: {the summary's name: the declared field (a dotted path into a nested record)}.
+# `paths` checks every name against the record, so a renamed field fails here, not as a '-'.
+ACTOR_FIELDS: dict[str, str] = metrics_schema.ACTOR.paths(
+    envs="envs", steps_per_s="steps_per_s", episodes_per_s="episodes_per_s", env_steps="env_steps",
+    episodes="episodes", success_rate="success_rate", episode_length="episode_length", window="episode_window",
+    grids="grids_published", segments="segments_published", explorer_version="explorer_version",
+    discriminator_version="discriminator_version",
+)
+BUFFER_FIELDS: dict[str, str] = metrics_schema.BUFFER.paths(
+    size="size", capacity="capacity", fill="fill", inserts_per_s="insert_rate", samples_per_s="sample_rate",
+    inserted="inserted_total", sampled="limiter.samples", segments_queued="segment_queue.size",
+    segments_in="segment_queue.put_total", segments_out="segment_queue.taken_segments",
+)
+# Both learners fill the same columns; what one of them does not have reads '-'.
+LEARNER_COLUMNS = ("version", "loss", "accuracy", "train_accuracy", "policy_loss", "value_loss", "entropy",
+                   "updates_per_s", "updates", "env_steps")
+LEARNER_DISCRIMINATOR_FIELDS: dict[str, str] = metrics_schema.LEARNER_DISCRIMINATOR.paths(
+    version="version", loss="loss", accuracy="holdout_accuracy", train_accuracy="train_accuracy",
+    updates_per_s="updates_per_s", updates="updates",
+)
+LEARNER_EXPLORER_FIELDS: dict[str, str] = metrics_schema.LEARNER_EXPLORER.paths(
+    version="version", loss="policy_loss", policy_loss="policy_loss", value_loss="value_loss", entropy="entropy",
+    updates_per_s="updates_per_s", updates="updates", env_steps="env_steps",
+)
+EVALUATOR_FIELDS: dict[str, str] = metrics_schema.EVALUATOR.paths(**{name: name for name in (
+    "greedy_success", "greedy_actions", "greedy_actions_std", "greedy_explored", "explorer_version",
+    "discriminator_version", "elapsed_s", "evaluations", "trials", "seed", "eval_seconds", "evaluating_for_s",
+)})
+UPTIME = metrics_schema.UPTIME.name
 
-EVALUATOR_FIELDS: dict[str, tuple[str, ...]] = {
-    "greedy_success": ("greedy_success",),
-    "greedy_actions": ("greedy_actions",),
-    "greedy_actions_std": ("greedy_actions_std",),
-    "greedy_explored": ("greedy_explored",),
-    "explorer_version": ("explorer_version",),
-    "discriminator_version": ("discriminator_version",),
-    "elapsed_s": ("elapsed_s",),
-    "evaluations": ("evaluations",),
-    "trials": ("trials",),
-    "seed": ("seed",),
-    "eval_seconds": ("eval_seconds",),
-    "evaluating_for_s": ("evaluating_for_s",),
-}
-
-# Counters differenced into rates when a service does not report the rate itself.
+# Counters differenced into rates when a service's own rate is null (its first message).
 ACTOR_RATES = {"steps_per_s": "env_steps", "episodes_per_s": "episodes"}
 BUFFER_RATES = {"inserts_per_s": "inserted", "samples_per_s": "sampled"}
 LEARNER_RATES = {"updates_per_s": "updates"}
+
+# role -> (the fields read, the rates derived)
+ROLE_FIELDS: dict[str, tuple[dict[str, str], dict[str, str]]] = {
+    "actor": (ACTOR_FIELDS, ACTOR_RATES),
+    "buffer": (BUFFER_FIELDS, BUFFER_RATES),
+    "learner_discriminator": (LEARNER_DISCRIMINATOR_FIELDS, LEARNER_RATES),
+    "learner_explorer": (LEARNER_EXPLORER_FIELDS, LEARNER_RATES),
+    "evaluator": (EVALUATOR_FIELDS, {}),
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,23 +101,10 @@ LEARNER_RATES = {"updates_per_s": "updates"}
 
 
 def role_of(service: str) -> str:
-    """'actor', 'buffer', 'learner_discriminator', 'learner_explorer', 'router', 'evaluator' or 'other'."""
-    name = service.lower().replace("-", "_")
-    if "evaluator" in name:
-        return "evaluator"
-    if "learner" in name or name in ("discriminator", "explorer"):
-        if "discriminator" in name:
-            return "learner_discriminator"
-        if "explorer" in name:
-            return "learner_explorer"
-        return "other"
-    if "actor" in name:
-        return "actor"
-    if "buffer" in name:
-        return "buffer"
-    if "router" in name:
-        return "router"
-    return "other"
+    """'actor', 'buffer', 'learner_discriminator', 'learner_explorer', 'router', 'evaluator' for a
+    service with a declared metrics record ('-' and '_' alike), 'other' for any other name."""
+    name = service.lower().replace("_", "-")
+    return name.replace("-", "_") if name in metrics_schema.RECORDS else "other"
 
 
 def flatten(fields: Any, prefix: str = "", depth: int = 0) -> dict[str, Any]:
@@ -166,13 +129,9 @@ def number(value: Any) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _pick(flat: Mapping[str, Any], names: Iterable[str]) -> float | None:
-    for name in names:
-        if name in flat:
-            value = number(flat[name])
-            if value is not None:
-                return value
-    return None
+def _value(flat: Mapping[str, Any], path: str) -> float | None:
+    """The number at a declared (dotted) path of flattened fields; None when absent or null."""
+    return number(flat.get(path))
 
 
 def _entry(value: Any) -> tuple[dict[str, Any], float | None, float | None]:
@@ -208,8 +167,8 @@ def _rate(now_value: float | None, then_value: float | None, now_t: float | None
     return delta / dt
 
 
-def _extract(flat: Mapping[str, Any], table: Mapping[str, tuple[str, ...]]) -> dict[str, float | None]:
-    return {name: _pick(flat, candidates) for name, candidates in table.items()}
+def _extract(flat: Mapping[str, Any], table: Mapping[str, str]) -> dict[str, float | None]:
+    return {name: _value(flat, path) for name, path in table.items()}
 
 
 def counters(flat: Mapping[str, Any], words: tuple[str, ...]) -> dict[str, float]:
@@ -298,15 +257,11 @@ def summarize(
             "alive": is_alive,
             "counted": bool(counted),
             "age_s": _round(age, 1),
-            "uptime_s": _pick(flat, ("uptime_s", "uptime")),
+            "uptime_s": _value(flat, UPTIME),
         }
-        table, rates = {
-            "actor": (ACTOR_FIELDS, ACTOR_RATES),
-            "buffer": (BUFFER_FIELDS, BUFFER_RATES),
-            "learner_discriminator": (LEARNER_FIELDS, LEARNER_RATES),
-            "learner_explorer": (LEARNER_FIELDS, LEARNER_RATES),
-            "evaluator": (EVALUATOR_FIELDS, {}),
-        }.get(role, ({}, {}))
+        table, rates = ROLE_FIELDS.get(role, ({}, {}))
+        if role.startswith("learner_"):
+            row.update(dict.fromkeys(LEARNER_COLUMNS))
         row.update(_extract(flat, table))
         if role == "evaluator":
             row["state"] = fields.get("state") if isinstance(fields.get("state"), str) else None
@@ -315,12 +270,10 @@ def summarize(
             prev_flat = flatten(prev_fields)
             for rate_name, counter_name in rates.items():
                 if row.get(rate_name) is None:
-                    then = _pick(prev_flat, table[counter_name])
+                    then = _value(prev_flat, table[counter_name])
                     row[rate_name] = _rate(row.get(counter_name), then, sent, prev_sent)
         if role == "buffer" and row.get("fill") is None and row.get("size") is not None and row.get("capacity"):
             row["fill"] = row["size"] / row["capacity"]
-        if role == "learner_explorer" and row.get("loss") is None and row.get("policy_loss") is not None:
-            row["loss"] = row["policy_loss"]
         row["rejected"] = counters(flat, ("reject",))
         row["dropped"] = counters(flat, ("dropped", "lost"))
         row["errors"] = {k: v for k, v in counters(flat, ("error", "failure")).items()
@@ -377,7 +330,7 @@ def summarize(
             learners[kind] = None
             continue
         best = min(live, key=lambda r: r["age_s"] if r["age_s"] is not None else 0.0)
-        learners[kind] = {name: best.get(name) for name in ("service", "id", "alive", *LEARNER_FIELDS)}
+        learners[kind] = {name: best.get(name) for name in ("service", "id", "alive", *LEARNER_COLUMNS)}
 
     version_summary: dict[str, dict[str, Any]] = {}
     for kind in ("explorer", "discriminator"):
@@ -552,6 +505,9 @@ def build_tables(summary: dict[str, Any], run: str = "", endpoint: str = "") -> 
     nonzero = [(name, {k: v for k, v in values.items() if v})
                for group in (summary["rejected"], summary.get("dropped") or {}, summary.get("errors") or {})
                for name, values in group.items()]
+    watcher = summary.get("watcher") or {}
+    nonzero.append(("(received here)", {k: v for k, v in (("messages rejected", watcher.get("rejected")),
+                                                           ("fields left out", watcher.get("invalid_fields"))) if v}))
     nonzero = [(name, values) for name, values in nonzero if values]
     if nonzero:
         problems = Table(show_header=True, header_style="bold", title="rejected / dropped / errors (non-zero counters)",
@@ -618,7 +574,7 @@ class MetricsWatcher:
         watch_alive: bool = True,
         listener: Any = None,
     ) -> None:
-        from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber
+        from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber, RateLimitedLog
         from common.transport.wire import WEIGHT_KINDS, Metrics, WeightsNotice
 
         self.keys = keys
@@ -629,6 +585,9 @@ class MetricsWatcher:
         self._history: dict[tuple[str, str], collections.deque] = {}
         self._versions: dict[str, int] = {}
         self.messages = 0
+        self.invalid_fields = 0  # received fields left out: undeclared in their service's record, or ill-typed
+        self.last_invalid: str | None = None
+        self._warn = RateLimitedLog(log, 10.0)
         self._closables: list[Any] = []
         self.subscriber = QueueSubscriber(session, keys.metrics_all, Metrics.decode, self._on_metrics,
                                           capacity=512, ring=True, name="metrics watcher")
@@ -643,8 +602,14 @@ class MetricsWatcher:
     def _on_metrics(self, message: Any) -> None:
         entry = {"time": message.time, "fields": message.fields, "received": time.time()}
         member = (message.service, message.id)
+        if message.problems:
+            problem = f"{message.service}/{message.id}: " + "; ".join(message.problems)
+            self._warn(logging.WARNING, "metrics fields left out (the rest is used): %s", problem)
         with self._lock:
             self.messages += 1
+            if message.problems:
+                self.invalid_fields += len(message.problems)
+                self.last_invalid = problem
             self._latest[member] = entry
             history = self._history.setdefault(member, collections.deque())
             history.append(entry)
@@ -671,7 +636,8 @@ class MetricsWatcher:
         out = summarize(snap["latest"], previous=snap["previous"], alive=snap["alive"],
                         versions=snap["versions"], now=now)
         out["watcher"] = {"messages": self.messages, "rejected": self.subscriber.rejected,
-                          "last_reject_reason": self.subscriber.last_reject_reason}
+                          "last_reject_reason": self.subscriber.last_reject_reason,
+                          "invalid_fields": self.invalid_fields, "last_invalid": self.last_invalid}
         return out
 
     def latest_json(self) -> dict[str, Any]:

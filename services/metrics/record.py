@@ -1,8 +1,9 @@
 """`tandem record`: write the metrics stream to TensorBoard event files, so training shows as curves.
 
 Every numeric field of every metrics message becomes one scalar tag ``<service>/<id>/<field>``
-(nested fields join with '/'), and every ``--interval`` seconds the aggregates that
-`tandem metrics` shows are written too:
+(nested fields join with '/'): the fields its service's record in
+`common.transport.metrics_schema` declares, since decoding leaves out any other. Every
+``--interval`` seconds the aggregates that `tandem metrics` shows are written too:
 
 * ``actors/...``: alive, envs, steps_per_s, episodes_per_s, success_rate, episode_length,
   env_steps_total (a counter that survives actor restarts);
@@ -42,12 +43,13 @@ from pathlib import Path
 from typing import Any
 
 from services.base import add_common_arguments, config_from_args, configure_logging
-from services.metrics.main import ACTOR_FIELDS, _pick, flatten, number, role_of
+from common.transport import metrics_schema
+from services.metrics.main import ACTOR_FIELDS, EVALUATOR_FIELDS, flatten, number, role_of
 
 log = logging.getLogger("tandem.record")
 
 START_FILE = ".tandem_record_start"
-SKIP_FIELDS = {"pid"}  # numeric, but no curve to look at
+SKIP_FIELDS = {metrics_schema.PID.name}  # numeric, but no curve to look at
 
 # Aggregates written every interval: tag -> path into summarize()'s output.
 AGGREGATES: dict[str, tuple[str, ...]] = {
@@ -64,16 +66,14 @@ AGGREGATES: dict[str, tuple[str, ...]] = {
     "buffers/segments_queued": ("buffer", "segments_queued"),
     "rejected/total": ("rejected_total",),
 }
-# Written once per evaluation (a new `evaluations` count), not on every heartbeat of the evaluator.
-EVALUATOR_TAGS: dict[str, str] = {
-    "evaluator/greedy_success": "greedy_success",
-    "evaluator/greedy_actions": "greedy_actions",
-    "evaluator/greedy_explored": "greedy_explored",
-    "evaluator/explorer_version": "explorer_version",
-    "evaluator/discriminator_version": "discriminator_version",
-    "evaluator/elapsed_s": "elapsed_s",
-    "evaluator/eval_seconds": "eval_seconds",
-}
+# Written once per evaluation (a new `evaluations` count), not on every heartbeat of the evaluator:
+# tag -> the evaluator's declared field.
+EVALUATOR_TAGS: dict[str, str] = {f"evaluator/{name}": EVALUATOR_FIELDS[name] for name in (
+    "greedy_success", "greedy_actions", "greedy_explored", "explorer_version", "discriminator_version", "elapsed_s",
+    "eval_seconds",
+)}
+EVALUATIONS = EVALUATOR_FIELDS["evaluations"]
+ENV_STEPS = ACTOR_FIELDS["env_steps"]
 GREEDY_THRESHOLDS = (0.8, 0.9, 0.95)
 for _kind in ("discriminator", "explorer"):
     for _name in ("version", "loss", "accuracy", "train_accuracy", "updates_per_s", "policy_loss", "value_loss",
@@ -130,7 +130,7 @@ class EnvStepCounter:
     def observe(self, service: str, ident: str, fields: dict[str, Any]) -> None:
         if role_of(service) != "actor":
             return
-        steps = _pick(flatten(fields), ACTOR_FIELDS["env_steps"])
+        steps = number(fields.get(ENV_STEPS))
         if steps is None:
             return
         last = self._last.get((service, ident))
@@ -184,8 +184,8 @@ class Recorder:
 
     def _new_evaluation(self, service: str, ident: str, fields: dict[str, Any]) -> dict[str, float]:
         """The evaluator/... scalars when this message reports an evaluation not written yet."""
-        count = number(fields.get("evaluations"))
-        if count is None or count < 1 or number(fields.get("greedy_success")) is None:
+        count = number(fields.get(EVALUATIONS))
+        if count is None or count < 1 or number(fields.get(EVALUATOR_TAGS["evaluator/greedy_success"])) is None:
             return {}
         if self._evaluations.get((service, ident)) == count:
             return {}

@@ -12,7 +12,9 @@ import time
 import pytest
 
 from common.transport.zenoh_io import MetricsPublisher, declare_alive
-from services.metrics.main import counters, flatten, fmt, render_text, role_of, summarize
+from common.transport import metrics_schema
+from common.transport.wire import Metrics
+from services.metrics.main import ROLE_FIELDS, counters, flatten, fmt, render_text, role_of, summarize
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 NOW = 1_000_000.0
@@ -103,16 +105,16 @@ def test_summarize_uses_liveliness_and_freshness():
     assert summary["services"][0]["alive"] is None
 
 
-def test_summarize_derives_rates_from_counters_and_fills_missing_with_none():
+def test_summarize_derives_null_rates_from_counters_and_fills_missing_with_none():
     latest = {
-        ("actor", "a0"): entry({"envs": 2, "stats": {"env_steps": 2_000, "episodes": 30}}, sent=NOW),
-        ("buffer", "0"): entry({"store": {"size": 250, "capacity": 1000}, "inserted_total": 700, "samples": 3000},
+        ("actor", "a0"): entry({"envs": 2, "env_steps": 2_000, "episodes": 30, "steps_per_s": None}, sent=NOW),
+        ("buffer", "0"): entry({"size": 250, "capacity": 1000, "inserted_total": 700, "limiter": {"samples": 3000}},
                                sent=NOW),
         ("learner-discriminator", "0"): entry({"version": 4, "updates": 120}, sent=NOW),
     }
     previous = {
-        ("actor", "a0"): entry({"stats": {"env_steps": 1_000, "episodes": 10}}, sent=NOW - 10),
-        ("buffer", "0"): entry({"inserted_total": 200, "samples": 1000}, sent=NOW - 10),
+        ("actor", "a0"): entry({"env_steps": 1_000, "episodes": 10}, sent=NOW - 10),
+        ("buffer", "0"): entry({"inserted_total": 200, "limiter": {"samples": 1000}}, sent=NOW - 10),
         ("learner-discriminator", "0"): entry({"updates": 20}, sent=NOW - 10),
     }
     summary = summarize(latest, previous=previous, now=NOW)
@@ -127,8 +129,30 @@ def test_summarize_derives_rates_from_counters_and_fills_missing_with_none():
     assert learner["loss"] is None and learner["accuracy"] is None
     assert summary["learners"]["explorer"] is None
     # a counter that went down (the service restarted) gives no rate rather than a negative one
-    previous[("actor", "a0")] = entry({"stats": {"env_steps": 5_000, "episodes": 10}}, sent=NOW - 10)
+    previous[("actor", "a0")] = entry({"env_steps": 5_000, "episodes": 10}, sent=NOW - 10)
     assert summarize(latest, previous=previous, now=NOW)["actors"]["steps_per_s"] is None
+
+
+@pytest.mark.parametrize("service", ["actor", "buffer", "learner-discriminator", "learner-explorer", "evaluator"])
+def test_summarize_reads_each_value_by_its_declared_name(service):
+    """A message built from the declaration, with a distinct value at every path the table reads."""
+    record = metrics_schema.record_of(service)
+    table, _ = ROLE_FIELDS[role_of(service)]
+    fields: dict = {"uptime_s": 12.5}
+    by_path = {}
+    for index, path in enumerate(sorted(set(table.values()))):
+        value = 10 + index if record.field(path).type is int else 0.01 * (index + 1)
+        by_path[path] = value
+        *parents, leaf = path.split(".")
+        target = fields
+        for parent in parents:
+            target = target.setdefault(parent, {})
+        target[leaf] = value
+    fields = record.build(**fields)  # only declared names, of the declared types
+    row = summarize({(service, "x"): entry(fields)}, now=NOW)["services"][0]
+    assert row["role"] == role_of(service) and row["uptime_s"] == 12.5
+    for name, path in table.items():
+        assert row[name] == pytest.approx(by_path[path]), (name, path)
 
 
 def test_summarize_learners_versions_and_policy_lag():
@@ -217,11 +241,17 @@ def test_summarize_and_render_show_the_greedy_evaluation():
 # Against a real router
 
 
+def _unchecked(service: str, ident: str, fields: dict) -> tuple[bytes, bytes]:
+    """A metrics message encoded without the schema's check on the sending side."""
+    _, attachment = Metrics(service=service, id=ident).encode()
+    body = {"service": service, "id": ident, "time": time.time(), "fields": fields}
+    return json.dumps(body).encode(), attachment
+
+
 def _publish_fake_services(session, keys, stop: threading.Event) -> None:
     publishers = {
         ("actor", "a0"): MetricsPublisher(session, keys, "actor", "a0"),
         ("actor", "a1"): MetricsPublisher(session, keys, "actor", "a1"),
-        ("buffer", "0"): MetricsPublisher(session, keys, "buffer", "0"),
         ("learner-discriminator", "0"): MetricsPublisher(session, keys, "learner-discriminator", "0"),
         ("learner-explorer", "0"): MetricsPublisher(session, keys, "learner-explorer", "0"),
     }
@@ -232,9 +262,11 @@ def _publish_fake_services(session, keys, stop: threading.Event) -> None:
             publishers[("actor", "a0")].publish(actor_fields(env_steps=int(1000 + 300 * t), explorer_version=4))
             publishers[("actor", "a1")].publish(actor_fields(envs=8, steps_per_s=500.0, success_rate=0.75,
                                                              episode_window=50, explorer_version=5))
-            publishers[("buffer", "0")].publish({"size": 640, "capacity": 1280, "insert_rate": 80.0,
-                                                 "sample_rate": 320.0, "rejected": {"grids": {"count": 2}},
-                                                 "a_field_nobody_knows": {"x": 1}})
+            # as an older or foreign sender might: one field undeclared, one of the wrong type
+            payload, attachment = _unchecked("buffer", "0", {
+                "size": 640, "capacity": 1280, "insert_rate": 80.0, "sample_rate": 320.0,
+                "rejected": {"grids": {"count": 2}}, "a_field_nobody_knows": {"x": 1}, "fill": "half"})
+            session.put(keys.metrics("buffer", "0"), payload, attachment=attachment)
             publishers[("learner-discriminator", "0")].publish({"version": 9, "loss": 1.25, "holdout_accuracy": 0.4,
                                                                 "updates_per_s": 4.0})
             publishers[("learner-explorer", "0")].publish({"version": 6, "policy_loss": 0.02, "value_loss": 0.5,
@@ -277,7 +309,7 @@ def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_key
     assert summary["actors"]["envs"] == 12
     assert summary["actors"]["steps_per_s"] == pytest.approx(800.0)
     assert summary["actors"]["success_rate"] == pytest.approx(0.625)
-    assert summary["buffer"]["fill"] == pytest.approx(0.5)
+    assert summary["buffer"]["fill"] == pytest.approx(0.5)  # size / capacity: the ill-typed 'fill' was left out
     assert summary["buffer"]["inserts_per_s"] == pytest.approx(80.0)
     assert summary["buffer"]["samples_per_s"] == pytest.approx(320.0)
     assert summary["learners"]["discriminator"]["accuracy"] == pytest.approx(0.4)
@@ -287,11 +319,17 @@ def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_key
     assert summary["rejected"]["buffer/0"] == {"rejected.grids.count": 2}
     assert summary["watcher"]["rejected"] >= 1  # the garbage message was counted, not shown
     assert "actor/garbage" not in out["latest"]
-    assert out["latest"]["buffer/0"]["fields"]["a_field_nobody_knows"] == {"x": 1}
+    # the undeclared and the ill-typed field were left out and counted, the rest of the message used
+    assert summary["watcher"]["invalid_fields"] >= 2
+    assert "a_field_nobody_knows" in summary["watcher"]["last_invalid"]
+    assert "a_field_nobody_knows" not in out["latest"]["buffer/0"]["fields"]
+    assert "fill" not in out["latest"]["buffer/0"]["fields"]
+    assert out["latest"]["buffer/0"]["fields"]["size"] == 640
     assert "learner-discriminator/0" in summary["alive"]
 
     assert text.returncode == 0, text.stderr
     assert "learners and weights" in text.stdout and "a1" in text.stdout
+    assert "fields left out" in text.stdout
 
 
 def test_metrics_once_fails_cleanly_without_router(run_keys):  # noqa: F811

@@ -197,7 +197,7 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
             steps = 100 * (index + 1)
             published.append(steps)
             actor.publish({"envs": 3, "env_steps": steps, "steps_per_s": 50.0 + index, "success_rate": 0.1 * index,
-                           "weights": {"explorer": {"version": index}}})
+                           "weights_applied": {"explorer": index}})
             learner.publish({"version": index, "policy_loss": 0.5, "value_loss": 2.0})
             time.sleep(0.15)
         time.sleep(0.5)
@@ -211,7 +211,7 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
     assert any("tandem record:" in line for line in recorder.output)
     scalars = read_scalars(logdir)
     assert values(scalars, "actor/a7/env_steps") == [float(s) for s in published]
-    assert values(scalars, "actor/a7/weights/explorer/version") == [float(i) for i in range(12)]
+    assert values(scalars, "actor/a7/weights_applied/explorer") == [float(i) for i in range(12)]
     assert values(scalars, "learner-explorer/0/value_loss") == [2.0] * 12
     assert max(values(scalars, "actors/steps_per_s")) == pytest.approx(61.0)
     assert values(scalars, "actors/alive")[-1] == 1.0
