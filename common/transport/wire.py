@@ -170,20 +170,26 @@ def _reject_constant(name: str) -> Any:
     raise WireError(f"header JSON contains {name}, which is not allowed")
 
 
+def _json_object(raw: bytes, what: str, schema: str) -> dict[str, Any]:
+    """`raw` as a JSON object (UTF-8, no NaN or infinity), or a WireError naming `what`."""
+    try:
+        value = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+    except WireError:
+        raise
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
+        raise WireError(f"{schema}: {what} is not valid JSON: {error}") from None
+    if not isinstance(value, dict):
+        raise WireError(f"{schema}: {what} must be a JSON object, got {type(value).__name__}")
+    return value
+
+
 def _parse_header(attachment: Any, schema: str) -> dict[str, Any]:
     raw = _to_bytes(attachment, "attachment")
     if not raw:
         raise WireError(f"{schema}: missing header (empty attachment)")
     if len(raw) > MAX_HEADER_BYTES:
         raise WireError(f"{schema}: header of {len(raw)} bytes exceeds {MAX_HEADER_BYTES}")
-    try:
-        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
-    except WireError:
-        raise
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
-        raise WireError(f"{schema}: header is not valid JSON: {error}") from None
-    if not isinstance(header, dict):
-        raise WireError(f"{schema}: header must be a JSON object, got {type(header).__name__}")
+    header = _json_object(raw, "header", schema)
     got = header.get("schema")
     if got != schema:
         raise WireError(f"wrong schema: expected {schema!r}, got {got!r}")
@@ -1153,14 +1159,7 @@ class Metrics(_Message):
         data = _to_bytes(payload, "payload")
         if len(data) > cls.MAX_BYTES:
             raise WireError(f"{s}: payload of {len(data)} bytes exceeds {cls.MAX_BYTES}")
-        try:
-            body = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
-        except WireError:
-            raise
-        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
-            raise WireError(f"{s}: payload is not valid JSON: {error}") from None
-        if not isinstance(body, dict):
-            raise WireError(f"{s}: payload must be a JSON object")
+        body = _json_object(data, "payload", s)
         service = _get_str(body, "service", s, max_len=MAX_ID_LENGTH, allow_empty=False)
         fields, problems = metrics_schema.record_of(service).check(_get(body, "fields", dict, s))
         if service not in metrics_schema.RECORDS:
