@@ -3,8 +3,8 @@
 No transport here, only its record: actors use `PolicyActor` to pick moves for a batch of
 grids and hand the steps they took to a learner as `common.transport.wire.Segment`s, the one
 record of a segment from the actor's loop to the update (over Zenoh or in process);
-`PPOLearner.update` turns one or more segments into one PPO update. The in-process runner and the distributed services call the same
-classes. The update follows the usual clipped-PPO recipe (as in CleanRL's ppo.py): GAE
+`PPOLearner.update` turns one or more segments into one PPO update. The in-process runner and
+the distributed services call the same classes. The update follows the usual clipped-PPO recipe (as in CleanRL's ppo.py): GAE
 advantages, then `update_epochs` passes of `num_minibatches` minibatches with a clipped ratio
 loss, an optionally clipped value loss, an entropy bonus and gradient-norm clipping.
 
@@ -29,6 +29,7 @@ bootstrapped, as in CleanRL.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+
 import numpy as np
 import torch
 import torch.nn as nn
