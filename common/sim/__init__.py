@@ -2,7 +2,8 @@
 
 `grid` (cell codes, moves, shapes) is the vocabulary every other room speaks and imports nothing;
 `objects` builds and caches the object meshes; `world` is one PyBullet finger among objects;
-`env` is the gymnasium env and its vectorised form over `world`.
+`env` is the gymnasium env and its vectorised form over `world`; `pose` is the record of a pose
+estimate and its errors against the env's pose (yaw modulo each polygon's rotational symmetry).
 
 May import: `common.config` and modules of this room. Never torch networks, agents, transport.
 """

@@ -22,6 +22,7 @@ contact test adds the margin of each mesh body involved (object and finger alike
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -204,6 +205,41 @@ def _is_near_duplicate(candidate: np.ndarray, accepted: list[np.ndarray]) -> boo
     return False
 
 
+# A polygon has rotational symmetry of order k when turning it by 360/k degrees about its centroid
+# maps its outline onto itself to within SYMMETRY_TOLERANCE (Hausdorff distance between the
+# outlines): a fifth of a 5 mm cell, far below what the grid can tell. A circle-like outline fits
+# every turn; orders stop at MAX_SYMMETRY_ORDER (10 degrees), beyond which a yaw means little.
+SYMMETRY_TOLERANCE = 0.001
+MAX_SYMMETRY_ORDER = 36
+
+
+def symmetry_order(coords: np.ndarray, tolerance: float = SYMMETRY_TOLERANCE,
+                   max_order: int = MAX_SYMMETRY_ORDER) -> int:
+    """The largest k <= `max_order` such that turning the outline by 360/k degrees about its
+    centroid maps it onto itself within `tolerance` metres; 1 for an asymmetric polygon.
+
+    The smallest such turn is the polygon's symmetry angle; yaws that differ by a multiple of it
+    place the object identically (`common.sim.pose`). Only a rotation about the centroid can map
+    a polygon onto itself, so no other centre needs trying. Orders are tried largest first, so a
+    square gives 4 (not 2) and a regular hexagon 6."""
+    polygon = Polygon(np.asarray(coords, dtype=np.float64))
+    centre = np.asarray(polygon.centroid.coords[0])
+    ring = np.asarray(polygon.exterior.coords) - centre
+    outline = shapely.linearrings(ring)
+    for k in range(int(max_order), 1, -1):
+        a = 2.0 * math.pi / k
+        turned = ring @ np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+        # Densified: the farthest point of one outline from the other may lie inside an edge.
+        if shapely.hausdorff_distance(outline, shapely.linearrings(turned), densify=0.05) <= tolerance:
+            return k
+    return 1
+
+
+def symmetry_centre(coords: np.ndarray) -> np.ndarray:
+    """(2,) the centroid of the polygon, in its object frame: the centre of any rotational symmetry."""
+    return np.asarray(Polygon(np.asarray(coords, dtype=np.float64)).centroid.coords[0], dtype=np.float64)
+
+
 def _check_int(value: object, name: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ObjectSetError(f"{name} must be an integer, got {value!r}")
@@ -367,6 +403,16 @@ class ObjectSet:
             rounded = np.round(polygon, 6) + 0.0
             digest.update(b"|" + ";".join(f"{x:.6f},{y:.6f}" for x, y in rounded).encode())
         return digest.hexdigest()[:16]
+
+    @functools.cached_property
+    def symmetry_orders(self) -> tuple[int, ...]:
+        """Each polygon's rotational symmetry order (`symmetry_order`), computed once per set."""
+        return tuple(symmetry_order(p) for p in self.polygons)
+
+    @functools.cached_property
+    def symmetry_centres(self) -> tuple[np.ndarray, ...]:
+        """Each polygon's centroid in its object frame, about which its symmetry turns it."""
+        return tuple(symmetry_centre(p) for p in self.polygons)
 
     def shapely_polygons(self) -> list[Polygon]:
         return [Polygon(p) for p in self.polygons]

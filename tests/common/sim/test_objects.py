@@ -16,6 +16,7 @@ from shapely.ops import unary_union
 from common.config import default_reference_dir
 from common.sim.objects import (
     DUPLICATE_IOU,
+    MAX_SYMMETRY_ORDER,
     PYBULLET_MESH_MARGIN,
     ObjectSet,
     ObjectSetError,
@@ -27,6 +28,8 @@ from common.sim.objects import (
     polygon_defects,
     render_object_set,
     rotational_iou,
+    symmetry_centre,
+    symmetry_order,
 )
 
 REFERENCE = default_reference_dir()
@@ -263,6 +266,46 @@ def test_decomposition_of_known_shapes() -> None:
     assert_exact_convex_cover(straight, pieces)
     with pytest.raises(ObjectSetError, match="not a simple polygon"):
         convex_decomposition(np.array([[0, 0], [0.05, 0.05], [0.05, 0], [0, 0.05]], dtype=float))
+
+
+# ---------------------------------------------------------------- rotational symmetry
+
+
+def regular_polygon(sides: int, radius: float = 0.05, centre=(0.0, 0.0), phase: float = 0.3) -> np.ndarray:
+    angles = phase + 2 * np.pi * np.arange(sides) / sides
+    return np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1) + np.asarray(centre)
+
+
+def test_symmetry_orders_of_known_shapes() -> None:
+    """The largest k whose turn by 360/k about the centroid maps the outline onto itself, wherever
+    the object frame's origin is (the centroid, not the origin, is the centre of symmetry)."""
+    square = np.array([[0, 0], [0.05, 0], [0.05, 0.05], [0, 0.05]], dtype=float) + 0.02
+    assert symmetry_order(square) == 4
+    np.testing.assert_allclose(symmetry_centre(square), [0.045, 0.045])
+    assert symmetry_order(np.array([[0, 0], [0.08, 0], [0.08, 0.04], [0, 0.04]], dtype=float)) == 2
+    assert symmetry_order(regular_polygon(3, centre=(0.01, -0.02))) == 3
+    assert symmetry_order(regular_polygon(6)) == 6
+    assert symmetry_order(regular_polygon(5)) == 5
+    ell = np.array([[0, 0], [0.1, 0], [0.1, 0.05], [0.05, 0.05], [0.05, 0.1], [0, 0.1]], dtype=float)
+    assert symmetry_order(ell) == 1  # mirror-symmetric only: a reflection is no pose
+    # A circle-like outline fits every turn, so its order stops at the cap.
+    assert symmetry_order(regular_polygon(120)) == MAX_SYMMETRY_ORDER
+    assert symmetry_order(regular_polygon(120), max_order=8) == 8
+
+
+def test_symmetry_tolerance_is_in_metres() -> None:
+    """A square with one corner pulled out by 0.5 mm is still a square within 1 mm, not within 0.1."""
+    square = np.array([[0, 0], [0.05, 0], [0.05, 0.0505], [0, 0.05]], dtype=float)
+    assert symmetry_order(square) == 4
+    assert symmetry_order(square, tolerance=0.0001) == 1
+
+
+def test_reference_polygons_have_no_rotational_symmetry(reference_set: ObjectSet) -> None:
+    """The paper's polygons are all asymmetric (the nearest to a symmetry is 2 cm off), so their
+    yaw errors are taken over the whole circle; computed once per set."""
+    assert reference_set.symmetry_orders == (1,) * 10
+    assert reference_set.symmetry_orders is reference_set.symmetry_orders
+    assert len(reference_set.symmetry_centres) == 10
 
 
 # ---------------------------------------------------------------- ObjectSet
