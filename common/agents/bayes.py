@@ -24,7 +24,8 @@ the same readings. This module computes it on a grid of hypotheses:
   adds L = log((1 - q) / q) to the log-likelihood of each hypothesis predicting contact there and
   a free reading subtracts it: one vector add per reading, kept per env slot.
 * **Output.** The object posterior is the marginal over poses; `predict_proba` returns it, so the
-  0.98 stop rule of the evaluation applies unchanged.
+  0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
+  object under the posterior (the paper's future work), as a `common.sim.pose.PoseEstimate`.
 
 Every in-grid move reads the sensor (a move into a known cell too), so the readings are more than
 the grid shows: an env slot followed through `start_episode` and `observe_readings` (what
@@ -44,6 +45,7 @@ import numpy as np
 
 from common.config import BayesConfig, WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
+from common.sim.pose import PoseEstimate
 
 _MAPS_VERSION = "bayes-maps-v1"  # bump when what the cache holds, or how it is computed, changes
 _MAPS_FILE = "maps.npz"
@@ -398,6 +400,49 @@ class BayesDiscriminator:
         label, pose = divmod(index, self.poses_per_object)
         yaw, dx, dy = self.grid.poses(self.world)[pose]
         return label, float(yaw), self.world.object_center[0] + float(dx), self.world.object_center[1] + float(dy)
+
+    # ------------------------------------------------------------------ pose
+    # The pose estimate is the posterior mean over the hypotheses whose yaw lies within this of
+    # the most probable hypothesis's (yaw differences taken the short way round): finer than the
+    # grid's steps where the posterior spreads over neighbouring hypotheses, and not pulled
+    # between the modes of a posterior that is still unsure of the yaw.
+    POSE_WINDOW_DEG = 15.0
+
+    def estimate_pose(self, judged, label: int | None = None) -> PoseEstimate:
+        """The pose of object `label` (default: the most probable object), in the env's convention.
+
+        `judged` is a followed slot (an int: its posterior) or one grid without the marker (each
+        revealed cell one reading, as `predict_proba`). Conditioned on the object, the estimate is
+        the posterior mean of the yaw (as an offset from the most probable hypothesis's yaw, wrapped
+        to [-180, 180) when the prior covers the whole circle) and of the shift, over the hypotheses
+        within `POSE_WINDOW_DEG` of that yaw. Hypotheses are already in the env's convention: the
+        object frame turned by yaw and put at object_center + shift (see `contact_map`)."""
+        if isinstance(judged, (int, np.integer)):
+            log = self._log[int(judged)]
+        else:
+            log = self._grid_log_likelihood(judged)
+        shape = (self.num_classes, self.grid.yaws, self.grid.shifts, self.grid.shifts)
+        if label is None:
+            label = int(np.argmax(self._marginal(log)))
+        label = int(label)
+        if not 0 <= label < self.num_classes:
+            raise ValueError(f"label {label} outside 0..{self.num_classes - 1}")
+        block = log.reshape(shape)[label]
+        weights = np.exp(block - block.max())
+        yaw_index = np.unravel_index(int(np.argmax(block)), block.shape)[0]
+        yaws = self.grid.yaw_values_deg(self.world)
+        offsets = yaws - yaws[yaw_index]
+        low, high = self.world.yaw_range_deg
+        if high - low >= 360.0 - 1e-9:
+            offsets = (offsets + 180.0) % 360.0 - 180.0
+        window = np.abs(offsets) <= self.POSE_WINDOW_DEG + 1e-9
+        near = weights[window]  # (yaws in the window, shifts, shifts)
+        total = near.sum()
+        yaw = yaws[yaw_index] + float((near.sum(axis=(1, 2)) * offsets[window]).sum() / total)
+        shifts = self.grid.shift_values(self.world)
+        shift_x = float((near.sum(axis=(0, 2)) * shifts).sum() / total)
+        shift_y = float((near.sum(axis=(0, 1)) * shifts).sum() / total)
+        return PoseEstimate(yaw, shift_x, shift_y)
 
     # ------------------------------------------------------------------ for the explorer
     def reading_information(self, slot: int, cells: np.ndarray) -> np.ndarray:

@@ -13,6 +13,10 @@ Two kinds exist, as in the paper:
   training;
 * ``"bayes"``: `common.agents.bayes.BayesDiscriminator`, the exact posterior over objects and poses under
   the simulator's own model: the limit no discriminator can beat on the same readings.
+
+A discriminator that can also say where the object lies is a `PoseEstimator`: ICP (its best
+alignment) and Bayes (the posterior over poses) are; the CNN is not. `tandem eval` asks it for the
+pose of its prediction when a trial ends and reports the errors (`common.sim.pose`).
 """
 
 from __future__ import annotations
@@ -35,6 +39,20 @@ class Discriminator(Protocol):
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
         """(B, 1, 60, 60) uint8 without the marker -> (B, num_classes) float, rows sum to 1."""
+        ...
+
+
+@runtime_checkable
+class PoseEstimator(Protocol):
+    """A discriminator that also estimates the pose of an object it judges.
+
+    `judged` is what the discriminator judges in an evaluation: a followed env slot (an int) for
+    one that follows readings (``follows_readings``), else one grid without the marker, (60, 60)
+    or (1, 60, 60). The answer is the pose of object `label` (default: its own prediction) in the
+    env's convention, a `common.sim.pose.PoseEstimate`, or None where it cannot tell (ICP with
+    fewer contact cells than it aligns)."""
+
+    def estimate_pose(self, judged: Any, label: int | None = None) -> Any:
         ...
 
 

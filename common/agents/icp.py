@@ -72,6 +72,7 @@ from shapely.geometry import MultiPolygon, Polygon
 
 from common.config import WorldConfig
 from common.sim.grid import CONTACT, GRID_SHAPE, as_grid_batch
+from common.sim.pose import PoseEstimate
 from common.sim.world import contact_radius
 
 # Mean depth of the outline cells' centres below the boundary of the finger-reach region, in
@@ -304,22 +305,34 @@ class ICPDiscriminator:
         return self._align(np.asarray(points, dtype=np.float64).reshape(-1, 2))[0]
 
     def _align(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per object the smallest mean error (m) and the initial yaw (radians) that reached it.
+        """Per object the smallest mean error (m) and the initial yaw (radians) that reached it."""
+        n, num_yaws = self.num_classes, len(self._yaws)
+        if len(points) == 0 or n == 0:
+            return np.full(n, np.inf), np.zeros(n)
+        _, error, _ = self._align_hypotheses(points, np.arange(n), self.stop_at_match)
+        per_object = error.reshape(n, num_yaws) * self.resolution
+        best = per_object.argmin(axis=1)
+        return per_object[np.arange(n), best], self._yaws[best]
+
+    def _align_hypotheses(self, points: np.ndarray, labels: np.ndarray,
+                          stop_at_match: bool) -> tuple[np.ndarray, np.ndarray, float]:
+        """Align the cloud to objects `labels`, each from every initial yaw: the hypotheses' final
+        (4, H) poses (cos, sin, T_u, T_v), their (H,) errors in cells (object by object, yaws in
+        order), and the cloud's centroid (m), for `pose_of`.
 
         Hypothesis h = (object k, initial yaw) maps the cloud into k's table by
         u = R(theta_h) p'' + T_h, where p'' = (p - pbar) / resolution is the centred cloud in
         cell units; T_h is where the centroid lands.
         """
-        n, num_yaws = self.num_classes, len(self._yaws)
-        if len(points) == 0 or n == 0:
-            return np.full(n, np.inf), np.zeros(n)
+        num_yaws = len(self._yaws)
+        n = len(labels)
         inv = 1.0 / self.resolution
         pbar = points.mean(axis=0)
         centred = (points - pbar) * inv
 
         # Initial hypotheses: the model's frame at the nominal centre c, turned by each yaw psi:
         # x = R(-psi) (p - c) = R(-psi) (p - pbar) + R(-psi) (pbar - c).
-        obj = np.repeat(np.arange(n), num_yaws)
+        obj = np.repeat(np.asarray(labels, dtype=np.int64), num_yaws)
         theta = np.tile(-self._yaws, n)
         cos, sin = np.cos(theta), np.sin(theta)
         d = (pbar - self.center) * inv
@@ -335,7 +348,8 @@ class ICPDiscriminator:
             if len(centred) > self.screen_points:
                 # Every k-th contact cell in grid order: a spread-out subset.
                 screen = centred[np.linspace(0, len(centred) - 1, self.screen_points).round().astype(np.int64)]
-            self._iterate(screen, obj, pose, alive, error, self.screen_iterations, converge=False)
+            self._iterate(screen, obj, pose, alive, error, self.screen_iterations, converge=False,
+                          stop_at_match=stop_at_match)
             per_object = error.reshape(n, num_yaws)
             close = per_object <= self.abandon_error / self.resolution
             close[np.arange(n), per_object.argmin(axis=1)] = True
@@ -343,12 +357,10 @@ class ICPDiscriminator:
             # The abandoned keep their screening error, which is above abandon_error.
             error[alive] = np.inf
             budget = max(self.max_iterations - self.screen_iterations, 1)
-        self._iterate(centred, obj, pose, alive, error, budget, converge=True)
-        per_object = error.reshape(n, num_yaws) * self.resolution
-        best = per_object.argmin(axis=1)
-        return per_object[np.arange(n), best], self._yaws[best]
+        self._iterate(centred, obj, pose, alive, error, budget, converge=True, stop_at_match=stop_at_match)
+        return pose, error, pbar
 
-    def _iterate(self, centred, obj, pose, alive, error, iterations, converge):
+    def _iterate(self, centred, obj, pose, alive, error, iterations, converge, stop_at_match):
         """Point-to-line ICP iterations for hypotheses `alive`, updating `pose` and `error` there.
 
         Each iteration looks up every point's tangent line and takes one Gauss-Newton step on the
@@ -358,7 +370,7 @@ class ICPDiscriminator:
         or once `patience` iterations in a row have not lowered its error by `min_gain` of it
         plus a micrometre (its points hop between the lines of two branches of the curve); an
         evaluation follows the last step. Without, `iterations` steps are taken and `error`
-        holds the error before the last one.
+        holds the error before the last one. `stop_at_match` as the constructor's.
 
         Written for few numpy calls per iteration: at the sizes met here each call costs about
         as much as the arithmetic it does.
@@ -381,7 +393,7 @@ class ICPDiscriminator:
         tolerance = self.tolerance / self.resolution
         improvement = 1e-6 / self.resolution
         threshold = self.error_threshold / self.resolution
-        settle = np.zeros(self.num_classes, dtype=bool) if converge and self.stop_at_match else None
+        settle = np.zeros(self.num_classes, dtype=bool) if converge and stop_at_match else None
         keep_fraction = 1.0 - self.min_gain
         # (4, H) float32: cos, sin, T_u, T_v. C order matters: fancy indexing returns Fortran
         # order here, and numpy 2.4 ufuncs writing through out= to a strided view from such an
@@ -516,6 +528,36 @@ class ICPDiscriminator:
                 self._cache.move_to_end(key)
             out[b] = probs
         return out
+
+    def estimate_pose(self, judged: np.ndarray, label: int | None = None) -> PoseEstimate | None:
+        """The pose of object `label` (default: the prediction) in the env's convention, from its
+        best alignment to the contact cells of one grid `judged`; None under `min_points` cells.
+
+        The object is aligned from every initial yaw to convergence (no stop at the first match:
+        the pose, not the decision, is wanted), and the hypothesis of smallest error gives the pose.
+        That hypothesis maps a world point p to the object frame by
+        x = R(theta) (p - pbar) + resolution (T - b), with b the table's bias; the env places the
+        object frame at origin o turned by yaw, x = R(-yaw) (p - o), so yaw = -theta and
+        o = pbar - R(yaw) resolution (T - b). The shift is o less the nominal object centre."""
+        grid = np.asarray(judged).reshape(GRID_SHAPE[1:])
+        cells = np.argwhere(grid == CONTACT)
+        if len(cells) < self.min_points:
+            return None
+        if label is None:
+            label = int(self.predict_proba(grid).argmax())
+        label = int(label)
+        if not 0 <= label < self.num_classes:
+            raise ValueError(f"label {label} outside 0..{self.num_classes - 1}")
+        points = cells.astype(np.float64) * self.step
+        pose, error, pbar = self._align_hypotheses(points, np.array([label]), stop_at_match=False)
+        best = int(np.argmin(error))
+        cos, sin, t_u, t_v = (float(v) for v in pose[:, best])
+        yaw = -math.atan2(sin, cos)
+        offset = self.resolution * (np.array([t_u, t_v]) - self._bias[label])
+        c, s = math.cos(yaw), math.sin(yaw)
+        origin = pbar - np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+        shift = origin - self.center
+        return PoseEstimate(math.degrees(yaw), float(shift[0]), float(shift[1]))
 
     def predict(self, grids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(prediction, max probability, probabilities) per grid, like the authors' discriminators."""
