@@ -76,7 +76,8 @@ def _cmd_objects(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
-    from common.evaluation.trials import TABLE_HEADER, EvalSpec, evaluate, save_pictures, table_row, write_json
+    from common.evaluation.trials import (TABLE_HEADER, EvalSpec, evaluate, pose_line, save_pictures, table_row,
+                                          write_json)
 
     if not 0.0 <= args.noise <= 1.0:
         raise UsageError("--noise is a probability in [0, 1]")
@@ -119,6 +120,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
           f"{spec.max_actions}-action cap"
           + (f"; {summary['trials_with_loop_escapes']} greedy trials drew moves to leave a cycle"
              if spec.explorer == "ppo" and spec.escape_loops and not spec.stochastic else ""))
+    if pose_line(summary):
+        print(pose_line(summary))
     if args.json:
         write_json(summary, Path(args.json))
         print(f"records written to {args.json}")

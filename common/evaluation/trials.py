@@ -9,6 +9,12 @@ Trials are paired: trial t of seed S always starts from the episode seed derived
 every method meets the same objects, poses and noise sequence. Trials are spread over processes
 (spawned, as zenoh and torch want) and, within one, over a vectorised env so the discriminator
 and explorer run batched.
+
+Pose at termination: when the discriminator is a `PoseEstimator` (ICP, Bayes), each trial's
+record has a `pose` entry, the discriminator's estimate of its predicted object's pose from
+everything read by the end of the trial (the last move's reading included), with its errors
+against the true pose when the prediction is right (`pose_entry`); the summary reports the mean
+and median errors over the successful trials. Records of other discriminators have pose None.
 """
 
 from __future__ import annotations
@@ -71,6 +77,29 @@ class TrialRecord:
     judgements: np.ndarray | None = field(default=None, repr=False)
     truncated: bool = False  # ended by the action cap, not by a confident judgement
     loop_escapes: int = 0  # ppo moves drawn because an observation came back (EvalSpec.escape_loops)
+    # The discriminator's pose estimate at termination (`pose_entry`); None when it gives none.
+    pose: dict | None = None
+
+
+def pose_entry(estimate, true_pose, prediction: int, object_set, world: WorldConfig) -> dict | None:
+    """A record's `pose`: the estimate of the predicted object's pose (yaw in degrees, shift from
+    the nominal centre in metres, `common.sim.pose.PoseEstimate`) and, when the prediction names
+    the true object, its errors: the yaw error modulo the polygon's rotational symmetry (degrees)
+    and the distance between the shifts (metres). Errors are None for a wrong prediction (the
+    estimate is of another object); the entry is None without an estimate."""
+    from common.sim.pose import shift_error_m, yaw_error_deg
+
+    if estimate is None:
+        return None
+    entry = {"yaw_deg": estimate.yaw_deg, "shift_x_m": estimate.shift_x_m, "shift_y_m": estimate.shift_y_m,
+             "yaw_error_deg": None, "shift_error_m": None}
+    if int(prediction) == int(true_pose.label):
+        order = object_set.symmetry_orders[true_pose.label]
+        centre = object_set.symmetry_centres[true_pose.label]
+        true_shift = (true_pose.x - world.object_center[0], true_pose.y - world.object_center[1])
+        entry["yaw_error_deg"] = yaw_error_deg(true_pose.yaw_deg, estimate.yaw_deg, order)
+        entry["shift_error_m"] = shift_error_m(true_pose.yaw_deg, true_shift, estimate, order, tuple(centre))
+    return entry
 
 
 def trial_seed(seed: int, trial: int) -> int:
@@ -92,7 +121,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     import torch
 
     torch.set_num_threads(1)
-    from common.agents.discriminators import make_discriminator
+    from common.agents.discriminators import PoseEstimator, make_discriminator
     from common.sim.env import FingerVecEnv
     from common.agents.explorers import make_explorer
 
@@ -106,6 +135,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     # A discriminator that follows readings (bayes) is told of every sensor reading, including the
     # re-readings of known cells that leave the grid as it was, instead of judging grids.
     follows = bool(getattr(discriminator, "follows_readings", False))
+    gives_pose = isinstance(discriminator, PoseEstimator)
     explorer = make_explorer(
         spec.explorer,
         num_envs,
@@ -169,6 +199,11 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
             stale[slot] = stale[slot] or episode.view_changed
             if confidence[row] > spec.threshold or episode.truncated:
                 trial = slot_trial[slot]
+                pose = None
+                if gives_pose:
+                    judged = slot if follows else strip_marker(env.grids[slot])
+                    estimate = discriminator.estimate_pose(judged, int(prediction[row]))
+                    pose = pose_entry(estimate, episode.pose, int(prediction[row]), env.object_set, world)
                 records.append(
                     TrialRecord(
                         trial=trial,
@@ -183,6 +218,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                         judgements=np.stack(judged[slot]) if spec.keep_judgements else None,
                         truncated=bool(episode.truncated and confidence[row] <= spec.threshold),
                         loop_escapes=int(loop_escapes[slot]) if loop_escapes is not None else 0,
+                        pose=pose,
                     )
                 )
                 slot_trial[slot] = -1
@@ -190,6 +226,36 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                     start(slot)
     env.close()
     return records
+
+
+def pose_summary(records: list[TrialRecord]) -> dict:
+    """Mean and median pose errors at termination over the successful trials that have them:
+    `pose_trials`, `yaw_error_deg_mean` / `_median` (modulo each polygon's symmetry) and
+    `shift_error_mm_mean` / `_median`. Empty when no trial has one (the discriminator gives no
+    pose, or no trial succeeded), so summaries without poses keep their old keys only."""
+    errors = [(r.pose["yaw_error_deg"], r.pose["shift_error_m"]) for r in records
+              if r.success and r.pose is not None and r.pose.get("yaw_error_deg") is not None]
+    if not errors:
+        return {}
+    yaw = np.array([e[0] for e in errors], dtype=np.float64)
+    shift = 1e3 * np.array([e[1] for e in errors], dtype=np.float64)
+    return {
+        "pose_trials": len(errors),
+        "yaw_error_deg_mean": float(yaw.mean()),
+        "yaw_error_deg_median": float(np.median(yaw)),
+        "shift_error_mm_mean": float(shift.mean()),
+        "shift_error_mm_median": float(np.median(shift)),
+    }
+
+
+def pose_line(summary: dict) -> str | None:
+    """The report's line on the pose errors, None when the summary has none."""
+    if "pose_trials" not in summary:
+        return None
+    return (f"pose at termination, {summary['pose_trials']} successful trials: yaw error "
+            f"{summary['yaw_error_deg_mean']:.2f} deg mean, {summary['yaw_error_deg_median']:.2f} median "
+            f"(modulo each polygon's symmetry); shift error {summary['shift_error_mm_mean']:.2f} mm mean, "
+            f"{summary['shift_error_mm_median']:.2f} median")
 
 
 def summarize(records: list[TrialRecord]) -> dict:
@@ -208,6 +274,7 @@ def summarize(records: list[TrialRecord]) -> dict:
         "actions_median": float(np.median(actions)) if len(records) else math.nan,
         "truncated": int(sum(r.truncated for r in records)),
         "trials_with_loop_escapes": int(sum(r.loop_escapes > 0 for r in records)),
+        **pose_summary(records),
     }
 
 

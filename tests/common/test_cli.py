@@ -57,6 +57,26 @@ def test_table_of_summaries_marks_stochastic_ppo():
     assert "TANDEM (`ppo` + `cnn`) [1]" in text and "64.76 ± 109.3" in text and "--stochastic" in text
 
 
+def test_table_reads_eval_files_with_and_without_poses(tmp_path, capsys):
+    """Files written before records had poses (no `pose`, no pose errors in the summary) still
+    make rows, beside files that have them."""
+    old = {"explorer": "edge", "discriminator": "icp", "noise": 0.005, "trials": 2, "actions_mean": 80.0,
+           "actions_std": 8.0, "explored_mean": 60.0, "explored_std": 6.0, "success_rate": 1.0, "ear_mean": 0.75,
+           "records": [{"trial": 0, "object": 1, "prediction": 1, "success": True, "actions": 80, "explored": 60,
+                        "confidence": 1.0, "yaw_deg": 10.0}]}
+    new = {**old, "pose_trials": 1, "yaw_error_deg_mean": 0.5, "yaw_error_deg_median": 0.5,
+           "shift_error_mm_mean": 0.4, "shift_error_mm_median": 0.4,
+           "records": [{**old["records"][0], "pose": {"yaw_deg": 10.5, "shift_x_m": 0.0, "shift_y_m": 0.0004,
+                                                      "yaw_error_deg": 0.5, "shift_error_m": 0.0004}}]}
+    paths = []
+    for name, summary in (("old", old), ("new", new)):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(summary))
+    assert cli_main(["table", *map(str, paths)]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if "`edge` + `icp`" in line]
+    assert len(rows) == 2 and rows[0] == rows[1]
+
+
 def test_table_refuses_what_is_not_an_eval_file(tmp_path, capsys):
     assert cli_main(["table", str(tmp_path / "missing.json")]) == 2
     garbage = tmp_path / "garbage.json"

@@ -98,6 +98,16 @@ def test_eval_json_schema(tmp_path, capsys):
     assert data["success_rate"] == pytest.approx(np.mean([r["success"] for r in data["records"]]))
     assert data["actions_mean"] == pytest.approx(np.mean([r["actions"] for r in data["records"]]))
     assert data["ear_mean"] == pytest.approx(np.mean([r["explored"] / r["actions"] for r in data["records"]]))
+    # ICP gives a pose: every record says it, and the summary sums up the successful ones.
+    assert all("pose" in r for r in data["records"])
+    posed = [r for r in data["records"] if r["success"] and r["pose"] is not None]
+    assert ("pose_trials" in data) == bool(posed)
+    if posed:
+        assert data["pose_trials"] == len(posed)
+        assert data["yaw_error_deg_mean"] == pytest.approx(np.mean([r["pose"]["yaw_error_deg"] for r in posed]))
+        assert data["shift_error_mm_median"] == pytest.approx(
+            1e3 * np.median([r["pose"]["shift_error_m"] for r in posed]))
+        assert "pose at termination" in printed
     assert out.with_suffix(".png").stat().st_size > 1000  # pictures of grids at termination
 
 
@@ -234,3 +244,75 @@ def test_the_pictures_say_what_was_evaluated_and_what_the_colours_mean(tmp_path)
     legend_box = figure.legends[0].get_window_extent(renderer)
     assert all(legend_box.y1 <= axis.get_window_extent(renderer).y0 for axis in figure.axes)  # and the legend below
     assert save_pictures(summary, tmp_path / "eval.png").stat().st_size > 1000
+
+
+# ---------------------------------------------------------------- pose at termination
+
+
+def test_records_carry_the_pose_of_a_discriminator_that_gives_one():
+    """Edge + ICP: each record has ICP's estimate of its prediction's pose, with errors against
+    the true pose where the prediction is right; a match within 2.5 mm pins the pose closely."""
+    spec = EvalSpec("edge", "icp", noise=0.001, trials=3, seed=1, max_actions=300, envs_per_worker=3)
+    records = _run_chunk(spec, [0, 1, 2], keep_grids=set())
+    assert all(r.pose is not None for r in records)
+    for record in records:
+        pose = record.pose
+        assert 0.0 <= pose["yaw_deg"] < 360.0 and abs(pose["shift_x_m"]) < 0.03 and abs(pose["shift_y_m"]) < 0.03
+        if record.success:
+            assert 0.0 <= pose["yaw_error_deg"] <= 180.0 and pose["shift_error_m"] >= 0.0
+        else:
+            assert pose["yaw_error_deg"] is None and pose["shift_error_m"] is None
+    successes = [r for r in records if r.success]
+    assert successes, "edge + icp at 0.1% noise names these objects"
+    assert min(r.pose["yaw_error_deg"] for r in successes) < 5.0
+    assert min(r.pose["shift_error_m"] for r in successes) < 0.003
+    summary = summarize(records)
+    assert summary["pose_trials"] == len(successes)
+
+
+def test_pose_entry_by_hand():
+    """A square (symmetry order 4) estimated a quarter turn off and 3 mm away in x: yaw error 0,
+    shift error 3 mm; the same estimate for a wrong prediction has no errors."""
+    from common.config import WorldConfig
+    from common.evaluation.trials import pose_entry
+    from common.sim.env import Pose
+    from common.sim.objects import ObjectSet
+    from common.sim.pose import PoseEstimate
+
+    world = WorldConfig()
+    square = np.array([[-0.03, -0.03], [0.03, -0.03], [0.03, 0.03], [-0.03, 0.03]])  # centroid at the origin
+    triangle = np.array([[0.0, 0.0], [0.05, 0.0], [0.0, 0.04]])
+    objects = ObjectSet("hand", (square, triangle))
+    assert objects.symmetry_orders == (4, 1)
+    true = Pose(0, world.object_center[0] + 0.001, world.object_center[1] - 0.002, 20.0)
+    estimate = PoseEstimate(110.0, 0.004, -0.002)
+    entry = pose_entry(estimate, true, 0, objects, world)
+    assert entry["yaw_deg"] == 110.0 and entry["shift_x_m"] == 0.004 and entry["shift_y_m"] == -0.002
+    assert entry["yaw_error_deg"] == pytest.approx(0.0) and entry["shift_error_m"] == pytest.approx(0.003)
+    wrong = pose_entry(estimate, true, 1, objects, world)
+    assert wrong["yaw_error_deg"] is None and wrong["shift_error_m"] is None and wrong["yaw_deg"] == 110.0
+    assert pose_entry(None, true, 0, objects, world) is None
+    triangle_true = Pose(1, world.object_center[0], world.object_center[1], 350.0)
+    assert pose_entry(PoseEstimate(15.0, 0.0, 0.0), triangle_true, 1, objects, world)["yaw_error_deg"] == pytest.approx(25.0)
+
+
+def test_pose_summary_by_hand():
+    """Means and medians over the successful trials with errors only; none without poses."""
+    from common.evaluation.trials import TrialRecord, pose_line
+
+    def record(trial, success, yaw_error=None, shift_error=None, posed=True):
+        pose = {"yaw_deg": 0.0, "shift_x_m": 0.0, "shift_y_m": 0.0, "yaw_error_deg": yaw_error,
+                "shift_error_m": shift_error} if posed else None
+        return TrialRecord(trial=trial, object=0, prediction=0 if success else 1, success=success, actions=10,
+                           explored=5, confidence=0.99, yaw_deg=0.0, pose=pose)
+
+    records = [record(0, True, 1.0, 0.001), record(1, True, 3.0, 0.002), record(2, True, 8.0, 0.006),
+               record(3, False), record(4, True, posed=False)]
+    summary = summarize(records)
+    assert summary["pose_trials"] == 3
+    assert summary["yaw_error_deg_mean"] == pytest.approx(4.0) and summary["yaw_error_deg_median"] == 3.0
+    assert summary["shift_error_mm_mean"] == pytest.approx(3.0) and summary["shift_error_mm_median"] == pytest.approx(2.0)
+    assert "3 successful trials" in pose_line(summary) and "4.00 deg mean" in pose_line(summary)
+    plain = summarize([record(0, True, posed=False), record(1, False, posed=False)])
+    assert not any(key.startswith(("pose", "yaw_error", "shift_error")) for key in plain)
+    assert pose_line(plain) is None
