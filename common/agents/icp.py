@@ -56,6 +56,9 @@ What it does differently, and why:
   says little about where the object's frame is: starting with the cloud's centroid on the
   model's instead missed the true object on 29 of those 240 outlines (all partial), this start
   on none.
+* Pose (the paper's future work): `estimate_pose` aligns one object from every start to
+  convergence and converts its best alignment into the env's pose convention
+  (`common.sim.pose`): on complete outlines it is within half a degree and half a millimetre.
 """
 
 from __future__ import annotations
@@ -315,10 +318,10 @@ class ICPDiscriminator:
         return per_object[np.arange(n), best], self._yaws[best]
 
     def _align_hypotheses(self, points: np.ndarray, labels: np.ndarray,
-                          stop_at_match: bool) -> tuple[np.ndarray, np.ndarray, float]:
+                          stop_at_match: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Align the cloud to objects `labels`, each from every initial yaw: the hypotheses' final
         (4, H) poses (cos, sin, T_u, T_v), their (H,) errors in cells (object by object, yaws in
-        order), and the cloud's centroid (m), for `pose_of`.
+        order), and the cloud's centroid (m), for `estimate_pose`.
 
         Hypothesis h = (object k, initial yaw) maps the cloud into k's table by
         u = R(theta_h) p'' + T_h, where p'' = (p - pbar) / resolution is the centred cloud in
