@@ -201,8 +201,8 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                 trial = slot_trial[slot]
                 pose = None
                 if gives_pose:
-                    judged = slot if follows else strip_marker(env.grids[slot])
-                    estimate = discriminator.estimate_pose(judged, int(prediction[row]))
+                    view = slot if follows else strip_marker(env.grids[slot])
+                    estimate = discriminator.estimate_pose(view, int(prediction[row]))
                     pose = pose_entry(estimate, episode.pose, int(prediction[row]), env.object_set, world)
                 records.append(
                     TrialRecord(

@@ -252,7 +252,8 @@ def test_the_pictures_say_what_was_evaluated_and_what_the_colours_mean(tmp_path)
 def test_records_carry_the_pose_of_a_discriminator_that_gives_one():
     """Edge + ICP: each record has ICP's estimate of its prediction's pose, with errors against
     the true pose where the prediction is right; a match within 2.5 mm pins the pose closely."""
-    spec = EvalSpec("edge", "icp", noise=0.001, trials=3, seed=1, max_actions=300, envs_per_worker=3)
+    # Fewer envs than trials: a slot ends a trial and starts the next one.
+    spec = EvalSpec("edge", "icp", noise=0.001, trials=3, seed=1, max_actions=300, envs_per_worker=2)
     records = _run_chunk(spec, [0, 1, 2], keep_grids=set())
     assert all(r.pose is not None for r in records)
     for record in records:
