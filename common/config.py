@@ -211,6 +211,10 @@ class EvalConfig:
     seed: int = _f(0, "seed; the same seed gives every method the same objects, poses and noise")
     workers: int = _f(0, "processes; 0 means all cores")
     sample_pictures: int = _f(16, "grids at termination saved as pictures")
+    sweep_noises: tuple[float, ...] = _f(
+        (0.006, 0.01, 0.013, 0.016, 0.02, 0.025),
+        "sensor noises of `tandem sweep noise`, one evaluation each (the paper's noise figure: 0.6% to 2.5%)",
+    )
 
 
 @dataclass
@@ -292,6 +296,8 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         args = get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]: any length, every item an X
+            return tuple(_coerce(v, args[0], where) for v in value)
         if len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
         return tuple(_coerce(v, a, where) for v, a in zip(value, args))
@@ -702,6 +708,9 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("eval.seed", 0)
     number("eval.workers", 0)
     number("eval.sample_pictures", 0)
+    noises = config.eval.sweep_noises
+    if not noises or any(not 0.0 <= noise <= 1.0 for noise in noises) or len(set(noises)) != len(noises):
+        bad("eval.sweep_noises", noises, "must be distinct flip probabilities in [0, 1], at least one")
     number("evaluator.interval", 0)
     number("evaluator.trials", 1)
     number("evaluator.seed", 0)

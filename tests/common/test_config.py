@@ -35,6 +35,14 @@ def test_toml_round_trip_and_overrides():
     assert "incremental_inference = false" in to_toml(config)
 
 
+def test_a_list_of_any_length_round_trips():
+    """eval.sweep_noises is a tuple[float, ...]: any number of items, from TOML or from --set."""
+    config = build_config("smoke", overrides=["eval.sweep_noises=0.01,0.02,0.03"])
+    assert config.eval.sweep_noises == (0.01, 0.02, 0.03)
+    assert "sweep_noises = [" in to_toml(config)
+    assert build_config(overrides=["eval.sweep_noises=[0.5]"]).eval.sweep_noises == (0.5,)
+
+
 def test_bad_overrides_are_named():
     with pytest.raises(ConfigError, match="unknown config field 'actor.num_env'"):
         build_config(overrides=["actor.num_env=3"])
@@ -83,6 +91,8 @@ BAD_VALUES = {
     "transport.router=localhost": "transport.router = 'localhost': must look like PROTOCOL/ADDRESS",
     "buffer.min_size_to_sample=60000": "exceeds buffer.capacity (50000)",
     "episode.confidence_threshold=0": "episode.confidence_threshold = 0.0: must be above 0",
+    "eval.sweep_noises=0.01,1.5": "eval.sweep_noises = (0.01, 1.5): must be distinct flip probabilities",
+    "eval.sweep_noises=0.01,0.01": "eval.sweep_noises = (0.01, 0.01): must be distinct",
 }
 
 
