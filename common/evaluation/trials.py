@@ -192,11 +192,18 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     return records
 
 
+def trial_ears(actions, explored) -> np.ndarray:
+    """The effective action rate of each trial, the paper's #explored pixels / #actions per
+    episode (a trial that made no move counts as one action)."""
+    actions = np.asarray(actions, dtype=np.float64)
+    return np.asarray(explored, dtype=np.float64) / np.maximum(actions, 1)
+
+
 def summarize(records: list[TrialRecord]) -> dict:
     actions = np.array([r.actions for r in records], dtype=np.float64)
     explored = np.array([r.explored for r in records], dtype=np.float64)
     success = np.array([r.success for r in records], dtype=np.float64)
-    ear = explored / np.maximum(actions, 1)
+    ear = trial_ears(actions, explored)
     return {
         "trials": len(records),
         "success_rate": float(success.mean()) if len(records) else math.nan,
@@ -205,6 +212,7 @@ def summarize(records: list[TrialRecord]) -> dict:
         "explored_mean": float(explored.mean()) if len(records) else math.nan,
         "explored_std": float(explored.std()) if len(records) else math.nan,
         "ear_mean": float(ear.mean()) if len(records) else math.nan,
+        "ear_std": float(ear.std()) if len(records) else math.nan,
         "actions_median": float(np.median(actions)) if len(records) else math.nan,
         "truncated": int(sum(r.truncated for r in records)),
         "trials_with_loop_escapes": int(sum(r.loop_escapes > 0 for r in records)),

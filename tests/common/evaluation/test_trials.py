@@ -17,7 +17,8 @@ from common.sim.objects import load_object_set
 
 RECORD_KEYS = {"object", "prediction", "success", "actions", "explored"}
 SUMMARY_KEYS = {
-    "trials", "success_rate", "actions_mean", "actions_std", "explored_mean", "explored_std", "ear_mean", "records",
+    "trials", "success_rate", "actions_mean", "actions_std", "explored_mean", "explored_std", "ear_mean", "ear_std",
+    "records",
 }
 
 
@@ -98,6 +99,7 @@ def test_eval_json_schema(tmp_path, capsys):
     assert data["success_rate"] == pytest.approx(np.mean([r["success"] for r in data["records"]]))
     assert data["actions_mean"] == pytest.approx(np.mean([r["actions"] for r in data["records"]]))
     assert data["ear_mean"] == pytest.approx(np.mean([r["explored"] / r["actions"] for r in data["records"]]))
+    assert data["ear_std"] == pytest.approx(np.std([r["explored"] / r["actions"] for r in data["records"]]))
     assert out.with_suffix(".png").stat().st_size > 1000  # pictures of grids at termination
 
 
