@@ -3,7 +3,7 @@
     cli.py        `tandem ...` / `python -m common.cli SERVICE`: the front door, may import any room
     bench/        micro-benchmarks (`tandem bench ...`); import any room below
     training/     PPO, discriminator training, the learners, the actor's algorithm, in-process mode
-    evaluation/   `tandem eval` paired trials, the all-in-one baseline, calibration
+    evaluation/   `tandem eval` paired trials, the all-in-one baseline, calibration, figures
     agents/       explorers and discriminators (CNN, ICP, Bayes) as policies over grids
     nets/         torch networks, their numpy incremental form, checkpoints
     replay/       the buffer's stores: grid store, segment queue, rate limiter, journal

@@ -1,4 +1,4 @@
-"""The `tandem` command: domain tools (eval, classify, objects, bench) and the services.
+"""The `tandem` command: domain tools (eval, sweep, table, plot, classify, objects, bench) and the services.
 
 Services live in `services/<name>/main.py`, each exposing `add_arguments(parser)` and
 `run(args) -> int`. They are imported only when invoked, so `tandem eval` never loads zenoh and
@@ -74,18 +74,17 @@ def _cmd_objects(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_eval(args: argparse.Namespace) -> int:
+def _eval_spec(args: argparse.Namespace, noise: float):
+    """The EvalSpec that the options of `_add_trial_arguments` describe, at sensor noise `noise`."""
     from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
-    from common.evaluation.trials import TABLE_HEADER, EvalSpec, evaluate, save_pictures, table_row, write_json
+    from common.evaluation.trials import EvalSpec
 
-    if not 0.0 <= args.noise <= 1.0:
-        raise UsageError("--noise is a probability in [0, 1]")
-    spec = EvalSpec(
+    return EvalSpec(
         explorer=args.explorer,
         # An all-in-one explorer names the object itself: there is no discriminator to choose.
         discriminator=NO_DISCRIMINATOR if args.explorer == ALL_IN_ONE else args.discriminator,
         objects=args.objects,
-        noise=args.noise,
+        noise=noise,
         trials=args.trials,
         seed=args.seed,
         explorer_checkpoint=args.explorer_checkpoint,
@@ -100,16 +99,26 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         escape_loops=not args.no_loop_escape,
         discriminator_options=_bayes_options(args) if args.discriminator == "bayes" else None,
     )
-    _check_names(spec)
-    if spec.discriminator == "bayes":  # build the cached maps once here, not in every worker at once
-        from common.agents.bayes import hypothesis_grid, load_maps
-        from common.config import WorldConfig
-        from common.sim.objects import load_object_set
 
-        options = spec.discriminator_options
-        load_maps(load_object_set(spec.objects), WorldConfig(sensor_noise=spec.noise),
-                  hypothesis_grid(options["yaws"], options["shifts"], options["yaw_subsamples"],
-                                  options["shift_subsamples"]))
+
+def _prepare_discriminator(spec) -> None:
+    """Build what a discriminator caches (bayes: its maps) once here, not in every worker at once."""
+    if spec.discriminator != "bayes":
+        return
+    from common.agents.bayes import hypothesis_grid, load_maps
+    from common.config import WorldConfig
+    from common.sim.objects import load_object_set
+
+    options = spec.discriminator_options
+    load_maps(load_object_set(spec.objects), WorldConfig(sensor_noise=spec.noise),
+              hypothesis_grid(options["yaws"], options["shifts"], options["yaw_subsamples"],
+                              options["shift_subsamples"]))
+
+
+def _evaluate_and_report(spec, json_path: Path | None, pictures: Path) -> dict:
+    """Run one evaluation, print its row, write its JSON (when given a path) and its pictures."""
+    from common.evaluation.trials import TABLE_HEADER, evaluate, save_pictures, table_row, write_json
+
     summary = evaluate(spec)
     print(f"{summary['trials']} trials, objects '{spec.objects}', noise {spec.noise}, seed {spec.seed}, "
           f"{summary['seconds']:.1f} s")
@@ -119,15 +128,65 @@ def _cmd_eval(args: argparse.Namespace) -> int:
           f"{spec.max_actions}-action cap"
           + (f"; {summary['trials_with_loop_escapes']} greedy trials drew moves to leave a cycle"
              if spec.explorer == "ppo" and spec.escape_loops and not spec.stochastic else ""))
-    if args.json:
-        write_json(summary, Path(args.json))
-        print(f"records written to {args.json}")
-    pictures = Path(args.pictures) if args.pictures else (
-        Path(args.json).with_suffix(".png") if args.json else Path("runs/eval") / f"{spec.explorer}-{spec.discriminator}.png"
-    )
+    if json_path is not None:
+        write_json(summary, json_path)
+        print(f"records written to {json_path}")
     saved = save_pictures(summary, pictures)
     if saved:
         print(f"grids at termination of {len(summary['_final_grids'])} trials drawn to {saved}")
+    return summary
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    if not 0.0 <= args.noise <= 1.0:
+        raise UsageError("--noise is a probability in [0, 1]")
+    spec = _eval_spec(args, args.noise)
+    _check_names(spec)
+    _prepare_discriminator(spec)
+    pictures = Path(args.pictures) if args.pictures else (
+        Path(args.json).with_suffix(".png") if args.json else Path("runs/eval") / f"{spec.explorer}-{spec.discriminator}.png"
+    )
+    _evaluate_and_report(spec, Path(args.json) if args.json else None, pictures)
+    return 0
+
+
+def _parse_noises(text: str) -> list[float]:
+    """'0.006,0.01' -> [0.006, 0.01]: distinct flip probabilities, at least one."""
+    try:
+        noises = [float(item) for item in text.split(",") if item.strip()]
+    except ValueError as error:
+        raise UsageError(f"--noises is a comma-separated list of numbers, not {text!r}") from error
+    if not noises:
+        raise UsageError("--noises names at least one noise")
+    if any(not 0.0 <= noise <= 1.0 for noise in noises):
+        raise UsageError("--noises are probabilities in [0, 1]")
+    if len(set(noises)) != len(noises):
+        raise UsageError(f"--noises names a noise twice: {text}")
+    return noises
+
+
+def sweep_file_name(spec) -> str:
+    """One sweep point's JSON, e.g. 'ppo-cnn-noise0.006.json': `tandem plot noise-sweep DIR/*.json`
+    takes a folder's points by a glob."""
+    return f"{spec.explorer}-{spec.discriminator}-noise{spec.noise:g}.json"
+
+
+def _cmd_sweep_noise(args: argparse.Namespace) -> int:
+    """`tandem eval` at each of several sensor noises: one JSON (and its pictures) per noise."""
+    noises = _parse_noises(args.noises)
+    base = _eval_spec(args, noises[0])
+    _check_names(base)
+    out_dir = Path(args.out_dir or f"runs/sweep/{base.explorer}-{base.discriminator}")
+    summaries = []
+    for index, noise in enumerate(noises, 1):
+        spec = dataclasses.replace(base, noise=noise)
+        print(f"## noise {_format_noise(noise)} ({index} of {len(noises)})")
+        _prepare_discriminator(spec)
+        path = out_dir / sweep_file_name(spec)
+        summaries.append(_evaluate_and_report(spec, path, path.with_suffix(".png")))
+    print(f"## {len(noises)} noises, {base.trials} trials each")
+    print(table_markdown(summaries))
+    print(f"plot them with: tandem plot noise-sweep {out_dir}/*.json --out noise-sweep.png")
     return 0
 
 
@@ -223,6 +282,17 @@ def _paper_row(explorer: str, discriminator: str) -> tuple[str | None, str | Non
                     f"this row uses '{discriminator}', so the paper's figures are for scale only")
 
 
+def row_name(explorer: str, discriminator: str, *, markdown: bool = True) -> str:
+    """A method's name as Table I's rows give it: the paper's method, if it has one, and the pair,
+    e.g. 'TANDEM (`ppo` + `cnn`)'; without Markdown, 'TANDEM (ppo + cnn)' and 'info-gain + bayes'."""
+    method, _ = _paper_row(explorer, discriminator)
+    tick = "`" if markdown else ""
+    pair = f"{tick}{explorer}{tick} + {tick}{discriminator}{tick}"
+    if method:
+        return f"{method} ({pair})"
+    return f"({pair})" if markdown else pair
+
+
 def _format_noise(noise: float) -> str:
     return f"{100 * noise:g}%"
 
@@ -242,7 +312,7 @@ def table_markdown(summaries: list[dict]) -> str:
         if summary.get("stochastic"):
             note = "; ".join(filter(None, [note, "moves sampled from the policy (--stochastic), not its most "
                                                  "probable move as in the paper's evaluation"]))
-        label = f"{method + ' ' if method else ''}(`{explorer}` + `{discriminator}`)"
+        label = row_name(explorer, discriminator)
         if note:
             if note not in notes:
                 notes.append(note)
@@ -265,9 +335,16 @@ def table_markdown(summaries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _cmd_table(args: argparse.Namespace) -> int:
+# What every `tandem eval --json` file holds, and what the commands that read them need.
+_EVAL_KEYS = ("explorer", "discriminator", "noise", "trials", "actions_mean", "actions_std", "explored_mean",
+              "explored_std", "success_rate", "ear_mean")
+
+
+def _read_eval_files(names: list[str], keys: tuple[str, ...] = _EVAL_KEYS) -> list[dict]:
+    """The summaries of `tandem eval --json` files, in the order given; a UsageError names a file
+    that cannot be read or lacks one of `keys`."""
     summaries = []
-    for name in args.runs:
+    for name in names:
         path = Path(name)
         try:
             summary = json.loads(path.read_text())
@@ -275,13 +352,32 @@ def _cmd_table(args: argparse.Namespace) -> int:
             raise UsageError(f"cannot read {path}: {error}") from error
         except json.JSONDecodeError as error:
             raise UsageError(f"{path} is not JSON: {error}") from error
-        missing = [k for k in ("explorer", "discriminator", "noise", "trials", "actions_mean", "actions_std",
-                               "explored_mean", "explored_std", "success_rate", "ear_mean")
-                   if not isinstance(summary, dict) or k not in summary]
+        missing = [k for k in keys if not isinstance(summary, dict) or k not in summary]
         if missing:
             raise UsageError(f"{path} is not a `tandem eval --json` file (no {', '.join(missing)})")
+        summary["_path"] = str(path)
         summaries.append(summary)
-    print(table_markdown(summaries))
+    return summaries
+
+
+def _cmd_table(args: argparse.Namespace) -> int:
+    print(table_markdown(_read_eval_files(args.runs)))
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from common.evaluation.figures import FigureError, noise_sweep_figure, save_figure, threshold_figure
+
+    threshold = args.plot_command == "threshold"
+    summaries = _read_eval_files(args.runs, (*_EVAL_KEYS, "threshold") if threshold else _EVAL_KEYS)
+    name = lambda summary: row_name(str(summary["explorer"]), str(summary["discriminator"]),  # noqa: E731
+                                    markdown=False)
+    try:
+        figure = (threshold_figure if threshold else noise_sweep_figure)(summaries, name)
+    except FigureError as error:
+        raise UsageError(str(error)) from error
+    out = Path(args.out or f"{args.plot_command}.png")
+    print(f"{len(summaries)} evaluations drawn to {save_figure(figure, out)}")
     return 0
 
 
@@ -451,7 +547,54 @@ class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of one evaluation, all but its noise and where it writes: `tandem eval` and
+    `tandem sweep noise` share them. Defaults come from common/config.py where it has them."""
+    from common.config import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
+
+    world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
+    parser.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge, ppo or all-in-one "
+                                                           "(a policy that also names the object: no --discriminator)")
+    parser.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo or all-in-one")
+    parser.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
+    parser.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
+    parser.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")
+    parser.add_argument("--trials", type=int, default=evaluation.trials, help="episodes, each from its own seeded start")
+    parser.add_argument("--seed", type=int, default=evaluation.seed,
+                        help="same seed, same objects/poses/noise for every method")
+    parser.add_argument("--threshold", type=float, default=episode.confidence_threshold,
+                        help="confidence that ends an episode")
+    parser.add_argument("--max-actions", type=int, default=world.max_actions,
+                        help="moves after which a trial ends undecided")
+    parser.add_argument("--workers", type=int, default=evaluation.workers, help="processes (0: all cores)")
+    parser.add_argument("--envs-per-worker", type=int, default=8, help="envs batched in one process")
+    parser.add_argument("--pictures-count", type=int, default=evaluation.sample_pictures,
+                        help="trials drawn in the PNG")
+    parser.add_argument("--device", default="cpu", help=DEVICE_HELP)
+    parser.add_argument("--stochastic", action="store_true",
+                        help="ppo: sample moves from the policy as in training, instead of the most probable "
+                             "move with the known-contact rule")
+    parser.add_argument("--no-loop-escape", action="store_true",
+                        help="ppo: keep the most probable move even where an observation comes back within "
+                             "an episode (a cycle until the action cap); by default such a move is drawn "
+                             "from the policy")
+    bayes_help = {name: text for name, _, text in field_help(BayesConfig)}
+    bayes = BayesConfig()
+    parser.add_argument("--bayes-yaws", type=int, default=bayes.yaws, help="bayes: " + bayes_help["yaws"])
+    parser.add_argument("--bayes-shifts", type=int, default=bayes.shifts, help="bayes: " + bayes_help["shifts"])
+    parser.add_argument("--bayes-yaw-subsamples", type=int, default=bayes.yaw_subsamples,
+                        help="bayes: " + bayes_help["yaw_subsamples"])
+    parser.add_argument("--bayes-shift-subsamples", type=int, default=bayes.shift_subsamples,
+                        help="bayes: " + bayes_help["shift_subsamples"])
+    parser.add_argument("--bayes-mismatch", type=float, default=bayes.mismatch,
+                        help="bayes: " + bayes_help["mismatch"])
+    parser.add_argument("--bayes-noise", type=float,
+                        help="bayes: the flip probability it assumes (default: the evaluation's noise, the true one)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from common.config import EvalConfig, WorldConfig, preset_help
+
     parser = argparse.ArgumentParser(prog="tandem", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -464,49 +607,49 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = commands.add_parser("eval", help="paired trials, reported like the paper's Table I",
                              formatter_class=DefaultsHelpFormatter)
-    ev.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge, ppo or all-in-one "
-                                                       "(a policy that also names the object: no --discriminator)")
-    ev.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo or all-in-one")
-    ev.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
-    ev.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
-    ev.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
-    ev.add_argument("--noise", type=float, default=0.005, help="sensor flip probability")
-    ev.add_argument("--trials", type=int, default=1000, help="episodes, each from its own seeded start")
-    ev.add_argument("--seed", type=int, default=0, help="same seed, same objects/poses/noise for every method")
+    _add_trial_arguments(ev)
+    ev.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
     ev.add_argument("--json", help="write the summary and per-trial records here")
-    ev.add_argument("--threshold", type=float, default=0.98, help="confidence that ends an episode")
-    ev.add_argument("--max-actions", type=int, default=2000, help="moves after which a trial ends undecided")
-    ev.add_argument("--workers", type=int, default=0, help="processes (0: all cores)")
-    ev.add_argument("--envs-per-worker", type=int, default=8, help="envs batched in one process")
     ev.add_argument("--pictures", help="PNG of grids at termination (default beside --json)")
-    ev.add_argument("--pictures-count", type=int, default=16, help="trials drawn in the PNG")
-    ev.add_argument("--device", default="cpu", help=DEVICE_HELP)
-    ev.add_argument("--stochastic", action="store_true",
-                    help="ppo: sample moves from the policy as in training, instead of the most probable "
-                         "move with the known-contact rule")
-    ev.add_argument("--no-loop-escape", action="store_true",
-                    help="ppo: keep the most probable move even where an observation comes back within "
-                         "an episode (a cycle until the action cap); by default such a move is drawn "
-                         "from the policy")
-    from common.config import BayesConfig, field_help, preset_help
-
-    bayes_help = {name: text for name, _, text in field_help(BayesConfig)}
-    bayes = BayesConfig()
-    ev.add_argument("--bayes-yaws", type=int, default=bayes.yaws, help="bayes: " + bayes_help["yaws"])
-    ev.add_argument("--bayes-shifts", type=int, default=bayes.shifts, help="bayes: " + bayes_help["shifts"])
-    ev.add_argument("--bayes-yaw-subsamples", type=int, default=bayes.yaw_subsamples,
-                    help="bayes: " + bayes_help["yaw_subsamples"])
-    ev.add_argument("--bayes-shift-subsamples", type=int, default=bayes.shift_subsamples,
-                    help="bayes: " + bayes_help["shift_subsamples"])
-    ev.add_argument("--bayes-mismatch", type=float, default=bayes.mismatch, help="bayes: " + bayes_help["mismatch"])
-    ev.add_argument("--bayes-noise", type=float,
-                    help="bayes: the flip probability it assumes (default: --noise, the true one)")
     ev.set_defaults(handler=_cmd_eval)
+
+    sweep = commands.add_parser("sweep", help="tandem eval at several settings, one JSON each")
+    sweep_sub = sweep.add_subparsers(dest="sweep_command", required=True)
+    sweep_noise = sweep_sub.add_parser(
+        "noise", formatter_class=DefaultsHelpFormatter,
+        help="the same paired trials at each sensor noise (the paper's noise figure)",
+        description="tandem eval at each of --noises, with the same options otherwise; each point's "
+                    "summary and records go to OUT_DIR/<explorer>-<discriminator>-noise<noise>.json, its "
+                    "pictures beside. Then: tandem plot noise-sweep OUT_DIR/*.json ...")
+    _add_trial_arguments(sweep_noise)
+    sweep_noise.add_argument("--noises", default=",".join(f"{noise:g}" for noise in EvalConfig().sweep_noises),
+                             help="comma-separated sensor flip probabilities (config: eval.sweep_noises)")
+    sweep_noise.add_argument("--out-dir", help="folder of the JSON files (default runs/sweep/<explorer>-"
+                                               "<discriminator>)")
+    sweep_noise.set_defaults(handler=_cmd_sweep_noise)
 
     table = commands.add_parser("table", help="Table I in Markdown from `tandem eval --json` files, "
                                               "the paper's figures beside")
     table.add_argument("runs", nargs="+", metavar="RUN.json", help="files written by tandem eval --json")
     table.set_defaults(handler=_cmd_table)
+
+    plot = commands.add_parser("plot", help="the paper's figures from `tandem eval --json` files, as PNG")
+    plot_sub = plot.add_subparsers(dest="plot_command", required=True)
+    noise_plot = plot_sub.add_parser(
+        "noise-sweep", help="success, #actions (±0.1 std) and EAR (±0.2 std) against sensor noise, one line "
+                            "per method (the paper's noise figure)")
+    noise_plot.add_argument("runs", nargs="+", metavar="EVAL.json",
+                            help="files written by tandem eval --json or tandem sweep noise, e.g. runs/sweep/*/*.json")
+    noise_plot.add_argument("--out", help="PNG path (default noise-sweep.png)")
+    noise_plot.set_defaults(handler=_cmd_plot)
+    threshold_plot = plot_sub.add_parser(
+        "threshold", help="success against #actions, one point per file labelled with the confidence "
+                          "threshold its evaluation stopped at (the paper's threshold figure)")
+    threshold_plot.add_argument("runs", nargs="+", metavar="EVAL.json",
+                                help="files written by tandem eval --json, each model evaluated at the "
+                                     "threshold it was co-trained with (--threshold)")
+    threshold_plot.add_argument("--out", help="PNG path (default threshold.png)")
+    threshold_plot.set_defaults(handler=_cmd_plot)
 
     cal = commands.add_parser("calibration", help="a discriminator's calibration on held-out episodes of "
                                                   "several explorers: ECE, accuracy above the stop threshold, "

@@ -69,6 +69,83 @@ def test_table_refuses_what_is_not_an_eval_file(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------------------------
+# The paper's figures (issue 8 section 3): `tandem plot` and `tandem sweep noise`
+def _summary_file(tmp_path, name, explorer, discriminator, noise, success, actions, threshold=0.98):
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({
+        "explorer": explorer, "discriminator": discriminator, "objects": "reference", "noise": noise, "seed": 0,
+        "trials": 2, "threshold": threshold, "success_rate": success, "actions_mean": actions, "actions_std": 3.0,
+        "explored_mean": actions - 2, "explored_std": 2.0, "ear_mean": 0.95,
+        "records": [{"trial": 0, "actions": actions - 1, "explored": actions - 3, "success": True},
+                    {"trial": 1, "actions": actions + 1, "explored": actions - 1, "success": success > 0.5}],
+    }))
+    return path
+
+
+def test_plot_noise_sweep_writes_a_png_of_each_method(tmp_path, capsys):
+    files = [_summary_file(tmp_path, f"{explorer}-{noise}", explorer, "cnn", noise, success, actions)
+             for explorer, offset in (("ppo", 0), ("edge", 10))
+             for noise, success, actions in ((0.006, 0.96, 50 + offset), (0.025, 0.9, 70 + offset))]
+    out = tmp_path / "figs" / "noise.png"
+    assert cli_main(["plot", "noise-sweep", *map(str, files), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"4 evaluations drawn to {out}" in capsys.readouterr().out
+    # two files of one method at one noise: which one would the line show?
+    assert cli_main(["plot", "noise-sweep", str(files[0]), str(files[0]), "--out", str(out)]) == 2
+    assert "TANDEM (ppo + cnn): two evaluations at noise 0.006" in capsys.readouterr().err
+
+
+def test_plot_threshold_writes_a_png_and_needs_the_threshold(tmp_path, capsys):
+    files = [_summary_file(tmp_path, f"t{threshold}", "ppo", "cnn", 0.005, success, actions, threshold)
+             for threshold, success, actions in ((0.9, 0.9, 40), (0.98, 0.95, 60))]
+    out = tmp_path / "threshold.png"
+    assert cli_main(["plot", "threshold", *map(str, files), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    old = json.loads(files[0].read_text())
+    del old["threshold"]
+    files[0].write_text(json.dumps(old))
+    assert cli_main(["plot", "threshold", *map(str, files), "--out", str(out)]) == 2
+    assert "no threshold" in capsys.readouterr().err
+
+
+def test_sweep_noise_writes_one_eval_file_per_noise(tmp_path, capsys):
+    out_dir = tmp_path / "sweep"
+    assert cli_main(["sweep", "noise", "--explorer", "edge", "--discriminator", "icp", "--noises", "0.01,0.02",
+                     "--trials", "4", "--seed", "1", "--max-actions", "60", "--workers", "1",
+                     "--envs-per-worker", "4", "--pictures-count", "0", "--out-dir", str(out_dir)]) == 0
+    files = sorted(out_dir.glob("*.json"))
+    assert [path.name for path in files] == ["edge-icp-noise0.01.json", "edge-icp-noise0.02.json"]
+    for path, noise in zip(files, (0.01, 0.02)):
+        data = json.loads(path.read_text())
+        assert data["noise"] == noise and data["trials"] == 4 and len(data["records"]) == 4
+        assert (data["explorer"], data["discriminator"], data["seed"], data["max_actions"]) == ("edge", "icp", 1, 60)
+    printed = capsys.readouterr().out
+    assert "| Edge-ICP (`edge` + `icp`) | 1% | 4 |" in printed and "| 2% | 4 |" in printed
+    assert f"tandem plot noise-sweep {out_dir}/*.json" in printed
+    assert cli_main(["plot", "noise-sweep", *map(str, files), "--out", str(tmp_path / "sweep.png")]) == 0
+
+
+def test_sweep_and_eval_share_their_options_and_defaults():
+    from common.cli import build_parser
+    from common.config import EpisodeConfig, EvalConfig, WorldConfig
+
+    parser = build_parser()
+    sweep = parser.parse_args(["sweep", "noise"])
+    evaluation = parser.parse_args(["eval"])
+    assert sweep.noises == ",".join(f"{noise:g}" for noise in EvalConfig().sweep_noises) == "0.006,0.01,0.013,0.016,0.02,0.025"
+    assert evaluation.noise == WorldConfig().sensor_noise
+    shared = set(vars(evaluation)) - {"noise", "json", "pictures", "handler", "command"}
+    assert shared <= set(vars(sweep)) and {name: getattr(sweep, name) for name in shared} == {
+        name: getattr(evaluation, name) for name in shared}
+    assert (evaluation.trials, evaluation.threshold, evaluation.max_actions) == (
+        EvalConfig().trials, EpisodeConfig().confidence_threshold, WorldConfig().max_actions)
+    for bad, message in (("0.01,abc", "comma-separated list"), ("0.01,0.01", "twice"), ("0.01,2", "[0, 1]")):
+        with pytest.raises(Exception, match=message.replace("[", r"\[").replace("]", r"\]")):
+            from common.cli import _parse_noises
+            _parse_noises(bad)
+
+
+# --------------------------------------------------------------------------------------------
 # What a new user meets (issue 9): one-line errors, pipes, help texts, short floats, imports
 
 
