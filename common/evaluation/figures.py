@@ -182,10 +182,10 @@ def threshold_figure(summaries: list[dict], name: Callable[[dict], str]):
     axis.set_ylabel("success rate")
     axis.grid(True, alpha=0.3)
     axis.legend(fontsize=8)
-    title = [f"Confidence threshold: objects {_counts(summaries, 'objects')}, noise "
-             f"{', '.join(f'{100 * float(n):g}%' for n in sorted({s['noise'] for s in summaries}))}, "
-             f"{_counts(summaries, 'trials')} trials per point"]
-    axis.set_title("\n".join(title), fontsize=9)
+    axis.margins(x=0.12, y=0.1)  # room for the labels of the outermost points
+    noises = ", ".join(f"{100 * float(n):g}%" for n in sorted({float(s["noise"]) for s in summaries}))
+    axis.set_title(f"Confidence threshold\nobjects {_counts(summaries, 'objects')}, noise {noises}, "
+                   f"{_counts(summaries, 'trials')} trials per point", fontsize=9)
     figure.groups = groups
     return figure
 
