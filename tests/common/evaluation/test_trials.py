@@ -17,7 +17,8 @@ from common.sim.objects import load_object_set
 
 RECORD_KEYS = {"object", "prediction", "success", "actions", "explored"}
 SUMMARY_KEYS = {
-    "trials", "success_rate", "actions_mean", "actions_std", "explored_mean", "explored_std", "ear_mean", "records",
+    "trials", "success_rate", "actions_mean", "actions_std", "explored_mean", "explored_std", "ear_mean", "ear_std",
+    "records",
 }
 
 
@@ -108,6 +109,7 @@ def test_eval_json_schema(tmp_path, capsys):
         assert data["shift_error_mm_median"] == pytest.approx(
             1e3 * np.median([r["pose"]["shift_error_m"] for r in posed]))
         assert "pose at termination" in printed
+    assert data["ear_std"] == pytest.approx(np.std([r["explored"] / r["actions"] for r in data["records"]]))
     assert out.with_suffix(".png").stat().st_size > 1000  # pictures of grids at termination
 
 
