@@ -39,8 +39,15 @@ class FigureError(ValueError):
 
 
 def _field_text(name: str, value) -> str:
+    """What tells a method apart in its legend entry, short: 'discriminator models/fixed-edge'."""
     if name == "noise":
         return f"noise {100 * float(value):g}%"
+    if name.endswith("_checkpoint"):
+        kind = name.removesuffix("_checkpoint")
+        if value is None:
+            return f"no {kind} checkpoint"
+        path = Path(str(value))  # models/x/discriminator.pt says no more than models/x
+        return f"{kind} {path.parent if path.name == f'{kind}.pt' and str(path.parent) != '.' else path}"
     if isinstance(value, dict):
         return f"{name} {json.dumps(value, sort_keys=True)}"
     return f"{name.replace('_', ' ')} {value}"
@@ -113,6 +120,12 @@ def _checkpoint_lines(groups: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def _legend_columns(groups: dict) -> int:
+    """As many legend entries side by side as fit the figure's width (about 170 characters)."""
+    longest = max(len(label) for label in groups)
+    return max(1, min(len(groups), 3, 170 // (longest + 8)))
+
+
 def _pyplot():
     import matplotlib
 
@@ -156,7 +169,7 @@ def noise_sweep_figure(summaries: list[dict], name: Callable[[dict], str]):
     title = [f"Sensor noise sweep: objects {_counts(summaries, 'objects')}, {_counts(summaries, 'trials')} trials "
              f"per point, seed {_counts(summaries, 'seed')}", *_checkpoint_lines(groups)]
     figure.suptitle("\n".join(title), fontsize=9)
-    figure.legend(loc="outside lower center", ncol=min(len(groups), 3), frameon=False)
+    figure.legend(loc="outside lower center", ncol=_legend_columns(groups), frameon=False)
     figure.groups = groups  # what was drawn, for a caller (and a test) to read
     return figure
 

@@ -53,8 +53,7 @@ def test_methods_of_one_name_are_told_apart_by_what_differs():
     runs = [summary("ppo", "cnn", 0.01, 0.9, 50, discriminator_checkpoint="a/discriminator.pt"),
             summary("ppo", "cnn", 0.01, 0.8, 50, discriminator_checkpoint="b/discriminator.pt")]
     groups = group_runs(runs, NOISE_SWEEP_FIELDS, name)
-    assert list(groups) == ["TANDEM (ppo + cnn), discriminator checkpoint a/discriminator.pt",
-                            "TANDEM (ppo + cnn), discriminator checkpoint b/discriminator.pt"]
+    assert list(groups) == ["TANDEM (ppo + cnn), discriminator a", "TANDEM (ppo + cnn), discriminator b"]
     # On the threshold figure checkpoints differ within a method: one group
     assert len(group_runs(runs, THRESHOLD_FIELDS, name)) == 1
 
