@@ -284,7 +284,11 @@ class EvaluatorService(Service):
     def teardown(self) -> None:
         self.stop_event.set()
         if self._thread is not None:
-            self._thread.join(8.0)
+            # Briefly: the thread is a daemon and an unfinished evaluation is dropped anyway, while
+            # the launcher's grace period (at most 9.5 s) must also cover this interpreter's exit.
+            # On a loaded machine an info-gain step at low priority can take seconds, and an 8 s
+            # wait here got the evaluator SIGKILLed at the end of a fixed-info-gain run.
+            self._thread.join(2.0)
             if self._thread.is_alive():
                 log.warning("the evaluation thread did not stop in time")
         if self._workdir is not None:
