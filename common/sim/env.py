@@ -11,6 +11,12 @@ env, and the env's own reward is always 0. It truncates at `max_actions`.
 Speed: the true contact of a cell cannot change within an episode (the object is fixed), so each
 cell's PyBullet query is made once per episode and cached; sensor noise is applied to the cached
 truth afterwards, reading by reading, which keeps the authors' noise semantics exactly.
+
+Noise is drawn per reading, not per cell: the k-th reading of an episode flips when the k-th of
+its uniforms says so, whichever cell it reads. Equal seeds give equal uniforms, so two methods
+share each flip at the same reading index; they share its cell when they read the same cell at
+that index, which every method does in the start walk (the env's, before any explorer moves).
+`FingerEpisode.flipped` lists the episode's flipped readings and `start_readings` the walk's.
 """
 
 from __future__ import annotations
@@ -87,6 +93,11 @@ class FingerEpisode:
         self.explored = 0
         self._readings = 0
         self._flips = np.zeros(0, dtype=bool)
+        # Every flipped reading of the episode, in order: (reading index, row, col, what was read:
+        # True contact, False free). Readings 0 .. start_readings - 1 are the start walk's, the
+        # same for every explorer; the explorer's moves read from start_readings on.
+        self.flipped: list[tuple[int, int, int, bool]] = []
+        self.start_readings = 0
         self.noise_readings = max(_MIN_NOISE_READINGS, self.config.max_actions + 4 * GRID_SIZE * 2)
         self.view_changed = True
         # The one cell (flat index) whose discriminator-view value the last step changed, and
@@ -107,6 +118,7 @@ class FingerEpisode:
         # and using their form keeps our k-th flip at their k-th reading for the same uniforms.
         self._flips = uniforms >= 1.0 - self.config.sensor_noise
         self._readings = 0
+        self.flipped = []
         if self._body is not None:
             self.world.park(self._body)
         self._body = self.world.body(self.slot, pose.label)
@@ -123,6 +135,7 @@ class FingerEpisode:
             self._walk_to_border()
         else:
             self._cells[0, 0] = CURRENT
+        self.start_readings = self._readings
         self._finger[0] = self.row * GRID_SIZE + self.col
 
     def _walk_to_border(self) -> None:
@@ -154,6 +167,8 @@ class FingerEpisode:
         k = self._readings
         self._readings = k + 1
         flip = bool(self._flips[k]) if k < len(self._flips) else False
+        if flip:
+            self.flipped.append((k, row, col, not truth))
         return truth != flip
 
     # -- acting --------------------------------------------------------------------------------

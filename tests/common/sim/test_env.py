@@ -304,3 +304,35 @@ def test_vec_env_arrays_stay_in_step_with_its_episodes(square_set, cache):
     assert vec.changed_cells[0] == -1 and vec.changed_cells[1] == -1
     assert (vec.actions - actions_before).tolist() == [0, 0, 1]
     vec.close()
+
+
+def test_flipped_readings_are_listed_with_their_reading_and_cell(square_set, cache):
+    """At noise 1 every reading flips: the walk's first reading, (1, 0), free, reads contact and
+    ends the walk; the next move's reading is the episode's second and is listed with its cell."""
+    env = make_env(square_set, cache, sensor_noise=1.0)
+    episode = env.episode
+    assert episode.start_readings == 1
+    assert episode.flipped == [(0, 1, 0, True)]
+    assert episode.grid[0, 1, 0] == CONTACT and (episode.row, episode.col) == (0, 0)
+    env.step(RIGHT)  # (0, 1) is free too: a flipped contact, the finger stays
+    env.step(UP)  # into the wall: no reading, nothing listed
+    assert episode.flipped == [(0, 1, 0, True), (1, 0, 1, True)]
+    env.reset(seed=0, options={"label": 0, "x": CENTRE, "y": CENTRE, "yaw_deg": 0.0})
+    assert episode.flipped == [(0, 1, 0, True)]  # a reset starts the list again
+    env.close()
+
+
+def test_flipped_readings_are_exactly_the_readings_unlike_the_truth(square_set, cache):
+    """At noise 0.2 on the square, reading every cell of a column: a reading is listed as flipped
+    exactly when it differs from the cell's true contact, with what it read."""
+    env = make_env(square_set, cache, sensor_noise=0.2)
+    episode = env.episode
+    listed_before = len(episode.flipped)
+    readings = []
+    for row in range(60):
+        k = episode._readings
+        readings.append((k, row, 30, episode.read(row, 30)))
+    wrong = [(k, row, col, read) for k, row, col, read in readings if read != episode.true_contact(row, col)]
+    assert wrong and episode.flipped[listed_before:] == wrong
+    assert any(read for *_, read in wrong) and any(not read for *_, read in wrong)  # both kinds occur
+    env.close()
