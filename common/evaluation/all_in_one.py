@@ -70,7 +70,7 @@ def run_chunk(spec, trial_ids: list[int], keep_grids: set[int], stop=None) -> li
     import torch
 
     from common.sim.env import FingerVecEnv
-    from common.evaluation.trials import TrialRecord, trial_seed
+    from common.evaluation.trials import TrialRecord, flip_entry, trial_seed
 
     torch.set_num_threads(1)
     world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions)
@@ -111,6 +111,7 @@ def run_chunk(spec, trial_ids: list[int], keep_grids: set[int], stop=None) -> li
                 success=prediction == episode.pose.label, actions=episode.actions, explored=episode.explored,
                 confidence=float(chosen[row]) if predicting[row] else 0.0, yaw_deg=episode.pose.yaw_deg,
                 final_grid=episode.grid[0].tolist() if trial in keep_grids else None,
+                **(flip_entry(episode) if trial in keep_grids else {}),
             ))
             slot_trial[slot] = -1
             if pending:

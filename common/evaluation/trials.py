@@ -15,6 +15,10 @@ record has a `pose` entry, the discriminator's estimate of its predicted object'
 everything read by the end of the trial (the last move's reading included), with its errors
 against the true pose when the prediction is right (`pose_entry`); the summary reports the mean
 and median errors over the successful trials. Records of other discriminators have pose None.
+
+Pictured trials (the first `sample_pictures`): their records in the JSON also keep the grid at
+termination as text (`common.sim.grid.grid_to_text`) and every flipped sensor reading (`flips`,
+`start_readings`), so that `tandem plot terminations` draws them from the files alone.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import WorldConfig
-from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, grid_to_text, strip_marker
 
 
 @dataclass
@@ -79,6 +83,11 @@ class TrialRecord:
     loop_escapes: int = 0  # ppo moves drawn because an observation came back (EvalSpec.escape_loops)
     # The discriminator's pose estimate at termination (`pose_entry`); None when it gives none.
     pose: dict | None = None
+    # Pictured trials only (those with a final_grid): every flipped sensor reading, in order, as
+    # [reading index, row, col, read contact (1) or free (0)], and how many readings the start
+    # walk made (readings before that index are the walk's, the same for every method).
+    flips: list | None = None
+    start_readings: int | None = None
 
 
 def pose_entry(estimate, true_pose, prediction: int, object_set, world: WorldConfig) -> dict | None:
@@ -99,6 +108,24 @@ def pose_entry(estimate, true_pose, prediction: int, object_set, world: WorldCon
         true_shift = (true_pose.x - world.object_center[0], true_pose.y - world.object_center[1])
         entry["yaw_error_deg"] = yaw_error_deg(true_pose.yaw_deg, estimate.yaw_deg, order)
         entry["shift_error_m"] = shift_error_m(true_pose.yaw_deg, true_shift, estimate, order, tuple(centre))
+    return entry
+
+
+def flip_entry(episode) -> dict:
+    """A pictured trial's `flips` and `start_readings`, from its episode (`FingerEpisode.flipped`)."""
+    return {"flips": [[int(k), int(row), int(col), int(contact)] for k, row, col, contact in episode.flipped],
+            "start_readings": int(episode.start_readings)}
+
+
+def json_record(record: TrialRecord) -> dict:
+    """A record as `tandem eval --json` writes it: without the judgements; a pictured trial's
+    final grid as text (`grid_to_text`) with its flipped readings, the other trials without them."""
+    entry = {k: v for k, v in asdict(record).items()
+             if k not in ("final_grid", "judgements", "flips", "start_readings")}
+    if record.final_grid is not None:
+        entry["final_grid"] = grid_to_text(record.final_grid)
+        entry["flips"] = record.flips
+        entry["start_readings"] = record.start_readings
     return entry
 
 
@@ -219,6 +246,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                         truncated=bool(episode.truncated and confidence[row] <= spec.threshold),
                         loop_escapes=int(loop_escapes[slot]) if loop_escapes is not None else 0,
                         pose=pose,
+                        **(flip_entry(episode) if trial in keep_grids else {}),
                     )
                 )
                 slot_trial[slot] = -1
@@ -325,9 +353,7 @@ def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
             "discriminator_checkpoint": spec.discriminator_checkpoint,
             "discriminator_options": spec.discriminator_options,
             "seconds": time.monotonic() - started,
-            "records": [
-                {k: v for k, v in asdict(r).items() if k not in ("final_grid", "judgements")} for r in records
-            ],
+            "records": [json_record(r) for r in records],
         }
     )
     summary["_final_grids"] = {r.trial: r for r in records if r.final_grid is not None}

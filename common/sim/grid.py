@@ -113,3 +113,48 @@ def quarter_turns(grids, turns: int):
     side = 2 * OBJECT_CENTRE_CELL + 1  # 61: odd, so cell 30 is its middle and stays put
     padded = F.pad(grids, (0, side - GRID_SIZE, 0, side - GRID_SIZE), value=UNEXPLORED)
     return torch.rot90(padded, turns, dims=(2, 3))[:, :, :GRID_SIZE, :GRID_SIZE]
+
+
+# A grid as text, as `tandem eval --json` keeps the grids at termination of its pictured trials:
+# one string per row, each a run-length code of its cells, a character per value with its run's
+# length before it when longer than 1: "27-.#.#29-" is 27 unexplored, free, contact, free,
+# contact, 29 unexplored.
+GRID_CHARS = {UNEXPLORED: "-", FREE: ".", CONTACT: "#", CURRENT: "@"}
+_CHAR_VALUES = {char: value for value, char in GRID_CHARS.items()}
+
+
+def grid_to_text(grid) -> list[str]:
+    """One (60, 60) or (1, 60, 60) grid of our encoding as 60 run-length coded rows."""
+    cells = np.asarray(grid, dtype=np.uint8).reshape(GRID_SIZE, GRID_SIZE)
+    rows = []
+    for row in cells.tolist():
+        runs, start = [], 0
+        for index in range(1, GRID_SIZE + 1):
+            if index == GRID_SIZE or row[index] != row[start]:
+                length = index - start
+                runs.append(f"{length if length > 1 else ''}{GRID_CHARS[row[start]]}")
+                start = index
+        rows.append("".join(runs))
+    return rows
+
+
+def grid_from_text(rows: list[str]) -> np.ndarray:
+    """The (60, 60) uint8 grid that `grid_to_text` wrote; a GridFormatError for anything else."""
+    if not isinstance(rows, list) or len(rows) != GRID_SIZE:
+        raise GridFormatError(f"a grid as text is a list of {GRID_SIZE} rows")
+    grid = np.empty((GRID_SIZE, GRID_SIZE), dtype=np.uint8)
+    for index, text in enumerate(rows):
+        cells, count = [], ""
+        for char in str(text):
+            if char.isdigit():
+                count += char
+                continue
+            if char not in _CHAR_VALUES:
+                raise GridFormatError(f"row {index} of a grid as text has {char!r}, not one of "
+                                      f"{''.join(_CHAR_VALUES)} or a run length")
+            cells.extend([_CHAR_VALUES[char]] * int(count or 1))
+            count = ""
+        if count or len(cells) != GRID_SIZE:
+            raise GridFormatError(f"row {index} of a grid as text codes {len(cells)} cells, not {GRID_SIZE}")
+        grid[index] = cells
+    return grid

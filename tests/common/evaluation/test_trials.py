@@ -319,3 +319,59 @@ def test_pose_summary_by_hand():
     plain = summarize([record(0, True, posed=False), record(1, False, posed=False)])
     assert not any(key.startswith(("pose", "yaw_error", "shift_error")) for key in plain)
     assert pose_line(plain) is None
+
+
+def test_pictured_trials_keep_their_grid_and_flipped_readings_in_the_json(tmp_path):
+    """A real short eval at 5% noise: each pictured trial's JSON record has its grid at termination
+    as text and its flipped readings; every listed flip read the opposite of the cell's truth (the
+    same trial replayed by seed), and its cell still shows the reading unless a later reading
+    there was right. Trials past --pictures-count carry neither."""
+    from common.config import WorldConfig
+    from common.sim.env import FingerVecEnv
+    from common.sim.grid import CONTACT, grid_from_text
+
+    out = tmp_path / "eval.json"
+    assert cli_main(["eval", "--explorer", "edge", "--discriminator", "cnn", "--discriminator-checkpoint",
+                     "models/fixed-edge/discriminator.pt", "--noise", "0.05", "--trials", "8", "--seed", "2",
+                     "--max-actions", "80", "--workers", "1", "--pictures-count", "6", "--json", str(out)]) == 0
+    records = json.loads(out.read_text())["records"]
+    pictured = [r for r in records if "final_grid" in r]
+    assert [r["trial"] for r in pictured] == list(range(6))
+    assert all("flips" not in r for r in records if r["trial"] >= 6)
+    assert sum(len(r["flips"]) for r in pictured) > 0
+    env = FingerVecEnv(1, "reference", WorldConfig(sensor_noise=0.05, max_actions=80))
+    for record in pictured:
+        env.reset(0, seed=trial_seed(2, record["trial"]))
+        episode = env.episodes[0]
+        assert episode.pose.label == record["object"]
+        grid = grid_from_text(record["final_grid"])
+        assert (grid != 127).sum() >= record["explored"]  # the walk's cells and the explored ones
+        readings = [flip[0] for flip in record["flips"]]
+        assert readings == sorted(set(readings))
+        for reading, row, col, contact in record["flips"]:
+            assert episode.true_contact(row, col) != bool(contact)
+        # The start walk is the env's: its flips are the ones this replay reads, before any move.
+        assert [f for f in record["flips"] if f[0] < record["start_readings"]] == [
+            [k, r, c, int(v)] for k, r, c, v in episode.flipped]
+        assert episode.start_readings == record["start_readings"]
+        # A cell whose grid value is wrong was last read by a flip.
+        for row, col in np.argwhere(grid != 127):
+            if (grid[row, col] == CONTACT) != episode.true_contact(int(row), int(col)):
+                assert any((r, c) == (row, col) for _, r, c, _ in record["flips"])
+    env.close()
+
+
+def test_grids_as_text_round_trip_and_are_short():
+    from common.sim.grid import CONTACT, CURRENT, FREE, GridFormatError, grid_from_text, grid_to_text
+
+    grid = np.full((60, 60), 127, dtype=np.uint8)
+    grid[10, 3:7] = FREE
+    grid[10, 7] = CONTACT
+    grid[11, 5] = CURRENT
+    text = grid_to_text(grid[None])
+    assert text[10] == "3-4.#52-" and text[11] == "5-@54-" and text[0] == "60-"
+    assert np.array_equal(grid_from_text(text), grid)
+    with pytest.raises(GridFormatError, match="codes 59 cells"):
+        grid_from_text(["59-"] + text[1:])
+    with pytest.raises(GridFormatError, match="'x'"):
+        grid_from_text(["60x"] + text[1:])
