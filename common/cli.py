@@ -383,6 +383,50 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_flip_pair(text: str, files: int) -> tuple[int, int] | None:
+    """'1,2' -> (0, 1): two of the files given, by their place on the command line; 'none' -> None."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        first, second = (int(item) for item in text.split(","))
+    except ValueError as error:
+        raise UsageError(f"--flip-pair is two places among the files given, e.g. 1,2, or none; not {text!r}") from error
+    if first == second or not (1 <= first <= files and 1 <= second <= files):
+        raise UsageError(f"--flip-pair {text}: two different places among the {files} files given (1 to {files})")
+    return first - 1, second - 1
+
+
+def _cmd_plot_terminations(args: argparse.Namespace) -> int:
+    from common.evaluation.figures import FigureError, save_figure, terminations_figure
+
+    summaries = _read_eval_files(args.runs, (*_EVAL_KEYS, "records"))
+    flip_pair = _parse_flip_pair(args.flip_pair, len(summaries)) if len(summaries) > 1 else None
+    if args.flip_trial is not None and flip_pair is None:
+        raise UsageError("--flip-trial needs a --flip-pair of two files")
+    name = lambda summary: row_name(str(summary["explorer"]), str(summary["discriminator"]),  # noqa: E731
+                                    markdown=False)
+    try:
+        figure = terminations_figure(summaries, name, flip_pair, args.flip_trial)
+    except FigureError as error:
+        raise UsageError(str(error)) from error
+    out = Path(args.out or "terminations.png")
+    save_figure(figure, out)
+    rows = ", ".join(f"object {obj} trial {trial}" for obj, trial in figure.rows)
+    print(f"{len(figure.rows)} objects by {len(summaries)} methods drawn to {out}: {rows}")
+    if figure.flip is not None:
+        trial, (reading, row, col, contact) = figure.flip
+        print(f"circled: trial {trial}, reading {reading}, cell ({row}, {col}) read "
+              f"{'contact' if contact else 'free'}, shared by {figure.methods[flip_pair[0]]} and "
+              f"{figure.methods[flip_pair[1]]}")
+    elif flip_pair is not None:
+        print(f"no pictured trial has a flipped reading that files {flip_pair[0] + 1} and {flip_pair[1] + 1} share "
+              f"at one cell and still show; evaluate more trials with as many --pictures-count")
+    if figure.missing:
+        print(f"objects without a trial pictured in every file: {', '.join(map(str, figure.missing))}; evaluate "
+              f"more trials with as many --pictures-count")
+    return 0
+
+
 def _check_names(spec) -> None:
     from common.evaluation.all_in_one import ALL_IN_ONE
     from common.agents.discriminators import DISCRIMINATOR_NAMES
@@ -571,7 +615,8 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=evaluation.workers, help="processes (0: all cores)")
     parser.add_argument("--envs-per-worker", type=int, default=8, help="envs batched in one process")
     parser.add_argument("--pictures-count", type=int, default=evaluation.sample_pictures,
-                        help="trials drawn in the PNG")
+                        help="trials drawn in the PNG, the first N; --json keeps their grids at termination "
+                             "and flipped readings (for tandem plot terminations)")
     parser.add_argument("--device", default="cpu", help=DEVICE_HELP)
     parser.add_argument("--stochastic", action="store_true",
                         help="ppo: sample moves from the policy as in training, instead of the most probable "
@@ -652,6 +697,30 @@ def build_parser() -> argparse.ArgumentParser:
                                      "threshold it was co-trained with (--threshold)")
     threshold_plot.add_argument("--out", help="PNG path (default threshold.png)")
     threshold_plot.set_defaults(handler=_cmd_plot)
+    terminations_plot = plot_sub.add_parser(
+        "terminations", formatter_class=DefaultsHelpFormatter,
+        help="the grid at termination of one trial per object (rows) for each file (columns), a sensor "
+             "flip two methods share circled (the paper's exploration-behaviour figure)",
+        description="One column per file, in the order given, one row per object: the grid the "
+                    "discriminator saw when that object's trial ended, the same trial (the lowest pictured "
+                    "in every file) in each column. The files are `tandem eval --json` runs with the same "
+                    "--objects, --seed and --noise, so that trial t meets the same object, pose and noise "
+                    "draws everywhere; only their pictured trials (the first --pictures-count) keep grids, "
+                    "so give a --pictures-count that reaches every object. Noise is drawn per reading: two "
+                    "methods share a flip at one cell when they read that cell at the same reading "
+                    "(always so in the start walk). The first trial where the two files of --flip-pair "
+                    "share such a flip, and both grids still show it, takes its object's row, the flip "
+                    "circled in red.")
+    terminations_plot.add_argument("runs", nargs="+", metavar="EVAL.json",
+                                   help="files written by tandem eval --json, one per method (column)")
+    terminations_plot.add_argument("--flip-pair", default="1,2", metavar="I,J",
+                                   help="the two files, by their place among EVAL.json (1 is the first), whose "
+                                        "shared flip is circled, e.g. TANDEM's and the Edge-follower's; none: "
+                                        "no flip row")
+    terminations_plot.add_argument("--flip-trial", type=int, help="the trial whose shared flip is circled "
+                                                                  "(default: the first pictured one that has one)")
+    terminations_plot.add_argument("--out", help="PNG path (default terminations.png)")
+    terminations_plot.set_defaults(handler=_cmd_plot_terminations)
 
     cal = commands.add_parser("calibration", help="a discriminator's calibration on held-out episodes of "
                                                   "several explorers: ECE, accuracy above the stop threshold, "

@@ -4,6 +4,9 @@
   as the paper's noise figure (#actions shaded ±0.1 std, EAR ±0.2 std).
 - `threshold_figure`: success rate against #actions, one point per evaluation labelled with the
   confidence threshold it stopped at, as the paper's threshold figure.
+- `terminations_figure`: the grid at termination of one trial per object (rows) for each method
+  (columns), the same trial for every method, with a sensor flip that two methods read at the
+  same cell circled in both, as the paper's exploration-behaviour figure.
 
 The summaries are grouped into methods by what was evaluated (explorer, discriminator, their
 checkpoints, ...); each method is named by a function the caller gives, so that the figures use
@@ -14,12 +17,14 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from common.evaluation.trials import trial_ears
+from common.evaluation.trials import PICTURE_COLOURS, trial_ears
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, grid_from_text
 
 # What makes two evaluations the same method on a noise sweep: everything but the noise (and the
 # trial count and seed, which a sweep keeps the same; the title says when they differ).
@@ -200,6 +205,196 @@ def threshold_figure(summaries: list[dict], name: Callable[[dict], str]):
     axis.set_title(f"Confidence threshold\nobjects {_counts(summaries, 'objects')}, noise {noises}, "
                    f"{_counts(summaries, 'trials')} trials per point", fontsize=9)
     figure.groups = groups
+    return figure
+
+
+# Two files of the terminations figure are two methods when any of these differ (the noise, seed
+# and object set must not: the trials would not be paired).
+TERMINATION_FIELDS = NOISE_SWEEP_FIELDS
+PAIRED_FIELDS = ("objects", "seed", "noise")
+SHARED_FLIP_COLOUR = (0.9, 0.0, 0.0)
+OTHER_FLIP_COLOUR = (1.0, 0.6, 0.0)
+
+
+def pictured_trials(summary: dict) -> dict[int, dict]:
+    """trial -> record, for the trials whose record keeps its grid at termination (`final_grid`)."""
+    return {int(r["trial"]): r for r in summary.get("records") or [] if r.get("final_grid") is not None}
+
+
+def _flips(record: dict) -> list[tuple[int, int, int, int]]:
+    return [tuple(int(v) for v in flip) for flip in record.get("flips") or []]
+
+
+def standing_flips(record: dict) -> list[tuple[int, int, int, int]]:
+    """The flipped readings the grid at termination still shows: the cell holds what the flip
+    read (contact, or free / the finger), so no later reading of it was right. One per cell,
+    the last flip there."""
+    grid = grid_from_text(record["final_grid"])
+    last = {}
+    for flip in _flips(record):
+        last[(flip[1], flip[2])] = flip
+    shown = []
+    for (row, col), flip in sorted(last.items(), key=lambda item: item[1][0]):
+        value = grid[row, col]
+        if (value == CONTACT) == bool(flip[3]) and value in (CONTACT, FREE, CURRENT):
+            shown.append(flip)
+    return shown
+
+
+def shared_flips(first: dict, second: dict) -> list[tuple[int, int, int, int]]:
+    """The flips two records of one trial share (one draw: same reading index, same cell) that
+    both grids at termination still show, in reading order."""
+    theirs = set(standing_flips(second))
+    return [flip for flip in standing_flips(first) if flip in theirs]
+
+
+def find_shared_flip(first: dict, second: dict, trials: list[int]) -> tuple[int, tuple] | None:
+    """(trial, flip): the first of `trials` in which both summaries' records share a flip that both
+    grids still show (`shared_flips`); None when none does."""
+    mine, theirs = pictured_trials(first), pictured_trials(second)
+    for trial in trials:
+        if trial in mine and trial in theirs:
+            flips = shared_flips(mine[trial], theirs[trial])
+            if flips:
+                return trial, flips[0]
+    return None
+
+
+def _check_paired(summaries: list[dict]) -> None:
+    for field in PAIRED_FIELDS:
+        values = {json.dumps(s.get(field)) for s in summaries}
+        if len(values) > 1:
+            raise FigureError(f"the files differ in {field} ({', '.join(sorted(values))}): their trials are not "
+                              f"paired; evaluate every method with the same --objects, --seed and --noise")
+
+
+def termination_rows(summaries: list[dict], flip_pair: tuple[int, int] | None = (0, 1),
+                     flip_trial: int | None = None) -> dict:
+    """What the terminations figure draws: `rows`, (object, trial) in object order, the lowest
+    trial of each object pictured in every file; `missing`, objects some file's records have
+    but no trial pictured in every file shows; `flip`, None or (trial, flip) for the two files of
+    `flip_pair` (indices): the first common trial (or `flip_trial`) where both read a flip at the
+    same cell and still show it; its trial takes its object's row."""
+    if not summaries:
+        raise FigureError("no evaluations to draw")
+    _check_paired(summaries)
+    pictured = [pictured_trials(s) for s in summaries]
+    for summary, trials in zip(summaries, pictured):
+        if not trials:
+            raise FigureError(f"{_where(summary)} keeps no grids at termination: evaluate again with --json "
+                              f"(its pictured trials, --pictures-count, keep theirs)")
+    common = sorted(set.intersection(*(set(trials) for trials in pictured)))
+    for trial in common:
+        objects = {int(trials[trial]["object"]) for trials in pictured}
+        if len(objects) > 1:
+            raise FigureError(f"trial {trial} is of objects {sorted(objects)} in different files: not paired trials")
+    first_trial: dict[int, int] = {}
+    for trial in common:
+        first_trial.setdefault(int(pictured[0][trial]["object"]), trial)
+    flip = None
+    if flip_pair is not None:
+        first, second = flip_pair
+        if not (0 <= first < len(summaries) and 0 <= second < len(summaries)) or first == second:
+            raise FigureError(f"the flip pair names two of the {len(summaries)} files given")
+        if flip_trial is not None:
+            if flip_trial not in common:
+                raise FigureError(f"trial {flip_trial} is not pictured in every file (pictured in all: "
+                                  f"{common[0]}..{common[-1]})" if common else "no trial is pictured in every file")
+            flips = shared_flips(pictured[first][flip_trial], pictured[second][flip_trial])
+            if not flips:
+                raise FigureError(f"in trial {flip_trial}, {_where(summaries[first])} and {_where(summaries[second])} "
+                                  f"share no flipped reading that both grids still show")
+            flip = (flip_trial, flips[0])
+        else:
+            flip = find_shared_flip(summaries[first], summaries[second], common)
+        if flip is not None:
+            first_trial[int(pictured[0][flip[0]]["object"])] = flip[0]
+    seen = {int(r["object"]) for s in summaries for r in s.get("records") or []}
+    return {"rows": sorted(first_trial.items()), "missing": sorted(seen - set(first_trial)), "flip": flip}
+
+
+def _circle(axis, row: int, col: int, colour, radius: float, width: float) -> None:
+    from matplotlib.patches import Circle
+
+    axis.add_patch(Circle((col, row), radius, fill=False, edgecolor=colour, linewidth=width))
+
+
+def terminations_figure(summaries: list[dict], name: Callable[[dict], str], flip_pair: tuple[int, int] | None = (0, 1),
+                        flip_trial: int | None = None):
+    """One column per summary (method), one row per object: the grid at termination of that
+    object's trial (`termination_rows`), the same trial in every column, titled with the
+    prediction and #actions. The flip the `flip_pair` share is circled in red wherever a method
+    read that same flip and still shows it; other flips a grid still shows are circled thin in
+    orange. `figure.rows`, `figure.flip`, `figure.missing` and `figure.methods` say what was drawn."""
+    layout = termination_rows(summaries, flip_pair, flip_trial)
+    groups = group_runs(summaries, TERMINATION_FIELDS, name)
+    for label, members in groups.items():
+        if len(members) > 1:
+            raise FigureError(f"{_where(members[0])} and {_where(members[1])} are one method ({label}); give each "
+                              f"method once")
+    methods = list(groups)
+    rows, flip = layout["rows"], layout["flip"]
+    if not rows:
+        raise FigureError("no trial is pictured in every file")
+    pictured = [pictured_trials(s) for s in summaries]
+    plt = _pyplot()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    colours = np.zeros((256, 3))
+    for value, (_, colour) in PICTURE_COLOURS.items():
+        colours[value] = colour
+    columns = len(summaries)
+    figure, axes = plt.subplots(len(rows), columns, figsize=(1.9 * columns + 0.6, 2.05 * len(rows) + 1.6),
+                                squeeze=False, layout="constrained")
+    for row_index, (obj, trial) in enumerate(rows):
+        for column, trials in enumerate(pictured):
+            axis = axes[row_index, column]
+            record = trials[trial]
+            axis.imshow(colours[grid_from_text(record["final_grid"])], interpolation="nearest")
+            axis.set_xticks([])
+            axis.set_yticks([])
+            shared = flip is not None and trial == flip[0]
+            for other in standing_flips(record):
+                if shared and other == flip[1]:
+                    _circle(axis, other[1], other[2], SHARED_FLIP_COLOUR, 2.6, 1.6)
+                else:
+                    _circle(axis, other[1], other[2], OTHER_FLIP_COLOUR, 1.8, 0.9)
+            mark = "ok" if record["success"] else "WRONG"
+            axis.set_title(f"-> {record['prediction']} ({mark}), {record['actions']} actions", fontsize=7,
+                           color="black" if record["success"] else (0.75, 0.0, 0.0))
+            if row_index == 0:
+                axis.annotate(methods[column], (0.5, 1.0), xytext=(0, 16), xycoords="axes fraction",
+                              textcoords="offset points", ha="center", va="bottom", fontsize=8, weight="bold",
+                              wrap=True)
+            if column == 0:
+                axis.set_ylabel(f"object {obj}\ntrial {trial}" + ("\n(shared flip)" if shared else ""), fontsize=8)
+    title = [f"Grids at termination, one trial per object, the same trial in every column: objects "
+             f"{_counts(summaries, 'objects')}, noise {100 * float(summaries[0]['noise']):g}%, seed "
+             f"{_counts(summaries, 'seed')}"]
+    if flip is not None:
+        trial, (reading, row, col, contact) = flip
+        first, second = flip_pair
+        where = "in the start walk" if reading < int(pictured[first][trial].get("start_readings") or 0) else \
+            "after the start walk"
+        title.append(f"red circle: the flipped reading {methods[first]} and {methods[second]} share in trial {trial} "
+                     f"(reading {reading}, {where}, cell ({row}, {col}) read {'contact' if contact else 'free'})")
+    elif flip_pair is not None:
+        title.append(f"no pictured trial has a flip that {methods[flip_pair[0]]} and {methods[flip_pair[1]]} share "
+                     f"and still show")
+    if layout["missing"]:
+        title.append(f"objects without a trial pictured in every file: {', '.join(map(str, layout['missing']))}")
+    title.extend(_checkpoint_lines(groups))
+    width = max(50, int(15 * figure.get_figwidth()))  # characters of 8 pt text across the figure
+    figure.suptitle("\n".join(textwrap.fill(line, width, subsequent_indent="  ") for line in title), fontsize=8)
+    handles = [Patch(facecolor=colour, edgecolor="0.3", label=label) for label, colour in PICTURE_COLOURS.values()]
+    handles.append(Line2D([], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=SHARED_FLIP_COLOUR,
+                          markersize=9, markeredgewidth=1.6, label="flip shared by the pair"))
+    handles.append(Line2D([], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=OTHER_FLIP_COLOUR,
+                          markersize=6, markeredgewidth=0.9, label="other flip still shown"))
+    figure.legend(handles=handles, loc="outside lower center", ncol=len(handles) if columns > 3 else 3, fontsize=8,
+                  frameon=False)
+    figure.rows, figure.flip, figure.missing, figure.methods = rows, flip, layout["missing"], methods
     return figure
 
 

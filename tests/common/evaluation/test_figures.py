@@ -103,3 +103,94 @@ def test_threshold_figure_labels_each_point_with_its_threshold():
     assert list(line.get_xdata()) == [40, 65, 90]  # joined in threshold order
     assert [text.get_text() for text in axis.texts] == ["0.9", "0.98", "0.99"]
     assert list(figure.groups) == ["TANDEM (ppo + cnn)"]
+
+
+# ---------------------------------------------------------------- terminations
+
+def grid_record(trial, obj, cells, flips, start_readings=10, success=True):
+    """A pictured trial's JSON record: an unexplored grid but for `cells` {(row, col): value}."""
+    from common.sim.grid import grid_to_text
+
+    grid = np.full((60, 60), 127, dtype=np.uint8)
+    for (row, col), value in cells.items():
+        grid[row, col] = value
+    return {"trial": trial, "object": obj, "prediction": obj if success else obj + 1, "success": success,
+            "actions": 30, "explored": 20, "final_grid": grid_to_text(grid), "flips": flips,
+            "start_readings": start_readings}
+
+
+def test_a_flip_stands_while_its_cell_shows_what_it_read():
+    from common.evaluation.figures import shared_flips, standing_flips
+
+    # (5, 5) read contact by a flip and still contact; (6, 6) read contact by a flip, then free
+    # again; (7, 7) read free by a flip (inside the object) and still free.
+    record = grid_record(0, 1, {(5, 5): 255, (6, 6): 0, (7, 7): 0}, [[3, 5, 5, 1], [4, 6, 6, 1], [12, 7, 7, 0]])
+    assert standing_flips(record) == [(3, 5, 5, 1), (12, 7, 7, 0)]
+    other = grid_record(0, 1, {(5, 5): 255, (7, 7): 255}, [[3, 5, 5, 1], [12, 7, 7, 0]])
+    assert shared_flips(record, other) == [(3, 5, 5, 1)]  # (7, 7) was read right again in `other`
+    moved = grid_record(0, 1, {(5, 6): 255}, [[3, 5, 6, 1]])
+    assert shared_flips(record, moved) == []  # the same draw read at another cell is no shared flip
+
+
+@pytest.fixture(scope="module")
+def paired_evals(tmp_path_factory):
+    """Two real short evaluations at 5% noise, the same paired trials: the edge explorer and
+    not-go-back, each with its committed discriminator, every trial pictured."""
+    from common.evaluation.trials import EvalSpec, evaluate, write_json
+
+    folder = tmp_path_factory.mktemp("terminations")
+    paths = []
+    for explorer, model in (("edge", "fixed-edge"), ("not-go-back", "fixed-not-go-back")):
+        spec = EvalSpec(explorer=explorer, discriminator="cnn", discriminator_checkpoint=f"models/{model}/discriminator.pt",
+                        noise=0.05, trials=8, seed=4, max_actions=60, workers=1, envs_per_worker=8, sample_pictures=8)
+        path = folder / f"{explorer}.json"
+        write_json(evaluate(spec), path)
+        paths.append(path)
+    return paths
+
+
+def test_terminations_figure_draws_one_panel_per_object_and_method_and_circles_the_shared_flip(paired_evals):
+    import json
+
+    from common.evaluation.figures import shared_flips, terminations_figure
+
+    summaries = [json.loads(path.read_text()) for path in paired_evals]
+    figure = terminations_figure(summaries, name)
+    objects = sorted({r["object"] for r in summaries[0]["records"]})
+    assert [obj for obj, _ in figure.rows] == objects
+    assert len(figure.axes) == len(objects) * 2 and len([a for a in figure.axes if a.images]) == len(objects) * 2
+    assert figure.methods == ["Edge-follower (edge + cnn)", "Not-go-back (not-go-back + cnn)"]
+    by_trial = [{r["trial"]: r for r in s["records"]} for s in summaries]
+    for obj, trial in figure.rows:  # the same trial in both columns, of that object
+        assert by_trial[0][trial]["object"] == by_trial[1][trial]["object"] == obj
+    assert figure.flip is not None
+    trial, flip = figure.flip
+    assert trial in dict((t, o) for o, t in figure.rows)
+    assert flip in shared_flips(by_trial[0][trial], by_trial[1][trial])
+    # The shared flip is circled in red in both pictures of its row, and nowhere else.
+    red = [axis for axis in figure.axes for patch in axis.patches if patch.get_edgecolor()[:3] == (0.9, 0.0, 0.0)]
+    row = [o for o, t in figure.rows].index(by_trial[0][trial]["object"])
+    assert red == [figure.axes[2 * row], figure.axes[2 * row + 1]]
+    centre = next(p for p in red[0].patches if p.get_edgecolor()[:3] == (0.9, 0.0, 0.0)).center
+    assert centre == (flip[2], flip[1])  # (col, row) on the image
+    assert f"trial {trial}" in figure.get_suptitle()
+
+
+def test_plot_terminations_writes_the_png_and_refuses_unpaired_files(paired_evals, tmp_path, capsys):
+    import json
+
+    from common.cli import main as cli_main
+
+    out = tmp_path / "terminations.png"
+    assert cli_main(["plot", "terminations", *map(str, paired_evals), "--out", str(out), "--flip-pair", "2,1"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    printed = capsys.readouterr().out
+    assert "by 2 methods drawn to" in printed and "circled: trial" in printed
+    assert cli_main(["plot", "terminations", *map(str, paired_evals), "--flip-pair", "1,3"]) == 2
+    assert "two different places among the 2 files" in capsys.readouterr().err
+    other = json.loads(paired_evals[1].read_text())
+    other["seed"] = 5
+    unpaired = tmp_path / "seed5.json"
+    unpaired.write_text(json.dumps(other))
+    assert cli_main(["plot", "terminations", str(paired_evals[0]), str(unpaired)]) == 2
+    assert "not paired" in capsys.readouterr().err
