@@ -401,7 +401,7 @@ def _cmd_plot_terminations(args: argparse.Namespace) -> int:
 
     summaries = _read_eval_files(args.runs, (*_EVAL_KEYS, "records"))
     flip_pair = _parse_flip_pair(args.flip_pair, len(summaries)) if len(summaries) > 1 else None
-    if args.flip_trial is not None and flip_pair is None:
+    if args.flip_trial and flip_pair is None:
         raise UsageError("--flip-trial needs a --flip-pair of two files")
     name = lambda summary: row_name(str(summary["explorer"]), str(summary["discriminator"]),  # noqa: E731
                                     markdown=False)
@@ -413,12 +413,11 @@ def _cmd_plot_terminations(args: argparse.Namespace) -> int:
     save_figure(figure, out)
     rows = ", ".join(f"object {obj} trial {trial}" for obj, trial in figure.rows)
     print(f"{len(figure.rows)} objects by {len(summaries)} methods drawn to {out}: {rows}")
-    if figure.flip is not None:
-        trial, (reading, row, col, contact) = figure.flip
+    for trial, (reading, row, col, contact) in figure.flips:
         print(f"circled: trial {trial}, reading {reading}, cell ({row}, {col}) read "
               f"{'contact' if contact else 'free'}, shared by {figure.methods[flip_pair[0]]} and "
               f"{figure.methods[flip_pair[1]]}")
-    elif flip_pair is not None:
+    if flip_pair is not None and not figure.flips:
         print(f"no pictured trial has a flipped reading that files {flip_pair[0] + 1} and {flip_pair[1] + 1} share "
               f"at one cell and still show; evaluate more trials with as many --pictures-count")
     if figure.missing:
@@ -709,16 +708,18 @@ def build_parser() -> argparse.ArgumentParser:
                     "so give a --pictures-count that reaches every object. Noise is drawn per reading: two "
                     "methods share a flip at one cell when they read that cell at the same reading "
                     "(always so in the start walk). The first trial where the two files of --flip-pair "
-                    "share such a flip, and both grids still show it, takes its object's row, the flip "
-                    "circled in red.")
+                    "share such a flip, and both grids still show it (or each --flip-trial), takes its "
+                    "object's row, the flip circled in red. `tandem plot terminations` prints the "
+                    "trials it drew.")
     terminations_plot.add_argument("runs", nargs="+", metavar="EVAL.json",
                                    help="files written by tandem eval --json, one per method (column)")
     terminations_plot.add_argument("--flip-pair", default="1,2", metavar="I,J",
                                    help="the two files, by their place among EVAL.json (1 is the first), whose "
                                         "shared flip is circled, e.g. TANDEM's and the Edge-follower's; none: "
                                         "no flip row")
-    terminations_plot.add_argument("--flip-trial", type=int, help="the trial whose shared flip is circled "
-                                                                  "(default: the first pictured one that has one)")
+    terminations_plot.add_argument("--flip-trial", type=int, action="append", metavar="TRIAL",
+                                   help="a trial whose shared flip is circled, in its object's row (repeatable, "
+                                        "one per object; default: the first pictured trial that has one)")
     terminations_plot.add_argument("--out", help="PNG path (default terminations.png)")
     terminations_plot.set_defaults(handler=_cmd_plot_terminations)
 

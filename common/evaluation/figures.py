@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from common.evaluation.trials import PICTURE_COLOURS, trial_ears
-from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, grid_from_text
+from common.sim.grid import CONTACT, CURRENT, FREE, grid_from_text
 
 # What makes two evaluations the same method on a noise sweep: everything but the noise (and the
 # trial count and seed, which a sweep keeps the same; the title says when they differ).
@@ -269,12 +269,13 @@ def _check_paired(summaries: list[dict]) -> None:
 
 
 def termination_rows(summaries: list[dict], flip_pair: tuple[int, int] | None = (0, 1),
-                     flip_trial: int | None = None) -> dict:
+                     flip_trials: list[int] | None = None) -> dict:
     """What the terminations figure draws: `rows`, (object, trial) in object order, the lowest
     trial of each object pictured in every file; `missing`, objects some file's records have
-    but no trial pictured in every file shows; `flip`, None or (trial, flip) for the two files of
-    `flip_pair` (indices): the first common trial (or `flip_trial`) where both read a flip at the
-    same cell and still show it; its trial takes its object's row."""
+    but no trial pictured in every file shows; `flips`, [(trial, flip)] for the two files of
+    `flip_pair` (indices): for each of `flip_trials`, or else for the first common trial that
+    has one, the first flip both read at the same cell and still show. A flip's trial takes its
+    object's row."""
     if not summaries:
         raise FigureError("no evaluations to draw")
     _check_paired(summaries)
@@ -291,26 +292,31 @@ def termination_rows(summaries: list[dict], flip_pair: tuple[int, int] | None = 
     first_trial: dict[int, int] = {}
     for trial in common:
         first_trial.setdefault(int(pictured[0][trial]["object"]), trial)
-    flip = None
+    flips: list[tuple[int, tuple]] = []
     if flip_pair is not None:
         first, second = flip_pair
         if not (0 <= first < len(summaries) and 0 <= second < len(summaries)) or first == second:
             raise FigureError(f"the flip pair names two of the {len(summaries)} files given")
-        if flip_trial is not None:
-            if flip_trial not in common:
-                raise FigureError(f"trial {flip_trial} is not pictured in every file (pictured in all: "
+        for trial in flip_trials or []:
+            if trial not in common:
+                raise FigureError(f"trial {trial} is not pictured in every file (pictured in all: "
                                   f"{common[0]}..{common[-1]})" if common else "no trial is pictured in every file")
-            flips = shared_flips(pictured[first][flip_trial], pictured[second][flip_trial])
-            if not flips:
-                raise FigureError(f"in trial {flip_trial}, {_where(summaries[first])} and {_where(summaries[second])} "
+            shared = shared_flips(pictured[first][trial], pictured[second][trial])
+            if not shared:
+                raise FigureError(f"in trial {trial}, {_where(summaries[first])} and {_where(summaries[second])} "
                                   f"share no flipped reading that both grids still show")
-            flip = (flip_trial, flips[0])
-        else:
-            flip = find_shared_flip(summaries[first], summaries[second], common)
-        if flip is not None:
-            first_trial[int(pictured[0][flip[0]]["object"])] = flip[0]
+            flips.append((trial, shared[0]))
+        if not flip_trials:
+            found = find_shared_flip(summaries[first], summaries[second], common)
+            flips = [found] if found is not None else []
+        objects = [int(pictured[0][trial]["object"]) for trial, _ in flips]
+        if len(set(objects)) < len(objects):
+            raise FigureError(f"the flip trials {', '.join(str(t) for t, _ in flips)} are of objects {objects}: "
+                              f"one row per object, so one flip trial per object")
+        for obj, (trial, _) in zip(objects, flips):
+            first_trial[obj] = trial
     seen = {int(r["object"]) for s in summaries for r in s.get("records") or []}
-    return {"rows": sorted(first_trial.items()), "missing": sorted(seen - set(first_trial)), "flip": flip}
+    return {"rows": sorted(first_trial.items()), "missing": sorted(seen - set(first_trial)), "flips": flips}
 
 
 def _circle(axis, row: int, col: int, colour, radius: float, width: float) -> None:
@@ -320,20 +326,22 @@ def _circle(axis, row: int, col: int, colour, radius: float, width: float) -> No
 
 
 def terminations_figure(summaries: list[dict], name: Callable[[dict], str], flip_pair: tuple[int, int] | None = (0, 1),
-                        flip_trial: int | None = None):
+                        flip_trials: list[int] | None = None):
     """One column per summary (method), one row per object: the grid at termination of that
     object's trial (`termination_rows`), the same trial in every column, titled with the
-    prediction and #actions. The flip the `flip_pair` share is circled in red wherever a method
-    read that same flip and still shows it; other flips a grid still shows are circled thin in
-    orange. `figure.rows`, `figure.flip`, `figure.missing` and `figure.methods` say what was drawn."""
-    layout = termination_rows(summaries, flip_pair, flip_trial)
+    prediction and #actions. Each flip the `flip_pair` share (`termination_rows`) is circled in
+    red wherever a method read that same flip and still shows it; other flips a grid still shows
+    are circled thin in orange. `figure.rows`, `figure.flips`, `figure.missing` and
+    `figure.methods` say what was drawn."""
+    layout = termination_rows(summaries, flip_pair, flip_trials)
     groups = group_runs(summaries, TERMINATION_FIELDS, name)
     for label, members in groups.items():
         if len(members) > 1:
             raise FigureError(f"{_where(members[0])} and {_where(members[1])} are one method ({label}); give each "
                               f"method once")
     methods = list(groups)
-    rows, flip = layout["rows"], layout["flip"]
+    rows, flips = layout["rows"], layout["flips"]
+    circled = dict(flips)
     if not rows:
         raise FigureError("no trial is pictured in every file")
     pictured = [pictured_trials(s) for s in summaries]
@@ -354,9 +362,9 @@ def terminations_figure(summaries: list[dict], name: Callable[[dict], str], flip
             axis.imshow(colours[grid_from_text(record["final_grid"])], interpolation="nearest")
             axis.set_xticks([])
             axis.set_yticks([])
-            shared = flip is not None and trial == flip[0]
+            shared = trial in circled
             for other in standing_flips(record):
-                if shared and other == flip[1]:
+                if shared and other == circled[trial]:
                     _circle(axis, other[1], other[2], SHARED_FLIP_COLOUR, 2.6, 1.6)
                 else:
                     _circle(axis, other[1], other[2], OTHER_FLIP_COLOUR, 1.8, 0.9)
@@ -372,16 +380,16 @@ def terminations_figure(summaries: list[dict], name: Callable[[dict], str], flip
     title = [f"Grids at termination, one trial per object, the same trial in every column: objects "
              f"{_counts(summaries, 'objects')}, noise {100 * float(summaries[0]['noise']):g}%, seed "
              f"{_counts(summaries, 'seed')}"]
-    if flip is not None:
-        trial, (reading, row, col, contact) = flip
+    if flip_pair is not None:
         first, second = flip_pair
-        where = "in the start walk" if reading < int(pictured[first][trial].get("start_readings") or 0) else \
-            "after the start walk"
-        title.append(f"red circle: the flipped reading {methods[first]} and {methods[second]} share in trial {trial} "
-                     f"(reading {reading}, {where}, cell ({row}, {col}) read {'contact' if contact else 'free'})")
-    elif flip_pair is not None:
-        title.append(f"no pictured trial has a flip that {methods[flip_pair[0]]} and {methods[flip_pair[1]]} share "
-                     f"and still show")
+        pair = f"{methods[first]} and {methods[second]}"
+        for trial, (reading, row, col, contact) in flips:
+            where = "in the start walk" if reading < int(pictured[first][trial].get("start_readings") or 0) else \
+                "after the start walk"
+            title.append(f"red circle: the flipped reading {pair} share in trial {trial} (reading {reading}, {where}, "
+                         f"cell ({row}, {col}) read {'contact' if contact else 'free'})")
+        if not flips:
+            title.append(f"no pictured trial has a flip that {pair} share and still show")
     if layout["missing"]:
         title.append(f"objects without a trial pictured in every file: {', '.join(map(str, layout['missing']))}")
     title.extend(_checkpoint_lines(groups))
@@ -389,12 +397,12 @@ def terminations_figure(summaries: list[dict], name: Callable[[dict], str], flip
     figure.suptitle("\n".join(textwrap.fill(line, width, subsequent_indent="  ") for line in title), fontsize=8)
     handles = [Patch(facecolor=colour, edgecolor="0.3", label=label) for label, colour in PICTURE_COLOURS.values()]
     handles.append(Line2D([], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=SHARED_FLIP_COLOUR,
-                          markersize=9, markeredgewidth=1.6, label="flip shared by the pair"))
+                          markersize=9, markeredgewidth=1.6, label="flip the pair share (same reading, same cell)"))
     handles.append(Line2D([], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=OTHER_FLIP_COLOUR,
                           markersize=6, markeredgewidth=0.9, label="other flip still shown"))
     figure.legend(handles=handles, loc="outside lower center", ncol=len(handles) if columns > 3 else 3, fontsize=8,
                   frameon=False)
-    figure.rows, figure.flip, figure.missing, figure.methods = rows, flip, layout["missing"], methods
+    figure.rows, figure.flips, figure.missing, figure.methods = rows, flips, layout["missing"], methods
     return figure
 
 

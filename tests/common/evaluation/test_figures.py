@@ -163,8 +163,8 @@ def test_terminations_figure_draws_one_panel_per_object_and_method_and_circles_t
     by_trial = [{r["trial"]: r for r in s["records"]} for s in summaries]
     for obj, trial in figure.rows:  # the same trial in both columns, of that object
         assert by_trial[0][trial]["object"] == by_trial[1][trial]["object"] == obj
-    assert figure.flip is not None
-    trial, flip = figure.flip
+    assert len(figure.flips) == 1  # the first trial with a shared flip
+    ((trial, flip),) = figure.flips
     assert trial in dict((t, o) for o, t in figure.rows)
     assert flip in shared_flips(by_trial[0][trial], by_trial[1][trial])
     # The shared flip is circled in red in both pictures of its row, and nowhere else.
@@ -186,6 +186,13 @@ def test_plot_terminations_writes_the_png_and_refuses_unpaired_files(paired_eval
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     printed = capsys.readouterr().out
     assert "by 2 methods drawn to" in printed and "circled: trial" in printed
+    from common.evaluation.figures import pictured_trials, shared_flips
+
+    first, second = (pictured_trials(json.loads(path.read_text())) for path in paired_evals)
+    plain = next(t for t in first if not shared_flips(first[t], second[t]))
+    assert cli_main(["plot", "terminations", *map(str, paired_evals), "--flip-trial", str(plain)]) == 2
+    err = capsys.readouterr().err
+    assert f"in trial {plain}" in err and "share no flipped reading" in err
     assert cli_main(["plot", "terminations", *map(str, paired_evals), "--flip-pair", "1,3"]) == 2
     assert "two different places among the 2 files" in capsys.readouterr().err
     other = json.loads(paired_evals[1].read_text())
