@@ -103,3 +103,14 @@ def test_export_of_a_run_that_trains_only_the_explorer(tmp_path, capsys):
     assert cli_main(["export", str(source), str(tmp_path / "model")]) == 0
     _module, meta, _ = load_checkpoint(tmp_path / "model" / "explorer.pt", kind="explorer")
     assert meta.predictions == 10 and not (tmp_path / "model" / "discriminator.pt").exists()
+
+
+def test_pictured_trials_keep_their_grid_and_flips_as_the_other_explorers_do(tmp_path):
+    """At noise 1 every reading flips: the start walk's first reading, free, reads contact and
+    ends the walk, so each pictured trial lists that one flip and no trial past them lists any."""
+    checkpoint = _checkpoint(tmp_path / "explorer.pt", {4 + 6: 20.0})  # names object 6 at once
+    records = evaluate(_spec(checkpoint, noise=1.0, trials=4, sample_pictures=2))["records"]
+    assert [r["flips"] for r in records[:2]] == [[[0, 1, 0, 1]]] * 2
+    assert [r["start_readings"] for r in records[:2]] == [1, 1]
+    assert records[0]["final_grid"][1].startswith("#")  # (1, 0): the flipped contact
+    assert all("flips" not in r and "final_grid" not in r for r in records[2:])
