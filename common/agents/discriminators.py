@@ -26,7 +26,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from common.sim.grid import CURRENT, FREE, GRID_SHAPE, GRID_SIZE, GridFormatError
+from common.sim.grid import CURRENT, FREE, GRID_SHAPE
 
 DISCRIMINATOR_NAMES = ("cnn", "icp", "bayes")
 
@@ -57,15 +57,9 @@ class PoseEstimator(Protocol):
 
 
 def _as_batch(grids: np.ndarray) -> np.ndarray:
-    """(B, 1, 60, 60) uint8 view of `grids`; checks shape and dtype only (values cost a pass)."""
-    array = np.asarray(grids)
-    if array.dtype != np.uint8:
-        raise GridFormatError(f"grids must be uint8, got {array.dtype}")
-    if array.shape in ((GRID_SIZE, GRID_SIZE), GRID_SHAPE):
-        return array.reshape(1, *GRID_SHAPE)
-    if array.ndim == 4 and array.shape[1:] == GRID_SHAPE:
-        return array
-    raise GridFormatError(f"grids must have shape (B, 1, 60, 60), (1, 60, 60) or (60, 60); got {array.shape}")
+    """(B, 1, 60, 60) view of `grids` (one grid may come without the batch axis). Not checked:
+    grids were checked where they entered (`common.sim.grid.as_grid_batch`)."""
+    return np.asarray(grids).reshape(-1, *GRID_SHAPE)
 
 
 def _object_set_identity(object_set: Any) -> tuple[str | None, str | None, int | None]:

@@ -41,7 +41,6 @@ from common.sim.grid import (
     MOVE_DELTAS,
     NUM_MOVES,
     UNEXPLORED,
-    GridFormatError,
     strip_marker,
 )
 
@@ -102,13 +101,7 @@ def entropy(probs: np.ndarray) -> np.ndarray:
 
 def _check_inputs(grids: np.ndarray, positions: np.ndarray, indices: np.ndarray | None,
                   num_envs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    grids = np.asarray(grids)
-    if grids.dtype != np.uint8:
-        raise GridFormatError(f"grids must be uint8, got {grids.dtype}")
-    if grids.ndim == 3 and grids.shape == GRID_SHAPE:
-        grids = grids[None]
-    if grids.ndim != 4 or grids.shape[1:] != GRID_SHAPE:
-        raise GridFormatError(f"grids must have shape (B, 1, 60, 60); got {grids.shape}")
+    grids = np.asarray(grids).reshape(-1, *GRID_SHAPE)  # trusted: checked where they entered
     b = grids.shape[0]
     positions = np.asarray(positions).astype(np.int64, copy=False).reshape(-1, 2)
     if positions.shape != (b, 2):

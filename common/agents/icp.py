@@ -74,7 +74,7 @@ from scipy.spatial import cKDTree
 from shapely.geometry import MultiPolygon, Polygon
 
 from common.config import WorldConfig
-from common.sim.grid import CONTACT, GRID_SHAPE, as_grid_batch
+from common.sim.grid import CONTACT, GRID_SHAPE
 from common.sim.pose import PoseEstimate
 from common.sim.world import contact_radius
 
@@ -505,14 +505,10 @@ class ICPDiscriminator:
         """(B, N) probabilities for grids (B, 1, 60, 60) (or one (1, 60, 60) / (60, 60) grid).
 
         The grids are the discriminator's view (marker removed); only their contact cells (255)
-        are read, so a marker left in changes nothing. Raises GridFormatError for arrays of the
-        wrong shape or dtype (values are not checked: that would cost more than a memoised call).
+        are read, so a marker left in changes nothing. Not checked: grids were checked where they
+        entered (`common.sim.grid.as_grid_batch`).
         """
-        grids = np.asarray(grids)
-        if grids.dtype == np.uint8 and grids.shape in (GRID_SHAPE, GRID_SHAPE[1:]):
-            grids = grids.reshape(1, *GRID_SHAPE)
-        if not (grids.dtype == np.uint8 and grids.ndim == 4 and grids.shape[1:] == GRID_SHAPE):
-            grids = as_grid_batch(grids)  # raises, naming what is wrong
+        grids = np.asarray(grids).reshape(-1, *GRID_SHAPE)
         size = grids.shape[-1]
         masks = grids.reshape(len(grids), size * size) == CONTACT  # explicit: a batch may be empty
         out = np.empty((len(grids), self.num_classes), dtype=np.float64)

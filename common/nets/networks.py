@@ -88,11 +88,13 @@ def _check_num_classes(num_classes: int) -> None:
 
 
 class GridEncoder(nn.Module):
-    """Validates a raw grid batch and turns it into the float input of the first convolution.
+    """Turns a grid batch, (B, 1, 60, 60) uint8 (or float holding the same values), into the float
+    input of the first convolution. The grids are trusted: they were checked where they entered
+    (`common.sim.grid.as_grid_batch`), so a forward pass spends nothing on checking them again.
 
     mode "scaled": 1 channel, value / 255. mode "onehot": channels (free, unexplored, contact),
     plus a marker channel between free and unexplored when the marker is kept. mode "raw": the
-    validated grid itself, for nets that encode cells their own way.
+    grid itself, for nets that encode cells their own way.
     strip_marker: the marker counts as free (the discriminator's view); "raw" leaves that to the net.
     """
 
@@ -107,35 +109,9 @@ class GridEncoder(nn.Module):
         else:
             self.out_channels = 3 if strip_marker else 4
 
-    @staticmethod
-    def _check_values(x: torch.Tensor) -> None:
-        # Checked on every call: a grid scaled twice, or a stray value, would otherwise give
-        # confident nonsense rather than an error. For uint8 a histogram is the cheapest check
-        # (about a third of the encoding's cost at batch 64); floats need comparisons.
-        allowed = (FREE, CURRENT, UNEXPLORED, CONTACT)
-        if x.dtype == torch.uint8:
-            counts = torch.bincount(x.reshape(-1), minlength=256)
-            counts[list(allowed)] = 0
-            if not bool(counts.any()):
-                return
-            bad = torch.nonzero(counts).flatten()[:8].tolist()
-        else:
-            valid = (x == FREE) | (x == CURRENT) | (x == UNEXPLORED) | (x == CONTACT)
-            if bool(valid.all()):
-                return
-            bad = torch.unique(x[~valid])[:8].tolist()
-        raise ValueError(
-            f"grid values must be in {sorted(allowed)} (free, marker, unexplored, contact); found {bad}"
-        )
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor):
             raise TypeError(f"grids must be a torch.Tensor (use networks.to_tensor), got {type(x).__name__}")
-        if x.ndim != 4 or tuple(x.shape[1:]) != GRID_SHAPE:
-            raise ValueError(f"grid batch must have shape (B, 1, {GRID_SIZE}, {GRID_SIZE}); got {tuple(x.shape)}")
-        if x.dtype != torch.uint8 and not x.dtype.is_floating_point:
-            raise TypeError(f"grids must be uint8 (or float holding the same values), got {x.dtype}")
-        self._check_values(x)
         if self.mode == "raw":
             return x
         marker = x == CURRENT
@@ -512,16 +488,9 @@ def resolve_device(spec: str = "auto") -> torch.device:
 def to_tensor(grids: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
     """A uint8 grid array, (B, 1, 60, 60) or a single (1, 60, 60) / (60, 60) grid, as a
     (B, 1, 60, 60) uint8 tensor on `device`. On the CPU the tensor shares the array's memory
-    when the array is contiguous; the bytes, not floats, cross to a GPU (4x less to copy)."""
-    array = np.asarray(grids)
-    if array.dtype != np.uint8:
-        raise ValueError(f"grids must be uint8, got {array.dtype}")
-    if array.shape in ((GRID_SIZE, GRID_SIZE), GRID_SHAPE):
-        array = array.reshape(1, *GRID_SHAPE)
-    elif not (array.ndim == 4 and array.shape[1:] == GRID_SHAPE):
-        raise ValueError(
-            f"grid array must have shape (60, 60), (1, 60, 60) or (B, 1, 60, 60); got {array.shape}"
-        )
+    when the array is contiguous; the bytes, not floats, cross to a GPU (4x less to copy).
+    Not checked: grids were checked where they entered (`common.sim.grid.as_grid_batch`)."""
+    array = np.asarray(grids).reshape(-1, *GRID_SHAPE)
     # torch.from_numpy needs a contiguous array and warns on a read-only one; only then copy.
     if not array.flags.c_contiguous:
         array = np.ascontiguousarray(array)

@@ -57,7 +57,7 @@ from typing import Iterator
 
 import numpy as np
 
-from common.sim.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, UNEXPLORED
+from common.sim.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, UNEXPLORED, as_grid_batch
 from common.files import write_atomically
 
 CELLS = GRID_SIZE * GRID_SIZE
@@ -69,8 +69,6 @@ _CODE_OF_VALUE[FREE] = 0
 _CODE_OF_VALUE[CONTACT] = 1
 _CODE_OF_VALUE[UNEXPLORED] = 2
 _VALUE_OF_CODE = np.array([FREE, CONTACT, UNEXPLORED, UNEXPLORED], dtype=np.uint8)
-_INVALID_VALUE = np.ones(256, dtype=bool)
-_INVALID_VALUE[[FREE, UNEXPLORED, CONTACT]] = False
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 _LABEL_MAX = 2**15 - 1
@@ -208,27 +206,11 @@ class GridStore:
             raise ValueError(f"holdout fraction must be in [0, 1), got {fraction!r}")
 
     def _validate(self, grids, labels, episode_ids, step_indices, episode_end, ev, dv):
-        array = np.asarray(grids)
-        if array.dtype != np.uint8:
-            raise ValueError(f"grids must be uint8, got {array.dtype}")
-        if array.shape in ((GRID_SIZE, GRID_SIZE), GRID_SHAPE):
-            array = array.reshape(1, CELLS)
-        elif array.ndim == 4 and array.shape[1:] == GRID_SHAPE:
-            array = array.reshape(len(array), CELLS)
-        elif array.ndim == 3 and array.shape[1:] == (GRID_SIZE, GRID_SIZE):
-            array = array.reshape(len(array), CELLS)
-        else:
-            raise ValueError(
-                f"grids must have shape (N, 1, 60, 60), (N, 60, 60), (1, 60, 60) or (60, 60); got {array.shape}"
-            )
-        flat = np.ascontiguousarray(array)
+        # The store's insert is a trust boundary: the one grid check (GridFormatError is a ValueError).
+        batch = as_grid_batch(grids, allow_marker=False)
+        flat = np.ascontiguousarray(batch.reshape(len(batch), CELLS))
         n = len(flat)
         revealed = _revealed_cells(flat.reshape(-1))
-        if len(revealed):
-            values = flat.reshape(-1)[revealed]
-            if np.count_nonzero(values == FREE) + np.count_nonzero(values == CONTACT) != len(values):
-                bad = np.unique(values[_INVALID_VALUE[values]])[:8].tolist()
-                raise ValueError(f"grid values must be 0 (free), 127 (unexplored) or 255 (contact); found {bad}")
         labels = _as_int_array("labels", labels, n)
         if n:
             top = _LABEL_MAX if self.num_classes is None else self.num_classes - 1
@@ -364,7 +346,9 @@ class GridStore:
     ) -> int:
         """Store a batch of grids (any mix of episodes, in arrival order); returns how many were stored.
 
-        Everything is validated before anything changes: a ValueError leaves the store as it was.
+        Grids are checked by `common.sim.grid.as_grid_batch` (any of its shapes, any integer
+        dtype, no marker). Everything is validated before anything changes: a ValueError leaves
+        the store as it was.
         """
         g, revealed, labels, eps, steps, ends, ev, dv = self._validate(
             grids, labels, episode_ids, step_indices, episode_end, explorer_version, discriminator_version

@@ -11,7 +11,9 @@ wrong: the schema, its version, the JSON, missing or mistyped fields, shapes, dt
 values outside the grid encoding, labels out of range, NaN where none is allowed, and sizes. The
 payload's size is checked before decompressing, and decompression is capped at the size that the
 declared shapes imply (a zstd bomb stops there). Sizes in the header are never trusted: the
-decompressed length must equal what the shapes and dtypes imply.
+decompressed length must equal what the shapes and dtypes imply. Grids are checked by the one
+grid check, `common.sim.grid.as_grid_batch`, when decoded; encode() converts arrays to the schema's
+dtypes (refusing lossy casts); a GridBatch's or a Segment's encode() trusts the sender's grids.
 
 Keys live under ``tandem/<run>/``; see `Keys`. What each service may say in its `Metrics` is
 declared in `common.transport.metrics_schema`, one record per service.
@@ -31,7 +33,7 @@ from typing import Any, ClassVar
 import numpy as np
 import zstandard
 
-from common.sim.grid import CONTACT, ENCODING_VALUES, FREE, GRID_SHAPE, NUM_MOVES, UNEXPLORED
+from common.sim.grid import GRID_SHAPE, NUM_MOVES, GridFormatError, as_grid_batch
 from common.transport import metrics_schema
 
 SCHEMA_VERSION = 1
@@ -422,19 +424,13 @@ def _check_finite(array: np.ndarray, name: str, schema: str) -> None:
         raise WireError(f"{schema}: '{name}' contains NaN or infinity")
 
 
-_DISCRIMINATOR_VALUES = np.array([FREE, UNEXPLORED, CONTACT], dtype=np.uint8)
-_EXPLORER_VALUES = np.array(ENCODING_VALUES, dtype=np.uint8)
-
-
-def _check_grid_values(grids: np.ndarray, allowed: np.ndarray, name: str, schema: str) -> None:
-    if not grids.size:
-        return
-    bad = grids != allowed[0]  # chained comparisons: ~0.2 ms per 0.9 MB, 15x faster than a lookup
-    for value in allowed[1:]:
-        bad &= grids != value
-    if bad.any():
-        values = sorted(int(v) for v in np.unique(grids[bad])[:8])
-        raise WireError(f"{schema}: '{name}' values must be in {sorted(int(v) for v in allowed)}; found {values}")
+def _check_grids(grids: np.ndarray, allow_marker: bool, name: str, schema: str) -> None:
+    """The grid check of `common.sim.grid.as_grid_batch`, on grids just decoded (the trust
+    boundary; encode() trusts the sender's own grids), its error as a WireError."""
+    try:
+        as_grid_batch(grids, allow_marker=allow_marker, batch_only=True)
+    except GridFormatError as error:
+        raise WireError(f"{schema}: '{name}': {error}") from None
 
 
 def _check_extra_names(arrays: dict[str, np.ndarray], names: set[str], schema: str) -> None:
@@ -483,9 +479,7 @@ class GridBatch(_Message):
 
     def encode(self, max_bytes: int = DEFAULT_MAX_BYTES) -> tuple[bytes, bytes]:
         s = self.SCHEMA
-        grids = _as_array(self.grids, "uint8", "grids", s)
-        if grids.ndim != 4 or grids.shape[1:] != GRID_SHAPE:
-            raise WireError(f"{s}: 'grids' must have shape (N, 1, 60, 60), got {grids.shape}")
+        grids = _as_array(self.grids, "uint8", "grids", s)  # the receiver's decode() checks them
         n = grids.shape[0]
         labels = _as_array(self.labels, "int16", "labels", s)
         episode_ids = _as_array(self.episode_ids, "int64", "episode_ids", s)
@@ -495,7 +489,7 @@ class GridBatch(_Message):
             _check_shape(array, (n,), name, s)
         header = _common_header(s, self.sender, self.seq)
         header.update(_grid_fields_header(self.num_classes, self.object_set, self.explorer_version, self.discriminator_version, s))
-        _validate_grid_batch(grids, labels, step_indices, self.num_classes, s)
+        _validate_labels(labels, step_indices, self.num_classes, s)
         payload, packing = _pack(
             [("grids", grids), ("labels", labels), ("episode_ids", episode_ids), ("step_indices", step_indices), ("episode_end", episode_end)],
             compress=True,
@@ -514,8 +508,7 @@ class GridBatch(_Message):
         arrays = _unpack(payload, header, s, max_bytes)
         _check_extra_names(arrays, {"grids", "labels", "episode_ids", "step_indices", "episode_end"}, s)
         grids = _expect(arrays, "grids", "uint8", s)
-        if grids.ndim != 4 or grids.shape[1:] != GRID_SHAPE:
-            raise WireError(f"{s}: 'grids' must have shape (N, 1, 60, 60), got {grids.shape}")
+        _check_grids(grids, False, "grids", s)
         n = grids.shape[0]
         labels = _expect(arrays, "labels", "int16", s)
         episode_ids = _expect(arrays, "episode_ids", "int64", s)
@@ -523,7 +516,7 @@ class GridBatch(_Message):
         episode_end = _check_bool(_expect(arrays, "episode_end", "bool", s), "episode_end", s)
         for name, array in (("labels", labels), ("episode_ids", episode_ids), ("step_indices", step_indices), ("episode_end", episode_end)):
             _check_shape(array, (n,), name, s)
-        _validate_grid_batch(grids, labels, step_indices, fields["num_classes"], s)
+        _validate_labels(labels, step_indices, fields["num_classes"], s)
         return cls(grids=grids, labels=labels, episode_ids=episode_ids, step_indices=step_indices, episode_end=episode_end, **fields)
 
 
@@ -552,8 +545,7 @@ def _grid_fields_decode(header: dict[str, Any], s: str) -> dict[str, Any]:
     }
 
 
-def _validate_grid_batch(grids: np.ndarray, labels: np.ndarray, step_indices: np.ndarray, num_classes: int, s: str) -> None:
-    _check_grid_values(grids, _DISCRIMINATOR_VALUES, "grids", s)
+def _validate_labels(labels: np.ndarray, step_indices: np.ndarray, num_classes: int, s: str) -> None:
     if labels.size and (labels.min() < 0 or labels.max() >= num_classes):
         raise WireError(f"{s}: labels must be in [0, {num_classes}); found [{labels.min()}, {labels.max()}]")
     if step_indices.size and step_indices.min() < 0:
@@ -635,7 +627,7 @@ class Segment(_Message):
         if values["teacher_actions"] is None:
             values["teacher_actions"] = np.full(np.shape(self.actions), NO_TEACHER, dtype=np.int8)
         arrays = [(name, _as_array(values[name], dtype, name, s)) for name, dtype in _SEGMENT_ARRAYS]
-        _validate_segment(dict(arrays), s)
+        _validate_segment(dict(arrays), s, decoded=False)
         return arrays
 
     def _meta(self) -> dict[str, Any]:
@@ -656,7 +648,7 @@ class Segment(_Message):
     @classmethod
     def _from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], prefix: str, s: str) -> Segment:
         got = {name: _expect(arrays, name, dtype, s, prefix) for name, dtype in _SEGMENT_ARRAYS}
-        _validate_segment(got, s)
+        _validate_segment(got, s, decoded=True)
         return cls(**got, **meta)
 
     @staticmethod
@@ -676,18 +668,21 @@ class Segment(_Message):
         return cls._from_parts(arrays, meta, "", s)
 
 
-def _validate_segment(a: dict[str, np.ndarray], s: str) -> None:
+def _validate_segment(a: dict[str, np.ndarray], s: str, decoded: bool) -> None:
+    """The segment's arrays agree in shape and hold sane values; its grids (obs) are checked only
+    when `decoded` from the wire: the sender's encode() trusts its own."""
     obs = a["obs"]
-    if obs.ndim != 5 or obs.shape[2:] != GRID_SHAPE or obs.shape[0] < 1 or obs.shape[1] < 1:
+    if obs.ndim != 5 or obs.shape[0] < 1 or obs.shape[1] < 1:
         raise WireError(f"{s}: 'obs' must have shape (T, E, 1, 60, 60) with T, E >= 1, got {obs.shape}")
     t, e = obs.shape[:2]
+    if decoded:
+        _check_grids(obs.reshape(t * e, *obs.shape[2:]), True, "obs", s)
     for name in ("actions", "logprobs", "values", "rewards", "dones", "teacher_actions"):
         _check_shape(a[name], (t, e), name, s)
     for name in ("bootstrap_values", "bootstrap_dones"):
         _check_shape(a[name], (e,), name, s)
     _check_bool(a["dones"], "dones", s)
     _check_bool(a["bootstrap_dones"], "bootstrap_dones", s)
-    _check_grid_values(obs, _EXPLORER_VALUES, "obs", s)
     actions = a["actions"]
     # Moves are 0-3; an all-in-one explorer's predictions follow them (4 + object), up to int8's
     # limit. The explorer learner refuses actions its own network does not have.
@@ -973,14 +968,13 @@ class SampleReply(_Message):
 
 
 def _check_sample_reply(grids: np.ndarray, labels: np.ndarray, status: str, num_classes: int, s: str) -> None:
-    if grids.ndim != 4 or grids.shape[1:] != GRID_SHAPE:
-        raise WireError(f"{s}: 'grids' must have shape (N, 1, 60, 60), got {grids.shape}")
+    _check_grids(grids, False, "grids", s)
     _check_shape(labels, (grids.shape[0],), "labels", s)
     if status == "ok" and grids.shape[0] == 0:
         raise WireError(f"{s}: status 'ok' needs at least one grid")
     if status != "ok" and grids.shape[0] != 0:
         raise WireError(f"{s}: status {status!r} carries no grids")
-    _validate_grid_batch(grids, labels, np.zeros(0, np.int32), num_classes, s)
+    _validate_labels(labels, np.zeros(0, np.int32), num_classes, s)
 
 
 @dataclass(kw_only=True)

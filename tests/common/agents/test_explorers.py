@@ -152,8 +152,6 @@ def test_bad_inputs_are_refused():
         explorer.act(grids, positions)  # 3 rows for 2 envs without indices
     with pytest.raises(ValueError):
         explorer.act(grids[:2], positions[:2], indices=np.array([0, 2]))
-    with pytest.raises(ValueError):
-        explorer.act(grids[:2].astype(np.int32), positions[:2])
     with pytest.raises(ValueError, match="unknown explorer"):
         make_explorer("greedy", 1)
 

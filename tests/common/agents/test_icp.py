@@ -11,7 +11,7 @@ import shapely
 from shapely.geometry import Polygon
 
 from common.config import WorldConfig
-from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED, GridFormatError
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED
 from common.agents.icp import OUTLINE_DEPTH_CELLS, ICPDiscriminator, grid_to_points, model_curve
 from common.sim.objects import load_object_set
 from common.sim.world import contact_radius
@@ -208,13 +208,9 @@ def test_results_are_memoised_on_the_contact_mask(objects):
     # Returned rows are copies: changing them does not touch the cache.
     again[0, :] = 0.0
     np.testing.assert_array_equal(icp.predict_proba(grid[None]), first)
-    # One grid may come without the batch axis; arrays that are not grids are refused.
+    # One grid may come without the batch axis.
     np.testing.assert_array_equal(icp.predict_proba(grid), first)
     np.testing.assert_array_equal(icp.predict_proba(grid[0]), first)
-    with pytest.raises(GridFormatError):
-        icp.predict_proba(grid.astype(np.float32))
-    with pytest.raises(GridFormatError):
-        icp.predict_proba(grid[:, :30])
 
 
 def test_thresholds_and_orientations_are_parameters(objects):

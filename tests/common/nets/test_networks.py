@@ -215,22 +215,7 @@ def test_unknown_arch_and_bad_arguments():
         build_network("critic", "tiny", 3)
 
 
-def test_bad_inputs_raise_clearly():
-    net = build_discriminator("tiny", 3)
-    with pytest.raises(ValueError, match=r"\(B, 1, 60, 60\)"):
-        net(torch.zeros(2, 60, 60, dtype=torch.uint8))
-    with pytest.raises(TypeError, match="int64"):
-        net(torch.zeros(1, 1, 60, 60, dtype=torch.int64))
-    scaled = torch.full((1, 1, 60, 60), 127 / 255.0)
-    with pytest.raises(ValueError, match="found"):
-        net(scaled)  # already scaled once: refused rather than misread
-    bad = torch.zeros(1, 1, 60, 60, dtype=torch.uint8)
-    bad[0, 0, 3, 3] = 200
-    with pytest.raises(ValueError, match=r"found \[200\]"):
-        net(bad)
-
-
-def test_to_tensor_shares_memory_and_validates():
+def test_to_tensor_shares_memory():
     array = synthetic_grids(2, np.random.default_rng(1), with_marker=False)
     tensor = to_tensor(array, "cpu")
     assert tensor.dtype == torch.uint8 and tensor.shape == (2, 1, 60, 60)
@@ -238,10 +223,6 @@ def test_to_tensor_shares_memory_and_validates():
     assert to_tensor(array[0], torch.device("cpu")).shape == (1, 1, 60, 60)
     strided = np.repeat(array, 2, axis=3)[..., ::2]  # a non-contiguous view of the same grids
     assert torch.equal(to_tensor(strided), torch.from_numpy(array))
-    with pytest.raises(ValueError, match="uint8"):
-        to_tensor(array.astype(np.float32))
-    with pytest.raises(ValueError, match="shape"):
-        to_tensor(np.zeros((2, 60, 61), np.uint8))
 
 
 def test_resolve_device():

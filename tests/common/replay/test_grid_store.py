@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.bench.buffer import interleaved_batches, synthetic_episode
-from common.sim.grid import CONTACT, FREE, UNEXPLORED
+from common.sim.grid import CONTACT, FREE, UNEXPLORED, GridFormatError
 from common.replay.grid_store import GridStore, episode_in_holdout
 
 
@@ -254,7 +254,7 @@ def test_episode_end_closes_open_state_and_stale_episodes_are_closed(batches):
 
 
 BAD_CASES = {
-    "dtype": lambda b: dict(b, grids=b["grids"].astype(np.int64)),
+    "dtype": lambda b: dict(b, grids=b["grids"].astype(np.float32)),
     "shape": lambda b: dict(b, grids=b["grids"][:, :, :, :59]),
     "marker value": lambda b: dict(b, grids=_poke(b["grids"], 63)),
     "value 1": lambda b: dict(b, grids=_poke(b["grids"], 1)),
@@ -317,6 +317,18 @@ def test_empty_and_single_grid_input():
     out = store.sample(5)
     assert (out["grids"] == grid).all() and (out["labels"] == 3).all()
     assert store.sample(0)["grids"].shape == (0, 1, 60, 60)
+
+
+def test_insert_runs_the_one_grid_check():
+    store = GridStore(capacity=10, seed=0)
+    grid = single_episode_grids(1)[0]
+    # Any integer dtype holding the encoding is the same grid (common.sim.grid.as_grid_batch).
+    assert store.add(grid.astype(np.int64), np.array([3]), np.array([1]), np.array([0])) == 1
+    marked = grid.copy()
+    marked[0, 2, 3] = 63
+    with pytest.raises(GridFormatError, match=r"found 63 \(1 cells, the first in grid 0 at row 2, column 3\)"):
+        store.add(marked, np.array([3]), np.array([2]), np.array([0]))
+    assert len(store) == 1
 
 
 def test_holdout_split_is_by_episode(batches):

@@ -1,4 +1,5 @@
-"""The grid's quarter turns are an exact symmetry of the world: checked against PyBullet."""
+"""The one grid check (`as_grid_batch`), and the grid's quarter turns as an exact symmetry of the
+world, checked against PyBullet."""
 
 from __future__ import annotations
 
@@ -7,7 +8,17 @@ import pytest
 import torch
 
 from common.config import WorldConfig
-from common.sim.grid import CONTACT, FREE, GRID_SIZE, OBJECT_CENTRE_CELL, UNEXPLORED, quarter_turns
+from common.sim.grid import (
+    CONTACT,
+    CURRENT,
+    FREE,
+    GRID_SIZE,
+    OBJECT_CENTRE_CELL,
+    UNEXPLORED,
+    GridFormatError,
+    as_grid_batch,
+    quarter_turns,
+)
 from common.sim.objects import load_object_set
 from common.sim.world import FingerWorld
 
@@ -15,6 +26,27 @@ from common.sim.world import FingerWorld
 def as_grid(contact: np.ndarray) -> torch.Tensor:
     grid = np.where(contact, CONTACT, FREE).astype(np.uint8)
     return torch.from_numpy(grid[None, None])
+
+
+def test_as_grid_batch_accepts_grids_and_names_what_is_wrong():
+    grid = np.full((GRID_SIZE, GRID_SIZE), UNEXPLORED, np.uint8)
+    grid[4, 5] = CURRENT
+    for array in (grid, grid[None], grid[None, None], np.stack([grid, grid]), grid.astype(np.int64)):
+        batch = as_grid_batch(array)
+        assert batch.dtype == np.uint8 and batch.shape == (len(array) if array.ndim == 3 else 1, 1, 60, 60)
+    uint8_batch = grid[None, None]
+    assert as_grid_batch(uint8_batch) is uint8_batch  # no copy when it already is one
+    with pytest.raises(GridFormatError, match=r"found 63 \(1 cells, the first in grid 0 at row 4, column 5\)"):
+        as_grid_batch(grid, allow_marker=False)  # the discriminator's view has no marker
+    with pytest.raises(GridFormatError, match=r"must have shape \(N, 1, 60, 60\), got \(60, 60\)"):
+        as_grid_batch(grid, batch_only=True)  # as the wire carries them
+    with pytest.raises(GridFormatError, match=r"got \(2, 60, 61\)"):
+        as_grid_batch(np.zeros((2, 60, 61), np.uint8))
+    with pytest.raises(GridFormatError, match="integers .* got float32"):
+        as_grid_batch(grid.astype(np.float32))
+    with pytest.raises(GridFormatError, match="found 383"):  # not wrapped around to 127
+        as_grid_batch(np.where(grid == CURRENT, 383, UNEXPLORED))
+    assert as_grid_batch(np.zeros((0, 1, 60, 60), np.uint8)).shape == (0, 1, 60, 60)
 
 
 def test_object_centre_cell_is_the_world_config_centre():

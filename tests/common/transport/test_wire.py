@@ -357,8 +357,10 @@ def test_bad_values_rejected_on_both_sides():
     batch = make_grid_batch(4)
     marked = batch.grids.copy()
     marked[0, 0, 5, 5] = CURRENT  # the discriminator's view has no marker
-    with pytest.raises(WireError, match="values must be in"):
-        batch.replace(grids=marked).encode()
+    # Grids are checked once, where they arrive: encode() trusts the sender's, decode() refuses.
+    with pytest.raises(WireError, match=r"tandem.GridBatch: 'grids': grid values must be 0 \(free\), 127 "
+                                        r"\(unexplored\), 255 \(contact\); found 63 \(1 cells, the first in grid 0 at row 5"):
+        GridBatch.decode(*batch.replace(grids=marked).encode())
     with pytest.raises(WireError, match="labels must be in"):
         batch.replace(labels=np.array([0, 1, 2, 10], np.int16)).encode()
     with pytest.raises(WireError, match="labels must be in"):
@@ -372,7 +374,7 @@ def test_bad_values_rejected_on_both_sides():
     assert len(GridBatch.decode(bytes(raw_payload), raw_header)) == 4
     bad = bytearray(raw_payload)
     bad[100] = 63
-    with pytest.raises(WireError, match=r"found \[63\]"):
+    with pytest.raises(WireError, match=r"found 63 "):
         GridBatch.decode(bytes(bad), raw_header)
     bad = bytearray(raw_payload)
     labels_at = 4 * 3600
@@ -406,9 +408,9 @@ def test_segment_bad_values():
     with pytest.raises(WireError, match=r"logprobs must be in \[-100.0, 0\]"):
         segment.replace(logprobs=np.ones((8, 4), np.float32)).encode()
     obs = segment.obs.copy()
-    obs[0, 0, 0, 0, 0] = 1
-    with pytest.raises(WireError, match="values must be in"):
-        segment.replace(obs=obs).encode()
+    obs[0, 1, 0, 0, 0] = 1
+    with pytest.raises(WireError, match=r"'obs': grid values must be .*63 \(finger\).*; found 1 \(1 cells, the first in grid 1 "):
+        Segment.decode(*segment.replace(obs=obs).encode())  # the receiver checks the grids
     with pytest.raises(WireError, match="bootstrap_values"):
         segment.replace(bootstrap_values=np.zeros(3, np.float32)).encode()
 
