@@ -569,10 +569,11 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-actions", type=int, default=world.max_actions,
                         help="moves after which a trial ends undecided")
     parser.add_argument("--workers", type=int, default=evaluation.workers, help="processes (0: all cores)")
-    parser.add_argument("--envs-per-worker", type=int, default=8, help="envs batched in one process")
+    parser.add_argument("--envs-per-worker", type=int, default=evaluation.envs_per_worker,
+                        help="envs batched in one process")
     parser.add_argument("--pictures-count", type=int, default=evaluation.sample_pictures,
                         help="trials drawn in the PNG")
-    parser.add_argument("--device", default="cpu", help=DEVICE_HELP)
+    parser.add_argument("--device", default=evaluation.device, help=DEVICE_HELP)
     parser.add_argument("--stochastic", action="store_true",
                         help="ppo: sample moves from the policy as in training, instead of the most probable "
                              "move with the known-contact rule")
@@ -595,7 +596,7 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from common.config import EvalConfig, WorldConfig, preset_help
+    from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, preset_help
 
     parser = argparse.ArgumentParser(prog="tandem", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -659,13 +660,15 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--discriminator-checkpoint", required=True, help="discriminator.pt")
     cal.add_argument("--explorer-checkpoint", help="explorer.pt, for ppo among --explorers")
     cal.add_argument("--explorers", default="ppo,edge,not-go-back,random", help="comma-separated explorers")
-    cal.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
-    cal.add_argument("--noise", type=float, default=0.005, help="sensor flip probability")
+    cal.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")
+    cal.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
     cal.add_argument("--trials", type=int, default=200, help="episodes per explorer")
     cal.add_argument("--seed", type=int, default=1, help="trial seed (tables use 0: these episodes are others)")
-    cal.add_argument("--threshold", type=float, default=0.98, help="confidence that ends an episode")
-    cal.add_argument("--max-actions", type=int, default=2000, help="moves after which an episode ends undecided")
-    cal.add_argument("--workers", type=int, default=0, help="processes (0: all cores)")
+    cal.add_argument("--threshold", type=float, default=EpisodeConfig().confidence_threshold,
+                     help="confidence that ends an episode")
+    cal.add_argument("--max-actions", type=int, default=WorldConfig().max_actions,
+                     help="moves after which an episode ends undecided")
+    cal.add_argument("--workers", type=int, default=EvalConfig().workers, help="processes (0: all cores)")
     cal.add_argument("--bins", type=int, default=15, help="equal-width confidence bins of the ECE and diagram")
     cal.add_argument("--json", help="write the report here")
     cal.add_argument("--png", help="draw the reliability diagram here")

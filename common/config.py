@@ -222,9 +222,14 @@ class LearnerConfig:
 
 @dataclass
 class EvalConfig:
+    """`tandem eval` and `tandem sweep noise` (and `common.evaluation.trials.EvalSpec`, whose defaults
+    these are; its noise, threshold, action cap and object set are world's, episode's and objects')."""
+
     trials: int = _f(1000, "trials per evaluation")
     seed: int = _f(0, "seed; the same seed gives every method the same objects, poses and noise")
     workers: int = _f(0, "processes; 0 means all cores")
+    envs_per_worker: int = _f(8, "environments stepped together in one process, explorer and discriminator batched")
+    device: str = _f("cpu", "torch device of the networks: 'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:N'")
     sample_pictures: int = _f(16, "grids at termination saved as pictures")
     sweep_noises: tuple[float, ...] = _f(
         (0.006, 0.01, 0.013, 0.016, 0.02, 0.025),
@@ -762,6 +767,10 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("eval.trials", 1)
     number("eval.seed", 0)
     number("eval.workers", 0)
+    number("eval.envs_per_worker", 1)
+    why = _check_device(config.eval.device)
+    if why:
+        bad("eval.device", config.eval.device, why)
     number("eval.sample_pictures", 0)
     noises = config.eval.sweep_noises
     if not noises or any(not 0.0 <= noise <= 1.0 for noise in noises) or len(set(noises)) != len(noises):

@@ -30,26 +30,32 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import WorldConfig
+from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
+
+
+_WORLD, _EPISODE, _EVAL, _OBJECTS = WorldConfig(), EpisodeConfig(), EvalConfig(), ObjectsConfig()
 
 
 @dataclass
 class EvalSpec:
+    """One evaluation. Its defaults are common/config.py's, defined there once: `tandem eval`'s
+    options and a spec built without them agree (the evaluator and tests build specs directly)."""
+
     explorer: str
     discriminator: str
-    objects: str = "reference"
-    noise: float = 0.005
-    trials: int = 1000
-    seed: int = 0
+    objects: str = _OBJECTS.set
+    noise: float = _WORLD.sensor_noise
+    trials: int = _EVAL.trials
+    seed: int = _EVAL.seed
     explorer_checkpoint: str | None = None
     discriminator_checkpoint: str | None = None
-    threshold: float = 0.98
-    max_actions: int = 2000
-    workers: int = 0
-    envs_per_worker: int = 8
-    sample_pictures: int = 16
-    device: str = "cpu"
+    threshold: float = _EPISODE.confidence_threshold
+    max_actions: int = _WORLD.max_actions
+    workers: int = _EVAL.workers
+    envs_per_worker: int = _EVAL.envs_per_worker
+    sample_pictures: int = _EVAL.sample_pictures
+    device: str = _EVAL.device
     # ppo only: sample moves from the policy, as in training, instead of its most probable move
     # with the known-contact rule. A young policy's greedy moves often cycle; sampled ones do not.
     stochastic: bool = False

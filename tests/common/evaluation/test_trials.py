@@ -35,6 +35,29 @@ def checkpoints(tmp_path_factory):
     return paths
 
 
+def test_eval_defaults_are_the_config_s():
+    """EvalSpec, `tandem eval` and `tandem sweep noise` take their defaults from common/config.py,
+    where each is defined once: a spec built in code and one from the command line agree."""
+    import dataclasses
+
+    from common.cli import _eval_spec, build_parser
+    from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
+
+    world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
+    spec = EvalSpec("edge", "icp")
+    assert spec.objects == ObjectsConfig().set
+    assert (spec.noise, spec.max_actions) == (world.sensor_noise, world.max_actions)
+    assert spec.threshold == episode.confidence_threshold
+    for name in ("trials", "seed", "workers", "envs_per_worker", "sample_pictures", "device"):
+        assert getattr(spec, name) == getattr(evaluation, name), name
+    args = build_parser().parse_args(["eval"])
+    assert (args.explorer, args.discriminator) == ("edge", "icp")
+    assert _eval_spec(args, args.noise) == spec
+    sweep = build_parser().parse_args(["sweep", "noise"])
+    assert _eval_spec(sweep, 0.02) == dataclasses.replace(spec, noise=0.02)
+    assert sweep.noises == ",".join(f"{noise:g}" for noise in evaluation.sweep_noises)
+
+
 @pytest.mark.parametrize("explorer", ["random", "not-go-back", "info-gain", "edge", "ppo"])
 def test_a_full_episode_for_each_explorer(explorer, checkpoints):
     spec = EvalSpec(
