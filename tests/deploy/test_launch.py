@@ -19,7 +19,7 @@ import pytest
 
 from common.config import ConfigError, build_config
 from deploy import launch
-from tests.zenoh_fixtures import REPO_ROOT, free_port
+from tests.zenoh_fixtures import REPO_ROOT, free_port, wait_until
 
 def parse(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
@@ -416,8 +416,8 @@ def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
                        "--listen", endpoint, "--logdir", str(logdir)], tmp_path / "launcher.out")
     try:
         _wait(lambda: "services started" in run.text(), 150, "all services started", run, logdir)
-        time.sleep(1.0)  # let the sampler see every child
-        assert len(run.descendants) >= 5, run.descendants
+        # The sampler thread finds the children as it goes: wait until it has seen them all.
+        assert wait_until(lambda: len(run.descendants) >= 5, 10.0, interval=0.05), run.descendants
         run.process.send_signal(signal.SIGKILL)
         run.process.wait(5)
         deadline = time.monotonic() + 5

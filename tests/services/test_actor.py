@@ -178,7 +178,9 @@ def test_actor_stops_cleanly_on_sigterm_and_flushes_its_grids(zenoh_router, zeno
         assert actor.stop(timeout=10) == 0
         assert time.monotonic() - started < 10
         assert "actor term stopping" in "".join(actor.output)
-        # The last batch is the partial one teardown flushed; the stream has no gaps.
+        # The last batch is the partial one teardown flushed; the stream has no gaps. Deliberately
+        # waited out: nothing says how many batches a stopped actor sent, so its last one is given
+        # time to arrive.
         time.sleep(0.3)
         seqs = [b.seq for b in grids.items]
         assert seqs == list(range(len(seqs)))
@@ -243,7 +245,7 @@ def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarte
         for _ in range(3):
             for rogue in rogues:
                 rogue.announce()
-            time.sleep(0.3)
+            time.sleep(0.3)  # announced three times over 0.9 s, as a persistent rogue would
         publish(explorer_server, build_explorer("tiny"), 2)  # genuine versions below 2e9 still count
         fields = metrics.wait_for("a1", lambda f: f["explorer_version"] == 2
                                   and f["weights_clients"]["explorer"]["gate"]["refused"]["not_live"] >= 1, 10)
