@@ -66,6 +66,15 @@ def _start(host: str, *args: str, log) -> subprocess.Popen:
     return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd())
 
 
+def _wait_for_line(path, text: str, process: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until a child that logs to `path` has printed `text` (it is ready), or fail."""
+    deadline = time.monotonic() + timeout
+    while text not in path.read_text():
+        assert process.poll() is None, f"{path.name}: exited before printing {text!r}:\n{path.read_text()[-2000:]}"
+        assert time.monotonic() < deadline, f"{path.name}: no {text!r} within {timeout} s:\n{path.read_text()[-2000:]}"
+        time.sleep(0.05)
+
+
 def _snapshot(host: str, endpoint: str, run: str, security: list[str]) -> dict:
     result = subprocess.run(
         ["ip", "netns", "exec", host, sys.executable, "-m", "common.cli", "metrics", "--connect", endpoint,
@@ -99,7 +108,7 @@ if mode == "serve":
     queryable = session.declare_queryable(serve, lambda query: query.reply(serve, b"weights-of-" + role.encode()),
                                           complete=True)
     print("serving", flush=True)
-    while True:
+    while True:  # notices every 0.2 s, as a learner re-sends its latest version
         session.put(keys.weights_notice("explorer"), b"notice-of-" + role.encode())
         time.sleep(0.2)
 notices = []
@@ -107,6 +116,10 @@ subscriber = session.declare_subscriber(keys.weights_notice("explorer"), lambda 
 replies = []
 for _ in range(6):
     replies += [r.payload.decode() for r in request(session, serve, timeout=1.0) if r.ok]
+    if replies and notices:
+        break
+    # A window, not a wait for readiness: what must not arrive (a rogue's weights and notices)
+    # gets the same six tries as what must.
     time.sleep(0.3)
 subscriber.undeclare()
 print(json.dumps({"opened": True, "replies": sorted(set(replies)), "notices": sorted({n.decode() for n in notices})}),
@@ -162,14 +175,14 @@ def test_remote_actors_feed_the_buffer_and_report_metrics_with_security_on(two_h
     try:
         processes.append(_start(host_a, "router", "--listen", endpoint, "--run", run, *router_security,
                                 log=logs["router"]))
-        time.sleep(2)
+        _wait_for_line(tmp_path / "router.log", "tandem router ready", processes[-1])
         processes.append(_start(host_a, "buffer", *common, *security["buffer"], log=logs["buffer"]))
         processes.append(_start(host_b, "actor", *common, *security["actor"], "--envs", "2", "--id", "remote-actor",
                                 log=logs["actor"]))
         deadline = time.monotonic() + 120
         seen_actor = inserted = False
         while time.monotonic() < deadline and not (seen_actor and inserted):
-            time.sleep(3)
+            time.sleep(3)  # paces the polls: each snapshot is a process of its own, watching for 4 s
             for process in processes:
                 assert process.poll() is None, f"a service exited: see {tmp_path}"
             snapshot = _snapshot(host_a, endpoint, run, security["observer"])
@@ -186,13 +199,13 @@ def test_remote_actors_feed_the_buffer_and_report_metrics_with_security_on(two_h
 
         rogue = _probe(host_b, "serve", "actor", run, security["actor"], log=logs["rogue"])
         processes.append(rogue)
-        time.sleep(2)
+        _wait_for_line(tmp_path / "rogue.log", "serving", rogue)
         seen = _probe(host_a, "query", "actor", run, security["actor"])
         assert seen == {"opened": True, "replies": [], "notices": []}, f"the actor's weights got through: {seen}"
 
         learner = _probe(host_a, "serve", "learner-explorer", run, security["learner-explorer"], log=logs["learner"])
         processes.append(learner)
-        time.sleep(2)
+        _wait_for_line(tmp_path / "learner.log", "serving", learner)
         seen = _probe(host_b, "query", "actor", run, security["actor"])
         assert seen["replies"] == ["weights-of-learner-explorer"], seen
         assert seen["notices"] == ["notice-of-learner-explorer"], seen
