@@ -8,6 +8,7 @@ never see each other's traffic.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -19,6 +20,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -43,6 +45,40 @@ def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 
         if time.monotonic() >= deadline:
             return False
         time.sleep(interval)
+
+
+def wait_for_matching(entity: Any, timeout: float) -> bool:
+    """Block until a zenoh publisher (or querier) has a matching subscriber (or queryable), as
+    zenoh itself reports it, or `timeout` seconds pass; returns whether it matched. Pub/sub keeps
+    no history, so a test that must not lose its first messages waits on this, not on a sleep."""
+    if entity.matching_status.matching:
+        return True
+    matched = threading.Event()
+    listener = entity.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        # Checked again: a match made while the listener was being declared is not reported.
+        return entity.matching_status.matching or matched.wait(timeout)
+    finally:
+        with contextlib.suppress(Exception):
+            listener.undeclare()
+
+
+def wait_for_subscribers(publisher: Any, timeout: float) -> bool:
+    """`wait_for_matching` for a MessagePublisher or MetricsPublisher (the zenoh publisher inside)."""
+    while hasattr(publisher, "_publisher"):
+        publisher = publisher._publisher
+    return wait_for_matching(publisher, timeout)
+
+
+def wait_for_queryable(session: Any, key: str, timeout: float) -> bool:
+    """Block until a queryable on `key` is reachable from `session` (`wait_for_matching` on a
+    querier declared for the purpose), or `timeout` seconds pass; returns whether it is."""
+    querier = session.declare_querier(key)
+    try:
+        return wait_for_matching(querier, timeout)
+    finally:
+        with contextlib.suppress(Exception):
+            querier.undeclare()
 
 
 class ChildProcess:
@@ -131,7 +167,7 @@ endpoint, run, service, ident = sys.argv[1:5]
 with open_session("client", connect=[endpoint]) as session:
     token = declare_alive(session, Keys(run), service, ident)
     print("token declared", flush=True)
-    while True:
+    while True:  # holds the token until killed
         time.sleep(1)
 """
 

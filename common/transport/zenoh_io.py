@@ -400,33 +400,6 @@ class RateLimitedLog:
 # Publishers
 
 
-def wait_for_matching(entity: Any, timeout: float) -> bool:
-    """Block until a zenoh publisher (or querier) has a matching subscriber (or queryable), as
-    zenoh itself reports it, or `timeout` seconds pass; returns whether it matched. Pub/sub keeps
-    no history, so whoever must not lose its first messages waits on this, not on a sleep."""
-    if entity.matching_status.matching:
-        return True
-    matched = threading.Event()
-    listener = entity.declare_matching_listener(lambda status: status.matching and matched.set())
-    try:
-        # Checked again: a match made while the listener was being declared is not reported.
-        return entity.matching_status.matching or matched.wait(timeout)
-    finally:
-        with contextlib.suppress(Exception):
-            listener.undeclare()
-
-
-def wait_for_queryable(session: zenoh.Session, key: str, timeout: float) -> bool:
-    """Block until a queryable on `key` is reachable from `session` (`wait_for_matching` on a
-    querier declared for the purpose), or `timeout` seconds pass; returns whether it is."""
-    querier = session.declare_querier(key)
-    try:
-        return wait_for_matching(querier, timeout)
-    finally:
-        with contextlib.suppress(Exception):
-            querier.undeclare()
-
-
 def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """Reliable, BLOCK: a slow subscriber slows the sender instead of losing data."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA)
@@ -480,10 +453,6 @@ class MessagePublisher:
     def stats(self) -> dict[str, Any]:
         return {"sent": self.sent, "bytes": self.bytes, "blocked_s": round(self.blocked_s, 4), "next_seq": self.seq}
 
-    def wait_for_subscribers(self, timeout: float) -> bool:
-        """Whether a subscriber matched this key within `timeout` seconds (`wait_for_matching`)."""
-        return wait_for_matching(self._publisher, timeout)
-
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self._publisher.undeclare()
@@ -508,9 +477,6 @@ class MetricsPublisher:
             self._publisher.publish(Metrics(service=self.service, id=self.id, fields=fields))
         except (WireError, zenoh.ZError) as error:
             log.warning("metrics of %s/%s not sent: %s", self.service, self.id, error)
-
-    def wait_for_subscribers(self, timeout: float) -> bool:
-        return self._publisher.wait_for_subscribers(timeout)
 
     def close(self) -> None:
         self._publisher.close()

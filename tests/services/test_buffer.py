@@ -18,7 +18,7 @@ from common.transport.wire import (
 )
 from tests.common.transport.test_wire import make_segment
 from tests.services.helpers import GridSource, MetricsWatcher, ServiceProcess, grid_label
-from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
+from tests.zenoh_fixtures import run_keys, wait_for_subscribers, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -47,7 +47,7 @@ def ready_metrics(session, keys) -> MetricsWatcher:
     # every publisher the test declares later in this session then sees them too.
     for key in (keys.grids, keys.segments, keys.weights_notice("explorer")):
         with MessagePublisher(session, key, "probe") as probe:
-            assert probe.wait_for_subscribers(10), key
+            assert wait_for_subscribers(probe, 10), key
     return watcher
 
 

@@ -25,7 +25,7 @@ from services.metrics.record import (
     read_scalars,
     scalars_of,
 )
-from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, wait_for_subscribers, zenoh_router, zenoh_session  # noqa: F401
 
 
 def values(scalars, tag):
@@ -191,7 +191,7 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
     learner = MetricsPublisher(zenoh_session, run_keys, "learner-explorer", "0")
     try:
         # Pub/sub keeps no history: publish once the recorder's subscription has reached us.
-        assert actor.wait_for_subscribers(10) and learner.wait_for_subscribers(10)
+        assert wait_for_subscribers(actor, 10) and wait_for_subscribers(learner, 10)
         published = []
         for index in range(12):
             steps = 100 * (index + 1)
@@ -199,7 +199,9 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
             actor.publish({"envs": 3, "env_steps": steps, "steps_per_s": 50.0 + index, "success_rate": 0.1 * index,
                            "weights_applied": {"explorer": index}})
             learner.publish({"version": index, "policy_loss": 0.5, "value_loss": 2.0})
-            time.sleep(0.15)
+            time.sleep(0.15)  # paced, so that the recorder's 0.3 s summaries fall between messages
+        # Deliberately waited out: the recorder reports nothing until it exits, so the last messages
+        # and one more summary after them (actors/env_steps_total reaching 1200) are given time.
         time.sleep(0.5)
         recorder.signal(signal.SIGINT)  # flushes and exits
         assert recorder.wait(20) == 0, "".join(recorder.output)

@@ -29,7 +29,7 @@ from common.transport.zenoh_io import (
     security_settings,
 )
 from common.transport.wire import Keys
-from tests.zenoh_fixtures import ChildProcess, free_port, wait_until
+from tests.zenoh_fixtures import ChildProcess, free_port, wait_for_matching, wait_until
 
 
 def test_certs_writes_a_ca_router_certificate_and_passwords(tmp_path):
@@ -163,6 +163,17 @@ def _collector(session, key):
     return got, subscriber
 
 
+def _put_when_heard(session, key, payload):
+    """Put once zenoh reports a subscriber this session can reach on `key`: the put then leaves
+    the session, and whether it arrives is the router's access control's doing alone."""
+    publisher = session.declare_publisher(key)
+    try:
+        assert wait_for_matching(publisher, 5.0), f"no subscriber on {key} reached this session"
+        publisher.put(payload)
+    finally:
+        publisher.undeclare()
+
+
 def test_roles_may_do_only_their_own_part(secure_router):
     config, _, _ = secure_router
     keys = Keys(f"sec{uuid.uuid4().hex[:8]}")
@@ -177,36 +188,40 @@ def test_roles_may_do_only_their_own_part(secure_router):
         notices, notice_sub = _collector(observer, keys.weights_notice("explorer"))
         metrics, metrics_sub = _collector(observer, keys.metrics_all)
         stolen, steal_sub = _collector(observer, keys.grids)  # an observer may not read training data
-        time.sleep(0.5)
 
         # Actors publish grids and their own metrics: both arrive.
-        actor.put(keys.grids, b"grid-from-actor")
-        actor.put(keys.metrics("actor", "a1"), b"actor-metrics")
+        _put_when_heard(actor, keys.grids, b"grid-from-actor")
+        _put_when_heard(actor, keys.metrics("actor", "a1"), b"actor-metrics")
         assert wait_until(lambda: b"grid-from-actor" in grids and b"actor-metrics" in metrics, 5.0)
         # ... but may not pose as a learner: a weights notice and a queryable of theirs go nowhere.
-        actor.put(keys.weights_notice("explorer"), b"fake-notice")
-        actor.put(keys.metrics("learner-explorer", "x"), b"fake-learner-metrics")
+        _put_when_heard(actor, keys.weights_notice("explorer"), b"fake-notice")
+        _put_when_heard(actor, keys.metrics("learner-explorer", "x"), b"fake-learner-metrics")
         fake = actor.declare_queryable(keys.weights_serve("explorer"),
                                        lambda query: query.reply(keys.weights_serve("explorer"), b"fake-weights"),
                                        complete=True)
         # The learner's notices and weights do get through.
-        learner.put(keys.weights_notice("explorer"), b"real-notice")
+        _put_when_heard(learner, keys.weights_notice("explorer"), b"real-notice")
         real = learner.declare_queryable(keys.weights_serve("explorer"),
                                          lambda query: query.reply(keys.weights_serve("explorer"), b"real-weights"),
                                          complete=True)
         # Nobody but the learner may publish into a learner's place, not even the buffer.
-        buffer.put(keys.weights_notice("explorer"), b"buffer-notice")
-        learner.put(keys.grids, b"grid-from-learner")
-        observer.put(keys.grids, b"grid-from-observer")
-        time.sleep(0.5)
-        for _ in range(5):
-            replies = request(actor, keys.weights_serve("explorer"), timeout=3.0)
-            if replies:
-                break
-            time.sleep(0.5)
+        _put_when_heard(buffer, keys.weights_notice("explorer"), b"buffer-notice")
+        _put_when_heard(learner, keys.grids, b"grid-from-learner")
+        _put_when_heard(observer, keys.grids, b"grid-from-observer")
+        # The actor's own queryable would answer it locally, so wait_for_queryable cannot tell
+        # when the learner's reaches it: ask until an answer comes.
+        replies = []
+
+        def answered() -> bool:
+            replies[:] = request(actor, keys.weights_serve("explorer"), timeout=3.0)
+            return bool(replies)
+
+        assert wait_until(answered, 15.0, interval=0.1)
         answers = {r.payload for r in replies if r.ok}
         assert answers == {b"real-weights"}, replies
         assert wait_until(lambda: b"real-notice" in notices, 5.0)
+        # Deliberately waited out: what must not arrive (the refused puts, sent before the real
+        # notice but by other sessions, so not ordered with it) is given time to show up.
         time.sleep(0.5)
         assert b"fake-notice" not in notices and b"buffer-notice" not in notices
         assert b"fake-learner-metrics" not in metrics
@@ -215,10 +230,15 @@ def test_roles_may_do_only_their_own_part(secure_router):
         # Only a learner may hold the token that names the live source of its kind's weights.
         fake_source = actor.liveliness().declare_token(keys.alive("weights-explorer", "rogue"))
         real_source = learner.liveliness().declare_token(keys.alive("weights-explorer", "real"))
-        time.sleep(0.5)
-        sources = {str(reply.ok.key_expr) for reply in observer.liveliness().get(keys.alive_of("weights-explorer"),
-                                                                                 timeout=2.0) if reply.ok}
-        assert sources == {keys.alive("weights-explorer", "real")}, sources
+        sources = set()
+
+        def real_source_seen() -> bool:
+            sources.update(str(reply.ok.key_expr) for reply in
+                           observer.liveliness().get(keys.alive_of("weights-explorer"), timeout=2.0) if reply.ok)
+            return keys.alive("weights-explorer", "real") in sources
+
+        assert wait_until(real_source_seen, 10.0, interval=0.05), sources
+        assert sources == {keys.alive("weights-explorer", "real")}, sources  # the rogue's token was refused
         fake_source.undeclare()
         real_source.undeclare()
         for thing in (fake, real, grid_sub, notice_sub, metrics_sub, steal_sub):
@@ -229,6 +249,8 @@ def test_router_warns_once_when_listening_beyond_loopback_without_tls():
     router = ChildProcess(["-m", "services.router.main", "--listen", f"tcp/0.0.0.0:{free_port()}",
                            "--metrics-interval", "0.5"], ready_text="tandem router ready", timeout=30)
     try:
+        # Deliberately waited out: the warning comes before "ready"; this gives a repeat (say,
+        # one per metrics message, every 0.5 s) time to show that it would.
         time.sleep(1.5)
     finally:
         router.stop()

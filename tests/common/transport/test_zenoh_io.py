@@ -27,8 +27,6 @@ from common.transport.zenoh_io import (
     request,
     request_async,
     request_one,
-    wait_for_matching,
-    wait_for_queryable,
 )
 from common.transport.wire import GridBatch, Metrics, SampleReply, SampleRequest, Segment, SequenceTracker
 from tests.common.transport.test_wire import make_grid_batch, make_segment, realistic_grids
@@ -37,6 +35,9 @@ from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     free_port,
     run_keys,
     start_token_holder,
+    wait_for_matching,
+    wait_for_queryable,
+    wait_for_subscribers,
     wait_until,
     zenoh_router,
     zenoh_session,
@@ -85,7 +86,7 @@ def test_messages_cross_the_router(zenoh_router, zenoh_session, run_keys):
         segment_pub = MessagePublisher(other, run_keys.segments, "actor-1")
         metrics_pub = MetricsPublisher(other, run_keys, "actor", "1")
         # The subscriptions have reached the router and come back to the other session.
-        assert all(p.wait_for_subscribers(5) for p in (grid_pub, segment_pub, metrics_pub))
+        assert all(wait_for_subscribers(p, 5) for p in (grid_pub, segment_pub, metrics_pub))
         batch = make_grid_batch(64)
         assert grid_pub.publish(batch) == 0 and grid_pub.publish(batch) == 1
         segment_pub.publish(make_segment())
@@ -141,7 +142,7 @@ def test_handler_errors_do_not_kill_the_subscriber(zenoh_session, run_keys):
 
     with QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, flaky) as sub:
         publisher = MessagePublisher(zenoh_session, run_keys.grids, "a")
-        assert publisher.wait_for_subscribers(5)
+        assert wait_for_subscribers(publisher, 5)
         publisher.publish(make_grid_batch(2))
         publisher.publish(make_grid_batch(2))
         assert wait_until(lambda: len(seen) == 2, 5)
@@ -154,14 +155,14 @@ def test_block_publishing_5000_grids_loses_none(zenoh_router, zenoh_session, run
     received = []
 
     def slow_consumer(batch: GridBatch) -> None:
-        time.sleep(0.01)
+        time.sleep(0.01)  # the slow consumer under test, not a wait
         received.append(len(batch))
 
     base = make_grid_batch(250)
     with QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, slow_consumer, capacity=2, tracker=tracker) as sub:
         with open_session("client", connect=[zenoh_router.endpoint]) as actor:
             publisher = MessagePublisher(actor, run_keys.grids, "actor-7")
-            assert publisher.wait_for_subscribers(5)
+            assert wait_for_subscribers(publisher, 5)
             started = time.perf_counter()
             for _ in range(20):
                 publisher.publish(base)
@@ -363,7 +364,7 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
             open_session("client", connect=[zenoh_router.endpoint], shared_memory=False) as remote:
         subscriber = service.declare_subscriber(key, zenoh.handlers.FifoChannel(8))
         publisher = remote.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.3)
+        assert wait_for_matching(publisher, 5)
         for size in (1000, 8_000_000, 2000):
             publisher.put(b"x" * size)
         got = []
@@ -374,7 +375,7 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
                 time.sleep(0.05)
                 continue
             got.append(len(sample.payload.to_bytes()))
-        time.sleep(0.3)
+        time.sleep(0.3)  # deliberately waited out: the dropped 8 MB message must not turn up late
         while (sample := subscriber.handler.try_recv()) is not None:
             got.append(len(sample.payload.to_bytes()))
         assert got == [1000, 2000]
@@ -387,9 +388,9 @@ def test_waiting_for_a_match_is_what_zenoh_reports(zenoh_router, zenoh_session, 
     zenoh's matching status replaces guessing how long that takes."""
     with open_session("client", connect=[zenoh_router.endpoint]) as other:
         publisher = MessagePublisher(other, run_keys.grids, "a")
-        assert not publisher.wait_for_subscribers(0.2)  # nobody subscribes yet
+        assert not wait_for_subscribers(publisher, 0.2)  # nobody subscribes yet
         assert not wait_for_queryable(other, run_keys.buffer_sample, 0.2)
         with QueueSubscriber(zenoh_session, run_keys.grids, GridBatch.decode, lambda m: None), \
                 QueryServer(zenoh_session, run_keys.buffer_sample, lambda p, a: (b"", b"")):
-            assert publisher.wait_for_subscribers(5)
+            assert wait_for_subscribers(publisher, 5)
             assert wait_for_queryable(other, run_keys.buffer_sample, 5)
