@@ -416,8 +416,10 @@ def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
                        "--listen", endpoint, "--logdir", str(logdir)], tmp_path / "launcher.out")
     try:
         _wait(lambda: "services started" in run.text(), 150, "all services started", run, logdir)
-        # The sampler thread finds the children as it goes: wait until it has seen them all.
-        assert wait_until(lambda: len(run.descendants) >= 5, 10.0, interval=0.05), run.descendants
+        # The sampler thread finds the children as it goes: wait until it has seen every one alive now.
+        assert wait_until(lambda: {child.pid for child in psutil.Process(run.process.pid).children(recursive=True)}
+                          <= set(run.descendants), 10.0, interval=0.05), run.descendants
+        assert len(run.descendants) >= 5, run.descendants
         run.process.send_signal(signal.SIGKILL)
         run.process.wait(5)
         deadline = time.monotonic() + 5
