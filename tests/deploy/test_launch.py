@@ -19,7 +19,7 @@ import pytest
 
 from common.config import ConfigError, build_config
 from deploy import launch
-from tests.zenoh_fixtures import REPO_ROOT, free_port
+from tests.zenoh_fixtures import REPO_ROOT, free_port, wait_until
 
 def parse(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
@@ -416,7 +416,9 @@ def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
                        "--listen", endpoint, "--logdir", str(logdir)], tmp_path / "launcher.out")
     try:
         _wait(lambda: "services started" in run.text(), 150, "all services started", run, logdir)
-        time.sleep(1.0)  # let the sampler see every child
+        # The sampler thread finds the children as it goes: wait until it has seen every one alive now.
+        assert wait_until(lambda: {child.pid for child in psutil.Process(run.process.pid).children(recursive=True)}
+                          <= set(run.descendants), 10.0, interval=0.05), run.descendants
         assert len(run.descendants) >= 5, run.descendants
         run.process.send_signal(signal.SIGKILL)
         run.process.wait(5)
