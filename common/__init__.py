@@ -13,8 +13,9 @@
     files.py      whole-file atomic writes (checkpoints, snapshots, state files); imports no room
 
 Rooms on one line of the list may not import each other unless one is listed below the other:
-training and evaluation are siblings (neither imports the other), and so are nets, replay and
-transport (all three sit on sim and config only). `services/` and `deploy/` sit above all of
+training and evaluation are siblings (neither imports the other), and so is nets to replay and
+to transport. Replay sits on transport's message types (`wire`), whose records its stores take
+and give, and on nothing else of it. `services/` and `deploy/` sit above all of
 `common`. Imports are absolute (`from common.sim.grid import GRID_SHAPE`), never relative.
 
 Importing `common` registers the gymnasium environment `tandem/FloatingFinger-v0`. The entry point

@@ -1,6 +1,8 @@
-"""The buffer's data structures, independent of transport: the compact grid store and its
+"""The buffer's data structures, independent of Zenoh: the compact grid store and its
 snapshots, the explorer's segment queue, the sample-to-insert rate limiter, and the append-only
-journal replayed after a crash.
+journal replayed after a crash. The store takes and gives the wire's records (`GridBatch` in,
+`SampleReply` out), so that a batch is one record from the actor to the learner.
 
-May import: `common.config`, `common.sim` (the grid encoding) and modules of this room.
+May import: `common.config`, `common.sim` (the grid encoding), `common.transport.wire` (message
+types only) and modules of this room.
 """

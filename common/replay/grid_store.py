@@ -57,8 +57,9 @@ from typing import Iterator
 
 import numpy as np
 
-from common.sim.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, UNEXPLORED
 from common.files import write_atomically
+from common.sim.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, UNEXPLORED
+from common.transport.wire import SampleReply
 
 CELLS = GRID_SIZE * GRID_SIZE
 FORMAT_VERSION = 1
@@ -347,8 +348,8 @@ class GridStore:
 
     def add_batch(self, batch) -> int:
         """Store a `common.transport.wire.GridBatch` (the one record of labelled grids, from the
-        actor's loop to here, in process too; this room does not import the wire, so any object
-        with its fields will do); returns how many grids were stored, as `add`."""
+        actor's loop to here, in process too; any object with its fields will do); returns how
+        many grids were stored, as `add`."""
         return self.add(batch.grids, batch.labels, batch.episode_ids, batch.step_indices, batch.episode_end,
                         batch.explorer_version, batch.discriminator_version)
 
@@ -612,12 +613,15 @@ class GridStore:
 
     def sample(
         self, batch_size: int, rng: np.random.Generator | None = None, split: str = "train"
-    ) -> dict[str, np.ndarray]:
-        """A batch drawn uniformly with replacement from the grids of `split`.
+    ) -> SampleReply:
+        """A batch drawn uniformly with replacement from the grids of `split`, as the record the
+        buffer sends (`common.transport.wire.SampleReply`, status "ok" for a batch of one or more).
 
-        Returns "grids" (B, 1, 60, 60) uint8, "labels" (B,) int64, "explorer_version" and
-        "discriminator_version" (B,) int64 (the versions the grid's add() was called with) and
-        "episode_ids" (B,) int64. Raises ValueError when the split is empty.
+        Its grids are (B, 1, 60, 60) uint8 and its labels (B,) int16, both validated when they were
+        inserted; num_classes is the store's (0 while it knows none), buffer_size, holdout_size and
+        inserted_total its counts now. The sender and object set are the service's to fill in.
+        `iter_batches` gives the versions and episode ids too. Raises ValueError when the split is
+        empty (and `batch_size` > 0).
         """
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -625,19 +629,20 @@ class GridStore:
         if batch_size < 0:
             raise ValueError(f"batch_size must be >= 0, got {batch_size}")
         if batch_size == 0:
-            empty = np.zeros(0, dtype=np.int64)
-            return {
-                "grids": np.zeros((0,) + GRID_SHAPE, dtype=np.uint8),
-                "labels": empty,
-                "explorer_version": empty.copy(),
-                "discriminator_version": empty.copy(),
-                "episode_ids": empty.copy(),
-            }
-        phys, positions = self._draw(batch_size, self._rng if rng is None else rng, split)
-        return self._gather(phys, positions)
+            grids, labels = np.zeros((0,) + GRID_SHAPE, dtype=np.uint8), np.zeros(0, dtype=np.int16)
+        else:
+            phys, positions = self._draw(batch_size, self._rng if rng is None else rng, split)
+            grids = self._decode(phys, positions).reshape((batch_size,) + GRID_SHAPE)
+            labels = self._s_label[phys, positions].copy()
+        return SampleReply(
+            grids=grids, labels=labels, num_classes=self.num_classes or 0, split=split,
+            buffer_size=self._size, holdout_size=self._size_holdout, inserted_total=self._inserted_total,
+        )
 
     def iter_batches(self, batch_size: int = 4096, split: str = "all") -> Iterator[dict[str, np.ndarray]]:
-        """Every stored grid of `split` once, oldest chunk first, in batches shaped like sample()'s."""
+        """Every stored grid of `split` once, oldest chunk first, with what was stored beside it:
+        dicts of "grids" (B, 1, 60, 60) uint8, "labels" (B,) int64, "explorer_version" and
+        "discriminator_version" (B,) int64 (the versions add() was given) and "episode_ids" (B,) int64."""
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if self._chead == self._ctail:

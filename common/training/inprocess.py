@@ -105,7 +105,7 @@ class InProcessTrainer:
         if not self.limiter.try_sample(batch):
             return None
         sample = self.store.sample(batch, self.rng, split="train")
-        return self.discriminator.train_step(sample["grids"], sample["labels"])
+        return self.discriminator.train_step(sample.grids, sample.labels)
 
     def explorer_update(self, required_discriminator: int | None = None) -> dict | None:
         if self.explorer.version == 0 or self.segments.steps_held() < self.ppo_batch:
@@ -123,7 +123,7 @@ class InProcessTrainer:
         if self.store.split_size("holdout") == 0:
             return None
         sample = self.store.sample(count, self.rng, split="holdout")
-        return self.discriminator.evaluate(sample["grids"], sample["labels"])["accuracy"]
+        return self.discriminator.evaluate(sample.grids, sample.labels)["accuracy"]
 
     # -- schedules -------------------------------------------------------------------------------------
     def run(self, env_steps: int, log=None, publish_every: int = 50) -> list[dict]:
@@ -189,7 +189,7 @@ class InProcessTrainer:
         for _ in range(epochs):
             for _ in range(steps_per_epoch):
                 sample = self.store.sample(batch, self.rng, split="train")
-                self.discriminator.train_step(sample["grids"], sample["labels"])
+                self.discriminator.train_step(sample.grids, sample.labels)
             accuracy = self.holdout_accuracy()
             if accuracy is not None:
                 trainer.snapshot_best(accuracy)

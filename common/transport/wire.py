@@ -890,6 +890,9 @@ def _status_decode(header: dict[str, Any], s: str) -> dict[str, Any]:
 class SampleReply(_Message):
     """Buffer -> discriminator learner: grids (N, 1, 60, 60) uint8 and labels (N,) int16.
 
+    The one record of a sampled batch: `GridStore.sample` returns it, the buffer sends it, the
+    learners (service and in-process) train on it as it is.
+
     status 'ok' carries N >= 1 grids; 'not_ready' (buffer below min_size_to_sample or the
     sample/insert ratio says wait), 'empty' and 'error' carry none and say why in `message`.
     buffer_size and holdout_size are the buffer's counts when it replied.
@@ -939,7 +942,9 @@ class SampleReply(_Message):
         header.update(_grid_fields_header(self.num_classes, self.object_set, 0, 0, s))
         grids = _as_array(self.grids, "uint8", "grids", s)
         labels = _as_array(self.labels, "int16", "labels", s)
-        _check_sample_reply(grids, labels, self.status, self.num_classes, s)
+        # The grids and labels come from the grid store, which validated them on insert; their
+        # values are checked again where they cross the next trust boundary, in decode.
+        _check_sample_reply(grids, labels, self.status, self.num_classes, s, values=False)
         payload, packing = _pack([("grids", grids), ("labels", labels)], compress=True, max_bytes=max_bytes, schema=s)
         header.update(packing)
         return payload, _header_bytes(header)
@@ -972,7 +977,9 @@ class SampleReply(_Message):
         )
 
 
-def _check_sample_reply(grids: np.ndarray, labels: np.ndarray, status: str, num_classes: int, s: str) -> None:
+def _check_sample_reply(grids: np.ndarray, labels: np.ndarray, status: str, num_classes: int, s: str,
+                        values: bool = True) -> None:
+    """Shapes and status always; grid values and label range too unless `values` is False."""
     if grids.ndim != 4 or grids.shape[1:] != GRID_SHAPE:
         raise WireError(f"{s}: 'grids' must have shape (N, 1, 60, 60), got {grids.shape}")
     _check_shape(labels, (grids.shape[0],), "labels", s)
@@ -980,7 +987,8 @@ def _check_sample_reply(grids: np.ndarray, labels: np.ndarray, status: str, num_
         raise WireError(f"{s}: status 'ok' needs at least one grid")
     if status != "ok" and grids.shape[0] != 0:
         raise WireError(f"{s}: status {status!r} carries no grids")
-    _validate_grid_batch(grids, labels, np.zeros(0, np.int32), num_classes, s)
+    if values:
+        _validate_grid_batch(grids, labels, np.zeros(0, np.int32), num_classes, s)
 
 
 @dataclass(kw_only=True)

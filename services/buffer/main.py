@@ -465,14 +465,9 @@ class BufferService(Service):
             return self._refusal("not_ready", reason, split, sizes)
         rng = self._rng if request.seed is None else np.random.default_rng(request.seed)
         with self._lock:
-            sample = self.store.sample(n, rng, split=split)
-            sizes = self._sizes()
+            reply = self.store.sample(n, rng, split=split)
         self.samples_served[split] += n
-        reply = SampleReply(
-            grids=sample["grids"], labels=sample["labels"].astype(np.int16), num_classes=self.num_classes,
-            split=split, buffer_size=sizes[0], holdout_size=sizes[1], inserted_total=sizes[2],
-            object_set=self.object_set.spec, sender=self.id,
-        )
+        reply.object_set, reply.sender = self.object_set.spec, self.id
         return reply.encode(self.max_bytes)
 
     # -- metrics ---------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ import pytest
 from common.bench.buffer import interleaved_batches, synthetic_episode
 from common.sim.grid import CONTACT, FREE, UNEXPLORED
 from common.replay.grid_store import GridStore, episode_in_holdout
+from common.transport.wire import SampleReply
 
 
 @pytest.fixture(scope="module")
@@ -58,18 +59,32 @@ def test_every_grid_comes_back_exactly(batches, keyframe_interval):
     assert as_multiset(export(store)) == inserted_multiset(inserted)
 
 
-def test_sampled_grids_were_inserted_with_their_label_and_versions(batches):
+def test_sampled_grids_were_inserted_with_their_label(batches):
     store = GridStore(capacity=5_000, num_classes=10, seed=1)
     inserted = fill(store, batches)
     rng = np.random.default_rng(3)
     for _ in range(40):
         out = store.sample(256, rng=rng)
-        assert out["grids"].shape == (256, 1, 60, 60) and out["grids"].dtype == np.uint8
-        assert out["labels"].shape == (256,) and out["labels"].dtype == np.int64
-        for grid, label, episode, ev, dv in zip(
-            out["grids"], out["labels"], out["episode_ids"], out["explorer_version"], out["discriminator_version"]
-        ):
-            assert (int(label), int(episode), int(ev), int(dv)) in inserted[grid.tobytes()]
+        assert out.grids.shape == (256, 1, 60, 60) and out.grids.dtype == np.uint8
+        assert out.labels.shape == (256,) and out.labels.dtype == np.int16
+        for grid, label in zip(out.grids, out.labels):
+            assert int(label) in {meta[0] for meta in inserted[grid.tobytes()]}
+
+
+def test_a_sample_is_the_reply_the_buffer_sends(batches):
+    """sample() returns the wire's SampleReply, with the store's counts; it encodes as it is
+    (the buffer adds only its id and object set) and decodes to the same grids and labels."""
+    store = GridStore(capacity=5_000, num_classes=10, seed=1, holdout_fraction=0.2)
+    fill(store, batches[:30])
+    reply = store.sample(64, rng=np.random.default_rng(0), split="holdout")
+    assert isinstance(reply, SampleReply) and reply.status == "ok" and reply.split == "holdout"
+    assert (reply.num_classes, reply.buffer_size) == (10, len(store))
+    assert reply.holdout_size == store.split_size("holdout") and reply.inserted_total == 30 * 256
+    back = SampleReply.decode(*reply.encode())
+    np.testing.assert_array_equal(back.grids, reply.grids)
+    np.testing.assert_array_equal(back.labels, reply.labels)
+    assert (back.buffer_size, back.holdout_size, back.inserted_total) == (
+        reply.buffer_size, reply.holdout_size, reply.inserted_total)
 
 
 def test_sampling_is_uniform_over_stored_grids():
@@ -85,7 +100,7 @@ def test_sampling_is_uniform_over_stored_grids():
             index += 1
             grids.append(grid.copy())
         store.add(np.stack(grids)[:, None], np.zeros(length, np.int64), np.full(length, episode), np.arange(length))
-    counts = Counter(out.tobytes() for out in store.sample(64_000, rng=rng)["grids"])
+    counts = Counter(out.tobytes() for out in store.sample(64_000, rng=rng).grids)
     assert len(counts) == 16
     expected = 64_000 / 16
     assert max(abs(c - expected) for c in counts.values()) < 0.1 * expected
@@ -97,16 +112,18 @@ def test_sampling_a_sparse_split_is_uniform():
     episodes = np.arange(400)
     held = episodes[episode_in_holdout(episodes, 0.01)]
     assert 1 <= len(held) <= 12
+    episode_of = {}
     for e in episodes:
         grids = single_episode_grids(20, start=int(e))
         grids[:, 0, 55, int(e) % 60] = CONTACT  # episode-unique cells: grids never repeat
         grids[:, 0, 58, int(e) // 60] = CONTACT
         store.add(grids, np.zeros(20, np.int64), np.full(20, e), np.arange(20))
+        episode_of.update((g.tobytes(), int(e)) for g in grids)
     store.split_holdout(0.01)
     assert store.split_size("holdout") == 20 * len(held)
     out = store.sample(20_000, rng=rng, split="holdout")
-    assert set(out["episode_ids"].tolist()) == set(held.tolist())
-    counts = Counter(g.tobytes() for g in out["grids"])
+    assert {episode_of[g.tobytes()] for g in out.grids} == set(held.tolist())
+    counts = Counter(g.tobytes() for g in out.grids)
     assert len(counts) == 20 * len(held)
     expected = 20_000 / len(counts)
     assert max(abs(c - expected) for c in counts.values()) < 0.35 * expected
@@ -315,13 +332,13 @@ def test_empty_and_single_grid_input():
     assert store.add(grid, np.array([3]), np.array([1]), np.array([0])) == 1  # (1, 60, 60)
     assert store.add(grid[0], np.array([3]), np.array([2]), np.array([0])) == 1  # (60, 60)
     out = store.sample(5)
-    assert (out["grids"] == grid).all() and (out["labels"] == 3).all()
-    assert store.sample(0)["grids"].shape == (0, 1, 60, 60)
+    assert (out.grids == grid).all() and (out.labels == 3).all()
+    assert store.sample(0).grids.shape == (0, 1, 60, 60)
 
 
 def test_holdout_split_is_by_episode(batches):
     store = GridStore(capacity=1_000_000, num_classes=10, seed=0)
-    fill(store, batches)
+    inserted = fill(store, batches)
     sizes = store.split_holdout(0.3)
     assert sizes["train"] + sizes["holdout"] == len(store)
     train, holdout = export(store, "train"), export(store, "holdout")
@@ -332,9 +349,13 @@ def test_holdout_split_is_by_episode(batches):
     assert set(all_eps[episode_in_holdout(all_eps, 0.3)].tolist()) == holdout_eps
     assert 0.15 < len(holdout_eps) / len(all_eps) < 0.45
     rng = np.random.default_rng(0)
-    assert set(store.sample(512, rng=rng, split="holdout")["episode_ids"].tolist()) <= holdout_eps
-    assert set(store.sample(512, rng=rng, split="train")["episode_ids"].tolist()) <= train_eps
-    assert len(set(store.sample(2048, rng=rng, split="all")["episode_ids"].tolist()) & holdout_eps) > 0
+
+    def episodes(reply):  # the episodes each sampled grid was inserted with (a grid may repeat)
+        return [{meta[1] for meta in inserted[g.tobytes()]} for g in reply.grids]
+
+    assert all(eps & holdout_eps for eps in episodes(store.sample(512, rng=rng, split="holdout")))
+    assert all(eps & train_eps for eps in episodes(store.sample(512, rng=rng, split="train")))
+    assert any(eps <= holdout_eps for eps in episodes(store.sample(2048, rng=rng, split="all")))
     # the same assignment when the fraction is given up front, and for grids arriving later
     fresh = GridStore(capacity=1_000_000, num_classes=10, seed=0, holdout_fraction=0.3)
     fill(fresh, batches)
