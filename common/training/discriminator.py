@@ -5,22 +5,26 @@ Adam. Grids are (B, 1, 60, 60) uint8 in the grid encoding; the buffer stores the
 finger's marker already replaced by FREE (`common.sim.grid.strip_marker`), and the networks of
 `common.nets.networks` strip it themselves too. The trainer passes grids to the module unchanged.
 
-Two schedules use it. The asynchronous learner just calls `train_step` on sampled batches. The
-authors' alternating iteration (``../shared/reference/README.md``) is::
+Batches arrive as the buffer's `common.transport.wire.SampleReply` (from `GridStore.sample` in
+process, over Zenoh in the service), and `DiscriminatorTrainer.train_on` trains on one as it is.
+Two schedules use it. The asynchronous learner trains on batches as the buffer grants them. The
+authors' alternating iteration (``../shared/reference/README.md``; paper Alg. 1) is
+`DiscriminatorIteration`, the one definition of an epoch that the in-process runner and the
+learner service both run::
 
-    trainer.reset_optimizer()          # a fresh Adam, the previous weights
-    trainer.clear_best()
-    train, test = train_test_split(len(labels), config.test_fraction, rng)
-    for epoch in range(config.epochs_per_iteration):
-        trainer.train_epoch(grids[train], labels[train], rng=rng)
-        trainer.snapshot_best(trainer.evaluate(grids[test], labels[test])["accuracy"])
-    trainer.restore_best()             # keep the epoch with the best held-out accuracy
+    iteration = DiscriminatorIteration(trainer, config, train_size=store.split_size("train"))
+    iteration.run(draw=lambda n, following: store.sample(n, rng, "train"),
+                  evaluate=lambda: trainer.evaluate(holdout.grids, holdout.labels)["accuracy"])
+
+that is: a fresh Adam on the previous weights; `epochs_per_iteration` epochs, each of
+(train-split size // batch size) batches drawn from the train split; the held-out accuracy after
+every epoch; and at the end the weights of the best epoch.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -30,16 +34,6 @@ import torch.nn.functional as F
 from common.config import DiscriminatorTrainConfig
 from common.sim.grid import quarter_turns
 from common.nets.networks import to_tensor
-
-
-def train_test_split(
-    num_samples: int, test_fraction: float, rng: np.random.Generator | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Shuffled (train indices, test indices); the test share is round(test_fraction * n)."""
-    rng = rng if rng is not None else np.random.default_rng()
-    order = rng.permutation(num_samples)
-    num_test = int(round(test_fraction * num_samples))
-    return order[num_test:], order[:num_test]
 
 
 def _module_device(module: nn.Module) -> torch.device:
@@ -115,26 +109,19 @@ class DiscriminatorTrainer:
         accuracy = (logits.detach().argmax(dim=-1) == labels).float().mean()
         return {"loss": float(loss.detach()), "accuracy": float(accuracy)}
 
-    def train_epoch(
-        self, grids, labels, batch_size: int | None = None, rng: np.random.Generator | None = None
-    ) -> dict[str, float]:
-        """One shuffled pass in batches of `batch_size` (config's by default); mean loss/accuracy.
-
-        The last batch may be smaller. Each batch is copied from `grids` as it is needed, so
-        `grids` may be a large array or a memory map.
-        """
-        batch_size = batch_size or self.config.batch_size
-        rng = rng if rng is not None else np.random.default_rng()
-        num_samples = len(labels)
-        order = rng.permutation(num_samples)
-        loss_sum = correct_sum = 0.0
-        for start in range(0, num_samples, batch_size):
-            index = np.sort(order[start : start + batch_size])
-            stats = self.train_step(grids[index], np.asarray(labels)[index])
-            loss_sum += stats["loss"] * len(index)
-            correct_sum += stats["accuracy"] * len(index)
-        total = max(num_samples, 1)
-        return {"loss": loss_sum / total, "accuracy": correct_sum / total}
+    def train_on(self, sample, on_step: Callable[[dict[str, float]], bool | None] | None = None) -> int:
+        """One `train_step` per `config.batch_size` grids of `sample` (a `SampleReply`, or anything
+        with grids and labels), in order; the last step may be smaller. `on_step(stats)` runs after
+        each step and ends the batch early by returning False (a non-finite loss, a stop request).
+        Returns the steps taken."""
+        grids, labels, size = sample.grids, sample.labels, self.config.batch_size
+        steps = 0
+        for start in range(0, len(labels), size):
+            stats = self.train_step(grids[start:start + size], labels[start:start + size])
+            steps += 1
+            if on_step is not None and on_step(stats) is False:
+                break
+        return steps
 
     @torch.no_grad()
     def evaluate(self, grids, labels, batch_size: int = 1024) -> dict[str, float]:
@@ -217,3 +204,74 @@ class DiscriminatorTrainer:
         self.best_accuracy = state.get("best_accuracy")
         best = state.get("best_module")
         self._best_weights = dict(best) if best is not None else None
+
+
+class DiscriminatorIteration:
+    """The authors' alternating iteration (paper Alg. 1): the one place that says what an epoch is.
+
+    `run` resets the optimizer (a fresh Adam on the previous weights) and forgets the best
+    snapshot; trains `epochs_per_iteration` epochs of `steps_per_epoch` = max(1, train_size //
+    batch_size) batches, sampled with replacement from the train split, `batches_per_draw` of
+    them per draw; measures held-out accuracy after every epoch, keeping a copy of the weights of
+    the best (`DiscriminatorTrainer.snapshot_best`); and ends on those weights.
+
+    `train_size` is the train split's size when the iteration starts. `grids_per_draw` caps what
+    one draw asks for (the service's message size, ``learner.fetch_grids``); by default a draw is
+    one batch. `epoch` (None before the first) and `accuracies` (one per finished epoch) say where
+    it is, for metrics.
+    """
+
+    def __init__(self, trainer: DiscriminatorTrainer, config: DiscriminatorTrainConfig, train_size: int,
+                 grids_per_draw: int | None = None) -> None:
+        self.trainer = trainer
+        self.batch_size = int(config.batch_size)
+        self.epochs = int(config.epochs_per_iteration)
+        self.steps_per_epoch = max(1, int(train_size) // self.batch_size)
+        per_draw = 1 if grids_per_draw is None else int(grids_per_draw) // self.batch_size
+        self.batches_per_draw = max(1, min(self.steps_per_epoch, per_draw))
+        self.epoch: int | None = None
+        self.accuracies: list[float] = []
+
+    def draws(self) -> list[tuple[int, int]]:
+        """(epoch, batches) of every draw in order: each epoch's steps, `batches_per_draw` at a time."""
+        full, rest = divmod(self.steps_per_epoch, self.batches_per_draw)
+        one_epoch = [self.batches_per_draw] * full + ([rest] if rest else [])
+        return [(epoch, batches) for epoch in range(self.epochs) for batches in one_epoch]
+
+    def run(
+        self,
+        draw: Callable[[int, int | None], object | None],
+        evaluate: Callable[[], float | None],
+        train: Callable[[object], object] | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+    ) -> bool:
+        """Run the iteration; True when it finished (on the best epoch's weights).
+
+        `draw(grids, following)` returns a sample of `grids` grids of the train split (a
+        `SampleReply`), or None when the caller is stopping; `following` is the size of the next
+        draw (None after the last), for a caller that fetches ahead. `train(sample)` trains on it
+        (`trainer.train_on` by default). `evaluate()` returns the held-out accuracy, or None when
+        there is no held-out data (no snapshot then: the iteration ends on its last epoch's
+        weights). When stopped (`draw` gives None or `should_stop()` turns true between draws)
+        it returns False at once, leaving the weights as they are and the best not restored.
+        """
+        trainer = self.trainer
+        trainer.reset_optimizer()
+        trainer.clear_best()
+        self.epoch, self.accuracies = None, []
+        train = train or trainer.train_on
+        plan = self.draws()
+        for index, (epoch, batches) in enumerate(plan):
+            self.epoch = epoch
+            following = plan[index + 1][1] * self.batch_size if index + 1 < len(plan) else None
+            sample = None if should_stop() else draw(batches * self.batch_size, following)
+            if sample is None:
+                return False
+            train(sample)
+            if index + 1 == len(plan) or plan[index + 1][0] != epoch:  # the epoch ends
+                accuracy = evaluate()
+                if accuracy is not None:
+                    trainer.snapshot_best(accuracy)
+                    self.accuracies.append(float(accuracy))
+        trainer.restore_best()
+        return True

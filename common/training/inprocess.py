@@ -12,8 +12,8 @@ Schedules:
   sample-to-insert limiter allows, and the explorer learner updates whenever a full PPO batch
   of fresh segments is queued.
 - alternating (the paper's Alg. 1): once the initial random buffer is full, the discriminator
-  trains `epochs_per_iteration` epochs (keeping its best held-out epoch) while the explorer
-  waits; then the explorer trains `explorer_steps_per_iteration` env steps against the frozen
+  runs a `DiscriminatorIteration` (`epochs_per_iteration` epochs, keeping its best held-out
+  epoch) while the explorer waits; then the explorer trains `explorer_steps_per_iteration` env steps against the frozen
   discriminator, pushing grids to the buffer; repeat.
 
 The explorer's first weights are published only after the discriminator's first, so that until
@@ -30,6 +30,7 @@ import numpy as np
 from common.training.actor_core import ActorCore, EpisodeRecord
 from common.config import TandemConfig
 from common.replay.grid_store import GridStore
+from common.training.discriminator import DiscriminatorIteration
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
 from common.replay.rate_limiter import SampleToInsertRatio
 from common.replay.segment_queue import SegmentQueue
@@ -100,12 +101,12 @@ class InProcessTrainer:
         self.actor.set_explorer_weights(self.explorer.version, self.explorer.weights())
 
     # -- learner steps ---------------------------------------------------------------------------------
-    def discriminator_step(self) -> dict | None:
+    def discriminator_step(self) -> int | None:
+        """One batch, when the sample-to-insert limiter grants it; the steps taken (None: not granted)."""
         batch = self.config.discriminator.batch_size
         if not self.limiter.try_sample(batch):
             return None
-        sample = self.store.sample(batch, self.rng, split="train")
-        return self.discriminator.train_step(sample.grids, sample.labels)
+        return self.discriminator.train_on(self.store.sample(batch, self.rng, split="train"))
 
     def explorer_update(self, required_discriminator: int | None = None) -> dict | None:
         if self.explorer.version == 0 or self.segments.steps_held() < self.ppo_batch:
@@ -119,11 +120,14 @@ class InProcessTrainer:
         self.publish_explorer()
         return stats
 
-    def holdout_accuracy(self, count: int = 2048) -> float | None:
+    def _holdout_sample(self, count: int = 2048):
         if self.store.split_size("holdout") == 0:
             return None
-        sample = self.store.sample(count, self.rng, split="holdout")
-        return self.discriminator.evaluate(sample.grids, sample.labels)["accuracy"]
+        return self.store.sample(count, self.rng, split="holdout")
+
+    def holdout_accuracy(self, count: int = 2048) -> float | None:
+        holdout = self._holdout_sample(count)
+        return None if holdout is None else self.discriminator.evaluate(holdout)["accuracy"]
 
     # -- schedules -------------------------------------------------------------------------------------
     def run(self, env_steps: int, log=None, publish_every: int = 50) -> list[dict]:
@@ -148,7 +152,7 @@ class InProcessTrainer:
         next_report = 0
         while self.actor.stats.env_steps < env_steps:
             self.actor.step()
-            while (stats := self.discriminator_step()) is not None:
+            while self.discriminator_step() is not None:
                 self._disc_steps_since_publish += 1
                 if self._disc_steps_since_publish >= publish_every:
                     self._disc_steps_since_publish = 0
@@ -168,7 +172,7 @@ class InProcessTrainer:
             self.actor.step()
         self.actor.flush_grids()
         while self.actor.stats.env_steps < env_steps:
-            self._train_discriminator_epochs(self.config.discriminator.epochs_per_iteration)
+            self._train_discriminator_iteration()
             self.publish_discriminator()
             frozen = self.discriminator.version
             target = self.actor.stats.env_steps + schedule.explorer_steps_per_iteration
@@ -179,21 +183,16 @@ class InProcessTrainer:
             self._report(log, holdout_accuracy=self.holdout_accuracy())
         return self.history
 
-    def _train_discriminator_epochs(self, epochs: int) -> None:
-        """The authors' iteration: fresh Adam, previous weights, keep the best held-out epoch."""
-        trainer = self.discriminator.trainer
-        trainer.reset_optimizer()
-        trainer.clear_best()
-        batch = self.config.discriminator.batch_size
-        steps_per_epoch = max(1, self.store.split_size("train") // batch)
-        for _ in range(epochs):
-            for _ in range(steps_per_epoch):
-                sample = self.store.sample(batch, self.rng, split="train")
-                self.discriminator.train_step(sample.grids, sample.labels)
-            accuracy = self.holdout_accuracy()
-            if accuracy is not None:
-                trainer.snapshot_best(accuracy)
-        trainer.restore_best()
+    def _train_discriminator_iteration(self) -> None:
+        """The authors' iteration (`DiscriminatorIteration`, as the service runs it): fresh Adam,
+        the previous weights, keep the best epoch on held-out grids drawn once for all its epochs."""
+        holdout = self._holdout_sample()
+        iteration = DiscriminatorIteration(self.discriminator.trainer, self.config.discriminator,
+                                           train_size=self.store.split_size("train"))
+        iteration.run(
+            draw=lambda grids, _following: self.store.sample(grids, self.rng, split="train"),
+            evaluate=lambda: None if holdout is None else self.discriminator.evaluate(holdout)["accuracy"],
+        )
 
     def close(self) -> None:
         self.actor.close()

@@ -94,6 +94,11 @@ class _Versioned(ABC):
     def _extra(self) -> dict:
         return {}
 
+    @property
+    def trained_steps(self) -> int:
+        """What the checkpoint's `steps` counts: samples trained on, env steps consumed."""
+        return self._steps()
+
     def save(self, path: str | Path | None = None) -> Path:
         bad = self.nonfinite()
         if bad:  # the checkpoint on disk stays the last good one
@@ -143,8 +148,13 @@ class DiscriminatorLearner(_Versioned):
     def train_step(self, grids: np.ndarray, labels: np.ndarray) -> dict:
         return self.trainer.train_step(grids, labels)
 
-    def evaluate(self, grids: np.ndarray, labels: np.ndarray) -> dict:
-        self.last_eval = self.trainer.evaluate(grids, labels)
+    def train_on(self, sample, on_step=None) -> int:
+        """Train on a buffer sample (`SampleReply`) as it is: `DiscriminatorTrainer.train_on`."""
+        return self.trainer.train_on(sample, on_step)
+
+    def evaluate(self, sample) -> dict:
+        """Loss, accuracy and confidence on a held-out sample (`SampleReply`), kept in `last_eval`."""
+        self.last_eval = self.trainer.evaluate(sample.grids, sample.labels)
         return self.last_eval
 
     state_key = "trainer"

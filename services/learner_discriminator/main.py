@@ -381,7 +381,7 @@ class DiscriminatorLearnerService(Service):
         return None
 
     def _evaluate(self, holdout: SampleReply) -> float:
-        result = self.learner.evaluate(holdout.grids, holdout.labels)
+        result = self.learner.evaluate(holdout)
         self.holdout_accuracy, self.holdout_loss = result["accuracy"], result["loss"]
         self.holdout_size_evaluated = len(holdout.labels)
         return result["accuracy"]

@@ -1,4 +1,5 @@
-"""Discriminator training: learning a separable task, the best-epoch snapshot, checkpoints."""
+"""Discriminator training: learning a separable task, the best-epoch snapshot, the alternating
+iteration (one definition of an epoch), checkpoints."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 
 from common.config import DiscriminatorTrainConfig
-from common.training.discriminator import DiscriminatorTrainer, train_test_split
+from common.training.discriminator import DiscriminatorIteration, DiscriminatorTrainer
 from common.sim.grid import CONTACT, FREE, GRID_SIZE, OBJECT_CENTRE_CELL, UNEXPLORED
 from common.nets.networks import build_discriminator
 
@@ -119,29 +120,89 @@ def test_best_snapshot_is_restored():
     assert trainer.best_accuracy is None and trainer.restore_best() is False
 
 
+class Sample:
+    """What the buffer sends (a SampleReply's grids and labels), drawn with replacement."""
+
+    def __init__(self, grids, labels):
+        self.grids, self.labels = grids, labels
+
+
+def test_train_on_takes_one_step_per_batch_and_stops_when_told():
+    rng = np.random.default_rng(6)
+    trainer = DiscriminatorTrainer(build_discriminator("tiny", 2), DiscriminatorTrainConfig(batch_size=32))
+    sample = Sample(*two_class_grids(rng, 100))
+    seen = []
+    assert trainer.train_on(sample, on_step=seen.append) == 4  # 32, 32, 32, 4
+    assert trainer.updates == 4 and trainer.samples_seen == 100 and len(seen) == 4
+    assert trainer.train_on(sample, on_step=lambda stats: False) == 1  # e.g. a non-finite loss
+    assert trainer.updates == 5
+
+
 def test_alternating_iteration_keeps_best_epoch():
-    """The authors' schedule: fresh Adam, 80/20 split, epochs, keep the best held-out epoch."""
+    """The authors' iteration: fresh Adam, epochs of train // batch sampled batches, the held-out
+    accuracy after each, and the weights of the best epoch at the end."""
     rng = np.random.default_rng(4)
     config = DiscriminatorTrainConfig(batch_size=32, epochs_per_iteration=3)
     trainer = DiscriminatorTrainer(build_discriminator("tiny", 2), config)
-    grids, labels = two_class_grids(rng, 200)
-    train, test = train_test_split(len(labels), config.test_fraction, rng)
-    assert len(test) == 40 and len(train) == 160 and not set(train) & set(test)
-    trainer.reset_optimizer()
-    trainer.clear_best()
-    accuracies, snapshots = [], []
-    for _ in range(config.epochs_per_iteration):
-        epoch = trainer.train_epoch(grids[train], labels[train], rng=rng)
-        assert set(epoch) == {"loss", "accuracy"}
-        accuracies.append(trainer.evaluate(grids[test], labels[test])["accuracy"])
+    trainer.train_step(*two_class_grids(rng, 8))
+    assert trainer.optimizer.state_dict()["state"]
+    grids, labels = two_class_grids(rng, 160)
+    test_grids, test_labels = two_class_grids(rng, 40)
+    iteration = DiscriminatorIteration(trainer, config, train_size=len(labels))
+    assert iteration.steps_per_epoch == 5 and iteration.draws() == [(e, 1) for e in range(3) for _ in range(5)]
+    draws, snapshots = [], []
+
+    def draw(n, following):
+        draws.append((n, following))
+        if not trainer.optimizer.state_dict()["state"]:
+            assert trainer.updates == 1  # the first draw: a fresh Adam on the previous weights
+        index = rng.integers(0, len(labels), n)
+        return Sample(grids[index], labels[index])
+
+    def evaluate():
         snapshots.append(weights_of(trainer.module))
-        trainer.snapshot_best(accuracies[-1])
-    assert trainer.updates == config.epochs_per_iteration * 5  # 160 / 32 batches per epoch
-    assert trainer.samples_seen == config.epochs_per_iteration * 160
-    trainer.restore_best()
-    best_epoch = int(np.argmax(accuracies))  # the first of equals, as ties do not replace
-    assert trainer.best_accuracy == accuracies[best_epoch]
+        return trainer.evaluate(test_grids, test_labels)["accuracy"]
+
+    assert iteration.run(draw, evaluate) is True
+    assert draws == [(32, 32)] * 14 + [(32, None)]
+    assert trainer.updates == 1 + 3 * 5 and trainer.samples_seen == 8 + 3 * 160
+    assert len(iteration.accuracies) == 3 and iteration.epoch == 2
+    best_epoch = int(np.argmax(iteration.accuracies))  # the first of equals, as ties do not replace
+    assert trainer.best_accuracy == iteration.accuracies[best_epoch]
     assert_same_weights(snapshots[best_epoch], weights_of(trainer.module))
+
+
+def test_iteration_draws_several_batches_at_once_and_stops_without_restoring():
+    rng = np.random.default_rng(7)
+    config = DiscriminatorTrainConfig(batch_size=16, epochs_per_iteration=2)
+    trainer = DiscriminatorTrainer(build_discriminator("tiny", 2), config)
+    iteration = DiscriminatorIteration(trainer, config, train_size=16 * 7, grids_per_draw=16 * 3)
+    assert iteration.draws() == [(0, 3), (0, 3), (0, 1), (1, 3), (1, 3), (1, 1)]
+    assert DiscriminatorIteration(trainer, config, 16 * 7, grids_per_draw=10**6).draws() == [(0, 7), (1, 7)]
+    assert DiscriminatorIteration(trainer, config, 5).steps_per_epoch == 1  # at least one step
+    grids, labels = two_class_grids(rng, 64)
+    calls = []
+
+    def draw(n, following):
+        calls.append(n)
+        return Sample(grids[:n], labels[:n]) if len(calls) < 5 else None  # stopping during epoch 1
+
+    snapshots = []
+
+    def evaluate():
+        snapshots.append(weights_of(trainer.module))
+        return 0.5
+
+    assert iteration.run(draw, evaluate) is False
+    assert calls == [48, 48, 16, 48, 48] and trainer.updates == 7 + 3
+    assert iteration.accuracies == [0.5] and iteration.epoch == 1
+    assert trainer.best_accuracy == 0.5  # epoch 0 was kept, but the stopped run did not go back to it
+    now = weights_of(trainer.module)
+    assert any(not torch.equal(snapshots[0][k], now[k]) for k in now)
+    # No held-out data: no snapshot, the iteration ends on its last epoch
+    stopped = DiscriminatorIteration(trainer, config, 16)
+    assert stopped.run(lambda n, f: Sample(grids[:n], labels[:n]), evaluate=lambda: None) is True
+    assert stopped.accuracies == [] and trainer.best_accuracy is None
 
 
 def test_state_dict_round_trip():
