@@ -1,17 +1,22 @@
-"""What every tandem service shares: config, session, liveliness, heartbeat metrics, shutdown.
+"""What every tandem service shares: config, session, liveliness, heartbeat metrics, shutdown,
+and for the two learners (`LearnerService`) weight publication, checkpoints and undoing
+non-finite training.
 
 A service is a small class with one job. It subclasses `Service` and implements
 - `setup(session)`: declare subscribers, queryables, publishers;
-- `tick()`: one turn of its main loop (return quickly; the loop also publishes metrics);
+- either `tick()`: one turn of its main loop (return quickly; the loop also publishes metrics),
+  or `run()`: the whole main loop, top to bottom, until `stopped` (the learners, whose work
+  reads as one loop, as CleanRL's PPO does); it calls `beat()` as it goes and waits with
+  `pause()`, which both keep the heartbeat going;
 - `metrics()`: the fields of its metrics message;
 - `teardown()`: final work (checkpoints) before the session closes; `self.failed` holds the
   exception that ended the loop, if one did (learners then keep their last checkpoint).
 
 `Service.main()` opens a client session to the router, holds a liveliness token
 `alive/<service>/<id>` for as long as it runs, publishes `metrics/<service>/<id>` every
-`metrics_interval` seconds (the heartbeat, as a mixin in Sample Factory), and stops cleanly on
-SIGINT or SIGTERM: the loop ends, `teardown()` runs, the zenoh objects are undeclared before the
-session closes (a declared callback at exit would hang Python).
+`metrics_interval` seconds (the heartbeat, as a mixin in Sample Factory: `beat()`), and stops
+cleanly on SIGINT or SIGTERM: the loop ends, `teardown()` runs, the zenoh objects are undeclared
+before the session closes (a declared callback at exit would hang Python).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import signal
 import socket
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from common.config import ConfigError, TandemConfig, build_config, display_floats, field_help, preset_help
@@ -127,6 +133,7 @@ class Service:
         self.session = None
         self._metrics: MetricsPublisher | None = None
         self._closables: list[Any] = []
+        self._next_metrics = 0.0  # the first beat publishes at once
         self.failed: BaseException | None = None  # the exception that ended the loop, if one did
 
     # -- for subclasses ------------------------------------------------------------------------------
@@ -145,6 +152,15 @@ class Service:
 
     def teardown(self) -> None:
         pass
+
+    def run(self) -> None:
+        """The main loop: `tick()` until stopped, beating between ticks. A service whose work
+        reads better as one loop from top to bottom overrides this instead (the learners)."""
+        while not self.stopped:
+            busy = self.tick()
+            self.beat()
+            if not busy and self.tick_sleep:
+                self.stop_event.wait(self.tick_sleep)
 
     def closing(self, thing):
         """Register a zenoh helper (subscriber, server...) to close before the session."""
@@ -169,6 +185,31 @@ class Service:
     def request_stop(self, *_: Any) -> None:
         self.stop_event.set()
 
+    @property
+    def stopped(self) -> bool:
+        """A stop was requested (SIGINT, SIGTERM, `request_stop`): finish the step and return."""
+        return self.stop_event.is_set()
+
+    # -- the heartbeat ---------------------------------------------------------------------------
+    def beat(self) -> None:
+        """Publish the metrics message when `metrics_interval` has passed since the last one. Cheap:
+        a loop calls it after every step, however short."""
+        now = time.monotonic()
+        if now >= self._next_metrics:
+            self.publish_metrics()
+            self._next_metrics = now + self.metrics_interval
+
+    def pause(self, seconds: float) -> bool:
+        """Wait `seconds`, or until a stop request, beating meanwhile; True unless stopped."""
+        deadline = time.monotonic() + seconds
+        while not self.stopped:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            self.stop_event.wait(min(0.1, remaining))
+            self.beat()
+        return not self.stopped
+
     def install_signal_handlers(self) -> None:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, self.request_stop)
@@ -185,15 +226,7 @@ class Service:
             try:
                 self.setup(session)
                 print(f"tandem {self.name} {self.id} ready (router {self.config.transport.router})", flush=True)
-                next_metrics = time.monotonic()
-                while not self.stop_event.is_set():
-                    busy = self.tick()
-                    now = time.monotonic()
-                    if now >= next_metrics:
-                        self.publish_metrics()
-                        next_metrics = now + self.metrics_interval
-                    if not busy and self.tick_sleep:
-                        self.stop_event.wait(self.tick_sleep)
+                self.run()
             except Exception as error:
                 # teardown() sees it: a learner must not checkpoint the state that just failed
                 self.failed = error
@@ -215,12 +248,192 @@ class Service:
         return 0
 
 
-def run_service(service_class, args: argparse.Namespace) -> int:
+def run_service(service_class, args: argparse.Namespace, refuse: tuple[type[BaseException], ...] = ()) -> int:
+    """Build the service from the command line's config and run it. A bad config, or one of the
+    `refuse` errors while building the service (a learner's checkpoint of another object set),
+    stops it before it connects: one line in the log, exit status 2."""
     configure_logging(args.log_level)
     try:
         config = config_from_args(args)
     except ConfigError as error:
         log.error("cannot start: %s", error)
         return 2
-    service = service_class(config, args.id)
+    try:
+        service = service_class(config, args.id)
+    except refuse as error:
+        log.error("cannot start: %s", error)
+        return 2
     return service.main()
+
+
+class LearnerService(Service):
+    """What the two learners share, around a `common.training.learners` learner (`build_learner`).
+
+    Start: check ``schedule.mode``, load the object set, build the learner and resume it from
+    ``<learner.checkpoint_dir>/<kind>.pt`` when that exists (a checkpoint of another
+    architecture or object set raises `CheckpointError`, before anything is written). Each
+    publication records its version in ``<kind>_published.json``: after a crash (SIGKILL) between
+    a publication and the next checkpoint, the checkpoint's weights go out as the version above
+    the highest ever published, so that a version never names two sets of weights and never goes
+    back. `setup` declares the `WeightsServer` (a small versioned notice, re-sent every second,
+    and a queryable serving ``state_dict_to_bytes`` of the network) and publishes a resumed
+    learner's weights at once, so that new actors get them.
+
+    - `publish(bump)`: weights out as the learner's version (a new one first when `bump`);
+      weights holding NaN or infinity are never published but undone.
+    - `undo(what)`: back to the last published weights, with a fresh optimiser state.
+    - `checkpoint()` (``schedule_state()`` is kept beside it in ``schedule_file``) and
+      `checkpoint_if_due()`, every ``learner.checkpoint_interval`` seconds, publishing first what
+      trained since, so that a checkpoint's version names the weights it holds.
+    - `teardown`: what trained since the last publication is published, then the checkpoint is
+      written; neither when the loop ended on an error (the last good checkpoint stays).
+    """
+
+    kind = "learner"  # the weights' kind: "discriminator" or "explorer"
+    schedule_file = "schedule.json"
+    publish_log_level = logging.INFO
+
+    def __init__(self, config: TandemConfig, instance_id: str | None = None) -> None:
+        super().__init__(config, instance_id)
+        from common.nets.checkpoint import read_published_version, state_dict_to_bytes
+        from common.sim.objects import load_object_set
+        from common.transport.schedule import MODES
+
+        if config.schedule.mode not in MODES:
+            raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
+        self.mode = config.schedule.mode
+        self.alternating = self.mode == "alternating"
+        self.metrics_interval = config.learner.metrics_interval
+        self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
+        self.learner = self.build_learner(config, self.object_set)
+        self.resumed = self.learner.resume()  # a CheckpointError stops the service here, before any save
+        self.checkpoint_version = self.learner.version  # the weights this process started from
+        directory = Path(config.learner.checkpoint_dir)
+        self.schedule_path = directory / self.schedule_file
+        self.version_path = directory / f"{self.kind}_published.json"
+        published = read_published_version(self.version_path)
+        if published > self.learner.version:
+            log.warning("%s v%d was published after the checkpoint (v%d) was written: its weights will be "
+                        "published as v%d", self.kind, published, self.learner.version, published + 1)
+            self.learner.version = published + 1
+        self.resumed_version = self.learner.version
+        if self.resumed:
+            log.info("resumed %s at version %d (%d steps)", self.learner.path, self.checkpoint_version,
+                     self.learner.trained_steps)
+        self._good_weights = state_dict_to_bytes(self.learner.module)  # what undo() returns to
+        self.weights: Any = None  # the WeightsServer, from setup
+        self.trained_since_publish = False
+        self.published = 0
+        self.published_version: int | None = None
+        self.last_publish_time: float | None = None
+        self.publish_seconds = 0.0
+        self.checkpoints = 0
+        self.last_checkpoint_time: float | None = None
+        self._next_checkpoint = time.monotonic() + config.learner.checkpoint_interval
+        self.nonfinite_undone = 0  # times NaN/inf losses or weights were undone instead of published
+        self.last_nonfinite: str | None = None
+
+    # -- for subclasses ------------------------------------------------------------------------------
+    def build_learner(self, config: TandemConfig, object_set):
+        raise NotImplementedError
+
+    def schedule_state(self) -> dict | None:
+        """What to keep in ``schedule_file`` beside each checkpoint (None: nothing)."""
+        return None
+
+    def on_published(self, version: int) -> None:
+        """Called after each publication."""
+
+    # -- setup / teardown ----------------------------------------------------------------------------
+    def setup(self, session) -> None:
+        from common.transport.zenoh_io import WeightsServer
+
+        self.weights = self.closing(WeightsServer(session, self.keys, self.kind, self.id,
+                                                  max_bytes=int(self.config.transport.max_message_bytes)))
+        if self.learner.version >= 1:
+            self.publish()  # resumed (or moved past a crashed run's versions): usable at once
+
+    def teardown(self) -> None:
+        if self.failed is not None:
+            log.error("neither publishing nor checkpointing: the learner stopped on %s; %s keeps the last "
+                      "good checkpoint", type(self.failed).__name__, self.learner.path)
+            return
+        if self.trained_since_publish and self.weights is not None:
+            try:
+                self.publish(bump=True)
+            except Exception as error:  # noqa: BLE001 - the checkpoint matters more
+                log.warning("final publication failed: %s", error)
+        self.checkpoint()
+
+    # -- weights -------------------------------------------------------------------------------------
+    def publish(self, bump: bool = False) -> int:
+        """Publish the weights as the learner's version, bumped first when `bump`; returns the
+        version out. Non-finite weights are undone instead (and the last good ones published
+        if none were yet)."""
+        from common.nets.checkpoint import state_dict_to_bytes, write_json_atomically
+
+        bad = self.learner.nonfinite()
+        if bad:
+            self.undo("weights " + ", ".join(bad[:5]))
+            if self.learner.version < 1 or self.weights.latest() is not None:
+                return self.learner.version  # the good weights are out already (or none ever were)
+        started = time.perf_counter()
+        if bump:
+            self.learner.bump_version()
+        version = self.learner.version
+        data = state_dict_to_bytes(self.learner.module)
+        self.weights.publish(data, version=version, arch=self.learner.arch, object_set=self.object_set.spec,
+                             num_classes=self.object_set.num_classes)
+        self._good_weights = data
+        self.trained_since_publish = False
+        self.published += 1
+        self.published_version = version
+        self.last_publish_time = time.time()
+        try:
+            write_json_atomically(self.version_path, {"version": version, "time": self.last_publish_time})
+        except OSError as error:
+            log.warning("cannot record the published version in %s: %s", self.version_path, error)
+        self.on_published(version)
+        self.publish_seconds += time.perf_counter() - started
+        log.log(self.publish_log_level, "published %s v%d", self.kind, version)
+        return version
+
+    def undo(self, what: str) -> None:
+        """Training went non-finite: back to the last good weights (the last published), fresh
+        optimiser state (the step that broke the weights poisoned its moments too)."""
+        self.nonfinite_undone += 1
+        self.last_nonfinite = f"after v{self.published_version or 0}: {what}"[:300]
+        log.error("%s training went non-finite (%s): weights of v%d restored, nothing published", self.kind,
+                  what, self.published_version or 0)
+        self.learner.restore(self._good_weights)
+        self.trained_since_publish = False
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def checkpoint(self) -> None:
+        """Save the learner (and `schedule_state()`); nothing when nothing was learned or published.
+        A failure is logged and training goes on: the next one may succeed."""
+        from common.nets.checkpoint import write_json_atomically
+
+        self._next_checkpoint = time.monotonic() + self.config.learner.checkpoint_interval
+        if self.learner.version == 0 and self.learner.trained_steps == 0:
+            return  # nothing to keep
+        started = time.perf_counter()
+        try:
+            self.learner.save()
+            state = self.schedule_state()
+            if state is not None:
+                write_json_atomically(self.schedule_path, state)
+        except Exception as error:  # noqa: BLE001 - keep training
+            log.error("checkpoint to %s failed: %s", self.learner.path, error)
+            return
+        self.checkpoints += 1
+        self.last_checkpoint_time = time.time()
+        log.info("checkpoint v%d written to %s in %.2f s", self.learner.version, self.learner.path,
+                 time.perf_counter() - started)
+
+    def checkpoint_if_due(self) -> None:
+        """Every ``learner.checkpoint_interval`` seconds: publish what trained since, then checkpoint."""
+        if time.monotonic() >= self._next_checkpoint:
+            if self.trained_since_publish:
+                self.publish(bump=True)
+            self.checkpoint()

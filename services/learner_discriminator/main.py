@@ -1,21 +1,20 @@
 """`tandem learner-discriminator`: trains the CNN discriminator on grids pulled from the buffer.
 
-State: a `DiscriminatorLearner` (network, Adam trainer, weight version). It resumes from
-``<learner.checkpoint_dir>/discriminator.pt`` when that file exists, so versions continue across
-restarts and never start at 0 again; a checkpoint of another architecture or object set stops the
-service with an error rather than being overwritten. Weights go out through a `WeightsServer`
-(kind "discriminator"): a small versioned notice, re-sent every second, and a queryable serving
-``state_dict_to_bytes`` of the network. Versions strictly increase and the first one published
-is >= 1; a resumed learner publishes its resumed version at once so new actors get it. Each
-publication also records its version in ``<learner.checkpoint_dir>/discriminator_published.json``:
-after a crash (SIGKILL) between a publication and the next checkpoint, the checkpoint's weights
-are published as a version above every one published before, never as an old number again.
+A `services.base.LearnerService` around a `DiscriminatorLearner` (network, Adam trainer, weight
+version): it resumes from ``<learner.checkpoint_dir>/discriminator.pt`` when that file exists, so
+versions continue across restarts and never start at 0 again; a checkpoint of another
+architecture or object set stops the service with an error rather than being overwritten.
+Weights go out through a `WeightsServer` (kind "discriminator"); versions strictly increase and
+the first one published is >= 1; a resumed learner publishes its resumed version at once, and
+after a crash (SIGKILL) between a publication and the next checkpoint the checkpoint's weights go
+out as a version above every one published before (``discriminator_published.json``).
 
 Data: `SampleRequest` -> ``buffer/sample`` with `request_async`, the next request in flight
 while the current batch trains, so the learner sets the pace; a ``not_ready`` reply (the buffer
-is too small or the sample/insert ratio says wait) or no reply backs off briefly.
+is too small or the sample/insert ratio says wait) or no reply backs off briefly. The
+`SampleReply` is trained on as it is (`DiscriminatorTrainer.train_on`).
 
-Schedules (``schedule.mode``):
+`run` is the main loop, top to bottom, one per schedule (``schedule.mode``):
 - ``async`` (default): train a batch whenever the buffer grants one; every
   ``learner.publish_interval`` seconds, if it trained since, bump the version and publish; every
   ``learner.holdout_interval`` seconds measure accuracy on ``learner.holdout_samples`` held-out grids
@@ -24,16 +23,18 @@ Schedules (``schedule.mode``):
   weights) and on exit.
 - ``alternating`` (paper Alg. 1): the phase protocol of `common.transport.schedule` (read its docstring;
   that is the one description of it). In short: announce ``("discriminator", i, v)``; wait until
-  the buffer holds ``schedule.initial_random_grids`` grids; then, as
-  `common.training.inprocess.InProcessTrainer._train_discriminator_epochs`, a fresh Adam on the previous
-  weights, ``discriminator.epochs_per_iteration`` epochs of (train-split size // batch size)
-  sampled batches each, measuring held-out accuracy after every epoch and keeping the best epoch;
-  bump and publish the weights; announce ``("explorer", i, v')`` (re-sent every second); wait for
-  the explorer learner's ``("discriminator", j)`` with j > i; run iteration j. The held-out
-  grids of an iteration are fetched once when it starts, so that its epochs are compared on the
-  same grids. A checkpoint is written after every iteration and on exit; the phase last
-  announced is kept in ``<learner.checkpoint_dir>/discriminator_schedule.json`` so a restart
-  picks up where it stopped (or where the phase messages it hears say the run is).
+  the buffer holds ``schedule.initial_random_grids`` grids; then run a
+  `common.training.discriminator.DiscriminatorIteration` (the one definition of an epoch, which
+  the in-process runner runs too): a fresh Adam on the previous weights,
+  ``discriminator.epochs_per_iteration`` epochs of (train-split size // batch size) sampled
+  batches each, fetched up to ``learner.fetch_grids`` grids per request, measuring held-out
+  accuracy after every epoch and keeping the best epoch; bump and publish the weights; announce
+  ``("explorer", i, v')`` (re-sent every second); wait for the explorer learner's
+  ``("discriminator", j)`` with j > i; run iteration j. The held-out grids of an iteration are
+  fetched once when it starts, so that its epochs are compared on the same grids. A checkpoint
+  is written after every iteration and on exit; the phase last announced is kept in
+  ``<learner.checkpoint_dir>/discriminator_schedule.json`` so a restart picks up where it stopped
+  (or where the phase messages it hears say the run is).
 
 SIGINT/SIGTERM: the current step ends, weights trained since the last publication are published
 as a new version, the checkpoint is written, and the process exits (well within 10 s).
@@ -53,18 +54,14 @@ import json
 import logging
 import time
 from collections import deque
-from collections.abc import Iterator
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from common.nets.checkpoint import read_published_version, write_json_atomically
 from common.transport.metrics_schema import LEARNER_DISCRIMINATOR as LEARNER_DISCRIMINATOR_METRICS
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
-    MODES,
     Phase,
     PhaseBroadcaster,
     PhaseWatcher,
@@ -72,22 +69,17 @@ from common.transport.schedule import (
     explorer_phase,
     phase_from_dict,
 )
-from common.transport.zenoh_io import RateLimitedLog, RequestError, WeightsServer, request_async
+from common.transport.zenoh_io import RateLimitedLog, RequestError, request_async
 from common.transport.wire import SampleReply, SampleRequest, WireError
-from services.base import (
-    Service,
-    add_common_arguments,
-    add_config_flags,
-    add_torch_threads_argument,
-    configure_logging,
-    config_from_args,
-    set_torch_threads,
-)
+from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
+                           run_service, set_torch_threads)
+
+if TYPE_CHECKING:
+    from common.training.discriminator import DiscriminatorIteration
 
 log = logging.getLogger("tandem.learner_discriminator")
 
 SCHEDULE_FILE = "discriminator_schedule.json"
-VERSION_FILE = "discriminator_published.json"  # the highest version ever published, written at each publication
 BACKOFF_S = 0.1  # after a not_ready reply
 NO_BUFFER_BACKOFF_S = 0.5  # after no reply at all
 
@@ -170,57 +162,23 @@ class SampleFetcher:
         }
 
 
-class DiscriminatorLearnerService(Service):
+class DiscriminatorLearnerService(LearnerService):
     name = "learner-discriminator"
+    kind = "discriminator"
+    schedule_file = SCHEDULE_FILE
 
     def __init__(self, config, instance_id: str | None = None) -> None:
         super().__init__(config, instance_id)
-        from common.training.learners import DiscriminatorLearner
-        from common.sim.objects import load_object_set
-
-        if config.schedule.mode not in MODES:
-            raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
         settings = config.learner
-        self.metrics_interval = settings.metrics_interval
         self.eval_interval = settings.holdout_interval
         self.eval_samples = int(settings.holdout_samples)
         self.request_timeout = settings.request_timeout
         self.fetch_grids = int(settings.fetch_grids)
-        self.mode = config.schedule.mode
         self.batch_size = int(config.discriminator.batch_size)
-        self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
-        self.learner = DiscriminatorLearner(config, self.object_set)
-        self.resumed = self.learner.resume()  # a CheckpointError stops the service here, before any save
-        directory = Path(config.learner.checkpoint_dir)
-        self.schedule_path = directory / SCHEDULE_FILE
-        self.version_path = directory / VERSION_FILE
-        # A crash between a publication and the next checkpoint leaves a checkpoint older than the
-        # newest published version: its weights then go out as a new version above that one, so
-        # that a version never names two sets of weights and never goes back.
-        published = read_published_version(self.version_path)
-        self._skip_ahead = published > self.learner.version
-        if self._skip_ahead:
-            log.warning("version %d was published after the checkpoint (v%d) was written: its weights "
-                        "will be published as v%d", published, self.learner.version, published + 1)
-            self.learner.version = published
-        self.resumed_version = self.learner.version
-        from common.nets.checkpoint import state_dict_to_bytes
-
-        self._good_weights = state_dict_to_bytes(self.learner.module)  # what non-finite training returns to
-        self.nonfinite_undone = 0  # times a NaN/inf loss or weights were undone instead of published
-        self.last_nonfinite: str | None = None
-        if self.resumed:
-            log.info("resumed %s at version %d (%d samples seen)", self.learner.path, self.learner.version,
-                     self.learner.trainer.samples_seen)
-        self.weights: WeightsServer | None = None
         self.broadcaster: PhaseBroadcaster | None = None
         self.watcher: PhaseWatcher | None = None
-        self._work: Iterator[None] | None = None
-        self._trained_since_publish = False
-        self.published = 0
-        self.last_publish_time: float | None = None
-        self.last_checkpoint_time: float | None = None
-        self.checkpoints = 0
+        self.train_fetcher: SampleFetcher | None = None
+        self.holdout_fetcher: SampleFetcher | None = None
         self.holdout_accuracy: float | None = None
         self.holdout_loss: float | None = None
         self.holdout_size_evaluated = 0
@@ -234,142 +192,166 @@ class DiscriminatorLearnerService(Service):
         self._losses: deque = deque(maxlen=100)
         self._accuracies: deque = deque(maxlen=100)
         self._rate_mark = (time.monotonic(), self.learner.trainer.updates, self.learner.trainer.samples_seen)
-        # alternating-mode state
+        # alternating schedule
         self.phase: Phase | None = None
-        self.epoch: int | None = None
-        self.epoch_accuracies: list[float] = []
+        self.iteration: DiscriminatorIteration | None = None  # the one running, for metrics
         self.iterations_done = 0
 
-    # -- setup / teardown ------------------------------------------------------------------------
+    def build_learner(self, config, object_set):
+        from common.training.learners import DiscriminatorLearner
+
+        return DiscriminatorLearner(config, object_set)
+
+    def schedule_state(self) -> dict | None:
+        return None if self.phase is None else self.phase.data()
+
     def setup(self, session) -> None:
-        limit = int(self.config.transport.max_message_bytes)
-        self.weights = self.closing(WeightsServer(session, self.keys, "discriminator", self.id, max_bytes=limit))
-        common = dict(max_bytes=limit, timeout=self.request_timeout, num_classes=self.learner.num_classes,
-                      object_set=self.object_set.spec)
+        super().setup(session)
+        common = dict(max_bytes=int(self.config.transport.max_message_bytes), timeout=self.request_timeout,
+                      num_classes=self.learner.num_classes, object_set=self.object_set.spec)
         self.train_fetcher = SampleFetcher(session, self.keys.buffer_sample, self.id, **common)
         self.holdout_fetcher = SampleFetcher(session, self.keys.buffer_sample, self.id, **common)
-        if self.learner.version >= 1:
-            self._publish(bump=self._skip_ahead)  # new actors get the resumed weights at once
-        if self.mode == "alternating":
+        if self.alternating:
             self.watcher = self.closing(PhaseWatcher(session, self.keys))
             self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
-            self._work = self._alternating()
-        else:
-            self._work = self._async()
         log.info("discriminator learner: %s schedule, %s net on %s, version %d",
                  self.mode, self.learner.arch, self.learner.device, self.learner.version)
 
-    def teardown(self) -> None:
-        if self.failed is not None:
-            log.error("neither publishing nor checkpointing: the learner stopped on %s; %s keeps the last "
-                      "good checkpoint", type(self.failed).__name__, self.learner.path)
-            return
-        if self._trained_since_publish and self.weights is not None:
-            try:
-                self._publish(bump=True)
-            except Exception as error:  # noqa: BLE001 - the checkpoint matters more
-                log.warning("final publication failed: %s", error)
-        self._checkpoint()
+    def run(self) -> None:
+        if self.alternating:
+            self._run_alternating()
+        else:
+            self._run_async()
 
-    # -- the loop ----------------------------------------------------------------------------------
-    def tick(self) -> bool:
+    # -- async schedule ------------------------------------------------------------------------------
+    def _run_async(self) -> None:
+        learner = self.config.learner
+        next_publish = next_eval = None
+        while not self.stopped:
+            reply = self.train_fetcher.fetch(self.batch_size, "train", prefetch=self.batch_size)
+            if self._note_reply(reply):
+                self._train_on(reply)
+                if next_publish is None:  # timers start with the first training
+                    next_publish = next_eval = time.monotonic() + learner.publish_interval
+            else:
+                self._back_off(reply)
+            now = time.monotonic()
+            if next_publish is not None and now >= next_publish:
+                if self.trained_since_publish:
+                    self.publish(bump=True)
+                next_publish = now + learner.publish_interval
+            if next_eval is not None and now >= next_eval:
+                holdout = self._fetch_holdout()
+                if holdout is not None:
+                    self._evaluate(holdout)
+                next_eval = time.monotonic() + self.eval_interval
+            self.checkpoint_if_due()
+            self.beat()
+
+    # -- alternating schedule ------------------------------------------------------------------------
+    def _run_alternating(self) -> None:
+        self.pause(LISTEN_ON_START)  # hear where the run is before acting
+        heard, own = self.watcher.latest(), self._read_own_phase()
+        state = heard if heard is not None and heard.is_after(own) else own
+        if state is None:
+            iteration = 0
+        elif state.phase == DISCRIMINATOR:
+            iteration = state.iteration
+        else:  # the explorer is training on iteration state.iteration: keep saying so
+            if state.discriminator_version != self.learner.version:
+                log.warning("phase %s names discriminator v%d; this learner resumed v%d", state,
+                            state.discriminator_version, self.learner.version)
+            self._announce(state)
+            iteration = self._wait_for_discriminator(state.iteration)
+        while iteration is not None and not self.stopped:
+            if not self._iteration(iteration):
+                return  # stopped: teardown publishes and checkpoints; a restart runs this iteration again
+            iteration = self._wait_for_discriminator(iteration)
+
+    def _read_own_phase(self) -> Phase | None:
         try:
-            next(self._work)
-        except StopIteration:
-            self.stop_event.set()
-        return True
+            return phase_from_dict(json.loads(self.schedule_path.read_text()))
+        except (OSError, ValueError):
+            return None
 
-    def _pause(self, seconds: float) -> Iterator[None]:
-        """Wait `seconds` (or until stopped), yielding to the service loop every 0.1 s."""
-        started = time.monotonic()
-        deadline = started + seconds
-        while not self.stop_event.is_set():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+    def _announce(self, phase: Phase) -> None:
+        self.phase = phase
+        self.broadcaster.announce(phase)
+        log.info("phase %s", phase)
+
+    def _wait_for_discriminator(self, after: int) -> int | None:
+        """Wait for ("discriminator", j) with j > after; returns j (None when stopped)."""
+        while not self.stopped:
+            latest = self.watcher.latest()
+            if latest is not None and latest.phase == DISCRIMINATOR and latest.iteration > after:
+                return latest.iteration
+            self._wait(0.1)
+        return None
+
+    def _iteration(self, iteration: int) -> bool:
+        """Iteration `iteration` of Alg. 1 on the discriminator's side; False when stopped."""
+        self._announce(discriminator_phase(iteration, self.learner.version))
+        self.iteration = None
+        # 1. the buffer must hold the initial random grids (and some to train on)
+        initial = self.config.schedule.initial_random_grids
+        while not self.stopped:
+            reply = self.train_fetcher.fetch(1, "train")
+            self._note_reply(reply)
+            if (isinstance(reply, SampleReply) and reply.buffer_size >= initial
+                    and reply.buffer_size - reply.holdout_size > 0):
                 break
-            self.stop_event.wait(min(0.1, remaining))
-            yield
-        self.waiting_s += time.monotonic() - started
+            self._wait(0.5)
+        if self.stopped:
+            return False
+        # 2. the authors' iteration (one definition of an epoch: DiscriminatorIteration), its
+        # epochs compared on the same held-out grids
+        from common.training.discriminator import DiscriminatorIteration
 
-    def _note_reply(self, reply: SampleReply | str) -> bool:
-        """Record what a reply says about the buffer; True when it carries grids."""
-        if isinstance(reply, str):
-            self.no_reply += 1
-            self._warn(logging.WARNING, "no batch from the buffer: %s", reply)
+        train_size = self.buffer_size - self.holdout_size
+        holdout = self._fetch_holdout(seed=iteration)
+        self.iteration = run = DiscriminatorIteration(self.learner.trainer, self.config.discriminator, train_size,
+                                                      grids_per_draw=self.fetch_grids)
+        log.info("iteration %d: %d epochs of %d batches on %d train grids, %d held out", iteration, run.epochs,
+                 run.steps_per_epoch, train_size, 0 if holdout is None else len(holdout.labels))
+        finished = run.run(draw=self._draw_train, train=self._train_on, should_stop=lambda: self.stopped,
+                           evaluate=lambda: None if holdout is None else self._evaluate(holdout))
+        if not finished:
             return False
-        self.buffer_size, self.holdout_size, self.inserted_total = reply.buffer_size, reply.holdout_size, reply.inserted_total
-        if reply.status != "ok":
-            self.not_ready += 1
-            if reply.status != "not_ready":  # not_ready is the limiter doing its job
-                self._warn(logging.WARNING, "the buffer refused a batch (%s): %s", reply.status, reply.message)
-            return False
+        trainer = self.learner.trainer
+        if trainer.best_accuracy is not None:
+            self.holdout_accuracy = trainer.best_accuracy
+        version = self.publish(bump=True)
+        self.iterations_done += 1
+        self._announce(explorer_phase(iteration, version))
+        self.checkpoint()
+        log.info("iteration %d done: v%d, best held-out accuracy %s", iteration, version, trainer.best_accuracy)
         return True
 
-    def _train_on(self, reply: SampleReply) -> Iterator[None]:
+    def _draw_train(self, grids: int, following: int | None) -> SampleReply | None:
+        """`grids` train grids from the buffer, asking again after a refusal; None when stopped.
+        The next draw's request (`following` grids) is sent as this one's reply arrives."""
+        while not self.stopped:
+            reply = self.train_fetcher.fetch(grids, "train", prefetch=following)
+            if self._note_reply(reply):
+                return reply
+            self._back_off(reply)
+        return None
+
+    # -- training, evaluation ------------------------------------------------------------------------
+    def _train_on(self, reply: SampleReply) -> None:
         """Train on a reply of one or more batches, one step per batch_size grids."""
-        grids, labels = reply.grids, reply.labels
-        for start in range(0, len(labels), self.batch_size):
-            stats = self.learner.train_step(grids[start:start + self.batch_size], labels[start:start + self.batch_size])
-            if not np.isfinite(stats["loss"]):
-                self._undo(f"loss {stats['loss']}")
-                return
-            self._losses.append(stats["loss"])
-            self._accuracies.append(stats["accuracy"])
-            self._trained_since_publish = True
-            yield
+        self.learner.train_on(reply, on_step=self._after_step)
 
-    # -- publication, evaluation, checkpoints --------------------------------------------------------
-    def _undo(self, what: str) -> None:
-        """Training went non-finite: back to the last good weights (the last published), fresh Adam."""
-        self.nonfinite_undone += 1
-        self.last_nonfinite = f"after v{self.learner.version}: {what}"[:300]
-        log.error("discriminator training went non-finite (%s): weights of v%d restored, nothing published",
-                  what, self.learner.version)
-        self.learner.restore(self._good_weights)
-        self._trained_since_publish = False
-
-    def _publish(self, bump: bool = True) -> int:
-        from common.nets.checkpoint import state_dict_to_bytes
-
-        bad = self.learner.nonfinite()
-        if bad:
-            self._undo("weights " + ", ".join(bad[:5]))
-            if self.learner.version < 1 or self.weights.latest() is not None:
-                return self.learner.version  # the good weights are out already (or none ever were)
-        if bump:
-            self.learner.bump_version()
-        data = state_dict_to_bytes(self.learner.module)
-        self.weights.publish(
-            data, version=self.learner.version, arch=self.learner.arch,
-            object_set=self.object_set.spec, num_classes=self.learner.num_classes,
-        )
-        self._good_weights = data
-        self._trained_since_publish = False
-        self.published += 1
-        self.last_publish_time = time.time()
-        self._write_json(self.version_path, {"version": self.learner.version, "time": self.last_publish_time})
-        log.info("published discriminator v%d", self.learner.version)
-        return self.learner.version
-
-    @staticmethod
-    def _write_json(path: Path, data: dict) -> None:
-        try:
-            write_json_atomically(path, data)
-        except OSError as error:
-            log.warning("cannot write %s: %s", path, error)
-
-    def _checkpoint(self) -> None:
-        if self.learner.version == 0 and self.learner.trainer.samples_seen == 0:
-            return  # nothing learned, nothing published: nothing to keep
-        try:
-            self.learner.save()
-            if self.phase is not None:
-                self._write_json(self.schedule_path, self.phase.data())
-            self.checkpoints += 1
-            self.last_checkpoint_time = time.time()
-            log.info("checkpoint v%d written to %s", self.learner.version, self.learner.path)
-        except Exception as error:  # noqa: BLE001 - keep training; the next one may succeed
-            log.error("checkpoint to %s failed: %s", self.learner.path, error)
+    def _after_step(self, stats: dict[str, float]) -> bool:
+        """After each step: undo a non-finite loss; keep the running means; beat; go on unless stopped."""
+        if not np.isfinite(stats["loss"]):
+            self.undo(f"loss {stats['loss']}")
+            return False
+        self._losses.append(stats["loss"])
+        self._accuracies.append(stats["accuracy"])
+        self.trained_since_publish = True
+        self.beat()
+        return not self.stopped
 
     def _fetch_holdout(self, seed: int | None = None) -> SampleReply | None:
         if self.holdout_size == 0 and self.buffer_size:
@@ -386,131 +368,29 @@ class DiscriminatorLearnerService(Service):
         self.holdout_size_evaluated = len(holdout.labels)
         return result["accuracy"]
 
-    # -- async schedule ------------------------------------------------------------------------------
-    def _async(self) -> Iterator[None]:
-        learner = self.config.learner
-        next_publish = next_eval = None
-        next_checkpoint = time.monotonic() + learner.checkpoint_interval
-        while not self.stop_event.is_set():
-            reply = self.train_fetcher.fetch(self.batch_size, "train", prefetch=self.batch_size)
-            if self._note_reply(reply):
-                yield from self._train_on(reply)
-                if next_publish is None:  # timers start with the first training
-                    next_publish = next_eval = time.monotonic() + learner.publish_interval
-            else:
-                yield from self._pause(NO_BUFFER_BACKOFF_S if isinstance(reply, str) else BACKOFF_S)
-            now = time.monotonic()
-            if next_publish is not None and now >= next_publish:
-                if self._trained_since_publish:
-                    self._publish()
-                next_publish = now + learner.publish_interval
-            if next_eval is not None and now >= next_eval:
-                holdout = self._fetch_holdout()
-                if holdout is not None:
-                    self._evaluate(holdout)
-                next_eval = time.monotonic() + self.eval_interval
-            if now >= next_checkpoint:
-                if self._trained_since_publish:
-                    self._publish()
-                self._checkpoint()
-                next_checkpoint = time.monotonic() + learner.checkpoint_interval
+    # -- the buffer's replies ------------------------------------------------------------------------
+    def _note_reply(self, reply: SampleReply | str) -> bool:
+        """Record what a reply says about the buffer; True when it carries grids."""
+        if isinstance(reply, str):
+            self.no_reply += 1
+            self._warn(logging.WARNING, "no batch from the buffer: %s", reply)
+            return False
+        self.buffer_size, self.holdout_size, self.inserted_total = reply.buffer_size, reply.holdout_size, reply.inserted_total
+        if reply.status != "ok":
+            self.not_ready += 1
+            if reply.status != "not_ready":  # not_ready is the limiter doing its job
+                self._warn(logging.WARNING, "the buffer refused a batch (%s): %s", reply.status, reply.message)
+            return False
+        return True
 
-    # -- alternating schedule ------------------------------------------------------------------------
-    def _read_own_phase(self) -> Phase | None:
-        try:
-            return phase_from_dict(json.loads(self.schedule_path.read_text()))
-        except (OSError, ValueError):
-            return None
+    def _back_off(self, reply: SampleReply | str) -> None:
+        """Wait after a refusal (briefly: the limiter) or after no reply at all (longer)."""
+        self._wait(NO_BUFFER_BACKOFF_S if isinstance(reply, str) else BACKOFF_S)
 
-    def _announce(self, phase: Phase) -> None:
-        self.phase = phase
-        self.broadcaster.announce(phase)
-        log.info("phase %s", phase)
-
-    def _alternating(self) -> Iterator[None]:
-        yield from self._pause(LISTEN_ON_START)  # hear where the run is before acting
-        heard, own = self.watcher.latest(), self._read_own_phase()
-        state = heard if heard is not None and heard.is_after(own) else own
-        if state is None:
-            iteration = 0
-        elif state.phase == DISCRIMINATOR:
-            iteration = state.iteration
-        else:  # the explorer is training on iteration state.iteration: keep saying so
-            if state.discriminator_version != self.learner.version:
-                log.warning("phase %s names discriminator v%d; this learner resumed v%d", state,
-                            state.discriminator_version, self.learner.version)
-            self._announce(state)
-            iteration = yield from self._wait_for_discriminator(state.iteration)
-        while iteration is not None and not self.stop_event.is_set():
-            yield from self._iteration(iteration)
-            if self.stop_event.is_set():
-                return
-            iteration = yield from self._wait_for_discriminator(iteration)
-
-    def _wait_for_discriminator(self, after: int) -> Iterator[None]:
-        """Wait for ("discriminator", j) with j > after; returns j (None when stopped)."""
-        while not self.stop_event.is_set():
-            latest = self.watcher.latest()
-            if latest is not None and latest.phase == DISCRIMINATOR and latest.iteration > after:
-                return latest.iteration
-            yield from self._pause(0.1)
-        return None
-
-    def _iteration(self, iteration: int) -> Iterator[None]:
-        schedule, disc = self.config.schedule, self.config.discriminator
-        self._announce(discriminator_phase(iteration, self.learner.version))
-        self.epoch, self.epoch_accuracies = None, []
-        # 1. the buffer must hold the initial random grids (and some to train on)
-        while not self.stop_event.is_set():
-            reply = self.train_fetcher.fetch(1, "train")
-            self._note_reply(reply)
-            if (isinstance(reply, SampleReply) and reply.buffer_size >= schedule.initial_random_grids
-                    and reply.buffer_size - reply.holdout_size > 0):
-                break
-            yield from self._pause(0.5)
-        if self.stop_event.is_set():
-            return
-        train_size = self.buffer_size - self.holdout_size
-        # 2. the authors' iteration: fresh Adam, previous weights, keep the best held-out epoch
-        trainer = self.learner.trainer
-        trainer.reset_optimizer()
-        trainer.clear_best()
-        holdout = self._fetch_holdout(seed=iteration)
-        steps_per_epoch = max(1, train_size // self.batch_size)
-        per_request = max(1, min(steps_per_epoch, self.fetch_grids // self.batch_size))
-        plan: list[tuple[int, int]] = []  # (epoch, batches in one request)
-        for epoch in range(disc.epochs_per_iteration):
-            full, rest = divmod(steps_per_epoch, per_request)
-            plan += [(epoch, per_request)] * full + ([(epoch, rest)] if rest else [])
-        log.info("iteration %d: %d epochs of %d batches on %d train grids, %d held out", iteration,
-                 disc.epochs_per_iteration, steps_per_epoch, train_size, 0 if holdout is None else len(holdout.labels))
-        index = 0
-        while index < len(plan) and not self.stop_event.is_set():
-            epoch, batches = plan[index]
-            self.epoch = epoch
-            following = plan[index + 1][1] * self.batch_size if index + 1 < len(plan) else None
-            reply = self.train_fetcher.fetch(batches * self.batch_size, "train", prefetch=following)
-            if not self._note_reply(reply):
-                yield from self._pause(NO_BUFFER_BACKOFF_S if isinstance(reply, str) else BACKOFF_S)
-                continue  # the same request again
-            yield from self._train_on(reply)
-            index += 1
-            if index == len(plan) or plan[index][0] != epoch:  # the epoch ends
-                if holdout is not None:
-                    accuracy = self._evaluate(holdout)
-                    trainer.snapshot_best(accuracy)
-                    self.epoch_accuracies.append(accuracy)
-                yield
-        if self.stop_event.is_set():
-            return  # teardown publishes and checkpoints; a restart runs this iteration again
-        trainer.restore_best()
-        if trainer.best_accuracy is not None:
-            self.holdout_accuracy = trainer.best_accuracy
-        version = self._publish()
-        self.iterations_done += 1
-        self._announce(explorer_phase(iteration, version))
-        self._checkpoint()
-        log.info("iteration %d done: v%d, best held-out accuracy %s", iteration, version, trainer.best_accuracy)
+    def _wait(self, seconds: float) -> None:
+        started = time.monotonic()
+        self.pause(seconds)
+        self.waiting_s += time.monotonic() - started
 
     # -- metrics -------------------------------------------------------------------------------------
     def metrics(self) -> dict[str, Any]:
@@ -542,7 +422,7 @@ class DiscriminatorLearnerService(Service):
             "not_ready": self.not_ready,
             "no_reply": self.no_reply,
             "waiting_s": round(self.waiting_s, 2),
-            "requests": self.train_fetcher.stats() if self._work is not None else {},
+            "requests": self.train_fetcher.stats() if self.train_fetcher is not None else {},
             "checkpoints": self.checkpoints,
             "nonfinite_undone": self.nonfinite_undone,
             "last_nonfinite": self.last_nonfinite,
@@ -550,12 +430,12 @@ class DiscriminatorLearnerService(Service):
             "device": str(self.learner.device),
             "weights": self.weights.stats() if self.weights is not None else {},
         }
-        if self.mode == "alternating":
+        if self.alternating:
             fields.update(
                 phase=None if self.phase is None else self.phase.phase,
                 iteration=None if self.phase is None else self.phase.iteration,
-                epoch=self.epoch,
-                epoch_accuracies=list(self.epoch_accuracies),
+                epoch=None if self.iteration is None else self.iteration.epoch,
+                epoch_accuracies=[] if self.iteration is None else list(self.iteration.accuracies),
                 best_epoch_accuracy=trainer.best_accuracy,
                 iterations_done=self.iterations_done,
                 phase_heard=self.watcher.stats() if self.watcher is not None else None,
@@ -572,18 +452,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.nets.checkpoint import CheckpointError
-
-    configure_logging(args.log_level)
-    try:
-        config = config_from_args(args)
-    except ValueError as error:  # a ConfigError: named, one line per bad value
-        log.error("cannot start: %s", error)
-        return 2
     set_torch_threads(args.torch_threads)
-    try:
-        service = DiscriminatorLearnerService(config, args.id)
-    except (CheckpointError, ValueError) as error:
-        log.error("cannot start: %s", error)
-        return 2
-    return service.main()
+    # A CheckpointError (another architecture or object set) or a bad schedule mode: exit 2.
+    return run_service(DiscriminatorLearnerService, args, refuse=(ValueError,))

@@ -1,10 +1,11 @@
 """`tandem learner-explorer`: the PPO learner; pulls segments from the buffer, publishes weights.
 
-State is `common.training.learners.ExplorerLearner` (network, PPO trainer, a version that only grows,
-checkpoint/resume), the same object the in-process runner drives. On start it resumes from
-``<learner.checkpoint_dir>/explorer.pt`` when there is one: versions continue, never restart at
-0. Weights go out through a `WeightsServer` (kind "explorer"): a small notice, re-sent every
-second, and the bytes from a queryable.
+A `services.base.LearnerService` around `common.training.learners.ExplorerLearner` (network,
+PPO trainer, a version that only grows, checkpoint/resume), the same object the in-process runner
+drives. On start it resumes from ``<learner.checkpoint_dir>/explorer.pt`` when there is one:
+versions continue, never restart at 0 (nor reuse one published after the last checkpoint,
+``explorer_published.json``). Weights go out through a `WeightsServer` (kind "explorer"): a small
+notice, re-sent every second, and the bytes from a queryable.
 
 First weights: the fresh network (version 0) is never published. The learner listens to the
 discriminator's weight notices and publishes version 1 only once the discriminator has published
@@ -23,7 +24,8 @@ wrong discriminator version (alternating schedule), or from a version newer than
 (actors still hold weights of a learner that crashed after its last checkpoint: the learner then
 moves its version past theirs, so that its next weights replace them).
 
-Schedules (``schedule.mode``):
+`run` is the main loop, top to bottom: wait for the first discriminator version, then receive
+segments and update whenever a batch is ready. Schedules (``schedule.mode``):
 - async: update whenever a batch is ready.
 - alternating: the phase protocol of `common.transport.schedule` (read its docstring). On
   ``("explorer", i, v)`` the learner trains on segments with ``discriminator_version == v``
@@ -47,17 +49,13 @@ import math
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
-from common.nets.checkpoint import read_published_version, state_dict_to_bytes, write_json_atomically
 from common.transport.metrics_schema import LEARNER_EXPLORER as LEARNER_EXPLORER_METRICS
 from common.config import trains_discriminator
 from common.training.learners import ExplorerLearner, nonfinite_stats
-from common.sim.objects import load_object_set
 from common.transport.schedule import (
     EXPLORER,
-    MODES,
     LISTEN_ON_START,
     Phase,
     PhaseBroadcaster,
@@ -71,18 +69,16 @@ from common.transport.zenoh_io import (
     QueueSubscriber,
     RateLimitedLog,
     RequestError,
-    WeightsServer,
     request_async,
 )
 from common.transport.versions import SOURCE_SERVICE, VersionGate
 from common.transport.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
-from services.base import (Service, add_common_arguments, add_config_flags, add_torch_threads_argument, run_service,
-                           set_torch_threads)
+from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
+                           run_service, set_torch_threads)
 
 log = logging.getLogger("tandem.learner_explorer")
 
 SCHEDULE_FILE = "explorer_schedule.json"
-VERSION_FILE = "explorer_published.json"  # the highest version ever published, written at each publication
 REQUEST_TIMEOUT = 5.0  # seconds a segment request may take (the buffer answers at once)
 EMPTY_BACKOFF = 0.05  # seconds to wait after an empty reply
 NO_BUFFER_BACKOFF = 0.5  # seconds to wait when no buffer answered
@@ -93,31 +89,20 @@ MAX_SEGMENTS_PER_REQUEST = 64
 MAX_FOREIGN_AHEAD = 100_000
 
 
-class ExplorerLearnerService(Service):
+class ExplorerLearnerService(LearnerService):
     name = "learner-explorer"
+    kind = "explorer"
+    schedule_file = SCHEDULE_FILE
+    publish_log_level = logging.DEBUG  # after every update
 
     def __init__(self, config, instance_id: str | None = None) -> None:
         super().__init__(config, instance_id)
-        if config.schedule.mode not in MODES:
-            raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
-        self.metrics_interval = config.learner.metrics_interval
-        self.alternating = config.schedule.mode == "alternating"
-        self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
-        self.learner = ExplorerLearner(config, self.object_set)
         # Moves, plus an all-in-one explorer's predictions: a segment with other actions is refused.
         self.num_actions = self.learner.module.num_actions
         self.waits_for_discriminator = trains_discriminator(config)
-        self.checkpoint_dir = Path(config.learner.checkpoint_dir)
-        self.schedule_path = self.checkpoint_dir / SCHEDULE_FILE
-        self.version_path = self.checkpoint_dir / VERSION_FILE
-        self.resumed = self.learner.resume()
-        if self.resumed:
-            log.info("resumed explorer v%d (%d env steps) from %s", self.learner.version,
-                     self.learner.ppo.env_steps, self.learner.path)
         self.batch_steps = config.ppo.num_envs * config.ppo.steps_per_env
         self.max_lag = config.buffer.max_policy_lag
         self.queue = SegmentQueue(max(config.buffer.segment_queue, 1), self.max_lag, self.learner.version)
-        self.published_version: int | None = None
         self.discriminator_version = 0  # the newest the discriminator has announced
         self.disc_gate = VersionGate("discriminator")
         self._disc_event = threading.Event()
@@ -134,40 +119,31 @@ class ExplorerLearnerService(Service):
         # segments refused here (the local queue counts its own stale and overflow drops)
         self.rejected = {"buffer_stale": 0, "wrong_discriminator": 0, "foreign_version": 0, "bad_reply": 0,
                          "bad_actions": 0}
-        # Versions whose weights this learner knows: up to the resumed one, and those it published.
-        self._known_up_to = self.learner.version
+        # Versions whose weights this learner knows: up to the checkpoint's, and those it published
+        # (not those a crashed run published after that checkpoint).
+        self._known_up_to = self.checkpoint_version
         self._published_ranges: list[list[int]] = []
-        # A crash between a publication and the next checkpoint leaves the checkpoint behind the
-        # newest published version: never issue those numbers again (they named other weights);
-        # the checkpoint's weights go out as the next version above them.
-        published = read_published_version(self.version_path)
-        if published > self.learner.version:
-            log.warning("explorer v%d was published after the checkpoint (v%d): its weights go out as v%d",
-                        published, self.learner.version, published + 1)
-            self.learner.version = published + 1
         self.updates = 0
-        self.nonfinite_updates = 0  # updates whose loss or weights were NaN/inf: undone, not published
-        self.last_nonfinite: str | None = None
-        self._good_weights = state_dict_to_bytes(self.learner.module)  # what an undone update returns to
         self.last_stats: dict[str, float] = {}
         self.last_lag: dict[str, Any] = {"mean": None, "max": None}
         self.lag_total = 0
         self.lag_count = 0
         self.update_seconds = 0.0
-        self.publish_seconds = 0.0
-        self.checkpoints = 0
-        self._next_checkpoint = time.monotonic() + config.learner.checkpoint_interval
         self._rate_mark = (time.monotonic(), 0)
         # alternating schedule
+        self.broadcaster: PhaseBroadcaster | None = None
+        self.watcher: PhaseWatcher | None = None
         self.completed_iteration = -1  # the last explorer iteration finished
         self.phase: Phase | None = None  # what this learner is doing now
         self.iteration_steps = 0  # env steps consumed in the current explorer iteration
         self._load_schedule()
 
-    # -- setup / teardown --------------------------------------------------------------------------
+    def build_learner(self, config, object_set):
+        return ExplorerLearner(config, object_set)
+
+    # -- setup -------------------------------------------------------------------------------------
     def setup(self, session) -> None:
-        self.server = self.closing(WeightsServer(session, self.keys, "explorer", self.id,
-                                                 max_bytes=self.config.transport.max_message_bytes))
+        super().setup(session)  # the weights server; a resumed learner's weights are usable at once
         self.disc_sources = self.closing(MembershipWatcher(session, self.keys, SOURCE_SERVICE["discriminator"]))
         self.disc_notices = self.closing(QueueSubscriber(
             session, self.keys.weights_notice("discriminator"), WeightsNotice.decode, self._on_discriminator_notice,
@@ -176,19 +152,29 @@ class ExplorerLearnerService(Service):
         if self.alternating:
             self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
             self.watcher = self.closing(PhaseWatcher(session, self.keys, on_change=self._on_phase))
-        if self.learner.version > 0:
-            self._publish()  # a resumed learner: its weights are usable at once
-        if self.alternating:
-            # Hear the current phase (re-published every second) before acting on it.
-            self.stop_event.wait(LISTEN_ON_START)
-            self._follow_phase()
 
-    def teardown(self) -> None:
-        if self.failed is not None:
-            log.error("not checkpointing: the learner stopped on %s; %s keeps the last good checkpoint",
-                      type(self.failed).__name__, self.learner.path)
-            return
-        self._checkpoint()
+    # -- the loop ----------------------------------------------------------------------------------
+    def run(self) -> None:
+        if self.alternating:
+            self.pause(LISTEN_ON_START)  # hear the current phase (re-published every second) first
+            self._follow_phase()
+        while not self.stopped and not self._ensure_published():
+            self._disc_event.wait(0.2)  # until the discriminator has a version
+            self._disc_event.clear()
+            self.checkpoint_if_due()
+            self.beat()
+        while not self.stopped:
+            self.checkpoint_if_due()
+            if self.alternating:
+                self._follow_phase()
+                if self.phase is None or self.phase.phase != EXPLORER:
+                    self.pause(0.1)  # the discriminator's phase
+                    continue
+            if self.queue.steps_held() >= self.batch_steps:
+                self._update()
+            else:
+                self._receive()
+            self.beat()
 
     # -- inputs ------------------------------------------------------------------------------------
     def _on_discriminator_notice(self, notice: WeightsNotice) -> None:
@@ -205,21 +191,12 @@ class ExplorerLearnerService(Service):
             self._disc_event.set()
 
     # -- weights -----------------------------------------------------------------------------------
-    def _publish(self) -> None:
-        started = time.perf_counter()
-        data = state_dict_to_bytes(self.learner.module)
-        self._good_weights = data
-        self.server.publish(data, version=self.learner.version, arch=self.learner.arch,
-                            object_set=self.object_set.spec, num_classes=self.object_set.num_classes)
-        version = self.learner.version
-        self.published_version = version
+    def on_published(self, version: int) -> None:
         if self._published_ranges and self._published_ranges[-1][1] == version - 1:
             self._published_ranges[-1][1] = version
         else:
             self._published_ranges.append([version, version])
         self.queue.set_current_version(version)
-        self._write_published_version(version)
-        self.publish_seconds += time.perf_counter() - started
 
     def _ensure_published(self) -> bool:
         """Publish version 1 once the discriminator has a version (at once when no discriminator
@@ -228,34 +205,13 @@ class ExplorerLearnerService(Service):
             return True
         if self.waits_for_discriminator and self.discriminator_version < 1:
             return False
-        if self.learner.version == 0:
-            self.learner.bump_version()
         log.info("%s: publishing explorer v%d", f"discriminator v{self.discriminator_version} exists"
                  if self.waits_for_discriminator else f"episodes ended by {self.config.episode.discriminator}",
-                 self.learner.version)
-        self._publish()
+                 max(1, self.learner.version))
+        self.publish(bump=self.learner.version == 0)
         return True
 
-    # -- checkpoints -------------------------------------------------------------------------------
-    def _checkpoint(self) -> None:
-        started = time.perf_counter()
-        try:
-            self.learner.save()
-            self._save_schedule()
-        except Exception as error:  # noqa: BLE001 - a failed periodic save must not end training
-            log.error("checkpoint to %s failed: %s", self.learner.path, error)
-            return
-        self.checkpoints += 1
-        self._next_checkpoint = time.monotonic() + self.config.learner.checkpoint_interval
-        log.info("checkpoint v%d written to %s in %.2f s", self.learner.version, self.learner.path,
-                 time.perf_counter() - started)
-
-    def _write_published_version(self, version: int) -> None:
-        try:
-            write_json_atomically(self.version_path, {"version": version, "time": time.time()})
-        except OSError as error:
-            self._log(logging.WARNING, "cannot record published version in %s: %s", self.version_path, error)
-
+    # -- the schedule file, kept beside each checkpoint ---------------------------------------------
     def _load_schedule(self) -> None:
         if not self.schedule_path.is_file():
             return
@@ -269,30 +225,12 @@ class ExplorerLearnerService(Service):
         except (OSError, ValueError, TypeError) as error:
             log.warning("cannot read %s (%s): starting the schedule afresh", self.schedule_path, error)
 
-    def _save_schedule(self) -> None:
-        data = {"completed_iteration": self.completed_iteration, "iteration_steps": self.iteration_steps,
+    def schedule_state(self) -> dict | None:
+        return {"completed_iteration": self.completed_iteration, "iteration_steps": self.iteration_steps,
                 "phase": None if self.phase is None else self.phase.data(), "version": self.learner.version,
                 "saved_at": time.time()}
-        write_json_atomically(self.schedule_path, data)
 
-    # -- the loop ----------------------------------------------------------------------------------
-    def tick(self) -> bool:
-        if time.monotonic() >= self._next_checkpoint:
-            self._checkpoint()
-        if not self._ensure_published():
-            self._disc_event.wait(0.2)
-            self._disc_event.clear()
-            return True
-        if self.alternating:
-            self._follow_phase()
-            if self.phase is None or self.phase.phase != EXPLORER:
-                self.stop_event.wait(0.1)
-                return True
-        if self.queue.steps_held() >= self.batch_steps:
-            self._update()
-            return True
-        self._receive()
-        return True
+    # -- alternating schedule ----------------------------------------------------------------------
 
     def _follow_phase(self) -> None:
         """Pick up the latest phase: start an explorer iteration, or re-announce a finished one."""
@@ -340,7 +278,7 @@ class ExplorerLearnerService(Service):
         self._request(self.batch_steps - self.queue.steps_held())
         pending, self._pending = self._pending, None
         if pending is None:
-            self.stop_event.wait(NO_BUFFER_BACKOFF)
+            self.pause(NO_BUFFER_BACKOFF)
             return
         try:
             reply_bytes = pending.one()
@@ -349,17 +287,17 @@ class ExplorerLearnerService(Service):
         except RequestError as error:
             self.request_failures += 1
             self._log(logging.INFO, "no segments from the buffer: %s", error)
-            self.stop_event.wait(NO_BUFFER_BACKOFF)
+            self.pause(NO_BUFFER_BACKOFF)
             return
         except WireError as error:
             self.rejected["bad_reply"] += 1
             self._log(logging.WARNING, "bad segment reply: %s", error)
-            self.stop_event.wait(NO_BUFFER_BACKOFF)
+            self.pause(NO_BUFFER_BACKOFF)
             return
         self.rejected["buffer_stale"] += reply.dropped_stale
         if reply.status != "ok":
             self.empty_replies += 1
-            self.stop_event.wait(EMPTY_BACKOFF)
+            self.pause(EMPTY_BACKOFF)
             return
         for segment in reply.segments:
             self._accept(segment)
@@ -391,7 +329,7 @@ class ExplorerLearnerService(Service):
                 self._log(logging.WARNING, "actors run explorer v%d, which this learner (v%d) never "
                           "published: publishing its weights as v%d", version, self.learner.version, version + 1)
                 self.learner.version = version + 1
-                self._publish()
+                self.publish()
             return
         if self.alternating and (self.phase is None or segment.discriminator_version != self.phase.discriminator_version):
             self.rejected["wrong_discriminator"] += 1
@@ -410,18 +348,13 @@ class ExplorerLearnerService(Service):
         started = time.perf_counter()
         # A stop request ends the update between minibatches, leaving the launcher's grace period
         # for the final checkpoint rather than spending it on the rest of a slow update.
-        stats = self.learner.update(taken, should_stop=self.stop_event.is_set)
+        stats = self.learner.update(taken, should_stop=lambda: self.stopped)
         self.update_seconds += time.perf_counter() - started
         bad = nonfinite_stats(stats) + self.learner.nonfinite()
-        if bad:
-            # Never publish or checkpoint this: go back to the last good weights, fresh optimiser.
-            self.nonfinite_updates += 1
-            self.last_nonfinite = f"v{self.learner.version}: {', '.join(bad[:5])}"
-            log.error("PPO update gave non-finite %s: undone (weights of v%d restored), not published",
-                      ", ".join(bad[:5]), self.published_version or 0)
-            self.learner.restore(self._good_weights)
+        if bad:  # never published or checkpointed: back to the last good weights, fresh optimiser
+            self.undo("PPO update: " + ", ".join(bad[:5]))
             return
-        self._publish()
+        self.publish()
         self.updates += 1
         self.segments_used += len(taken)
         self.last_stats = stats
@@ -443,7 +376,7 @@ class ExplorerLearnerService(Service):
         self.phase = None
         self.iteration_steps = 0
         self.rejected["wrong_discriminator"] += len(self.queue.take())  # the next phase has another
-        self._checkpoint()  # the hand-over survives a restart
+        self.checkpoint()  # the hand-over survives a restart
         self.broadcaster.announce(handover)
 
     # -- metrics -----------------------------------------------------------------------------------
@@ -483,17 +416,17 @@ class ExplorerLearnerService(Service):
             "update_seconds": round(self.update_seconds, 3),
             "publish_seconds": round(self.publish_seconds, 3),
             "checkpoints": self.checkpoints,
-            "nonfinite_updates": self.nonfinite_updates,
+            "nonfinite_updates": self.nonfinite_undone,
             "last_nonfinite": self.last_nonfinite,
             "schedule": self.config.schedule.mode,
-            "weights_server": self.server.stats() if hasattr(self, "server") else None,
+            "weights_server": self.weights.stats() if self.weights is not None else None,
         }
         for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
                      "teacher_weight", "teacher_loss", "teacher_agreement"):
             fields[name] = stats.get(name)
         fields["learning_rate"] = self.learner.ppo.learning_rate
         if self.alternating:
-            latest = self.watcher.latest() if hasattr(self, "watcher") else None
+            latest = self.watcher.latest() if self.watcher is not None else None
             fields.update({
                 "phase": self.phase.phase if self.phase is not None else "idle",
                 "iteration": self.phase.iteration if self.phase is not None else self.completed_iteration + 1,
@@ -513,11 +446,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     set_torch_threads(args.torch_threads)
-
-    def build(config, instance_id):
-        return ExplorerLearnerService(config, instance_id)
-
-    return run_service(build, args)
+    # A CheckpointError (another architecture or object set) or a bad schedule mode: exit 2.
+    return run_service(ExplorerLearnerService, args, refuse=(ValueError,))
 
 
 def main(argv: list[str] | None = None) -> int:
