@@ -13,8 +13,8 @@ Schedules:
   of fresh segments is queued.
 - alternating (the paper's Alg. 1): once the initial random buffer is full, the discriminator
   runs a `DiscriminatorIteration` (`epochs_per_iteration` epochs, keeping its best held-out
-  epoch) while the explorer waits; then the explorer trains `explorer_steps_per_iteration` env steps against the frozen
-  discriminator, pushing grids to the buffer; repeat.
+  epoch) while the explorer waits; then the explorer trains `explorer_steps_per_iteration` env
+  steps against the frozen discriminator, pushing grids to the buffer; repeat.
 
 The explorer's first weights are published only after the discriminator's first, so that until
 then actors random-walk and fill the buffer, as in the paper.

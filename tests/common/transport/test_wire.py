@@ -576,3 +576,16 @@ def test_sequence_tracker():
     assert tracker.stats()["lost"] == 0 and tracker.restarts == 1
     assert tracker.observe("a", 1) == "ok"
     assert tracker.stats()["senders"] == 2 and tracker.received == 10
+
+
+def test_sample_reply_values_are_checked_where_they_arrive():
+    """The buffer's replies carry grids the store validated on insert: encode checks shapes and
+    status only, and decode, the next trust boundary, checks every value."""
+    grids = realistic_grids(4)
+    grids[0, 0, 0, 0] = 1  # not a grid value
+    payload, attachment = SampleReply(grids=grids, labels=np.zeros(4, np.int16), num_classes=10).encode()
+    with pytest.raises(WireError, match="grids"):
+        SampleReply.decode(payload, attachment)
+    payload, attachment = SampleReply(grids=realistic_grids(4), labels=np.full(4, 10, np.int16), num_classes=10).encode()
+    with pytest.raises(WireError, match="labels"):
+        SampleReply.decode(payload, attachment)
