@@ -9,11 +9,13 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from common.nets.checkpoint import load_state_dict_bytes, read_meta
 from common.nets.networks import build_discriminator
 from common.transport.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
+from common.transport.wire import SampleReply
 from common.transport.zenoh_io import MessagePublisher, WeightsClient
 from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
@@ -192,3 +194,62 @@ def test_killed_learner_never_reuses_a_published_version(zenoh_router, zenoh_ses
         if learner is not None:
             learner.stop()
         buffer.stop()
+
+
+class _StoreFetcher:
+    """Stands in for the service's SampleFetcher: replies straight from a GridStore."""
+
+    def __init__(self, store, refuse_first: int = 0) -> None:
+        self.store, self.refuse, self.asked = store, refuse_first, []
+
+    def fetch(self, n, split="train", *, prefetch=None, seed=None):
+        self.asked.append((n, split, prefetch))
+        if self.refuse > 0:
+            self.refuse -= 1
+            return SampleReply.refusal("not_ready", "wait", num_classes=10, buffer_size=len(self.store),
+                                       holdout_size=self.store.split_size("holdout"))
+        return self.store.sample(n, np.random.default_rng(seed), split=split)
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.items = []
+
+    def announce(self, phase) -> None:
+        self.items.append(phase)
+
+    def publish(self, data, version, **notice) -> None:
+        self.items.append(version)
+
+    def latest(self):
+        return self.items[-1] if self.items else None
+
+
+def test_the_service_runs_the_shared_iteration_on_what_the_buffer_sends(tmp_path):
+    """Without a session: one alternating iteration of the service is a DiscriminatorIteration
+    over the buffer's replies (requests of up to learner.fetch_grids grids, a refusal asked again),
+    then the weights are published as v1 and the explorer's phase announced."""
+    from common.config import build_config
+    from common.replay.grid_store import GridStore
+    from services.learner_discriminator.main import DiscriminatorLearnerService
+
+    config = build_config("smoke", overrides=[
+        f"learner.checkpoint_dir={tmp_path}", "schedule.mode=alternating", "schedule.initial_random_grids=600",
+        "discriminator.epochs_per_iteration=2", "learner.fetch_grids=256"])
+    store = GridStore(capacity=10_000, num_classes=10, seed=0, holdout_fraction=config.discriminator.test_fraction)
+    store.add_batch(GridSource().batch(800))
+    service = DiscriminatorLearnerService(config, "d0")
+    service.weights, service.broadcaster = _Recorder(), _Recorder()
+    service.train_fetcher, service.holdout_fetcher = _StoreFetcher(store, refuse_first=2), _StoreFetcher(store)
+    assert service._iteration(0) is True
+    train = store.split_size("train")
+    steps = train // 64
+    assert service.learner.trainer.updates == 2 * steps and service.learner.version == 1
+    assert service.weights.items == [1] and service.iterations_done == 1
+    assert [(p.phase, p.iteration, p.discriminator_version) for p in service.broadcaster.items] == [
+        (DISCRIMINATOR, 0, 0), (EXPLORER, 0, 1)]
+    asked = [n for n, split, _ in service.train_fetcher.asked if n > 1]
+    assert sum(asked) == 2 * steps * 64 + 256 and max(asked) == 256  # 4 batches a request; the refused one again
+    assert len(service.iteration.accuracies) == 2 and service.holdout_accuracy == max(service.iteration.accuracies)
+    assert service.holdout_fetcher.asked == [(service.eval_samples, "holdout", None)]  # once per iteration
+    assert (tmp_path / "discriminator.pt").is_file()
