@@ -153,9 +153,9 @@ def test_alternating_iteration_keeps_best_epoch():
     draws, snapshots = [], []
 
     def draw(n, following):
+        if not draws:  # the first draw: a fresh Adam on the previous weights
+            assert not trainer.optimizer.state_dict()["state"] and trainer.updates == 1
         draws.append((n, following))
-        if not trainer.optimizer.state_dict()["state"]:
-            assert trainer.updates == 1  # the first draw: a fresh Adam on the previous weights
         index = rng.integers(0, len(labels), n)
         return Sample(grids[index], labels[index])
 
