@@ -47,7 +47,7 @@ from common.config import BayesConfig, WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
 from common.sim.pose import PoseEstimate
 
-_MAPS_VERSION = "bayes-maps-v1"  # bump when what the cache holds, or how it is computed, changes
+_MAPS_VERSION = "bayes-maps-v2"  # bump when what the cache holds, or how it is computed, changes
 _MAPS_FILE = "maps.npz"
 
 
@@ -153,18 +153,50 @@ def _cell_centres(world: WorldConfig) -> np.ndarray:
     return np.stack([rows, cols], axis=-1)
 
 
-def _to_object_frame(points: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    """World points -> the frame of an object at `origin` turned by `yaw` (radians)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    d = points - origin
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+def _to_object_frame(points: np.ndarray, origin: np.ndarray, yaw) -> np.ndarray:
+    """World points -> the frame of an object at `origin` turned by `yaw` (radians).
+
+    Scalars give (..., 2) for (..., 2) points; (N, 2) origins with (N,) yaws give (N, ..., 2),
+    one frame per pose."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    if yaw.ndim == 0:
+        c, s = math.cos(float(yaw)), math.sin(float(yaw))
+        d = points - origin
+        return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    extra = (1,) * (points.ndim - 1)
+    c, s = np.cos(yaw).reshape(-1, *extra), np.sin(yaw).reshape(-1, *extra)
+    dx = points[None, ..., 0] - origin[:, 0].reshape(-1, *extra)
+    dy = points[None, ..., 1] - origin[:, 1].reshape(-1, *extra)
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def planes_for(levels: int) -> int:
+    """Bit planes that hold a count 0..levels."""
+    return max(1, int(levels).bit_length())
+
+
+def unpack_counts(planes: np.ndarray, row: int, num_hypotheses: int) -> np.ndarray:
+    """(hypotheses,) uint8: every hypothesis's count at informative cell `row` of the bit planes."""
+    counts = np.unpackbits(planes[0, row], count=num_hypotheses, bitorder="little")
+    for bit in range(1, len(planes)):
+        counts |= np.unpackbits(planes[bit, row], count=num_hypotheses, bitorder="little") << bit
+    return counts
+
+
+# Hypotheses whose contact test runs in one numpy batch while the maps are built (times their
+# subsamples, times the cells near the object: about 600,000 points).
+_BUILD_BATCH_POSES = 256
 
 
 def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float):
-    """(informative cells, (hypotheses, cells) uint8 counts, always-contact cells).
+    """(informative cells, bit planes, always-contact cells).
 
     A hypothesis's count at a cell is how many of its `grid.levels` subsampled poses put the cell
     in contact; cells where every hypothesis counts 0, or every one counts all, are not informative.
+    The counts are kept as `planes_for(levels)` bit planes, each (informative cells, hypotheses / 8)
+    packed along the hypotheses (little-endian bits), so one reading's row is contiguous and a
+    binary map costs one bit: 288,000 hypotheses x 1,900 cells in 69 MB.
     """
     poses = grid.poses(world)
     offsets = grid.subsample_offsets(world)
@@ -175,18 +207,34 @@ def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: 
     cells = _cell_centres(world).reshape(-1, 2)
     window = np.flatnonzero(np.linalg.norm(cells - centre, axis=1) <= reach)
     points = cells[window]
-    counts = np.zeros((object_set.num_classes * len(poses), len(window)), dtype=np.uint8)
-    for label, polygon in enumerate(object_set.polygons):
-        for index, (yaw, dx, dy) in enumerate(poses):
-            # All subsampled poses of one hypothesis in one batch of points.
-            local = np.stack([
-                _to_object_frame(points, centre + (dx + ox, dy + oy), math.radians(yaw + oyaw))
-                for oyaw, ox, oy in offsets
-            ])
-            counts[label * len(poses) + index] = _contact_within(local, polygon, radius).sum(axis=0)
-    varies = (counts.max(axis=0) > 0) & (counts.min(axis=0) < grid.levels)
-    always = window[counts.min(axis=0) == grid.levels]
-    return window[varies], np.ascontiguousarray(counts[:, varies]), always
+    per_object = len(poses)
+    total = object_set.num_classes * per_object
+    num_planes = planes_for(grid.levels)
+    packed = np.zeros((num_planes, len(window), (total + 7) // 8), dtype=np.uint8)
+    lowest = np.full(len(window), grid.levels, dtype=np.uint8)
+    highest = np.zeros(len(window), dtype=np.uint8)
+    # Batches of hypotheses that start on a byte, so each packs into its own bytes.
+    batch = max(8, (_BUILD_BATCH_POSES // grid.levels) // 8 * 8)
+    for start in range(0, total, batch):
+        stop = min(start + batch, total)
+        counts = np.empty((stop - start, len(window)), dtype=np.uint8)
+        index = np.arange(start, stop)
+        for label in np.unique(index // per_object).tolist():
+            mine = index[index // per_object == label] % per_object
+            # Every subsampled pose of these hypotheses: (hypotheses x levels, 3).
+            full = (poses[mine][:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+            local = _to_object_frame(points, centre + full[:, 1:], np.radians(full[:, 0]))
+            touch = _contact_within(local, object_set.polygons[label], radius)
+            rows = np.flatnonzero(index // per_object == label)
+            counts[rows] = touch.reshape(len(mine), grid.levels, -1).sum(axis=1)
+        np.minimum(lowest, counts.min(axis=0), out=lowest)
+        np.maximum(highest, counts.max(axis=0), out=highest)
+        for bit in range(num_planes):
+            plane = np.packbits(((counts >> bit) & 1).astype(bool).T, axis=1, bitorder="little")
+            packed[bit, :, start // 8:start // 8 + plane.shape[1]] = plane
+    varies = (highest > 0) & (lowest < grid.levels)
+    always = window[lowest == grid.levels]
+    return window[varies], np.ascontiguousarray(packed[:, varies]), always
 
 
 def _maps_key(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float) -> str:
@@ -202,10 +250,12 @@ def _maps_key(object_set, world: WorldConfig, grid: HypothesisGrid, radius: floa
 
 def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid | None = None,
               cache_dir: Path | None = None):
-    """(informative cells, (hypotheses, cells) uint8 counts, always-contact cells), from the cache.
+    """(informative cells, bit planes of the counts, always-contact cells), from the cache.
 
-    Built on first use (a minute for the default grid) in a temporary directory renamed into
-    place, with the meshes' helper, so concurrent evaluation workers never read a half-written file.
+    The planes are (planes_for(levels), informative cells, ceil(hypotheses / 8)) uint8, packed
+    along the hypotheses; `unpack_counts` reads one cell's row. Built on first use (a minute or two
+    for the default grid) in a temporary directory renamed into place, with the meshes' helper, so
+    concurrent evaluation workers never read a half-written file.
     """
     from common.sim.objects import _COMPLETE_MARKER, _build_atomically, _checked_cache_dir
     from common.sim.world import contact_radius
@@ -216,17 +266,18 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
     final = _checked_cache_dir(cache_dir) / "bayes" / _maps_key(object_set, world, grid, radius)
 
     def write(directory: Path) -> None:
-        cells, counts, always = _compute_maps(object_set, world, grid, radius)
-        np.savez_compressed(directory / _MAPS_FILE, cells=cells, always=always, counts=counts)
+        cells, planes, always = _compute_maps(object_set, world, grid, radius)
+        np.savez_compressed(directory / _MAPS_FILE, cells=cells, always=always, planes=planes)
         manifest = {"version": _MAPS_VERSION, "spec": object_set.spec, "fingerprint": object_set.fingerprint(),
                     "grid": grid.key(), "contact_radius": radius,
-                    "hypotheses": int(counts.shape[0]), "informative_cells": int(counts.shape[1])}
+                    "hypotheses": object_set.num_classes * grid.poses_per_object,
+                    "informative_cells": int(planes.shape[1]), "bit_planes": int(planes.shape[0])}
         # Written last: _build_atomically takes its presence to mean the build is complete.
         (directory / _COMPLETE_MARKER).write_text(json.dumps(manifest, indent=1))
 
     _build_atomically(final, write)
     with np.load(final / _MAPS_FILE) as data:
-        return data["cells"].astype(np.int64), data["counts"], data["always"].astype(np.int64)
+        return data["cells"].astype(np.int64), data["planes"], data["always"].astype(np.int64)
 
 
 # ----------------------------------------------------------------------------- the discriminator
@@ -258,6 +309,11 @@ class BayesDiscriminator:
 
     follows_readings = True
 
+    # Hypotheses more than this many nats below the most probable one weigh nothing in the
+    # posterior a slot reports (together at most hypotheses x e^-40, about 1e-12 of it); their
+    # log-likelihoods are still updated, so one that comes back is counted again.
+    LOG_CUT = 40.0
+
     def __init__(self, object_set, world: WorldConfig | None = None, yaws: int | None = None,
                  shifts: int | None = None, yaw_subsamples: int | None = None, shift_subsamples: int | None = None,
                  mismatch: float | None = None, sensor_noise: float | None = None, cache_dir: Path | None = None):
@@ -271,44 +327,77 @@ class BayesDiscriminator:
         # The flip probability it assumes: the world's unless told otherwise (to measure what a
         # wrong sensor model costs).
         self.sensor_noise = float(self.world.sensor_noise if sensor_noise is None else sensor_noise)
-        self.q = flip_rate(self.sensor_noise, self.mismatch)
-        if not 0.0 < self.q < 0.5:
-            raise ValueError(f"sensor noise and mismatch give a flip rate of {self.q}; it must lie in (0, 0.5)")
-        cells, counts, always = load_maps(object_set, self.world, self.grid, cache_dir)
+        if not 0.0 < self.sensor_noise < 0.5:
+            raise ValueError(f"the sensor noise it assumes must lie in (0, 0.5), got {self.sensor_noise}")
+        self.q = flip_rate(self.sensor_noise, self.mismatch)  # a first reading's chance to disagree with a map
+        cells, planes, always = load_maps(object_set, self.world, self.grid, cache_dir)
         self.cells = cells  # flat indices of the informative cells
         self.always_contact = always
-        self.counts_by_hypothesis = counts  # (hypotheses, cells): a hypothesis's whole map is contiguous
-        self.counts_by_cell = np.ascontiguousarray(counts.T)  # (cells, hypotheses): so is one reading's row
-        self.num_hypotheses = counts.shape[0]
+        self.planes = planes  # (bit planes, cells, hypotheses / 8): one reading's row is contiguous
         self.poses_per_object = self.grid.poses_per_object
-        # Flat cell -> row of counts_by_cell, -1 for cells that say the same under every hypothesis.
+        self.num_hypotheses = self.num_classes * self.poses_per_object
+        self.labels = np.repeat(np.arange(self.num_classes), self.poses_per_object)
+        # Flat cell -> row of the planes, -1 for cells that say the same under every hypothesis.
         self.cell_row = np.full(GRID_SIZE * GRID_SIZE, -1, dtype=np.int64)
         self.cell_row[cells] = np.arange(len(cells))
         levels = self.grid.levels
+        # P(the cell is truly in contact) for a hypothesis whose share s of subsampled poses
+        # touches it: s, with the mismatch floor f on either side.
+        truth = np.arange(levels + 1) / levels * (1.0 - 2.0 * self.mismatch) + self.mismatch
         with np.errstate(divide="ignore"):
-            self._log_share = np.log(np.arange(levels + 1) / levels)  # log of the share of touching poses
-            self._log_rest = np.log1p(-np.arange(levels + 1) / levels)
-        self._log_agree, self._log_flip = math.log1p(-self.q), math.log(self.q)
+            self._log_truth, self._log_not = np.log(truth), np.log1p(-truth)
+        p = self.sensor_noise
+        self._log_agree, self._log_flip = math.log1p(-p), math.log(p)
         self._tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._log = np.zeros((0, self.num_hypotheses))  # per followed slot: log-likelihood up to a constant
         self._reads = np.zeros((0, len(cells), 2), dtype=np.int32)  # per slot and cell: contact, free readings
-        self._posterior: dict[int, np.ndarray] = {}  # per followed slot, until its next reading
+        self._posterior: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per followed slot, until its next reading
+
+    # ------------------------------------------------------------------ the maps
+    def cell_counts(self, row: int, hypotheses: np.ndarray | None = None) -> np.ndarray:
+        """uint8 counts at informative cell `row`: of every hypothesis, or of `hypotheses` (indices)."""
+        if hypotheses is None:
+            return unpack_counts(self.planes, int(row), self.num_hypotheses)
+        hypotheses = np.asarray(hypotheses, dtype=np.int64)
+        byte, bit = hypotheses >> 3, (hypotheses & 7).astype(np.uint8)
+        counts = (self.planes[0, int(row), byte] >> bit) & 1
+        for b in range(1, len(self.planes)):
+            counts |= ((self.planes[b, int(row), byte] >> bit) & 1) << b
+        return counts
+
+    def hypothesis_counts(self, hypotheses: np.ndarray) -> np.ndarray:
+        """(len(hypotheses), cells) uint8: the whole maps of some hypotheses."""
+        hypotheses = np.asarray(hypotheses, dtype=np.int64)
+        byte, bit = hypotheses >> 3, (hypotheses & 7).astype(np.uint8)
+        counts = (self.planes[0][:, byte] >> bit) & 1
+        for b in range(1, len(self.planes)):
+            counts |= ((self.planes[b][:, byte] >> bit) & 1) << b
+        return np.ascontiguousarray(counts.T)
 
     def _cell_tables(self, contact_reads: int, free_reads: int) -> tuple[np.ndarray, np.ndarray]:
         """(log-likelihood, P(truly contact)) of a cell's readings so far, by a hypothesis's count there.
 
-        A hypothesis whose share s of subsampled poses touch the cell explains c contact and f
-        free readings by s (1-q)^c q^f + (1-s) q^c (1-q)^f: the cell's truth is fixed within an
-        episode, so its readings are independent only given that truth, and reading one cell
-        again counts as evidence about the sensor, not again about the pose."""
+        A hypothesis that gives the cell probability t of being truly in contact (its share of
+        touching subsampled poses, floored by the mismatch) explains c contact and f free readings
+        by t (1-p)^c p^f + (1-t) p^c (1-p)^f: the cell's truth is fixed within an episode, so its
+        readings are independent only given that truth, and reading one cell again counts as
+        evidence about the sensor, not again about the pose."""
         key = (contact_reads, free_reads)
         tables = self._tables.get(key)
         if tables is None:
-            if_contact = self._log_share + contact_reads * self._log_agree + free_reads * self._log_flip
-            if_free = self._log_rest + contact_reads * self._log_flip + free_reads * self._log_agree
+            if_contact = self._log_truth + contact_reads * self._log_agree + free_reads * self._log_flip
+            if_free = self._log_not + contact_reads * self._log_flip + free_reads * self._log_agree
             log_likelihood = np.logaddexp(if_contact, if_free)
             tables = self._tables[key] = (log_likelihood, np.exp(if_contact - log_likelihood))
         return tables
+
+    def _add_change(self, log: np.ndarray, row: int, change: np.ndarray) -> None:
+        """log += change[count of each hypothesis at `row`], up to a constant common to all."""
+        if len(self.planes) == 1:  # binary maps: one masked add of the difference
+            bits = np.unpackbits(self.planes[0, row], count=self.num_hypotheses, bitorder="little")
+            np.add(log, change[1] - change[0], out=log, where=bits.view(bool))
+        else:
+            log += change[self.cell_counts(row)]
 
     # ------------------------------------------------------------------ grids as evidence
     def _grid_log_likelihood(self, grid: np.ndarray) -> np.ndarray:
@@ -320,10 +409,13 @@ class BayesDiscriminator:
         rows = self.cell_row
         contact = rows[(flat == CONTACT) & (rows >= 0)]
         free = rows[((flat == FREE) | (flat == CURRENT)) & (rows >= 0)]
-        by_cell = self.counts_by_cell
-        log = (self._cell_tables(1, 0)[0][by_cell[contact]].sum(axis=0)
-               + self._cell_tables(0, 1)[0][by_cell[free]].sum(axis=0))
-        return np.broadcast_to(log, (self.num_hypotheses,)).astype(np.float64), contact, free
+        log = np.zeros(self.num_hypotheses)
+        if_contact, if_free = self._cell_tables(1, 0)[0], self._cell_tables(0, 1)[0]
+        for row in contact.tolist():
+            self._add_change(log, row, if_contact)
+        for row in free.tolist():
+            self._add_change(log, row, if_free)
+        return log, contact, free
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
         from common.agents.discriminators import _as_batch
@@ -361,7 +453,7 @@ class BayesDiscriminator:
         """One reading per row: slot `slots[i]` read cell `cells[i]` (flat) as `readings[i]` (contact).
 
         One vector add per reading: the change of the cell's log-likelihood, looked up by each
-        hypothesis's count there."""
+        hypothesis's count there (for binary maps, one masked add)."""
         rows = self.cell_row[np.asarray(cells, dtype=np.int64)]
         for slot, row, contact in zip(np.asarray(slots).tolist(), rows.tolist(), np.asarray(readings).tolist()):
             if row < 0:
@@ -371,28 +463,42 @@ class BayesDiscriminator:
             before = self._cell_tables(int(reads[0]), int(reads[1]))[0]
             reads[0 if contact else 1] += 1
             after = self._cell_tables(int(reads[0]), int(reads[1]))[0]
-            self._log[slot] += (after - before)[self.counts_by_cell[row]]
+            self._add_change(self._log[slot], row, after - before)
             self._posterior.pop(slot, None)
 
-    def posterior(self, slot: int) -> np.ndarray:
-        """(hypotheses,) normalised posterior of a followed slot."""
+    def support(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """(hypotheses, normalised weights) of a followed slot: those within `LOG_CUT` nats of the
+        most probable, which hold all of its posterior but about 1e-12."""
         slot = int(slot)
         cached = self._posterior.get(slot)
         if cached is None:
             log = self._log[slot]
-            weights = np.exp(log - log.max())
-            cached = self._posterior[slot] = weights / weights.sum()
+            top = log.max()
+            kept = np.flatnonzero(log >= top - self.LOG_CUT)
+            weights = np.exp(log[kept] - top)
+            cached = self._posterior[slot] = (kept, weights / weights.sum())
         return cached
 
+    def posterior(self, slot: int) -> np.ndarray:
+        """(hypotheses,) normalised posterior of a followed slot."""
+        kept, weights = self.support(slot)
+        out = np.zeros(self.num_hypotheses)
+        out[kept] = weights
+        return out
+
     def _marginal(self, log: np.ndarray) -> np.ndarray:
-        weights = np.exp(log - log.max())
-        mass = weights.reshape(self.num_classes, self.poses_per_object).sum(axis=1)
+        top = log.max()
+        kept = np.flatnonzero(log >= top - self.LOG_CUT)
+        mass = np.bincount(self.labels[kept], np.exp(log[kept] - top), minlength=self.num_classes)
         return mass / mass.sum()
 
     def episode_proba(self, slots: np.ndarray) -> np.ndarray:
         """(len(slots), num_classes) object posterior of each followed slot."""
-        return np.stack([self.posterior(s).reshape(self.num_classes, -1).sum(axis=1)
-                         for s in np.asarray(slots).reshape(-1)])
+        out = []
+        for slot in np.asarray(slots).reshape(-1).tolist():
+            kept, weights = self.support(slot)
+            out.append(np.bincount(self.labels[kept], weights, minlength=self.num_classes))
+        return np.stack(out)
 
     def map_pose(self, slot: int) -> tuple[int, float, float, float]:
         """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
@@ -456,21 +562,23 @@ class BayesDiscriminator:
         known = rows >= 0
         if not known.any():
             return gains
-        weights = self.posterior(slot).reshape(self.num_classes, self.poses_per_object)
+        kept, weights = self.support(slot)
+        labels = self.labels[kept]
+        object_mass = np.bincount(labels, weights, minlength=self.num_classes)
         touching = np.empty((int(known.sum()), self.num_classes))
         for i, row in enumerate(rows[known].tolist()):
             reads = self._reads[int(slot), row] if int(slot) < len(self._reads) else (0, 0)
             truly_contact = self._cell_tables(int(reads[0]), int(reads[1]))[1]
-            share = truly_contact[self.counts_by_cell[row]].reshape(self.num_classes, self.poses_per_object)
-            touching[i] = (share * weights).sum(axis=1)
-        gains[known] = self._information(weights.sum(axis=1), touching)
+            share = truly_contact[self.cell_counts(row, kept)]
+            touching[i] = np.bincount(labels, share * weights, minlength=self.num_classes)
+        gains[known] = self._information(object_mass, touching)
         return gains
 
     def _information(self, object_mass: np.ndarray, touching: np.ndarray) -> np.ndarray:
         """I(object; reading) per cell, from each object's mass and its mass-weighted probability
         that the cell is truly in contact, (objects,) and (cells, objects)."""
-        q = self.q
-        p_contact = q * object_mass + (1.0 - 2.0 * q) * touching  # joint P(reading contact, object)
+        p = self.sensor_noise
+        p_contact = p * object_mass + (1.0 - 2.0 * p) * touching  # joint P(reading contact, object)
         p_free = object_mass - p_contact
         expected = (p_contact.sum(axis=1) * _object_entropy(p_contact)
                     + p_free.sum(axis=1) * _object_entropy(p_free))
@@ -482,22 +590,23 @@ class BayesDiscriminator:
         Computed over the most probable hypotheses only (at most `max_hypotheses`, fewer when
         fewer hold all but 1e-6 of the mass), in float32: the explorer uses it to choose where to
         head, not to judge, and it must stay within a step's few milliseconds."""
-        weights = self.posterior(slot)
+        support, weights = self.support(slot)
         if max_hypotheses < len(weights):
             candidates = np.argpartition(-weights, max_hypotheses)[:max_hypotheses]
         else:
             candidates = np.arange(len(weights))
         order = candidates[np.argsort(-weights[candidates])]
         held = int(np.searchsorted(np.cumsum(weights[order]), 1.0 - 1e-6)) + 1
-        kept = np.sort(order[:held])
-        labels = kept // self.poses_per_object
+        kept = np.sort(order[:held])  # positions in the support, so hypotheses in increasing order
+        labels = self.labels[support[kept]]
         # Kept is sorted, so each object's hypotheses are one run: sum the runs. (No BLAS: its
         # threads fight the evaluation's processes for the cores and make this 30 times slower.)
         present, starts = np.unique(labels, return_index=True)
         kept_weights = weights[kept].astype(np.float32)
-        weighted = self.counts_by_hypothesis[kept] * kept_weights[:, None]
+        truth = self._cell_tables(0, 0)[1].astype(np.float32)  # P(truly contact) of an unread cell, by count
+        weighted = truth[self.hypothesis_counts(support[kept])] * kept_weights[:, None]
         touching = np.zeros((len(self.cells), self.num_classes))
-        touching[:, present] = np.add.reduceat(weighted, starts, axis=0).T / self.grid.levels  # (cells, objects)
+        touching[:, present] = np.add.reduceat(weighted, starts, axis=0).T  # (cells, objects)
         object_mass = np.zeros(self.num_classes)
         object_mass[present] = np.add.reduceat(kept_weights.astype(np.float64), starts)
         gains = self._information(object_mass, touching)

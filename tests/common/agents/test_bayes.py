@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from common.agents.bayes import BayesDiscriminator, HypothesisGrid, contact_map, flip_rate, load_maps
+from common.agents.bayes import (BayesDiscriminator, HypothesisGrid, contact_map, flip_rate, load_maps,
+                                 unpack_counts)
 from common.config import WorldConfig
 from common.agents.discriminators import make_discriminator
 from common.sim.env import FingerVecEnv
@@ -43,9 +44,9 @@ def test_one_reading_and_its_contradiction_by_hand(coarse):
     assert q == pytest.approx(0.01)
     coarse.start_episode(0, np.full(GRID_SHAPE, UNEXPLORED, dtype=np.uint8))
     assert np.allclose(coarse.episode_proba([0]), 0.1)  # uniform prior over the 10 objects
-    row = int(np.argmax([np.ptp(r) for r in coarse.counts_by_cell]))  # a cell the hypotheses split on
+    row = int(np.argmax([np.ptp(coarse.cell_counts(r)) for r in range(len(coarse.cells))]))  # a cell they split on
     cell = int(coarse.cells[row])
-    touches = coarse.counts_by_cell[row].astype(bool)  # binary maps: levels == 1
+    touches = coarse.cell_counts(row).astype(bool)  # binary maps: levels == 1
     coarse.observe_readings([0], [cell], [True])
     expected = np.where(touches, 1 - q, q).reshape(10, -1).sum(axis=1)
     assert np.allclose(coarse.episode_proba([0])[0], expected / expected.sum())
@@ -63,8 +64,10 @@ def test_subsampled_maps_count_touching_poses(objects, tmp_path):
     """With subsamples a hypothesis's count at a cell is how many of its poses touch it, so the
     counts lie in [0, levels] and cells near the outline take intermediate values."""
     grid = HypothesisGrid(yaws=6, shifts=1, yaw_subsamples=3, shift_subsamples=1)
-    cells, counts, always = load_maps(objects, WorldConfig(), grid, cache_dir=tmp_path)
-    assert counts.dtype == np.uint8 and counts.max() == grid.levels == 3
+    cells, planes, always = load_maps(objects, WorldConfig(), grid, cache_dir=tmp_path)
+    assert planes.dtype == np.uint8 and len(planes) == 2  # counts 0..3 in two bit planes
+    counts = np.stack([unpack_counts(planes, row, 10 * grid.poses_per_object) for row in range(len(cells))])
+    assert counts.max() == grid.levels == 3
     assert ((counts > 0) & (counts < 3)).any()
     assert len(np.intersect1d(cells, always)) == 0
 
