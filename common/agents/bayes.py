@@ -189,49 +189,111 @@ def unpack_counts(planes: np.ndarray, row: int, num_hypotheses: int) -> np.ndarr
 _BUILD_BATCH_POSES = 256
 
 
-def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float):
+def _lattice_spacing(world: WorldConfig, grid: HypothesisGrid) -> int | None:
+    """The grid step in units of the spacing between subsampled shifts, when it is a whole number.
+
+    Then every (cell - object centre - shift) of every cell and subsampled shift lies on one
+    lattice of that spacing, and a yaw's contact is computed once on the lattice instead of once
+    per shift."""
+    spacing = world.translate_range / (grid.shifts * grid.shift_subsamples)
+    ratio = world.step / spacing
+    return int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1 else None
+
+
+def _object_counts_on_lattice(polygon: np.ndarray, world: WorldConfig, grid: HypothesisGrid, radius: float,
+                              window: np.ndarray, per_cell: int) -> np.ndarray:
+    """(poses_per_object, window cells) uint8 counts of one object, each yaw tested once on the lattice.
+
+    Along each axis, cell index r and subsampled shift index i (of shifts x shift_subsamples)
+    give the offset r step - centre - v_i = spacing (r per_cell - i) + c0, with
+    v_i = -translate_range/2 + (i + 1/2) spacing."""
+    n = grid.shifts * grid.shift_subsamples
+    spacing = world.translate_range / n
+    c0 = np.array([-centre + world.translate_range / 2 - spacing / 2 for centre in world.object_center])
+    rows, cols = window // GRID_SIZE, window % GRID_SIZE
+    zr, zc = rows * per_cell, cols * per_cell  # lattice index of each cell at subsampled shift 0
+    low_r, low_c = int(zr.min()) - (n - 1), int(zc.min()) - (n - 1)
+    axis_r = np.arange(low_r, int(zr.max()) + 1)
+    axis_c = np.arange(low_c, int(zc.max()) + 1)
+    lattice = np.stack(np.meshgrid(axis_r * spacing + c0[0], axis_c * spacing + c0[1], indexing="ij"), axis=-1)
+    shift_index = np.arange(n)
+    gather_r = (zr - low_r)[None, None, :] - shift_index[:, None, None]  # (x shift, 1, cells)
+    gather_c = (zc - low_c)[None, None, :] - shift_index[None, :, None]  # (1, y shift, cells)
+    yaw_offsets = np.unique(grid.subsample_offsets(world)[:, 0])
+    ss, s = grid.shift_subsamples, grid.shifts
+    counts = np.empty((grid.yaws, s, s, len(window)), dtype=np.uint8)
+    for h, yaw in enumerate(grid.yaw_values_deg(world)):
+        total = np.zeros((n, n, len(window)), dtype=np.uint8)
+        for offset in yaw_offsets:
+            c, si = math.cos(math.radians(yaw + offset)), math.sin(math.radians(yaw + offset))
+            local = np.stack([c * lattice[..., 0] + si * lattice[..., 1],
+                              -si * lattice[..., 0] + c * lattice[..., 1]], axis=-1)
+            touch = _contact_within(local, polygon, radius)
+            total += touch[gather_r, gather_c]
+        # Subsampled shifts a ss + i of hypothesis shift a: sum them.
+        counts[h] = total.reshape(s, ss, s, ss, -1).sum(axis=(1, 3))
+    return counts.reshape(grid.poses_per_object, len(window))
+
+
+def _object_counts_direct(polygon: np.ndarray, world: WorldConfig, grid: HypothesisGrid, radius: float,
+                          window: np.ndarray) -> np.ndarray:
+    """(poses_per_object, window cells) uint8 counts of one object, every subsampled pose tested
+    at every cell (in batches of poses)."""
+    poses = grid.poses(world)
+    offsets = grid.subsample_offsets(world)
+    centre = np.asarray(world.object_center, dtype=np.float64)
+    points = _cell_centres(world).reshape(-1, 2)[window]
+    counts = np.empty((len(poses), len(window)), dtype=np.uint8)
+    batch = max(1, _BUILD_BATCH_POSES // grid.levels)
+    for start in range(0, len(poses), batch):
+        chunk = poses[start:start + batch]
+        full = (chunk[:, None, :] + offsets[None, :, :]).reshape(-1, 3)  # every subsampled pose
+        local = _to_object_frame(points, centre + full[:, 1:], np.radians(full[:, 0]))
+        touch = _contact_within(local, polygon, radius)
+        counts[start:start + len(chunk)] = touch.reshape(len(chunk), grid.levels, -1).sum(axis=1)
+    return counts
+
+
+def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float, lattice: bool = True):
     """(informative cells, bit planes, always-contact cells).
 
     A hypothesis's count at a cell is how many of its `grid.levels` subsampled poses put the cell
     in contact; cells where every hypothesis counts 0, or every one counts all, are not informative.
     The counts are kept as `planes_for(levels)` bit planes, each (informative cells, hypotheses / 8)
     packed along the hypotheses (little-endian bits), so one reading's row is contiguous and a
-    binary map costs one bit: 288,000 hypotheses x 1,900 cells in 69 MB.
+    binary map costs one bit: 288,000 hypotheses x 1,900 cells in 69 MB. Where the grid step is a
+    whole number of subsampled shifts apart (the defaults), each yaw is tested once on a lattice
+    (`lattice=False` tests every pose at every cell, for the tests).
     """
-    poses = grid.poses(world)
-    offsets = grid.subsample_offsets(world)
     centre = np.asarray(world.object_center, dtype=np.float64)
     # Only cells some hypothesis can reach are computed; the rest are free under all of them.
     reach = max(float(np.linalg.norm(p, axis=1).max()) for p in object_set.polygons)
     reach += radius + math.hypot(world.translate_range / 2, world.translate_range / 2) + world.step
     cells = _cell_centres(world).reshape(-1, 2)
     window = np.flatnonzero(np.linalg.norm(cells - centre, axis=1) <= reach)
-    points = cells[window]
-    per_object = len(poses)
+    per_object = grid.poses_per_object
     total = object_set.num_classes * per_object
     num_planes = planes_for(grid.levels)
     packed = np.zeros((num_planes, len(window), (total + 7) // 8), dtype=np.uint8)
     lowest = np.full(len(window), grid.levels, dtype=np.uint8)
     highest = np.zeros(len(window), dtype=np.uint8)
-    # Batches of hypotheses that start on a byte, so each packs into its own bytes.
-    batch = max(8, (_BUILD_BATCH_POSES // grid.levels) // 8 * 8)
-    for start in range(0, total, batch):
-        stop = min(start + batch, total)
-        counts = np.empty((stop - start, len(window)), dtype=np.uint8)
-        index = np.arange(start, stop)
-        for label in np.unique(index // per_object).tolist():
-            mine = index[index // per_object == label] % per_object
-            # Every subsampled pose of these hypotheses: (hypotheses x levels, 3).
-            full = (poses[mine][:, None, :] + offsets[None, :, :]).reshape(-1, 3)
-            local = _to_object_frame(points, centre + full[:, 1:], np.radians(full[:, 0]))
-            touch = _contact_within(local, object_set.polygons[label], radius)
-            rows = np.flatnonzero(index // per_object == label)
-            counts[rows] = touch.reshape(len(mine), grid.levels, -1).sum(axis=1)
+    per_cell = _lattice_spacing(world, grid) if lattice else None
+    carry = np.zeros((0, len(window)), dtype=np.uint8)  # hypotheses not yet packed (fewer than a byte's 8)
+    done = 0  # hypotheses packed so far, a multiple of 8 until the last
+    for label, polygon in enumerate(object_set.polygons):
+        if per_cell is None:
+            counts = _object_counts_direct(polygon, world, grid, radius, window)
+        else:
+            counts = _object_counts_on_lattice(polygon, world, grid, radius, window, per_cell)
         np.minimum(lowest, counts.min(axis=0), out=lowest)
         np.maximum(highest, counts.max(axis=0), out=highest)
+        counts = np.concatenate([carry, counts]) if len(carry) else counts
+        last = label == object_set.num_classes - 1
+        ready = len(counts) if last else len(counts) // 8 * 8
         for bit in range(num_planes):
-            plane = np.packbits(((counts >> bit) & 1).astype(bool).T, axis=1, bitorder="little")
-            packed[bit, :, start // 8:start // 8 + plane.shape[1]] = plane
+            plane = np.packbits(((counts[:ready] >> bit) & 1).astype(bool).T, axis=1, bitorder="little")
+            packed[bit, :, done // 8:done // 8 + plane.shape[1]] = plane
+        carry, done = counts[ready:], done + ready
     varies = (highest > 0) & (lowest < grid.levels)
     always = window[lowest == grid.levels]
     return window[varies], np.ascontiguousarray(packed[:, varies]), always

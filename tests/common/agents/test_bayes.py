@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from common.agents.bayes import (BayesDiscriminator, HypothesisGrid, contact_map, flip_rate, load_maps,
-                                 unpack_counts)
+from common.agents.bayes import (BayesDiscriminator, HypothesisGrid, _compute_maps, _lattice_spacing, contact_map,
+                                 flip_rate, load_maps, unpack_counts)
 from common.config import WorldConfig
 from common.agents.discriminators import make_discriminator
 from common.sim.env import FingerVecEnv
@@ -52,6 +52,75 @@ def test_one_reading_and_its_contradiction_by_hand(coarse):
     assert np.allclose(coarse.episode_proba([0])[0], expected / expected.sum())
     coarse.observe_readings([0], [cell], [False])
     assert np.allclose(coarse.episode_proba([0]), 0.1)
+
+
+def test_the_mismatch_floor_is_on_the_cells_truth_not_on_each_reading(objects):
+    """With a floor f a binary map gives its cell probability 1 - f of the truth it predicts;
+    two contact readings of one cell then weigh a hypothesis predicting contact by
+    (1-f)(1-p)^2 + f p^2 and one predicting free by f (1-p)^2 + (1-f) p^2: the second reading
+    is evidence about the sensor, so a hypothesis that mispredicts the cell pays the floor once."""
+    p, f = 0.01, 0.05
+    disc = BayesDiscriminator(objects, WorldConfig(sensor_noise=p), mismatch=f, **COARSE)
+    disc.start_episode(0, np.full(GRID_SHAPE, UNEXPLORED, dtype=np.uint8))
+    row = int(np.argmax([np.ptp(disc.cell_counts(r)) for r in range(len(disc.cells))]))
+    touches = disc.cell_counts(row).astype(bool)
+    disc.observe_readings([0, 0], [int(disc.cells[row])] * 2, [True, True])
+    agree, disagree = (1 - f) * (1 - p) ** 2 + f * p ** 2, f * (1 - p) ** 2 + (1 - f) * p ** 2
+    expected = np.where(touches, agree, disagree).reshape(10, -1).sum(axis=1)
+    assert np.allclose(disc.episode_proba([0])[0], expected / expected.sum())
+    # One reading alone is the old per-reading rule: 1 - q against q.
+    disc.start_episode(0, np.full(GRID_SHAPE, UNEXPLORED, dtype=np.uint8))
+    disc.observe_readings([0], [int(disc.cells[row])], [True])
+    expected = np.where(touches, 1 - disc.q, disc.q).reshape(10, -1).sum(axis=1)
+    assert np.allclose(disc.episode_proba([0])[0], expected / expected.sum())
+
+
+def test_the_reported_posterior_is_the_exact_marginal(objects, coarse):
+    """The support drops hypotheses 40 nats below the best; what it reports still equals the
+    marginal of the whole posterior, and `posterior` is that posterior."""
+    env = FingerVecEnv(1, objects, WorldConfig(sensor_noise=0.01))
+    try:
+        env.reset(0, seed=5)
+        coarse.start_episode(2, strip_marker(env.grids[0]))
+        cells = coarse.cells[::37]
+        coarse.observe_readings(np.full(len(cells), 2), cells, np.arange(len(cells)) % 3 == 0)
+        log = coarse._log[2]
+        full = np.exp(log - log.max())
+        full /= full.sum()
+        assert np.allclose(coarse.posterior(2), full, atol=1e-12)
+        assert np.allclose(coarse.episode_proba([2])[0], full.reshape(10, -1).sum(axis=1), atol=1e-12)
+        kept, _ = coarse.support(2)
+        assert len(kept) < coarse.num_hypotheses  # the contradictory readings rule most out
+    finally:
+        env.close()
+
+
+def test_rows_and_columns_of_the_bit_planes_agree(objects, tmp_path):
+    """A cell's row of counts, the counts of chosen hypotheses there, and whole maps of chosen
+    hypotheses read the same bits (here counts 0..4, three planes)."""
+    disc = BayesDiscriminator(objects, WorldConfig(), yaws=6, shifts=1, yaw_subsamples=4, shift_subsamples=1,
+                              cache_dir=tmp_path)
+    assert len(disc.planes) == 3
+    chosen = np.array([0, 5, 7, 8, 33, 59])
+    maps = disc.hypothesis_counts(chosen)
+    for row in (0, len(disc.cells) // 2, len(disc.cells) - 1):
+        whole = disc.cell_counts(row)
+        assert whole.max() <= 4
+        assert np.array_equal(whole[chosen], disc.cell_counts(row, chosen))
+        assert np.array_equal(maps[:, row], whole[chosen])
+
+
+@pytest.mark.parametrize("grid", [HypothesisGrid(2, 2, 1, 2), HypothesisGrid(3, 1, 2, 2)])
+def test_maps_on_the_lattice_equal_maps_pose_by_pose(objects, grid):
+    """Each yaw tested once on the lattice of (cell - centre - shift) gives the very maps that
+    testing every subsampled pose at every cell gives."""
+    world = WorldConfig()
+    assert _lattice_spacing(world, grid) is not None
+    fast = _compute_maps(objects, world, grid, contact_radius(world))
+    slow = _compute_maps(objects, world, grid, contact_radius(world), lattice=False)
+    for a, b in zip(fast, slow):
+        assert np.array_equal(a, b)
+    assert _lattice_spacing(world, HypothesisGrid(5, 3)) is None  # 10 mm / 3 does not divide 5 mm
 
 
 def test_a_cell_no_hypothesis_tells_apart_changes_nothing(coarse):
