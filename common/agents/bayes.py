@@ -8,21 +8,27 @@ the same readings. This module computes it on a grid of hypotheses:
 
 * **Hypotheses.** `yaws` yaws x `shifts` x `shifts` shifts x every object, each the centre of its
   cell of the pose prior (yaws at the centres of `yaws` equal arcs, shifts at the centres of
-  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform.
-* **Predicted contact maps.** For hypothesis h, cell (r, c) is in contact when the finger's axis
-  there, the world point (r * step, c * step), lies within the polygon grown by the contact
-  radius (inside it, or within the radius of its outline). Cells whose prediction is the same
-  under every hypothesis tell hypotheses nothing and are dropped; the others ("informative
-  cells") are kept as an (informative cells, hypotheses) bool matrix. Maps are computed once per
-  object set, world geometry and resolution and cached under ``<cache_dir>/bayes/``, built
-  atomically like the meshes.
-* **Update.** A reading r at cell k multiplies hypothesis h's likelihood by 1 - q where the map
-  agrees with r and by q where it does not. q is the sensor's flip probability p combined with a
-  model-mismatch floor f, the chance that the nearest hypothesis on the grid predicts the cell
-  wrongly although it is the right object (the true pose lies between grid points):
-  q = p (1 - f) + f (1 - p). Dropping what is the same for every hypothesis, a contact reading
-  adds L = log((1 - q) / q) to the log-likelihood of each hypothesis predicting contact there and
-  a free reading subtracts it: one vector add per reading, kept per env slot.
+  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform. The default,
+  288 yaws x 10 x 10 shifts (1.25 degrees and 1 mm apart, 288,000 hypotheses), makes each
+  hypothesis one pose with its own weight, so the posterior is exact over that grid.
+* **Predicted contact maps.** For a pose, cell (r, c) is in contact when the finger's axis there,
+  the world point (r * step, c * step), lies within the polygon grown by the contact radius
+  (inside it, or within the radius of its outline). A hypothesis's map is binary, or, with
+  `yaw_subsamples` x `shift_subsamples`^2 subsampled poses spread in its cell, the count of them
+  touching each cell (its share s of them). Cells whose count is the same under every hypothesis
+  tell hypotheses nothing and are dropped; the others ("informative cells") are kept as bit
+  planes of the counts packed along the hypotheses (one bit per hypothesis and cell for binary
+  maps: 69 MB for the default). Maps are computed once per object set, world geometry and
+  resolution and cached under ``<cache_dir>/bayes/``, built atomically like the meshes.
+* **Update.** A hypothesis gives cell k the probability t = s (1 - f) + (1 - s) f of being truly in
+  contact: its share s, with a model-mismatch floor f for what the grid does not know (the true
+  pose lies between grid points; PyBullet's finger is a tessellated sphere). The cell's truth is
+  fixed within an episode and each reading of it flips with the sensor's probability p, so
+  c contact and n free readings of the cell have likelihood t (1-p)^c p^n + (1-t) p^c (1-p)^n
+  under the hypothesis; a first reading disagrees with a binary map with probability
+  q = p (1 - f) + f (1 - p). A reading adds to each hypothesis the change of that cell's
+  log-likelihood, by its count there: one vector add per reading (for binary maps one masked
+  add), kept per env slot.
 * **Output.** The object posterior is the marginal over poses; `predict_proba` returns it, so the
   0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
   object under the posterior (the paper's future work), as a `common.sim.pose.PoseEstimate`.
@@ -102,6 +108,10 @@ class HypothesisGrid:
         shift = ((np.arange(self.shift_subsamples) + 0.5) / self.shift_subsamples - 0.5) * shift_width
         a, b, c = np.meshgrid(yaw, shift, shift, indexing="ij")
         return np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)
+
+    def finest(self) -> "HypothesisGrid":
+        """The binary grid whose poses are this grid's subsampled poses."""
+        return HypothesisGrid(self.yaws * self.yaw_subsamples, self.shifts * self.shift_subsamples)
 
     def key(self) -> str:
         return f"{self.yaws}x{self.shifts}x{self.shifts}-sub{self.yaw_subsamples}x{self.shift_subsamples}"
@@ -299,6 +309,27 @@ def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: 
     return window[varies], np.ascontiguousarray(packed[:, varies]), always
 
 
+def _sum_maps(grid: HypothesisGrid, fine: HypothesisGrid, cells: np.ndarray, fine_planes: np.ndarray,
+              always: np.ndarray, num_classes: int):
+    """The maps of `grid` from those of `fine` = grid.finest(): a hypothesis's count at a cell is the
+    number of its subsampled poses, the fine grid's poses in its cell, that touch it."""
+    fine_total = num_classes * fine.poses_per_object
+    total = num_classes * grid.poses_per_object
+    num_planes = planes_for(grid.levels)
+    out = np.zeros((num_planes, len(cells), (total + 7) // 8), dtype=np.uint8)
+    varies = np.zeros(len(cells), dtype=bool)
+    shape = (num_classes, grid.yaws, grid.yaw_subsamples, grid.shifts, grid.shift_subsamples,
+             grid.shifts, grid.shift_subsamples)
+    for row in range(len(cells)):
+        bits = np.unpackbits(fine_planes[0, row], count=fine_total, bitorder="little")
+        counts = bits.reshape(shape).sum(axis=(2, 4, 6), dtype=np.uint8).reshape(-1)
+        varies[row] = counts.min() < grid.levels and counts.max() > 0
+        for bit in range(num_planes):
+            out[bit, row] = np.packbits(((counts >> bit) & 1).astype(bool), bitorder="little")
+    # A cell the fine poses split on may still be the same under every coarse hypothesis.
+    return cells[varies], np.ascontiguousarray(out[:, varies]), always
+
+
 def _maps_key(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float) -> str:
     """Cache directory name: the object set's key plus a hash of everything the maps depend on."""
     parts = [
@@ -328,7 +359,14 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
     final = _checked_cache_dir(cache_dir) / "bayes" / _maps_key(object_set, world, grid, radius)
 
     def write(directory: Path) -> None:
-        cells, planes, always = _compute_maps(object_set, world, grid, radius)
+        fine = grid.finest()
+        if fine != grid and _lattice_spacing(world, grid) is not None:
+            # The subsampled poses are the poses of the finer binary grid: sum its maps (built
+            # and cached first), which costs seconds where testing the poses again costs minutes.
+            cells, planes, always = _sum_maps(grid, fine, *load_maps(object_set, world, fine, cache_dir),
+                                              object_set.num_classes)
+        else:
+            cells, planes, always = _compute_maps(object_set, world, grid, radius)
         np.savez_compressed(directory / _MAPS_FILE, cells=cells, always=always, planes=planes)
         manifest = {"version": _MAPS_VERSION, "spec": object_set.spec, "fingerprint": object_set.fingerprint(),
                     "grid": grid.key(), "contact_radius": radius,

@@ -123,6 +123,19 @@ def test_maps_on_the_lattice_equal_maps_pose_by_pose(objects, grid):
     assert _lattice_spacing(world, HypothesisGrid(5, 3)) is None  # 10 mm / 3 does not divide 5 mm
 
 
+def test_subsampled_maps_are_sums_of_the_finer_binary_maps(objects, tmp_path):
+    """A subsampled grid on the lattice is built from its finest binary grid (cached on the way)
+    and gives the very counts of testing each subsampled pose."""
+    world = WorldConfig()
+    grid = HypothesisGrid(3, 1, 2, 2)
+    assert grid.finest() == HypothesisGrid(6, 2)
+    summed = load_maps(objects, world, grid, cache_dir=tmp_path)
+    assert len(list((tmp_path / "bayes").iterdir())) == 2  # the fine grid's maps and these
+    direct = _compute_maps(objects, world, grid, contact_radius(world), lattice=False)
+    for a, b in zip(summed, direct):
+        assert np.array_equal(a, b)
+
+
 def test_a_cell_no_hypothesis_tells_apart_changes_nothing(coarse):
     coarse.start_episode(1, np.full(GRID_SHAPE, UNEXPLORED, dtype=np.uint8))
     coarse.observe_readings([1, 1], [0, 59], [True, False])  # corners of the grid: free under all
