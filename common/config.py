@@ -94,15 +94,15 @@ class EpisodeConfig:
 class BayesConfig:
     """The `bayes` discriminator (common/agents/bayes.py): an exact posterior on a grid of poses."""
 
-    yaws: int = _f(288, "hypothesised yaws per object, the centres of equal arcs of world.yaw_range_deg")
-    shifts: int = _f(10, "hypothesised shifts per axis, the centres of equal bins of world.translate_range")
-    yaw_subsamples: int = _f(1, "yaws spread over each hypothesis's arc; with more than 1 (or shift_subsamples "
-                                "above 1) its map is the share of its subsampled poses touching each cell, "
-                                "else one pose's binary map")
-    shift_subsamples: int = _f(1, "shifts per axis spread over each hypothesis's bin, likewise")
-    mismatch: float = _f(0.01, "model-mismatch floor: chance that a cell's truth differs from a hypothesis's map "
-                               "for reasons it does not know (the true pose between grid points, mesh "
-                               "tessellation)")
+    yaws: int = _f(72, "hypothesised yaws per object, the centres of equal arcs of world.yaw_range_deg")
+    shifts: int = _f(5, "hypothesised shifts per axis, the centres of equal bins of world.translate_range")
+    yaw_subsamples: int = _f(4, "yaws spread over each hypothesis's arc; its map is the share of its "
+                                "subsampled poses touching each cell (1 and shift_subsamples 1: one pose's "
+                                "binary map)")
+    shift_subsamples: int = _f(2, "shifts per axis spread over each hypothesis's bin, likewise")
+    mismatch: float = _f(0.002, "model-mismatch floor: chance that a cell's truth differs from a hypothesis's "
+                                "map for reasons it does not know (the pose between subsamples, mesh "
+                                "tessellation); each reading of the cell then flips with the sensor noise")
 
 
 @dataclass

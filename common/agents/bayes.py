@@ -8,9 +8,9 @@ the same readings. This module computes it on a grid of hypotheses:
 
 * **Hypotheses.** `yaws` yaws x `shifts` x `shifts` shifts x every object, each the centre of its
   cell of the pose prior (yaws at the centres of `yaws` equal arcs, shifts at the centres of
-  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform. The default,
-  288 yaws x 10 x 10 shifts (1.25 degrees and 1 mm apart, 288,000 hypotheses), makes each
-  hypothesis one pose with its own weight, so the posterior is exact over that grid.
+  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform. Without
+  subsamples each hypothesis is one pose with its own weight (288 yaws x 10 x 10 shifts: 288,000
+  hypotheses 1.25 degrees and 1 mm apart), with them a cell of poses (the default, 72 x 5 x 5).
 * **Predicted contact maps.** For a pose, cell (r, c) is in contact when the finger's axis there,
   the world point (r * step, c * step), lies within the polygon grown by the contact radius
   (inside it, or within the radius of its outline). A hypothesis's map is binary, or, with
@@ -18,7 +18,7 @@ the same readings. This module computes it on a grid of hypotheses:
   touching each cell (its share s of them). Cells whose count is the same under every hypothesis
   tell hypotheses nothing and are dropped; the others ("informative cells") are kept as bit
   planes of the counts packed along the hypotheses (one bit per hypothesis and cell for binary
-  maps: 69 MB for the default). Maps are computed once per object set, world geometry and
+  maps; 22 MB for the default's counts 0..16, 69 MB for 288,000 binary maps). Maps are computed once per object set, world geometry and
   resolution and cached under ``<cache_dir>/bayes/``, built atomically like the meshes.
 * **Update.** A hypothesis gives cell k the probability t = s (1 - f) + (1 - s) f of being truly in
   contact: its share s, with a model-mismatch floor f for what the grid does not know (the true
@@ -309,6 +309,11 @@ def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: 
     return window[varies], np.ascontiguousarray(packed[:, varies]), always
 
 
+# A subsampled grid sums the maps of its finest binary grid only when that grid is at most this
+# big (its maps then take at most about 70 MB); beyond, the lattice counts the subsamples directly.
+_SUM_FROM_FINEST_MAX_HYPOTHESES = 300_000
+
+
 def _sum_maps(grid: HypothesisGrid, fine: HypothesisGrid, cells: np.ndarray, fine_planes: np.ndarray,
               always: np.ndarray, num_classes: int):
     """The maps of `grid` from those of `fine` = grid.finest(): a hypothesis's count at a cell is the
@@ -360,7 +365,8 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
 
     def write(directory: Path) -> None:
         fine = grid.finest()
-        if fine != grid and _lattice_spacing(world, grid) is not None:
+        if (fine != grid and _lattice_spacing(world, grid) is not None
+                and object_set.num_classes * fine.poses_per_object <= _SUM_FROM_FINEST_MAX_HYPOTHESES):
             # The subsampled poses are the poses of the finer binary grid: sum its maps (built
             # and cached first), which costs seconds where testing the poses again costs minutes.
             cells, planes, always = _sum_maps(grid, fine, *load_maps(object_set, world, fine, cache_dir),
