@@ -18,8 +18,9 @@ the same readings. This module computes it on a grid of hypotheses:
   touching each cell (its share s of them). Cells whose count is the same under every hypothesis
   tell hypotheses nothing and are dropped; the others ("informative cells") are kept as bit
   planes of the counts packed along the hypotheses (one bit per hypothesis and cell for binary
-  maps; 22 MB for the default's counts 0..16, 69 MB for 288,000 binary maps). Maps are computed once per object set, world geometry and
-  resolution and cached under ``<cache_dir>/bayes/``, built atomically like the meshes.
+  maps; 22 MB for the default's counts 0..16, 69 MB for 288,000 binary maps). Maps are computed
+  once per object set, world geometry and resolution and cached under ``<cache_dir>/bayes/``,
+  built atomically like the meshes.
 * **Update.** A hypothesis gives cell k the probability t = s (1 - f) + (1 - s) f of being truly in
   contact: its share s, with a model-mismatch floor f for what the grid does not know (the true
   pose lies between grid points; PyBullet's finger is a tessellated sphere). The cell's truth is
@@ -29,8 +30,9 @@ the same readings. This module computes it on a grid of hypotheses:
   q = p (1 - f) + f (1 - p). A reading adds to each hypothesis the change of that cell's
   log-likelihood, by its count there: one vector add per reading (for binary maps one masked
   add), kept per env slot.
-* **Output.** The object posterior is the marginal over poses; `predict_proba` returns it, so the
-  0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
+* **Output.** The object posterior is the marginal over poses (hypotheses more than `LOG_CUT` =
+  40 nats below the best left out: together at most about 1e-12 of it); `predict_proba` returns
+  it, so the 0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
   object under the posterior (the paper's future work), as a `common.sim.pose.PoseEstimate`.
 
 Every in-grid move reads the sensor (a move into a known cell too), so the readings are more than
