@@ -8,23 +8,31 @@ the same readings. This module computes it on a grid of hypotheses:
 
 * **Hypotheses.** `yaws` yaws x `shifts` x `shifts` shifts x every object, each the centre of its
   cell of the pose prior (yaws at the centres of `yaws` equal arcs, shifts at the centres of
-  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform.
-* **Predicted contact maps.** For hypothesis h, cell (r, c) is in contact when the finger's axis
-  there, the world point (r * step, c * step), lies within the polygon grown by the contact
-  radius (inside it, or within the radius of its outline). Cells whose prediction is the same
-  under every hypothesis tell hypotheses nothing and are dropped; the others ("informative
-  cells") are kept as an (informative cells, hypotheses) bool matrix. Maps are computed once per
-  object set, world geometry and resolution and cached under ``<cache_dir>/bayes/``, built
-  atomically like the meshes.
-* **Update.** A reading r at cell k multiplies hypothesis h's likelihood by 1 - q where the map
-  agrees with r and by q where it does not. q is the sensor's flip probability p combined with a
-  model-mismatch floor f, the chance that the nearest hypothesis on the grid predicts the cell
-  wrongly although it is the right object (the true pose lies between grid points):
-  q = p (1 - f) + f (1 - p). Dropping what is the same for every hypothesis, a contact reading
-  adds L = log((1 - q) / q) to the log-likelihood of each hypothesis predicting contact there and
-  a free reading subtracts it: one vector add per reading, kept per env slot.
-* **Output.** The object posterior is the marginal over poses; `predict_proba` returns it, so the
-  0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
+  `shifts` equal bins per axis), all equally likely a priori: the prior is uniform. Without
+  subsamples each hypothesis is one pose with its own weight (288 yaws x 10 x 10 shifts: 288,000
+  hypotheses 1.25 degrees and 1 mm apart), with them a cell of poses (the default, 72 x 5 x 5).
+* **Predicted contact maps.** For a pose, cell (r, c) is in contact when the finger's axis there,
+  the world point (r * step, c * step), lies within the polygon grown by the contact radius
+  (inside it, or within the radius of its outline). A hypothesis's map is binary, or, with
+  `yaw_subsamples` x `shift_subsamples`^2 subsampled poses spread in its cell, the count of them
+  touching each cell (its share s of them). Cells whose count is the same under every hypothesis
+  tell hypotheses nothing and are dropped; the others ("informative cells") are kept as bit
+  planes of the counts packed along the hypotheses (one bit per hypothesis and cell for binary
+  maps; 22 MB for the default's counts 0..16, 69 MB for 288,000 binary maps). Maps are computed
+  once per object set, world geometry and resolution and cached under ``<cache_dir>/bayes/``,
+  built atomically like the meshes.
+* **Update.** A hypothesis gives cell k the probability t = s (1 - f) + (1 - s) f of being truly in
+  contact: its share s, with a model-mismatch floor f for what the grid does not know (the true
+  pose lies between grid points; PyBullet's finger is a tessellated sphere). The cell's truth is
+  fixed within an episode and each reading of it flips with the sensor's probability p, so
+  c contact and n free readings of the cell have likelihood t (1-p)^c p^n + (1-t) p^c (1-p)^n
+  under the hypothesis; a first reading disagrees with a binary map with probability
+  q = p (1 - f) + f (1 - p). A reading adds to each hypothesis the change of that cell's
+  log-likelihood, by its count there: one vector add per reading (for binary maps one masked
+  add), kept per env slot.
+* **Output.** The object posterior is the marginal over poses (hypotheses more than `LOG_CUT` =
+  40 nats below the best left out: together at most about 1e-12 of it); `predict_proba` returns
+  it, so the 0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
   object under the posterior (the paper's future work), as a `common.sim.pose.PoseEstimate`.
 
 Every in-grid move reads the sensor (a move into a known cell too), so the readings are more than
@@ -47,7 +55,7 @@ from common.config import BayesConfig, WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
 from common.sim.pose import PoseEstimate
 
-_MAPS_VERSION = "bayes-maps-v1"  # bump when what the cache holds, or how it is computed, changes
+_MAPS_VERSION = "bayes-maps-v2"  # bump when what the cache holds, or how it is computed, changes
 _MAPS_FILE = "maps.npz"
 
 
@@ -103,6 +111,10 @@ class HypothesisGrid:
         a, b, c = np.meshgrid(yaw, shift, shift, indexing="ij")
         return np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)
 
+    def finest(self) -> "HypothesisGrid":
+        """The binary grid whose poses are this grid's subsampled poses."""
+        return HypothesisGrid(self.yaws * self.yaw_subsamples, self.shifts * self.shift_subsamples)
+
     def key(self) -> str:
         return f"{self.yaws}x{self.shifts}x{self.shifts}-sub{self.yaw_subsamples}x{self.shift_subsamples}"
 
@@ -153,40 +165,176 @@ def _cell_centres(world: WorldConfig) -> np.ndarray:
     return np.stack([rows, cols], axis=-1)
 
 
-def _to_object_frame(points: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    """World points -> the frame of an object at `origin` turned by `yaw` (radians)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    d = points - origin
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+def _to_object_frame(points: np.ndarray, origin: np.ndarray, yaw) -> np.ndarray:
+    """World points -> the frame of an object at `origin` turned by `yaw` (radians).
+
+    Scalars give (..., 2) for (..., 2) points; (N, 2) origins with (N,) yaws give (N, ..., 2),
+    one frame per pose."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    if yaw.ndim == 0:
+        c, s = math.cos(float(yaw)), math.sin(float(yaw))
+        d = points - origin
+        return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    extra = (1,) * (points.ndim - 1)
+    c, s = np.cos(yaw).reshape(-1, *extra), np.sin(yaw).reshape(-1, *extra)
+    dx = points[None, ..., 0] - origin[:, 0].reshape(-1, *extra)
+    dy = points[None, ..., 1] - origin[:, 1].reshape(-1, *extra)
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
 
 
-def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float):
-    """(informative cells, (hypotheses, cells) uint8 counts, always-contact cells).
+def planes_for(levels: int) -> int:
+    """Bit planes that hold a count 0..levels."""
+    return max(1, int(levels).bit_length())
+
+
+def unpack_counts(planes: np.ndarray, row: int, num_hypotheses: int) -> np.ndarray:
+    """(hypotheses,) uint8: every hypothesis's count at informative cell `row` of the bit planes."""
+    counts = np.unpackbits(planes[0, row], count=num_hypotheses, bitorder="little")
+    for bit in range(1, len(planes)):
+        counts |= np.unpackbits(planes[bit, row], count=num_hypotheses, bitorder="little") << bit
+    return counts
+
+
+# Hypotheses whose contact test runs in one numpy batch while the maps are built (times their
+# subsamples, times the cells near the object: about 600,000 points).
+_BUILD_BATCH_POSES = 256
+
+
+def _lattice_spacing(world: WorldConfig, grid: HypothesisGrid) -> int | None:
+    """The grid step in units of the spacing between subsampled shifts, when it is a whole number.
+
+    Then every (cell - object centre - shift) of every cell and subsampled shift lies on one
+    lattice of that spacing, and a yaw's contact is computed once on the lattice instead of once
+    per shift."""
+    spacing = world.translate_range / (grid.shifts * grid.shift_subsamples)
+    ratio = world.step / spacing
+    return int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1 else None
+
+
+def _object_counts_on_lattice(polygon: np.ndarray, world: WorldConfig, grid: HypothesisGrid, radius: float,
+                              window: np.ndarray, per_cell: int) -> np.ndarray:
+    """(poses_per_object, window cells) uint8 counts of one object, each yaw tested once on the lattice.
+
+    Along each axis, cell index r and subsampled shift index i (of shifts x shift_subsamples)
+    give the offset r step - centre - v_i = spacing (r per_cell - i) + c0, with
+    v_i = -translate_range/2 + (i + 1/2) spacing."""
+    n = grid.shifts * grid.shift_subsamples
+    spacing = world.translate_range / n
+    c0 = np.array([-centre + world.translate_range / 2 - spacing / 2 for centre in world.object_center])
+    rows, cols = window // GRID_SIZE, window % GRID_SIZE
+    zr, zc = rows * per_cell, cols * per_cell  # lattice index of each cell at subsampled shift 0
+    low_r, low_c = int(zr.min()) - (n - 1), int(zc.min()) - (n - 1)
+    axis_r = np.arange(low_r, int(zr.max()) + 1)
+    axis_c = np.arange(low_c, int(zc.max()) + 1)
+    lattice = np.stack(np.meshgrid(axis_r * spacing + c0[0], axis_c * spacing + c0[1], indexing="ij"), axis=-1)
+    shift_index = np.arange(n)
+    gather_r = (zr - low_r)[None, None, :] - shift_index[:, None, None]  # (x shift, 1, cells)
+    gather_c = (zc - low_c)[None, None, :] - shift_index[None, :, None]  # (1, y shift, cells)
+    yaw_offsets = np.unique(grid.subsample_offsets(world)[:, 0])
+    ss, s = grid.shift_subsamples, grid.shifts
+    counts = np.empty((grid.yaws, s, s, len(window)), dtype=np.uint8)
+    for h, yaw in enumerate(grid.yaw_values_deg(world)):
+        total = np.zeros((n, n, len(window)), dtype=np.uint8)
+        for offset in yaw_offsets:
+            c, si = math.cos(math.radians(yaw + offset)), math.sin(math.radians(yaw + offset))
+            local = np.stack([c * lattice[..., 0] + si * lattice[..., 1],
+                              -si * lattice[..., 0] + c * lattice[..., 1]], axis=-1)
+            touch = _contact_within(local, polygon, radius)
+            total += touch[gather_r, gather_c]
+        # Subsampled shifts a ss + i of hypothesis shift a: sum them.
+        counts[h] = total.reshape(s, ss, s, ss, -1).sum(axis=(1, 3))
+    return counts.reshape(grid.poses_per_object, len(window))
+
+
+def _object_counts_direct(polygon: np.ndarray, world: WorldConfig, grid: HypothesisGrid, radius: float,
+                          window: np.ndarray) -> np.ndarray:
+    """(poses_per_object, window cells) uint8 counts of one object, every subsampled pose tested
+    at every cell (in batches of poses)."""
+    poses = grid.poses(world)
+    offsets = grid.subsample_offsets(world)
+    centre = np.asarray(world.object_center, dtype=np.float64)
+    points = _cell_centres(world).reshape(-1, 2)[window]
+    counts = np.empty((len(poses), len(window)), dtype=np.uint8)
+    batch = max(1, _BUILD_BATCH_POSES // grid.levels)
+    for start in range(0, len(poses), batch):
+        chunk = poses[start:start + batch]
+        full = (chunk[:, None, :] + offsets[None, :, :]).reshape(-1, 3)  # every subsampled pose
+        local = _to_object_frame(points, centre + full[:, 1:], np.radians(full[:, 0]))
+        touch = _contact_within(local, polygon, radius)
+        counts[start:start + len(chunk)] = touch.reshape(len(chunk), grid.levels, -1).sum(axis=1)
+    return counts
+
+
+def _compute_maps(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float, lattice: bool = True):
+    """(informative cells, bit planes, always-contact cells).
 
     A hypothesis's count at a cell is how many of its `grid.levels` subsampled poses put the cell
     in contact; cells where every hypothesis counts 0, or every one counts all, are not informative.
+    The counts are kept as `planes_for(levels)` bit planes, each (informative cells, hypotheses / 8)
+    packed along the hypotheses (little-endian bits), so one reading's row is contiguous and a
+    binary map costs one bit: 288,000 hypotheses x 1,900 cells in 69 MB. Where the grid step is a
+    whole number of subsampled shifts apart (the defaults), each yaw is tested once on a lattice
+    (`lattice=False` tests every pose at every cell, for the tests).
     """
-    poses = grid.poses(world)
-    offsets = grid.subsample_offsets(world)
     centre = np.asarray(world.object_center, dtype=np.float64)
     # Only cells some hypothesis can reach are computed; the rest are free under all of them.
     reach = max(float(np.linalg.norm(p, axis=1).max()) for p in object_set.polygons)
     reach += radius + math.hypot(world.translate_range / 2, world.translate_range / 2) + world.step
     cells = _cell_centres(world).reshape(-1, 2)
     window = np.flatnonzero(np.linalg.norm(cells - centre, axis=1) <= reach)
-    points = cells[window]
-    counts = np.zeros((object_set.num_classes * len(poses), len(window)), dtype=np.uint8)
+    per_object = grid.poses_per_object
+    total = object_set.num_classes * per_object
+    num_planes = planes_for(grid.levels)
+    packed = np.zeros((num_planes, len(window), (total + 7) // 8), dtype=np.uint8)
+    lowest = np.full(len(window), grid.levels, dtype=np.uint8)
+    highest = np.zeros(len(window), dtype=np.uint8)
+    per_cell = _lattice_spacing(world, grid) if lattice else None
+    carry = np.zeros((0, len(window)), dtype=np.uint8)  # hypotheses not yet packed (fewer than a byte's 8)
+    done = 0  # hypotheses packed so far, a multiple of 8 until the last
     for label, polygon in enumerate(object_set.polygons):
-        for index, (yaw, dx, dy) in enumerate(poses):
-            # All subsampled poses of one hypothesis in one batch of points.
-            local = np.stack([
-                _to_object_frame(points, centre + (dx + ox, dy + oy), math.radians(yaw + oyaw))
-                for oyaw, ox, oy in offsets
-            ])
-            counts[label * len(poses) + index] = _contact_within(local, polygon, radius).sum(axis=0)
-    varies = (counts.max(axis=0) > 0) & (counts.min(axis=0) < grid.levels)
-    always = window[counts.min(axis=0) == grid.levels]
-    return window[varies], np.ascontiguousarray(counts[:, varies]), always
+        if per_cell is None:
+            counts = _object_counts_direct(polygon, world, grid, radius, window)
+        else:
+            counts = _object_counts_on_lattice(polygon, world, grid, radius, window, per_cell)
+        np.minimum(lowest, counts.min(axis=0), out=lowest)
+        np.maximum(highest, counts.max(axis=0), out=highest)
+        counts = np.concatenate([carry, counts]) if len(carry) else counts
+        last = label == object_set.num_classes - 1
+        ready = len(counts) if last else len(counts) // 8 * 8
+        for bit in range(num_planes):
+            plane = np.packbits(((counts[:ready] >> bit) & 1).astype(bool).T, axis=1, bitorder="little")
+            packed[bit, :, done // 8:done // 8 + plane.shape[1]] = plane
+        carry, done = counts[ready:], done + ready
+    varies = (highest > 0) & (lowest < grid.levels)
+    always = window[lowest == grid.levels]
+    return window[varies], np.ascontiguousarray(packed[:, varies]), always
+
+
+# A subsampled grid sums the maps of its finest binary grid only when that grid is at most this
+# big (its maps then take at most about 70 MB); beyond, the lattice counts the subsamples directly.
+_SUM_FROM_FINEST_MAX_HYPOTHESES = 300_000
+
+
+def _sum_maps(grid: HypothesisGrid, fine: HypothesisGrid, cells: np.ndarray, fine_planes: np.ndarray,
+              always: np.ndarray, num_classes: int):
+    """The maps of `grid` from those of `fine` = grid.finest(): a hypothesis's count at a cell is the
+    number of its subsampled poses, the fine grid's poses in its cell, that touch it."""
+    fine_total = num_classes * fine.poses_per_object
+    total = num_classes * grid.poses_per_object
+    num_planes = planes_for(grid.levels)
+    out = np.zeros((num_planes, len(cells), (total + 7) // 8), dtype=np.uint8)
+    varies = np.zeros(len(cells), dtype=bool)
+    shape = (num_classes, grid.yaws, grid.yaw_subsamples, grid.shifts, grid.shift_subsamples,
+             grid.shifts, grid.shift_subsamples)
+    for row in range(len(cells)):
+        bits = np.unpackbits(fine_planes[0, row], count=fine_total, bitorder="little")
+        counts = bits.reshape(shape).sum(axis=(2, 4, 6), dtype=np.uint8).reshape(-1)
+        varies[row] = counts.min() < grid.levels and counts.max() > 0
+        for bit in range(num_planes):
+            out[bit, row] = np.packbits(((counts >> bit) & 1).astype(bool), bitorder="little")
+    # A cell the fine poses split on may still be the same under every coarse hypothesis.
+    return cells[varies], np.ascontiguousarray(out[:, varies]), always
 
 
 def _maps_key(object_set, world: WorldConfig, grid: HypothesisGrid, radius: float) -> str:
@@ -202,10 +350,12 @@ def _maps_key(object_set, world: WorldConfig, grid: HypothesisGrid, radius: floa
 
 def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid | None = None,
               cache_dir: Path | None = None):
-    """(informative cells, (hypotheses, cells) uint8 counts, always-contact cells), from the cache.
+    """(informative cells, bit planes of the counts, always-contact cells), from the cache.
 
-    Built on first use (a minute for the default grid) in a temporary directory renamed into
-    place, with the meshes' helper, so concurrent evaluation workers never read a half-written file.
+    The planes are (planes_for(levels), informative cells, ceil(hypotheses / 8)) uint8, packed
+    along the hypotheses; `unpack_counts` reads one cell's row. Built on first use (a minute or two
+    for the default grid) in a temporary directory renamed into place, with the meshes' helper, so
+    concurrent evaluation workers never read a half-written file.
     """
     from common.sim.objects import _COMPLETE_MARKER, _build_atomically, _checked_cache_dir
     from common.sim.world import contact_radius
@@ -216,17 +366,26 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
     final = _checked_cache_dir(cache_dir) / "bayes" / _maps_key(object_set, world, grid, radius)
 
     def write(directory: Path) -> None:
-        cells, counts, always = _compute_maps(object_set, world, grid, radius)
-        np.savez_compressed(directory / _MAPS_FILE, cells=cells, always=always, counts=counts)
+        fine = grid.finest()
+        if (fine != grid and _lattice_spacing(world, grid) is not None
+                and object_set.num_classes * fine.poses_per_object <= _SUM_FROM_FINEST_MAX_HYPOTHESES):
+            # The subsampled poses are the poses of the finer binary grid: sum its maps (built
+            # and cached first), which costs seconds where testing the poses again costs minutes.
+            cells, planes, always = _sum_maps(grid, fine, *load_maps(object_set, world, fine, cache_dir),
+                                              object_set.num_classes)
+        else:
+            cells, planes, always = _compute_maps(object_set, world, grid, radius)
+        np.savez_compressed(directory / _MAPS_FILE, cells=cells, always=always, planes=planes)
         manifest = {"version": _MAPS_VERSION, "spec": object_set.spec, "fingerprint": object_set.fingerprint(),
                     "grid": grid.key(), "contact_radius": radius,
-                    "hypotheses": int(counts.shape[0]), "informative_cells": int(counts.shape[1])}
+                    "hypotheses": object_set.num_classes * grid.poses_per_object,
+                    "informative_cells": int(planes.shape[1]), "bit_planes": int(planes.shape[0])}
         # Written last: _build_atomically takes its presence to mean the build is complete.
         (directory / _COMPLETE_MARKER).write_text(json.dumps(manifest, indent=1))
 
     _build_atomically(final, write)
     with np.load(final / _MAPS_FILE) as data:
-        return data["cells"].astype(np.int64), data["counts"], data["always"].astype(np.int64)
+        return data["cells"].astype(np.int64), data["planes"], data["always"].astype(np.int64)
 
 
 # ----------------------------------------------------------------------------- the discriminator
@@ -258,6 +417,11 @@ class BayesDiscriminator:
 
     follows_readings = True
 
+    # Hypotheses more than this many nats below the most probable one weigh nothing in the
+    # posterior a slot reports (together at most hypotheses x e^-40, about 1e-12 of it); their
+    # log-likelihoods are still updated, so one that comes back is counted again.
+    LOG_CUT = 40.0
+
     def __init__(self, object_set, world: WorldConfig | None = None, yaws: int | None = None,
                  shifts: int | None = None, yaw_subsamples: int | None = None, shift_subsamples: int | None = None,
                  mismatch: float | None = None, sensor_noise: float | None = None, cache_dir: Path | None = None):
@@ -271,44 +435,77 @@ class BayesDiscriminator:
         # The flip probability it assumes: the world's unless told otherwise (to measure what a
         # wrong sensor model costs).
         self.sensor_noise = float(self.world.sensor_noise if sensor_noise is None else sensor_noise)
-        self.q = flip_rate(self.sensor_noise, self.mismatch)
-        if not 0.0 < self.q < 0.5:
-            raise ValueError(f"sensor noise and mismatch give a flip rate of {self.q}; it must lie in (0, 0.5)")
-        cells, counts, always = load_maps(object_set, self.world, self.grid, cache_dir)
+        if not 0.0 < self.sensor_noise < 0.5:
+            raise ValueError(f"the sensor noise it assumes must lie in (0, 0.5), got {self.sensor_noise}")
+        self.q = flip_rate(self.sensor_noise, self.mismatch)  # a first reading's chance to disagree with a map
+        cells, planes, always = load_maps(object_set, self.world, self.grid, cache_dir)
         self.cells = cells  # flat indices of the informative cells
         self.always_contact = always
-        self.counts_by_hypothesis = counts  # (hypotheses, cells): a hypothesis's whole map is contiguous
-        self.counts_by_cell = np.ascontiguousarray(counts.T)  # (cells, hypotheses): so is one reading's row
-        self.num_hypotheses = counts.shape[0]
+        self.planes = planes  # (bit planes, cells, hypotheses / 8): one reading's row is contiguous
         self.poses_per_object = self.grid.poses_per_object
-        # Flat cell -> row of counts_by_cell, -1 for cells that say the same under every hypothesis.
+        self.num_hypotheses = self.num_classes * self.poses_per_object
+        self.labels = np.repeat(np.arange(self.num_classes), self.poses_per_object)
+        # Flat cell -> row of the planes, -1 for cells that say the same under every hypothesis.
         self.cell_row = np.full(GRID_SIZE * GRID_SIZE, -1, dtype=np.int64)
         self.cell_row[cells] = np.arange(len(cells))
         levels = self.grid.levels
+        # P(the cell is truly in contact) for a hypothesis whose share s of subsampled poses
+        # touches it: s, with the mismatch floor f on either side.
+        truth = np.arange(levels + 1) / levels * (1.0 - 2.0 * self.mismatch) + self.mismatch
         with np.errstate(divide="ignore"):
-            self._log_share = np.log(np.arange(levels + 1) / levels)  # log of the share of touching poses
-            self._log_rest = np.log1p(-np.arange(levels + 1) / levels)
-        self._log_agree, self._log_flip = math.log1p(-self.q), math.log(self.q)
+            self._log_truth, self._log_not = np.log(truth), np.log1p(-truth)
+        p = self.sensor_noise
+        self._log_agree, self._log_flip = math.log1p(-p), math.log(p)
         self._tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._log = np.zeros((0, self.num_hypotheses))  # per followed slot: log-likelihood up to a constant
         self._reads = np.zeros((0, len(cells), 2), dtype=np.int32)  # per slot and cell: contact, free readings
-        self._posterior: dict[int, np.ndarray] = {}  # per followed slot, until its next reading
+        self._posterior: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per followed slot, until its next reading
+
+    # ------------------------------------------------------------------ the maps
+    def cell_counts(self, row: int, hypotheses: np.ndarray | None = None) -> np.ndarray:
+        """uint8 counts at informative cell `row`: of every hypothesis, or of `hypotheses` (indices)."""
+        if hypotheses is None:
+            return unpack_counts(self.planes, int(row), self.num_hypotheses)
+        hypotheses = np.asarray(hypotheses, dtype=np.int64)
+        byte, bit = hypotheses >> 3, (hypotheses & 7).astype(np.uint8)
+        counts = (self.planes[0, int(row), byte] >> bit) & 1
+        for b in range(1, len(self.planes)):
+            counts |= ((self.planes[b, int(row), byte] >> bit) & 1) << b
+        return counts
+
+    def hypothesis_counts(self, hypotheses: np.ndarray) -> np.ndarray:
+        """(len(hypotheses), cells) uint8: the whole maps of some hypotheses."""
+        hypotheses = np.asarray(hypotheses, dtype=np.int64)
+        byte, bit = hypotheses >> 3, (hypotheses & 7).astype(np.uint8)
+        counts = (self.planes[0][:, byte] >> bit) & 1
+        for b in range(1, len(self.planes)):
+            counts |= ((self.planes[b][:, byte] >> bit) & 1) << b
+        return np.ascontiguousarray(counts.T)
 
     def _cell_tables(self, contact_reads: int, free_reads: int) -> tuple[np.ndarray, np.ndarray]:
         """(log-likelihood, P(truly contact)) of a cell's readings so far, by a hypothesis's count there.
 
-        A hypothesis whose share s of subsampled poses touch the cell explains c contact and f
-        free readings by s (1-q)^c q^f + (1-s) q^c (1-q)^f: the cell's truth is fixed within an
-        episode, so its readings are independent only given that truth, and reading one cell
-        again counts as evidence about the sensor, not again about the pose."""
+        A hypothesis that gives the cell probability t of being truly in contact (its share of
+        touching subsampled poses, floored by the mismatch) explains c contact and f free readings
+        by t (1-p)^c p^f + (1-t) p^c (1-p)^f: the cell's truth is fixed within an episode, so its
+        readings are independent only given that truth, and reading one cell again counts as
+        evidence about the sensor, not again about the pose."""
         key = (contact_reads, free_reads)
         tables = self._tables.get(key)
         if tables is None:
-            if_contact = self._log_share + contact_reads * self._log_agree + free_reads * self._log_flip
-            if_free = self._log_rest + contact_reads * self._log_flip + free_reads * self._log_agree
+            if_contact = self._log_truth + contact_reads * self._log_agree + free_reads * self._log_flip
+            if_free = self._log_not + contact_reads * self._log_flip + free_reads * self._log_agree
             log_likelihood = np.logaddexp(if_contact, if_free)
             tables = self._tables[key] = (log_likelihood, np.exp(if_contact - log_likelihood))
         return tables
+
+    def _add_change(self, log: np.ndarray, row: int, change: np.ndarray) -> None:
+        """log += change[count of each hypothesis at `row`], up to a constant common to all."""
+        if len(self.planes) == 1:  # binary maps: one masked add of the difference
+            bits = np.unpackbits(self.planes[0, row], count=self.num_hypotheses, bitorder="little")
+            np.add(log, change[1] - change[0], out=log, where=bits.view(bool))
+        else:
+            log += change[self.cell_counts(row)]
 
     # ------------------------------------------------------------------ grids as evidence
     def _grid_log_likelihood(self, grid: np.ndarray) -> np.ndarray:
@@ -320,10 +517,13 @@ class BayesDiscriminator:
         rows = self.cell_row
         contact = rows[(flat == CONTACT) & (rows >= 0)]
         free = rows[((flat == FREE) | (flat == CURRENT)) & (rows >= 0)]
-        by_cell = self.counts_by_cell
-        log = (self._cell_tables(1, 0)[0][by_cell[contact]].sum(axis=0)
-               + self._cell_tables(0, 1)[0][by_cell[free]].sum(axis=0))
-        return np.broadcast_to(log, (self.num_hypotheses,)).astype(np.float64), contact, free
+        log = np.zeros(self.num_hypotheses)
+        if_contact, if_free = self._cell_tables(1, 0)[0], self._cell_tables(0, 1)[0]
+        for row in contact.tolist():
+            self._add_change(log, row, if_contact)
+        for row in free.tolist():
+            self._add_change(log, row, if_free)
+        return log, contact, free
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
         from common.agents.discriminators import _as_batch
@@ -361,7 +561,7 @@ class BayesDiscriminator:
         """One reading per row: slot `slots[i]` read cell `cells[i]` (flat) as `readings[i]` (contact).
 
         One vector add per reading: the change of the cell's log-likelihood, looked up by each
-        hypothesis's count there."""
+        hypothesis's count there (for binary maps, one masked add)."""
         rows = self.cell_row[np.asarray(cells, dtype=np.int64)]
         for slot, row, contact in zip(np.asarray(slots).tolist(), rows.tolist(), np.asarray(readings).tolist()):
             if row < 0:
@@ -371,28 +571,42 @@ class BayesDiscriminator:
             before = self._cell_tables(int(reads[0]), int(reads[1]))[0]
             reads[0 if contact else 1] += 1
             after = self._cell_tables(int(reads[0]), int(reads[1]))[0]
-            self._log[slot] += (after - before)[self.counts_by_cell[row]]
+            self._add_change(self._log[slot], row, after - before)
             self._posterior.pop(slot, None)
 
-    def posterior(self, slot: int) -> np.ndarray:
-        """(hypotheses,) normalised posterior of a followed slot."""
+    def support(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """(hypotheses, normalised weights) of a followed slot: those within `LOG_CUT` nats of the
+        most probable, which hold all of its posterior but about 1e-12."""
         slot = int(slot)
         cached = self._posterior.get(slot)
         if cached is None:
             log = self._log[slot]
-            weights = np.exp(log - log.max())
-            cached = self._posterior[slot] = weights / weights.sum()
+            top = log.max()
+            kept = np.flatnonzero(log >= top - self.LOG_CUT)
+            weights = np.exp(log[kept] - top)
+            cached = self._posterior[slot] = (kept, weights / weights.sum())
         return cached
 
+    def posterior(self, slot: int) -> np.ndarray:
+        """(hypotheses,) normalised posterior of a followed slot."""
+        kept, weights = self.support(slot)
+        out = np.zeros(self.num_hypotheses)
+        out[kept] = weights
+        return out
+
     def _marginal(self, log: np.ndarray) -> np.ndarray:
-        weights = np.exp(log - log.max())
-        mass = weights.reshape(self.num_classes, self.poses_per_object).sum(axis=1)
+        top = log.max()
+        kept = np.flatnonzero(log >= top - self.LOG_CUT)
+        mass = np.bincount(self.labels[kept], np.exp(log[kept] - top), minlength=self.num_classes)
         return mass / mass.sum()
 
     def episode_proba(self, slots: np.ndarray) -> np.ndarray:
         """(len(slots), num_classes) object posterior of each followed slot."""
-        return np.stack([self.posterior(s).reshape(self.num_classes, -1).sum(axis=1)
-                         for s in np.asarray(slots).reshape(-1)])
+        out = []
+        for slot in np.asarray(slots).reshape(-1).tolist():
+            kept, weights = self.support(slot)
+            out.append(np.bincount(self.labels[kept], weights, minlength=self.num_classes))
+        return np.stack(out)
 
     def map_pose(self, slot: int) -> tuple[int, float, float, float]:
         """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
@@ -456,21 +670,23 @@ class BayesDiscriminator:
         known = rows >= 0
         if not known.any():
             return gains
-        weights = self.posterior(slot).reshape(self.num_classes, self.poses_per_object)
+        kept, weights = self.support(slot)
+        labels = self.labels[kept]
+        object_mass = np.bincount(labels, weights, minlength=self.num_classes)
         touching = np.empty((int(known.sum()), self.num_classes))
         for i, row in enumerate(rows[known].tolist()):
             reads = self._reads[int(slot), row] if int(slot) < len(self._reads) else (0, 0)
             truly_contact = self._cell_tables(int(reads[0]), int(reads[1]))[1]
-            share = truly_contact[self.counts_by_cell[row]].reshape(self.num_classes, self.poses_per_object)
-            touching[i] = (share * weights).sum(axis=1)
-        gains[known] = self._information(weights.sum(axis=1), touching)
+            share = truly_contact[self.cell_counts(row, kept)]
+            touching[i] = np.bincount(labels, share * weights, minlength=self.num_classes)
+        gains[known] = self._information(object_mass, touching)
         return gains
 
     def _information(self, object_mass: np.ndarray, touching: np.ndarray) -> np.ndarray:
         """I(object; reading) per cell, from each object's mass and its mass-weighted probability
         that the cell is truly in contact, (objects,) and (cells, objects)."""
-        q = self.q
-        p_contact = q * object_mass + (1.0 - 2.0 * q) * touching  # joint P(reading contact, object)
+        p = self.sensor_noise
+        p_contact = p * object_mass + (1.0 - 2.0 * p) * touching  # joint P(reading contact, object)
         p_free = object_mass - p_contact
         expected = (p_contact.sum(axis=1) * _object_entropy(p_contact)
                     + p_free.sum(axis=1) * _object_entropy(p_free))
@@ -482,22 +698,23 @@ class BayesDiscriminator:
         Computed over the most probable hypotheses only (at most `max_hypotheses`, fewer when
         fewer hold all but 1e-6 of the mass), in float32: the explorer uses it to choose where to
         head, not to judge, and it must stay within a step's few milliseconds."""
-        weights = self.posterior(slot)
+        support, weights = self.support(slot)
         if max_hypotheses < len(weights):
             candidates = np.argpartition(-weights, max_hypotheses)[:max_hypotheses]
         else:
             candidates = np.arange(len(weights))
         order = candidates[np.argsort(-weights[candidates])]
         held = int(np.searchsorted(np.cumsum(weights[order]), 1.0 - 1e-6)) + 1
-        kept = np.sort(order[:held])
-        labels = kept // self.poses_per_object
+        kept = np.sort(order[:held])  # positions in the support, so hypotheses in increasing order
+        labels = self.labels[support[kept]]
         # Kept is sorted, so each object's hypotheses are one run: sum the runs. (No BLAS: its
         # threads fight the evaluation's processes for the cores and make this 30 times slower.)
         present, starts = np.unique(labels, return_index=True)
         kept_weights = weights[kept].astype(np.float32)
-        weighted = self.counts_by_hypothesis[kept] * kept_weights[:, None]
+        truth = self._cell_tables(0, 0)[1].astype(np.float32)  # P(truly contact) of an unread cell, by count
+        weighted = truth[self.hypothesis_counts(support[kept])] * kept_weights[:, None]
         touching = np.zeros((len(self.cells), self.num_classes))
-        touching[:, present] = np.add.reduceat(weighted, starts, axis=0).T / self.grid.levels  # (cells, objects)
+        touching[:, present] = np.add.reduceat(weighted, starts, axis=0).T  # (cells, objects)
         object_mass = np.zeros(self.num_classes)
         object_mass[present] = np.add.reduceat(kept_weights.astype(np.float64), starts)
         gains = self._information(object_mass, touching)
