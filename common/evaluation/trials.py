@@ -3,7 +3,8 @@
 A trial follows the authors' loop exactly: the discriminator judges the grid before each move;
 the move is still made (and counted); the episode ends after that move when the confidence
 exceeded the threshold, or once `max_actions` moves were made. The prediction is the
-discriminator's argmax on the last judged grid.
+discriminator's argmax on the last judged grid. The judging (only where a view changed) and the
+end rule are the actor's own (`common.agents.judging.EpisodeJudge`).
 
 Trials are paired: trial t of seed S always starts from the episode seed derived from (S, t), so
 every method meets the same objects, poses and noise sequence. Trials are spread over processes
@@ -155,6 +156,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
 
     torch.set_num_threads(1)
     from common.agents.discriminators import PoseEstimator, make_discriminator
+    from common.agents.judging import EpisodeJudge
     from common.sim.env import FingerVecEnv
     from common.agents.explorers import make_explorer
 
@@ -183,7 +185,9 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     loop_escapes = getattr(explorer, "loop_escapes", None)
     pending = list(trial_ids)
     slot_trial = [-1] * num_envs
-    stale = np.ones(num_envs, dtype=bool)
+    # Each slot's last judgement, reused until its view changes (a pixel does), exactly as the
+    # actor does: most moves cross known free cells. It also holds the end rule.
+    judgements = EpisodeJudge(num_envs, env.object_set.num_classes, spec.threshold)
     records: list[TrialRecord] = []
     judged: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
 
@@ -195,29 +199,26 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
         judged[slot] = []
         if follows:
             discriminator.start_episode(slot, strip_marker(env.grids[slot]))
-        stale[slot] = True
+        judgements.restart(slot)
+
+    def judge(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        probs = (discriminator.episode_proba(slots) if follows
+                 else discriminator.predict_proba(strip_marker(env.grids[slots])))
+        if spec.keep_judgements:
+            for row, slot in enumerate(slots.tolist()):
+                judged[slot].append(probs[row].astype(np.float32))
+        return probs.argmax(axis=1), probs.max(axis=1)
 
     for slot in range(num_envs):
         start(slot)
-    # The discriminator's judgement of a slot is reused until its view changes (a pixel does),
-    # exactly as the actor does: most moves cross known free cells.
-    probs_cache = np.zeros((num_envs, env.object_set.num_classes))
     while stop is None or not stop.is_set():
         active = np.array([s for s in range(num_envs) if slot_trial[s] >= 0], dtype=np.int64)
         if len(active) == 0:
             break
         grids = env.grids[active]
-        judge = active[stale[active]]
-        if len(judge):
-            probs_cache[judge] = (discriminator.episode_proba(judge) if follows
-                                  else discriminator.predict_proba(strip_marker(env.grids[judge])))
-            stale[judge] = False
-            if spec.keep_judgements:
-                for slot in judge.tolist():
-                    judged[slot].append(probs_cache[slot].astype(np.float32))
-        probs = probs_cache[active]
-        confidence = probs.max(axis=1)
-        prediction = probs.argmax(axis=1)
+        judgements.judge(judge, active)
+        confidence = judgements.confidence[active]
+        prediction = judgements.prediction[active]
         positions = env.positions[active]
         moves = explorer.act(grids, positions, active)
         env.step(moves, active)
@@ -226,11 +227,13 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
             read = np.all((targets >= 0) & (targets < GRID_SIZE), axis=1)
             discriminator.observe_readings(active[read], targets[read, 0] * GRID_SIZE + targets[read, 1],
                                            env.contacts[active[read]])
-            stale[active[read]] = True
+            judgements.restart(active[read])  # a reading changes its belief, even where the grid stays
+        judgements.moved(env.view_changed, active)
+        confident = judgements.confident(confidence)
+        ended = judgements.ended(confident, env.truncated[active])
         for row, slot in enumerate(active.tolist()):
             episode = env.episodes[slot]
-            stale[slot] = stale[slot] or episode.view_changed
-            if confidence[row] > spec.threshold or episode.truncated:
+            if ended[row]:
                 trial = slot_trial[slot]
                 pose = None
                 if gives_pose:
@@ -249,7 +252,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
                         yaw_deg=episode.pose.yaw_deg,
                         final_grid=episode.grid[0].tolist() if trial in keep_grids else None,
                         judgements=np.stack(judged[slot]) if spec.keep_judgements else None,
-                        truncated=bool(episode.truncated and confidence[row] <= spec.threshold),
+                        truncated=bool(not confident[row]),
                         loop_escapes=int(loop_escapes[slot]) if loop_escapes is not None else 0,
                         pose=pose,
                         **(flip_entry(episode) if trial in keep_grids else {}),

@@ -18,7 +18,8 @@ What comes out goes to an `ActorSink`:
 Inference: a "window" explorer and a "sparse" discriminator are evaluated by the numpy
 evaluators of `common.nets.incremental`, which follow each episode's cell changes (same outputs as the
 torch modules, for a few microseconds per env step); any other architecture runs its torch module
-on the batch. The discriminator runs only for envs whose view changed since its last judgement.
+on the batch. The discriminator runs only for envs whose view changed since its last judgement
+(`common.agents.judging.EpisodeJudge`, which also holds the end rule, shared with `tandem eval`).
 
 Weights arrive through `set_explorer_weights` / `set_discriminator_weights` with a version.
 Until explorer weights exist the actor moves at random and publishes no PPO segments (there
@@ -56,6 +57,7 @@ import torch
 
 from common.config import TandemConfig, all_in_one, teacher_weight, trains_discriminator, trains_explorer
 from common.agents.discriminators import CNNDiscriminator, make_discriminator
+from common.agents.judging import EpisodeJudge
 from common.sim.env import FingerVecEnv
 from common.agents.explorers import make_explorer
 from common.sim.grid import CELLS_PER_GRID, FREE, NUM_MOVES, strip_marker
@@ -159,11 +161,9 @@ class ActorCore:
         self.stats = ActorStats()
         self._episode_counter = itertools.count()
         self.episode_id = np.zeros(self.num_envs, dtype=np.int64)
-        # The discriminator's last judgement of each env: its most probable object and that
-        # object's probability (all the actor needs from it).
-        self._prediction = np.zeros(self.num_envs, dtype=np.int64)
-        self._confidence = np.full(self.num_envs, 1.0 / self.num_classes)
-        self._judge_stale = np.ones(self.num_envs, dtype=bool)
+        # The discriminator's last judgement of each env and the end rule, shared with the
+        # evaluation's loop (common.agents.judging).
+        self.judgements = EpisodeJudge(self.num_envs, self.num_classes, self.threshold)
         for index in range(self.num_envs):
             self._start_episode(index)
         self._reset_segment()
@@ -189,12 +189,12 @@ class ActorCore:
             self.fast_discriminator.load(self.discriminator.module)
             self.fast_discriminator.rebuild_all(self.env.grids)
         self.discriminator_version = int(version)
-        self._judge_stale[:] = True  # new weights: every cached judgement is out of date
+        self.judgements.restart()  # new weights: every cached judgement is out of date
 
     # -- the loop --------------------------------------------------------------------------------
     def _start_episode(self, index: int) -> None:
         self.env.reset(index)
-        self._judge_stale[index] = True
+        self.judgements.restart(index)
         if self.fixed_explorer is not None:
             self.fixed_explorer.reset(index)
         if self.teacher is not None:
@@ -232,23 +232,14 @@ class ActorCore:
         learning = self.learns_explorer and self.explorer_version != NO_WEIGHTS
         # The discriminator judges the grid before the move. Its view changes only when a pixel
         # does, so it runs only for those envs and the others reuse their last judgement (exact).
+        judgements = self.judgements
         if judging:
-            stale = self._judge_stale.nonzero()[0]
-            if len(stale):
-                if self.fast_discriminator is not None:
-                    prediction, confidence = self.fast_discriminator.judge(stale)
-                else:
-                    judge = self.icp if self.icp is not None else self.discriminator
-                    probs = judge.predict_proba(strip_marker(grids[stale]))
-                    prediction, confidence = probs.argmax(axis=1), probs.max(axis=1)
-                self._prediction[stale] = prediction
-                self._confidence[stale] = confidence
-                self._judge_stale[stale] = False
-            confidence, prediction = self._confidence, self._prediction
+            judgements.judge(self._judge)
+            confidence, prediction = judgements.confidence, judgements.prediction
         else:
             confidence = np.full(K, 1.0 / self.num_classes)
             prediction = self.rng.integers(self.num_classes, size=K)
-        confident = confidence > self.threshold
+        confident = judgements.confident(confidence)
         predicting = None  # all-in-one: the envs whose action names an object instead of moving
         if learning:
             if self.fast_explorer is not None:
@@ -288,8 +279,8 @@ class ActorCore:
                 self.fast_discriminator.follow(changes)
             if follow_explorer:
                 self.fast_explorer.follow(changes)
-        self._judge_stale |= env.view_changed
-        ended = confident | env.truncated
+        judgements.moved(env.view_changed)
+        ended = judgements.ended(confident, env.truncated)
         if learning:
             # An all-in-one guess pays only when right.
             correct = prediction == env.labels if self.reward_correct_only or self.predictions else None
@@ -310,6 +301,14 @@ class ActorCore:
                 self._emit_segment()
         if self._pending_count >= self.grid_batch:
             self.flush_grids()
+
+    def _judge(self, stale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The most probable object of each env in `stale`, and its probability."""
+        if self.fast_discriminator is not None:
+            return self.fast_discriminator.judge(stale)
+        judge = self.icp if self.icp is not None else self.discriminator
+        probs = judge.predict_proba(strip_marker(self.env.grids[stale]))
+        return probs.argmax(axis=1), probs.max(axis=1)
 
     def _end_episode(self, index: int, confident: bool, confidence: float, prediction: int) -> None:
         episode = self.env.episodes[index]

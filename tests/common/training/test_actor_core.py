@@ -123,13 +123,13 @@ def test_cached_judgements_equal_judging_every_step():
     core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
     reused = 0
     for _ in range(200):
-        before = core._judge_stale.copy()
+        before = core.judgements.stale.copy()
         core.step()
         reused += int((~before).sum())
         fresh = core.discriminator.predict_proba(strip_marker(core.env.grids))
-        stale = core._judge_stale
-        assert np.allclose(core._confidence[~stale], fresh.max(axis=1)[~stale], atol=1e-6)
-        assert np.array_equal(core._prediction[~stale], fresh.argmax(axis=1)[~stale])
+        stale = core.judgements.stale
+        assert np.allclose(core.judgements.confidence[~stale], fresh.max(axis=1)[~stale], atol=1e-6)
+        assert np.array_equal(core.judgements.prediction[~stale], fresh.argmax(axis=1)[~stale])
     assert reused > 100  # the cache was actually used
 
 
@@ -160,8 +160,8 @@ def test_incremental_inference_gives_what_the_torch_modules_give():
     for _ in range(150):
         core.step()
         fresh = core.discriminator.predict_proba(strip_marker(core.env.grids))
-        judged = ~core._judge_stale
-        assert np.allclose(core._confidence[judged], fresh.max(axis=1)[judged], atol=1e-5)
+        judged = ~core.judgements.stale
+        assert np.allclose(core.judgements.confidence[judged], fresh.max(axis=1)[judged], atol=1e-5)
     assert len(sink.segments) >= 5 and sink.episodes  # episodes ended, envs were reset
     explorer.eval()
     for segment in sink.segments:
@@ -234,9 +234,9 @@ def test_ppo_icp_judges_with_icp_and_publishes_segments_but_no_grids():
     for _ in range(40):
         core.step()
     # Every judgement the actor holds is ICP's, on the grid as it is now.
-    fresh = ~core._judge_stale
+    fresh = ~core.judgements.stale
     probs = ICPDiscriminator(core.env.object_set).predict_proba(strip_marker(core.env.grids[fresh]))
-    np.testing.assert_allclose(core._confidence[fresh], probs.max(axis=1))
+    np.testing.assert_allclose(core.judgements.confidence[fresh], probs.max(axis=1))
     # Show env 0 the complete outline of its object: ICP is then sure, and the episode ends
     # after that step, paid 1.
     episode = core.env.episodes[0]
@@ -245,7 +245,7 @@ def test_ppo_icp_judges_with_icp_and_publishes_segments_but_no_grids():
     outline = icp_outline_grid(core.env.object_set.polygons[pose.label], np.radians(pose.yaw_deg), shift)
     outline[np.unravel_index(core.env.finger_cells[0], outline.shape)] = CURRENT
     core.env.grids[0, 0] = outline
-    core._judge_stale[0] = True
+    core.judgements.restart(0)
     finished = len(sink.episodes)
     t = core._seg_t
     core.step()
