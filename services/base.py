@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from abc import ABC, abstractmethod
 import os
 import signal
 import socket
@@ -266,7 +267,7 @@ def run_service(service_class, args: argparse.Namespace, refuse: tuple[type[Base
     return service.main()
 
 
-class LearnerService(Service):
+class LearnerService(Service, ABC):
     """What the two learners share, around a `common.training.learners` learner (`build_learner`).
 
     Start: check ``schedule.mode``, load the object set, build the learner and resume it from
@@ -334,8 +335,9 @@ class LearnerService(Service):
         self.last_nonfinite: str | None = None
 
     # -- for subclasses ------------------------------------------------------------------------------
+    @abstractmethod
     def build_learner(self, config: TandemConfig, object_set):
-        raise NotImplementedError
+        """The `common.training.learners` learner this service runs."""
 
     def schedule_state(self) -> dict | None:
         """What to keep in ``schedule_file`` beside each checkpoint (None: nothing)."""
