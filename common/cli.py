@@ -231,7 +231,8 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
 
 def _bayes_options(args: argparse.Namespace) -> dict:
     options = {"yaws": args.bayes_yaws, "shifts": args.bayes_shifts, "yaw_subsamples": args.bayes_yaw_subsamples,
-               "shift_subsamples": args.bayes_shift_subsamples, "mismatch": args.bayes_mismatch}
+               "shift_subsamples": args.bayes_shift_subsamples, "mismatch": args.bayes_mismatch,
+               "refine_above": args.bayes_refine_above}
     if args.bayes_noise is not None:
         if not 0.0 < args.bayes_noise < 0.5:
             raise UsageError("--bayes-noise is a flip probability in (0, 0.5)")
@@ -511,7 +512,7 @@ def _cmd_classify(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHMARKS = ("env", "networks", "icp", "buffer", "actor")
+BENCHMARKS = ("env", "networks", "icp", "bayes", "buffer", "actor")
 
 
 def _benchmark(target: str):
@@ -522,6 +523,8 @@ def _benchmark(target: str):
         from common.bench.networks import run
     elif target == "icp":
         from common.agents.icp import benchmark as run
+    elif target == "bayes":
+        from common.bench.bayes import run
     elif target == "buffer":
         from common.bench.buffer import run
     elif target == "actor":
@@ -635,6 +638,8 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bayes: " + bayes_help["shift_subsamples"])
     parser.add_argument("--bayes-mismatch", type=float, default=bayes.mismatch,
                         help="bayes: " + bayes_help["mismatch"])
+    parser.add_argument("--bayes-refine-above", type=float, default=bayes.refine_above,
+                        help="bayes: " + bayes_help["refine_above"])
     parser.add_argument("--bayes-noise", type=float,
                         help="bayes: the flip probability it assumes (default: the evaluation's noise, the true one)")
 

@@ -103,6 +103,17 @@ class BayesConfig:
     mismatch: float = _f(0.002, "model-mismatch floor: chance that a cell's truth differs from a hypothesis's "
                                 "map for reasons it does not know (the pose between subsamples, mesh "
                                 "tessellation); each reading of the cell then flips with the sensor noise")
+    refine_above: float = _f(0.9, "when an env's object posterior on the grid exceeds this, it is replaced by one "
+                                  "refined on continuous poses near the surviving hypotheses (1 never refines)")
+    refine_cells: int = _f(16, "refinement: the most probable hypotheses per surviving object whose cells are searched")
+    refine_rounds: int = _f(8, "refinement: rounds of halving the most likely leaves of each object's cells")
+    refine_splits: int = _f(16, "refinement: leaves halved per object and round (each into 8)")
+    refine_update_rounds: int = _f(2, "refinement: rounds after each later reading, on the leaves kept from "
+                                      "the episode's earlier refinements (refine_rounds for the first)")
+    refine_max_leaves: int = _f(8000, "refinement: beyond this many leaves an episode's refinement starts again "
+                                      "from the grid's cells (long episodes whose posterior stays broad)")
+    refine_mismatch: float = _f(0.0005, "refinement: chance that a cell's truth at an exact pose differs from the "
+                                        "geometric map (PyBullet's tessellated finger: about 0.03% of cells)")
 
 
 @dataclass

@@ -46,6 +46,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -132,6 +133,20 @@ def hypothesis_grid(yaws: int | None = None, shifts: int | None = None, yaw_subs
 # ----------------------------------------------------------------------------- geometry
 def _contact_within(points: np.ndarray, polygon: np.ndarray, radius: float) -> np.ndarray:
     """(...,) bool: which (..., 2) points lie inside `polygon` or within `radius` of its outline."""
+    inside, nearest = _inside_and_distance(points, polygon)
+    return inside | (nearest <= radius * radius)
+
+
+def _contact_offset(points: np.ndarray, polygon: np.ndarray, radius: float) -> np.ndarray:
+    """(...,) metres: how far each (..., 2) point lies beyond the polygon grown by `radius`
+    (negative within it; -radius for every point inside the polygon itself)."""
+    inside, nearest = _inside_and_distance(points, polygon)
+    return np.where(inside, 0.0, np.sqrt(nearest)) - radius
+
+
+def _inside_and_distance(points: np.ndarray, polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(...,) bool and (...,) squared metres: whether each (..., 2) point lies inside `polygon`,
+    and its squared distance to the polygon's outline."""
     a = polygon
     b = np.roll(polygon, -1, axis=0)
     x, y = points[..., 0], points[..., 1]
@@ -147,7 +162,7 @@ def _contact_within(points: np.ndarray, polygon: np.ndarray, radius: float) -> n
         with np.errstate(divide="ignore", invalid="ignore"):
             crossing_x = ax + (y - ay) * ex / np.where(ey == 0, 1.0, ey)
         inside ^= straddles & (x < crossing_x)
-    return inside | (nearest <= radius * radius)
+    return inside, nearest
 
 
 def contact_map(polygon: np.ndarray, x: float, y: float, yaw_deg: float, radius: float,
@@ -388,6 +403,252 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
         return data["cells"].astype(np.int64), data["planes"], data["always"].astype(np.int64)
 
 
+# ----------------------------------------------------------------------------- refinement on continuous poses
+@dataclass
+class Refinement:
+    """One env's object posterior refined on continuous poses, and the leaves it was computed on.
+
+    `leaves` is (n, 6): object, yaw (degrees), x shift, y shift (metres) of each leaf's sampled pose,
+    the leaf's log prior volume (relative to one hypothesis's cell) and the log-likelihood of the
+    readings at that pose."""
+
+    proba: np.ndarray
+    leaves: np.ndarray
+
+
+def _leaf_children(centres: np.ndarray, widths: np.ndarray, parts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each (yaw, x, y) box cut into parts^3 equal boxes: (n parts^3, 3) centres and widths."""
+    steps = (np.arange(parts) + 0.5) / parts - 0.5
+    a, b, c = np.meshgrid(steps, steps, steps, indexing="ij")
+    unit = np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)  # (parts^3, 3) in box widths
+    children = centres[:, None, :] + unit[None] * widths[:, None, :]
+    return children.reshape(-1, 3), np.repeat(widths / parts, parts ** 3, axis=0)
+
+
+# PyBullet's contact near the grown outline, measured (`python -m common.agents.bayes --curve`):
+# P(the env reports contact) for a finger axis at each offset (mm) beyond the polygon grown by the
+# contact radius, interpolated between. The finger is a tessellated half-sphere whose facets lie
+# inside the sphere, so contact ends within 0.05 mm beyond the radius and may already be missing
+# 0.3 mm inside it, depending on the direction.
+CONTACT_CURVE_MM = (-0.325, -0.275, -0.225, -0.175, -0.125, -0.075, -0.025, 0.025, 0.075)
+CONTACT_CURVE_P = (1.0, 0.994, 0.964, 0.932, 0.896, 0.798, 0.756, 0.391, 0.0)
+
+
+def contact_probability(offset: np.ndarray, floor: float) -> np.ndarray:
+    """P(truly in contact) of cells at `offset` metres beyond the grown outline (`CONTACT_CURVE_MM`),
+    kept within [floor, 1 - floor]."""
+    curve = np.interp(np.asarray(offset) * 1000.0, CONTACT_CURVE_MM, CONTACT_CURVE_P)
+    return np.clip(curve, floor, 1.0 - floor)
+
+
+def _edge_table(polygons) -> np.ndarray:
+    """(objects, vertices, 6) float32 per edge: start x, y, direction x, y, 1 / length^2, x run per
+    unit of y (0 for horizontal edges), polygons padded to the most vertices by repeating the last
+    (a zero-length edge, which never straddles and whose nearest point is its vertex)."""
+    most = max(len(p) for p in polygons)
+    table = np.zeros((len(polygons), most, 6), dtype=np.float32)
+    for k, polygon in enumerate(polygons):
+        a = np.asarray(polygon, dtype=np.float64)
+        b = np.roll(a, -1, axis=0)
+        e = b - a
+        a = np.concatenate([a, np.repeat(a[-1:], most - len(a), axis=0)])
+        e = np.concatenate([e, np.zeros((most - len(e), 2))])
+        length2 = (e ** 2).sum(axis=1)
+        table[k, :, 0:2], table[k, :, 2:4] = a, e
+        table[k, :, 4] = np.where(length2 > 0, 1.0 / np.where(length2 > 0, length2, 1.0), 0.0)
+        table[k, :, 5] = np.where(e[:, 1] != 0, e[:, 0] / np.where(e[:, 1] != 0, e[:, 1], 1.0), 0.0)
+    return table
+
+
+def _offsets_each(local: np.ndarray, edges: np.ndarray, radius: float) -> np.ndarray:
+    """(poses, cells) metres beyond the grown outline, like `_contact_offset`, for (poses, cells, 2)
+    points each against its own pose's polygon, given as its `_edge_table` rows (poses, vertices, 6):
+    one float32 batch for every object."""
+    local = local.astype(np.float32)
+    edges = edges[:, None, :, :]  # (poses, 1, vertices, 6)
+    x, y = local[..., 0:1], local[..., 1:2]  # (poses, cells, 1)
+    ax, ay, ex, ey = edges[..., 0], edges[..., 1], edges[..., 2], edges[..., 3]
+    px, py = x - ax, y - ay
+    t = np.clip((px * ex + py * ey) * edges[..., 4], 0.0, 1.0)
+    dx, dy = px - t * ex, py - t * ey
+    nearest = (dx * dx + dy * dy).min(axis=-1)
+    # Even-odd rule along +x; a straddling edge is never horizontal, so its x run per y is defined.
+    straddles = (ay > y) != (ay + ey > y)
+    crossings = straddles & (px < py * edges[..., 5])
+    inside = (crossings.sum(axis=-1, dtype=np.int8) & 1).astype(bool)
+    return np.where(inside, 0.0, np.sqrt(nearest)) - radius
+
+
+# An object this many nats below the best is no longer refined, and a leaf this many nats below
+# the most probable is dropped (`PoseRefinement.split`).
+CONTEND_NATS = 12.0
+LEAF_CUT = 40.0
+
+
+class PoseRefinement:
+    """Leaves of continuous poses where one episode's readings are explained, kept up to date.
+
+    Each box added (object, centre and widths in degrees and metres: a hypothesis's cell of the
+    pose prior) is cut into 8 leaves, and every leaf is represented by one pose drawn uniformly in
+    it. Each read cell's truth at a leaf's pose is `contact_probability` of its offset beyond the
+    grown outline, which gives the log-likelihood of its readings. `split` cuts each contending
+    object's most likely leaves into 8 and draws again: the search zooms in where the readings are
+    explained, down to regions far smaller than any grid (the readings can pin the pose to about
+    1e-5 of the prior). An object's evidence is the sum over its leaves of volume x likelihood, a
+    stratified Monte Carlo estimate of the likelihood's integral over its boxes (volumes relative to
+    one box). New readings and new boxes extend the leaves instead of starting again: a leaf's
+    pose stays a uniform draw in it whatever is read later.
+    """
+
+    def __init__(self, polygons, world: WorldConfig, radius: float, floor: float, rng: np.random.Generator,
+                 prune: bool = True):
+        self.world, self.radius, self.floor, self.rng, self.prune = world, radius, floor, rng, prune
+        self.edges = _edge_table(polygons)
+        self.centre = np.asarray(world.object_center, dtype=np.float64)
+        self.points = np.zeros((0, 2))  # the read cells' finger axes, in the order first read
+        self.if_contact = self.if_free = np.zeros(0)  # their readings' log-likelihood if truly contact / free
+        self.labels = np.zeros(0, dtype=np.int64)
+        self.boxes = self.widths = self.poses = np.zeros((0, 3))
+        self.volume = self.loglik = np.zeros(0)
+        self.offsets = np.zeros((0, 0), dtype=np.float32)  # (leaves, read cells)
+        self.cells = np.zeros(0, dtype=np.int64)  # per leaf, the hypothesis whose cell holds it
+        self.rows = np.zeros(0, dtype=np.int64)  # the caller's names of the read cells, in the order read
+
+    # --------------------------------------------------------------- readings and boxes
+    def read(self, points: np.ndarray, if_contact: np.ndarray, if_free: np.ndarray) -> None:
+        """The read cells so far: the first len(self.points) as before (their readings may have
+        grown), the rest new."""
+        before = len(self.points)
+        new = points[before:]
+        if len(new) and len(self.labels):
+            added = _offsets_each(self._local(self.poses, new), self.edges[self.labels], self.radius)
+            self.offsets = np.concatenate([self.offsets, added], axis=1)
+        elif len(new):
+            self.offsets = np.zeros((0, len(points)), dtype=np.float32)
+        # Only the cells read since change the leaves' log-likelihoods: add the difference.
+        old_contact = np.concatenate([self.if_contact, np.zeros(len(new))])
+        old_free = np.concatenate([self.if_free, np.zeros(len(new))])
+        changed = np.flatnonzero((old_contact != if_contact) | (old_free != if_free))
+        changed_old = changed[changed < before]
+        self.points = np.asarray(points, dtype=np.float64)
+        if len(self.labels) and len(changed):
+            self.loglik = (self.loglik
+                           + self._loglik(self.offsets[:, changed], if_contact[changed], if_free[changed])
+                           - self._loglik(self.offsets[:, changed_old], old_contact[changed_old], old_free[changed_old]))
+        self.if_contact, self.if_free = np.asarray(if_contact, dtype=np.float64), np.asarray(if_free, dtype=np.float64)
+
+    def add_boxes(self, labels: np.ndarray, hypotheses: np.ndarray, centres: np.ndarray, widths: np.ndarray) -> None:
+        """Cells of `labels`' hypotheses that hold no leaf yet, each cut into 8 leaves and drawn."""
+        held = set(zip(self.labels.tolist(), self.cells.tolist()))
+        fresh = [k for k, key in enumerate(zip(labels.tolist(), hypotheses.tolist())) if key not in held]
+        if fresh:
+            self._add(*self._cut(np.asarray(labels)[fresh], np.asarray(hypotheses)[fresh], centres[fresh],
+                                 widths[fresh], np.zeros(len(fresh))))
+
+    # --------------------------------------------------------------- the search
+    def split(self, rounds: int, splits: int) -> None:
+        """Cut each contending object's `splits` most likely leaves into 8, `rounds` times. An
+        object whose evidence lies more than CONTEND_NATS below the best one's is left as it is:
+        whatever its leaves still hold cannot move the posterior by more than e^-CONTEND_NATS of its
+        share. Leaves more than LEAF_CUT nats below the most probable are dropped (together at
+        most leaves x e^-LEAF_CUT of the evidence), which keeps a long episode's leaves few; a cell
+        left with none is boxed afresh if the grid still ranks it."""
+        for _ in range(rounds):
+            if not len(self.labels):
+                return
+            evidence = self.evidence()
+            contending = evidence[self.labels] >= evidence.max() - CONTEND_NATS
+            # Sort by object, then by likelihood, and take the first of each object's run.
+            order = np.lexsort((-self.loglik, self.labels))
+            sorted_labels = self.labels[order]
+            first = np.searchsorted(sorted_labels, sorted_labels, side="left")
+            chosen = order[(np.arange(len(order)) - first < splits) & contending[order]]
+            children = self._cut(self.labels[chosen], self.cells[chosen], self.boxes[chosen], self.widths[chosen],
+                                 self.volume[chosen])
+            drawn = self._draw(*children, parent_offsets=np.repeat(self.offsets[chosen], 8, axis=0))
+            # One copy of the leaves a round: the cut ones and the negligible ones out, the children in.
+            mass = self.volume + self.loglik
+            child_mass = drawn["volume"] + drawn["loglik"]
+            floor = max(float(mass.max()), float(child_mass.max())) - LEAF_CUT
+            keep = mass >= floor
+            keep[chosen] = False
+            self._join(keep, drawn, child_mass >= floor)
+
+    def evidence(self) -> np.ndarray:
+        """(objects,) log evidence of each object (-inf where it has no leaves)."""
+        out = np.full(len(self.edges), -np.inf)
+        np.logaddexp.at(out, self.labels, self.volume + self.loglik)
+        return out
+
+    def leaves(self) -> np.ndarray:
+        """(n, 6): object, yaw, x shift, y shift of each leaf's pose, its log volume, its log-likelihood."""
+        return np.column_stack([self.labels, self.poses, self.volume, self.loglik])
+
+    # --------------------------------------------------------------- internals
+    def _local(self, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+        return _to_object_frame(points, self.centre + poses[:, 1:], np.radians(poses[:, 0]))  # (poses, cells, 2)
+
+    def _loglik(self, offsets: np.ndarray, if_contact: np.ndarray | None = None,
+                if_free: np.ndarray | None = None) -> np.ndarray:
+        """(leaves,) log-likelihood of the readings of the cells in `offsets`' columns (all read cells'
+        readings unless given)."""
+        if_contact = self.if_contact if if_contact is None else if_contact
+        if_free = self.if_free if if_free is None else if_free
+        truth = contact_probability(offsets, self.floor)
+        return np.logaddexp(np.log(truth) + if_contact, np.log1p(-truth) + if_free).sum(axis=1)
+
+    @staticmethod
+    def _cut(labels, cells, boxes, widths, volume):
+        children, child_widths = _leaf_children(boxes, widths, 2)
+        return np.repeat(labels, 8), np.repeat(cells, 8), children, child_widths, np.repeat(volume - math.log(8.0), 8)
+
+    _FIELDS = ("labels", "cells", "boxes", "widths", "poses", "volume", "loglik", "offsets")
+
+    def _join(self, keep: np.ndarray, drawn: dict, take: np.ndarray) -> None:
+        """The leaves `keep` of these and `take` of `drawn`, in one copy of each array."""
+        for name in self._FIELDS:
+            setattr(self, name, np.concatenate([getattr(self, name)[keep], drawn[name][take]]))
+
+    def _add(self, labels, cells, boxes, widths, volume) -> None:
+        drawn = self._draw(labels, cells, boxes, widths, volume)
+        self._join(np.ones(len(self.labels), dtype=bool), drawn, np.ones(len(labels), dtype=bool))
+
+    def _draw(self, labels, cells, boxes, widths, volume, parent_offsets=None) -> dict:
+        """Leaves drawn in `boxes`; with their parents' offsets, only the cells whose offset can
+        have crossed into the curve's range are computed again: a cell moves by at most its
+        distance from the object's origin times the yaw change plus the shift change, and the
+        parent's box holds both poses (`prune=False` computes every cell, for the tests)."""
+        poses = boxes + (self.rng.random(boxes.shape) - 0.5) * widths
+        if parent_offsets is None or not self.prune:
+            offsets = _offsets_each(self._local(poses, self.points), self.edges[labels], self.radius)
+        else:
+            reach = np.linalg.norm(self.points - self.centre, axis=1) + self.world.translate_range / math.sqrt(2.0)
+            move = reach[None, :] * np.radians(2 * widths[:, :1]) + 2 * np.hypot(widths[:, 1:2], widths[:, 2:3])
+            low, high = CONTACT_CURVE_MM[0] / 1000.0, CONTACT_CURVE_MM[-1] / 1000.0
+            again = (parent_offsets + move >= low) & (parent_offsets - move <= high)
+            offsets = parent_offsets.copy()
+            rows, columns = np.nonzero(again)
+            if len(rows):
+                d = self.points[columns] - (self.centre + poses[rows, 1:])
+                yaw = np.radians(poses[rows, 0])
+                c, si = np.cos(yaw), np.sin(yaw)
+                local = np.stack([c * d[:, 0] + si * d[:, 1], -si * d[:, 0] + c * d[:, 1]], axis=-1)
+                offsets[rows, columns] = _offsets_each(local[:, None, :], self.edges[labels[rows]], self.radius)[:, 0]
+        return {"labels": labels, "cells": cells, "boxes": boxes, "widths": widths, "poses": poses, "volume": volume,
+                "offsets": offsets.astype(np.float32), "loglik": self._loglik(offsets)}
+
+
+def refine_evidence(polygons, world: WorldConfig, labels: np.ndarray, centres: np.ndarray, widths: np.ndarray,
+                    points: np.ndarray, if_contact: np.ndarray, if_free: np.ndarray, floor: float, radius: float,
+                    rounds: int, splits: int, rng: np.random.Generator, prune: bool = True) -> np.ndarray:
+    """One `PoseRefinement` from scratch: the boxes, the readings, `rounds` splits; its leaves."""
+    refinement = PoseRefinement(polygons, world, radius, floor, rng, prune=prune)
+    refinement.read(points, if_contact, if_free)
+    refinement.add_boxes(np.asarray(labels), np.arange(len(labels)), centres, widths)
+    refinement.split(rounds, splits)
+    return refinement.leaves()
+
+
 # ----------------------------------------------------------------------------- the discriminator
 def flip_rate(sensor_noise: float, mismatch: float) -> float:
     """q: a reading disagrees with the model when exactly one of a sensor flip and a model
@@ -421,10 +682,18 @@ class BayesDiscriminator:
     # posterior a slot reports (together at most hypotheses x e^-40, about 1e-12 of it); their
     # log-likelihoods are still updated, so one that comes back is counted again.
     LOG_CUT = 40.0
+    # Objects whose best hypothesis lies more than this many nats below the most probable are left
+    # out of a refinement: the grid's log-likelihoods err by a few nats, not by e^20.
+    REFINE_CUT = 20.0
 
     def __init__(self, object_set, world: WorldConfig | None = None, yaws: int | None = None,
                  shifts: int | None = None, yaw_subsamples: int | None = None, shift_subsamples: int | None = None,
-                 mismatch: float | None = None, sensor_noise: float | None = None, cache_dir: Path | None = None):
+                 mismatch: float | None = None, sensor_noise: float | None = None, cache_dir: Path | None = None,
+                 refine_above: float | None = None, refine_cells: int | None = None, refine_rounds: int | None = None,
+                 refine_splits: int | None = None, refine_mismatch: float | None = None,
+                 refine_update_rounds: int | None = None, refine_max_leaves: int | None = None):
+        from common.sim.world import contact_radius
+
         self.world = world or WorldConfig()
         self.grid = hypothesis_grid(yaws, shifts, yaw_subsamples, shift_subsamples)
         self.mismatch = float(BayesConfig().mismatch if mismatch is None else mismatch)
@@ -460,6 +729,22 @@ class BayesDiscriminator:
         self._log = np.zeros((0, self.num_hypotheses))  # per followed slot: log-likelihood up to a constant
         self._reads = np.zeros((0, len(cells), 2), dtype=np.int32)  # per slot and cell: contact, free readings
         self._posterior: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per followed slot, until its next reading
+        config = BayesConfig()
+        self.refine_above = float(config.refine_above if refine_above is None else refine_above)
+        pick = lambda value, default: type(default)(default if value is None else value)  # noqa: E731
+        self.refine_cells = pick(refine_cells, config.refine_cells)
+        self.refine_rounds = pick(refine_rounds, config.refine_rounds)
+        self.refine_splits = pick(refine_splits, config.refine_splits)
+        self.refine_update_rounds = pick(refine_update_rounds, config.refine_update_rounds)
+        self.refine_max_leaves = pick(refine_max_leaves, config.refine_max_leaves)
+        self.refine_mismatch = pick(refine_mismatch, config.refine_mismatch)
+        if min(self.refine_cells, self.refine_splits) < 1 or min(self.refine_rounds, self.refine_update_rounds) < 0:
+            raise ValueError("refinement needs at least 1 cell and 1 split per round, and rounds >= 0")
+        if not 0.0 < self.refine_mismatch < 0.5:
+            raise ValueError(f"refine_mismatch must be in (0, 0.5), got {self.refine_mismatch}")
+        self._radius = contact_radius(self.world)
+        self._refined: dict[int, Refinement] = {}  # per followed slot, until its next reading
+        self._refiners: dict[int, PoseRefinement] = {}  # per followed slot, for its episode
 
     # ------------------------------------------------------------------ the maps
     def cell_counts(self, row: int, hypotheses: np.ndarray | None = None) -> np.ndarray:
@@ -556,6 +841,8 @@ class BayesDiscriminator:
         self._reads[slot, contact, 0] = 1
         self._reads[slot, free, 1] = 1
         self._posterior.pop(slot, None)
+        self._refined.pop(slot, None)
+        self._refiners.pop(slot, None)
 
     def observe_readings(self, slots: np.ndarray, cells: np.ndarray, readings: np.ndarray) -> None:
         """One reading per row: slot `slots[i]` read cell `cells[i]` (flat) as `readings[i]` (contact).
@@ -573,6 +860,7 @@ class BayesDiscriminator:
             after = self._cell_tables(int(reads[0]), int(reads[1]))[0]
             self._add_change(self._log[slot], row, after - before)
             self._posterior.pop(slot, None)
+            self._refined.pop(slot, None)
 
     def support(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
         """(hypotheses, normalised weights) of a followed slot: those within `LOG_CUT` nats of the
@@ -601,12 +889,80 @@ class BayesDiscriminator:
         return mass / mass.sum()
 
     def episode_proba(self, slots: np.ndarray) -> np.ndarray:
-        """(len(slots), num_classes) object posterior of each followed slot."""
+        """(len(slots), num_classes) object posterior of each followed slot: on the grid, or, where
+        that exceeds `refine_above`, refined on continuous poses (`refine`)."""
         out = []
         for slot in np.asarray(slots).reshape(-1).tolist():
             kept, weights = self.support(slot)
-            out.append(np.bincount(self.labels[kept], weights, minlength=self.num_classes))
+            proba = np.bincount(self.labels[kept], weights, minlength=self.num_classes)
+            if proba.max() > self.refine_above:
+                proba = self.refine(slot).proba
+            out.append(proba)
         return np.stack(out)
+
+    def refine(self, slot: int) -> Refinement:
+        """The object posterior of a followed slot on continuous poses, near the grid's survivors.
+
+        The grid's share maps cannot tell a region of consistent poses far smaller than a
+        hypothesis's cell from none, and their cells' independence counts one outline several
+        times: the grid's posterior is over-confident (docs/results.md). Here each object still
+        in the support keeps its `refine_cells` most probable hypotheses, and its evidence is the
+        integral of the exact likelihood of the slot's readings over their cells, under the
+        geometric model (each read cell's truth: in contact when its centre lies within the grown
+        polygon, with the floor `refine_mismatch` for PyBullet's tessellated finger), estimated by
+        `refine_evidence`. The prior is uniform and every cell has the same volume, so the
+        posterior is the evidences normalised. Cached until the slot's next reading."""
+        slot = int(slot)
+        cached = self._refined.get(slot)
+        if cached is not None:
+            return cached
+        reads = self._reads[slot]
+        refinement = self._refiners.get(slot)
+        rounds = self.refine_update_rounds
+        if refinement is None:
+            # Seeded by the readings when it begins, so that one slot's history always gives the
+            # same refinement.
+            read_now = np.flatnonzero(reads.sum(axis=1))
+            rng = np.random.default_rng(zlib.crc32(read_now.tobytes() + reads[read_now].tobytes()))
+            refinement = self._refiners[slot] = PoseRefinement(self.object_set.polygons, self.world, self._radius,
+                                                               self.refine_mismatch, rng)
+            rounds = self.refine_rounds
+        # The read cells in the order first read: those the refinement knows, then the new ones.
+        read_now = reads.sum(axis=1) > 0
+        known = np.zeros(len(reads), dtype=bool)
+        known[refinement.rows] = True
+        rows = np.concatenate([refinement.rows, np.flatnonzero(read_now & ~known)])
+        refinement.rows = rows
+        contact, free = reads[rows, 0].astype(np.float64), reads[rows, 1].astype(np.float64)
+        # Log-likelihood of each read cell's readings if it truly is in contact, or free.
+        refinement.read(_cell_centres(self.world).reshape(-1, 2)[self.cells[rows]],
+                        contact * self._log_agree + free * self._log_flip,
+                        contact * self._log_flip + free * self._log_agree)
+        log = self._log[slot]
+        top = log.max()
+        low, high = self.world.yaw_range_deg
+        widths = np.array([(high - low) / self.grid.yaws, *(2 * [self.world.translate_range / self.grid.shifts])])
+        poses = self.grid.poses(self.world)
+        labels, chosen = [], []
+        for label in range(self.num_classes):
+            block = log[label * self.poses_per_object:(label + 1) * self.poses_per_object]
+            if block.max() < top - self.REFINE_CUT:
+                continue
+            take = min(self.refine_cells, len(block))
+            chosen.append(np.argpartition(-block, take - 1)[:take])
+            labels.append(np.full(take, label))
+        chosen, labels = np.concatenate(chosen), np.concatenate(labels)
+        refinement.add_boxes(labels, chosen, poses[chosen], np.repeat(widths[None], len(chosen), axis=0))
+        refinement.split(rounds, self.refine_splits)
+        if len(refinement.labels) > self.refine_max_leaves and rounds != self.refine_rounds:
+            # A long episode whose posterior stays broad (a random walk) grows leaves each reading,
+            # and every reading costs time in proportion: start again from the grid's cells.
+            del self._refiners[slot]
+            return self.refine(slot)
+        evidence = refinement.evidence()
+        proba = np.exp(evidence - evidence.max())
+        result = self._refined[slot] = Refinement(proba / proba.sum(), refinement.leaves())
+        return result
 
     def map_pose(self, slot: int) -> tuple[int, float, float, float]:
         """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
@@ -630,8 +986,16 @@ class BayesDiscriminator:
         the posterior mean of the yaw (as an offset from the most probable hypothesis's yaw, wrapped
         to [-180, 180) when the prior covers the whole circle) and of the shift, over the hypotheses
         within `POSE_WINDOW_DEG` of that yaw. Hypotheses are already in the env's convention: the
-        object frame turned by yaw and put at object_center + shift (see `contact_map`)."""
+        object frame turned by yaw and put at object_center + shift (see `contact_map`).
+
+        For a followed slot the mean is taken over the refinement's leaves (`refine`), when it
+        kept the object: their poses are drawn where the readings are explained, far finer than
+        the hypotheses."""
         if isinstance(judged, (int, np.integer)):
+            if self.refine_above < 1.0:
+                found = self._refined_pose(int(judged), label)
+                if found is not None:
+                    return found
             log = self._log[int(judged)]
         else:
             log = self._grid_log_likelihood(judged)
@@ -658,7 +1022,48 @@ class BayesDiscriminator:
         shift_y = float((near.sum(axis=(0, 1)) * shifts).sum() / total)
         return PoseEstimate(yaw, shift_x, shift_y)
 
+    def _refined_pose(self, slot: int, label: int | None) -> PoseEstimate | None:
+        """The posterior mean pose of object `label` over the slot's refinement's leaves, or None
+        when the refinement left the object out."""
+        refinement = self.refine(slot)
+        if label is None:
+            label = int(np.argmax(refinement.proba))
+        leaves = refinement.leaves[refinement.leaves[:, 0] == int(label)]
+        if len(leaves) == 0:
+            return None
+        mass = leaves[:, 4] + leaves[:, 5]
+        weights = np.exp(mass - mass.max())
+        best_yaw = leaves[int(np.argmax(mass)), 1]
+        offsets = leaves[:, 1] - best_yaw
+        low, high = self.world.yaw_range_deg
+        if high - low >= 360.0 - 1e-9:
+            offsets = (offsets + 180.0) % 360.0 - 180.0
+        window = np.abs(offsets) <= self.POSE_WINDOW_DEG + 1e-9
+        weights = weights * window
+        total = weights.sum()
+        yaw = float(best_yaw + (weights * offsets).sum() / total)
+        if high - low >= 360.0 - 1e-9:
+            yaw = (yaw - low) % 360.0 + low
+        return PoseEstimate(yaw, float((weights * leaves[:, 2]).sum() / total),
+                            float((weights * leaves[:, 3]).sum() / total))
+
     # ------------------------------------------------------------------ for the explorer
+    def explorer_support(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """The support the explorer weighs readings by: `support`, with each object's hypotheses
+        scaled so that the object marginal is the refinement's, where the slot has one for its
+        current readings. Otherwise, when the grid is sure and the refinement is not, the
+        explorer would see nothing left to learn and wander (episodes of 800 to 2,000 moves)."""
+        kept, weights = self.support(slot)
+        refinement = self._refined.get(int(slot))
+        if refinement is None:
+            return kept, weights
+        labels = self.labels[kept]
+        grid = np.bincount(labels, weights, minlength=self.num_classes)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(grid > 0, refinement.proba / grid, 0.0)
+        scaled = weights * scale[labels]
+        return kept, scaled / scaled.sum()
+
     def reading_information(self, slot: int, cells: np.ndarray) -> np.ndarray:
         """Expected reduction of the object entropy (nats) from one reading at each flat cell.
 
@@ -670,7 +1075,7 @@ class BayesDiscriminator:
         known = rows >= 0
         if not known.any():
             return gains
-        kept, weights = self.support(slot)
+        kept, weights = self.explorer_support(slot)
         labels = self.labels[kept]
         object_mass = np.bincount(labels, weights, minlength=self.num_classes)
         touching = np.empty((int(known.sum()), self.num_classes))
@@ -698,7 +1103,7 @@ class BayesDiscriminator:
         Computed over the most probable hypotheses only (at most `max_hypotheses`, fewer when
         fewer hold all but 1e-6 of the mass), in float32: the explorer uses it to choose where to
         head, not to judge, and it must stay within a step's few milliseconds."""
-        support, weights = self.support(slot)
+        support, weights = self.explorer_support(slot)
         if max_hypotheses < len(weights):
             candidates = np.argpartition(-weights, max_hypotheses)[:max_hypotheses]
         else:
@@ -772,6 +1177,56 @@ def measure_agreement(objects="reference", poses: int = 20, seed: int = 0, yaws:
     return totals
 
 
+def measure_contact_curve(objects="reference", poses: int = 300, seed: int = 1,
+                          edges_mm: tuple[float, ...] | None = None) -> dict:
+    """PyBullet's contact near the grown outline: P(contact) by a cell's offset beyond it.
+
+    For random poses of the prior, every cell whose finger axis lies outside the polygon and within
+    0.5 mm of the polygon grown by the contact radius is asked of PyBullet (`FingerWorld.touches`);
+    returns, per offset bin (mm, `edges_mm`: by default 0.05 mm bins centred on
+    `CONTACT_CURVE_MM`), the cells in it and the share of them in contact. `CONTACT_CURVE_P` was
+    measured by this (300 poses, seed 1)."""
+    from common.sim.env import sample_pose
+    from common.sim.objects import load_object_set
+    from common.sim.world import FingerWorld, contact_radius
+
+    world = WorldConfig()
+    object_set = load_object_set(objects) if isinstance(objects, str) else objects
+    radius = contact_radius(world)
+    if edges_mm is None:
+        edges_mm = tuple(np.append(np.array(CONTACT_CURVE_MM) - 0.025, CONTACT_CURVE_MM[-1] + 0.025))
+    edges = np.asarray(edges_mm) / 1000.0
+    cells = _cell_centres(world).reshape(-1, 2)
+    finger_world = FingerWorld(object_set, world)
+    rng = np.random.default_rng(seed)
+    offsets, touched = [], []
+    try:
+        for _ in range(poses):
+            pose = sample_pose(rng, object_set.num_classes, world)
+            local = _to_object_frame(cells, np.array([pose.x, pose.y]), math.radians(pose.yaw_deg))
+            polygon = object_set.polygons[pose.label]
+            inside, _ = _inside_and_distance(local, polygon)
+            offset = _contact_offset(local, polygon, radius)
+            near = np.flatnonzero(~inside & (offset >= edges[0]) & (offset < edges[-1]))
+            body = finger_world.body(0, pose.label)
+            finger_world.place(body, pose.x, pose.y, pose.yaw_deg)
+            for cell in near.tolist():
+                offsets.append(offset[cell])
+                touched.append(finger_world.touches(body, *divmod(cell, GRID_SIZE)))
+            finger_world.park(body)
+    finally:
+        finger_world.close()
+    offsets, touched = np.asarray(offsets), np.asarray(touched, dtype=bool)
+    which = np.digitize(offsets, edges) - 1
+    bins = []
+    for k in range(len(edges) - 1):
+        mask = which == k
+        bins.append({"from_mm": round(float(edges[k] * 1000), 4), "to_mm": round(float(edges[k + 1] * 1000), 4),
+                     "cells": int(mask.sum()),
+                     "p_contact": round(float(touched[mask].mean()), 3) if mask.any() else None})
+    return {"poses": poses, "seed": seed, "contact_radius": radius, "bins": bins}
+
+
 if __name__ == "__main__":
     import argparse
 
@@ -780,6 +1235,12 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--yaws", type=int)
     parser.add_argument("--shifts", type=int)
+    parser.add_argument("--curve", action="store_true",
+                        help="measure PyBullet's contact by offset beyond the grown outline instead "
+                             "(CONTACT_CURVE_P; --poses 300 --seed 1 gave it)")
     options = parser.parse_args()
-    print(json.dumps(measure_agreement(poses=options.poses, seed=options.seed, yaws=options.yaws,
-                                       shifts=options.shifts), indent=1))
+    if options.curve:
+        print(json.dumps(measure_contact_curve(poses=options.poses, seed=options.seed), indent=1))
+    else:
+        print(json.dumps(measure_agreement(poses=options.poses, seed=options.seed, yaws=options.yaws,
+                                           shifts=options.shifts), indent=1))

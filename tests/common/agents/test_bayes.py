@@ -11,8 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from common.agents.bayes import (BayesDiscriminator, HypothesisGrid, _compute_maps, _lattice_spacing, contact_map,
-                                 flip_rate, load_maps, unpack_counts)
+from common.agents.bayes import (CONTACT_CURVE_MM, CONTACT_CURVE_P, BayesDiscriminator, HypothesisGrid,
+                                 PoseRefinement, _cell_centres, _compute_maps, _contact_offset, _edge_table,
+                                 _lattice_spacing, _offsets_each, _to_object_frame, contact_map, contact_probability,
+                                 flip_rate, load_maps, refine_evidence, unpack_counts)
 from common.config import WorldConfig
 from common.agents.discriminators import make_discriminator
 from common.sim.env import FingerVecEnv
@@ -33,7 +35,8 @@ def objects():
 
 @pytest.fixture(scope="module")
 def coarse(objects):
-    return BayesDiscriminator(objects, WorldConfig(sensor_noise=0.01), mismatch=0.0, **COARSE)
+    # The grid alone: the refinement on continuous poses is tested by its own tests below.
+    return BayesDiscriminator(objects, WorldConfig(sensor_noise=0.01), mismatch=0.0, refine_above=1.0, **COARSE)
 
 
 def test_one_reading_and_its_contradiction_by_hand(coarse):
@@ -247,3 +250,153 @@ def test_full_episodes_with_bayes(explorer):
     if explorer == "info-gain":  # even 12 yaws name most objects within a few dozen moves
         assert sum(r.actions < 120 for r in records) >= 2
         assert math.isfinite(np.mean([r.actions for r in records]))
+
+
+# ----------------------------------------------------------------------------- refinement on continuous poses
+def test_contact_probability_follows_the_measured_curve_within_the_floor():
+    f = 0.001
+    far_inside, far_outside = contact_probability(np.array([-0.001, 0.001]), f)
+    assert far_inside == pytest.approx(1 - f) and far_outside == pytest.approx(f)
+    # At the curve's points it is the measured share; between two, their mean at the midpoint.
+    assert contact_probability(np.array([CONTACT_CURVE_MM[6] / 1000]), f)[0] == pytest.approx(CONTACT_CURVE_P[6])
+    middle = (CONTACT_CURVE_MM[6] + CONTACT_CURVE_MM[7]) / 2000
+    assert contact_probability(np.array([middle]), f)[0] == pytest.approx((CONTACT_CURVE_P[6] + CONTACT_CURVE_P[7]) / 2)
+    assert np.all(np.diff(CONTACT_CURVE_P) <= 0)  # farther out, never more contact
+
+
+def test_batched_offsets_equal_each_polygons_offsets(objects):
+    """`_offsets_each` (every pose against its own polygon, float32, polygons padded to one vertex
+    count) gives `_contact_offset` of each polygon, a triangle among octagons included."""
+    rng = np.random.default_rng(0)
+    polygons = list(objects.polygons) + [np.array([[0.05, 0.0], [-0.03, 0.04], [-0.03, -0.04]])]
+    labels = rng.integers(len(polygons), size=40)
+    points = rng.uniform(-0.13, 0.13, size=(40, 25, 2))
+    batched = _offsets_each(points, _edge_table(polygons)[labels], 0.02)
+    for row, label in enumerate(labels):
+        assert np.allclose(batched[row], _contact_offset(points[row], polygons[label], 0.02), atol=1e-6)
+
+
+def _refinement_inputs(objects, label, yaw, cells_near=0.004):
+    """Read cells near the outline of object `label` at (centre, yaw), read without flips."""
+    world = WorldConfig()
+    radius = contact_radius(world)
+    centre = np.asarray(world.object_center)
+    cells = _cell_centres(world).reshape(-1, 2)
+    offsets = _contact_offset(_to_object_frame(cells, centre, math.radians(yaw)), objects.polygons[label], radius)
+    read = np.flatnonzero(np.abs(offsets) < cells_near)
+    p = 0.005
+    contact = offsets[read] <= 0
+    if_contact = np.where(contact, math.log1p(-p), math.log(p))
+    if_free = np.where(contact, math.log(p), math.log1p(-p))
+    return world, radius, cells[read], if_contact, if_free
+
+
+def test_pruned_refinement_equals_computing_every_cell_again(objects):
+    """A leaf's child computes again only the cells whose offset can have crossed into the
+    curve's range; the leaves are the same as when every cell is computed again."""
+    world, radius, points, if_contact, if_free = _refinement_inputs(objects, 3, 40.0)
+    centres = np.array([[37.5, 0.0, 0.0], [42.5, 0.0, 0.0], [122.5, 0.002, -0.002]])
+    widths = np.array([[5.0, 0.002, 0.002]] * 3)
+    runs = [refine_evidence(objects.polygons, world, np.array([3, 3, 5]), centres, widths, points, if_contact,
+                            if_free, 0.0005, radius, rounds=6, splits=8, rng=np.random.default_rng(1), prune=prune)
+            for prune in (True, False)]
+    # Object 3's 8 best leaves are cut into 8 each round; object 5, far behind, is not cut
+    # (CONTEND_NATS), and its leaves more than LEAF_CUT nats down are dropped.
+    assert runs[0].shape == runs[1].shape and len(runs[0]) > 24 + 3 * 8 * 7
+    assert np.allclose(runs[0], runs[1], atol=1e-6)
+
+
+def test_refinement_volumes_add_up_to_the_cells_it_searched(objects):
+    """With no readings every leaf's likelihood is 1, so an object's evidence is the volume of its
+    cells (in cells): the leaves tile them exactly, whatever was cut."""
+    world = WorldConfig()
+    centres = np.array([[2.5, 0.0, 0.0], [7.5, 0.0, 0.0], [12.5, 0.0, 0.0], [2.5, 0.002, 0.0]])
+    leaves = refine_evidence(objects.polygons, world, np.array([0, 0, 0, 1]), centres,
+                             np.array([[5.0, 0.002, 0.002]] * 4), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
+                             0.0005, contact_radius(world), rounds=3, splits=2, rng=np.random.default_rng(0))
+    for label, cells in ((0, 3), (1, 1)):
+        mine = leaves[leaves[:, 0] == label]
+        assert np.exp(mine[:, 4]).sum() == pytest.approx(cells)
+        assert np.all(mine[:, 5] == 0.0)
+
+
+def test_the_refined_posterior_matches_a_brute_force_integral(objects):
+    """On 8 readings of object 6 (the posterior is split between objects 0 and 7, with a tail),
+    the refinement's object posterior over every pose of the prior (24 cells of 15 degrees per
+    object) agrees with a plain Monte Carlo integral of the same likelihood over 100,000 poses per
+    object."""
+    world, radius, points, if_contact, if_free = _refinement_inputs(objects, 6, 200.0)
+    points, if_contact, if_free = points[::20], if_contact[::20], if_free[::20]
+    grid = HypothesisGrid(24, 1)
+    poses = grid.poses(world)
+    labels = np.repeat(np.arange(10), len(poses))
+    centres = np.tile(poses, (10, 1))
+    widths = np.tile([[15.0, 0.01, 0.01]], (len(centres), 1))
+    leaves = refine_evidence(objects.polygons, world, labels, centres, widths, points, if_contact, if_free,
+                             0.0005, radius, rounds=10, splits=64, rng=np.random.default_rng(0))
+    mass = leaves[:, 4] + leaves[:, 5]
+    refined = np.array([np.logaddexp.reduce(mass[leaves[:, 0] == k]) for k in range(10)])
+    rng = np.random.default_rng(1)
+    brute = []
+    for label in range(10):
+        n = 100_000
+        sample = np.column_stack([rng.uniform(0, 360, n), rng.uniform(-0.005, 0.005, (n, 2))])
+        local = _to_object_frame(points, np.asarray(world.object_center) + sample[:, 1:], np.radians(sample[:, 0]))
+        truth = contact_probability(_contact_offset(local, objects.polygons[label], radius), 0.0005)
+        loglik = np.logaddexp(np.log(truth) + if_contact, np.log1p(-truth) + if_free).sum(axis=1)
+        brute.append(np.logaddexp.reduce(loglik) - math.log(n) + math.log(len(poses)))
+    as_proba = lambda log: np.exp(log - np.max(log)) / np.exp(log - np.max(log)).sum()  # noqa: E731
+    brute = as_proba(np.array(brute))
+    assert brute[[0, 7]].min() > 0.3  # a posterior worth comparing: two objects near even
+    assert np.abs(as_proba(refined) - brute).max() < 0.03
+
+
+def test_episode_proba_is_refined_above_the_trigger_only(objects):
+    """Above `refine_above` the slot reports the refinement's posterior; with 1 it reports the
+    grid's marginal, which the refinement never changes."""
+    env = FingerVecEnv(1, objects, WorldConfig(sensor_noise=0.005))
+    try:
+        env.reset(0, seed=4)
+        grids = {}
+        for trigger in (0.0, 1.0):
+            disc = BayesDiscriminator(objects, WorldConfig(sensor_noise=0.005), refine_above=trigger, **COARSE)
+            disc.start_episode(0, strip_marker(env.grids[0]))
+            kept, weights = disc.support(0)
+            grids[trigger] = np.bincount(disc.labels[kept], weights, minlength=10)
+            reported = disc.episode_proba([0])[0]
+            expected = disc.refine(0).proba if trigger == 0.0 else grids[trigger]
+            assert np.allclose(reported, expected)
+            assert disc.refine(0) is disc.refine(0)  # cached until the next reading
+            # The explorer weighs readings by the refined object posterior once there is one.
+            kept, weights = disc.explorer_support(0)
+            assert np.allclose(np.bincount(disc.labels[kept], weights, minlength=10), disc.refine(0).proba)
+        assert np.allclose(grids[0.0], grids[1.0])
+    finally:
+        env.close()
+
+
+def test_later_readings_extend_the_leaves_exactly(objects):
+    """A refinement told of new cells and of a cell read again has the cells' truths and the
+    log-likelihoods it would compute afresh for the same leaves. (A pruned child keeps its parent's
+    offset where neither can reach the curve's range, so the truths agree, not every offset.)"""
+    world, radius, points, if_contact, if_free = _refinement_inputs(objects, 2, 100.0)
+    refinement = PoseRefinement(objects.polygons, world, radius, 0.0005, np.random.default_rng(0))
+    refinement.read(points[:10], if_contact[:10], if_free[:10])
+    refinement.add_boxes(np.array([2, 4]), np.array([7, 7]), np.array([[97.5, 0.0, 0.0], [97.5, 0.0, 0.0]]),
+                         np.array([[5.0, 0.002, 0.002]] * 2))
+    refinement.split(3, 4)
+    again_contact, again_free = if_contact.copy(), if_free.copy()
+    again_contact[3] += math.log(0.005)  # cell 3 read once more, the other way
+    again_free[3] += math.log1p(-0.005)
+    refinement.read(points, again_contact, again_free)
+    local = _to_object_frame(points, np.asarray(world.object_center) + refinement.poses[:, 1:],
+                             np.radians(refinement.poses[:, 0]))
+    fresh = _offsets_each(local, _edge_table(objects.polygons)[refinement.labels], radius)
+    assert refinement.offsets.shape == fresh.shape
+    assert np.allclose(contact_probability(refinement.offsets, 0.0005), contact_probability(fresh, 0.0005), atol=1e-4)
+    assert np.allclose(refinement.offsets[:, 10:], fresh[:, 10:], atol=1e-6)  # new cells: computed for every leaf
+    assert np.allclose(refinement.loglik, refinement._loglik(refinement.offsets), atol=1e-9)
+    # Boxes already there are not added twice.
+    leaves = len(refinement.labels)
+    refinement.add_boxes(np.array([2]), np.array([7]), np.array([[97.5, 0.0, 0.0]]), np.array([[5.0, 0.002, 0.002]]))
+    assert len(refinement.labels) == leaves

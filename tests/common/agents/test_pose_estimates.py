@@ -102,22 +102,30 @@ def test_bayes_recovers_the_pose_of_a_completely_explored_object(bayes, explored
         assert yaw_error <= 5.0 and shift_error <= 0.0025, (label, pose, estimate)
 
 
-def test_bayes_pose_of_a_followed_slot_is_that_of_its_readings(bayes, explored):
+def test_bayes_pose_of_a_followed_slot_is_that_of_its_readings(bayes, explored, monkeypatch):
     """A followed slot's pose comes from its own posterior: after reading every revealed cell of
-    a grid once it agrees with the pose judged from the grid itself."""
+    a grid once, its grid posterior gives the pose judged from the grid itself, and its refinement
+    on continuous poses (the default) a pose at least as close to the truth."""
     _, pose, grid = explored[1]
     bayes.start_episode(0, np.full((1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8))
     cells = np.flatnonzero(grid != UNEXPLORED)
     bayes.observe_readings(np.zeros(len(cells), dtype=np.int64), cells, grid.reshape(-1)[cells] == CONTACT)
+    refined = bayes.estimate_pose(0)
+    monkeypatch.setattr(bayes, "refine_above", 1.0)  # the grid's posterior only
     followed, judged = bayes.estimate_pose(0), bayes.estimate_pose(grid)
     assert followed.yaw_deg == pytest.approx(judged.yaw_deg, abs=1e-6)
     assert followed.shift_x_m == pytest.approx(judged.shift_x_m, abs=1e-9)
     assert followed.shift_y_m == pytest.approx(judged.shift_y_m, abs=1e-9)
+    refined_errors, grid_errors = errors(pose, refined), errors(pose, followed)
+    assert refined_errors[0] <= max(grid_errors[0], 0.5) and refined_errors[1] <= max(grid_errors[1], 0.0005), (
+        refined_errors, grid_errors)
 
 
-def test_bayes_pose_is_the_local_posterior_mean_by_hand(bayes):
+def test_bayes_pose_is_the_local_posterior_mean_by_hand(bayes, monkeypatch):
     """Mass on the yaws either side of 0 degrees (the circle's seam) averages the short way round,
-    and on two shifts gives their weighted mean; a hypothesis beyond the window does not pull."""
+    and on two shifts gives their weighted mean; a hypothesis beyond the window does not pull.
+    (The grid's posterior, set by hand: no refinement.)"""
+    monkeypatch.setattr(bayes, "refine_above", 1.0)
     shifts = bayes.grid.shifts
     yaws = bayes.grid.yaw_values_deg(WORLD)  # 2.5, 7.5, ..., 357.5
     values = bayes.grid.shift_values(WORLD)  # -4, -2, 0, 2, 4 mm
