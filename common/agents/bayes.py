@@ -32,8 +32,16 @@ the same readings. This module computes it on a grid of hypotheses:
   add), kept per env slot.
 * **Output.** The object posterior is the marginal over poses (hypotheses more than `LOG_CUT` =
   40 nats below the best left out: together at most about 1e-12 of it); `predict_proba` returns
-  it, so the 0.98 stop rule of the evaluation applies unchanged. `estimate_pose` gives the pose of one
-  object under the posterior (the paper's future work), as a `common.sim.pose.PoseEstimate`.
+  it, so the 0.98 stop rule of the evaluation applies unchanged.
+* **Refinement on continuous poses.** A followed slot whose grid posterior exceeds
+  `refine_above` reports instead the posterior `refine` computes: the exact likelihood of its
+  readings integrated over the surviving objects' best cells by `PoseRefinement` (stratified
+  Monte Carlo leaves that zoom in where the readings are explained), with each read cell's truth
+  given by PyBullet's measured contact curve near the grown outline (`CONTACT_CURVE_P`). The
+  grid's shares cannot resolve the tiny regions of poses the readings allow, and were
+  over-confident; the refinement is what the stop rule and the explorer then use.
+* **Pose.** `estimate_pose` gives the pose of one object under the posterior (the paper's future
+  work), as a `common.sim.pose.PoseEstimate`: from the refinement's leaves where there is one.
 
 Every in-grid move reads the sensor (a move into a known cell too), so the readings are more than
 the grid shows: an env slot followed through `start_episode` and `observe_readings` (what
@@ -905,12 +913,14 @@ class BayesDiscriminator:
 
         The grid's share maps cannot tell a region of consistent poses far smaller than a
         hypothesis's cell from none, and their cells' independence counts one outline several
-        times: the grid's posterior is over-confident (docs/results.md). Here each object still
-        in the support keeps its `refine_cells` most probable hypotheses, and its evidence is the
-        integral of the exact likelihood of the slot's readings over their cells, under the
-        geometric model (each read cell's truth: in contact when its centre lies within the grown
-        polygon, with the floor `refine_mismatch` for PyBullet's tessellated finger), estimated by
-        `refine_evidence`. The prior is uniform and every cell has the same volume, so the
+        times: the grid's posterior is over-confident (docs/results.md). Here each object within
+        `REFINE_CUT` nats of the best keeps the cells of its `refine_cells` most probable
+        hypotheses, and its evidence is the integral over them of the exact likelihood of the
+        slot's readings, each read cell's truth given by PyBullet's measured contact curve
+        (`contact_probability`, floored by `refine_mismatch`), estimated by the slot's
+        `PoseRefinement`: built with `refine_rounds` rounds at the episode's first refinement, then
+        told each later reading and cut `refine_update_rounds` rounds more, and built again past
+        `refine_max_leaves` leaves. The prior is uniform and every cell has the same volume, so the
         posterior is the evidences normalised. Cached until the slot's next reading."""
         slot = int(slot)
         cached = self._refined.get(slot)
@@ -918,8 +928,9 @@ class BayesDiscriminator:
             return cached
         reads = self._reads[slot]
         refinement = self._refiners.get(slot)
+        fresh = refinement is None
         rounds = self.refine_update_rounds
-        if refinement is None:
+        if fresh:
             # Seeded by the readings when it begins, so that one slot's history always gives the
             # same refinement.
             read_now = np.flatnonzero(reads.sum(axis=1))
@@ -954,7 +965,7 @@ class BayesDiscriminator:
         chosen, labels = np.concatenate(chosen), np.concatenate(labels)
         refinement.add_boxes(labels, chosen, poses[chosen], np.repeat(widths[None], len(chosen), axis=0))
         refinement.split(rounds, self.refine_splits)
-        if len(refinement.labels) > self.refine_max_leaves and rounds != self.refine_rounds:
+        if len(refinement.labels) > self.refine_max_leaves and not fresh:
             # A long episode whose posterior stays broad (a random walk) grows leaves each reading,
             # and every reading costs time in proportion: start again from the grid's cells.
             del self._refiners[slot]
@@ -1181,8 +1192,9 @@ def measure_contact_curve(objects="reference", poses: int = 300, seed: int = 1,
                           edges_mm: tuple[float, ...] | None = None) -> dict:
     """PyBullet's contact near the grown outline: P(contact) by a cell's offset beyond it.
 
-    For random poses of the prior, every cell whose finger axis lies outside the polygon and within
-    0.5 mm of the polygon grown by the contact radius is asked of PyBullet (`FingerWorld.touches`);
+    For random poses of the prior, every cell whose finger axis lies outside the polygon, at an
+    offset beyond the polygon grown by the contact radius within the bins, is asked of PyBullet
+    (`FingerWorld.touches`);
     returns, per offset bin (mm, `edges_mm`: by default 0.05 mm bins centred on
     `CONTACT_CURVE_MM`), the cells in it and the share of them in contact. `CONTACT_CURVE_P` was
     measured by this (300 poses, seed 1)."""

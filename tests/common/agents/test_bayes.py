@@ -14,7 +14,7 @@ import pytest
 from common.agents.bayes import (CONTACT_CURVE_MM, CONTACT_CURVE_P, BayesDiscriminator, HypothesisGrid,
                                  PoseRefinement, _cell_centres, _compute_maps, _contact_offset, _edge_table,
                                  _lattice_spacing, _offsets_each, _to_object_frame, contact_map, contact_probability,
-                                 flip_rate, load_maps, refine_evidence, unpack_counts)
+                                 flip_rate, load_maps, measure_contact_curve, refine_evidence, unpack_counts)
 from common.config import WorldConfig
 from common.agents.discriminators import make_discriminator
 from common.sim.env import FingerVecEnv
@@ -400,3 +400,15 @@ def test_later_readings_extend_the_leaves_exactly(objects):
     leaves = len(refinement.labels)
     refinement.add_boxes(np.array([2]), np.array([7]), np.array([[97.5, 0.0, 0.0]]), np.array([[5.0, 0.002, 0.002]]))
     assert len(refinement.labels) == leaves
+
+
+def test_pybullet_contact_near_the_outline_is_the_curve_the_refinement_assumes(objects):
+    """`measure_contact_curve` on a few poses: well inside the radius PyBullet reports contact,
+    beyond it never, and in between a share in the neighbourhood of `CONTACT_CURVE_P`."""
+    measured = measure_contact_curve(objects, poses=40, seed=0)
+    bins = [b for b in measured["bins"] if b["cells"] >= 20]
+    assert len(bins) >= 7
+    for measured_bin in bins:
+        expected = contact_probability(np.array([(measured_bin["from_mm"] + measured_bin["to_mm"]) / 2000]), 0.0)[0]
+        assert abs(measured_bin["p_contact"] - expected) < 0.25, measured_bin
+    assert measured["bins"][-1]["p_contact"] == 0.0  # 0.05-0.1 mm beyond the radius: never
