@@ -112,8 +112,9 @@ class BayesConfig:
                                       "the episode's earlier refinements (refine_rounds for the first)")
     refine_max_leaves: int = _f(8000, "refinement: beyond this many leaves an episode's refinement starts again "
                                       "from the grid's cells (long episodes whose posterior stays broad)")
-    refine_mismatch: float = _f(0.0005, "refinement: chance that a cell's truth at an exact pose differs from the "
-                                        "geometric map (PyBullet's tessellated finger: about 0.03% of cells)")
+    refine_mismatch: float = _f(0.0005, "refinement: floor on a read cell's chance of either truth at an exact pose; "
+                                        "PyBullet's measured contact curve is 0 or 1 away from the outline, and the "
+                                        "floor keeps one surprise there from ruling the pose out")
 
 
 @dataclass
