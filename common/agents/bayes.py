@@ -505,7 +505,8 @@ class PoseRefinement:
     1e-5 of the prior). An object's evidence is the sum over its leaves of volume x likelihood, a
     stratified Monte Carlo estimate of the likelihood's integral over its boxes (volumes relative to
     one box). New readings and new boxes extend the leaves instead of starting again: a leaf's
-    pose stays a uniform draw in it whatever is read later.
+    pose stays a uniform draw in it whatever is read later. `prune=False` computes every cell of
+    every leaf again, for the tests: pruning is exact.
     """
 
     def __init__(self, polygons, world: WorldConfig, radius: float, floor: float, rng: np.random.Generator,
@@ -646,17 +647,6 @@ class PoseRefinement:
                 "offsets": offsets.astype(np.float32), "loglik": self._loglik(offsets)}
 
 
-def refine_evidence(polygons, world: WorldConfig, labels: np.ndarray, centres: np.ndarray, widths: np.ndarray,
-                    points: np.ndarray, if_contact: np.ndarray, if_free: np.ndarray, floor: float, radius: float,
-                    rounds: int, splits: int, rng: np.random.Generator, prune: bool = True) -> np.ndarray:
-    """One `PoseRefinement` from scratch: the boxes, the readings, `rounds` splits; its leaves."""
-    refinement = PoseRefinement(polygons, world, radius, floor, rng, prune=prune)
-    refinement.read(points, if_contact, if_free)
-    refinement.add_boxes(np.asarray(labels), np.arange(len(labels)), centres, widths)
-    refinement.split(rounds, splits)
-    return refinement.leaves()
-
-
 # ----------------------------------------------------------------------------- the discriminator
 def flip_rate(sensor_noise: float, mismatch: float) -> float:
     """q: a reading disagrees with the model when exactly one of a sensor flip and a model
@@ -751,6 +741,8 @@ class BayesDiscriminator:
         if not 0.0 < self.refine_mismatch < 0.5:
             raise ValueError(f"refine_mismatch must be in (0, 0.5), got {self.refine_mismatch}")
         self._radius = contact_radius(self.world)
+        self._poses = self.grid.poses(self.world)  # (poses_per_object, 3), hypothesis order
+        self._cell_points = _cell_centres(self.world).reshape(-1, 2)  # finger axis of every flat cell
         self._refined: dict[int, Refinement] = {}  # per followed slot, until its next reading
         self._refiners: dict[int, PoseRefinement] = {}  # per followed slot, for its episode
 
@@ -946,14 +938,14 @@ class BayesDiscriminator:
         refinement.rows = rows
         contact, free = reads[rows, 0].astype(np.float64), reads[rows, 1].astype(np.float64)
         # Log-likelihood of each read cell's readings if it truly is in contact, or free.
-        refinement.read(_cell_centres(self.world).reshape(-1, 2)[self.cells[rows]],
+        refinement.read(self._cell_points[self.cells[rows]],
                         contact * self._log_agree + free * self._log_flip,
                         contact * self._log_flip + free * self._log_agree)
         log = self._log[slot]
         top = log.max()
         low, high = self.world.yaw_range_deg
         widths = np.array([(high - low) / self.grid.yaws, *(2 * [self.world.translate_range / self.grid.shifts])])
-        poses = self.grid.poses(self.world)
+        poses = self._poses
         labels, chosen = [], []
         for label in range(self.num_classes):
             block = log[label * self.poses_per_object:(label + 1) * self.poses_per_object]
@@ -979,7 +971,7 @@ class BayesDiscriminator:
         """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
         index = int(np.argmax(self._log[int(slot)]))
         label, pose = divmod(index, self.poses_per_object)
-        yaw, dx, dy = self.grid.poses(self.world)[pose]
+        yaw, dx, dy = self._poses[pose]
         return label, float(yaw), self.world.object_center[0] + float(dx), self.world.object_center[1] + float(dy)
 
     # ------------------------------------------------------------------ pose
@@ -1016,22 +1008,22 @@ class BayesDiscriminator:
         label = int(label)
         if not 0 <= label < self.num_classes:
             raise ValueError(f"label {label} outside 0..{self.num_classes - 1}")
-        block = log.reshape(shape)[label]
-        weights = np.exp(block - block.max())
-        yaw_index = np.unravel_index(int(np.argmax(block)), block.shape)[0]
-        yaws = self.grid.yaw_values_deg(self.world)
-        offsets = yaws - yaws[yaw_index]
+        return self._local_mean_pose(self._poses, log.reshape(shape)[label].ravel())
+
+    def _local_mean_pose(self, poses: np.ndarray, log_mass: np.ndarray) -> PoseEstimate:
+        """The mean of (n, 3) `poses` (yaw degrees, x and y shift) weighed by exp(`log_mass`), over
+        those whose yaw lies within `POSE_WINDOW_DEG` of the heaviest one's (the short way round
+        when the prior covers the whole circle); the yaw as an offset from the heaviest's."""
+        weights = np.exp(log_mass - log_mass.max())
+        best_yaw = poses[int(np.argmax(log_mass)), 0]
+        offsets = poses[:, 0] - best_yaw
         low, high = self.world.yaw_range_deg
         if high - low >= 360.0 - 1e-9:
             offsets = (offsets + 180.0) % 360.0 - 180.0
-        window = np.abs(offsets) <= self.POSE_WINDOW_DEG + 1e-9
-        near = weights[window]  # (yaws in the window, shifts, shifts)
-        total = near.sum()
-        yaw = yaws[yaw_index] + float((near.sum(axis=(1, 2)) * offsets[window]).sum() / total)
-        shifts = self.grid.shift_values(self.world)
-        shift_x = float((near.sum(axis=(0, 2)) * shifts).sum() / total)
-        shift_y = float((near.sum(axis=(0, 1)) * shifts).sum() / total)
-        return PoseEstimate(yaw, shift_x, shift_y)
+        weights = weights * (np.abs(offsets) <= self.POSE_WINDOW_DEG + 1e-9)
+        total = weights.sum()
+        return PoseEstimate(float(best_yaw + (weights * offsets).sum() / total),
+                            float((weights * poses[:, 1]).sum() / total), float((weights * poses[:, 2]).sum() / total))
 
     def _refined_pose(self, slot: int, label: int | None) -> PoseEstimate | None:
         """The posterior mean pose of object `label` over the slot's refinement's leaves, or None
@@ -1042,21 +1034,7 @@ class BayesDiscriminator:
         leaves = refinement.leaves[refinement.leaves[:, 0] == int(label)]
         if len(leaves) == 0:
             return None
-        mass = leaves[:, 4] + leaves[:, 5]
-        weights = np.exp(mass - mass.max())
-        best_yaw = leaves[int(np.argmax(mass)), 1]
-        offsets = leaves[:, 1] - best_yaw
-        low, high = self.world.yaw_range_deg
-        if high - low >= 360.0 - 1e-9:
-            offsets = (offsets + 180.0) % 360.0 - 180.0
-        window = np.abs(offsets) <= self.POSE_WINDOW_DEG + 1e-9
-        weights = weights * window
-        total = weights.sum()
-        yaw = float(best_yaw + (weights * offsets).sum() / total)
-        if high - low >= 360.0 - 1e-9:
-            yaw = (yaw - low) % 360.0 + low
-        return PoseEstimate(yaw, float((weights * leaves[:, 2]).sum() / total),
-                            float((weights * leaves[:, 3]).sum() / total))
+        return self._local_mean_pose(leaves[:, 1:4], leaves[:, 4] + leaves[:, 5])
 
     # ------------------------------------------------------------------ for the explorer
     def explorer_support(self, slot: int) -> tuple[np.ndarray, np.ndarray]:

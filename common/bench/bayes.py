@@ -18,11 +18,8 @@ import time
 
 def _play(episodes: int, refine_above: float | None) -> tuple[int, float, float, float]:
     """(steps, CPU seconds, wall seconds, success rate) of `episodes` trials in this process."""
-    from common.agents.bayes import hypothesis_grid, load_maps
     from common.evaluation.trials import EvalSpec, _run_chunk
-    from common.sim.objects import load_object_set
 
-    load_maps(load_object_set("reference"), grid=hypothesis_grid())  # built once, not timed
     options = {} if refine_above is None else {"refine_above": refine_above}
     spec = EvalSpec("info-gain", "bayes", noise=0.005, trials=episodes, seed=1, workers=1, envs_per_worker=8,
                     sample_pictures=0, discriminator_options=options)

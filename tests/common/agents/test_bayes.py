@@ -14,7 +14,7 @@ import pytest
 from common.agents.bayes import (CONTACT_CURVE_MM, CONTACT_CURVE_P, BayesDiscriminator, HypothesisGrid,
                                  PoseRefinement, _cell_centres, _compute_maps, _contact_offset, _edge_table,
                                  _lattice_spacing, _offsets_each, _to_object_frame, contact_map, contact_probability,
-                                 flip_rate, load_maps, measure_contact_curve, refine_evidence, unpack_counts)
+                                 flip_rate, load_maps, measure_contact_curve, unpack_counts)
 from common.config import WorldConfig
 from common.agents.discriminators import make_discriminator
 from common.sim.env import FingerVecEnv
@@ -289,6 +289,16 @@ def _refinement_inputs(objects, label, yaw, cells_near=0.004):
     if_contact = np.where(contact, math.log1p(-p), math.log(p))
     if_free = np.where(contact, math.log(p), math.log1p(-p))
     return world, radius, cells[read], if_contact, if_free
+
+
+def refine_evidence(polygons, world, labels, centres, widths, points, if_contact, if_free, floor, radius, rounds,
+                    splits, rng, prune=True):
+    """One `PoseRefinement` from scratch: the boxes (named by their index), the readings, `rounds` splits; its leaves."""
+    refinement = PoseRefinement(polygons, world, radius, floor, rng, prune=prune)
+    refinement.read(points, if_contact, if_free)
+    refinement.add_boxes(np.asarray(labels), np.arange(len(labels)), centres, widths)
+    refinement.split(rounds, splits)
+    return refinement.leaves()
 
 
 def test_pruned_refinement_equals_computing_every_cell_again(objects):
