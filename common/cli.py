@@ -85,6 +85,7 @@ def _eval_spec(args: argparse.Namespace, noise: float):
         discriminator=NO_DISCRIMINATOR if args.explorer == ALL_IN_ONE else args.discriminator,
         objects=args.objects,
         noise=noise,
+        sensor=args.sensor,
         trials=args.trials,
         seed=args.seed,
         explorer_checkpoint=args.explorer_checkpoint,
@@ -200,7 +201,7 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
     if not explorers:
         raise UsageError("--explorers names at least one explorer")
     base = EvalSpec(explorer=explorers[0], discriminator="cnn", objects=args.objects, noise=args.noise,
-                    trials=args.trials, seed=args.seed, explorer_checkpoint=args.explorer_checkpoint,
+                    sensor=args.sensor, trials=args.trials, seed=args.seed, explorer_checkpoint=args.explorer_checkpoint,
                     discriminator_checkpoint=args.discriminator_checkpoint, threshold=args.threshold,
                     max_actions=args.max_actions, workers=args.workers, sample_pictures=0)
     for name in explorers:
@@ -595,6 +596,13 @@ class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+def _add_sensor_argument(parser: argparse.ArgumentParser) -> None:
+    from common.config import SENSOR_MODELS, WorldConfig, field_help
+
+    parser.add_argument("--sensor", default=WorldConfig().sensor, choices=SENSOR_MODELS,
+                        help={name: text for name, _, text in field_help(WorldConfig)}["sensor"])
+
+
 def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of one evaluation, all but its noise and where it writes: `tandem eval` and
     `tandem sweep noise` share them. Defaults come from common/config.py where it has them."""
@@ -610,6 +618,7 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=evaluation.trials, help="episodes, each from its own seeded start")
     parser.add_argument("--seed", type=int, default=evaluation.seed,
                         help="same seed, same objects/poses/noise for every method")
+    _add_sensor_argument(parser)
     parser.add_argument("--threshold", type=float, default=episode.confidence_threshold,
                         help="confidence that ends an episode")
     parser.add_argument("--max-actions", type=int, default=world.max_actions,
@@ -737,6 +746,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--explorers", default="ppo,edge,not-go-back,random", help="comma-separated explorers")
     cal.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")
     cal.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
+    _add_sensor_argument(cal)
     cal.add_argument("--trials", type=int, default=200, help="episodes per explorer")
     cal.add_argument("--seed", type=int, default=1, help="trial seed (tables use 0: these episodes are others)")
     cal.add_argument("--threshold", type=float, default=EpisodeConfig().confidence_threshold,

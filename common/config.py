@@ -40,6 +40,10 @@ def default_reference_dir() -> Path:
     return Path(__file__).resolve().parent.parent.parent / "shared" / "reference"
 
 
+# world.sensor values: the models of common.sim.sensors (named here, the floor below every room).
+SENSOR_MODELS = ("nominal", "contact-offset", "position-bias", "object-shift", "flips-2pct", "combined", "mixed")
+
+
 @dataclass
 class WorldConfig:
     """The floating-finger world; every default is the authors' reference value."""
@@ -56,6 +60,10 @@ class WorldConfig:
     yaw_range_deg: tuple[float, float] = _f((0.0, 360.0), "object yaw is uniform in this range, degrees")
     sensor_noise: float = _f(0.005, "probability that a contact reading is flipped (paper trains at 0.5%)")
     max_actions: int = _f(2000, "actions after which an episode is truncated")
+    sensor: str = _f("nominal", "sensor-error model (common.sim.sensors): 'nominal' (the simulator's contact and "
+                                "sensor_noise flips), 'contact-offset' (contact +-1.5 mm early or late), "
+                                "'position-bias' (finger 1-2 mm off), 'object-shift' (a touch pushes the object "
+                                "1 mm), 'flips-2pct', 'combined' (all four), or 'mixed' (one of them per episode)")
     start_on_border: bool = _f(True, "walk the diagonal from (0, 0) until first contact before the policy acts")
 
 
@@ -187,6 +195,11 @@ class ActorConfig:
                               "learner runs) or a fixed explorer, 'random', 'not-go-back', 'info-gain' (over the "
                               "current discriminator) or 'edge': then only the discriminator trains, on that "
                               "explorer's grids, as the authors' train_discriminator_with_fixed_explorer.py")
+    guest_envs: int = _f(0, "extra envs per actor driven by fixed explorers (actor.guest_explorers, one per episode "
+                            "in turn) beside the policy's: their grids train the discriminator on other paths than "
+                            "its own explorer's; they make no PPO segments")
+    guest_explorers: tuple[str, ...] = _f(("random", "not-go-back", "info-gain", "edge"),
+                                          "the fixed explorers that drive the guest envs, in turn")
 
 
 @dataclass
@@ -671,6 +684,8 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("world.translate_range", 0)
     number("world.sensor_noise", 0, 1)
     number("world.max_actions", 1)
+    if config.world.sensor not in SENSOR_MODELS:
+        bad("world.sensor", config.world.sensor, f"must be one of {', '.join(map(repr, SENSOR_MODELS))}")
     lo, hi = config.world.yaw_range_deg
     if lo > hi:
         bad("world.yaw_range_deg", config.world.yaw_range_deg, "the first angle must not exceed the second")
@@ -751,6 +766,16 @@ def validate(config: TandemConfig) -> TandemConfig:
         bad("schedule.mode", config.schedule.mode, "must be 'async' or 'alternating'")
     if config.actor.explorer not in ACTOR_EXPLORERS:
         bad("actor.explorer", config.actor.explorer, f"must be one of {', '.join(map(repr, ACTOR_EXPLORERS))}")
+    number("actor.guest_envs", 0)
+    if config.actor.guest_envs and not config.actor.guest_explorers:
+        bad("actor.guest_explorers", config.actor.guest_explorers, "guest envs need at least one fixed explorer")
+    for name in config.actor.guest_explorers:
+        if name not in FIXED_EXPLORERS:
+            bad("actor.guest_explorers", config.actor.guest_explorers,
+                f"{name!r} is not a fixed explorer; known: {', '.join(map(repr, FIXED_EXPLORERS))}")
+    if config.actor.guest_envs and not trains_discriminator(config):
+        bad("actor.guest_envs", config.actor.guest_envs, "guest envs only make grids for the discriminator "
+            "learner, and this configuration trains none")
     if config.episode.discriminator not in EPISODE_DISCRIMINATORS:
         bad("episode.discriminator", config.episode.discriminator,
             f"must be one of {', '.join(map(repr, EPISODE_DISCRIMINATORS))}")

@@ -51,6 +51,8 @@ class EvalSpec:
     discriminator: str
     objects: str = _OBJECTS.set
     noise: float = _WORLD.sensor_noise
+    # The sensor-error model of the trials (common.sim.sensors); the discriminator is not told it.
+    sensor: str = _WORLD.sensor
     trials: int = _EVAL.trials
     seed: int = _EVAL.seed
     explorer_checkpoint: str | None = None
@@ -160,7 +162,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     from common.sim.env import FingerVecEnv
     from common.agents.explorers import make_explorer
 
-    world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions)
+    world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions, sensor=spec.sensor)
     num_envs = max(1, min(spec.envs_per_worker, len(trial_ids)))
     env = FingerVecEnv(num_envs, spec.objects, world)
     discriminator = make_discriminator(
@@ -353,6 +355,7 @@ def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
             "discriminator": spec.discriminator,
             "objects": spec.objects,
             "noise": spec.noise,
+            "sensor": spec.sensor,
             "seed": spec.seed,
             "threshold": spec.threshold,
             "max_actions": spec.max_actions,

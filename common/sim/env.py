@@ -12,6 +12,12 @@ Speed: the true contact of a cell cannot change within an episode (the object is
 cell's PyBullet query is made once per episode and cached; sensor noise is applied to the cached
 truth afterwards, reading by reading, which keeps the authors' noise semantics exactly.
 
+Sensor-error models (`world.sensor`, common/sim/sensors.py) change what is read, not how the grid
+is built from the readings: a contact distance off the geometry, a finger position bias, an object
+that gives way when touched, more flips. Their errors are drawn per episode after the pose and the
+flip uniforms, and the nominal sensor draws nothing, so nominal trials are what they always were.
+An object that moves makes the cached truth out of date: the cache is cleared at each shift.
+
 Noise is drawn per reading, not per cell: the k-th reading of an episode flips when the k-th of
 its uniforms says so, whichever cell it reads. Equal seeds give equal uniforms, so two methods
 share each flip at the same reading index; they share its cell when they read the same cell at
@@ -28,6 +34,7 @@ import numpy as np
 
 from common.config import WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, MOVE_DELTAS, NUM_MOVES, UNEXPLORED
+from common.sim.sensors import NOMINAL, SensorErrors, draw_sensor_errors, push_direction
 
 # Length of the per-episode noise sequence. Readings are indexed from 0 across the border walk and
 # the policy's moves; the authors drew 3000 uniforms. We draw enough for the longest border walk
@@ -99,6 +106,11 @@ class FingerEpisode:
         self.flipped: list[tuple[int, int, int, bool]] = []
         self.start_readings = 0
         self.noise_readings = max(_MIN_NOISE_READINGS, self.config.max_actions + 4 * GRID_SIZE * 2)
+        self.sensor: SensorErrors = NOMINAL  # this episode's sensor errors (common.sim.sensors)
+        self._object_xy = (0.0, 0.0)  # where the object is now: the pose's, unless a touch pushed it
+        self._touches = 0
+        self._shift_rng: np.random.Generator | None = None
+        self.shifts = 0  # how often a touch pushed the object this episode
         self.view_changed = True
         # The one cell (flat index) whose discriminator-view value the last step changed, and
         # that value before the step; -1 when nothing changed. Incrementally updated networks
@@ -114,15 +126,23 @@ class FingerEpisode:
         if not 0 <= pose.label < self.world.object_set.num_classes:
             raise ValueError(f"label {pose.label} outside 0..{self.world.object_set.num_classes - 1}")
         uniforms = rng.random(self.noise_readings)
+        # Drawn after the uniforms, so that the k-th flip uniform is the same whatever the sensor.
+        self.sensor = draw_sensor_errors(self.config.sensor, rng)
+        flip_probability = (self.sensor.flip_probability if self.sensor.flip_probability is not None
+                            else self.config.sensor_noise)
         # The authors flip when u >= 1 - p; for u uniform this is the same event rate as u < p,
         # and using their form keeps our k-th flip at their k-th reading for the same uniforms.
-        self._flips = uniforms >= 1.0 - self.config.sensor_noise
+        self._flips = uniforms >= 1.0 - flip_probability
+        self._shift_rng = (np.random.default_rng(rng.integers(1 << 63)) if self.sensor.shift_distance > 0 else None)
+        self._touches = 0
+        self.shifts = 0
         self._readings = 0
         self.flipped = []
         if self._body is not None:
             self.world.park(self._body)
         self._body = self.world.body(self.slot, pose.label)
         self.world.place(self._body, pose.x, pose.y, pose.yaw_deg)
+        self._object_xy = (pose.x, pose.y)
         self.pose = pose
         self._truth.fill(-1)
         self.grid.fill(UNEXPLORED)
@@ -155,15 +175,39 @@ class FingerEpisode:
 
     # -- sensing -------------------------------------------------------------------------------
     def true_contact(self, row: int, col: int) -> bool:
+        """What the sensor reports without flips: the simulator's contact test, moved by this
+        episode's contact offset and position bias; cached until the object moves."""
         cached = self._truth[row, col]
         if cached < 0:
-            cached = 1 if self.world.touches(self._body, row, col) else 0
+            sensor = self.sensor
+            touched = (self.world.touches(self._body, row, col) if sensor.nominal_contact
+                       else self.world.touches(self._body, row, col, bias=sensor.position_bias,
+                                               contact_offset=sensor.contact_offset))
+            cached = 1 if touched else 0
             self._truth[row, col] = cached
         return bool(cached)
+
+    def _maybe_push(self, row: int, col: int) -> None:
+        """A touch under the object-shift model: the first always pushes the object, later ones
+        with the model's probability. The truth cache is then out of date."""
+        sensor = self.sensor
+        self._touches += 1
+        if self._touches > 1 and self._shift_rng.random() >= sensor.shift_later_probability:
+            return
+        step, bias = self.config.step, sensor.position_bias
+        finger = (row * step + bias[0], col * step + bias[1])
+        ux, uy = push_direction(finger, self._object_xy)
+        self._object_xy = (self._object_xy[0] + ux * sensor.shift_distance,
+                           self._object_xy[1] + uy * sensor.shift_distance)
+        self.world.place(self._body, *self._object_xy, self.pose.yaw_deg)
+        self._truth.fill(-1)
+        self.shifts += 1
 
     def read(self, row: int, col: int) -> bool:
         """One sensor reading at a cell: the truth, flipped by the episode's k-th noise draw."""
         truth = self.true_contact(row, col)
+        if truth and self._shift_rng is not None:
+            self._maybe_push(row, col)
         k = self._readings
         self._readings = k + 1
         flip = bool(self._flips[k]) if k < len(self._flips) else False

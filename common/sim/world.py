@@ -93,16 +93,24 @@ class FingerWorld:
     def park(self, body: int) -> None:
         pybullet.resetBasePositionAndOrientation(body, _PARK_POSITION, (0, 0, 0, 1), physicsClientId=self.client)
 
-    def touches(self, body: int, row: int, col: int) -> bool:
-        """The reference contact test: the finger at cell (row, col) has a closest point at distance 0."""
+    def touches(self, body: int, row: int, col: int, bias: tuple[float, float] = (0.0, 0.0),
+                contact_offset: float = 0.0) -> bool:
+        """The reference contact test: the finger at cell (row, col) has a closest point at distance 0.
+
+        A sensor-error model (common.sim.sensors) may move the finger by `bias` (metres) from its
+        cell, and report contact from `contact_offset` metres away (> 0: before touching) or only
+        once the finger presses that far in (< 0), by PyBullet's signed contact distance."""
         step = self.config.step
         pybullet.resetBasePositionAndOrientation(
             self.finger,
-            (row * step, col * step, self.config.finger_height),
+            (row * step + bias[0], col * step + bias[1], self.config.finger_height),
             self._finger_orientation,
             physicsClientId=self.client,
         )
-        return len(pybullet.getClosestPoints(self.finger, body, 0.0, physicsClientId=self.client)) > 0
+        points = pybullet.getClosestPoints(self.finger, body, max(contact_offset, 0.0), physicsClientId=self.client)
+        if contact_offset >= 0.0:
+            return len(points) > 0
+        return any(point[8] <= contact_offset for point in points)  # point[8]: contactDistance, < 0 inside
 
     def contact_map(self, body: int) -> np.ndarray:
         """(60, 60) bool true contact of every cell for a placed body (ground truth, ~0.1 s)."""

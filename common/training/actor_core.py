@@ -36,6 +36,8 @@ Modes (common/config.py), besides the paper's co-training:
 - `ppo.teacher` (kickstarting): while the explorer version is below `ppo.teacher_updates`, the
   teacher (a fixed explorer, told the moves the policy actually made) names its move in every
   state the policy visits; segments carry it in `teacher_actions` for the learner's imitation loss;
+- `actor.guest_envs` (common.training.guests): more envs beside the policy's, driven by fixed
+  explorers in turn, whose grids train the discriminator on other paths; no segments;
 - `episode.discriminator = "all-in-one"`: the explorer has a prediction action per object
   beside its moves. A prediction ends the episode without a move, with reward 1 only when it
   names the object; no grids are published. An episode that reaches the action limit ends
@@ -69,6 +71,7 @@ from common.nets.incremental import (
     IncrementalWindowExplorer,
 )
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
+from common.training.guests import GuestLane
 from common.training.ppo import PolicyActor, confidence_reward
 from common.transport.wire import NO_TEACHER, GridBatch, Segment, episode_id
 
@@ -99,6 +102,7 @@ class ActorSink(Protocol):
 @dataclass
 class ActorStats:
     env_steps: int = 0
+    guest_env_steps: int = 0
     episodes: int = 0
     grids: int = 0
     segments: int = 0
@@ -160,6 +164,15 @@ class ActorCore:
         self.discriminator_version = NO_WEIGHTS
         self.stats = ActorStats()
         self._episode_counter = itertools.count()
+        self.guests = None
+        if config.actor.guest_envs and self.publishes_grids:
+            self.guests = GuestLane(
+                config, config.actor.guest_envs, self.discriminator,
+                incremental=self.fast_discriminator is not None,
+                seed=None if seed is None else int(np.random.SeedSequence([seed, 0x6E]).generate_state(1)[0]),
+            )
+            self.guest_episode_id = np.array([self._new_episode_id() for _ in range(self.guests.num_envs)],
+                                             dtype=np.int64)
         self.episode_id = np.zeros(self.num_envs, dtype=np.int64)
         # The discriminator's last judgement of each env and the end rule, shared with the
         # evaluation's loop (common.agents.judging).
@@ -190,6 +203,8 @@ class ActorCore:
             self.fast_discriminator.rebuild_all(self.env.grids)
         self.discriminator_version = int(version)
         self.judgements.restart()  # new weights: every cached judgement is out of date
+        if self.guests is not None:
+            self.guests.weights_changed()
 
     # -- the loop --------------------------------------------------------------------------------
     def _start_episode(self, index: int) -> None:
@@ -204,8 +219,11 @@ class ActorCore:
             self.fast_explorer.rebuild((index,), self.env.grids)
         if self.fast_discriminator is not None and self.discriminator_version != NO_WEIGHTS:
             self.fast_discriminator.rebuild((index,), self.env.grids)
+        self.episode_id[index] = self._new_episode_id()
+
+    def _new_episode_id(self) -> int:
         # Unique across actors: the wire's id mixes a hash of the actor id with a counter.
-        self.episode_id[index] = episode_id(self.actor_id, next(self._episode_counter))
+        return episode_id(self.actor_id, next(self._episode_counter))
 
     def _reset_segment(self) -> None:
         T, K = self.segment_length, self.num_envs
@@ -290,7 +308,9 @@ class ActorCore:
         if self.publishes_grids:
             revealed = env.revealed.nonzero()[0]
             if len(revealed):
-                self._queue_grids(revealed, ended)
+                self._queue_grids(env, self.episode_id, revealed, ended)
+        if self.guests is not None:
+            self._step_guests()
         if ended.any():
             for index in np.flatnonzero(ended).tolist():
                 self._end_episode(index, bool(confident[index]), float(confidence[index]), int(prediction[index]))
@@ -321,15 +341,24 @@ class ActorCore:
         self.stats.episodes += 1
         self._start_episode(index)
 
-    def _queue_grids(self, rows: np.ndarray, ended: np.ndarray) -> None:
-        env = self.env
+    def _step_guests(self) -> None:
+        guests = self.guests
+        revealed, ended = guests.step()
+        if len(revealed):
+            self._queue_grids(guests.env, self.guest_episode_id, revealed, ended)
+        for slot in np.flatnonzero(ended).tolist():
+            self.guest_episode_id[slot] = self._new_episode_id()
+        guests.finish()
+        self.stats.guest_env_steps += guests.num_envs
+
+    def _queue_grids(self, env: FingerVecEnv, episode_ids: np.ndarray, rows: np.ndarray, ended: np.ndarray) -> None:
         grids = np.take(env.grids, rows, axis=0)  # a copy; np.take is the fast way to gather rows
         # The discriminator's view: the marker, at the finger's cell, reads free.
         np.put(grids, np.arange(len(rows)) * CELLS_PER_GRID + np.take(env.finger_cells, rows), FREE)
         self._pending.append((
             grids,
             np.take(env.labels, rows).astype(np.int16),
-            np.take(self.episode_id, rows),
+            np.take(episode_ids, rows),
             np.take(env.actions, rows).astype(np.int32),
             np.take(ended, rows),
         ))
@@ -371,3 +400,5 @@ class ActorCore:
     def close(self) -> None:
         self.flush_grids()
         self.env.close()
+        if self.guests is not None:
+            self.guests.close()

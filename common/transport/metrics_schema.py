@@ -197,6 +197,8 @@ ACTOR = _service(
     F("grid_batches_published", int, "count", "GridBatch messages sent to the buffer"),
     F("segments_published", int, "count", "PPO segments sent to the buffer"),
     F("publish_errors", int, "count", "grid or segment messages that failed to send"),
+    F("guest_envs", int, "count", "envs driven by fixed explorers beside the policy's (actor.guest_envs)"),
+    F("guest_episodes", dict, "count", "per guest explorer: episodes finished and how many named the object right"),
     F("explorer_version", int, "version", "explorer weights in use (0: none yet, a random explorer)"),
     F("discriminator_version", int, "version", "discriminator weights in use (0: none yet, no early ends)"),
     F("weight_latency_last_s", float, "s", "publication to first use of the newest weights of either kind"),

@@ -247,6 +247,10 @@ class ActorService(Service):
             "grid_batches_published": self.grid_batches_published,
             "segments_published": self.segments_published,
             "publish_errors": self.publish_errors,
+            "guest_envs": core.guests.num_envs if core.guests is not None else 0,
+            "guest_episodes": ({} if core.guests is None else {
+                name: {"episodes": int(core.guests.episodes[i]), "right": int(core.guests.successes[i])}
+                for i, name in enumerate(core.guests.names)}),
             "explorer_version": core.explorer_version,  # NO_WEIGHTS (0): none yet (random explorer)
             "discriminator_version": core.discriminator_version,  # NO_WEIGHTS (0): none yet (no early ends)
             "weight_latency_last_s": None if self._last_latency is None else round(self._last_latency, 4),
