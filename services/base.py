@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.threads import limit_compute_threads
 from common.config import ConfigError, TandemConfig, build_config, display_floats, field_help, preset_help
 from common.transport.metrics_schema import COMMON as COMMON_METRICS
 from common.transport.zenoh_io import MetricsPublisher, declare_alive, open_client
@@ -90,14 +91,10 @@ def add_torch_threads_argument(parser: argparse.ArgumentParser, why: str) -> Non
 
 
 def set_torch_threads(threads: int = 1) -> None:
-    """Torch's intra-op threads: `threads` of them, or torch's own default for 0. Services run
-    beside each other, one process per core: one thread each avoids oversubscription."""
-    if isinstance(threads, bool) or int(threads) != threads or threads < 0:
-        raise ValueError(f"torch threads must be a whole number >= 0 (0: torch's default), got {threads!r}")
-    if threads > 0:
-        import torch
-
-        torch.set_num_threads(int(threads))
+    """Torch's intra-op threads and numpy's BLAS threads: `threads` of them, or the libraries' own
+    defaults for 0. Services run beside each other, one process per core: one thread each avoids
+    oversubscription (`common.threads`)."""
+    limit_compute_threads(threads)
 
 
 def config_from_args(args: argparse.Namespace) -> TandemConfig:

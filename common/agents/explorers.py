@@ -216,12 +216,37 @@ class InfoGainExplorer(Explorer):
             raise ValueError("explorer 'info-gain' needs a discriminator (an object with predict_proba)")
         self.discriminator = discriminator
         self.uses_posterior = callable(getattr(discriminator, "reading_information", None))
+        # An incremental discriminator (common.nets.incremental) follows each env slot's grid, so
+        # a hypothesis is one cell added to the slot's sums, not a whole grid to evaluate.
+        self.uses_slots = callable(getattr(discriminator, "predict_proba_with_cell", None))
         self.last_gains: np.ndarray | None = None
 
-    def info_gains(self, grids: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    def _outcome_probs(self, grids: np.ndarray, indices: np.ndarray | None, rows: np.ndarray,
+                       tr: np.ndarray, tc: np.ndarray) -> np.ndarray:
+        """(B + 2k, N) probabilities: each grid now, then each candidate (row, target) read as
+        contact, then read as free."""
+        b, k = len(grids), len(rows)
+        if self.uses_slots:
+            if indices is None:
+                raise ValueError("an info-gain explorer over an incremental discriminator needs the env slots")
+            slots, cells = indices[rows], tr * GRID_SIZE + tc
+            return np.concatenate((self.discriminator.predict_proba(indices),
+                                   self.discriminator.predict_proba_with_cell(slots, cells, CONTACT),
+                                   self.discriminator.predict_proba_with_cell(slots, cells, FREE)))
+        base = strip_marker(grids)
+        hypothetical = np.empty((b + 2 * k, *GRID_SHAPE), dtype=np.uint8)
+        hypothetical[:b] = base
+        hypothetical[b:b + k] = base[rows]
+        hypothetical[b + k:] = base[rows]
+        hypothetical[b + np.arange(k), 0, tr, tc] = CONTACT  # white: the new pixel is contact
+        hypothetical[b + k + np.arange(k), 0, tr, tc] = FREE  # black: it is free
+        return self.discriminator.predict_proba(hypothetical)
+
+    def info_gains(self, grids: np.ndarray, positions: np.ndarray, indices: np.ndarray | None = None) -> np.ndarray:
         """(B, 4) expected information gain of each move; NaN for moves not to an unexplored cell.
 
         A candidate for which neither outcome has a distribution (all zeros) gains -inf.
+        `indices` are the grids' env slots, which an incremental discriminator needs.
         """
         grids = np.asarray(grids)
         positions = np.asarray(positions, dtype=np.int64).reshape(-1, 2)
@@ -233,17 +258,10 @@ class InfoGainExplorer(Explorer):
         k = len(rows)
         if k == 0:
             return gains
-        base = strip_marker(grids)
         targets, _ = neighbour_cells(positions)
         tr = targets[rows, moves, 0]
         tc = targets[rows, moves, 1]
-        hypothetical = np.empty((b + 2 * k, *GRID_SHAPE), dtype=np.uint8)
-        hypothetical[:b] = base
-        hypothetical[b:b + k] = base[rows]
-        hypothetical[b + k:] = base[rows]
-        hypothetical[b + np.arange(k), 0, tr, tc] = CONTACT  # white: the new pixel is contact
-        hypothetical[b + k + np.arange(k), 0, tr, tc] = FREE  # black: it is free
-        probs = np.asarray(self.discriminator.predict_proba(hypothetical), dtype=np.float64)
+        probs = np.asarray(self._outcome_probs(grids, indices, rows, tr, tc), dtype=np.float64)
         if probs.shape[0] != b + 2 * k:
             raise ValueError(f"discriminator returned {probs.shape[0]} rows for {b + 2 * k} grids")
         h = entropy(probs)
@@ -293,7 +311,7 @@ class InfoGainExplorer(Explorer):
     def _act(self, grids, positions, indices):
         if self.uses_posterior:
             return self._act_posterior(grids, positions, indices)
-        gains = self.info_gains(grids, positions)
+        gains = self.info_gains(grids, positions, indices)
         self.last_gains = gains
         candidate = ~np.isnan(gains)
         moves = np.empty(len(grids), dtype=np.int64)

@@ -67,13 +67,12 @@ class AllInOnePolicy:
 def run_chunk(spec, trial_ids: list[int], keep_grids: set[int], stop=None) -> list:
     """`common.evaluation.trials._run_chunk` for the all-in-one explorer: some trials in this process,
     with a vectorised env; returns their `TrialRecord`s (those finished by then when `stop` is set)."""
-    import torch
-
     from common.sim.env import FingerVecEnv
     from common.evaluation.trials import TrialRecord, flip_entry, trial_seed
+    from common.threads import limit_compute_threads
 
-    torch.set_num_threads(1)
-    world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions)
+    limit_compute_threads(1)  # one worker per core
+    world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions, sensor=spec.sensor)
     num_envs = max(1, min(spec.envs_per_worker, len(trial_ids)))
     env = FingerVecEnv(num_envs, spec.objects, world)
     policy = AllInOnePolicy(

@@ -154,9 +154,9 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
         from common.evaluation.all_in_one import run_chunk
 
         return run_chunk(spec, trial_ids, keep_grids, stop)
-    import torch
+    from common.threads import limit_compute_threads
 
-    torch.set_num_threads(1)
+    limit_compute_threads(1)  # one worker per core
     from common.agents.discriminators import PoseEstimator, make_discriminator
     from common.agents.judging import EpisodeJudge
     from common.sim.env import FingerVecEnv

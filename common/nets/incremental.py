@@ -162,8 +162,23 @@ class IncrementalDiscriminator(IncrementalEvaluator):
 
     def logits(self, envs: np.ndarray) -> np.ndarray:
         """(n, N) float32 logits of `envs`."""
-        n = len(envs)
-        h = np.take(self.sums.sums, envs, axis=0)
+        return self._logits_of_sums(np.take(self.sums.sums, envs, axis=0))
+
+    def predict_proba_with_cell(self, envs: np.ndarray, cells: np.ndarray, value: int) -> np.ndarray:
+        """(n, N) probabilities of `envs` had their unexplored cell `cells[i]` (flat) read `value`
+        (FREE or CONTACT): one table row added to each sum, so an info-gain explorer weighs its
+        hypotheses for a few microseconds each instead of a forward pass over a whole grid."""
+        envs = np.asarray(envs, dtype=np.int64)
+        rows = _STATE_ROW[value] * CELLS + np.asarray(cells, dtype=np.int64)
+        sums = np.take(self.sums.sums, envs, axis=0)
+        sums += np.take(self.sums.table, rows, axis=0)
+        return _softmax(self._logits_of_sums(sums))
+
+    def _logits_of_sums(self, h: np.ndarray) -> np.ndarray:
+        """The layers above the first, from first-layer sums (n, H), which this consumes."""
+        n = len(h)
+        while n > len(self._zeros):  # more hypotheses than envs: grow the preallocated rows
+            self._grow()
         h += self.first_bias[:n]
         zeros = self._zeros[:n]
         np.maximum(h, zeros, out=h)
@@ -183,11 +198,21 @@ class IncrementalDiscriminator(IncrementalEvaluator):
         return prediction, 1.0 / np.exp(logits).sum(axis=1, dtype=np.float64)
 
     def predict_proba(self, envs: np.ndarray) -> np.ndarray:
-        logits = self.logits(envs).astype(np.float64)
-        logits -= logits.max(axis=1, keepdims=True)
-        probs = np.exp(logits)
-        probs /= probs.sum(axis=1, keepdims=True)
-        return probs
+        return _softmax(self.logits(envs))
+
+    def _grow(self) -> None:
+        rows = 2 * len(self._zeros)
+        self._zeros = np.zeros((rows, self._zeros.shape[1]), dtype=np.float32)
+        self.first_bias, self.hidden_bias, self.head_bias = (
+            np.tile(bias[:1], (rows, 1)) for bias in (self.first_bias, self.hidden_bias, self.head_bias))
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    logits = logits.astype(np.float64)
+    logits -= logits.max(axis=1, keepdims=True)
+    probs = np.exp(logits)
+    probs /= probs.sum(axis=1, keepdims=True)
+    return probs
 
 
 _PAD = WINDOW // 2

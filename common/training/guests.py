@@ -41,7 +41,10 @@ class GuestLane:
         self.fast = IncrementalDiscriminator(num_envs, discriminator.module) if incremental else None
         seeds = np.random.SeedSequence(seed).spawn(len(self.names))
         # One instance of each explorer over all the lane's slots: each keeps per-slot state.
-        self.explorers = [make_explorer(name, num_envs, seed=int(s.generate_state(1)[0]), discriminator=discriminator)
+        # Info-gain asks the incremental evaluator, which follows these very slots, when there is one.
+        judge_for_explorers = self.fast if self.fast is not None else discriminator
+        self.explorers = [make_explorer(name, num_envs, seed=int(s.generate_state(1)[0]),
+                                        discriminator=judge_for_explorers)
                           for name, s in zip(self.names, seeds)]
         self.driver = np.zeros(num_envs, dtype=np.int64)  # which explorer drives each slot's episode
         self._next_driver = 0

@@ -164,3 +164,31 @@ def test_rebuilding_many_envs_at_once_equals_one_by_one():
             one_by_one.rebuild([index], env.grids)
         np.testing.assert_allclose(together.sums.sums, one_by_one.sums.sums, atol=1e-5)
     env.close()
+
+
+def test_info_gain_over_the_incremental_discriminator_equals_info_gain_over_the_module(env):
+    """The guest envs' info-gain explorer weighs each hypothesis as one cell added to its slot's
+    sums; along real episodes its gains are those of hypothetical grids through the torch module."""
+    from common.agents.discriminators import CNNDiscriminator
+    from common.agents.explorers import InfoGainExplorer
+
+    module = _scrambled(build_discriminator("sparse", 10), std=0.05, seed=5)
+    fast = IncrementalDiscriminator(NUM_ENVS, module)
+    fast.rebuild_all(env.grids)
+    over_grids = InfoGainExplorer(NUM_ENVS, discriminator=CNNDiscriminator(module, torch.device("cpu")))
+    over_slots = InfoGainExplorer(NUM_ENVS, discriminator=fast)
+    rng = np.random.default_rng(0)
+    slots = np.arange(NUM_ENVS)
+    compared = 0
+    for _ in range(60):
+        expected = over_grids.info_gains(env.grids, env.positions)
+        got = over_slots.info_gains(env.grids, env.positions, slots)
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
+        known = ~np.isnan(expected)
+        np.testing.assert_allclose(got[known], expected[known], rtol=1e-4, atol=1e-5)
+        compared += int(known.sum())
+        env.step(rng.integers(4, size=NUM_ENVS))
+        fast.follow(CellChanges.of_step(env.changed_cells, env.changed_from, env.grids))
+    assert compared > 50
+    with pytest.raises(ValueError, match="slots"):
+        over_slots.info_gains(env.grids, env.positions)
