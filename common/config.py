@@ -482,6 +482,25 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _derived(base: str, changes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Preset `base` with `changes` laid over it, section by section."""
+    merged = {section: dict(fields) for section, fields in PRESETS[base].items()}
+    for section, fields in changes.items():
+        merged.setdefault(section, {}).update(fields)
+    return merged
+
+
+# `kickstart` resumed with grids from other explorers and sensor errors, so that the discriminator
+# trusts itself on any grid, not only its own explorer's (issue 17; docs/results.md): 48 guest envs
+# (random, not-go-back, info-gain in turn; the policy already walks like the edge follower), one
+# sensor-error model drawn per episode, and grids turned by quarter turns.
+PRESETS["transfer"] = _derived("kickstart", {
+    "discriminator": {"quarter_turns": True},
+    "actor": {"guest_envs": 48, "guest_explorers": ("random", "not-go-back", "info-gain")},
+    "world": {"sensor": "mixed"},
+})
+
+
 def preset_help() -> str:
     """The --preset help of every command, listing PRESETS as defined (none left out, none stale)."""
     return f"config preset: {', '.join(PRESETS)}"
