@@ -26,7 +26,6 @@ import logging
 import os
 import re
 import struct
-import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -138,10 +137,3 @@ class Journal:
     def stats(self) -> dict:
         return {"generation": self.generation, "records": self.records, "bytes": self.bytes,
                 "records_total": self.records_total, "bytes_total": self.bytes_total}
-
-
-def keep_aside(path: Path, why: str) -> Path:
-    """Rename a file that could not be read to ``<name>.<why>-<time>`` (kept, never overwritten)."""
-    target = path.with_name(f"{path.name}.{why}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
-    os.replace(path, target)
-    return target

@@ -66,8 +66,8 @@ import numpy as np
 
 from common.sim.grid import GRID_SHAPE
 from common.replay.grid_store import GridStore, write_snapshot
-from common.files import write_atomically
-from common.replay.journal import Journal, JournalError, journal_files, keep_aside, read_records
+from common.files import keep_aside, write_atomically
+from common.replay.journal import Journal, JournalError, journal_files, read_records
 from common.replay.rate_limiter import SampleToInsertRatio
 from common.transport.metrics_schema import BUFFER as BUFFER_METRICS
 from common.transport.schedule import MODES
