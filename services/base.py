@@ -271,8 +271,11 @@ class LearnerService(Service, ABC):
     """What the two learners share, around a `common.training.learners` learner (`build_learner`).
 
     Start: check ``schedule.mode``, load the object set, build the learner and resume it from
-    ``<learner.checkpoint_dir>/<kind>.pt`` when that exists (a checkpoint of another
-    architecture or object set raises `CheckpointError`, before anything is written). Each
+    ``<learner.checkpoint_dir>/<kind>.pt`` when that exists, or from the newest readable older
+    generation (``<kind>.1.pt``, ``<kind>.2.pt``) when it cannot be read; a checkpoint of another
+    architecture or object set raises `CheckpointError`, before anything is written. An
+    unreadable state file (a checkpoint, the published version, the schedule) is renamed
+    ``<name>.unreadable-<time>-<pid>`` with an error line, and the learner goes on without it. Each
     publication records its version in ``<kind>_published.json``: after a crash (SIGKILL) between
     a publication and the next checkpoint, the checkpoint's weights go out as the version above
     the highest ever published, so that a version never names two sets of weights and never goes
@@ -296,7 +299,7 @@ class LearnerService(Service, ABC):
 
     def __init__(self, config: TandemConfig, instance_id: str | None = None) -> None:
         super().__init__(config, instance_id)
-        from common.nets.checkpoint import read_published_version, state_dict_to_bytes
+        from common.nets.checkpoint import published_version_of, state_dict_to_bytes
         from common.sim.objects import load_object_set
         from common.transport.schedule import MODES
 
@@ -308,18 +311,20 @@ class LearnerService(Service, ABC):
         self.object_set = load_object_set(config.objects.set, config.objects.resolved_reference_dir())
         self.learner = self.build_learner(config, self.object_set)
         self.resumed = self.learner.resume()  # a CheckpointError stops the service here, before any save
+        self.files_kept_aside: list[str] = list(self.learner.kept_aside)  # and read_state's, below
         self.checkpoint_version = self.learner.version  # the weights this process started from
         directory = Path(config.learner.checkpoint_dir)
         self.schedule_path = directory / self.schedule_file
         self.version_path = directory / f"{self.kind}_published.json"
-        published = read_published_version(self.version_path)
+        published = self.read_state(self.version_path, published_version_of,
+                                    "versions continue from the checkpoint's") or 0
         if published > self.learner.version:
             log.warning("%s v%d was published after the checkpoint (v%d) was written: its weights will be "
                         "published as v%d", self.kind, published, self.learner.version, published + 1)
             self.learner.version = published + 1
         self.resumed_version = self.learner.version
         if self.resumed:
-            log.info("resumed %s at version %d (%d steps)", self.learner.path, self.checkpoint_version,
+            log.info("resumed %s at version %d (%d steps)", self.learner.resumed_from, self.checkpoint_version,
                      self.learner.trained_steps)
         self._good_weights = state_dict_to_bytes(self.learner.module)  # what undo() returns to
         self.weights: Any = None  # the WeightsServer, from setup
@@ -333,6 +338,14 @@ class LearnerService(Service, ABC):
         self._next_checkpoint = time.monotonic() + config.learner.checkpoint_interval
         self.nonfinite_undone = 0  # times NaN/inf losses or weights were undone instead of published
         self.last_nonfinite: str | None = None
+
+    def read_state(self, path: Path, parse, instead: str):
+        """`parse` of the JSON state file `path` (None when missing); an unreadable one is set aside
+        as ``<name>.unreadable-<time>-<pid>`` with an error line saying what happens `instead`
+        (`common.files.read_json_state`), so that a damaged file never stops a restart."""
+        from common.files import read_json_state
+
+        return read_json_state(path, parse, logger=log, instead=instead, kept_aside=self.files_kept_aside)
 
     # -- for subclasses ------------------------------------------------------------------------------
     @abstractmethod

@@ -14,6 +14,13 @@ Loading checks the metadata against what the caller expects (kind, architecture,
 fingerprint, number of classes) before touching the weights, because a discriminator trained on
 another object set loads without a shape error whenever the set has as many objects, and would
 then silently name the wrong objects.
+
+Generations: `save_checkpoint(..., keep=n)` keeps the n newest checkpoints of one path,
+``<name>.pt`` the newest and ``<name>.1.pt`` ... ``<name>.<n-1>.pt`` the older ones (sidecars
+``<name>.1.json`` ...), so that a newest one that cannot be read (a disk that lost its tail)
+leaves one to resume from (`checkpoint_generations`). A file that cannot be read at all raises
+`UnreadableCheckpoint`, unlike a readable checkpoint of another kind or object set, which is
+somebody's and is refused as it is.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import json
 import math
 import os
 import pickle
+import shutil
 import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -41,6 +49,12 @@ FORMAT_VERSION = 1
 
 class CheckpointError(ValueError):
     """A checkpoint is unreadable, malformed, or not the one the caller asked for."""
+
+
+class UnreadableCheckpoint(CheckpointError):
+    """The file is no readable checkpoint at all (truncated, corrupt, another format): a learner
+    sets it aside and resumes from an older generation. A readable checkpoint of another kind,
+    architecture or object set raises the plain CheckpointError instead: it is refused, not moved."""
 
 
 @dataclass
@@ -157,14 +171,13 @@ def write_json_atomically(path: str | os.PathLike, data: Any) -> None:
     write_atomically(path, json.dumps(data, indent=2) + "\n")
 
 
-def read_published_version(path: str | os.PathLike) -> int:
-    """The version recorded by `write_json_atomically(path, {"version": v, ...})`; 0 when the
-    file is missing or holds no positive integer version (a learner then starts from its own)."""
-    try:
-        version = json.loads(Path(path).read_text()).get("version", 0)
-    except (OSError, ValueError, AttributeError):
-        return 0
-    return version if isinstance(version, int) and not isinstance(version, bool) and version > 0 else 0
+def published_version_of(data: Any) -> int:
+    """The version in what `write_json_atomically(path, {"version": v, ...})` wrote (a learner's
+    ``<kind>_published.json``); ValueError when it holds no positive whole version."""
+    version = data.get("version") if isinstance(data, dict) else None
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise ValueError(f"no positive whole 'version' in {str(data)[:80]!r}")
+    return version
 
 
 def _check_module_matches(module: nn.Module, kind: Any, arch: Any, num_classes: Any, source: str,
@@ -181,18 +194,55 @@ def _check_module_matches(module: nn.Module, kind: Any, arch: Any, num_classes: 
         )
 
 
+def checkpoint_generations(path: str | os.PathLike, keep: int) -> list[Path]:
+    """The paths of `keep` generations of the checkpoint `path`, newest first:
+    ``explorer.pt``, ``explorer.1.pt``, ``explorer.2.pt`` for keep=3."""
+    path = Path(path)
+    return [path] + [path.with_name(f"{path.stem}.{n}{path.suffix}") for n in range(1, keep)]
+
+
+def _copy_over(source: Path, target: Path) -> None:
+    """`target` becomes a copy of `source` (a hard link where the file system allows one: no
+    bytes copied, and the next atomic write of `source` gives `source` a new file, not this one)."""
+    temporary = target.with_name(f".{target.name}.link-{os.getpid()}")
+    temporary.unlink(missing_ok=True)
+    try:
+        os.link(source, temporary)
+    except OSError:
+        shutil.copyfile(source, temporary)
+    os.replace(temporary, target)
+
+
+def _rotate_generations(path: Path, keep: int) -> None:
+    """Before a new checkpoint replaces `path`: every older generation moves one step back (the
+    oldest is dropped) and `path` is copied to generation 1. `path` itself stays in place
+    throughout, so a crash at any point leaves a checkpoint to resume from."""
+    generations = checkpoint_generations(path, keep)
+    for older, newer in zip(reversed(generations[1:]), reversed(generations[:-1])):
+        for suffix in (path.suffix, ".json"):
+            source, target = newer.with_suffix(suffix), older.with_suffix(suffix)
+            if not source.is_file():
+                continue
+            if newer == path:
+                _copy_over(source, target)
+            else:
+                os.replace(source, target)
+
+
 def save_checkpoint(
     path: str | os.PathLike,
     module: nn.Module,
     meta: CheckpointMeta,
     optimizer: torch.optim.Optimizer | None = None,
     extra_state: Any = None,
+    keep: int = 1,
 ) -> Path:
     """Write `path` (the .pt) and `path.with_suffix('.json')` (the metadata), each atomically.
 
     `meta.created` is set to the current UTC time when empty; `meta.extra` must be
     JSON-serialisable and is stored as its JSON round trip, so that the .pt and the sidecar agree.
-    Returns the .pt path.
+    With `keep` > 1 the checkpoint already at `path` becomes ``<name>.1.pt`` first, and so on back
+    to ``<name>.<keep-1>.pt`` (`checkpoint_generations`). Returns the .pt path.
     """
     path = Path(path)
     if path.suffix == ".json":
@@ -209,6 +259,8 @@ def save_checkpoint(
     _check_module_matches(module, meta.kind, meta.arch, meta.num_classes, f"saving {path}", meta.predictions)
     if extra_state is not None:
         _check_plain(extra_state, "extra_state")
+    if keep < 1:
+        raise CheckpointError(f"{path}: keep must be at least 1 (the checkpoint itself), got {keep}")
 
     payload: dict[str, Any] = {"meta": meta.to_dict(), "state_dict": _cpu_state_dict(module)}
     if optimizer is not None:
@@ -216,6 +268,8 @@ def save_checkpoint(
     if extra_state is not None:
         payload["extra_state"] = extra_state
 
+    if keep > 1:
+        _rotate_generations(path, keep)
     write_atomically(path, lambda handle: torch.save(payload, handle))
     write_atomically(path.with_suffix(".json"), json.dumps(meta.to_dict(), indent=2, sort_keys=True) + "\n")
     return path
@@ -235,14 +289,14 @@ def _load_payload(path: Path, map_location: Any, mmap: bool = False) -> dict[str
     except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, OSError, ValueError,
             AttributeError, KeyError, TypeError, IndexError) as error:
         # torch.load reports a corrupt or foreign file through many exception types.
-        raise CheckpointError(f"{path} is not a readable tandem checkpoint: {_first_line(error)}") from error
+        raise UnreadableCheckpoint(f"{path} is not a readable tandem checkpoint: {_first_line(error)}") from error
     if not isinstance(payload, dict) or "meta" not in payload or "state_dict" not in payload:
         found = sorted(payload) if isinstance(payload, dict) else type(payload).__name__
-        raise CheckpointError(f"{path} is not a tandem checkpoint: expected keys 'meta' and 'state_dict', found {found}")
+        raise UnreadableCheckpoint(f"{path} is not a tandem checkpoint: expected keys 'meta' and 'state_dict', found {found}")
     if not isinstance(payload["state_dict"], dict) or not all(
         isinstance(v, torch.Tensor) for v in payload["state_dict"].values()
     ):
-        raise CheckpointError(f"{path}: 'state_dict' is not a mapping of names to tensors")
+        raise UnreadableCheckpoint(f"{path}: 'state_dict' is not a mapping of names to tensors")
     return payload
 
 

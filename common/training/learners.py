@@ -12,22 +12,36 @@ Finite weights only: `nonfinite()` names the tensors holding NaN or infinity, `s
 write a checkpoint of such weights (`NonFiniteWeights`), and `restore(data)` puts back the last
 good weights (the bytes last published) with a fresh optimiser state, whose moments a NaN
 gradient poisons as well. The services check after every update, before they publish.
+
+Generations: `save()` keeps the `KEEP_CHECKPOINTS` newest checkpoints (``explorer.pt``,
+``explorer.1.pt``, ``explorer.2.pt``). `resume()` loads the newest readable one: a generation that
+is no readable checkpoint (truncated, corrupt) is renamed ``<name>.unreadable-<time>-<pid>`` (as
+the buffer's files are, `common.files.keep_aside`) and the next older one is tried, with one error
+line naming both, so that a damaged file never stops a restarted learner. A readable checkpoint
+of another kind or object set still stops it (`CheckpointError`): that file is somebody's.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
 
-from common.nets.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
+from common.files import keep_aside
+from common.nets.checkpoint import (CheckpointMeta, UnreadableCheckpoint, checkpoint_generations, load_checkpoint,
+                                    save_checkpoint)
 from common.config import TandemConfig, all_in_one, teacher_weight
 from common.training.discriminator import DiscriminatorTrainer
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
 from common.training.ppo import PPOLearner
 from common.transport.wire import Segment
+
+log = logging.getLogger("tandem.learner")
+
+KEEP_CHECKPOINTS = 3  # the newest checkpoint and the two before it (a minute apart by default)
 
 
 class NonFiniteWeights(ValueError):
@@ -46,6 +60,8 @@ class _Versioned(ABC):
     module: object
     version: int
     path: Path
+    resumed_from: Path | None = None  # the generation `resume()` loaded
+    kept_aside: tuple[str, ...] = ()  # where `resume()` moved unreadable generations
 
     def _meta(self, steps: int, extra: dict) -> CheckpointMeta:
         return CheckpointMeta(
@@ -107,15 +123,35 @@ class _Versioned(ABC):
         extra = {**self._extra(), "saved_at": time.time()}
         return save_checkpoint(
             path or self.path, self.module, self._meta(self._steps(), extra),
-            extra_state={self.state_key: _plain(self._algorithm().state_dict())},
+            extra_state={self.state_key: _plain(self._algorithm().state_dict())}, keep=KEEP_CHECKPOINTS,
         )
 
     def resume(self, path: str | Path | None = None) -> bool:
-        """Load the checkpoint if there is one (refusing another kind, arch or object set);
-        returns whether it did. The version continues from the checkpoint's."""
-        path = Path(path or self.path)
-        if not path.is_file():
-            return False
+        """Load the newest readable generation of the checkpoint if there is one (refusing another
+        kind, arch or object set); returns whether it did. Unreadable generations are set aside
+        (see the module doc). The version continues from the loaded checkpoint's."""
+        set_aside: list[str] = []
+        kept: list[str] = []
+        for candidate in checkpoint_generations(path or self.path, KEEP_CHECKPOINTS):
+            if not candidate.is_file():
+                continue
+            try:
+                self._load(candidate)
+            except UnreadableCheckpoint as error:
+                kept.append(str(keep_aside(candidate, "unreadable")))
+                self.kept_aside = tuple(kept)
+                set_aside.append(f"{error}; kept as {Path(kept[-1]).name}")
+                continue
+            if set_aside:
+                log.error("%s: resumed from the older %s (v%d) because %s", self.kind, candidate, self.version,
+                          "; and ".join(set_aside))
+            self.resumed_from = candidate
+            return True
+        if set_aside:
+            log.error("%s: no readable checkpoint left, starting afresh because %s", self.kind, "; and ".join(set_aside))
+        return False
+
+    def _load(self, path: Path) -> None:
         module, meta, extras = load_checkpoint(
             path, kind=self.kind, arch=self.arch, object_set=self.object_set.spec,
             object_fingerprint=self.object_set.fingerprint(), num_classes=self.num_classes,
@@ -126,7 +162,6 @@ class _Versioned(ABC):
         if state:
             self._algorithm().load_state_dict(state)
         self.version = meta.version
-        return True
 
 
 class DiscriminatorLearner(_Versioned):

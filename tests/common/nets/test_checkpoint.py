@@ -12,6 +12,8 @@ from common.nets.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
     CheckpointMeta,
+    UnreadableCheckpoint,
+    checkpoint_generations,
     load_checkpoint,
     load_state_dict_bytes,
     read_meta,
@@ -168,6 +170,31 @@ def test_corrupt_and_foreign_files(tmp_path, saved):
                 loader(bad)
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
+    # A file that is no checkpoint at all is UnreadableCheckpoint (a learner sets it aside); a
+    # readable one that is not what was asked for is a plain CheckpointError (it is refused).
+    for bad in (truncated, garbage, empty, foreign, not_dict):
+        with pytest.raises(UnreadableCheckpoint):
+            load_checkpoint(bad)
+    with pytest.raises(CheckpointError) as refused:
+        load_checkpoint(path, kind="explorer")
+    assert not isinstance(refused.value, UnreadableCheckpoint)
+
+
+def test_keep_rotates_generations_newest_first(tmp_path):
+    net = build_discriminator("tiny", 10)
+    path = tmp_path / "discriminator.pt"
+    assert checkpoint_generations(path, 3) == [path, tmp_path / "discriminator.1.pt", tmp_path / "discriminator.2.pt"]
+    for version in (1, 2, 3, 4):
+        save_checkpoint(path, net, _meta(version=version), keep=3)
+    generations = checkpoint_generations(path, 3)
+    assert [read_meta(p).version for p in generations] == [4, 3, 2]  # version 1 was dropped
+    assert [json.loads(p.with_suffix(".json").read_text())["version"] for p in generations] == [4, 3, 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [p.name for p in generations] + [p.with_suffix(".json").name for p in generations])  # no stray files
+    save_checkpoint(path, net, _meta(version=5))  # keep=1 (the default): only the newest changes
+    assert [read_meta(p).version for p in generations] == [5, 3, 2]
+    with pytest.raises(CheckpointError, match="keep must be at least 1"):
+        save_checkpoint(path, net, _meta(), keep=0)
 
 
 def test_newer_format_version_refused(tmp_path):

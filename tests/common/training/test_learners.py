@@ -8,6 +8,7 @@ last good weights back with a fresh optimiser.
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import pytest
@@ -15,7 +16,8 @@ import torch
 
 from common.nets.checkpoint import CheckpointError, load_checkpoint, state_dict_from_bytes, state_dict_to_bytes
 from common.config import build_config
-from common.training.learners import DiscriminatorLearner, ExplorerLearner, NonFiniteWeights, nonfinite_stats
+from common.training.learners import (KEEP_CHECKPOINTS, DiscriminatorLearner, ExplorerLearner, NonFiniteWeights,
+                                     nonfinite_stats)
 from common.sim.objects import load_object_set
 from services.base import Service
 from tests.zenoh_fixtures import zenoh_router  # noqa: F401
@@ -62,6 +64,44 @@ def test_non_finite_weights_are_never_checkpointed_and_never_load(learner_class,
     learner.save()
     meta = load_checkpoint(learner.path, kind=learner.kind)[1]
     assert meta.version == 4
+
+
+@pytest.mark.parametrize("learner_class", [ExplorerLearner, DiscriminatorLearner])
+def test_an_unreadable_checkpoint_is_set_aside_and_the_one_before_resumed(learner_class, object_set, tmp_path, caplog):
+    config = build_config("smoke")
+    learner = learner_class(config, object_set, checkpoint_dir=tmp_path, device="cpu")
+    last = KEEP_CHECKPOINTS + 1  # one more save than generations kept: the oldest was dropped
+    for version in range(1, last + 1):
+        learner.version = version
+        learner.save()
+    newest, previous = learner.path, learner.path.with_name(f"{learner.kind}.1.pt")
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 2])  # a disk that lost the file's tail
+
+    again = learner_class(config, object_set, checkpoint_dir=tmp_path, device="cpu")
+    with caplog.at_level(logging.ERROR, logger="tandem.learner"):
+        assert again.resume()
+    assert again.version == last - 1 and again.resumed_from == previous
+    kept = sorted(tmp_path.glob(f"{learner.kind}.pt.unreadable-*"))
+    assert len(kept) == 1 and kept[0].read_bytes() == data[: len(data) // 2]  # kept as it was
+    assert not newest.exists()
+    line = next(r.getMessage() for r in caplog.records if "resumed from the older" in r.getMessage())
+    assert str(previous) in line and str(newest) in line and kept[0].name in line
+
+    # The next checkpoint is the newest again; the one resumed from stays as an older generation.
+    again.bump_version()
+    again.save()
+    third = learner_class(config, object_set, checkpoint_dir=tmp_path, device="cpu")
+    assert third.resume() and third.version == last and third.resumed_from == newest
+
+    # Nothing readable left: every generation set aside, a fresh start (never a crash loop).
+    for path in tmp_path.glob(f"{learner.kind}*.pt"):
+        path.write_bytes(b"")
+    fresh = learner_class(config, object_set, checkpoint_dir=tmp_path, device="cpu")
+    with caplog.at_level(logging.ERROR, logger="tandem.learner"):
+        assert not fresh.resume()
+    assert fresh.version == 0 and not list(tmp_path.glob(f"{learner.kind}*.pt"))
+    assert any("no readable checkpoint left, starting afresh" in r.getMessage() for r in caplog.records)
 
 
 def test_nonfinite_stats_names_the_bad_losses():
