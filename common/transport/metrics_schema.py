@@ -285,6 +285,8 @@ BUFFER = _service(
 
 _CHECKPOINTS = F("checkpoints", int, "count", "checkpoints written")
 _LAST_NONFINITE = F("last_nonfinite", str, "", "what the last NaN or infinity was found in")
+_LEARNER_KEPT_ASIDE = F("files_kept_aside", list, "", "unreadable state files (checkpoints, schedule, published "
+                        "version) renamed aside at start")
 
 LEARNER_EXPLORER = _service(
     "learner-explorer", "the explorer learner: PPO updates from the actors' segments, explorer weights out",
@@ -294,6 +296,7 @@ LEARNER_EXPLORER = _service(
     F("discriminator_version_seen", int, "version", "the newest discriminator version announced"),
     F("discriminator_version_gate", dict, "", "which discriminator notices were followed or refused"),
     F("resumed", bool, "", "whether the learner resumed from a checkpoint"),
+    _LEARNER_KEPT_ASIDE,
     F("updates", int, "count", "PPO updates by this process"),
     F("updates_total", int, "count", "PPO updates including those before a resume"),
     F("updates_per_s", float, "updates/s", "PPO updates per second since the previous metrics message"),
@@ -342,6 +345,7 @@ LEARNER_DISCRIMINATOR = _service(
     F("version", int, "version", "the discriminator weights version trained"),
     F("resumed", bool, "", "whether the learner resumed from a checkpoint"),
     F("resumed_version", int, "version", "the version it resumed at"),
+    _LEARNER_KEPT_ASIDE,
     F("published", int, "count", "weights publications by this process"),
     F("last_publish_time", float, "epoch s", "when weights were last published"),
     F("last_publish_age_s", float, "s", "time since the last publication"),

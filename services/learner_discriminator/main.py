@@ -50,7 +50,6 @@ latency, device, and in alternating mode the phase, iteration, epoch and best ep
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from collections import deque
@@ -269,10 +268,8 @@ class DiscriminatorLearnerService(LearnerService):
             iteration = self._wait_for_discriminator(iteration)
 
     def _read_own_phase(self) -> Phase | None:
-        try:
-            return phase_from_dict(json.loads(self.schedule_path.read_text()))
-        except (OSError, ValueError):
-            return None
+        return self.read_state(self.schedule_path, phase_from_dict, "the phase comes from the explorer learner's "
+                               "announcements alone")
 
     def _announce(self, phase: Phase) -> None:
         self.phase = phase
@@ -404,6 +401,7 @@ class DiscriminatorLearnerService(LearnerService):
             "version": self.learner.version,
             "resumed": self.resumed,
             "resumed_version": self.resumed_version,
+            "files_kept_aside": list(self.files_kept_aside),
             "published": self.published,
             "last_publish_time": self.last_publish_time,
             "last_publish_age_s": None if self.last_publish_time is None else time.time() - self.last_publish_time,

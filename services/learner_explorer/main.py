@@ -43,7 +43,6 @@ current request or update finishes, then the final checkpoint is written).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
@@ -213,17 +212,17 @@ class ExplorerLearnerService(LearnerService):
 
     # -- the schedule file, kept beside each checkpoint ---------------------------------------------
     def _load_schedule(self) -> None:
-        if not self.schedule_path.is_file():
+        def parse(data: dict) -> tuple[int, Phase | None, int]:
+            return (int(data.get("completed_iteration", -1)), phase_from_dict(data.get("phase")),
+                    int(data.get("iteration_steps", 0)))
+
+        state = self.read_state(self.schedule_path, parse, "starting the schedule afresh")
+        if state is None:
             return
-        try:
-            data = json.loads(self.schedule_path.read_text())
-            self.completed_iteration = int(data.get("completed_iteration", -1))
-            current = phase_from_dict(data.get("phase"))
-            if current is not None and current.phase == EXPLORER and current.iteration > self.completed_iteration:
-                self.phase = current
-                self.iteration_steps = int(data.get("iteration_steps", 0))
-        except (OSError, ValueError, TypeError) as error:
-            log.warning("cannot read %s (%s): starting the schedule afresh", self.schedule_path, error)
+        self.completed_iteration, current, iteration_steps = state
+        if current is not None and current.phase == EXPLORER and current.iteration > self.completed_iteration:
+            self.phase = current
+            self.iteration_steps = iteration_steps
 
     def schedule_state(self) -> dict | None:
         return {"completed_iteration": self.completed_iteration, "iteration_steps": self.iteration_steps,
@@ -395,6 +394,7 @@ class ExplorerLearnerService(LearnerService):
             "discriminator_version_seen": self.discriminator_version,
             "discriminator_version_gate": self.disc_gate.stats(),
             "resumed": self.resumed,
+            "files_kept_aside": list(self.files_kept_aside),
             "updates": self.updates,
             "updates_total": self.learner.ppo.updates,
             "updates_per_s": (self.updates - updates_then) / elapsed if elapsed > 0 else None,

@@ -160,13 +160,17 @@ class Recorder:
         self._lock = threading.Lock()
 
     def _start_time(self) -> float:
+        """The run's first start, kept in START_FILE so that a restarted recorder's steps go on
+        from where they were; an unreadable file is set aside (`common.files.read_json_state`)."""
+        from common.files import read_json_state, write_atomically
+
         path = self.logdir / START_FILE
-        try:
-            return float(json.loads(path.read_text())["start"])
-        except (OSError, ValueError, KeyError, TypeError):
+        start = read_json_state(path, lambda data: float(data["start"]), logger=log,
+                                instead="steps count from now (TensorBoard's time axis starts again)")
+        if start is None:
             start = time.time()
-            path.write_text(json.dumps({"start": start}))
-            return start
+            write_atomically(path, json.dumps({"start": start}))
+        return start
 
     def step(self, wall_time: float | None = None) -> int:
         if self.step_mode == "env_steps":

@@ -93,6 +93,17 @@ def test_recorder_writes_events_that_read_back(tmp_path):
     assert (tmp_path / START_FILE).is_file()
 
 
+def test_an_unreadable_start_file_is_set_aside_and_the_recorder_starts(tmp_path):
+    (tmp_path / START_FILE).write_bytes(b'{"start": 17')  # cut short
+    recorder = Recorder(tmp_path, flush_secs=1)
+    recorder.close()
+    kept = list(tmp_path.glob(f"{START_FILE}.unreadable-*"))
+    assert len(kept) == 1 and kept[0].read_bytes() == b'{"start": 17'
+    again = Recorder(tmp_path)
+    again.close()
+    assert again.start == pytest.approx(recorder.start)  # a fresh file, read back
+
+
 def test_env_steps_mode_uses_total_steps(tmp_path):
     recorder = Recorder(tmp_path, step_mode="env_steps")
     recorder.record_message("actor", "a", {"env_steps": 500})
