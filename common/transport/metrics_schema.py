@@ -206,7 +206,8 @@ ACTOR = _service(
     F("weights_applied", dict, "count", "per kind: weights versions loaded into the networks"),
     F("weights_rejected", dict, "count", "per kind: weights refused (another arch, bad bytes, shapes)"),
     F("weights_clients", dict, "", "per kind: the weights client's stats (fetches, notices, gate)"),
-    F("publishers", dict, "", "the grid and segment publishers' stats (sent, bytes, blocked_s, next_seq)"),
+    F("publishers", dict, "", "the grid and segment publishers' stats (sent, bytes, blocked_s, next_seq, "
+      "dropped_oversized: messages above zenoh's receive limit, refused)"),
 )
 
 # --------------------------------------------------------------------------------------------
@@ -278,6 +279,8 @@ BUFFER = _service(
     F("saves", dict, "", "store snapshots: count, errors, last_s (seconds the last one took)"),
     F("journal", dict, "", "the insert journal's stats, replayed batches and write errors"),
     F("files_kept_aside", list, "", "unusable files renamed aside at start"),
+    F("query_servers", dict, "", "the sample and segment queryables' stats (served, errors, not_ready, "
+      "dropped_oversized: replies above zenoh's receive limit, refused)"),
 )
 
 # --------------------------------------------------------------------------------------------

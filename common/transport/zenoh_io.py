@@ -13,6 +13,9 @@ What they encode (see ``../shared/notes/zenoh.md`` for the measurements behind e
 * Weights: `WeightsServer` publishes a small notice (again every second, so late joiners and
   lost notices heal) and serves the bytes from a queryable; `WeightsClient` pulls them with
   `get()` in the background when a newer version is announced, and once at start.
+* Oversized messages: a message above a receiver's ``transport/link/rx/max_message_size`` is
+  discarded by zenoh with no trace a service can see (`common.transport.message_limit`), so
+  `MessagePublisher` and `QueryServer` refuse, count and log those before they are put.
 * Requests that may carry large replies use BLOCK: a fragmented reply under DROP that does not
   drain within 50 ms is discarded, and replies inherit the query's QoS.
 * Membership: liveliness tokens, watched with history and debounced leaves (a router restart
@@ -34,10 +37,10 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard, receive_limit
 from common.transport.versions import SOURCE_SERVICE
 from common.transport.wire import (
     DEFAULT_MAX_BYTES,
-    MAX_HEADER_BYTES,
     Keys,
     Metrics,
     SequenceTracker,
@@ -50,7 +53,6 @@ log = logging.getLogger("tandem.transport")
 
 T = TypeVar("T")
 
-ZENOH_MAX_MESSAGE_BYTES = 256 * 1024 * 1024  # the transport's receive limit; above any message we send
 DEFAULT_SHM_POOL_BYTES = 64 * 1024 * 1024  # holds a 25 MB paper-sized state dict twice over
 MODES = ("router", "client", "peer")
 
@@ -360,12 +362,8 @@ def open_client(transport_config: Any, role: str | None = None,
 
 
 def zenoh_message_limit(transport_config: Any) -> int:
-    """The zenoh receive limit for `transport.max_message_bytes`: a whole message (payload, header
-    and key) of that size fits; anything larger is discarded by zenoh as it arrives, before it is
-    reassembled, so a burst of huge messages cannot grow a process (issue 10, finding 6). Messages
-    between the two limits reach the service, which refuses, counts and logs them."""
-    limit = getattr(transport_config, "max_message_bytes", None) or ZENOH_MAX_MESSAGE_BYTES
-    return min(ZENOH_MAX_MESSAGE_BYTES, int(limit) + MAX_HEADER_BYTES + (1 << 20))
+    """The zenoh receive limit for `transport.max_message_bytes` (`message_limit.receive_limit`)."""
+    return receive_limit(getattr(transport_config, "max_message_bytes", None))
 
 
 def _bytes(zbytes: Any) -> bytes:
@@ -419,16 +417,22 @@ class MessagePublisher:
     """Publishes wire messages on one key, stamping each with this sender's id and next seq.
 
     reliable=True (data) uses BLOCK; reliable=False (metrics) uses DROP at background priority.
-    Counters: sent, bytes (payload + header as sent), blocked_s (time spent inside put()).
+    Counters: sent, bytes (payload + header as sent), blocked_s (time spent inside put()), and
+    dropped_oversized: messages above zenoh's receive limit `max_message_bytes`
+    (`zenoh_message_limit` of the run's transport config), which zenoh would discard without a
+    trace. Those are not put, but logged (`OversizeGuard`) and given a seq, so that the receiver's
+    sequence counters show the loss too.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, sender: str, *, reliable: bool = True, first_seq: int = 0) -> None:
+    def __init__(self, session: zenoh.Session, key: str, sender: str, *, reliable: bool = True, first_seq: int = 0,
+                 max_message_bytes: int = ZENOH_MAX_MESSAGE_BYTES) -> None:
         self.key = key
         self.sender = sender
         self.seq = first_seq
         self.sent = 0
         self.bytes = 0
         self.blocked_s = 0.0
+        self.oversize = OversizeGuard(f"publisher {sender}", max_message_bytes)
         self._publisher = data_publisher(session, key) if reliable else metrics_publisher(session, key)
         self._lock = threading.Lock()
 
@@ -438,6 +442,9 @@ class MessagePublisher:
             seq = self.seq
             stamped = message.replace(sender=self.sender, seq=seq)
             payload, attachment = stamped.encode()
+            if not self.oversize.fits(self.key, payload, attachment):
+                self.seq += 1
+                return seq
             started = time.perf_counter()
             self._publisher.put(payload, attachment=attachment)
             self.blocked_s += time.perf_counter() - started
@@ -451,7 +458,8 @@ class MessagePublisher:
         self._publisher.put(payload, attachment=attachment)
 
     def stats(self) -> dict[str, Any]:
-        return {"sent": self.sent, "bytes": self.bytes, "blocked_s": round(self.blocked_s, 4), "next_seq": self.seq}
+        return {"sent": self.sent, "bytes": self.bytes, "blocked_s": round(self.blocked_s, 4), "next_seq": self.seq,
+                **self.oversize.stats()}
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -738,7 +746,10 @@ class QueryServer:
     A WireError from `handle` becomes an error reply with its message; any other exception is
     logged and becomes an error reply too. A `NotReady` from `handle` ("nothing to serve yet") is
     neither logged nor counted as an error: its reply starts with NOT_READY_PREFIX and it is
-    counted in `not_ready`. The thread never dies on a bad query.
+    counted in `not_ready`. The thread never dies on a bad query. A reply above zenoh's receive
+    limit `max_message_bytes`, which zenoh would discard without a trace (the querier would only
+    time out), is not sent: the querier gets an error reply saying so, and it is counted and
+    logged (`OversizeGuard`, ``dropped_oversized``).
     """
 
     def __init__(
@@ -750,6 +761,7 @@ class QueryServer:
         capacity: int = 16,
         name: str | None = None,
         log_interval: float = 5.0,
+        max_message_bytes: int = ZENOH_MAX_MESSAGE_BYTES,
     ) -> None:
         self.key = key
         self.name = name or key
@@ -757,6 +769,7 @@ class QueryServer:
         self.served = 0
         self.errors = 0
         self.not_ready = 0
+        self.oversize = OversizeGuard(f"queryable {self.name}", max_message_bytes)
         self._log = RateLimitedLog(log, log_interval)
         self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity), complete=True)
         self._thread = threading.Thread(target=self._serve, name=f"query:{self.name}", daemon=True)
@@ -795,11 +808,16 @@ class QueryServer:
             log.exception("%s: query handler failed", self.name)
             query.reply_err(f"{type(error).__name__}: {error}".encode())
             return
+        if not self.oversize.fits(self.key, payload, attachment):
+            size = self.oversize.size(self.key, payload, attachment)
+            query.reply_err(f"{self.name}: a reply of {size} bytes is above zenoh's receive limit of "
+                            f"{self.oversize.limit} bytes: not sent".encode("utf-8"))
+            return
         query.reply(self.key, payload, attachment=attachment)
         self.served += 1
 
     def stats(self) -> dict[str, int]:
-        return {"served": self.served, "errors": self.errors, "not_ready": self.not_ready}
+        return {"served": self.served, "errors": self.errors, "not_ready": self.not_ready, **self.oversize.stats()}
 
     def close(self, timeout: float = 2.0) -> None:
         with contextlib.suppress(Exception):
@@ -848,7 +866,8 @@ class WeightsServer:
         self._encoded: tuple[bytes, bytes] | None = None
         self._notice_seq = 0
         self._notices = notice_publisher(session, keys.weights_notice(kind))
-        self._server = QueryServer(session, keys.weights_serve(kind), self._handle, name=f"weights:{kind}")
+        self._server = QueryServer(session, keys.weights_serve(kind), self._handle, name=f"weights:{kind}",
+                                   max_message_bytes=receive_limit(max_bytes))
         # Receivers follow versions only from a live source (common.transport.versions): this is its token.
         self._token = session.liveliness().declare_token(keys.alive(SOURCE_SERVICE[kind], sender))
         self._stop = threading.Event()

@@ -41,7 +41,7 @@ from common.training.actor_core import ActorCore, EpisodeRecord
 from common.nets.checkpoint import state_dict_from_bytes
 from common.transport.metrics_schema import ACTOR as ACTOR_METRICS
 from common.config import TandemConfig, trained_kinds
-from common.transport.zenoh_io import MessagePublisher, WeightsClient
+from common.transport.zenoh_io import MessagePublisher, WeightsClient, zenoh_message_limit
 from common.transport.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
 from services.base import Service, add_common_arguments, run_service, set_torch_threads
 
@@ -120,8 +120,12 @@ class ActorService(Service):
     # -- setup -----------------------------------------------------------------------------------
     def setup(self, session) -> None:
         set_torch_threads(1)
-        self.grid_publisher = self.closing(MessagePublisher(session, self.keys.grids, self.id, reliable=True))
-        self.segment_publisher = self.closing(MessagePublisher(session, self.keys.segments, self.id, reliable=True))
+        # A message above the receivers' zenoh limit would vanish: refused, counted and logged instead.
+        limit = zenoh_message_limit(self.config.transport)
+        self.grid_publisher = self.closing(MessagePublisher(session, self.keys.grids, self.id, reliable=True,
+                                                            max_message_bytes=limit))
+        self.segment_publisher = self.closing(MessagePublisher(session, self.keys.segments, self.id, reliable=True,
+                                                               max_message_bytes=limit))
         self.core = ActorCore(self.config, self.id, self, seed=self.seed)
         self.object_set = self.core.env.object_set.spec
         self._rate_mark = (time.monotonic(), 0, 0)

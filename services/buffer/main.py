@@ -72,7 +72,7 @@ from common.replay.rate_limiter import SampleToInsertRatio
 from common.transport.metrics_schema import BUFFER as BUFFER_METRICS
 from common.transport.schedule import MODES
 from common.replay.segment_queue import SegmentQueue
-from common.transport.zenoh_io import MembershipWatcher, QueryServer, QueueSubscriber
+from common.transport.zenoh_io import MembershipWatcher, QueryServer, QueueSubscriber, zenoh_message_limit
 from common.transport.versions import SOURCE_SERVICE, VersionGate
 from common.transport.wire import (
     GridBatch,
@@ -173,6 +173,7 @@ class BufferService(Service):
         self._evicted_seen = self.store.stats()["evicted_total"]
         self._last_rates = (time.monotonic(), self.store.stats()["inserted_total"], 0)
         self.grid_sub = self.segment_sub = self.notice_sub = None
+        self.sample_server = self.segment_server = None  # the queryables, from setup
         self.saves = 0
         self.save_errors = 0
         self.last_save_s: float | None = None
@@ -315,8 +316,11 @@ class BufferService(Service):
             session, keys.weights_notice("explorer"), WeightsNotice.decode, self._on_explorer_notice,
             capacity=8, ring=True, name="explorer-notice",
         ))
-        self.sample_server = self.closing(QueryServer(session, keys.buffer_sample, self._serve_sample, name="sample"))
-        self.segment_server = self.closing(QueryServer(session, keys.buffer_segments, self._serve_segments, name="segments"))
+        limit = zenoh_message_limit(self.config.transport)  # a reply above it would vanish: refused, counted
+        self.sample_server = self.closing(QueryServer(session, keys.buffer_sample, self._serve_sample, name="sample",
+                                                      max_message_bytes=limit))
+        self.segment_server = self.closing(QueryServer(session, keys.buffer_segments, self._serve_segments,
+                                                       name="segments", max_message_bytes=limit))
         log.info("buffer: capacity %d, %d grids stored, object set %r (%d classes), %s sampling",
                  self.store.capacity, len(self.store), self.object_set.spec, self.num_classes,
                  "rate-limited" if self.rate_limited else "unlimited (alternating)")
@@ -526,6 +530,9 @@ class BufferService(Service):
             "journal": {**(self.journal.stats() if self.journal is not None else {}), "replayed": self.journal_replayed,
                         "write_errors": self.journal_write_errors},
             "files_kept_aside": list(self.files_kept_aside),
+            "query_servers": {name: server.stats() for name, server in (("sample", self.sample_server),
+                                                                       ("segments", self.segment_server))
+                              if server is not None},
         })
 
 

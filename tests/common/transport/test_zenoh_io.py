@@ -383,6 +383,51 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
         subscriber.undeclare()
 
 
+def test_messages_above_the_receive_limit_are_refused_counted_and_logged_by_the_sender(zenoh_router, run_keys,
+                                                                                     caplog):
+    """Issue 20, goal 5: zenoh discards a message above a receiver's limit with no trace a
+    service can see (put() succeeds; only a TRACE line in the receiver), so the sender refuses it:
+    counted (dropped_oversized), logged once, its seq skipped so the receiver sees a gap. A reply
+    above the limit becomes an error reply that says why, instead of a querier's timeout."""
+    from common.transport.message_limit import OversizeGuard
+
+    limit = 1 << 20  # every session here, as one run's config gives them all
+    endpoint = [zenoh_router.endpoint]
+    received: list[GridBatch] = []
+    with open_session("client", connect=endpoint, max_message_bytes=limit, shared_memory=False) as service, \
+            open_session("client", connect=endpoint, max_message_bytes=limit, shared_memory=False) as actor, \
+            QueueSubscriber(service, run_keys.grids, GridBatch.decode, received.append) as subscriber:
+        publisher = MessagePublisher(actor, run_keys.grids, "actor-1", max_message_bytes=limit)
+        assert wait_for_subscribers(publisher, 5)
+        small, huge = make_grid_batch(64), make_grid_batch(16384)  # 8 kB and 1.8 MB encoded
+        with caplog.at_level(logging.ERROR, logger="tandem.transport"):
+            assert [publisher.publish(batch) for batch in (small, huge, huge, small)] == [0, 1, 2, 3]
+        assert wait_until(lambda: len(received) == 2, 10)
+        assert [batch.seq for batch in received] == [0, 3]
+        stats = publisher.stats()
+        assert stats["sent"] == 2 and stats["dropped_oversized"] == 2 and stats["largest_oversized_bytes"] > limit
+        lines = [r.getMessage() for r in caplog.records if "above zenoh's receive limit" in r.getMessage()]
+        assert len(lines) == 1, lines  # logged once, counted twice
+        assert "actor-1" in lines[0] and f"receive limit of {limit} bytes" in lines[0]
+        assert subscriber.stats()["accepted"] == 2
+
+        def handle(payload: bytes, attachment: bytes):
+            size = int(payload.decode())
+            return b"x" * size, b""
+
+        with QueryServer(service, run_keys.buffer_sample, handle, max_message_bytes=limit) as server:
+            assert wait_for_queryable(actor, run_keys.buffer_sample, 5)
+            assert len(request_one(actor, run_keys.buffer_sample, b"1000", b"", timeout=5).payload) == 1000
+            replies = request(actor, run_keys.buffer_sample, str(2 * limit).encode(), b"", timeout=5)
+            assert len(replies) == 1 and not replies[0].ok
+            assert f"above zenoh's receive limit of {limit} bytes: not sent" in replies[0].error
+            assert server.stats()["dropped_oversized"] == 1 and server.served == 1
+        publisher.close()
+    # The guard's arithmetic: what zenoh reassembles, framing included, against the limit.
+    guard = OversizeGuard("test", 10_000)
+    assert guard.fits("k", b"x" * 8000, b"y" * 900) and not guard.fits("k", b"x" * 9000, b"y" * 900)
+
+
 def test_waiting_for_a_match_is_what_zenoh_reports(zenoh_router, zenoh_session, run_keys):
     """Publishers and queriers learn of subscribers and queryables through the router; a wait on
     zenoh's matching status replaces guessing how long that takes."""
