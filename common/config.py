@@ -824,6 +824,22 @@ def display_floats(value: Any) -> Any:
     return value
 
 
+def missing_fields(data: dict[str, Any], config_type: type = TandemConfig, prefix: str = "") -> list[str]:
+    """Dotted names of the fields of `config_type` that `data` (a parsed TOML file) lacks. A file
+    written by `to_toml` has every one, so a saved config that lacks some was cut short: read as
+    it is, the missing fields would silently take their defaults, not the run's values."""
+    missing: list[str] = []
+    instance = config_type()
+    for f in dataclasses.fields(instance):
+        if f.name not in data:
+            missing.append(f"{prefix}{f.name}")
+            continue
+        value = getattr(instance, f.name)
+        if dataclasses.is_dataclass(value) and isinstance(data[f.name], dict):
+            missing.extend(missing_fields(data[f.name], type(value), f"{prefix}{f.name}."))
+    return missing
+
+
 def field_help(config_type: type = TandemConfig, prefix: str = "") -> list[tuple[str, Any, str]]:
     """(dotted name, default, help) for every leaf field, for docs and --help."""
     rows: list[tuple[str, Any, str]] = []

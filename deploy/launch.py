@@ -56,8 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from common.config import (PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, preset_help, to_toml,
-                           trained_kinds)
+from common.config import (PRESETS, ConfigError, TandemConfig, TransportConfig, build_config, missing_fields,
+                           preset_help, to_toml, trained_kinds)
 from common.files import write_atomically
 
 log = logging.getLogger("tandem.train")
@@ -223,6 +223,8 @@ def resolve(args: argparse.Namespace, cpus: int | None = None) -> Plan:
         source = f"{toml_path} (saved by an earlier run)"
         resumed_config = True
     config = build_config(args.preset, toml_path, list(args.set or []))
+    if resumed_config:
+        _check_saved_config(Path(toml_path))
     if args.set:
         source = (source + " + " if source else "") + " ".join(f"--set {s}" for s in args.set)
     run_name = args.run or config.transport.run
@@ -273,6 +275,21 @@ def _override(config: TandemConfig, overrides: list[str]) -> TandemConfig:
         return build_config(None, path, overrides)
     finally:
         os.unlink(path)
+
+
+def _check_saved_config(path: Path) -> None:
+    """A saved config.toml holds every field (`write_config`); one that lacks some was cut short,
+    and read as it is would run with defaults where the run had its own values. It holds the
+    run's settings, not its state: refused with a clear error, never guessed at; the checkpoints
+    are untouched, and the same command with the run's --preset or --config rewrites the file."""
+    import tomllib
+
+    with open(path, "rb") as handle:
+        missing = missing_fields(tomllib.load(handle))
+    if missing:
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise ConfigError(f"{path} lacks {', '.join(missing[:5])}{more}: it is damaged (cut short?). Run again with "
+                          f"the run's --preset or --config (and --set) to rewrite it; its checkpoints are kept")
 
 
 def write_config(plan: Plan) -> Path:

@@ -100,6 +100,20 @@ def test_saved_config_is_reused_on_restart(tmp_path):
     assert not fresh.resumed_config and fresh.config.seed == 0 and fresh.run == "default"
 
 
+def test_a_saved_config_cut_short_is_refused_not_completed_with_defaults(tmp_path):
+    logdir = tmp_path / "run"
+    path = launch.write_config(launch.resolve(parse("--preset", "smoke", "--logdir", str(logdir))))
+    lines = path.read_text().splitlines(keepends=True)
+    cut = "".join(lines[: len(lines) // 2])  # cut at a line end: still valid TOML, half the fields
+    path.write_text(cut)
+    with pytest.raises(ConfigError, match="config.toml lacks .*: it is damaged"):
+        launch.resolve(parse("--logdir", str(logdir)))
+    assert path.read_text() == cut  # left as it was
+    again = launch.resolve(parse("--preset", "smoke", "--logdir", str(logdir)))  # the way out the error names
+    launch.write_config(again)
+    assert launch.resolve(parse("--logdir", str(logdir))).config == again.config  # whole again
+
+
 def test_command_lines(tmp_path):
     plan = launch.resolve(parse("--preset", "smoke", "--actors", "3", "--run", "cmd", "--logdir", str(tmp_path),
                                 "--listen", "tcp/127.0.0.1:7555"))
