@@ -208,7 +208,8 @@ ACTOR = _service(
     F("weights_applied", dict, "count", "per kind: weights versions loaded into the networks"),
     F("weights_rejected", dict, "count", "per kind: weights refused (another arch, bad bytes, shapes)"),
     F("weights_clients", dict, "", "per kind: the weights client's stats (fetches, notices, gate)"),
-    F("publishers", dict, "", "the grid and segment publishers' stats (sent, bytes, blocked_s, next_seq)"),
+    F("publishers", dict, "", "the grid and segment publishers' stats (sent, bytes, blocked_s, next_seq, "
+      "dropped_oversized: messages above zenoh's receive limit, refused)"),
 )
 
 # --------------------------------------------------------------------------------------------
@@ -280,6 +281,8 @@ BUFFER = _service(
     F("saves", dict, "", "store snapshots: count, errors, last_s (seconds the last one took)"),
     F("journal", dict, "", "the insert journal's stats, replayed batches and write errors"),
     F("files_kept_aside", list, "", "unusable files renamed aside at start"),
+    F("query_servers", dict, "", "the sample and segment queryables' stats (served, errors, not_ready, "
+      "dropped_oversized: replies above zenoh's receive limit, refused)"),
 )
 
 # --------------------------------------------------------------------------------------------
@@ -287,6 +290,8 @@ BUFFER = _service(
 
 _CHECKPOINTS = F("checkpoints", int, "count", "checkpoints written")
 _LAST_NONFINITE = F("last_nonfinite", str, "", "what the last NaN or infinity was found in")
+_LEARNER_KEPT_ASIDE = F("files_kept_aside", list, "", "unreadable state files (checkpoints, schedule, published "
+                        "version) renamed aside at start")
 
 LEARNER_EXPLORER = _service(
     "learner-explorer", "the explorer learner: PPO updates from the actors' segments, explorer weights out",
@@ -296,6 +301,7 @@ LEARNER_EXPLORER = _service(
     F("discriminator_version_seen", int, "version", "the newest discriminator version announced"),
     F("discriminator_version_gate", dict, "", "which discriminator notices were followed or refused"),
     F("resumed", bool, "", "whether the learner resumed from a checkpoint"),
+    _LEARNER_KEPT_ASIDE,
     F("updates", int, "count", "PPO updates by this process"),
     F("updates_total", int, "count", "PPO updates including those before a resume"),
     F("updates_per_s", float, "updates/s", "PPO updates per second since the previous metrics message"),
@@ -344,6 +350,7 @@ LEARNER_DISCRIMINATOR = _service(
     F("version", int, "version", "the discriminator weights version trained"),
     F("resumed", bool, "", "whether the learner resumed from a checkpoint"),
     F("resumed_version", int, "version", "the version it resumed at"),
+    _LEARNER_KEPT_ASIDE,
     F("published", int, "count", "weights publications by this process"),
     F("last_publish_time", float, "epoch s", "when weights were last published"),
     F("last_publish_age_s", float, "s", "time since the last publication"),
