@@ -56,6 +56,26 @@ def border_walk(size: int = GRID_SIZE) -> list[tuple[int, int]]:
     return cells
 
 
+def encode_reading(cells: np.ndarray, row: int, col: int, new_row: int, new_col: int,
+                   contact: bool) -> tuple[bool, int]:
+    """The grid encoder's rule for one reading of the in-grid cell (new_row, new_col), read by a
+    finger at (row, col), applied to `cells` (60, 60) in place: a contact marks the cell CONTACT
+    and the finger stays; a free reading frees the finger's cell and moves the marker there.
+
+    Returns (whether the discriminator's view changed, the cell's value before). The view is the
+    grid without the marker, so moving onto a known free cell leaves it as it was. The env's step
+    and the robot runner's grid (`common.robot.episode`) both encode through this one rule."""
+    previous = int(cells[new_row, new_col])
+    if contact:
+        cells[new_row, new_col] = CONTACT
+        return previous != CONTACT, previous
+    # The old cell was the marker (free to the discriminator) and stays free; the new cell reads
+    # free to the discriminator unless it was unexplored or contact.
+    cells[row, col] = FREE
+    cells[new_row, new_col] = CURRENT
+    return previous == UNEXPLORED or previous == CONTACT, previous
+
+
 @dataclass(frozen=True)
 class Pose:
     label: int
@@ -187,22 +207,12 @@ class FingerEpisode:
             self.view_changed = False
             self.changed_cell = -1
             return False, False  # a move into a wall: no reading, the finger stays, it still counts
-        cells = self._cells
-        previous = cells[new_row, new_col]
+        contact = self.read(new_row, new_col)
+        changed, previous = encode_reading(self._cells, row, col, new_row, new_col, contact)
         revealed = previous == UNEXPLORED
-        if self.read(new_row, new_col):
-            cells[new_row, new_col] = CONTACT
-            contact = True
-            changed = previous != CONTACT
-        else:
-            cells[row, col] = FREE
-            cells[new_row, new_col] = CURRENT
+        if not contact:
             self.row, self.col = new_row, new_col
             self._finger[0] = new_row * GRID_SIZE + new_col
-            contact = False
-            # The old cell was the marker (free to the discriminator) and stays free; the new
-            # cell reads free to the discriminator unless it was unexplored or contact.
-            changed = previous == UNEXPLORED or previous == CONTACT
         self.view_changed = changed
         if changed:
             self.changed_cell = new_row * GRID_SIZE + new_col
