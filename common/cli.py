@@ -26,6 +26,7 @@ SERVICES = {
     "evaluator": "greedy trials of the newest weights, every so often, as metrics",
     "train": "start router, buffer, both learners and N actors on this machine",
     "soak": "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts",
+    "robot": "a trained pair on a finger through a driver over Zenoh (run), or the simulated finger (serve-sim)",
 }
 
 
@@ -52,6 +53,8 @@ def _service_module(command: str):
         from deploy import launch as module
     elif command == "soak":
         from deploy import soak as module
+    elif command == "robot":
+        from services.robot import main as module
     else:
         raise KeyError(command)
     return module

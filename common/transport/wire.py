@@ -15,7 +15,8 @@ decompressed length must equal what the shapes and dtypes imply. Grids are check
 grid check, `common.sim.grid.as_grid_batch`, when decoded; encode() converts arrays to the schema's
 dtypes (refusing lossy casts); a GridBatch's or a Segment's encode() trusts the sender's grids.
 
-Keys live under ``tandem/<run>/``; see `Keys`. What each service may say in its `Metrics` is
+The robot driver protocol's messages live beside these in `common.transport.driver_wire` (with
+the same header rules); their keys are here. Keys live under ``tandem/<run>/``; see `Keys`. What each service may say in its `Metrics` is
 declared in `common.transport.metrics_schema`, one record per service.
 """
 
@@ -120,6 +121,20 @@ class Keys:
 
     def control(self, what: str) -> str:
         return f"{self.prefix}/control/{_check_chunk(what, 'control name')}"
+
+    # The robot driver protocol (messages in common.transport.driver_wire), one driver per name:
+    # `tandem robot run` queries them, a driver (`tandem robot serve-sim`, a real arm's) serves them.
+    def robot_command(self, driver: str) -> str:
+        """Queryable: TrialStart -> TrialReady and MoveCommand -> MoveReply, served in order."""
+        return f"{self.prefix}/robot/{_check_chunk(driver, 'driver name')}/command"
+
+    def robot_heartbeat(self, driver: str) -> str:
+        """Queryable: Heartbeat -> DriverStatus."""
+        return f"{self.prefix}/robot/{_check_chunk(driver, 'driver name')}/heartbeat"
+
+    def robot_stop(self, driver: str) -> str:
+        """Queryable: EmergencyStop -> StopAck, apart from the commands so it never waits behind a move."""
+        return f"{self.prefix}/robot/{_check_chunk(driver, 'driver name')}/stop"
 
     def _parse_two(self, key: str, section: str) -> tuple[str, str] | None:
         head = f"{self.prefix}/{section}/"

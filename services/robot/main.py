@@ -1,0 +1,128 @@
+"""`tandem robot run` and `tandem robot serve-sim`: a trained pair on a finger, over Zenoh.
+
+    tandem robot serve-sim --connect tcp/HOST:7447 --objects reference --noise 0.005 --seed 0 [--latency 1.0]
+    tandem robot run --connect tcp/HOST:7447 --explorer ppo --explorer-checkpoint models/kickstart-turns/explorer.pt \\
+        --discriminator cnn --discriminator-checkpoint models/kickstart-turns/discriminator.pt --trials 30 --json robot.json
+
+`run` plays `tandem eval`'s episodes against whichever driver serves the name `--driver` in run
+`--run` (the protocol: `common.transport.driver_wire`; a real arm's driver: docs/robot.md).
+`serve-sim` is the PyBullet finger behind that protocol (`common.robot.sim_driver`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import signal
+import sys
+import threading
+
+from common.config import TransportConfig, WorldConfig
+
+log = logging.getLogger("tandem.robot")
+DEFAULT_DRIVER = "finger"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from common.cli import _add_trial_arguments
+
+    transport = TransportConfig()
+    commands = parser.add_subparsers(dest="robot_command", required=True, metavar="COMMAND")
+    run = commands.add_parser("run", help="play episodes of a trained pair against a driver")
+    sim = commands.add_parser("serve-sim", help="serve the simulated PyBullet finger over the driver protocol")
+    for sub in (run, sim):
+        sub.add_argument("--connect", default=transport.router, help="router endpoint, e.g. tcp/HOST:7447")
+        sub.add_argument("--run", default=transport.run, help="run name: keys are tandem/<run>/robot/<driver>/...")
+        sub.add_argument("--driver", default=DEFAULT_DRIVER, help="the driver's name (one run may hold several)")
+        sub.add_argument("--log-level", default=os.environ.get("TANDEM_LOG_LEVEL", "WARNING"))
+    _add_trial_arguments(run)
+    for action in run._actions:  # one finger plays one trial at a time: these do not apply
+        if action.dest in ("workers", "envs_per_worker"):
+            action.help = argparse.SUPPRESS
+    run.add_argument("--json", help="records (a tandem eval --json file; default runs/robot/EXPLORER-DISCRIMINATOR.json)")
+    run.add_argument("--pictures", help="PNG montage of the first --pictures-count final grids (default beside --json)")
+    run.add_argument("--noise", type=float, help="the sensor noise to record and to tell a bayes discriminator "
+                                                 "(default: what a simulated driver says, else 0.005)")
+    run.add_argument("--objects-order", help="comma-separated labels, one per trial: the object to place in each "
+                                             "(the driver is asked for it; the ground truth recorded)")
+    run.add_argument("--prompt", action="store_true", help="before each trial ask the operator to place the next "
+                                                           "object (the one tandem eval would draw, or --objects-order's) "
+                                                           "and record the label they confirm")
+    run.add_argument("--bounds", help="workspace ROW0,COL0,ROW1,COL1 (inclusive cells): moves leaving it are never "
+                                      "sent and count as moves into a wall (default the whole 60 x 60 plane)")
+    run.add_argument("--reply-timeout", type=float, default=10.0, help="seconds to wait for a move's reply before "
+                                                                       "the trial ends as a fault")
+    run.add_argument("--start-timeout", type=float, default=600.0,
+                     help="seconds to wait for the driver at the start and for each trial to be set up")
+    run.add_argument("--show-steps", action="store_true", help="print a line per move, not only per trial")
+    sim.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
+    sim.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
+    sim.add_argument("--seed", type=int, default=0, help="trial i's object, pose and noise: tandem eval's for this seed")
+    sim.add_argument("--latency", type=float, default=0.0, help="seconds each move takes (a UR5: about 1)")
+    sim.add_argument("--fault", action="append", default=[], metavar="KIND:TRIAL:STEP",
+                     help="inject a fault (drop, late or stuck) at a trial's command STEP (from 0, walk included)")
+    sim.add_argument("--late-s", type=float, default=5.0, help="how late a 'late' fault's reply comes, seconds")
+    sim.add_argument("--deadman", type=float, default=10.0,
+                     help="halt when no heartbeat came for this many seconds during a trial")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.robot_command == "serve-sim":
+        return serve_sim(args)
+    from services.robot.run import run_robot
+
+    return run_robot(args)
+
+
+def serve_sim(args: argparse.Namespace) -> int:
+    from common.cli import UsageError
+    from common.robot.driver import DriverServer
+    from common.robot.sim_driver import Fault, SimDriver
+    from common.sim.objects import ObjectSetError
+    from common.transport.wire import Keys
+    from common.transport.zenoh_io import open_session
+
+    if not 0.0 <= args.noise <= 1.0:
+        raise UsageError("--noise is a probability in [0, 1]")
+    if args.latency < 0 or args.late_s < 0 or args.deadman <= 0:
+        raise UsageError("--latency and --late-s are seconds >= 0, --deadman seconds > 0")
+    try:
+        faults = tuple(Fault.parse(text) for text in args.fault)
+    except ValueError as error:
+        raise UsageError(str(error)) from error
+    world = dataclasses.replace(WorldConfig(), sensor_noise=args.noise)
+    try:
+        driver = SimDriver(args.objects, world, args.seed, name=args.driver, latency_s=args.latency,
+                           faults=faults, late_s=args.late_s)
+    except ObjectSetError as error:
+        raise UsageError(str(error)) from error
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    keys = Keys(args.run)
+    try:
+        with open_session("client", connect=[args.connect]) as session:
+            with DriverServer(session, keys, args.driver, driver, deadman_s=args.deadman) as server:
+                print(f"tandem robot serve-sim {args.driver} ready (router {args.connect}): objects {args.objects}, "
+                      f"noise {args.noise}, seed {args.seed}, latency {args.latency} s"
+                      + (f", faults {', '.join(args.fault)}" if faults else ""), flush=True)
+                while not stop.wait(0.5):
+                    pass
+                stats = server.stats()
+    finally:
+        driver.close()
+    injected = ", ".join(f"{kind} {count}" for kind, count in driver.injected.items())
+    print(f"tandem robot serve-sim {args.driver} stopped: {stats['commands']} commands, {stats['malformed']} "
+          f"malformed, {stats['stops']} emergency stops, {stats['deadman_halts']} dead-man halts; faults injected: "
+          f"{injected}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    from common.cli import main
+
+    sys.exit(main(["robot", *sys.argv[1:]]))
