@@ -2,6 +2,7 @@
 
     cli.py        `tandem ...` / `python -m common.cli SERVICE`: the front door, may import any room
     bench/        micro-benchmarks (`tandem bench ...`); import any room below
+    robot/        `tandem robot`: the driver protocol's runner (eval's loop against a driver) and drivers
     training/     PPO, discriminator training, the learners, the actor's algorithm, in-process mode
     evaluation/   `tandem eval` paired trials, the all-in-one baseline, calibration, figures
     agents/       explorers and discriminators (CNN, ICP, Bayes) as policies over grids
@@ -14,7 +15,7 @@
 
 Rooms on one line of the list may not import each other unless one is listed below the other:
 training and evaluation are siblings (neither imports the other), and so is nets to replay and
-to transport. Replay sits on transport's message types (`wire`), whose records its stores take
+to transport. Robot sits on evaluation (its records and trial seeds), agents, sim and transport. Replay sits on transport's message types (`wire`), whose records its stores take
 and give, and on nothing else of it. `services/` and `deploy/` sit above all of
 `common`. Imports are absolute (`from common.sim.grid import GRID_SHAPE`), never relative.
 

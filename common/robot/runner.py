@@ -96,6 +96,7 @@ class RobotRunner:
         episode = self.episode
         episode.start(WALK_START)
         self.commands = 0
+        self.exploring = False
         label, yaw, true_pose = ground_truth, None, None
         confidence, prediction, end, fault = 1.0 / self.object_set.num_classes, -1, "fault", None
         self.last = None
@@ -133,6 +134,8 @@ class RobotRunner:
             fault = "stopped by the operator (Ctrl-C); emergency stop sent"
             raise
         finally:
+            if fault is not None and self.exploring:  # the last judgement made before the fault
+                confidence, prediction = float(self.judge.confidence[0]), int(self.judge.prediction[0])
             self.last = self._outcome(trial, label, yaw, true_pose, confidence, prediction, end, fault, started)
         return self.last
 
@@ -162,6 +165,7 @@ class RobotRunner:
     def _explore(self, trial: int) -> tuple[float, int, str]:
         episode, judge, discriminator = self.episode, self.judge, self.discriminator
         self.explorer.reset(0)
+        self.exploring = True
         if self.follows:
             discriminator.start_episode(0, strip_marker(episode.grid[None])[0])
         judge.restart(SLOT)

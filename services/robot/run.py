@@ -59,7 +59,7 @@ def _step_line(trial, episode, move, read, confidence, prediction) -> None:
 
 def _trial_line(outcome) -> str:
     record = outcome.record
-    mark = "ok" if record.success else "WRONG"
+    mark = "ok" if record.success else ("fault" if outcome.fault else "WRONG")
     line = (f"trial {record.trial}: object {record.object} -> {record.prediction} ({mark}), confidence "
             f"{record.confidence:.3f}, {record.actions} moves ({outcome.commands} commanded), {outcome.end}, "
             f"{outcome.seconds:.1f} s")
