@@ -10,8 +10,8 @@ simulated finger); `DriverServer` does the rest, the same for every driver:
   answered and a stop obeyed while a move is in progress. A stop sets `stop_event` (a move in
   progress sees it and ends with status fault), calls `Driver.halt` at once and latches: moves are
   refused until the next trial start;
-* a dead man's switch: while a trial is on, a runner silent (no heartbeat) for `deadman_s` seconds
-  halts the finger as a stop would (the runner was killed or lost its link);
+* a dead man's switch: while a trial is on, a runner silent (no heartbeat, no command) for
+  `deadman_s` seconds halts the finger as a stop would (the runner was killed or lost its link);
 * a command that cannot be decoded is answered with an error reply naming what is wrong, logged
   (rate-limited) and counted in `malformed`; the server keeps serving.
 """
@@ -160,6 +160,7 @@ class DriverServer:
                 query.reply_err(str(error).encode("utf-8"))
             return
         self.commands += 1
+        self._last_heartbeat = time.monotonic()  # a command is a sign of life as good as a heartbeat
         if isinstance(command, TrialStart):
             self.withheld.clear()  # replies held back by an injected drop go now, unanswered
             reply = self.driver.begin(command)
