@@ -515,7 +515,7 @@ def _cmd_classify(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHMARKS = ("env", "networks", "icp", "bayes", "buffer", "actor")
+BENCHMARKS = ("env", "networks", "icp", "bayes", "buffer", "actor", "robot")
 
 
 def _benchmark(target: str):
@@ -532,6 +532,8 @@ def _benchmark(target: str):
         from common.bench.buffer import run
     elif target == "actor":
         from services.actor.bench import run
+    elif target == "robot":
+        from common.bench.robot import run
     else:
         raise KeyError(target)
     return run
