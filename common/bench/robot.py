@@ -3,10 +3,10 @@
 Run: `tandem bench robot` (or `python -m common.bench.robot --trials 10 --latency 0.2`). Prints
 figures; asserts nothing. It starts a router, `tandem robot serve-sim --latency L` and
 `tandem robot run` (the committed `models/kickstart-turns` pair, seed 0), each its own process on
-this machine, as an operator would, and reads the run's records: each trial's wall time from its
-start request to its record (the trial start, every move of the walk and of the explorer, the
-judging, and writing the trial's grids, picture and JSON) against the time its moves take by
-themselves, L seconds for each command sent to the driver. The loop's share is the difference;
+this machine, as an operator would, and reads the run's records: the wall time from the first
+trial's start request to the last trial's record (trial starts, every move of the walk and of the
+explorer, the judging, and writing each trial's grids, picture and JSON) against the time the
+moves take by themselves, L seconds for each command sent to the driver. The loop's share is the difference;
 the goal is at most 5% at 0.2 s a move. Start-up (loading the networks, finding the driver) is
 not a trial's and is left out.
 """
@@ -67,13 +67,15 @@ def measure(trials: int = 10, latency: float = 0.2) -> dict:
                             "--trials", str(trials), "--seed", "0", "--json", str(folder / "bench.json")],
                            cwd=REPO_ROOT, env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)), check=True,
                            stdout=subprocess.DEVNULL)
-            records = json.loads((folder / "bench.json").read_text())["records"]
+            summary = json.loads((folder / "bench.json").read_text())
+            records = summary["records"]
         finally:
             for process in reversed(processes):
                 process.terminate()
                 process.wait(15)
     commands = sum(r["commands"] for r in records)
-    seconds = sum(r["seconds"] for r in records)
+    # From the first trial's start to the last record written: every trial, its records included.
+    seconds = summary["seconds"]
     moves_s = commands * latency
     return {"trials": len(records), "commands": commands, "actions": sum(r["actions"] for r in records),
             "faults": sum(r["fault"] is not None for r in records), "seconds": seconds, "moves_s": moves_s,
@@ -89,7 +91,7 @@ def run(trials: int = 10, latency: float = 0.2) -> None:
     print("|---|---|")
     print(f"| moves commanded (walk included) / explorer moves | {commands} / {figures['actions']} |")
     print(f"| time the moves take ({latency} s each) | {figures['moves_s']:.2f} s |")
-    print(f"| trials' wall time | {figures['seconds']:.2f} s |")
+    print(f"| the trials' wall time, records written | {figures['seconds']:.2f} s |")
     print(f"| the loop's own time, per move | {(figures['seconds'] - figures['moves_s']) / commands * 1000:.2f} ms |")
     print(f"| added to the moves' time | {100 * figures['overhead']:.2f}% (goal: at most 5%) |")
 

@@ -53,6 +53,8 @@ class Driver(ABC):
     `start_trial` and `move` from the command thread, one at a time; `halt` from the stop thread
     (or the dead man's switch) at any moment, also during a move."""
 
+    cell: tuple[int, int]  # where the finger stands: an attribute or a property of the subclass
+
     def __init__(self) -> None:
         self.stop_event = threading.Event()  # set by a stop, cleared by the next trial start
         self.trial: int | None = None
@@ -165,16 +167,13 @@ class DriverServer:
             self.withheld.clear()  # replies held back by an injected drop go now, unanswered
             reply = self.driver.begin(command)
         else:
-            reply = self.driver.move(command, self.cell())
+            reply = self.driver.move(command, self.driver.cell)
             if reply is WITHHOLD_REPLY:
                 self.withheld.append(query)
                 return
         payload, attachment = reply.replace(sender=self.name).encode()
         with query:
             query.reply(self._command_key, payload, attachment=attachment)
-
-    def cell(self) -> tuple[int, int]:
-        return getattr(self.driver, "cell", (0, 0))
 
     # -- heartbeat, stop, dead man -----------------------------------------------------------
     def _heartbeat(self, payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:

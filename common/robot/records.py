@@ -37,8 +37,9 @@ class RobotRecords:
         self.meta = dict(meta)
         self.outcomes: list = []
         self.entries: list[dict] = []
-        self.started = time.monotonic()
         self.stopped = False
+        _pyplot()  # loaded now, at start-up, not inside the first trial's time
+        self.started = time.monotonic()
 
     def add(self, outcome) -> None:
         """Write the trial's grid sequence and picture, then the JSON with it."""
@@ -89,13 +90,18 @@ def _plain(value):
     raise TypeError(f"{type(value).__name__} is not JSON")
 
 
-def write_picture(grid, path: Path) -> Path:
-    """The grid as a PNG, one square of PICTURE_SCALE pixels per cell (fast: no figure)."""
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def write_picture(grid, path: Path) -> Path:
+    """The grid as a PNG, one square of PICTURE_SCALE pixels per cell (fast: no figure)."""
+    plt = _pyplot()
     cells = np.asarray(grid, dtype=np.uint8)
     image = np.repeat(np.repeat(_COLOURS[cells], PICTURE_SCALE, axis=0), PICTURE_SCALE, axis=1)
     buffer = io.BytesIO()

@@ -71,11 +71,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.robot_command == "serve-sim":
-        return serve_sim(args)
-    from services.robot.run import run_robot
+    from common.cli import UsageError
+    from common.nets.checkpoint import CheckpointError
+    from common.sim.objects import ObjectSetError
+    from common.transport.zenoh_io import RouterUnreachable
 
-    return run_robot(args)
+    # Caught here, not by common.cli.main: under `python -m common.cli` that module runs as
+    # __main__, and the UsageError raised by this module's `common.cli` is another class.
+    try:
+        if args.robot_command == "serve-sim":
+            return serve_sim(args)
+        from services.robot.run import run_robot
+
+        return run_robot(args)
+    except (UsageError, ObjectSetError, CheckpointError) as error:
+        print(f"tandem robot {args.robot_command}: error: {error}", file=sys.stderr, flush=True)
+        return 2
+    except RouterUnreachable as error:
+        print(f"tandem robot {args.robot_command}: error: {error}", file=sys.stderr, flush=True)
+        return 1
 
 
 def serve_sim(args: argparse.Namespace) -> int:

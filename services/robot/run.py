@@ -115,9 +115,9 @@ def run_robot(args: argparse.Namespace) -> int:
                              f"not --objects {spec.objects} ({object_set.num_classes})")
         if args.noise is None and status.noise is not None:
             spec = _eval_spec(args, status.noise)
-        if status.seed is not None and status.seed != spec.seed:
-            print(f"warning: the driver draws trials for seed {status.seed}, --seed is {spec.seed}: the explorer's "
-                  "stream and the objects shown to an operator follow --seed", flush=True)
+        if status.seed is not None and status.seed != spec.seed:  # else the records would name the wrong seed
+            raise UsageError(f"the driver draws its trials for seed {status.seed}, --seed is {spec.seed}: give "
+                             "tandem robot run and serve-sim the same seed")
         print(f"driver {status.driver} ({status.kind}) at {args.connect}, run {args.run}: objects "
               f"{status.objects or spec.objects}, noise {status.noise if status.noise is not None else 'unknown'}, "
               f"seed {status.seed if status.seed is not None else '-'}, latency {status.latency_s} s", flush=True)

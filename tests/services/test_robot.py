@@ -215,3 +215,16 @@ def test_a_malformed_command_is_answered_counted_and_survived(zenoh_router, zeno
 def _one(replies):
     assert len(replies) == 1 and replies[0].ok, replies
     return replies[0].payload, replies[0].attachment
+
+
+def test_a_run_refuses_a_driver_of_another_seed_or_object_set(zenoh_router, run_keys, tmp_path):
+    driver = serve_sim(zenoh_router.endpoint, run_keys.run, "--seed", "0")
+    try:
+        code, out = finish(robot_run(zenoh_router.endpoint, run_keys.run, tmp_path / "x.json", "--seed", "1"))
+        assert code == 2 and "the driver draws its trials for seed 0, --seed is 1" in out, out
+        code, out = finish(robot_run(zenoh_router.endpoint, run_keys.run, tmp_path / "x.json", "--seed", "0",
+                                     "--objects", "generated:3:4", pair=["--explorer", "edge", "--discriminator", "icp"]))
+        assert code == 2 and "the driver serves objects reference (10 classes)" in out, out
+    finally:
+        stop_driver(driver)
+    assert not (tmp_path / "x.json").exists()
