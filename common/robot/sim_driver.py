@@ -32,10 +32,6 @@ from common.transport.driver_wire import DriverStatus, MoveCommand, MoveReply, T
 
 FAULT_KINDS = ("drop", "late", "stuck")
 
-# Long enough a noise sequence for any walk plus any --max-actions a runner sets: the first draws
-# are the env's (a longer `rng.random(n)` starts with the same numbers), so trials still pair.
-_SIM_MAX_ACTIONS = 200_000
-
 
 @dataclass(frozen=True)
 class Fault:
@@ -76,8 +72,9 @@ class SimDriver(Driver):
         self.latency_s = latency_s
         self.late_s = late_s
         self.faults = {(f.trial, f.step): f.kind for f in faults}
-        self.world_config = dataclasses.replace(world, start_on_border=False,
-                                                max_actions=max(world.max_actions, _SIM_MAX_ACTIONS))
+        # The walk is the runner's to command. The driver never truncates a trial (the runner's
+        # move limit does); `max_actions` sizes the noise sequence exactly as in `tandem eval`.
+        self.world_config = dataclasses.replace(world, start_on_border=False)
         self.object_set = load_object_set(objects)
         self.world = FingerWorld(self.object_set, self.world_config)
         self.episode = FingerEpisode(self.world, slot=0)

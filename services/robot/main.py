@@ -60,6 +60,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
     sim.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
     sim.add_argument("--seed", type=int, default=0, help="trial i's object, pose and noise: tandem eval's for this seed")
+    sim.add_argument("--max-actions", type=int, default=WorldConfig().max_actions,
+                     help="tandem robot run's --max-actions: the length of each trial's noise sequence follows it, "
+                          "as in tandem eval")
+    sim.add_argument("--set", action="append", default=[], metavar="world.FIELD=VALUE",
+                     help="any other setting of the simulated world (tandem config --fields lists them), as the "
+                          "same --set gives it to tandem eval's world")
     sim.add_argument("--latency", type=float, default=0.0, help="seconds each move takes (a UR5: about 1)")
     sim.add_argument("--fault", action="append", default=[], metavar="KIND:TRIAL:STEP",
                      help="inject a fault (drop, late or stuck) at a trial's command STEP (from 0, walk included)")
@@ -72,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from common.cli import UsageError
+    from common.config import ConfigError
     from common.nets.checkpoint import CheckpointError
     from common.sim.objects import ObjectSetError
     from common.transport.zenoh_io import RouterUnreachable
@@ -84,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         from services.robot.run import run_robot
 
         return run_robot(args)
-    except (UsageError, ObjectSetError, CheckpointError) as error:
+    except (UsageError, ConfigError, ObjectSetError, CheckpointError) as error:
         print(f"tandem robot {args.robot_command}: error: {error}", file=sys.stderr, flush=True)
         return 2
     except RouterUnreachable as error:
@@ -108,7 +115,15 @@ def serve_sim(args: argparse.Namespace) -> int:
         faults = tuple(Fault.parse(text) for text in args.fault)
     except ValueError as error:
         raise UsageError(str(error)) from error
-    world = dataclasses.replace(WorldConfig(), sensor_noise=args.noise)
+    from common.config import build_config
+
+    if args.max_actions < 1:
+        raise UsageError("--max-actions must be at least 1")
+    others = [item for item in args.set if not item.strip().startswith("world.")]
+    if others:
+        raise UsageError(f"serve-sim takes world settings only (world.FIELD=VALUE), not {', '.join(others)}")
+    world = dataclasses.replace(build_config(overrides=args.set).world, sensor_noise=args.noise,
+                                max_actions=args.max_actions)
     try:
         driver = SimDriver(args.objects, world, args.seed, name=args.driver, latency_s=args.latency,
                            faults=faults, late_s=args.late_s)
