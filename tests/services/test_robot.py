@@ -228,3 +228,20 @@ def test_a_run_refuses_a_driver_of_another_seed_or_object_set(zenoh_router, run_
     finally:
         stop_driver(driver)
     assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("args, words", [
+    (["serve-sim", "--fault", "melt:0:1"], "a fault is KIND:TRIAL:STEP"),
+    (["serve-sim", "--set", "learner.lr=1"], "serve-sim takes world settings only"),
+    (["serve-sim", "--noise", "2"], "--noise is a probability"),
+    (["run", "--objects-order", "1,2", "--trials", "3"], "--objects-order names 2 objects for 3 trials"),
+    (["run", "--objects-order", "1,x"], "--objects-order is comma-separated labels"),
+    (["run", "--explorer", "all-in-one", "--explorer-checkpoint", "x.pt"], "all-in-one is not supported"),
+    (["run", "--bounds", "0,0,70,10"], "bounds must lie within 0..59"),
+    (["run", "--discriminator", "cnn"], "--discriminator cnn needs --discriminator-checkpoint"),
+])
+def test_bad_options_get_a_clear_error_before_anything_starts(args, words):
+    done = subprocess.run([sys.executable, "-m", "common.cli", "robot", *args, "--connect", "tcp/127.0.0.1:1"],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and words in done.stderr, done.stderr + done.stdout
+    assert "Traceback" not in done.stderr
