@@ -129,7 +129,7 @@ class RobotRunner:
             confidence, prediction, end = self._explore(trial)
         except (DriverFault, InconsistentReply, TrialFault) as error:
             fault = str(error)
-            log.warning("trial %d ended by a fault: %s", trial, fault)
+            log.info("trial %d ended by a fault: %s", trial, fault)  # the trial line says it too
         except KeyboardInterrupt:
             fault = "stopped by the operator (Ctrl-C); emergency stop sent"
             raise

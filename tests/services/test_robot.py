@@ -35,12 +35,13 @@ def serve_sim(endpoint: str, run: str, *extra: str) -> ChildProcess:
                         ready_text="serve-sim finger ready", timeout=60)
 
 
-def robot_run(endpoint: str, run: str, json_path: Path, *extra: str, pair=PAIR) -> subprocess.Popen:
+def robot_run(endpoint: str, run: str, json_path: Path, *extra: str, pair=PAIR, stdin=None) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "common.cli", "robot", "run", "--connect", endpoint, "--run", run,
                              *pair, "--json", str(json_path), *extra],
-                            cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            cwd=REPO_ROOT, env=env, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
 
 
 def stop_driver(driver: ChildProcess) -> str:
@@ -245,3 +246,19 @@ def test_bad_options_get_a_clear_error_before_anything_starts(args, words):
                           cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and words in done.stderr, done.stderr + done.stdout
     assert "Traceback" not in done.stderr
+
+
+
+def test_the_prompt_says_which_object_to_place_and_records_what_the_operator_placed(zenoh_router, run_keys, tmp_path):
+    driver = serve_sim(zenoh_router.endpoint, run_keys.run, "--seed", "0")
+    try:
+        runner = robot_run(zenoh_router.endpoint, run_keys.run, tmp_path / "prompt.json", "--trials", "2",
+                           "--seed", "0", "--prompt", stdin=subprocess.PIPE)
+        out, _ = runner.communicate("\n5\n", timeout=240)  # trial 0: as proposed; trial 1: object 5 placed
+    finally:
+        stop_driver(driver)
+    assert runner.returncode == 0, out
+    proposed = eval_records(1)[0]["object"]
+    assert f"trial 0: place object {proposed} at about" in out
+    records = json.loads((tmp_path / "prompt.json").read_text())["records"]
+    assert [r["object"] for r in records] == [proposed, 5] and all(r["fault"] is None for r in records)
