@@ -26,6 +26,7 @@ SERVICES = {
     "evaluator": "greedy trials of the newest weights, every so often, as metrics",
     "train": "start router, buffer, both learners and N actors on this machine",
     "soak": "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts",
+    "robot": "a trained pair on a finger through a driver over Zenoh (run), or the simulated finger (serve-sim)",
 }
 
 
@@ -52,6 +53,8 @@ def _service_module(command: str):
         from deploy import launch as module
     elif command == "soak":
         from deploy import soak as module
+    elif command == "robot":
+        from services.robot import main as module
     else:
         raise KeyError(command)
     return module
@@ -513,7 +516,7 @@ def _cmd_classify(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHMARKS = ("env", "networks", "icp", "bayes", "buffer", "actor")
+BENCHMARKS = ("env", "networks", "icp", "bayes", "buffer", "actor", "robot")
 
 
 def _benchmark(target: str):
@@ -530,6 +533,8 @@ def _benchmark(target: str):
         from common.bench.buffer import run
     elif target == "actor":
         from services.actor.bench import run
+    elif target == "robot":
+        from common.bench.robot import run
     else:
         raise KeyError(target)
     return run
