@@ -19,7 +19,7 @@ import signal
 import sys
 import threading
 
-from common.config import TransportConfig, WorldConfig
+from common.config import SENSOR_MODELS, TransportConfig, WorldConfig
 
 log = logging.getLogger("tandem.robot")
 DEFAULT_DRIVER = "finger"
@@ -60,6 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--objects", default="reference", help="'reference' or 'generated:SEED:N'")
     sim.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
     sim.add_argument("--seed", type=int, default=0, help="trial i's object, pose and noise: tandem eval's for this seed")
+    sim.add_argument("--sensor", default=WorldConfig().sensor, choices=SENSOR_MODELS,
+                     help="the sensor-error model of the simulated finger, as tandem eval --sensor (common.sim.sensors)")
     sim.add_argument("--max-actions", type=int, default=WorldConfig().max_actions,
                      help="tandem robot run's --max-actions: the length of each trial's noise sequence follows it, "
                           "as in tandem eval")
@@ -123,7 +125,7 @@ def serve_sim(args: argparse.Namespace) -> int:
     if others:
         raise UsageError(f"serve-sim takes world settings only (world.FIELD=VALUE), not {', '.join(others)}")
     world = dataclasses.replace(build_config(overrides=args.set).world, sensor_noise=args.noise,
-                                max_actions=args.max_actions)
+                                max_actions=args.max_actions, sensor=args.sensor)
     try:
         driver = SimDriver(args.objects, world, args.seed, name=args.driver, latency_s=args.latency,
                            faults=faults, late_s=args.late_s)

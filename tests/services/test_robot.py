@@ -115,6 +115,20 @@ def test_robot_run_against_serve_sim_matches_tandem_eval(zenoh_router, run_keys,
     assert "| TANDEM" in table.stdout and f"| {trials} |" in table.stdout
 
 
+def test_a_sensor_model_of_serve_sim_plays_as_tandem_eval_plays_it(zenoh_router, run_keys, tmp_path):
+    """serve-sim --sensor draws each trial's sensor errors as tandem eval --sensor does."""
+    trials = 3
+    driver = serve_sim(zenoh_router.endpoint, run_keys.run, "--seed", "0", "--sensor", "combined")
+    try:
+        code, out = finish(robot_run(zenoh_router.endpoint, run_keys.run, tmp_path / "robot.json",
+                                     "--trials", str(trials), "--seed", "0"))
+        assert code == 0, out
+    finally:
+        driver.stop()
+    records = json.loads((tmp_path / "robot.json").read_text())["records"]
+    assert_same_trials(records, eval_records(trials, sensor="combined"))
+
+
 def test_every_injected_fault_ends_its_trial_and_the_run_goes_on(zenoh_router, run_keys, tmp_path):
     trials = 4
     driver = serve_sim(zenoh_router.endpoint, run_keys.run, "--seed", "0", "--fault", "drop:0:20",
@@ -235,6 +249,7 @@ def test_a_run_refuses_a_driver_of_another_seed_or_object_set(zenoh_router, run_
     (["serve-sim", "--fault", "melt:0:1"], "a fault is KIND:TRIAL:STEP"),
     (["serve-sim", "--set", "learner.lr=1"], "serve-sim takes world settings only"),
     (["serve-sim", "--noise", "2"], "--noise is a probability"),
+    (["serve-sim", "--sensor", "sticky"], "invalid choice: 'sticky'"),
     (["run", "--objects-order", "1,2", "--trials", "3"], "--objects-order names 2 objects for 3 trials"),
     (["run", "--objects-order", "1,x"], "--objects-order is comma-separated labels"),
     (["run", "--explorer", "all-in-one", "--explorer-checkpoint", "x.pt"], "all-in-one is not supported"),
