@@ -125,6 +125,7 @@ def judged_grids(spec: EvalSpec) -> tuple[np.ndarray, np.ndarray, dict]:
 def calibration_report(base: EvalSpec, explorers: list[str], bins: int = DEFAULT_BINS, out=print) -> dict:
     """For each explorer, the trials' Table I figures and the calibration of the judged grids."""
     report: dict = {"discriminator_checkpoint": base.discriminator_checkpoint, "noise": base.noise,
+                    "sensor": base.sensor,
                     "seed": base.seed, "trials": base.trials, "threshold": base.threshold, "explorers": {}}
     for name in explorers:
         spec = dataclasses.replace(base, explorer=name,
@@ -156,29 +157,37 @@ def markdown_table(report: dict) -> str:
 
 
 def reliability_diagram(report: dict, path: Path) -> Path:
-    """Accuracy against confidence per bin, one line per explorer, beside the diagonal."""
+    """One reliability diagram per explorer, side by side: accuracy against confidence per bin
+    beside the diagonal, and below it the share of grids in each bin (log scale), which says how
+    much each point weighs in the ECE."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, (diagram, counts) = plt.subplots(2, 1, figsize=(6, 7), height_ratios=(3, 1), sharex=True)
-    diagram.plot([0, 1], [0, 1], color="grey", linestyle=":", label="calibrated")
-    for name, row in report["explorers"].items():
-        confidence = [c for c in row["bins"]["confidence"]]
-        accuracy = row["bins"]["accuracy"]
-        points = [(c, a) for c, a in zip(confidence, accuracy) if c is not None]
-        diagram.plot(*zip(*points), marker="o", label=f"{name} (ECE {row['ece']:.3f})")
+    rows = report["explorers"]
+    figure, axes = plt.subplots(2, len(rows), figsize=(3.2 * len(rows), 5.6), height_ratios=(3, 1),
+                                sharex=True, sharey="row", squeeze=False)
+    for column, (name, row) in enumerate(rows.items()):
+        diagram, counts = axes[0, column], axes[1, column]
+        diagram.plot([0, 1], [0, 1], color="grey", linestyle=":")
+        points = [(c, a) for c, a in zip(row["bins"]["confidence"], row["bins"]["accuracy"]) if c is not None]
+        diagram.plot(*zip(*points), marker="o", markersize=3)
+        diagram.axvline(report["threshold"], color="red", linewidth=0.8, linestyle="--")
+        at_stop = row["confident_accuracy"]
+        diagram.set_title(f"{name}\nECE {row['ece']:.3f}, accuracy at >= {report['threshold']:g}: "
+                          + ("-" if at_stop != at_stop else f"{at_stop:.3f}"), fontsize=8)
         edges = np.array(row["bins"]["edges"])
-        counts.step(edges[:-1], np.array(row["bins"]["counts"]) / row["grids"], where="post", label=name)
-    diagram.axvline(report["threshold"], color="red", linewidth=0.8, linestyle="--", label="stop threshold")
-    diagram.set_ylabel("accuracy")
-    diagram.set_title(f"reliability of {Path(str(report['discriminator_checkpoint'])).parent.name or 'the'} "
-                      f"discriminator, {report['noise'] * 100:g}% noise")
-    diagram.legend(fontsize=8)
-    counts.set_xlabel("confidence (largest class probability)")
-    counts.set_ylabel("share of grids")
-    counts.set_yscale("log")
+        counts.step(edges[:-1], np.array(row["bins"]["counts"]) / row["grids"], where="post")
+        counts.set_yscale("log")
+        counts.set_xlabel("confidence")
+    axes[0, 0].set_ylabel("accuracy")
+    axes[1, 0].set_ylabel("share of grids")
+    sensor = report.get("sensor", "nominal")
+    figure.suptitle(f"reliability of the {Path(str(report['discriminator_checkpoint'])).parent.name or ''} "
+                    f"discriminator, {report['noise'] * 100:g}% noise"
+                    + ("" if sensor == "nominal" else f", sensor {sensor}")
+                    + f", seed {report['seed']}, {report['trials']} episodes each", fontsize=9)
     figure.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -63,6 +63,19 @@ def _lower_session_group_priority(niceness: int) -> None:
         pass
 
 
+def _restore_priority() -> None:
+    """Back to normal priority for the exit, where the system lets a process raise its priority
+    again (root, or an RLIMIT_NICE that allows it): at niceness 10 in a session group of
+    niceness 10, on a machine loaded 10-20 deep, the evaluator's exit outlasted the launcher's
+    grace period and it was SIGKILLed. What it does once stopping is short, and no longer
+    competes with training, which is stopping too. Elsewhere it stays low, as before."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except OSError:
+        return
+    _lower_session_group_priority(0)
+
+
 @dataclass
 class _Decoded:
     """Weights fetched and decoded on a fetch thread, waiting for the next evaluation."""
@@ -283,6 +296,7 @@ class EvaluatorService(Service):
 
     def teardown(self) -> None:
         self.stop_event.set()
+        _restore_priority()
         if self._thread is not None:
             # Briefly: the thread is a daemon and an unfinished evaluation is dropped anyway, while
             # the launcher's grace period (at most 9.5 s) must also cover this interpreter's exit.
