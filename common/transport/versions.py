@@ -1,28 +1,41 @@
 """Which weight versions to follow, so that a fake version notice cannot hijack training.
 
-Issue 10 found two attacks on the version numbers: a rogue notice announcing discriminator
-version 2e9 made every actor ignore the genuine versions below it for good (every episode ran to
-the action cap, and nothing was logged); and one 288-byte explorer notice made the buffer drop
-every real segment as stale. Both worked because receivers followed the largest number they had
-ever heard, from anyone.
+Issue 10 found that receivers followed the largest version number they had ever heard, from
+anyone. Issue 20 found that the fix, one live *source* per kind, still believed the sender id a
+message claimed: a notice stamped with the learner's id (``0``, visible to anyone) froze the
+explorer, and a fake weights server stamping that id had its all-zero weights put in use.
 
-A `VersionGate` follows one *source* per kind instead: the id of a live weights server. Every
-`WeightsServer` holds a liveliness token ``alive/weights-<kind>/<sender>`` (`SOURCE_SERVICE`)
-for as long as it serves, and stamps its id as the sender of its notices and weights. A gate:
+A source is now a zenoh *session*, named by the ZenohId zenoh itself reports, never by a field in
+a payload:
 
-- refuses versions from a sender that holds no such token (``not_live``);
-- follows the first live sender it hears, and keeps following it while its token lives; a
-  second live sender is refused (``second_source``) and logged, since two learners of one kind
+- every `WeightsServer` holds a liveliness token ``alive/weights-<kind>/<zid>`` (`SOURCE_SERVICE`),
+  `<zid>` being its own session's ``session.info.zid()``;
+- a version is offered to a gate only from a *reply* to a weights query, with the replier's id
+  that zenoh reports (``Reply.replier_id``). Zenoh fills it from the replying session; no API
+  call sets it, and a router refuses a second session that opens with a zid already connected
+  (checked with zenoh-python 1.10.2, see common.transport.zenoh_io.WeightsClient);
+- notices (pub/sub) carry no such id (``Sample.source_info`` is empty for an ordinary put, and a
+  publisher may set it to any id it has seen), so a notice is only a hint to fetch: a version a
+  notice claims counts once its source's reply confirms it. A claim above what the source then
+  serves is refused as ``unconfirmed``.
+
+A gate, fed (zid, version) from verified replies:
+
+- refuses versions from a session that holds no such token (``not_live``);
+- follows the first live source it hears, and keeps following it while its token lives; a
+  second live source is refused (``second_source``) and logged, since two learners of one kind
   in one run is a fault an operator must see;
 - accepts any version from a *new* source once the old one's token is gone (a learner that
-  restarted under another id, possibly from an older checkpoint): a number heard before from
-  someone else never blocks a genuine one;
+  restarted, hence another session, possibly from an older checkpoint): a number heard before
+  from someone else never blocks a genuine one;
 - refuses from its source a version more than `max_ahead` beyond the last one it accepted from
   it (``far_ahead``), and versions below that one (``older``, not logged: a late duplicate).
 
-Without zenoh's access control anyone can declare such a token; with it (see deploy/README.md)
-only learner identities can, so a version is only ever taken from a learner. Refusals are
-counted by reason (`stats`) and logged, rate limited.
+What this does not stop on an open deployment (no access control): anyone may declare a source
+token, so a rogue session that is first while no learner serves is followed, and a token that
+names a dead learner's zid keeps that source "live". With zenoh's access control on (see
+deploy/README.md) only learner identities may declare source tokens. Refusals are counted by
+reason (`stats`) and logged, rate limited.
 """
 
 from __future__ import annotations
@@ -36,7 +49,7 @@ log = logging.getLogger("tandem.versions")
 
 SOURCE_SERVICE = {"explorer": "weights-explorer", "discriminator": "weights-discriminator"}
 MAX_AHEAD = 1_000_000  # a learner publishes one version per update: never this many at once
-REASONS = ("not_live", "second_source", "far_ahead", "older")
+REASONS = ("not_live", "second_source", "far_ahead", "older", "unconfirmed")
 
 
 class VersionGate:
@@ -55,7 +68,8 @@ class VersionGate:
         self._last_log: dict[str, float] = {}
 
     def offer(self, sender: str, version: int, live: set[str]) -> bool:
-        """Whether to follow `version` announced by `sender`, given the ids of live sources."""
+        """Whether to follow `version` served by the session `sender` (its zid, as zenoh reports
+        it for a reply), given the zids that hold a live source token."""
         with self._lock:
             if sender not in live:
                 return self._refuse("not_live", sender, version, f"{sender!r} holds no {SOURCE_SERVICE[self.kind]} token")
@@ -76,6 +90,11 @@ class VersionGate:
                                     f"more than {self.max_ahead} beyond v{self.version}, the last it announced")
             self.version = int(version)
             return True
+
+    def refuse_unconfirmed(self, claimed: int, served: int, source: str) -> None:
+        """Count a notice that claimed `claimed` when its source, asked afterwards, served `served`."""
+        with self._lock:
+            self._refuse("unconfirmed", "a notice", claimed, f"the source {source!r} serves v{served}")
 
     def _refuse(self, reason: str, sender: str, version: int, why: str, quiet: bool = False) -> bool:
         self.refused[reason] += 1

@@ -605,12 +605,17 @@ class QueueSubscriber(Generic[T]):
 
 @dataclass
 class Reply:
-    """One reply to a request: `error` is None for a good reply, else the error's text."""
+    """One reply to a request: `error` is None for a good reply, else the error's text.
+
+    `replier` is the ZenohId (as text) of the session that answered, as zenoh reports it
+    (``Reply.replier_id``), None when zenoh reports none. It is the only identity a receiver
+    may trust: the replying session does not choose it (see WeightsClient)."""
 
     key: str
     payload: bytes
     attachment: bytes
     error: str | None = None
+    replier: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -632,10 +637,18 @@ class RequestError(RuntimeError):
 NOT_READY_PREFIX = "not ready: "
 
 
+def _replier(reply: zenoh.Reply) -> str | None:
+    try:
+        replier_id = reply.replier_id
+    except Exception:  # noqa: BLE001 - an unstable API: without it, no identity
+        return None
+    return None if replier_id is None else str(replier_id.zid)
+
+
 def _convert_reply(reply: zenoh.Reply) -> Reply:
     ok = reply.ok
     if ok is not None:
-        return Reply(str(ok.key_expr), _bytes(ok.payload), _bytes(ok.attachment))
+        return Reply(str(ok.key_expr), _bytes(ok.payload), _bytes(ok.attachment), replier=_replier(reply))
     err = reply.err
     text = "error reply"
     if err is not None:
@@ -822,11 +835,21 @@ class NoWeightsYet(NotReady):
     """The weights server has nothing to serve yet."""
 
 
+NOTICE_ONLY_REQUEST = b"notice"  # a weights query with this payload is answered with the notice alone
+
+
 class WeightsServer:
     """Holds the latest weights of one kind, serves them from a queryable, announces each version.
 
     publish() stores the bytes (encoded once), then puts a WeightsNotice; the notice is put again
-    every `republish_interval` seconds so late joiners and lost notices catch up quickly.
+    every `republish_interval` seconds so late joiners and lost notices catch up quickly. A query
+    whose payload is `NOTICE_ONLY_REQUEST` is answered with the notice alone (receivers that
+    need the version, not the weights: the buffer, the explorer learner, monitoring).
+
+    The server's identity is its session's ZenohId (`source_id`): its liveliness token is
+    ``alive/weights-<kind>/<zid>``, and receivers check that zid against the replier id zenoh
+    reports for each reply. `sender` (the service's id) is stamped in notices for people reading
+    logs; no receiver trusts it.
     """
 
     def __init__(
@@ -841,6 +864,7 @@ class WeightsServer:
     ) -> None:
         self.kind = kind
         self.sender = sender
+        self.source_id = str(session.info.zid())
         self.max_bytes = max_bytes
         self.republish_interval = republish_interval
         self._lock = threading.Lock()
@@ -849,8 +873,8 @@ class WeightsServer:
         self._notice_seq = 0
         self._notices = notice_publisher(session, keys.weights_notice(kind))
         self._server = QueryServer(session, keys.weights_serve(kind), self._handle, name=f"weights:{kind}")
-        # Receivers follow versions only from a live source (common.transport.versions): this is its token.
-        self._token = session.liveliness().declare_token(keys.alive(SOURCE_SERVICE[kind], sender))
+        # Receivers follow versions only from the session that holds this token (common.transport.versions).
+        self._token = session.liveliness().declare_token(keys.alive(SOURCE_SERVICE[kind], self.source_id))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._republish, name=f"notice:{kind}", daemon=True)
         self._thread.start()
@@ -896,11 +920,14 @@ class WeightsServer:
             self._announce()
 
     def _handle(self, payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:
+        if payload not in (b"", NOTICE_ONLY_REQUEST):
+            raise WireError(f"a weights query asks for the weights (no payload) or {NOTICE_ONLY_REQUEST!r}, "
+                            f"not {payload[:40]!r}")
         with self._lock:
-            encoded = self._encoded
-        if encoded is None:
+            latest, encoded = self._latest, self._encoded
+        if latest is None or encoded is None:
             raise NoWeightsYet(f"no {self.kind} weights published yet")
-        return encoded
+        return latest.notice.encode() if payload == NOTICE_ONLY_REQUEST else encoded
 
     def stats(self) -> dict[str, Any]:
         latest = self.latest()
@@ -922,22 +949,42 @@ class WeightsServer:
         self.close()
 
 
+@dataclass
+class _Served:
+    """What one verified reply held: the session that sent it (zid from zenoh) and its content."""
+
+    source: str
+    notice: WeightsNotice
+    weights: Weights | None  # None when only the notice was asked for
+
+
 class WeightsClient:
-    """Keeps the newest weights of one kind, fetched in the background; never blocks the caller.
+    """Follows the newest weights of one kind: reacts to notices, pulls the bytes by query.
 
-    At start it fetches at once; afterwards whenever a notice announces a newer version, and
-    every `poll_interval` seconds while it has none. Fetched weights are checked (schema, size,
+    A background thread fetches when a notice announces another version than the one held, and
+    retries every `poll_interval` while it has none; fetched weights are checked (schema, size,
     sha256, kind) before they replace the current ones. `latest()` returns (version, bytes) or
-    None; `on_update(weights)` runs on the fetch thread after each new version.
+    None; `on_update(weights)` runs on the fetch thread after each new version. With
+    `notices_only` the client asks for the notice alone (no bytes): `version` is then the
+    version its source confirmed, `latest()` stays None and `on_update` gets the WeightsNotice.
 
-    Versions are followed from one live source only (`common.transport.versions.VersionGate`): notices and
-    weights from a sender without a live ``alive/weights-<kind>/<sender>`` token are refused, a
-    second live source is refused and logged, and a source that replaced a gone one is followed
-    even below the version held (a fake number heard once never blocks the genuine ones). The
-    fetch asks every queryable (no consolidation) and takes the source's reply. `accept(weights)`,
-    when given, runs before fetched weights replace the current ones: raising refuses them (for
-    instance non-finite weights), which are counted in ``weights_refused`` while the previous
-    weights stay.
+    Identity (issue 20): a version counts only when it comes in a reply from the session that
+    holds the live ``alive/weights-<kind>/<zid>`` token, that session named by the replier id
+    zenoh reports (``Reply.replier_id``), not by the ``sender`` a payload claims. Zenoh fills the
+    replier id from the replying session's own zid; `Query.reply` has no argument to set it, and
+    a router refuses a second session that opens with a zid already connected (probed on
+    zenoh-python 1.10.2). Notices arrive by pub/sub, whose source zenoh does not report
+    (``Sample.source_info`` is empty for an ordinary put and settable by any publisher), so a
+    notice only wakes a fetch: it never sets a version. A notice that claims more than its
+    source then serves is refused as ``unconfirmed``, and further fetches wait `poll_interval`
+    (a flood of fake notices cannot make the client fetch without pause).
+
+    The gate (`common.transport.versions.VersionGate`) refuses replies from sessions without a
+    token, and a second live source; a source that replaced a gone one is followed even below
+    the version held. The fetch asks every queryable (no consolidation) and takes the source's
+    reply. `accept(weights)`, when given, runs before fetched weights replace the current ones:
+    raising refuses them (for instance non-finite weights), which are counted in
+    ``weights_refused`` while the previous weights stay.
     """
 
     def __init__(
@@ -946,23 +993,24 @@ class WeightsClient:
         keys: Keys,
         kind: str,
         *,
-        on_update: Callable[[Weights], Any] | None = None,
+        on_update: Callable[[Any], Any] | None = None,
         timeout: float = 10.0,
         poll_interval: float = 1.0,
         max_bytes: int = DEFAULT_MAX_BYTES,
         accept: Callable[[Weights], Any] | None = None,
+        notices_only: bool = False,
     ) -> None:
         from common.transport.versions import SOURCE_SERVICE, VersionGate
 
         self.kind = kind
         self.on_update = on_update
         self.accept = accept
+        self.notices_only = notices_only
         self.gate = VersionGate(kind)
         self.weights_refused = 0
-        # (sender, version) of the last weights `accept` refused: a refused version is not
+        # (source zid, version) of the last weights `accept` refused: a refused version is not
         # fetched again (its notice is re-sent every second); the next newer one is.
         self._refused: tuple[str, int] | None = None
-        self._sources = MembershipWatcher(session, keys, SOURCE_SERVICE[kind])
         self._source_service = SOURCE_SERVICE[kind]
         self.timeout = timeout
         self.poll_interval = poll_interval
@@ -970,15 +1018,21 @@ class WeightsClient:
         self.fetches = 0
         self.fetch_failures = 0
         self.not_ready = 0  # fetches answered "nothing yet": expected while a deployment starts
+        self.notices_heard = 0
         self.last_error: str | None = None
         self._session = session
         self._serve_key = keys.weights_serve(kind)
         self._cond = threading.Condition()
-        self._latest: Weights | None = None
-        self._announced = -1
+        self._latest: _Served | None = None
+        self._announced = -1  # the newest version a notice claimed (a claim, not a version followed)
+        self._claims_lock = threading.Lock()
+        self._claims: set[int] = set()  # versions notices claimed since the last fetch began
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._log = RateLimitedLog(log, 5.0)
+        # A source coming or going may change what to follow: fetch again.
+        self._sources = MembershipWatcher(session, keys, SOURCE_SERVICE[kind],
+                                          on_change=lambda joined, left: self._wake.set())
         self._notices = QueueSubscriber(
             session,
             keys.weights_notice(kind),
@@ -993,22 +1047,30 @@ class WeightsClient:
 
     @property
     def version(self) -> int | None:
+        """The version held, as its live source served it (None before the first)."""
         with self._cond:
             return None if self._latest is None else self._latest.notice.version
+
+    @property
+    def source(self) -> str | None:
+        """The zid of the session the held version came from."""
+        with self._cond:
+            return None if self._latest is None else self._latest.source
 
     def latest(self) -> tuple[int, bytes] | None:
         """(version, weight bytes) of the newest weights fetched, or None; never blocks."""
         with self._cond:
-            if self._latest is None:
+            if self._latest is None or self._latest.weights is None:
                 return None
-            return self._latest.notice.version, self._latest.data
+            return self._latest.notice.version, self._latest.weights.data
 
     def latest_weights(self) -> Weights | None:
         with self._cond:
-            return self._latest
+            return None if self._latest is None else self._latest.weights
 
-    def wait(self, min_version: int = 0, timeout: float | None = None) -> Weights | None:
-        """Block until weights of at least `min_version` arrive (or timeout); for startup and tests."""
+    def wait(self, min_version: int = 0, timeout: float | None = None) -> Weights | WeightsNotice | None:
+        """Block until a version of at least `min_version` is held (or timeout); for startup and
+        tests. Returns the Weights (the WeightsNotice with `notices_only`)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             while self._latest is None or self._latest.notice.version < min_version:
@@ -1016,66 +1078,89 @@ class WeightsClient:
                 if remaining is not None and remaining <= 0:
                     return None
                 self._cond.wait(remaining)
-            return self._latest
+            return self._latest.notice if self.notices_only else self._latest.weights
 
     def _live_sources(self) -> set[str]:
         return {id for _, id in self._sources.members(self._source_service)}
 
     def _on_notice(self, notice: WeightsNotice) -> None:
-        if notice.kind != self.kind or not self.gate.offer(notice.sender, notice.version, self._live_sources()):
+        # Only a hint: who sent it is unknown (see the class docstring), so it sets no version.
+        if notice.kind != self.kind:
             return
-        self._announced = notice.version
-        if self._refused == (notice.sender, notice.version):
-            return
-        latest = self.latest_weights()
-        if latest is None or latest.notice.sender != notice.sender or notice.version > latest.notice.version:
-            self._wake.set()
+        self.notices_heard += 1
+        self._announced = max(self._announced, notice.version)
+        if notice.version == self.version:
+            return  # the source re-sending what is held
+        with self._claims_lock:
+            if len(self._claims) < 64:  # a flood of distinct fake claims is bounded here
+                self._claims.add(notice.version)
+        self._wake.set()
 
     def _fetch_loop(self) -> None:
         while not self._stop.is_set():
             self._wake.clear()  # before fetching: a notice during the fetch wakes the next wait
-            self._fetch()
-            # Without weights, retry every poll_interval; with them, wait for a newer notice
-            # (the server re-sends its notice every second, so a lost one costs about that).
+            unconfirmed = self._fetch()
+            if unconfirmed:
+                self._stop.wait(self.poll_interval)  # fake notices: fetch at most once per poll_interval
+            # Without weights, retry every poll_interval; with them, wait for a notice or a change
+            # of sources (the server re-sends its notice every second, so a lost one costs about that).
             self._wake.wait(self.poll_interval if self.version is None else None)
 
-    def _fetch(self) -> None:
+    def _verified_replies(self, pending: PendingRequest) -> tuple[list[_Served], list[str]]:
+        """The decoded good replies with the zid zenoh reports for each; problems as text."""
+        served, problems = [], []
+        for reply in pending.result():
+            if not reply.ok:
+                continue
+            try:
+                if reply.replier is None:
+                    raise WireError("a reply without the replier id zenoh reports (no identity)")
+                if self.notices_only:
+                    notice, weights = WeightsNotice.decode(reply.payload, reply.attachment), None
+                else:
+                    weights = Weights.decode(reply.payload, reply.attachment, self.max_bytes)
+                    notice = weights.notice
+                if notice.kind != self.kind:
+                    raise WireError(f"asked for {self.kind} weights, got {notice.kind}")
+            except WireError as error:
+                problems.append(str(error))
+                continue
+            served.append(_Served(reply.replier, notice, weights))
+        return served, problems
+
+    def _fetch(self) -> bool:
+        """Fetch once; True when notices claimed a version the source, asked since, did not serve."""
         if self._stop.is_set():
-            return
+            return False
         self.fetches += 1
+        with self._claims_lock:
+            claims, self._claims = self._claims, set()
         try:
             # Every server's reply, unconsolidated (zenoh would keep one of several replies on the
             # same key, and a rogue queryable could win that choice): the source's is taken.
-            pending = request_async(self._session, self._serve_key, timeout=self.timeout,
-                                    target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
-            decoded = []
-            problems = []
-            for reply in pending.result():
-                if not reply.ok:
-                    continue
-                try:
-                    weights = Weights.decode(reply.payload, reply.attachment, self.max_bytes)
-                    if weights.notice.kind != self.kind:
-                        raise WireError(f"asked for {self.kind} weights, got {weights.notice.kind}")
-                except WireError as error:
-                    problems.append(str(error))
-                    continue
-                decoded.append(weights)
-            senders = {w.notice.sender for w in decoded}
-            if decoded and not senders & self._live_sources():
+            pending = request_async(self._session, self._serve_key,
+                                    payload=NOTICE_ONLY_REQUEST if self.notices_only else None,
+                                    timeout=self.timeout, target=zenoh.QueryTarget.ALL,
+                                    consolidation=zenoh.ConsolidationMode.NONE)
+            served, problems = self._verified_replies(pending)
+            repliers = {s.source for s in served}
+            if served and not repliers & self._live_sources():
                 # Just started: the tokens' history may still be on its way.
-                self._sources.wait_for(lambda members: any(m[1] in senders for m in members), 1.0)
+                self._sources.wait_for(lambda members: any(m[1] in repliers for m in members), 1.0)
             live = self._live_sources()
-            candidates = [w for w in decoded if w.notice.sender in live]
-            problems += [f"weights from {sender!r}, which holds no {self._source_service} token"
-                         for sender in sorted(senders - live)]
+            for other in [s for s in served if s.source not in live]:
+                self.gate.offer(other.source, other.notice.version, live)  # counted as not_live
+            candidates = [s for s in served if s.source in live]
             source = self.gate.source
-            mine = [w for w in candidates if w.notice.sender == source] if source in live else candidates
+            mine = [s for s in candidates if s.source == source] if source in live else candidates
             if not mine:
                 pending.one()  # raises the RequestError of no good reply, not-ready included
                 raise WireError("no reply from a live weights source: " + ("; ".join(problems[:3]) or
-                                f"{len(candidates)} from other sources"))
-            weights = max(mine, key=lambda w: w.notice.version)
+                                f"{len(served)} from sessions without a {self._source_service} token"))
+            chosen = max(mine, key=lambda s: s.notice.version)
+            for other in candidates:
+                if other.source != chosen.source:
+                    self.gate.offer(other.source, other.notice.version, live)  # counted as second_source
         except (RequestError, WireError, zenoh.ZError) as error:
             if getattr(error, "not_ready", False):
                 self.not_ready += 1
@@ -1084,42 +1169,48 @@ class WeightsClient:
             self.last_error = str(error)
             if not self._stop.is_set():
                 self._log(logging.INFO, "%s weights not fetched: %s", self.kind, error)
-            return
-        if not self.gate.offer(weights.notice.sender, weights.notice.version, self._live_sources()):
+            return False
+        unconfirmed = sorted(v for v in claims if v > chosen.notice.version)
+        for claimed in unconfirmed:
+            self.gate.refuse_unconfirmed(claimed, chosen.notice.version, chosen.source)
+        self._take(chosen)
+        return bool(unconfirmed)
+
+    def _take(self, served: _Served) -> None:
+        version = served.notice.version
+        if not self.gate.offer(served.source, version, self._live_sources()):
             return
         with self._cond:
             latest = self._latest
-        if (latest is not None and latest.notice.sender == weights.notice.sender
-                and weights.notice.version <= latest.notice.version):
+        if latest is not None and latest.source == served.source and version <= latest.notice.version:
             return
-        if self._refused == (weights.notice.sender, weights.notice.version):
+        if self._refused == (served.source, version):
             return
-        if self.accept is not None:
+        if self.accept is not None and served.weights is not None:
             try:
-                self.accept(weights)
+                self.accept(served.weights)
             except Exception as error:  # noqa: BLE001 - refused: the previous weights stay
-                self._refused = (weights.notice.sender, weights.notice.version)
+                self._refused = (served.source, version)
                 self.weights_refused += 1
-                self.last_error = f"v{weights.notice.version} refused: {error}"[:500]
-                self._log(logging.ERROR, "%s weights v%d from %r refused, keeping v%s: %s", self.kind,
-                          weights.notice.version, weights.notice.sender,
-                          None if latest is None else latest.notice.version, error)
+                self.last_error = f"v{version} refused: {error}"[:500]
+                self._log(logging.ERROR, "%s weights v%d from session %s refused, keeping v%s: %s", self.kind,
+                          version, served.source, None if latest is None else latest.notice.version, error)
                 return
         with self._cond:
-            self._latest = weights
+            self._latest = served
             self._cond.notify_all()
-        if self._announced > weights.notice.version:
-            self._wake.set()  # a newer one was announced while this one travelled
         if self.on_update is not None:
             try:
-                self.on_update(weights)
+                self.on_update(served.notice if self.notices_only else served.weights)
             except Exception:  # noqa: BLE001
                 log.exception("%s weights: on_update failed", self.kind)
 
     def stats(self) -> dict[str, Any]:
         return {
             "version": self.version,
+            "source": self.source,
             "announced": self._announced,
+            "notices_heard": self.notices_heard,
             "fetches": self.fetches,
             "fetch_failures": self.fetch_failures,
             "not_ready": self.not_ready,
