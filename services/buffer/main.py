@@ -9,9 +9,10 @@ Inputs (pub/sub, BLOCK publishers, each drained by its own thread from a bounded
   tracked so that losses are counted, never silent.
 - ``data/segments``: PPO `Segment` messages, queued in a bounded `SegmentQueue` that drops
   segments whose explorer version lags the current one by more than ``buffer.max_policy_lag``.
-- ``weights/explorer/notice``: the current explorer version (for that lag check), followed only
-  from the live explorer weights server (`common.transport.versions.VersionGate`); refusals are counted in
-  the ``explorer_version_gate`` metrics.
+- the current explorer version (for that lag check), from a notices-only `WeightsClient`: a
+  notice only wakes a query, and the version counts once the session holding the live explorer
+  weights token answers it (`common.transport.versions`); refusals are counted in the
+  ``explorer_version_gate`` metrics.
 
 Anything malformed, of another schema or version, oversized, or inconsistent with the object set
 is rejected: logged (rate limited), counted per topic with its last reason, and the service goes
@@ -72,8 +73,7 @@ from common.replay.rate_limiter import SampleToInsertRatio
 from common.transport.metrics_schema import BUFFER as BUFFER_METRICS
 from common.transport.schedule import MODES
 from common.replay.segment_queue import SegmentQueue
-from common.transport.zenoh_io import MembershipWatcher, QueryServer, QueueSubscriber
-from common.transport.versions import SOURCE_SERVICE, VersionGate
+from common.transport.zenoh_io import QueryServer, QueueSubscriber, WeightsClient
 from common.transport.wire import (
     GridBatch,
     SampleReply,
@@ -157,11 +157,10 @@ class BufferService(Service):
         self.rejected = {"grids": _Rejections(), "segments": _Rejections(), "sample_requests": _Rejections(),
                          "segment_requests": _Rejections()}
         self.explorer_version = 0
-        self.notices_rejected = 0
-        # The explorer version for the lag check comes only from the live explorer weights server:
-        # one fake notice far ahead used to make the buffer drop every real segment as stale.
-        self.explorer_gate = VersionGate("explorer")
-        self.explorer_sources: MembershipWatcher | None = None
+        # The explorer version for the lag check comes only from the live explorer weights server,
+        # as its own session's reply confirms it: one fake notice far ahead used to make the
+        # buffer drop every real segment as stale (issues 10 and 20).
+        self.explorer_weights: WeightsClient | None = None
         self.samples_served = {"train": 0, "holdout": 0}
         self.sample_requests = 0
         self.refused = {"not_ready": 0, "empty": 0, "error": 0}
@@ -172,7 +171,7 @@ class BufferService(Service):
         self._dropped_stale_reported = 0
         self._evicted_seen = self.store.stats()["evicted_total"]
         self._last_rates = (time.monotonic(), self.store.stats()["inserted_total"], 0)
-        self.grid_sub = self.segment_sub = self.notice_sub = None
+        self.grid_sub = self.segment_sub = None
         self.saves = 0
         self.save_errors = 0
         self.last_save_s: float | None = None
@@ -310,11 +309,8 @@ class BufferService(Service):
             self._on_segment,
             capacity=64, tracker=self.segment_tracker, name="segments",
         ))
-        self.explorer_sources = self.closing(MembershipWatcher(session, keys, SOURCE_SERVICE["explorer"]))
-        self.notice_sub = self.closing(QueueSubscriber(
-            session, keys.weights_notice("explorer"), WeightsNotice.decode, self._on_explorer_notice,
-            capacity=8, ring=True, name="explorer-notice",
-        ))
+        self.explorer_weights = self.closing(WeightsClient(session, keys, "explorer", notices_only=True,
+                                                           on_update=self._on_explorer_version))
         self.sample_server = self.closing(QueryServer(session, keys.buffer_sample, self._serve_sample, name="sample"))
         self.segment_server = self.closing(QueryServer(session, keys.buffer_segments, self._serve_segments, name="segments"))
         log.info("buffer: capacity %d, %d grids stored, object set %r (%d classes), %s sampling",
@@ -373,13 +369,8 @@ class BufferService(Service):
     def _on_segment(self, segment: Segment) -> None:
         self.segments.put(segment)
 
-    def _on_explorer_notice(self, notice: WeightsNotice) -> None:
-        if notice.kind != "explorer":
-            self.notices_rejected += 1
-            return
-        live = {id for _, id in self.explorer_sources.members()} if self.explorer_sources is not None else set()
-        if not self.explorer_gate.offer(notice.sender, notice.version, live):
-            return  # counted (and logged) by the gate, by reason
+    def _on_explorer_version(self, notice: WeightsNotice) -> None:
+        """A version the live explorer weights server confirmed (WeightsClient, notices only)."""
         if notice.version != self.explorer_version:
             self.explorer_version = notice.version
             self.segments.set_current_version(notice.version)
@@ -521,7 +512,7 @@ class BufferService(Service):
             "segment_queue": {**self.segments.stats(), "served": self.segments_served,
                               "requests": self.segment_requests, "below_min_version": self.segments_below_min_version},
             "explorer_version": self.explorer_version,
-            "explorer_version_gate": self.explorer_gate.stats(),
+            "explorer_version_gate": self.explorer_weights.gate.stats() if self.explorer_weights is not None else {},
             "saves": {"count": self.saves, "errors": self.save_errors, "last_s": self.last_save_s},
             "journal": {**(self.journal.stats() if self.journal is not None else {}), "replayed": self.journal_replayed,
                         "write_errors": self.journal_write_errors},

@@ -20,9 +20,11 @@ segments with ``explorer_version >= version - buffer.max_policy_lag``. Segments 
 the env steps consumed, kept in the checkpoint), a new version, published at once. The next
 request is sent before the update starts, so the buffer's reply travels while the update runs.
 Segments that cannot be used are counted in ``segments_rejected`` by reason: stale (policy lag),
-wrong discriminator version (alternating schedule), or from a version newer than this learner's
-(actors still hold weights of a learner that crashed after its last checkpoint: the learner then
-moves its version past theirs, so that its next weights replace them).
+wrong discriminator version (alternating schedule), or of a version this learner never published
+(``foreign_version``: actors still running a crashed run's weights, or a segment that lies). Data
+never moves this learner's version (issue 20: one segment claiming a version far ahead made it
+jump there): its versions are its own. Actors leave a crashed run's weights by themselves, since
+a restarted learner is a new zenoh session and so a new source (`common.transport.versions`).
 
 `run` is the main loop, top to bottom: wait for the first discriminator version, then receive
 segments and update whenever a batch is ready. Schedules (``schedule.mode``):
@@ -65,13 +67,11 @@ from common.transport.schedule import (
 )
 from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
 from common.transport.zenoh_io import (
-    MembershipWatcher,
-    QueueSubscriber,
     RateLimitedLog,
     RequestError,
+    WeightsClient,
     request_async,
 )
-from common.transport.versions import SOURCE_SERVICE, VersionGate
 from common.transport.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)
@@ -83,10 +83,6 @@ REQUEST_TIMEOUT = 5.0  # seconds a segment request may take (the buffer answers 
 EMPTY_BACKOFF = 0.05  # seconds to wait after an empty reply
 NO_BUFFER_BACKOFF = 0.5  # seconds to wait when no buffer answered
 MAX_SEGMENTS_PER_REQUEST = 64
-# A segment may name a version this learner never published (a previous run published it after
-# its last checkpoint and crashed); the learner then moves past it. Its versions cannot have run
-# further ahead than this: a segment claiming more is refused, not followed.
-MAX_FOREIGN_AHEAD = 100_000
 
 
 class ExplorerLearnerService(LearnerService):
@@ -103,8 +99,8 @@ class ExplorerLearnerService(LearnerService):
         self.batch_steps = config.ppo.num_envs * config.ppo.steps_per_env
         self.max_lag = config.buffer.max_policy_lag
         self.queue = SegmentQueue(max(config.buffer.segment_queue, 1), self.max_lag, self.learner.version)
-        self.discriminator_version = 0  # the newest the discriminator has announced
-        self.disc_gate = VersionGate("discriminator")
+        self.discriminator_version = 0  # the newest its live weights server confirmed (or a phase named)
+        self.disc_versions: WeightsClient | None = None
         self._disc_event = threading.Event()
         self._pending = None  # a PendingRequest in flight
         self._request_seq = 0
@@ -144,11 +140,10 @@ class ExplorerLearnerService(LearnerService):
     # -- setup -------------------------------------------------------------------------------------
     def setup(self, session) -> None:
         super().setup(session)  # the weights server; a resumed learner's weights are usable at once
-        self.disc_sources = self.closing(MembershipWatcher(session, self.keys, SOURCE_SERVICE["discriminator"]))
-        self.disc_notices = self.closing(QueueSubscriber(
-            session, self.keys.weights_notice("discriminator"), WeightsNotice.decode, self._on_discriminator_notice,
-            capacity=8, ring=True, name="discriminator-notice",
-        ))
+        # Only versions the live discriminator weights server's own session serves count
+        # (common.transport.versions); a notice alone never does.
+        self.disc_versions = self.closing(WeightsClient(session, self.keys, "discriminator", notices_only=True,
+                                                        on_update=self._on_discriminator_version))
         if self.alternating:
             self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
             self.watcher = self.closing(PhaseWatcher(session, self.keys, on_change=self._on_phase))
@@ -177,10 +172,7 @@ class ExplorerLearnerService(LearnerService):
             self.beat()
 
     # -- inputs ------------------------------------------------------------------------------------
-    def _on_discriminator_notice(self, notice: WeightsNotice) -> None:
-        live = {id for _, id in self.disc_sources.members()}
-        if notice.kind != "discriminator" or not self.disc_gate.offer(notice.sender, notice.version, live):
-            return  # only the live discriminator weights server's versions count (common.transport.versions)
+    def _on_discriminator_version(self, notice: WeightsNotice) -> None:
         if notice.version > self.discriminator_version:
             self.discriminator_version = notice.version
             self._disc_event.set()
@@ -317,19 +309,11 @@ class ExplorerLearnerService(LearnerService):
         self._segment_steps_guess = max(1, segment.num_samples)
         version = segment.explorer_version
         if not self._known(version):
-            # Weights this learner never had: a previous run published them after its last
-            # checkpoint and crashed. Their segments are off-policy for us; and while actors hold
-            # that version they ignore ours below it, so jump past it and publish at once.
+            # Weights this learner never had (a crashed run's, or a claim): off-policy for it, and
+            # never a reason to move its own version.
             self.rejected["foreign_version"] += 1
-            if version > self.learner.version + MAX_FOREIGN_AHEAD:
-                self._log(logging.WARNING, "a segment from %r claims explorer v%d, far beyond this learner's v%d: "
-                          "refused", segment.sender, version, self.learner.version)
-                return
-            if version >= self.learner.version:
-                self._log(logging.WARNING, "actors run explorer v%d, which this learner (v%d) never "
-                          "published: publishing its weights as v%d", version, self.learner.version, version + 1)
-                self.learner.version = version + 1
-                self.publish()
+            self._log(logging.WARNING, "a segment from %r is of explorer v%d, which this learner (v%d) never "
+                      "published: refused", segment.sender, version, self.learner.version)
             return
         if self.alternating and (self.phase is None or segment.discriminator_version != self.phase.discriminator_version):
             self.rejected["wrong_discriminator"] += 1
@@ -393,7 +377,7 @@ class ExplorerLearnerService(LearnerService):
             "published_version": self.published_version,
             "waiting_for_discriminator": self.published_version is None,
             "discriminator_version_seen": self.discriminator_version,
-            "discriminator_version_gate": self.disc_gate.stats(),
+            "discriminator_version_gate": self.disc_versions.gate.stats() if self.disc_versions is not None else {},
             "resumed": self.resumed,
             "updates": self.updates,
             "updates_total": self.learner.ppo.updates,

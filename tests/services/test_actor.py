@@ -7,6 +7,7 @@ ordinary subscribers.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -16,7 +17,7 @@ from common.training.actor_core import NO_WEIGHTS
 from common.nets.checkpoint import state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE
 from common.nets.networks import build_discriminator, build_explorer
-from common.transport.zenoh_io import MembershipWatcher, WeightsServer
+from common.transport.zenoh_io import MembershipWatcher, WeightsServer, open_session
 from common.transport.wire import GridBatch, Segment, Weights, WeightsNotice, WireError
 from tests.services.actor_helpers import Collector, MetricsWatch, start_actor, stop_all
 from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
@@ -196,8 +197,8 @@ def test_actor_stops_cleanly_on_sigterm_and_flushes_its_grids(zenoh_router, zeno
 
 class RogueWeights:
     """What the issue's probe did: a queryable answering weight queries (complete=True, like the
-    genuine one) and notices announcing a version far ahead, from a peer that serves no weights
-    of its own (it holds no ``alive/weights-<kind>`` token)."""
+    genuine one) and notices announcing a version far ahead, from a session of its own (as a rogue
+    process has) that holds no ``alive/weights-<kind>`` token."""
 
     def __init__(self, session, keys, kind: str, module, version: int = 2_000_000_000, arch: str = "tiny") -> None:
         from common.transport.zenoh_io import QueryServer, notice_publisher
@@ -228,6 +229,10 @@ def _nan_module(module):
 
 def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarted_learner(
         zenoh_router, zenoh_session, run_keys):
+    sessions = contextlib.ExitStack()
+    rogue_zenoh = sessions.enter_context(open_session("client", connect=[zenoh_router.endpoint]))
+    # A restarted learner is another process, so another zenoh session: another source.
+    restarted_zenoh = sessions.enter_context(open_session("client", connect=[zenoh_router.endpoint]))
     explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "learner-e")
     discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "learner-d")
     metrics = MetricsWatch(zenoh_session, run_keys, "actor")
@@ -240,8 +245,8 @@ def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarte
         assert metrics.wait_for("a1", lambda f: f.get("explorer_version") == 1 and f["discriminator_version"] == 5, 20)
 
         # Finding 1: a rogue queryable and notices at 2e9, for both kinds. Nothing changes.
-        rogues = [RogueWeights(zenoh_session, run_keys, "explorer", build_explorer("tiny")),
-                  RogueWeights(zenoh_session, run_keys, "discriminator", build_discriminator("tiny", NUM_CLASSES))]
+        rogues = [RogueWeights(rogue_zenoh, run_keys, "explorer", build_explorer("tiny")),
+                  RogueWeights(rogue_zenoh, run_keys, "discriminator", build_discriminator("tiny", NUM_CLASSES))]
         for _ in range(3):
             for rogue in rogues:
                 rogue.announce()
@@ -251,8 +256,11 @@ def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarte
                                   and f["weights_clients"]["explorer"]["gate"]["refused"]["not_live"] >= 1, 10)
         assert fields is not None, metrics.latest("a1")
         assert fields["discriminator_version"] == 5
+        fields = metrics.wait_for("a1", lambda f: f["weights_clients"]["discriminator"]["gate"]["refused"]["not_live"]
+                                  >= 1, 10)
+        assert fields is not None, metrics.latest("a1")
         gate = fields["weights_clients"]["discriminator"]["gate"]
-        assert gate["source"] == "learner-d" and gate["refused"]["not_live"] >= 1 and "rogue" in gate["last_refused"]
+        assert gate["source"] == discriminator_server.source_id and gate["refused"]["unconfirmed"] >= 1
 
         # Finding 2: NaN weights (here from the genuine server itself) are refused; v2 stays.
         publish(explorer_server, _nan_module(build_explorer("tiny")), 3)
@@ -264,14 +272,15 @@ def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarte
         # The discriminator learner restarts under another id from an older checkpoint: the actor
         # follows its lower number once the old source is gone.
         discriminator_server.close()
-        restarted = WeightsServer(zenoh_session, run_keys, "discriminator", "learner-d2")
+        restarted = WeightsServer(restarted_zenoh, run_keys, "discriminator", "learner-d2")
         publish(restarted, build_discriminator("tiny", NUM_CLASSES), 3)
         fields = metrics.wait_for("a1", lambda f: f["discriminator_version"] == 3, 10)
         assert fields is not None, metrics.latest("a1")
-        assert fields["weights_clients"]["discriminator"]["gate"]["source"] == "learner-d2"
+        assert fields["weights_clients"]["discriminator"]["gate"]["source"] == restarted.source_id
         assert actor.process.poll() is None
     finally:
         stop_all(actor)
         for thing in (metrics, explorer_server, discriminator_server, restarted, *rogues):
             if thing is not None:
                 thing.close()
+        sessions.close()

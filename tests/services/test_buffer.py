@@ -8,14 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from common.transport.zenoh_io import MessagePublisher, notice_publisher, request, request_one
+from common.transport.zenoh_io import (MessagePublisher, WeightsServer, notice_publisher, open_session, request,
+                                       request_one)
 from common.transport.wire import (
     SampleReply,
     SampleRequest,
     SegmentReply,
     SegmentRequest,
-    WeightsNotice,
 )
+from tests.common.transport.test_identity import FakeWeightsServer
 from tests.common.transport.test_wire import make_segment
 from tests.services.helpers import GridSource, MetricsWatcher, ServiceProcess, grid_label
 from tests.zenoh_fixtures import run_keys, wait_for_subscribers, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
@@ -186,28 +187,20 @@ def test_rejects_bad_messages_and_keeps_serving(zenoh_router, zenoh_session, run
         buffer.stop()
 
 
-def _notice(version: int) -> WeightsNotice:
-    return WeightsNotice.for_bytes(b"w", kind="explorer", version=version, arch="tiny", object_set="reference",
-                                   num_classes=10, sender="test-explorer")
+META = dict(arch="tiny", object_set="reference", num_classes=10)
 
 
 def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_path):
     buffer = start_buffer(zenoh_router, run_keys, tmp_path)
-    # The test announces versions as the explorer's weights server would: with its token.
-    token = zenoh_session.liveliness().declare_token(run_keys.alive("weights-explorer", "test-explorer"))
+    # The test publishes versions as the explorer learner does: from a weights server.
+    explorer = WeightsServer(zenoh_session, run_keys, "explorer", "test-explorer")
     try:
         with ready_metrics(zenoh_session, run_keys) as metrics:
-            notices = notice_publisher(zenoh_session, run_keys.weights_notice("explorer"))
             segments = MessagePublisher(zenoh_session, run_keys.segments, "test-actor")
 
             def announce(version: int) -> None:
-                payload, attachment = _notice(version).encode()
-
-                def seen() -> bool:
-                    notices.put(payload, attachment=attachment)  # latest-wins notices, re-sent
-                    return (metrics.fields() or {}).get("explorer_version") == version
-
-                assert wait_until(seen, timeout=10, interval=0.2)
+                explorer.publish(b"w", version=version, **META)
+                assert metrics.wait_for(lambda f: f.get("explorer_version") == version, timeout=10)
 
             announce(10)
             made = {}
@@ -239,47 +232,50 @@ def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_p
             fields = metrics.wait_for(lambda f: f["segment_queue"]["below_min_version"] == 1, timeout=10)
             assert fields["segment_queue"]["dropped_stale"] == 3 and fields["explorer_version"] == 20
             assert fields["seq"]["segments"]["gaps"] == 0
-            notices.undeclare()
             segments.close()
     finally:
-        token.undeclare()
+        explorer.close()
         buffer.stop()
 
 
-def test_a_fake_explorer_notice_does_not_stop_explorer_training(zenoh_router, zenoh_session, run_keys, tmp_path):
-    """Issue 10, finding 3: one 288-byte notice announcing a far-ahead explorer version made the
-    buffer drop every real segment as stale, silently. The buffer now follows only the live
-    explorer weights server's versions; the fake one is refused, counted and logged."""
+def test_forged_explorer_versions_do_not_stop_explorer_training(zenoh_router, zenoh_session, run_keys, tmp_path):
+    """Issue 10, finding 3, and issue 20, attack 1: a notice announcing a far-ahead explorer
+    version, even stamped with the learner's own sender id, made the buffer drop every real
+    segment as stale. The buffer now takes versions only from the reply of the session holding
+    the live explorer weights token; the forged notice and a fake weights server are refused."""
     buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--no-persist")
-    token = zenoh_session.liveliness().declare_token(run_keys.alive("weights-explorer", "test-explorer"))
+    explorer = WeightsServer(zenoh_session, run_keys, "explorer", "0")
+    fake = None
     try:
-        with ready_metrics(zenoh_session, run_keys) as metrics:
-            notices = notice_publisher(zenoh_session, run_keys.weights_notice("explorer"))
+        with ready_metrics(zenoh_session, run_keys) as metrics, \
+                open_session("client", connect=[zenoh_router.endpoint]) as attacker:
+            explorer.publish(b"w", version=4, **META)
+            assert metrics.wait_for(lambda f: f.get("explorer_version") == 4, timeout=10)
+            notices = notice_publisher(attacker, run_keys.weights_notice("explorer"))
+            forged = explorer.latest().notice.replace(version=4 + 999_999)  # sender "0", as the learner's
+            fake = FakeWeightsServer(attacker, run_keys, explorer.latest())
+
+            def refused() -> bool:
+                notices.put(b"", attachment=forged.encode()[1])
+                refusals = ((metrics.fields() or {}).get("explorer_version_gate") or {}).get("refused", {})
+                return refusals.get("unconfirmed", 0) >= 1 and refusals.get("not_live", 0) >= 1
+
+            assert wait_until(refused, timeout=10, interval=0.2), metrics.fields()
             segments = MessagePublisher(zenoh_session, run_keys.segments, "test-actor")
-            genuine = _notice(4).encode()
-            fake = _notice(2_000_000_000).replace(sender="rogue").encode()
-            fake_too = _notice(2_000_000_000).encode()  # the genuine sender's id, far ahead of its v4
-
-            def seen() -> bool:
-                notices.put(genuine[0], attachment=genuine[1])
-                return (metrics.fields() or {}).get("explorer_version") == 4
-
-            assert wait_until(seen, timeout=10, interval=0.2)
-            for payload, attachment in (fake, fake_too):
-                notices.put(payload, attachment=attachment)
-            fields = metrics.wait_for(lambda f: f["explorer_version_gate"]["refused"]["not_live"] >= 1
-                                      and f["explorer_version_gate"]["refused"]["far_ahead"] >= 1, timeout=10)
-            assert fields["explorer_version"] == 4
             for seed in range(3):
                 segments.publish(make_segment(seed=seed).replace(explorer_version=4))
             fields = metrics.wait_for(lambda f: f["segment_queue"]["put_total"] == 3, timeout=10)
+            assert fields["explorer_version"] == 4
             assert fields["segment_queue"]["dropped_stale_put"] == 0 and fields["segment_queue"]["size"] == 3
             assert [s.explorer_version for s in take_segments(zenoh_session, run_keys, 3).segments] == [4, 4, 4]
+            explorer.publish(b"w", version=5, **META)  # the genuine next version still counts
+            assert metrics.wait_for(lambda f: f.get("explorer_version") == 5, timeout=10)
             notices.undeclare()
             segments.close()
-        assert "refused v2000000000 from 'rogue' (not_live)" in buffer.text()
+            fake.close()
+        assert "(unconfirmed)" in buffer.text() and "(not_live)" in buffer.text()
     finally:
-        token.undeclare()
+        explorer.close()
         buffer.stop()
 
 

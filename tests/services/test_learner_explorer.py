@@ -112,10 +112,10 @@ def synthetic_segment(explorer_version: int, steps: int = 32, envs: int = 4) -> 
                    bootstrap_dones=np.zeros(envs, bool), explorer_version=explorer_version, discriminator_version=1)
 
 
-def test_segments_of_weights_the_learner_never_had_make_it_publish_past_them(
-        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
-    """Actors still running version 9 of a learner that crashed before checkpointing it: the fresh
-    learner refuses their segments (off-policy for it) and publishes version 10 at once."""
+def test_segments_never_move_the_learners_version(zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+    """Issue 20, attack 2: a segment claiming a version ahead (a crashed run's actors, or a lie)
+    used to make the learner adopt that version and publish (one took it from v1,022 to
+    v101,020). Data never moves a learner's version: such segments are refused and counted."""
     endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
     notices = Collector(zenoh_session, run_keys.weights_notice("explorer"), WeightsNotice.decode)
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
@@ -129,15 +129,17 @@ def test_segments_of_weights_the_learner_never_had_make_it_publish_past_them(
         )
         publish_discriminator(discriminator, 1)
         assert notices.wait_for(lambda items: any(n.version == 1 for n in items), 10)
-        segments.publish(synthetic_segment(9))
-        assert notices.wait_for(lambda items: any(n.version == 10 for n in items), 10), metrics.latest("ppo")
-        fields = metrics.wait_for("ppo", lambda f: f["segments_rejected_by_reason"]["foreign_version"] >= 1, 5)
-        assert fields is not None and fields["updates"] == 0 and fields["version"] == 10
-        # Segments of the new version train as usual.
+        for claimed in (9, 1 + 99_999):
+            segments.publish(synthetic_segment(claimed))
+        fields = metrics.wait_for("ppo", lambda f: f["segments_rejected_by_reason"]["foreign_version"] >= 2, 20)
+        assert fields is not None, metrics.latest("ppo")
+        assert fields["updates"] == 0 and fields["version"] == 1 and fields["published_version"] == 1
+        assert max(n.version for n in notices.items) == 1
+        # Segments of its own version train as usual, and the version moves by updates only.
         for _ in range(2):
-            segments.publish(synthetic_segment(10))
+            segments.publish(synthetic_segment(1))
         fields = metrics.wait_for("ppo", lambda f: f["updates"] >= 1, 20)
-        assert fields is not None and fields["version"] >= 11 and fields["policy_lag_max"] <= 1
+        assert fields is not None and fields["version"] == 1 + fields["updates"] and fields["policy_lag_max"] <= 1
     finally:
         stop_all(learner, buffer)
         for thing in (segments, notices, metrics, discriminator):
