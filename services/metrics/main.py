@@ -1,7 +1,8 @@
 """`tandem metrics`: a live table of every service's metrics, from any machine that reaches the router.
 
 It subscribes to ``tandem/<run>/metrics/**`` (a ring channel: only the newest messages matter),
-watches the liveliness tokens ``tandem/<run>/alive/**`` and the weights notices, and shows:
+watches the liveliness tokens ``tandem/<run>/alive/**`` and the weight versions the live weights
+servers confirm (a notice alone is never shown), and shows:
 
 * actors and envs alive, env steps/s and episodes/s summed over actors, success rate and
   episode length over the actors' last 100 episodes;
@@ -225,7 +226,8 @@ def summarize(
     previous: the same for an older message of each service (rates from counters), optional.
     alive: (service, id) pairs holding a liveliness token; None when unknown (then freshness,
         `stale_after` seconds on the receive time, decides who counts).
-    versions: the newest version per weights kind seen in weights notices, optional.
+    versions: per weights kind, the version its live weights server confirmed (what the gate
+        accepted, `common.transport.versions`), optional.
     now: the local time.time() the receive times compare with (default: now).
 
     Returns a JSON-able dict: "actors", "buffer", "learners", "versions", "evaluator" (the last
@@ -574,8 +576,8 @@ class MetricsWatcher:
         watch_alive: bool = True,
         listener: Any = None,
     ) -> None:
-        from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber, RateLimitedLog
-        from common.transport.wire import WEIGHT_KINDS, Metrics, WeightsNotice
+        from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber, RateLimitedLog, WeightsClient
+        from common.transport.wire import WEIGHT_KINDS, Metrics
 
         self.keys = keys
         self.rate_window = rate_window
@@ -583,7 +585,6 @@ class MetricsWatcher:
         self._lock = threading.Lock()
         self._latest: dict[tuple[str, str], dict[str, Any]] = {}
         self._history: dict[tuple[str, str], collections.deque] = {}
-        self._versions: dict[str, int] = {}
         self.messages = 0
         self.invalid_fields = 0  # received fields left out: undeclared in their service's record, or ill-typed
         self.last_invalid: str | None = None
@@ -592,9 +593,11 @@ class MetricsWatcher:
         self.subscriber = QueueSubscriber(session, keys.metrics_all, Metrics.decode, self._on_metrics,
                                           capacity=512, ring=True, name="metrics watcher")
         self._closables.append(self.subscriber)
-        for kind in WEIGHT_KINDS:
-            self._closables.append(QueueSubscriber(session, keys.weights_notice(kind), WeightsNotice.decode,
-                                                   self._on_notice, capacity=16, ring=True, name=f"{kind} notices"))
+        # Versions as each kind's gate accepted them (the live weights server's own session
+        # confirmed them), never as a notice claims: a refused v1e9 notice used to be shown as
+        # the run's version for good (issue 20).
+        self.version_clients = {kind: WeightsClient(session, keys, kind, notices_only=True) for kind in WEIGHT_KINDS}
+        self._closables.extend(self.version_clients.values())
         self.membership = MembershipWatcher(session, keys, debounce=1.0) if watch_alive else None
         if self.membership is not None:
             self._closables.append(self.membership)
@@ -618,17 +621,12 @@ class MetricsWatcher:
         if self.listener is not None:
             self.listener(message.service, message.id, entry)
 
-    def _on_notice(self, notice: Any) -> None:
-        with self._lock:
-            if notice.version > self._versions.get(notice.kind, -1):
-                self._versions[notice.kind] = notice.version
-
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             latest = {k: dict(v) for k, v in self._latest.items()}
             previous = {k: dict(h[0]) for k, h in self._history.items() if len(h) > 1}
-            versions = dict(self._versions)
         alive = self.membership.members() if self.membership is not None else None
+        versions = {kind: client.version for kind, client in self.version_clients.items() if client.version is not None}
         return {"latest": latest, "previous": previous, "alive": alive, "versions": versions}
 
     def summary(self, now: float | None = None) -> dict[str, Any]:

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from common.config import TransportConfig
-from common.transport.zenoh_io import MetricsPublisher
+from common.transport.zenoh_io import MetricsPublisher, WeightsServer, notice_publisher, open_session
 from deploy.progress import Progress, clock, progress_line
 from services.metrics.main import summarize
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
@@ -77,3 +77,43 @@ def test_a_terminal_gets_a_live_line_with_messages_above_it(zenoh_router, run_ke
         progress.close()
     text = out.getvalue()
     assert "tandem train: restarted actor-0" in text and "waiting for the services' metrics" in text
+
+
+def test_a_version_every_gate_refused_is_never_shown(zenoh_router, zenoh_session, run_keys):
+    """Issue 20, goal 4: after a v10^9 notice that every receiver refused, the progress line and
+    `tandem metrics` (the same MetricsWatcher) read 'explorer v1,000,000,000' for the rest of the
+    run. They now show the versions the live weights servers' own sessions confirmed."""
+    out = io.StringIO()
+    progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
+                        interactive=None, log_interval=0.2, first_line=0.2)
+    servers = {kind: WeightsServer(zenoh_session, run_keys, kind, "0") for kind in ("explorer", "discriminator")}
+    servers["explorer"].publish(b"e", version=7, arch="tiny", object_set="reference", num_classes=10)
+    servers["discriminator"].publish(b"d", version=12, arch="tiny", object_set="reference", num_classes=10)
+    publishers = [MetricsPublisher(zenoh_session, run_keys, "actor", "a0"),
+                  MetricsPublisher(zenoh_session, run_keys, "buffer", "0")]
+    progress.open(wait=5.0)
+    try:
+        with open_session("client", connect=[zenoh_router.endpoint]) as attacker:
+            forged = {kind: notice_publisher(attacker, run_keys.weights_notice(kind)) for kind in servers}
+
+            def refused_and_shown() -> bool:
+                for publisher, message in zip(publishers, (ACTOR, BUFFER)):
+                    publisher.publish(message)
+                for kind, server in servers.items():
+                    claim = server.latest().notice.replace(version=10**9)  # the learner's own sender id
+                    forged[kind].put(b"", attachment=claim.encode()[1])
+                progress.update()
+                clients = progress.watcher.version_clients.values()
+                return (all(c.gate.stats()["refused"]["unconfirmed"] >= 1 for c in clients)
+                        and "explorer v7, discriminator v12" in out.getvalue().splitlines()[-1])
+
+            assert wait_until(refused_and_shown, 30, interval=0.3), out.getvalue()
+            for publisher in forged.values():
+                publisher.undeclare()
+        assert "1,000,000,000" not in out.getvalue()
+        versions = progress.watcher.summary()["versions"]
+        assert versions["explorer"]["published"] == 7 and versions["discriminator"]["published"] == 12
+    finally:
+        progress.close()
+        for thing in (*publishers, *servers.values()):
+            thing.close()
