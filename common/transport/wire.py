@@ -106,6 +106,11 @@ class Keys:
         """The queryable that answers with the latest Weights of `kind`."""
         return f"{self.prefix}/weights/{_check_kind(kind)}/serve"
 
+    def weights_version(self, kind: str) -> str:
+        """The queryable that answers with the latest WeightsNotice of `kind` alone: the version,
+        confirmed by the session that serves it, for those that need no weights."""
+        return f"{self.prefix}/weights/{_check_kind(kind)}/version"
+
     def metrics(self, service: str, id: str) -> str:
         return f"{self.prefix}/metrics/{_check_chunk(service, 'service')}/{_check_chunk(id, 'id')}"
 

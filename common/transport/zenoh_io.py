@@ -220,9 +220,12 @@ def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
     Rules are checked on what each client sends into the router (ingress). Everyone logged in
     may subscribe to metrics, weights notices and control messages, watch liveliness, publish its
     own metrics and hold its own liveliness token (under its role's name). On top of that:
+    - everyone: ask the weights-version queryables (``weights/*/version``: a version, confirmed
+      by the session serving it, never weights; common.transport.versions);
     - learner-explorer / learner-discriminator: publish their kind's weights notice, serve and
-      answer their kind's weights queryable, hold their kind's weights-source liveliness token
-      (alive/weights-<kind>/<id>), publish control (phase) messages, query the buffer;
+      answer their kind's weights and weights-version queryables, hold their kind's
+      weights-source liveliness token (alive/weights-<kind>/<zid>), publish control (phase)
+      messages, query the buffer;
     - buffer: subscribe to grids and segments, serve and answer the buffer's queryables;
     - actor: publish grids and segments, query the weights queryables;
     - evaluator: query the weights queryables;
@@ -235,9 +238,11 @@ def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
         _rule("read-shared", ["declare_subscriber"],
               [f"{t}/metrics/**", f"{t}/weights/*/notice", f"{t}/control/**"]),
         _rule("watch-alive", ["declare_liveliness_subscriber", "liveliness_query"], [f"{t}/alive/**"]),
+        _rule("ask-versions", ["query"], [f"{t}/weights/*/version"]),
         _rule("forward-all", list(ACL_MESSAGES), ["**"], flows=("egress",)),
     ]
-    policies = [{"id": "everyone", "rules": ["read-shared", "watch-alive", "forward-all"], "subjects": ["everyone"]}]
+    policies = [{"id": "everyone", "rules": ["read-shared", "watch-alive", "ask-versions", "forward-all"],
+                 "subjects": ["everyone"]}]
     subjects = [{"id": "everyone", "usernames": list(roles)}]
     for role in roles:
         subjects.append({"id": role, "usernames": [role]})
@@ -250,7 +255,8 @@ def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
             buffer_key = "segments" if kind == "explorer" else "sample"
             rules += [
                 _rule(f"{role}-notice", ["put"], [f"{t}/weights/{kind}/notice", f"{t}/control/**"]),
-                _rule(f"{role}-serve", ["declare_queryable", "reply"], [f"{t}/weights/{kind}/serve"]),
+                _rule(f"{role}-serve", ["declare_queryable", "reply"],
+                      [f"{t}/weights/{kind}/serve", f"{t}/weights/{kind}/version"]),
                 _rule(f"{role}-pull", ["query"], [f"{t}/buffer/{buffer_key}"]),
                 # the token that names the live source of this kind's weights (common.transport.versions)
                 _rule(f"{role}-source", ["liveliness_token"], [f"{t}/alive/weights-{kind}/*"]),
@@ -835,16 +841,14 @@ class NoWeightsYet(NotReady):
     """The weights server has nothing to serve yet."""
 
 
-NOTICE_ONLY_REQUEST = b"notice"  # a weights query with this payload is answered with the notice alone
-
-
 class WeightsServer:
     """Holds the latest weights of one kind, serves them from a queryable, announces each version.
 
     publish() stores the bytes (encoded once), then puts a WeightsNotice; the notice is put again
-    every `republish_interval` seconds so late joiners and lost notices catch up quickly. A query
-    whose payload is `NOTICE_ONLY_REQUEST` is answered with the notice alone (receivers that
-    need the version, not the weights: the buffer, the explorer learner, monitoring).
+    every `republish_interval` seconds so late joiners and lost notices catch up quickly. A
+    second queryable (``weights/<kind>/version``) answers with the notice alone, for receivers
+    that need the version, not the weights (the buffer, the explorer learner, monitoring); access
+    control may let them ask it without letting them read weights.
 
     The server's identity is its session's ZenohId (`source_id`): its liveliness token is
     ``alive/weights-<kind>/<zid>``, and receivers check that zid against the replier id zenoh
@@ -873,6 +877,8 @@ class WeightsServer:
         self._notice_seq = 0
         self._notices = notice_publisher(session, keys.weights_notice(kind))
         self._server = QueryServer(session, keys.weights_serve(kind), self._handle, name=f"weights:{kind}")
+        self._version_server = QueryServer(session, keys.weights_version(kind), self._handle_version,
+                                           name=f"version:{kind}")
         # Receivers follow versions only from the session that holds this token (common.transport.versions).
         self._token = session.liveliness().declare_token(keys.alive(SOURCE_SERVICE[kind], self.source_id))
         self._stop = threading.Event()
@@ -920,14 +926,17 @@ class WeightsServer:
             self._announce()
 
     def _handle(self, payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:
-        if payload not in (b"", NOTICE_ONLY_REQUEST):
-            raise WireError(f"a weights query asks for the weights (no payload) or {NOTICE_ONLY_REQUEST!r}, "
-                            f"not {payload[:40]!r}")
         with self._lock:
-            latest, encoded = self._latest, self._encoded
-        if latest is None or encoded is None:
+            encoded = self._encoded
+        if encoded is None:
             raise NoWeightsYet(f"no {self.kind} weights published yet")
-        return latest.notice.encode() if payload == NOTICE_ONLY_REQUEST else encoded
+        return encoded
+
+    def _handle_version(self, payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:
+        latest = self.latest()
+        if latest is None:
+            raise NoWeightsYet(f"no {self.kind} weights published yet")
+        return latest.notice.encode()
 
     def stats(self) -> dict[str, Any]:
         latest = self.latest()
@@ -937,6 +946,7 @@ class WeightsServer:
         self._stop.set()
         self._thread.join(2.0)
         self._server.close()
+        self._version_server.close()
         with contextlib.suppress(Exception):
             self._notices.undeclare()
         with contextlib.suppress(Exception):
@@ -965,8 +975,9 @@ class WeightsClient:
     retries every `poll_interval` while it has none; fetched weights are checked (schema, size,
     sha256, kind) before they replace the current ones. `latest()` returns (version, bytes) or
     None; `on_update(weights)` runs on the fetch thread after each new version. With
-    `notices_only` the client asks for the notice alone (no bytes): `version` is then the
-    version its source confirmed, `latest()` stays None and `on_update` gets the WeightsNotice.
+    `notices_only` the client asks ``weights/<kind>/version`` for the notice alone (no bytes):
+    `version` is then the version its source confirmed, `latest()` stays None and `on_update`
+    gets the WeightsNotice.
 
     Identity (issue 20): a version counts only when it comes in a reply from the session that
     holds the live ``alive/weights-<kind>/<zid>`` token, that session named by the replier id
@@ -1021,7 +1032,7 @@ class WeightsClient:
         self.notices_heard = 0
         self.last_error: str | None = None
         self._session = session
-        self._serve_key = keys.weights_serve(kind)
+        self._serve_key = keys.weights_version(kind) if notices_only else keys.weights_serve(kind)
         self._cond = threading.Condition()
         self._latest: _Served | None = None
         self._announced = -1  # the newest version a notice claimed (a claim, not a version followed)
@@ -1106,15 +1117,17 @@ class WeightsClient:
             # of sources (the server re-sends its notice every second, so a lost one costs about that).
             self._wake.wait(self.poll_interval if self.version is None else None)
 
-    def _verified_replies(self, pending: PendingRequest) -> tuple[list[_Served], list[str]]:
-        """The decoded good replies with the zid zenoh reports for each; problems as text."""
-        served, problems = [], []
+    def _replies(self, pending: PendingRequest) -> tuple[list[_Served], list[tuple[str, str]], list[str]]:
+        """The good replies, decoded, with the zid zenoh reports for each; the undecodable ones as
+        (zid, problem); and the problems of replies without any zid."""
+        served, undecodable, problems = [], [], []
         for reply in pending.result():
             if not reply.ok:
                 continue
+            if reply.replier is None:
+                problems.append("a reply without the replier id zenoh reports (no identity)")
+                continue
             try:
-                if reply.replier is None:
-                    raise WireError("a reply without the replier id zenoh reports (no identity)")
                 if self.notices_only:
                     notice, weights = WeightsNotice.decode(reply.payload, reply.attachment), None
                 else:
@@ -1123,10 +1136,10 @@ class WeightsClient:
                 if notice.kind != self.kind:
                     raise WireError(f"asked for {self.kind} weights, got {notice.kind}")
             except WireError as error:
-                problems.append(str(error))
+                undecodable.append((reply.replier, str(error)))
                 continue
             served.append(_Served(reply.replier, notice, weights))
-        return served, problems
+        return served, undecodable, problems
 
     def _fetch(self) -> bool:
         """Fetch once; True when notices claimed a version the source, asked since, did not serve."""
@@ -1138,16 +1151,21 @@ class WeightsClient:
         try:
             # Every server's reply, unconsolidated (zenoh would keep one of several replies on the
             # same key, and a rogue queryable could win that choice): the source's is taken.
-            pending = request_async(self._session, self._serve_key,
-                                    payload=NOTICE_ONLY_REQUEST if self.notices_only else None,
-                                    timeout=self.timeout, target=zenoh.QueryTarget.ALL,
-                                    consolidation=zenoh.ConsolidationMode.NONE)
-            served, problems = self._verified_replies(pending)
-            repliers = {s.source for s in served}
-            if served and not repliers & self._live_sources():
+            pending = request_async(self._session, self._serve_key, timeout=self.timeout,
+                                    target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
+            served, undecodable, problems = self._replies(pending)
+            repliers = {s.source for s in served} | {zid for zid, _ in undecodable}
+            if repliers and not repliers & self._live_sources():
                 # Just started: the tokens' history may still be on its way.
                 self._sources.wait_for(lambda members: any(m[1] in repliers for m in members), 1.0)
             live = self._live_sources()
+            # Who answered is checked before what they said: a session without a token is
+            # refused (and counted) whatever its reply holds.
+            for zid, problem in undecodable:
+                if zid in live:
+                    problems.append(problem)
+                else:
+                    self.gate.refuse_not_live(zid, problem)
             for other in [s for s in served if s.source not in live]:
                 self.gate.offer(other.source, other.notice.version, live)  # counted as not_live
             candidates = [s for s in served if s.source in live]
@@ -1156,7 +1174,7 @@ class WeightsClient:
             if not mine:
                 pending.one()  # raises the RequestError of no good reply, not-ready included
                 raise WireError("no reply from a live weights source: " + ("; ".join(problems[:3]) or
-                                f"{len(served)} from sessions without a {self._source_service} token"))
+                                f"{len(repliers)} from sessions without a {self._source_service} token"))
             chosen = max(mine, key=lambda s: s.notice.version)
             for other in candidates:
                 if other.source != chosen.source:

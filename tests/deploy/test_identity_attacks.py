@@ -57,9 +57,11 @@ class Attacker:
 
         def serve(payload: bytes, attachment: bytes) -> tuple[bytes, bytes]:
             self.queries += 1
-            return self.fake.notice.encode() if payload == b"notice" else encoded
+            return encoded
 
         self.fake_server = QueryServer(session, keys.weights_serve("discriminator"), serve, name="fake")
+        self.fake_version = QueryServer(session, keys.weights_version("discriminator"),
+                                        lambda payload, attachment: self.fake.notice.encode(), name="fake-version")
         self.fake_notices = notice_publisher(session, keys.weights_notice("discriminator"))
         self.segments = MessagePublisher(session, keys.segments, "attacker")
         self.explorer_learner_version = explorer.version
@@ -78,6 +80,7 @@ class Attacker:
         self._stop.set()
         self._thread.join(5)
         self.fake_server.close()
+        self.fake_version.close()
         for publisher in (self.notices, self.fake_notices):
             publisher.undeclare()
         self.segments.close()

@@ -120,8 +120,10 @@ class FakeWeightsServer:
         self.weights = Weights.build(bytes(notice.nbytes), kind=notice.kind, version=notice.version + 300,
                                      arch=notice.arch, object_set=notice.object_set, num_classes=notice.num_classes,
                                      sender=notice.sender, published_at=time.time())
-        encoded = self.weights.encode()
+        encoded, version = self.weights.encode(), self.weights.notice.encode()
         self.server = QueryServer(session, keys.weights_serve(notice.kind), lambda p, a: encoded, name="fake")
+        self.version_server = QueryServer(session, keys.weights_version(notice.kind), lambda p, a: version,
+                                          name="fake-version")
         self.notices = notice_publisher(session, keys.weights_notice(notice.kind))
         self.token = (session.liveliness().declare_token(keys.alive(f"weights-{notice.kind}", token_id))
                       if token_id else None)
@@ -131,6 +133,7 @@ class FakeWeightsServer:
 
     def close(self) -> None:
         self.server.close()
+        self.version_server.close()
         self.notices.undeclare()
         if self.token is not None:
             self.token.undeclare()

@@ -256,3 +256,48 @@ def test_router_warns_once_when_listening_beyond_loopback_without_tls():
         router.stop()
     text = "".join(router.output)
     assert text.count("beyond loopback, without TLS") == 1, text
+
+
+def test_versions_follow_the_learners_session_under_access_control(secure_router):
+    """Issue 20 with TLS, login and access control on: zenoh still reports the replying session,
+    so weights and versions are followed from the learner's session; the buffer and an observer
+    may ask for versions (not weights); an actor, logged in, that serves weights and announces
+    versions in the learner's name (holding a token under the learner's zid) moves nothing."""
+    from common.transport.zenoh_io import WeightsClient, WeightsServer, notice_publisher
+    from tests.common.transport.test_identity import FakeWeightsServer
+
+    config, _, _ = secure_router
+    keys = Keys(f"sec{uuid.uuid4().hex[:8]}")
+    t = config.transport
+    meta = dict(arch="tiny", object_set="reference", num_classes=10)
+    with (
+        open_client(t, role="learner-explorer", wait=5.0) as learner,
+        open_client(t, role="actor", wait=5.0) as actor,
+        open_client(t, role="buffer", wait=5.0) as buffer,
+        open_client(t, role="observer", wait=5.0) as observer,
+    ):
+        server = WeightsServer(learner, keys, "explorer", "0")
+        server.publish(b"\x01" * 1000, version=1022, **meta)
+        weights = WeightsClient(actor, keys, "explorer", poll_interval=0.2)
+        versions = [WeightsClient(session, keys, "explorer", notices_only=True, poll_interval=0.2)
+                    for session in (buffer, observer)]
+        fake = None
+        try:
+            for client in (weights, *versions):
+                assert client.wait(1022, timeout=15) is not None, client.stats()
+                assert client.source == str(learner.info.zid())
+            fake = FakeWeightsServer(actor, keys, server.latest(), token_id=server.source_id)
+            forged = notice_publisher(actor, keys.weights_notice("explorer"))
+            for _ in range(5):
+                fake.announce()
+                forged.put(b"", attachment=server.latest().notice.replace(version=1022 + 999_999).encode()[1])
+            server.publish(b"\x02" * 1000, version=1023, **meta)
+            for client in (weights, *versions):
+                assert client.wait(1023, timeout=15) is not None, client.stats()
+                assert client.version == 1023 and client.source == server.source_id
+            assert weights.latest() == (1023, b"\x02" * 1000)
+            forged.undeclare()
+        finally:
+            for thing in (weights, *versions, fake, server):
+                if thing is not None:
+                    thing.close()

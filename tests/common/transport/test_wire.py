@@ -540,6 +540,7 @@ def test_keys():
     assert keys.segments == "tandem/exp1/data/segments"
     assert keys.weights_notice("explorer") == "tandem/exp1/weights/explorer/notice"
     assert keys.weights_serve("discriminator") == "tandem/exp1/weights/discriminator/serve"
+    assert keys.weights_version("explorer") == "tandem/exp1/weights/explorer/version"
     assert keys.buffer_sample == "tandem/exp1/buffer/sample"
     assert keys.buffer_segments == "tandem/exp1/buffer/segments"
     assert keys.metrics("actor", "3") == "tandem/exp1/metrics/actor/3"
