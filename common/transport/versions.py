@@ -96,6 +96,11 @@ class VersionGate:
         with self._lock:
             self._refuse("unconfirmed", "a notice", claimed, f"the source {source!r} serves v{served}")
 
+    def refuse_not_live(self, sender: str, why: str) -> None:
+        """Count a reply from session `sender` (no token) whose version could not even be read."""
+        with self._lock:
+            self._refuse("not_live", sender, -1, f"{sender!r} holds no {SOURCE_SERVICE[self.kind]} token; {why}")
+
     def _refuse(self, reason: str, sender: str, version: int, why: str, quiet: bool = False) -> bool:
         self.refused[reason] += 1
         self.last_refused = f"{reason}: v{version} from {sender!r}: {why}"[:300]
