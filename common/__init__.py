@@ -11,6 +11,7 @@
     sim/          the grid encoding, objects, the PyBullet finger world, the gymnasium env
     config.py     every setting, imported by every room; imports none of them
     files.py      whole-file atomic writes (checkpoints, snapshots, state files); imports no room
+    threads.py    one torch and one BLAS thread per process; imports no room
 
 Rooms on one line of the list may not import each other unless one is listed below the other:
 training and evaluation are siblings (neither imports the other), and so is nets to replay and

@@ -13,7 +13,7 @@ tandem eval --explorer ppo --explorer-checkpoint "$LOGDIR/checkpoints/explorer.p
   --discriminator cnn --discriminator-checkpoint "$LOGDIR/checkpoints/discriminator.pt" \
   --max-actions 300 --trials 50 --json "$LOGDIR/eval-smoke.json"
 # The committed model of the best 2-core preset.
-for MODEL in kickstart-turns kickstart quality; do
+for MODEL in transfer kickstart-turns kickstart quality; do
   if [ -f "models/$MODEL/explorer.pt" ]; then
     tandem eval --explorer ppo --explorer-checkpoint "models/$MODEL/explorer.pt" \
       --discriminator cnn --discriminator-checkpoint "models/$MODEL/discriminator.pt" \

@@ -114,6 +114,15 @@ def test_calibration_command_writes_report_and_diagram(checkpoints, tmp_path, ca
         assert sum(row["bins"]["counts"]) == row["grids"] > 0
         assert 0.0 <= row["ece"] <= 1.0
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert report["sensor"] == "nominal"
+
+
+def test_calibration_runs_under_a_sensor_model_and_says_which(checkpoints, tmp_path):
+    out_json = tmp_path / "cal.json"
+    assert cli_main(["calibration", "--discriminator-checkpoint", str(checkpoints["discriminator"]),
+                     "--explorers", "edge", "--trials", "2", "--max-actions", "30", "--workers", "1",
+                     "--sensor", "object-shift", "--json", str(out_json)]) == 0
+    assert json.loads(out_json.read_text())["sensor"] == "object-shift"
 
 
 def test_calibration_command_refuses_ppo_without_a_checkpoint(checkpoints, capsys):

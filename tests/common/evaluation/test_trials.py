@@ -103,6 +103,29 @@ def test_trials_are_paired_across_methods():
     assert trial_seed(5, 0) != trial_seed(5, 1) and trial_seed(5, 0) != trial_seed(6, 0)
 
 
+def test_a_sensor_model_changes_the_readings_and_nothing_else_of_a_trial():
+    """--sensor pairs trials as every method does (the same objects and poses), and a noisier
+    sensor flips the walk's readings wherever the nominal one does and more."""
+    nominal = _run_chunk(EvalSpec("edge", "icp", trials=4, seed=5, max_actions=20), [0, 1, 2, 3], {0, 1, 2, 3})
+    noisy = _run_chunk(EvalSpec("edge", "icp", trials=4, seed=5, max_actions=20, sensor="flips-2pct"),
+                       [0, 1, 2, 3], {0, 1, 2, 3})
+    for a, b in zip(sorted(nominal, key=lambda r: r.trial), sorted(noisy, key=lambda r: r.trial)):
+        assert (a.object, a.yaw_deg) == (b.object, b.yaw_deg)
+        walk_a = {tuple(f[:3]) for f in a.flips if f[0] < a.start_readings}
+        walk_b = {tuple(f[:3]) for f in b.flips if f[0] < b.start_readings}
+        if a.start_readings == b.start_readings:  # the same walk (a flip may end one walk early)
+            assert walk_a <= walk_b
+    assert sum(len(r.flips) for r in noisy) >= sum(len(r.flips) for r in nominal)
+    summary = evaluate(EvalSpec("edge", "icp", trials=2, seed=5, max_actions=20, workers=1, sensor="combined"))
+    assert summary["sensor"] == "combined"
+
+
+def test_eval_refuses_an_unknown_sensor(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["eval", "--sensor", "sticky"])
+    assert "invalid choice: 'sticky'" in capsys.readouterr().err
+
+
 def test_eval_json_schema(tmp_path, capsys):
     out = tmp_path / "eval.json"
     code = cli_main([
