@@ -52,6 +52,8 @@ class GuestLane:
         self.has_weights = False
         self.episodes = np.zeros(len(self.names), dtype=np.int64)  # finished episodes per explorer
         self.successes = np.zeros(len(self.names), dtype=np.int64)  # ... that named the object right
+        # The last step's (ended slots, predictions), which `finish` counts and restarts.
+        self._outcomes = (np.zeros(num_envs, dtype=bool), np.zeros(num_envs, dtype=np.int64))
         for slot in range(num_envs):
             self.start(slot)
 
