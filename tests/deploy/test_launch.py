@@ -334,7 +334,10 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
     endpoint = f"tcp/127.0.0.1:{port}"
     run_name = f"e2e-{uuid.uuid4().hex[:8]}"
     logdir = (tmp_path / "run").resolve()
-    argv = ["--preset", "smoke", "--actors", "2", "--run", run_name, "--listen", endpoint, "--logdir", str(logdir)]
+    # A short greedy evaluation: the test needs one to happen, and 20 trials of 300 moves at the
+    # evaluator's low priority took 73 s of this test's 117.
+    argv = ["--preset", "smoke", "--actors", "2", "--run", run_name, "--listen", endpoint, "--logdir", str(logdir),
+            "--set", "evaluator.trials=4", "--set", "evaluator.interval=5"]
     keys = Keys(run_name)
 
     # ---- first run: data flows, both learners publish, actors pick the versions up
