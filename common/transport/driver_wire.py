@@ -43,6 +43,7 @@ fault on an error reply, a malformed reply, a reply of another trial or step, or
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -124,9 +125,10 @@ def _header_only(cls, payload: Any, attachment: Any) -> tuple[dict, str]:
     return header, s
 
 
-class _DriverMessage(_Message):
+class _DriverMessage(_Message, ABC):
+    @abstractmethod
     def _fields(self) -> dict[str, Any]:
-        raise NotImplementedError
+        """The message's own header fields, beside the common ones (schema, sender, seq)."""
 
     def encode(self) -> tuple[bytes, bytes]:
         header = _common_header(self.SCHEMA, self.sender, self.seq)
