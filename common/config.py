@@ -501,6 +501,18 @@ PRESETS["transfer"] = _derived("kickstart", {
 })
 
 
+# `transfer` with the "posemix" discriminator (common/nets/posemix.py): learned object templates
+# scored at every yaw, so that what a reading means follows from the pose, whoever chose where to
+# read (issue 17). Quarter turns are off: the net is already equivariant to them, and np.rot90
+# turns the grid about a point half a cell from the centre the templates turn about.
+PRESETS["posemix"] = _derived("transfer", {
+    "network": {"discriminator_arch": "posemix"},
+    # Its parameters are logits of contact probabilities, a few units apart; at 1e-3 a template
+    # takes thousands of steps to move that far.
+    "discriminator": {"quarter_turns": False, "learning_rate": 0.01},
+})
+
+
 def preset_help() -> str:
     """The --preset help of every command, listing PRESETS as defined (none left out, none stale)."""
     return f"config preset: {', '.join(PRESETS)}"

@@ -30,9 +30,10 @@ import torch
 
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED
 from common.nets.networks import OVERVIEW_BLOCK, OVERVIEW_BLOCKS, WINDOW
+from common.nets.posemix import posemix_logits_of_sums
 
 CELLS = GRID_SIZE * GRID_SIZE
-INCREMENTAL_DISCRIMINATORS = frozenset({"sparse"})
+INCREMENTAL_DISCRIMINATORS = frozenset({"sparse", "posemix"})
 INCREMENTAL_EXPLORERS = frozenset({"window"})
 
 # The row of a per-cell table that a grid value selects: free (the marker is free), unexplored
@@ -135,7 +136,9 @@ class IncrementalEvaluator:
 
 
 class IncrementalDiscriminator(IncrementalEvaluator):
-    """The "sparse" discriminator for K envs: probabilities from running first-layer sums."""
+    """A "sparse" or "posemix" discriminator for K envs: probabilities from running first-layer
+    sums. Both are linear in the cells first; above that, "sparse" has two small layers and
+    "posemix" mixes its hypotheses' scores over yaws."""
 
     arch = "sparse"
 
@@ -143,9 +146,18 @@ class IncrementalDiscriminator(IncrementalEvaluator):
         super().__init__(num_envs)
         self.load(module)
 
+    def _check_arch(self, module: torch.nn.Module) -> None:
+        if getattr(module, "arch", None) not in INCREMENTAL_DISCRIMINATORS:
+            raise ValueError(f"{type(self).__name__} evaluates {' and '.join(repr(a) for a in sorted(INCREMENTAL_DISCRIMINATORS))} "
+                             f"networks, got '{getattr(module, 'arch', None)}'")
+
     def load(self, module: torch.nn.Module) -> None:
         """Take the module's current weights (the caller rebuilds every env afterwards)."""
         self._check_arch(module)
+        self.arch = module.arch
+        if module.arch == "posemix":
+            self._load_posemix(module)
+            return
         trunk = module.trunk
         weight = _numpy(trunk.effective_cell_weight())  # (2 * 3600, H): free cells, then contact cells
         hidden = weight.shape[1]
@@ -174,8 +186,21 @@ class IncrementalDiscriminator(IncrementalEvaluator):
         sums += np.take(self.sums.table, rows, axis=0)
         return _softmax(self._logits_of_sums(sums))
 
+    def _load_posemix(self, module: torch.nn.Module) -> None:
+        with torch.no_grad():
+            weight = _numpy(module.trunk.effective_cell_weight())  # (2 * 3600, K * R)
+        table = np.zeros((3, CELLS, weight.shape[1]))
+        table[0] = weight[:CELLS]
+        table[2] = weight[CELLS:]
+        self.sums = CellSums(self.num_envs, table)
+        self.beta = float(torch.exp(module.head.log_beta).item())
+        self.class_bias = _numpy(module.head.bias)
+        self.num_classes = int(module.num_classes)
+
     def _logits_of_sums(self, h: np.ndarray) -> np.ndarray:
         """The layers above the first, from first-layer sums (n, H), which this consumes."""
+        if self.arch == "posemix":
+            return posemix_logits_of_sums(h, self.beta, self.class_bias, self.num_classes)
         n = len(h)
         while n > len(self._zeros):  # more hypotheses than envs: grow the preallocated rows
             self._grow()

@@ -60,11 +60,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.nets.posemix import PoseMixtureHead, PoseMixtureTrunk
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED
 
-ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny", "ego", "window", "sparse")
+ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny", "ego", "window", "sparse", "posemix")
 EXPLORER_ONLY: frozenset[str] = frozenset({"ego", "window"})
-DISCRIMINATOR_ONLY: frozenset[str] = frozenset({"sparse"})
+DISCRIMINATOR_ONLY: frozenset[str] = frozenset({"sparse", "posemix"})
 DISCRIMINATOR_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in EXPLORER_ONLY)
 EXPLORER_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in DISCRIMINATOR_ONLY)
 EGO_WINDOW = 21  # cells; odd, so the finger sits in the middle
@@ -381,6 +382,11 @@ class Discriminator(nn.Module):
         _check_num_classes(num_classes)
         self.arch = arch
         self.num_classes = int(num_classes)
+        if arch == "posemix":  # its trunk scores hypotheses, its head mixes them per class
+            self.encoder = GridEncoder("raw", strip_marker=True)
+            self.trunk = PoseMixtureTrunk(self.num_classes)
+            self.head = PoseMixtureHead(self.num_classes)
+            return
         self.encoder, self.trunk, hidden = _build_trunk(arch, self.kind)
         self.head = nn.Linear(hidden, self.num_classes)
 

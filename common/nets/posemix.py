@@ -1,0 +1,170 @@
+"""The "posemix" discriminator: learned object templates, scored at every yaw, mixed over yaws.
+
+Why this shape. The object lies at an unknown yaw (uniform over the circle) and within a cell of
+the nominal centre. A reading of one cell tells what it tells only through the pose: a contact 8
+cells east of the centre is evidence for a long object at some yaws and for a wide one at others.
+A net that maps the grid to classes directly has to learn that coupling separately at every yaw
+and from whatever cells an explorer happens to probe, and the `sparse` and CNN discriminators did
+not: they learned the grids their own explorer makes, and on scattered probes (`random`,
+`not-go-back`, `info-gain`) were confident and wrong (issue 17). This net builds the coupling in,
+the way a group convolution builds in rotation:
+
+- Each object k has a learned template t_k on an object-frame grid of the world grid's spacing
+  (60 x 60 cells of 5 mm, centred on the object): the logit of "the finger is in contact here".
+- For every yaw r of `POSEMIX_YAWS`, equally spaced, the template is rotated onto the world grid
+  (bilinear resampling about the nominal centre; fixed sampling grids, no parameters), giving a
+  contact probability p = eps + (1 - 2 eps) sigmoid(t) per cell, with a learned floor eps for
+  flips and for what the template cannot know.
+- A hypothesis (k, r) scores the grid by the log-likelihood of its revealed cells: log p for a
+  contact, log(1 - p) for a free cell, nothing for an unexplored one. That is linear in the
+  per-cell states, so the score table (2 x 3600 cells, K x R hypotheses) is the first layer's
+  effective weight, and an actor keeps the scores up to date with one row per step, as it does
+  for `sparse` (`common.nets.incremental`).
+- The class logit is log-mean-exp over yaws of beta times the scores, plus a per-class bias:
+  beta (learned, starts at 1) tempers a likelihood whose cells are not quite independent (the
+  shift, the finger's tessellation, a sensor's systematic errors), which is what keeps the
+  confidence calibrated.
+
+Nothing about the polygons is given to it: the templates start as the same centred blob with a
+little noise and are learned from labelled grids alone. It is translation-blind beyond the one-
+cell shift the pose prior allows (the templates' blur absorbs that), which is right for this task
+and would not be for objects anywhere on the plane.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
+
+POSEMIX_YAWS = 72  # hypothesised yaws, 5 degrees apart: 1.75 cells of arc at a 20-cell radius
+TEMPLATE_SIZE = GRID_SIZE  # the object-frame template's side, in cells of the world grid's size
+CENTRE_CELL = GRID_SIZE // 2  # the nominal object centre (0.15 m on a 5 mm grid) is cell 30
+_INITIAL_FLOOR = 0.02  # eps at the start: more than the 0.5% flips, for the templates' blur
+_BLOB_RADIUS = 12.0  # cells: the initial template, a disc about the size of a mid-sized polygon
+_BLOB_HEIGHT = 1.5  # logits at its centre (and minus that far outside)
+_NOISE_SCALE = 2.5  # cells: the width of the initial noise's blobs (see _initial_templates)
+_NOISE_HEIGHT = 1.5  # the initial noise's standard deviation, in logits
+_REACH = 24.0  # cells: beyond this the templates start free (a 20 cm polygon, grown by the finger)
+_FAR_LOGIT = -4.0  # their logit there
+
+
+def _cell_states(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # The marker counts as free, as in every discriminator (networks.cell_states).
+    return (flat == FREE) | (flat == CURRENT), flat == CONTACT
+
+
+def _initial_templates(num_classes: int, size: int) -> torch.Tensor:
+    """(K, 1, S, S) starting logits: a centred blob, plus smooth noise that differs by object.
+
+    The noise must be smooth and not small. A template that looks the same at every yaw (a
+    disc) gives every yaw the same share of each grid's gradient, so its update is the average
+    over turns, a disc again: it can learn its radius and nothing else. Blobs of noise a few
+    cells wide make some yaws fit a grid better than others from the first step, and from there
+    each yaw's share follows the evidence, as in EM. The logits stay within a few units, where
+    the sigmoid still passes gradient."""
+    cells = torch.arange(size, dtype=torch.float32) - size // 2
+    radius = torch.sqrt(cells[:, None] ** 2 + cells[None, :] ** 2)
+    blob = _BLOB_HEIGHT * torch.tanh((_BLOB_RADIUS - radius) / 3.0)
+    blob = torch.where(radius > _REACH, torch.full_like(blob, _FAR_LOGIT), blob)
+    kernel = torch.exp(-0.5 * (cells[torch.abs(cells) <= 3 * _NOISE_SCALE] / _NOISE_SCALE) ** 2)
+    kernel = (kernel[:, None] * kernel[None, :])[None, None] / kernel.sum() ** 2
+    noise = nn.functional.conv2d(torch.randn(num_classes, 1, size, size), kernel, padding="same")
+    noise *= _NOISE_HEIGHT / noise.std()
+    # No noise beyond the reach of any polygon the world holds: there the cells are free for
+    # every object, and noise would only have to be unlearned, one rarely probed cell at a time.
+    noise *= (radius <= _REACH).to(noise.dtype)
+    return blob.expand(num_classes, 1, size, size) + noise
+
+
+def _rotation_sampling_grids(yaws: int, size: int) -> torch.Tensor:
+    """(yaws, 60, 60, 2) `grid_sample` coordinates: for yaw r and world cell (i, j), where in the
+    object-frame template (normalised, align_corners=True) that cell lies. World cell offsets
+    from the centre are rotated by -yaw into the object frame."""
+    cells = torch.arange(GRID_SIZE, dtype=torch.float64) - CENTRE_CELL
+    di, dj = torch.meshgrid(cells, cells, indexing="ij")
+    angles = torch.arange(yaws, dtype=torch.float64) * (2 * math.pi / yaws)
+    cos, sin = torch.cos(angles)[:, None, None], torch.sin(angles)[:, None, None]
+    oi = cos * di + sin * dj  # rotation by -yaw
+    oj = -sin * di + cos * dj
+    half = (size - 1) / 2.0
+    template_centre = size // 2
+    # grid_sample's last axis is (x = column, y = row), each in [-1, 1] over the template.
+    x = (oj + template_centre - half) / half
+    y = (oi + template_centre - half) / half
+    return torch.stack((x, y), dim=-1).to(torch.float32)
+
+
+class PoseMixtureTrunk(nn.Module):
+    """Raw grid (B, 1, 60, 60) -> hypothesis scores (B, K * R), object-major. See the module doc."""
+
+    def __init__(self, num_classes: int, yaws: int = POSEMIX_YAWS, size: int = TEMPLATE_SIZE):
+        super().__init__()
+        self.num_classes = int(num_classes)
+        self.yaws = int(yaws)
+        self.templates = nn.Parameter(_initial_templates(self.num_classes, size))
+        self.floor_logit = nn.Parameter(torch.tensor(math.log(_INITIAL_FLOOR / (1 - _INITIAL_FLOOR))))
+        self.register_buffer("sampling", _rotation_sampling_grids(self.yaws, size), persistent=False)
+        self._cached_weight: tuple[tuple, torch.Tensor] | None = None
+
+    def contact_probability(self) -> torch.Tensor:
+        """(R, K, 60, 60): each hypothesis's probability of contact at each world cell."""
+        # Every yaw samples every object's template: input (R, K, S, S) against R sampling grids.
+        templates = self.templates.reshape(1, self.num_classes, *self.templates.shape[-2:])
+        rotated = nn.functional.grid_sample(templates.expand(self.yaws, -1, -1, -1), self.sampling,
+                                            mode="bilinear", padding_mode="border", align_corners=True)
+        floor = torch.sigmoid(self.floor_logit) * 0.5  # eps < 0.5, so a reading always means something
+        return floor + (1 - 2 * floor) * torch.sigmoid(rotated)
+
+    def effective_cell_weight(self) -> torch.Tensor:
+        """(2 * 3600, K * R): each (state, cell) input's log-likelihood under each hypothesis, free
+        cells then contact cells; hypotheses object-major (column k * R + r)."""
+        p = self.contact_probability()  # (R, K, 60, 60)
+        p = p.permute(2, 3, 1, 0).reshape(GRID_SIZE * GRID_SIZE, self.num_classes * self.yaws)
+        return torch.cat((torch.log1p(-p), torch.log(p)), dim=0)
+
+    def _inference_weight(self) -> torch.Tensor:
+        # As SparseCellsTrunk: rebuilt only when a parameter changes or moves.
+        key = tuple((w.data_ptr(), w._version) for w in (self.templates, self.floor_logit))
+        if self._cached_weight is None or self._cached_weight[0] != key:
+            self._cached_weight = (key, self.effective_cell_weight())
+        return self._cached_weight[1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        batch = x.shape[0]
+        free, contact = _cell_states(x.reshape(batch, GRID_SIZE * GRID_SIZE))
+        # Only revealed cells contribute, so the sum runs over their rows: a grid reveals a few
+        # hundred of its 3,600 cells, and a dense product would cost ten times as much.
+        grid_of, inputs = torch.cat((free, contact), dim=1).nonzero(as_tuple=True)
+        offsets = torch.zeros(batch, dtype=torch.long, device=x.device)
+        offsets[1:] = torch.bincount(grid_of, minlength=batch).cumsum(0)[:-1]
+        weight = self.effective_cell_weight() if torch.is_grad_enabled() else self._inference_weight()
+        return nn.functional.embedding_bag(inputs, weight, offsets, mode="sum")
+
+
+class PoseMixtureHead(nn.Module):
+    """Hypothesis scores (B, K * R) -> class logits (B, K): log-mean-exp over yaws of beta x score,
+    plus a bias per class."""
+
+    def __init__(self, num_classes: int, yaws: int = POSEMIX_YAWS):
+        super().__init__()
+        self.num_classes = int(num_classes)
+        self.yaws = int(yaws)
+        self.log_beta = nn.Parameter(torch.zeros(()))  # beta = exp(log_beta), 1 at the start
+        self.bias = nn.Parameter(torch.zeros(self.num_classes))
+
+    def forward(self, scores: torch.Tensor) -> torch.Tensor:
+        tempered = torch.exp(self.log_beta) * scores.reshape(-1, self.num_classes, self.yaws)
+        return torch.logsumexp(tempered, dim=2) - math.log(self.yaws) + self.bias
+
+
+def posemix_logits_of_sums(sums: np.ndarray, beta: float, bias: np.ndarray, num_classes: int) -> np.ndarray:
+    """numpy twin of PoseMixtureHead for actors: (n, K * R) running scores -> (n, K) logits."""
+    tempered = (beta * sums).reshape(len(sums), num_classes, -1)
+    top = tempered.max(axis=2, keepdims=True)
+    mixed = np.log(np.exp(tempered - top).mean(axis=2)) + top[:, :, 0]
+    return (mixed + bias).astype(np.float32)
