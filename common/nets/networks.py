@@ -50,6 +50,10 @@ Two more are built so that an actor can run them for a few microseconds per env 
   NNUE chess evaluators do), and a grid costs its revealed cells rather than its 3,600. It has
   no translation invariance beyond its blocks; the objects are centred, so where a contact lies
   is itself evidence.
+- "posemix" (discriminator only, `common.nets.posemix`): one learned contact template per object,
+  turned to 72 yaws; each (object, yaw) scores the revealed cells by their log-likelihood, and
+  the class logit mixes the yaws. Linear in the cells too, so actors evaluate it the same way.
+  It is the one that judges grids from any explorer (issue 17, docs/results.md).
 """
 
 from __future__ import annotations
