@@ -71,7 +71,11 @@ def _initial_templates(num_classes: int, size: int) -> torch.Tensor:
     radius = torch.sqrt(cells[:, None] ** 2 + cells[None, :] ** 2)
     blob = _BLOB_HEIGHT * torch.tanh((_BLOB_RADIUS - radius) / 3.0)
     blob = torch.where(radius > _REACH, torch.full_like(blob, _FAR_LOGIT), blob)
-    kernel = torch.exp(-0.5 * (cells[torch.abs(cells) <= 3 * _NOISE_SCALE] / _NOISE_SCALE) ** 2)
+    # Offsets as a range, not a mask of `cells`: checkpoints build the network on the meta
+    # device, where boolean indexing has no shape to give.
+    reach = int(3 * _NOISE_SCALE)
+    offsets = torch.arange(-reach, reach + 1, dtype=torch.float32)
+    kernel = torch.exp(-0.5 * (offsets / _NOISE_SCALE) ** 2)
     kernel = (kernel[:, None] * kernel[None, :])[None, None] / kernel.sum() ** 2
     noise = nn.functional.conv2d(torch.randn(num_classes, 1, size, size), kernel, padding="same")
     noise *= _NOISE_HEIGHT / noise.std()
