@@ -40,6 +40,8 @@ def default_reference_dir() -> Path:
     return Path(__file__).resolve().parent.parent.parent / "shared" / "reference"
 
 
+# discriminator.start values (common.training.learners).
+DISCRIMINATOR_STARTS = ("scratch", "geometry")
 # world.sensor values: the models of common.sim.sensors (named here, the floor below every room).
 SENSOR_MODELS = ("nominal", "contact-offset", "position-bias", "object-shift", "flips-2pct", "combined", "mixed")
 
@@ -165,6 +167,10 @@ class DiscriminatorTrainConfig:
                                     "object's centre, an exact symmetry of the task (the paper did not)")
     test_fraction: float = _f(0.2, "share of the buffer's episodes whose grids are held out for accuracy "
                                    "(authors: 80/20 split); they are evicted with the rest, oldest first")
+    start: str = _f("scratch", "what a fresh discriminator (no checkpoint to resume) starts from: 'scratch' "
+                               "(its architecture's own initialisation) or 'geometry' ('posemix' only: each "
+                               "object's template starts as the known polygon's contact map, "
+                               "common.training.geometric_prior; training then fits it to the sensor)")
 
 
 @dataclass
@@ -509,7 +515,9 @@ PRESETS["posemix"] = _derived("transfer", {
     "network": {"discriminator_arch": "posemix"},
     # Its parameters are logits of contact probabilities, a few units apart; at 1e-3 a template
     # takes thousands of steps to move that far.
-    "discriminator": {"quarter_turns": False, "learning_rate": 0.01},
+    # Templates start from the known polygons (discriminator.start): from blobs, 30 minutes of
+    # co-training left them at 0.59 success under not-go-back where geometry alone gives 0.82.
+    "discriminator": {"quarter_turns": False, "learning_rate": 0.01, "start": "geometry"},
 })
 
 
@@ -749,6 +757,12 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("discriminator.batch_size", 1, 1 << 16)
     number("discriminator.epochs_per_iteration", 1)
     number("discriminator.test_fraction", 0, 1, hi_open=True)
+    if config.discriminator.start not in DISCRIMINATOR_STARTS:
+        bad("discriminator.start", config.discriminator.start, f"must be one of {list(DISCRIMINATOR_STARTS)}")
+    elif config.discriminator.start == "geometry" and config.network.discriminator_arch != "posemix":
+        bad("discriminator.start", config.discriminator.start,
+            f"only the 'posemix' discriminator has object templates to start from geometry, "
+            f"not network.discriminator_arch = {config.network.discriminator_arch!r}")
     number("buffer.capacity", 1)
     number("buffer.min_size_to_sample", 0)
     if config.buffer.min_size_to_sample > config.buffer.capacity >= 1:

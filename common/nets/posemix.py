@@ -115,6 +115,21 @@ class PoseMixtureTrunk(nn.Module):
         self.register_buffer("sampling", _rotation_sampling_grids(self.yaws, size), persistent=False)
         self._cached_weight: tuple[tuple, torch.Tensor] | None = None
 
+    @torch.no_grad()
+    def start_from(self, probability: torch.Tensor, floor: float, clip: float = 0.003) -> None:
+        """Set the templates to contact probabilities (K, S, S) in the object frame, kept within
+        [clip, 1 - clip] so that the logits stay where the sigmoid passes gradient, and the floor
+        eps to `floor` (common.training.geometric_prior makes both from the known polygons)."""
+        if probability.shape != (self.num_classes, *self.templates.shape[-2:]):
+            raise ValueError(f"templates are {tuple(self.templates.shape[-2:])} per object for "
+                             f"{self.num_classes} objects, got {tuple(probability.shape)}")
+        if not 0.0 < floor < 0.5:
+            raise ValueError(f"the floor must lie in (0, 0.5), got {floor}")
+        p = probability.to(self.templates).clamp(clip, 1 - clip)
+        self.templates.copy_(torch.log(p / (1 - p))[:, None])
+        # floor = sigmoid(floor_logit) / 2 (contact_probability).
+        self.floor_logit.fill_(math.log(2 * floor / (1 - 2 * floor)))
+
     def contact_probability(self) -> torch.Tensor:
         """(R, K, 60, 60): each hypothesis's probability of contact at each world cell."""
         # Every yaw samples every object's template: input (R, K, S, S) against R sampling grids.

@@ -1,0 +1,52 @@
+"""What the known polygons say a contact template should be, before any grid is seen.
+
+The "posemix" discriminator (common.nets.posemix) holds, per object, the probability of contact
+at each cell of the object's own frame. The objects are known: a polygon and the finger's reach
+fix that probability up to the sensor's errors and the pose prior's small shift. Starting the
+templates there, rather than from blobs, gives the learner a discriminator that is already close
+to the exact posterior on every kind of path (docs/results.md, issue 17), and leaves it to
+learn only what the geometry does not know: how the real contact curve, the finger's offsets and
+the flips bend each template. A template learned from scratch sees a cell only where the
+explorers went, and on a contour explorer's grids that is a thin band.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.agents.bayes import contact_map
+from common.config import WorldConfig
+from common.sim.grid import GRID_SIZE
+from common.sim.world import contact_radius
+
+# The pose prior's shift is averaged over a SHIFTS x SHIFTS lattice (as `bayes` does, 5 x 5), and
+# each template also over YAW_SUBSAMPLES yaws spread across one of posemix's 5-degree yaw bins, so
+# that a template stands for its bin, not its bin's centre.
+SHIFTS = 5
+YAW_SUBSAMPLES = 4
+YAW_BIN_DEG = 5.0
+# The templates' starting floor eps: a reading disagrees with the geometry with about this
+# probability (the nominal 0.5% flips, and a little for the contact curve's soft edge).
+GEOMETRY_FLOOR = 0.005
+
+
+def geometric_contact_probability(object_set, world: WorldConfig | None = None) -> np.ndarray:
+    """(K, 60, 60) float64: for each object at yaw 0, the share of the pose prior's shifts (and
+    of one yaw bin) under which the finger at each world cell touches it. The object's centre is
+    the grid's centre cell, as posemix's templates are turned about it."""
+    world = world or WorldConfig()
+    radius = contact_radius(world)
+    centre = (GRID_SIZE // 2) * world.step
+    if not np.allclose(world.object_center, (centre, centre)):
+        raise ValueError(f"posemix turns its templates about the grid's centre cell ({centre} m), but the "
+                         f"world puts the objects at {world.object_center}")
+    half = world.translate_range / 2
+    shifts = -half + (np.arange(SHIFTS) + 0.5) * (world.translate_range / SHIFTS)
+    yaws = ((np.arange(YAW_SUBSAMPLES) + 0.5) / YAW_SUBSAMPLES - 0.5) * YAW_BIN_DEG
+    maps = np.zeros((object_set.num_classes, GRID_SIZE, GRID_SIZE))
+    for k, polygon in enumerate(object_set.polygons):
+        for dx in shifts:
+            for dy in shifts:
+                for yaw in yaws:
+                    maps[k] += contact_map(polygon, centre + dx, centre + dy, float(yaw), radius, world)
+    return maps / (SHIFTS * SHIFTS * YAW_SUBSAMPLES)
