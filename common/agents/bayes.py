@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import BayesConfig, WorldConfig
-from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, grid_batch_view
 from common.sim.pose import PoseEstimate
 
 _MAPS_VERSION = "bayes-maps-v2"  # bump when what the cache holds, or how it is computed, changes
@@ -811,9 +811,7 @@ class BayesDiscriminator:
         return log, contact, free
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
-        from common.agents.discriminators import _as_batch
-
-        batch = _as_batch(grids)
+        batch = grid_batch_view(grids)
         out = np.empty((len(batch), self.num_classes))
         for i, grid in enumerate(batch):
             out[i] = self._marginal(self._grid_log_likelihood(grid))

@@ -26,7 +26,8 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from common.sim.grid import CURRENT, FREE, GRID_SHAPE
+from common.agents.bayes import BayesDiscriminator
+from common.sim.grid import CURRENT, FREE, grid_batch_view
 
 DISCRIMINATOR_NAMES = ("cnn", "icp", "bayes")
 
@@ -54,12 +55,6 @@ class PoseEstimator(Protocol):
 
     def estimate_pose(self, judged: Any, label: int | None = None) -> Any:
         ...
-
-
-def _as_batch(grids: np.ndarray) -> np.ndarray:
-    """(B, 1, 60, 60) view of `grids` (one grid may come without the batch axis). Not checked:
-    grids were checked where they entered (`common.sim.grid.as_grid_batch`)."""
-    return np.asarray(grids).reshape(-1, *GRID_SHAPE)
 
 
 def _object_set_identity(object_set: Any) -> tuple[str | None, str | None, int | None]:
@@ -122,7 +117,7 @@ class CNNDiscriminator:
         return out
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
-        batch = _as_batch(grids)
+        batch = grid_batch_view(grids)
         if (batch == CURRENT).any():  # the discriminator never sees the marker
             batch = batch.copy()
             batch[batch == CURRENT] = FREE
@@ -196,8 +191,6 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
             object_set = load_object_set(object_set)
         return ICPDiscriminator(object_set, world=world)
     if key == "bayes":
-        from common.agents.bayes import BayesDiscriminator
-
         if isinstance(object_set, str):
             from common.sim.objects import load_object_set
 

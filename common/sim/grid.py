@@ -106,6 +106,12 @@ def as_grid_batch(array: np.ndarray, allow_marker: bool = True, batch_only: bool
     return batch.astype(np.uint8, copy=False)
 
 
+def grid_batch_view(grids: np.ndarray) -> np.ndarray:
+    """(B, 1, 60, 60) view of `grids` (one grid may come without the batch axis). Not checked:
+    code past the boundaries trusts grids that `as_grid_batch` checked where they entered."""
+    return np.asarray(grids).reshape(-1, *GRID_SHAPE)
+
+
 # The object's nominal centre, world (0.15, 0.15), is cell (30, 30): off the middle of the
 # 60-cell grid (29.5) by half a cell, so a plain quarter turn of the grid would move every object
 # half a cell and widen the pose shift beyond what the env samples.
