@@ -20,7 +20,9 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import WorldConfig
+from common.evaluation.records import TrialRecord, flip_entry, trial_seed
 from common.sim.grid import CONTACT, NUM_MOVES
+from common.threads import limit_compute_threads
 
 ALL_IN_ONE = "all-in-one"  # the explorer's name in tandem eval and in eval summaries
 NO_DISCRIMINATOR = "none"  # the discriminator's name beside it
@@ -32,6 +34,7 @@ class AllInOnePolicy:
 
     def __init__(self, checkpoint: str, num_classes: int, num_envs: int, seed: int | None = None,
                  device: str = "cpu", deterministic: bool = True):
+        # torch, imported where a policy is built: `trials` imports this module for ALL_IN_ONE.
         from common.agents.explorers import PPOExplorer
 
         # PPOExplorer loads the checkpoint and gives the softmax over all of its actions.
@@ -64,12 +67,10 @@ class AllInOnePolicy:
         return actions, probs[rows, actions]
 
 
-def run_chunk(spec, trial_ids: list[int], keep_grids: set[int], stop=None) -> list:
+def run_chunk(spec, trial_ids: list[int], keep_grids: set[int], stop=None) -> list[TrialRecord]:
     """`common.evaluation.trials._run_chunk` for the all-in-one explorer: some trials in this process,
     with a vectorised env; returns their `TrialRecord`s (those finished by then when `stop` is set)."""
-    from common.sim.env import FingerVecEnv
-    from common.evaluation.trials import TrialRecord, flip_entry, trial_seed
-    from common.threads import limit_compute_threads
+    from common.sim.env import FingerVecEnv  # PyBullet: loaded by the workers that play trials
 
     limit_compute_threads(1)  # one worker per core
     world = WorldConfig(sensor_noise=spec.noise, max_actions=spec.max_actions, sensor=spec.sensor)

@@ -29,14 +29,17 @@ import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
-from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, grid_to_text, strip_marker
+from common.evaluation.all_in_one import ALL_IN_ONE, run_chunk as _run_all_in_one_chunk
+from common.evaluation.records import TrialRecord, flip_entry, json_record, pose_entry, trial_seed
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
+from common.threads import limit_compute_threads
 
 
 _WORLD, _EPISODE, _EVAL, _OBJECTS = WorldConfig(), EpisodeConfig(), EvalConfig(), ObjectsConfig()
@@ -75,88 +78,16 @@ class EvalSpec:
     keep_judgements: bool = False
 
 
-@dataclass
-class TrialRecord:
-    trial: int
-    object: int
-    prediction: int
-    success: bool
-    actions: int
-    explored: int
-    confidence: float
-    yaw_deg: float
-    final_grid: list | None = field(default=None, repr=False)
-    # (judgements, classes) probabilities, one row per judged grid, when the spec keeps them.
-    judgements: np.ndarray | None = field(default=None, repr=False)
-    truncated: bool = False  # ended by the action cap, not by a confident judgement
-    loop_escapes: int = 0  # ppo moves drawn because an observation came back (EvalSpec.escape_loops)
-    # The discriminator's pose estimate at termination (`pose_entry`); None when it gives none.
-    pose: dict | None = None
-    # Pictured trials only (those with a final_grid): every flipped sensor reading, in order, as
-    # [reading index, row, col, read contact (1) or free (0)], and how many readings the start
-    # walk made (readings before that index are the walk's, the same for every method).
-    flips: list | None = None
-    start_readings: int | None = None
-
-
-def pose_entry(estimate, true_pose, prediction: int, object_set, world: WorldConfig) -> dict | None:
-    """A record's `pose`: the estimate of the predicted object's pose (yaw in degrees, shift from
-    the nominal centre in metres, `common.sim.pose.PoseEstimate`) and, when the prediction names
-    the true object, its errors: the yaw error modulo the polygon's rotational symmetry (degrees)
-    and the distance between the shifts (metres). Errors are None for a wrong prediction (the
-    estimate is of another object); the entry is None without an estimate."""
-    from common.sim.pose import shift_error_m, yaw_error_deg
-
-    if estimate is None:
-        return None
-    entry = {"yaw_deg": estimate.yaw_deg, "shift_x_m": estimate.shift_x_m, "shift_y_m": estimate.shift_y_m,
-             "yaw_error_deg": None, "shift_error_m": None}
-    if int(prediction) == int(true_pose.label):
-        order = object_set.symmetry_orders[true_pose.label]
-        centre = object_set.symmetry_centres[true_pose.label]
-        true_shift = (true_pose.x - world.object_center[0], true_pose.y - world.object_center[1])
-        entry["yaw_error_deg"] = yaw_error_deg(true_pose.yaw_deg, estimate.yaw_deg, order)
-        entry["shift_error_m"] = shift_error_m(true_pose.yaw_deg, true_shift, estimate, order, tuple(centre))
-    return entry
-
-
-def flip_entry(episode) -> dict:
-    """A pictured trial's `flips` and `start_readings`, from its episode (`FingerEpisode.flipped`)."""
-    return {"flips": [[int(k), int(row), int(col), int(contact)] for k, row, col, contact in episode.flipped],
-            "start_readings": int(episode.start_readings)}
-
-
-def json_record(record: TrialRecord) -> dict:
-    """A record as `tandem eval --json` writes it: without the judgements; a pictured trial's
-    final grid as text (`grid_to_text`) with its flipped readings, the other trials without them."""
-    entry = {k: v for k, v in asdict(record).items()
-             if k not in ("final_grid", "judgements", "flips", "start_readings")}
-    if record.final_grid is not None:
-        entry["final_grid"] = grid_to_text(record.final_grid)
-        entry["flips"] = record.flips
-        entry["start_readings"] = record.start_readings
-    return entry
-
-
-def trial_seed(seed: int, trial: int) -> int:
-    """The episode seed of trial `trial`: independent of the method, the worker and the order."""
-    return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
-
-
 def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=None) -> list[TrialRecord]:
     """Run some trials in this process with a vectorised env; returns their records.
 
     `stop` (a threading.Event, optional) ends the loop early: the trials finished by then are returned.
     """
-    from common.evaluation.all_in_one import ALL_IN_ONE
-
     if spec.explorer == ALL_IN_ONE:  # a loop of its own: no discriminator, a prediction ends the trial
-        from common.evaluation.all_in_one import run_chunk
-
-        return run_chunk(spec, trial_ids, keep_grids, stop)
-    from common.threads import limit_compute_threads
-
+        return _run_all_in_one_chunk(spec, trial_ids, keep_grids, stop)
     limit_compute_threads(1)  # one worker per core
+    # torch and PyBullet, imported by the processes that play trials only: the CLI and the
+    # evaluator import this module for EvalSpec and the summaries.
     from common.agents.discriminators import PoseEstimator, make_discriminator
     from common.agents.judging import EpisodeJudge
     from common.sim.env import FingerVecEnv

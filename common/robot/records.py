@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.evaluation.trials import PICTURE_COLOURS, json_record, summarize
+from common.evaluation.records import json_record
+from common.evaluation.trials import PICTURE_COLOURS, summarize
 from common.files import write_atomically
 
 _COLOURS = np.zeros((256, 3), dtype=np.float64)

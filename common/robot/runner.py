@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.agents.judging import EpisodeJudge
-from common.evaluation.trials import EvalSpec, TrialRecord, pose_entry, trial_seed
+from common.evaluation.records import TrialRecord, pose_entry, trial_seed
+from common.evaluation.trials import EvalSpec
 from common.robot.client import DriverClient, DriverFault, DriverGone
 from common.robot.episode import WALK_MOVES, WALK_START, Bounds, InconsistentReply, RobotEpisode
 from common.sim.grid import GRID_SIZE, strip_marker

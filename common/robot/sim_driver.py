@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import WorldConfig
-from common.evaluation.trials import trial_seed
+from common.evaluation.records import trial_seed
 from common.robot.driver import WITHHOLD_REPLY, Driver
 from common.sim.env import FingerEpisode, sample_pose
 from common.sim.grid import CURRENT, FREE, GRID_SIZE, MOVE_DELTAS

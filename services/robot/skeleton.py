@@ -93,7 +93,7 @@ class SimulatedArm(Arm):
         self.halted = threading.Event()
 
     def place_object(self, trial: int, label: int | None) -> int | None:
-        from common.evaluation.trials import trial_seed
+        from common.evaluation.records import trial_seed
         from common.sim.env import sample_pose
 
         pose = sample_pose(np.random.default_rng(trial_seed(self.seed, trial)), self.object_set.num_classes, self.config)
