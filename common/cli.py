@@ -14,6 +14,9 @@ import os
 import sys
 from pathlib import Path
 
+from common.evaluation.options import (DEVICE_HELP, UsageError, add_sensor_argument, add_trial_arguments,
+                                       check_names, eval_spec)
+
 # command -> what it does; `_service_module` names the module with add_arguments(parser) and run(args)
 SERVICES = {
     "router": "a Zenoh router session (no external binary)",
@@ -60,10 +63,6 @@ def _service_module(command: str):
     return module
 
 
-class UsageError(Exception):
-    """Bad input to a command: printed without a traceback, exit code 2."""
-
-
 def _cmd_objects(args: argparse.Namespace) -> int:
     from common.sim.objects import ObjectSetError, load_object_set, render_object_set
 
@@ -75,34 +74,6 @@ def _cmd_objects(args: argparse.Namespace) -> int:
     render_object_set(object_set, out)
     print(f"{object_set.num_classes} objects of set '{object_set.spec}' drawn to {out}")
     return 0
-
-
-def _eval_spec(args: argparse.Namespace, noise: float):
-    """The EvalSpec that the options of `_add_trial_arguments` describe, at sensor noise `noise`."""
-    from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
-    from common.evaluation.trials import EvalSpec
-
-    return EvalSpec(
-        explorer=args.explorer,
-        # An all-in-one explorer names the object itself: there is no discriminator to choose.
-        discriminator=NO_DISCRIMINATOR if args.explorer == ALL_IN_ONE else args.discriminator,
-        objects=args.objects,
-        noise=noise,
-        sensor=args.sensor,
-        trials=args.trials,
-        seed=args.seed,
-        explorer_checkpoint=args.explorer_checkpoint,
-        discriminator_checkpoint=args.discriminator_checkpoint,
-        threshold=args.threshold,
-        max_actions=args.max_actions,
-        workers=args.workers,
-        envs_per_worker=args.envs_per_worker,
-        sample_pictures=args.pictures_count,
-        device=args.device,
-        stochastic=args.stochastic,
-        escape_loops=not args.no_loop_escape,
-        discriminator_options=_bayes_options(args) if args.discriminator == "bayes" else None,
-    )
 
 
 def _prepare_discriminator(spec) -> None:
@@ -146,8 +117,8 @@ def _evaluate_and_report(spec, json_path: Path | None, pictures: Path) -> dict:
 def _cmd_eval(args: argparse.Namespace) -> int:
     if not 0.0 <= args.noise <= 1.0:
         raise UsageError("--noise is a probability in [0, 1]")
-    spec = _eval_spec(args, args.noise)
-    _check_names(spec)
+    spec = eval_spec(args, args.noise)
+    check_names(spec)
     _prepare_discriminator(spec)
     pictures = Path(args.pictures) if args.pictures else (
         Path(args.json).with_suffix(".png") if args.json else Path("runs/eval") / f"{spec.explorer}-{spec.discriminator}.png"
@@ -180,8 +151,8 @@ def sweep_file_name(spec) -> str:
 def _cmd_sweep_noise(args: argparse.Namespace) -> int:
     """`tandem eval` at each of several sensor noises: one JSON (and its pictures) per noise."""
     noises = _parse_noises(args.noises)
-    base = _eval_spec(args, noises[0])
-    _check_names(base)
+    base = eval_spec(args, noises[0])
+    check_names(base)
     out_dir = Path(args.out_dir or f"runs/sweep/{base.explorer}-{base.discriminator}")
     summaries = []
     for index, noise in enumerate(noises, 1):
@@ -208,7 +179,7 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
                     discriminator_checkpoint=args.discriminator_checkpoint, threshold=args.threshold,
                     max_actions=args.max_actions, workers=args.workers, sample_pictures=0)
     for name in explorers:
-        _check_names(dataclasses.replace(base, explorer=name))
+        check_names(dataclasses.replace(base, explorer=name))
     if args.fit_on and args.fit_on not in explorers:
         raise UsageError(f"--fit-on {args.fit_on} is not among --explorers {','.join(explorers)}")
     report = calibration_report(base, explorers, bins=args.bins)
@@ -231,21 +202,6 @@ def _cmd_calibration(args: argparse.Namespace) -> int:
               f"{after['confident_accuracy']:.3f} ({after['confident_share']:.3f}); run calibration on "
               f"the new checkpoint for its own episodes")
     return 0
-
-
-def _bayes_options(args: argparse.Namespace) -> dict:
-    options = {"yaws": args.bayes_yaws, "shifts": args.bayes_shifts, "yaw_subsamples": args.bayes_yaw_subsamples,
-               "shift_subsamples": args.bayes_shift_subsamples, "mismatch": args.bayes_mismatch,
-               "refine_above": args.bayes_refine_above}
-    if args.bayes_noise is not None:
-        if not 0.0 < args.bayes_noise < 0.5:
-            raise UsageError("--bayes-noise is a flip probability in (0, 0.5)")
-        options["sensor_noise"] = args.bayes_noise
-    if min(options["yaws"], options["shifts"], options["yaw_subsamples"], options["shift_subsamples"]) < 1:
-        raise UsageError("--bayes-yaws, --bayes-shifts and the subsample counts must be at least 1")
-    if not 0.0 <= options["mismatch"] < 0.5:
-        raise UsageError("--bayes-mismatch is a probability in [0, 0.5)")
-    return options
 
 
 # The paper's Table I (Xu et al. 2022): method -> noise -> (actions, std, explored, std, success).
@@ -431,28 +387,6 @@ def _cmd_plot_terminations(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_names(spec) -> None:
-    from common.evaluation.all_in_one import ALL_IN_ONE
-    from common.agents.discriminators import DISCRIMINATOR_NAMES
-    from common.agents.explorers import EXPLORER_NAMES
-
-    if spec.explorer not in (*EXPLORER_NAMES, ALL_IN_ONE):
-        raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join((*EXPLORER_NAMES, ALL_IN_ONE))}")
-    if spec.explorer != ALL_IN_ONE and spec.discriminator not in DISCRIMINATOR_NAMES:
-        raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATOR_NAMES)}")
-    if spec.explorer in ("ppo", ALL_IN_ONE) and not spec.explorer_checkpoint:
-        raise UsageError(f"--explorer {spec.explorer} needs --explorer-checkpoint")
-    if spec.stochastic and not spec.escape_loops:
-        raise UsageError("--no-loop-escape applies to greedy moves; --stochastic samples every move")
-    if spec.stochastic and spec.explorer not in ("ppo", ALL_IN_ONE):
-        raise UsageError("--stochastic applies to --explorer ppo or all-in-one (the others are what they are)")
-    if spec.discriminator == "cnn" and not spec.discriminator_checkpoint:
-        raise UsageError("--discriminator cnn needs --discriminator-checkpoint")
-    for path in (spec.explorer_checkpoint, spec.discriminator_checkpoint):
-        if path and not Path(path).is_file():
-            raise UsageError(f"checkpoint not found: {path}")
-
-
 CLASSIFY_INPUT = ("classify reads one array saved by numpy.save: (60, 60), (N, 60, 60) or (N, 1, 60, 60) "
                   "integers 0 (free), 63 (finger), 127 (unexplored), 255 (contact)")
 
@@ -589,9 +523,6 @@ def _cmd_certs(args: argparse.Namespace) -> int:
     return main_certs(args)
 
 
-DEVICE_HELP = "torch device of the networks: auto (CUDA when present), cpu, cuda or cuda:N"
-
-
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """--help shows each option's default, except where there is none to show (None, a flag's False)."""
 
@@ -599,63 +530,6 @@ class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or action.default is False:
             return action.help
         return super()._get_help_string(action)
-
-
-def _add_sensor_argument(parser: argparse.ArgumentParser) -> None:
-    from common.config import SENSOR_MODELS, WorldConfig, field_help
-
-    parser.add_argument("--sensor", default=WorldConfig().sensor, choices=SENSOR_MODELS,
-                        help={name: text for name, _, text in field_help(WorldConfig)}["sensor"])
-
-
-def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of one evaluation, all but its noise and where it writes: `tandem eval` and
-    `tandem sweep noise` share them. Defaults come from common/config.py where it has them."""
-    from common.config import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
-
-    world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
-    parser.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge, ppo or all-in-one "
-                                                           "(a policy that also names the object: no --discriminator)")
-    parser.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo or all-in-one")
-    parser.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
-    parser.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
-    parser.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")
-    parser.add_argument("--trials", type=int, default=evaluation.trials, help="episodes, each from its own seeded start")
-    parser.add_argument("--seed", type=int, default=evaluation.seed,
-                        help="same seed, same objects/poses/noise for every method")
-    _add_sensor_argument(parser)
-    parser.add_argument("--threshold", type=float, default=episode.confidence_threshold,
-                        help="confidence that ends an episode")
-    parser.add_argument("--max-actions", type=int, default=world.max_actions,
-                        help="moves after which a trial ends undecided")
-    parser.add_argument("--workers", type=int, default=evaluation.workers, help="processes (0: all cores)")
-    parser.add_argument("--envs-per-worker", type=int, default=evaluation.envs_per_worker,
-                        help="envs batched in one process")
-    parser.add_argument("--pictures-count", type=int, default=evaluation.sample_pictures,
-                        help="trials drawn in the PNG, the first N; --json keeps their grids at termination "
-                             "and flipped readings (for tandem plot terminations)")
-    parser.add_argument("--device", default=evaluation.device, help=DEVICE_HELP)
-    parser.add_argument("--stochastic", action="store_true",
-                        help="ppo: sample moves from the policy as in training, instead of the most probable "
-                             "move with the known-contact rule")
-    parser.add_argument("--no-loop-escape", action="store_true",
-                        help="ppo: keep the most probable move even where an observation comes back within "
-                             "an episode (a cycle until the action cap); by default such a move is drawn "
-                             "from the policy")
-    bayes_help = {name: text for name, _, text in field_help(BayesConfig)}
-    bayes = BayesConfig()
-    parser.add_argument("--bayes-yaws", type=int, default=bayes.yaws, help="bayes: " + bayes_help["yaws"])
-    parser.add_argument("--bayes-shifts", type=int, default=bayes.shifts, help="bayes: " + bayes_help["shifts"])
-    parser.add_argument("--bayes-yaw-subsamples", type=int, default=bayes.yaw_subsamples,
-                        help="bayes: " + bayes_help["yaw_subsamples"])
-    parser.add_argument("--bayes-shift-subsamples", type=int, default=bayes.shift_subsamples,
-                        help="bayes: " + bayes_help["shift_subsamples"])
-    parser.add_argument("--bayes-mismatch", type=float, default=bayes.mismatch,
-                        help="bayes: " + bayes_help["mismatch"])
-    parser.add_argument("--bayes-refine-above", type=float, default=bayes.refine_above,
-                        help="bayes: " + bayes_help["refine_above"])
-    parser.add_argument("--bayes-noise", type=float,
-                        help="bayes: the flip probability it assumes (default: the evaluation's noise, the true one)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -673,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = commands.add_parser("eval", help="paired trials, reported like the paper's Table I",
                              formatter_class=DefaultsHelpFormatter)
-    _add_trial_arguments(ev)
+    add_trial_arguments(ev)
     ev.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
     ev.add_argument("--json", help="write the summary and per-trial records here")
     ev.add_argument("--pictures", help="PNG of grids at termination (default beside --json)")
@@ -687,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="tandem eval at each of --noises, with the same options otherwise; each point's "
                     "summary and records go to OUT_DIR/<explorer>-<discriminator>-noise<noise>.json, its "
                     "pictures beside. Then: tandem plot noise-sweep OUT_DIR/*.json ...")
-    _add_trial_arguments(sweep_noise)
+    add_trial_arguments(sweep_noise)
     sweep_noise.add_argument("--noises", default=",".join(f"{noise:g}" for noise in EvalConfig().sweep_noises),
                              help="comma-separated sensor flip probabilities (config: eval.sweep_noises)")
     sweep_noise.add_argument("--out-dir", help="folder of the JSON files (default runs/sweep/<explorer>-"
@@ -751,7 +625,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--explorers", default="ppo,edge,not-go-back,random", help="comma-separated explorers")
     cal.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")
     cal.add_argument("--noise", type=float, default=WorldConfig().sensor_noise, help="sensor flip probability")
-    _add_sensor_argument(cal)
+    add_sensor_argument(cal)
     cal.add_argument("--trials", type=int, default=200, help="episodes per explorer")
     cal.add_argument("--seed", type=int, default=1, help="trial seed (tables use 0: these episodes are others)")
     cal.add_argument("--threshold", type=float, default=EpisodeConfig().confidence_threshold,

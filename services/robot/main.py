@@ -20,14 +20,13 @@ import sys
 import threading
 
 from common.config import SENSOR_MODELS, TransportConfig, WorldConfig
+from common.evaluation.options import UsageError, add_trial_arguments
 
 log = logging.getLogger("tandem.robot")
 DEFAULT_DRIVER = "finger"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from common.cli import _add_trial_arguments
-
     transport = TransportConfig()
     commands = parser.add_subparsers(dest="robot_command", required=True, metavar="COMMAND")
     run = commands.add_parser("run", help="play episodes of a trained pair against a driver")
@@ -37,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         sub.add_argument("--run", default=transport.run, help="run name: keys are tandem/<run>/robot/<driver>/...")
         sub.add_argument("--driver", default=DEFAULT_DRIVER, help="the driver's name (one run may hold several)")
         sub.add_argument("--log-level", default=os.environ.get("TANDEM_LOG_LEVEL", "WARNING"))
-    _add_trial_arguments(run)
+    add_trial_arguments(run)
     for action in run._actions:  # one finger plays one trial at a time: these do not apply
         if action.dest in ("workers", "envs_per_worker"):
             action.help = argparse.SUPPRESS
@@ -79,14 +78,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from common.cli import UsageError
     from common.config import ConfigError
     from common.nets.checkpoint import CheckpointError
     from common.sim.objects import ObjectSetError
     from common.transport.zenoh_io import RouterUnreachable
 
-    # Caught here, not by common.cli.main: under `python -m common.cli` that module runs as
-    # __main__, and the UsageError raised by this module's `common.cli` is another class.
+    # Caught here, not left to common.cli.main, so that the message names the subcommand.
     try:
         if args.robot_command == "serve-sim":
             return serve_sim(args)
@@ -102,7 +99,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def serve_sim(args: argparse.Namespace) -> int:
-    from common.cli import UsageError
     from common.robot.driver import DriverServer
     from common.robot.sim_driver import Fault, SimDriver
     from common.sim.objects import ObjectSetError
@@ -153,7 +149,11 @@ def serve_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    from common.cli import main
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tandem robot", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
-    sys.exit(main(["robot", *sys.argv[1:]]))
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,13 +15,12 @@ import socket
 from pathlib import Path
 
 from common.config import WorldConfig
+from common.evaluation.options import UsageError, check_names, eval_spec
 
 FALLBACK_NOISE = WorldConfig().sensor_noise
 
 
 def _labels(text: str | None, trials: int, num_classes: int) -> list[int] | None:
-    from common.cli import UsageError
-
     if text is None:
         return None
     try:
@@ -67,7 +66,6 @@ def _trial_line(outcome) -> str:
 
 
 def run_robot(args: argparse.Namespace) -> int:
-    from common.cli import UsageError, _check_names, _eval_spec
     from common.evaluation.all_in_one import ALL_IN_ONE
     from common.evaluation.trials import save_pictures
     from common.robot.client import DriverClient, DriverGone
@@ -90,8 +88,8 @@ def run_robot(args: argparse.Namespace) -> int:
         bounds = Bounds.parse(args.bounds) if args.bounds else Bounds()
     except ValueError as error:
         raise UsageError(str(error)) from error
-    spec = _eval_spec(args, args.noise if args.noise is not None else FALLBACK_NOISE)
-    _check_names(spec)
+    spec = eval_spec(args, args.noise if args.noise is not None else FALLBACK_NOISE)
+    check_names(spec)
     object_set = load_object_set(spec.objects)
     order = _labels(args.objects_order, spec.trials, object_set.num_classes)
     json_path = Path(args.json) if args.json else Path("runs/robot") / f"{spec.explorer}-{spec.discriminator}.json"
@@ -114,7 +112,7 @@ def run_robot(args: argparse.Namespace) -> int:
             raise UsageError(f"the driver serves objects {status.objects or '?'} ({status.num_classes} classes), "
                              f"not --objects {spec.objects} ({object_set.num_classes})")
         if args.noise is None and status.noise is not None:
-            spec = _eval_spec(args, status.noise)
+            spec = eval_spec(args, status.noise)
         if status.seed is not None and status.seed != spec.seed:  # else the records would name the wrong seed
             raise UsageError(f"the driver draws its trials for seed {status.seed}, --seed is {spec.seed}: give "
                              "tandem robot run and serve-sim the same seed")

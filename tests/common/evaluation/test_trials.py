@@ -40,7 +40,8 @@ def test_eval_defaults_are_the_config_s():
     where each is defined once: a spec built in code and one from the command line agree."""
     import dataclasses
 
-    from common.cli import _eval_spec, build_parser
+    from common.cli import build_parser
+    from common.evaluation.options import eval_spec
     from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
@@ -52,9 +53,9 @@ def test_eval_defaults_are_the_config_s():
         assert getattr(spec, name) == getattr(evaluation, name), name
     args = build_parser().parse_args(["eval"])
     assert (args.explorer, args.discriminator) == ("edge", "icp")
-    assert _eval_spec(args, args.noise) == spec
+    assert eval_spec(args, args.noise) == spec
     sweep = build_parser().parse_args(["sweep", "noise"])
-    assert _eval_spec(sweep, 0.02) == dataclasses.replace(spec, noise=0.02)
+    assert eval_spec(sweep, 0.02) == dataclasses.replace(spec, noise=0.02)
     assert sweep.noises == ",".join(f"{noise:g}" for noise in evaluation.sweep_noises)
 
 
