@@ -2,7 +2,12 @@
 
 Services live in `services/<name>/main.py`, each exposing `add_arguments(parser)` and
 `run(args) -> int`. They are imported only when invoked, so `tandem eval` never loads zenoh and
-`tandem actor` never loads matplotlib.
+`tandem actor` never loads matplotlib; so is every room a command uses, inside the command's own
+function, so that `tandem config` or `tandem eval --help` loads neither torch nor PyBullet.
+
+This module is the front door: it may import any room of `common`, the services and `deploy`
+(to start them), and nothing imports it but `python -m common.cli` and the `tandem` script.
+The trial options it shares with `tandem robot` live below it (`common.evaluation.options`).
 """
 
 from __future__ import annotations

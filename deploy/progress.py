@@ -35,6 +35,8 @@ def clock(seconds: float) -> str:
 
 def progress_line(summary: dict[str, Any] | None, elapsed: float, duration: float | None) -> str:
     """One line from a `services.metrics.main.summarize` result ('-' for what is not known yet)."""
+    # services.metrics.main loads zenoh: imported where a line is made or the router is watched,
+    # so that importing this module does not load it.
     from services.metrics.main import fmt
 
     when = f"{clock(elapsed)} elapsed"
@@ -71,7 +73,7 @@ class Progress:
 
     def open(self, wait: float = 10.0) -> None:
         """Connect to the router and start listening; raises if the router cannot be reached."""
-        from common.transport.zenoh_io import open_client
+        from common.transport.zenoh_io import open_client  # zenoh: see progress_line
         from common.transport.wire import Keys
         from services.metrics.main import MetricsWatcher
 

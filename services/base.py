@@ -34,8 +34,10 @@ from typing import Any
 
 from common.threads import limit_compute_threads
 from common.config import ConfigError, TandemConfig, build_config, display_floats, field_help, preset_help
+from common.files import read_json_state
 from common.transport.metrics_schema import COMMON as COMMON_METRICS
-from common.transport.zenoh_io import MetricsPublisher, declare_alive, open_client
+from common.transport.schedule import MODES
+from common.transport.zenoh_io import MetricsPublisher, WeightsServer, declare_alive, open_client
 from common.transport.wire import Keys
 
 log = logging.getLogger("tandem.service")
@@ -296,9 +298,10 @@ class LearnerService(Service, ABC):
 
     def __init__(self, config: TandemConfig, instance_id: str | None = None) -> None:
         super().__init__(config, instance_id)
+        # torch (common.nets) and the object meshes (trimesh), imported by the learners that are
+        # made: the other services import this module without them.
         from common.nets.checkpoint import published_version_of, state_dict_to_bytes
         from common.sim.objects import load_object_set
-        from common.transport.schedule import MODES
 
         if config.schedule.mode not in MODES:
             raise ValueError(f"schedule.mode must be one of {MODES}, got {config.schedule.mode!r}")
@@ -340,8 +343,6 @@ class LearnerService(Service, ABC):
         """`parse` of the JSON state file `path` (None when missing); an unreadable one is set aside
         as ``<name>.unreadable-<time>-<pid>`` with an error line saying what happens `instead`
         (`common.files.read_json_state`), so that a damaged file never stops a restart."""
-        from common.files import read_json_state
-
         return read_json_state(path, parse, logger=log, instead=instead, kept_aside=self.files_kept_aside)
 
     # -- for subclasses ------------------------------------------------------------------------------
@@ -358,8 +359,6 @@ class LearnerService(Service, ABC):
 
     # -- setup / teardown ----------------------------------------------------------------------------
     def setup(self, session) -> None:
-        from common.transport.zenoh_io import WeightsServer
-
         self.weights = self.closing(WeightsServer(session, self.keys, self.kind, self.id,
                                                   max_bytes=int(self.config.transport.max_message_bytes)))
         if self.learner.version >= 1:
@@ -382,7 +381,7 @@ class LearnerService(Service, ABC):
         """Publish the weights as the learner's version, bumped first when `bump`; returns the
         version out. Non-finite weights are undone instead (and the last good ones published
         if none were yet)."""
-        from common.nets.checkpoint import state_dict_to_bytes, write_json_atomically
+        from common.nets.checkpoint import state_dict_to_bytes, write_json_atomically  # torch: see __init__
 
         bad = self.learner.nonfinite()
         if bad:
@@ -424,7 +423,7 @@ class LearnerService(Service, ABC):
     def checkpoint(self) -> None:
         """Save the learner (and `schedule_state()`); nothing when nothing was learned or published.
         A failure is logged and training goes on: the next one may succeed."""
-        from common.nets.checkpoint import write_json_atomically
+        from common.nets.checkpoint import write_json_atomically  # torch: see __init__
 
         self._next_checkpoint = time.monotonic() + self.config.learner.checkpoint_interval
         if self.learner.version == 0 and self.learner.trained_steps == 0:

@@ -380,6 +380,8 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
     for the default grid) in a temporary directory renamed into place, with the meshes' helper, so
     concurrent evaluation workers never read a half-written file.
     """
+    # PyBullet (common.sim.world) and trimesh (common.sim.objects), imported where they are used:
+    # importing this module (common.agents.discriminators does) loads neither.
     from common.sim.objects import _COMPLETE_MARKER, _build_atomically, _checked_cache_dir
     from common.sim.world import contact_radius
 
@@ -690,7 +692,7 @@ class BayesDiscriminator:
                  refine_above: float | None = None, refine_cells: int | None = None, refine_rounds: int | None = None,
                  refine_splits: int | None = None, refine_mismatch: float | None = None,
                  refine_update_rounds: int | None = None, refine_max_leaves: int | None = None):
-        from common.sim.world import contact_radius
+        from common.sim.world import contact_radius  # PyBullet: see load_maps
 
         self.world = world or WorldConfig()
         self.grid = hypothesis_grid(yaws, shifts, yaw_subsamples, shift_subsamples)
@@ -1124,6 +1126,7 @@ def measure_agreement(objects="reference", poses: int = 20, seed: int = 0, yaws:
     both against `FingerWorld.contact_map` (every cell's PyBullet query). Returns cell counts:
     disagreements over all cells and over cells in contact in either map (the object's cells).
     """
+    # PyBullet and the object meshes: this diagnostic's alone (see load_maps).
     from common.sim.env import sample_pose
     from common.sim.objects import load_object_set
     from common.sim.world import FingerWorld, contact_radius
@@ -1174,6 +1177,7 @@ def measure_contact_curve(objects="reference", poses: int = 300, seed: int = 1,
     returns, per offset bin (mm, `edges_mm`: by default 0.05 mm bins centred on
     `CONTACT_CURVE_MM`), the cells in it and the share of them in contact. `CONTACT_CURVE_P` was
     measured by this (300 poses, seed 1)."""
+    # PyBullet and the object meshes: this diagnostic's alone (see load_maps).
     from common.sim.env import sample_pose
     from common.sim.objects import load_object_set
     from common.sim.world import FingerWorld, contact_radius

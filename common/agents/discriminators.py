@@ -80,6 +80,7 @@ class CNNDiscriminator:
 
     def __init__(self, module: torch.nn.Module, device: Any = None, batch_size: int = 1024,
                  num_classes: int | None = None):
+        # The networks (common.nets), imported by the CNN alone: ICP and Bayes never need them.
         from common.nets.networks import resolve_device
 
         self.device = device if isinstance(device, torch.device) else resolve_device(device or "auto")
@@ -125,7 +126,7 @@ class CNNDiscriminator:
         out = np.empty((n, self.num_classes), dtype=np.float64)
         if n == 0:
             return out
-        from common.nets.networks import to_tensor
+        from common.nets.networks import to_tensor  # see __init__
 
         was_training = self.module.training
         self.module.eval()
@@ -149,7 +150,7 @@ class CNNDiscriminator:
     @classmethod
     def from_checkpoint(cls, path: str, object_set: Any = None, device: Any = "auto") -> "CNNDiscriminator":
         """Load a discriminator checkpoint; refuses one of another kind or for another object set."""
-        from common.nets.checkpoint import load_checkpoint
+        from common.nets.checkpoint import load_checkpoint  # see __init__
 
         spec, fingerprint, num_classes = _object_set_identity(object_set)
         module, meta, _extra = load_checkpoint(
@@ -182,6 +183,8 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
                 "checkpoint (written by the learner), or use discriminator 'icp', which needs none"
             )
         return CNNDiscriminator.from_checkpoint(checkpoint, object_set=object_set, device=device)
+    # Each discriminator's own dependencies are imported when it is asked for: ICP's scipy and
+    # shapely, the object meshes (trimesh) of a set named by its spec.
     if key == "icp":
         from common.agents.icp import ICPDiscriminator
 

@@ -627,6 +627,7 @@ class PPOExplorer(Explorer):
                  checkpoint: str | None = None, device: Any = "auto", deterministic: bool = True,
                  skip_blocked: bool | None = None, escape_loops: bool | None = None):
         super().__init__(num_envs, seed)
+        # The networks (common.nets), imported by the PPO explorer alone: the fixed ones never need them.
         from common.nets.networks import resolve_device
 
         self.meta = None
@@ -676,7 +677,7 @@ class PPOExplorer(Explorer):
 
     def policy(self, grids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(move probabilities (B, 4) float64, values (B,) float64) for a batch of grids with marker."""
-        from common.nets.networks import to_tensor
+        from common.nets.networks import to_tensor  # see __init__
 
         with torch.no_grad():
             logits, value = self.module(to_tensor(np.ascontiguousarray(grids), self.device))

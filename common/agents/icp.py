@@ -645,7 +645,7 @@ def benchmark(out: Callable[[str], None] = print, repeats: int = 20, seed: int =
     kind of cloud an edge follower collects. Both wall-clock and process CPU time are printed:
     on a shared machine the second is the fairer measure of one core's work.
     """
-    from common.sim.objects import load_object_set
+    from common.sim.objects import load_object_set  # the object meshes (trimesh): the benchmark's alone
 
     objects = load_object_set("reference")
     world = WorldConfig()

@@ -209,7 +209,7 @@ def write_tempered(checkpoint: Path, out: Path, report: dict, fit_on: str, bins:
     discriminator with it to `out`. The new temperature multiplies the checkpoint's own (the
     grids were judged at that one). Returns the fit and the same grids' figures before and after
     (the grids are the episodes' of the old temperature: a new one also moves where they stop)."""
-    from common.nets.checkpoint import load_checkpoint, save_checkpoint
+    from common.nets.checkpoint import load_checkpoint, save_checkpoint  # torch: only to write a checkpoint
 
     if fit_on not in report["explorers"]:
         raise ValueError(f"no judged grids of '{fit_on}' in the report; explorers: {', '.join(report['explorers'])}")

@@ -29,6 +29,7 @@ from common.evaluation.records import TrialRecord, pose_entry, trial_seed
 from common.evaluation.trials import EvalSpec
 from common.robot.client import DriverClient, DriverFault, DriverGone
 from common.robot.episode import WALK_MOVES, WALK_START, Bounds, InconsistentReply, RobotEpisode
+from common.sim.env import Pose, sample_pose
 from common.sim.grid import GRID_SIZE, strip_marker
 
 log = logging.getLogger("tandem.robot.runner")
@@ -54,6 +55,8 @@ class TrialOutcome:
 class RobotRunner:
     def __init__(self, spec: EvalSpec, client: DriverClient, *, world, bounds: Bounds | None = None,
                  start_timeout: float = 600.0, on_step=None) -> None:
+        # torch and the object meshes (trimesh), imported when a runner is made: `tandem robot run`
+        # checks its options and finds its driver first.
         import torch
 
         from common.agents.discriminators import PoseEstimator, make_discriminator
@@ -83,8 +86,6 @@ class RobotRunner:
 
     def eval_object(self, trial: int) -> tuple[int, float]:
         """The object and yaw that `tandem eval` draws for `trial` (what an operator places by default)."""
-        from common.sim.env import sample_pose
-
         pose = sample_pose(np.random.default_rng(trial_seed(self.spec.seed, trial)), self.object_set.num_classes,
                            self.world)
         return pose.label, pose.yaw_deg
@@ -121,8 +122,6 @@ class RobotRunner:
                 raise TrialFault("no ground truth: the driver does not say which object it placed; give "
                                  "--objects-order or --prompt")
             if ready.pose is not None:
-                from common.sim.env import Pose
-
                 true_pose = Pose(label, ready.pose["x"], ready.pose["y"], ready.pose["yaw_deg"])
             if self.world.start_on_border:
                 self._walk(trial)

@@ -60,6 +60,7 @@ class Fault:
 class SimDriver(Driver):
     def __init__(self, objects: str, world: WorldConfig, seed: int, *, name: str = "finger",
                  latency_s: float = 0.0, faults: tuple[Fault, ...] = (), late_s: float = 5.0) -> None:
+        # PyBullet and the object meshes (trimesh), imported when a simulated finger is made.
         from common.sim.objects import load_object_set
         from common.sim.world import FingerWorld
 

@@ -289,6 +289,8 @@ _BORDER_WALK = border_walk()
 
 
 def _load_objects(objects, reference_dir=None):
+    # The object meshes (trimesh) and PyBullet (common.sim.world) are imported by the envs that
+    # are made: the rest of this module (poses, the start walk, readings) is used without them.
     from common.sim.objects import ObjectSet, load_object_set
 
     if isinstance(objects, ObjectSet):
@@ -328,7 +330,7 @@ class FloatingFingerEnv(gymnasium.Env):
         reference_dir=None,
         render_mode: str | None = None,
     ):
-        from common.sim.world import FingerWorld
+        from common.sim.world import FingerWorld  # PyBullet: see _load_objects
 
         self.config = _world_config(config, sensor_noise=sensor_noise, max_actions=max_actions)
         self.object_set = _load_objects(objects, reference_dir)
@@ -386,7 +388,7 @@ class FingerVecEnv:
         cache_dir=None,
         reference_dir=None,
     ):
-        from common.sim.world import FingerWorld
+        from common.sim.world import FingerWorld  # PyBullet: see _load_objects
 
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")

@@ -25,6 +25,8 @@ def contact_radius(world: WorldConfig) -> float:
     exact geometry says. The authors' simulation had the same margins, so we keep PyBullet's
     behaviour (faithful to their grids) and report the radius PyBullet actually realises.
     """
+    # common.sim.objects loads trimesh (seconds): imported when needed, not by the agents that
+    # import this module for contact_radius alone.
     from common.sim.objects import PYBULLET_MESH_MARGIN
 
     equator_height = world.finger_height - FINGER_CYLINDER_LENGTH
@@ -57,7 +59,7 @@ class FingerWorld:
     """
 
     def __init__(self, object_set, config: WorldConfig | None = None, cache_dir=None, reference_dir=None):
-        from common.sim.objects import finger_urdf_path
+        from common.sim.objects import finger_urdf_path  # trimesh: see contact_radius
 
         self.config = config or WorldConfig()
         self.object_set = object_set

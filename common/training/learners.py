@@ -32,7 +32,7 @@ import numpy as np
 
 from common.files import keep_aside
 from common.nets.checkpoint import (CheckpointMeta, UnreadableCheckpoint, checkpoint_generations, load_checkpoint,
-                                    save_checkpoint)
+                                    load_state_dict_bytes, save_checkpoint)
 from common.config import TandemConfig, all_in_one, teacher_weight
 from common.training.discriminator import DiscriminatorTrainer
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
@@ -90,8 +90,6 @@ class _Versioned(ABC):
     def restore(self, data: bytes) -> None:
         """Load the weights in `data` (checkpoint.state_dict_to_bytes) and forget the optimiser's
         moments, which the step that broke the weights has poisoned too."""
-        from common.nets.checkpoint import load_state_dict_bytes
-
         load_state_dict_bytes(self.module, data)
         self._algorithm().optimizer.state.clear()
 

@@ -59,7 +59,9 @@ from common.transport.wire import (
     _get,
     _get_int,
     _get_str,
+    MAX_HEADER_BYTES,
     _header_bytes,
+    _json_object,
     _Message,
     _parse_header,
     _to_bytes,
@@ -378,8 +380,6 @@ def decode_command(payload: Any, attachment: Any) -> TrialStart | MoveCommand:
 
 
 def _parse_header_any(attachment: Any) -> dict:
-    from common.transport.wire import MAX_HEADER_BYTES, _json_object
-
     raw = _to_bytes(attachment, "attachment")
     if not raw:
         raise WireError("robot command: missing header (empty attachment)")

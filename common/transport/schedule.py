@@ -160,6 +160,8 @@ class PhaseBroadcaster:
     """Announces a phase now and again every `interval` seconds until another is announced."""
 
     def __init__(self, session: Any, keys: Keys, sender: str, *, interval: float = REPUBLISH_INTERVAL) -> None:
+        # zenoh, imported by the sessions that announce or follow phases: the phase records and
+        # MODES are read without it (the services' argument parsing, the in-process runner).
         from common.transport.zenoh_io import MessagePublisher
 
         self.interval = interval
@@ -209,7 +211,7 @@ class PhaseWatcher:
     """
 
     def __init__(self, session: Any, keys: Keys, *, on_change: Callable[[Phase], Any] | None = None) -> None:
-        from common.transport.zenoh_io import QueueSubscriber
+        from common.transport.zenoh_io import QueueSubscriber  # zenoh: see PhaseBroadcaster
 
         self.on_change = on_change
         self.heard = 0

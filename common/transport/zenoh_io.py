@@ -38,7 +38,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard, receive_limit
-from common.transport.versions import SOURCE_SERVICE
+from common.transport.versions import SOURCE_SERVICE, VersionGate
 from common.transport.wire import (
     DEFAULT_MAX_BYTES,
     Keys,
@@ -1030,8 +1030,6 @@ class WeightsClient:
         accept: Callable[[Weights], Any] | None = None,
         notices_only: bool = False,
     ) -> None:
-        from common.transport.versions import SOURCE_SERVICE, VersionGate
-
         self.kind = kind
         self.on_update = on_update
         self.accept = accept

@@ -118,6 +118,8 @@ class BufferService(Service):
 
     def __init__(self, config, instance_id: str | None = None, *, persist: bool = True) -> None:
         super().__init__(config, instance_id)
+        # The object meshes (trimesh, seconds), imported when a buffer is made, not by `tandem
+        # buffer --help` or the modules that import this one.
         from common.sim.objects import load_object_set
 
         if config.schedule.mode not in MODES:

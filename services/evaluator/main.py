@@ -43,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 from common.config import TandemConfig, all_in_one, trained_kinds
+from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
+from common.evaluation.trials import EvalSpec, evaluate
 from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
 from common.transport.zenoh_io import WeightsClient
 from common.transport.wire import WEIGHT_KINDS, Weights
@@ -89,8 +91,6 @@ class _Decoded:
 
 def evaluated_methods(config: TandemConfig) -> tuple[str, str]:
     """(explorer, discriminator) as `tandem eval` names them, for what this config trains."""
-    from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
-
     if all_in_one(config):
         return ALL_IN_ONE, NO_DISCRIMINATOR
     discriminator = "icp" if config.episode.discriminator == "icp" else "cnn"
@@ -125,6 +125,8 @@ class EvaluatorService(Service):
 
     # -- setup -----------------------------------------------------------------------------------
     def setup(self, session) -> None:
+        # torch and the object meshes (trimesh), imported when the service starts: the launcher and
+        # the tests import this module without them.
         import torch
 
         from common.sim.objects import load_object_set
@@ -165,7 +167,7 @@ class EvaluatorService(Service):
         """Check and decode fetched weights for the next evaluation; raises (the client then keeps
         the previous ones and counts the refusal) on another arch or object set, or bytes that do
         not decode (non-finite values included)."""
-        from common.nets.checkpoint import state_dict_from_bytes
+        from common.nets.checkpoint import state_dict_from_bytes  # torch: see setup
 
         notice = weights.notice
         kind = notice.kind
@@ -241,7 +243,7 @@ class EvaluatorService(Service):
 
     def _checkpoint(self, kind: str, decoded: _Decoded) -> Path:
         """The decoded weights as a checkpoint file, for `tandem eval`'s loaders."""
-        from common.nets.checkpoint import CheckpointMeta, save_checkpoint
+        from common.nets.checkpoint import CheckpointMeta, save_checkpoint  # torch: see setup
         from common.nets.networks import build_network
 
         predictions = self._num_classes if kind == "explorer" and all_in_one(self.config) else 0
@@ -255,8 +257,6 @@ class EvaluatorService(Service):
         return save_checkpoint(self._workdir / f"{kind}.pt", module, meta)
 
     def _evaluate(self, pair: dict[str, _Decoded]) -> dict[str, Any] | None:
-        from common.evaluation.trials import EvalSpec, evaluate
-
         began = time.time()
         self.progress_started = began
         self.state = "evaluating"

@@ -197,6 +197,7 @@ class DiscriminatorLearnerService(LearnerService):
         self.iterations_done = 0
 
     def build_learner(self, config, object_set):
+        # torch, imported when the learner is built: this module is imported without it.
         from common.training.learners import DiscriminatorLearner
 
         return DiscriminatorLearner(config, object_set)
@@ -302,7 +303,7 @@ class DiscriminatorLearnerService(LearnerService):
             return False
         # 2. the authors' iteration (one definition of an epoch: DiscriminatorIteration), its
         # epochs compared on the same held-out grids
-        from common.training.discriminator import DiscriminatorIteration
+        from common.training.discriminator import DiscriminatorIteration  # torch: see build_learner
 
         train_size = self.buffer_size - self.holdout_size
         holdout = self._fetch_holdout(seed=iteration)

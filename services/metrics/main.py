@@ -43,6 +43,8 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from common.transport import metrics_schema
+from common.transport.wire import WEIGHT_KINDS, Keys, Metrics
+from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber, RateLimitedLog, WeightsClient, open_client
 from services.base import add_common_arguments, config_from_args, configure_logging
 
 log = logging.getLogger("tandem.metrics")
@@ -576,9 +578,6 @@ class MetricsWatcher:
         watch_alive: bool = True,
         listener: Any = None,
     ) -> None:
-        from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber, RateLimitedLog, WeightsClient
-        from common.transport.wire import WEIGHT_KINDS, Metrics
-
         self.keys = keys
         self.rate_window = rate_window
         self.listener = listener  # listener(service, id, entry) on the subscriber's thread; keep it short
@@ -673,9 +672,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.transport.zenoh_io import open_client
-    from common.transport.wire import Keys
-
     configure_logging(args.log_level if not args.once else "WARNING")
     config = config_from_args(args)
     keys = Keys(config.transport.run)

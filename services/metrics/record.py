@@ -42,9 +42,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.base import add_common_arguments, config_from_args, configure_logging
+from common.files import read_json_state, write_atomically
 from common.transport import metrics_schema
-from services.metrics.main import ACTOR_FIELDS, EVALUATOR_FIELDS, flatten, number, role_of
+from common.transport.wire import Keys
+from common.transport.zenoh_io import open_client
+from services.base import add_common_arguments, config_from_args, configure_logging
+from services.metrics.main import ACTOR_FIELDS, EVALUATOR_FIELDS, MetricsWatcher, flatten, number, role_of
 
 log = logging.getLogger("tandem.record")
 
@@ -162,8 +165,6 @@ class Recorder:
     def _start_time(self) -> float:
         """The run's first start, kept in START_FILE so that a restarted recorder's steps go on
         from where they were; an unreadable file is set aside (`common.files.read_json_state`)."""
-        from common.files import read_json_state, write_atomically
-
         path = self.logdir / START_FILE
         start = read_json_state(path, lambda data: float(data["start"]), logger=log,
                                 instead="steps count from now (TensorBoard's time axis starts again)")
@@ -423,10 +424,6 @@ def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode:
            interval: float = 2.0, flush_secs: float = 5.0, seconds: float = 0.0,
            ready: threading.Event | None = None) -> dict[str, Any]:
     """Record until `stop` is set (or `seconds` passed); returns counts. Always closes the writer."""
-    from common.transport.zenoh_io import open_client
-    from common.transport.wire import Keys
-    from services.metrics.main import MetricsWatcher
-
     keys = Keys(config.transport.run)
     recorder = Recorder(logdir, step_mode=step_mode, flush_secs=flush_secs)
     inbox: queue.SimpleQueue = queue.SimpleQueue()

@@ -19,8 +19,9 @@ import signal
 import sys
 import threading
 
-from common.config import SENSOR_MODELS, TransportConfig, WorldConfig
+from common.config import SENSOR_MODELS, ConfigError, TransportConfig, WorldConfig, build_config
 from common.evaluation.options import UsageError, add_trial_arguments
+from common.transport.wire import Keys
 
 log = logging.getLogger("tandem.robot")
 DEFAULT_DRIVER = "finger"
@@ -78,7 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from common.config import ConfigError
+    # torch, the object meshes (trimesh), PyBullet and zenoh, imported by the subcommand that runs:
+    # `tandem robot --help` and the CLI's parser load none of them.
     from common.nets.checkpoint import CheckpointError
     from common.sim.objects import ObjectSetError
     from common.transport.zenoh_io import RouterUnreachable
@@ -87,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.robot_command == "serve-sim":
             return serve_sim(args)
-        from services.robot.run import run_robot
+        from services.robot.run import run_robot  # zenoh, trimesh: see above
 
         return run_robot(args)
     except (UsageError, ConfigError, ObjectSetError, CheckpointError) as error:
@@ -99,10 +101,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def serve_sim(args: argparse.Namespace) -> int:
-    from common.robot.driver import DriverServer
+    from common.robot.driver import DriverServer  # zenoh, PyBullet, trimesh: see run
     from common.robot.sim_driver import Fault, SimDriver
     from common.sim.objects import ObjectSetError
-    from common.transport.wire import Keys
     from common.transport.zenoh_io import open_session
 
     if not 0.0 <= args.noise <= 1.0:
@@ -113,8 +114,6 @@ def serve_sim(args: argparse.Namespace) -> int:
         faults = tuple(Fault.parse(text) for text in args.fault)
     except ValueError as error:
         raise UsageError(str(error)) from error
-    from common.config import build_config
-
     if args.max_actions < 1:
         raise UsageError("--max-actions must be at least 1")
     others = [item for item in args.set if not item.strip().startswith("world.")]

@@ -14,8 +14,19 @@ import signal
 import socket
 from pathlib import Path
 
+# This module is imported to run `tandem robot run` (services.robot.main imports it then), so it
+# imports everything the run needs here: zenoh, and torch and PyBullet when the runner is made.
 from common.config import WorldConfig
+from common.evaluation.all_in_one import ALL_IN_ONE
 from common.evaluation.options import UsageError, check_names, eval_spec
+from common.evaluation.trials import save_pictures
+from common.robot.client import DriverClient, DriverGone
+from common.robot.episode import Bounds
+from common.robot.records import RobotRecords
+from common.robot.runner import MOVE_NAMES, RobotRunner
+from common.sim.objects import load_object_set
+from common.transport.wire import Keys
+from common.transport.zenoh_io import open_session
 
 FALLBACK_NOISE = WorldConfig().sensor_noise
 
@@ -49,8 +60,6 @@ def _ask_operator(trial: int, label: int, yaw: float | None, num_classes: int) -
 
 
 def _step_line(trial, episode, move, read, confidence, prediction) -> None:
-    from common.robot.runner import MOVE_NAMES
-
     reading = "wall" if read is None else ("contact" if read else "free")
     print(f"  trial {trial} move {episode.actions}: {MOVE_NAMES[move]} -> {reading} at {episode.row, episode.col}; "
           f"object {prediction} at {confidence:.3f}", flush=True)
@@ -66,16 +75,6 @@ def _trial_line(outcome) -> str:
 
 
 def run_robot(args: argparse.Namespace) -> int:
-    from common.evaluation.all_in_one import ALL_IN_ONE
-    from common.evaluation.trials import save_pictures
-    from common.robot.client import DriverClient, DriverGone
-    from common.robot.episode import Bounds
-    from common.robot.records import RobotRecords
-    from common.robot.runner import RobotRunner
-    from common.sim.objects import load_object_set
-    from common.transport.wire import Keys
-    from common.transport.zenoh_io import open_session
-
     if args.explorer == ALL_IN_ONE:
         raise UsageError("tandem robot run plays an explorer with a discriminator; all-in-one is not supported")
     if args.trials < 1:

@@ -21,9 +21,12 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from common.robot.driver import Driver
+from common.config import TransportConfig
+from common.robot.driver import Driver, DriverServer
 from common.sim.grid import GRID_SIZE, MOVE_DELTAS
 from common.transport.driver_wire import DriverStatus, MoveCommand, MoveReply, TrialReady, TrialStart
+from common.transport.wire import Keys
+from common.transport.zenoh_io import open_session
 
 
 class Arm(ABC):
@@ -80,6 +83,7 @@ class SimulatedArm(Arm):
     """A PyBullet stand-in: the object at the pose `tandem eval` draws for the trial, exact contact."""
 
     def __init__(self, objects: str = "reference", seed: int = 0) -> None:
+        # PyBullet and the object meshes: the simulated arm's alone, a real arm's driver needs neither.
         from common.config import WorldConfig
         from common.sim.objects import load_object_set
         from common.sim.world import FingerWorld
@@ -93,7 +97,7 @@ class SimulatedArm(Arm):
         self.halted = threading.Event()
 
     def place_object(self, trial: int, label: int | None) -> int | None:
-        from common.evaluation.records import trial_seed
+        from common.evaluation.records import trial_seed  # with the simulated arm's: see __init__
         from common.sim.env import sample_pose
 
         pose = sample_pose(np.random.default_rng(trial_seed(self.seed, trial)), self.object_set.num_classes, self.config)
@@ -179,11 +183,7 @@ class SkeletonDriver(Driver):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from common.config import TransportConfig
-    from common.robot.driver import DriverServer
-    from common.sim.objects import load_object_set
-    from common.transport.wire import Keys
-    from common.transport.zenoh_io import open_session
+    from common.sim.objects import load_object_set  # trimesh (seconds): the classes above are imported without it
 
     parser = argparse.ArgumentParser(prog="python -m services.robot.skeleton", description=__doc__.splitlines()[0])
     parser.add_argument("--connect", default=TransportConfig().router)
