@@ -1,12 +1,15 @@
 """What the buffer's journal costs: ingest speed with and without it, disk per grid, replay speed.
 
-``python -m common.bench.journal [total_grids [batch_size]]`` encodes synthetic grids
+``python -m services.buffer.journal_bench [total_grids [batch_size]]`` encodes synthetic grids
 (`common.bench.buffer.interleaved_batches`, the actors' default batch of 64) as the `GridBatch`
 messages actors publish, and feeds them through the buffer's own receive path
 (`BufferService._decode_grids` then `_on_grids`: decode, store, journal) twice in one process:
 with ``persist`` off (store only) and on (store + journal append and flush per batch). It prints
 ingest grids/s (wall and this process's CPU) for both, the journal's bytes per grid on disk, how
 fast a restarted buffer replays it, and the snapshot's bytes per grid and write time.
+
+It lives beside the service it measures (as `services.actor.bench` does): it drives the
+service's own methods, and nothing in `common` imports `services`.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 from common.bench.buffer import interleaved_batches
 from common.config import build_config
 from common.transport.wire import GridBatch
+from services.buffer.main import BufferService
 
 
 def _messages(total: int, batch_size: int, seed: int) -> list[tuple[bytes, bytes]]:
@@ -36,8 +40,6 @@ def _messages(total: int, batch_size: int, seed: int) -> list[tuple[bytes, bytes
 
 
 def _service(directory: Path, persist: bool):
-    from services.buffer.main import BufferService
-
     config = build_config("smoke", None, [f"learner.checkpoint_dir={directory}", "buffer.capacity=1000000"])
     return BufferService(config, "bench", persist=persist)
 

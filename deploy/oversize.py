@@ -1,6 +1,6 @@
 """RSS of a router and a buffer after a burst of oversized messages (issue 10, finding 6).
 
-``python -m common.bench.oversize [count_huge [huge_mb [count_between [reconnects]]]]`` starts its own
+``python -m deploy.oversize [count_huge [huge_mb [count_between [reconnects]]]]`` starts its own
 ``tandem router`` and ``tandem buffer --no-persist`` (preset smoke, so
 ``transport.max_message_bytes`` is 64 MiB, on a free loopback port), then, from a client with
 shared memory off (as a sender on another host would be), publishes on the grids key:
@@ -14,6 +14,9 @@ and prints the RSS of both processes before, right after each burst and 10 s lat
 buffer's rejected-grids counter from its metrics. Then `reconnects` fresh client sessions each
 send one 10 MiB message (under the limit) and leave, with the RSS after each: what the router
 keeps per session that sent a large message.
+
+Like `tandem soak` (`deploy.soak`), it runs real services and watches them through the metrics
+(`services.metrics.main.MetricsWatcher`), so it lives in `deploy/`, above the services.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import time
 import uuid
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent.parent
+REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 def _free_port() -> int:
