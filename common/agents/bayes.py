@@ -967,13 +967,6 @@ class BayesDiscriminator:
         result = self._refined[slot] = Refinement(proba / proba.sum(), refinement.leaves())
         return result
 
-    def map_pose(self, slot: int) -> tuple[int, float, float, float]:
-        """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
-        index = int(np.argmax(self._log[int(slot)]))
-        label, pose = divmod(index, self.poses_per_object)
-        yaw, dx, dy = self._poses[pose]
-        return label, float(yaw), self.world.object_center[0] + float(dx), self.world.object_center[1] + float(dy)
-
     # ------------------------------------------------------------------ pose
     # The pose estimate is the posterior mean over the hypotheses whose yaw lies within this of
     # the most probable hypothesis's (yaw differences taken the short way round): finer than the

@@ -43,14 +43,6 @@ def strip_marker(grids: np.ndarray) -> np.ndarray:
     return out
 
 
-def marker_position(grid: np.ndarray) -> tuple[int, int] | None:
-    """(row, col) of the current-position marker in one grid, or None if absent."""
-    hits = np.argwhere(np.asarray(grid).reshape(GRID_SIZE, GRID_SIZE) == CURRENT)
-    if len(hits) == 0:
-        return None
-    return int(hits[0][0]), int(hits[0][1])
-
-
 class GridFormatError(ValueError):
     """An array is not a grid, or a batch of grids, in our encoding."""
 
