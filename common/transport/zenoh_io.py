@@ -459,10 +459,6 @@ class MessagePublisher:
             self.bytes += len(payload) + len(attachment)
             return seq
 
-    def put_raw(self, payload: bytes, attachment: bytes | None = None) -> None:
-        """Put bytes as they are (tests, relays); does not advance seq."""
-        self._publisher.put(payload, attachment=attachment)
-
     def stats(self) -> dict[str, Any]:
         return {"sent": self.sent, "bytes": self.bytes, "blocked_s": round(self.blocked_s, 4), "next_seq": self.seq,
                 **self.oversize.stats()}
@@ -741,18 +737,6 @@ def request(
 ) -> list[Reply]:
     """session.get() and collect every reply, good ones and error ones (see Reply.ok)."""
     return request_async(session, key, payload, attachment, timeout, **kwargs).result()
-
-
-def request_one(
-    session: zenoh.Session,
-    key: str,
-    payload: bytes | None = None,
-    attachment: bytes | None = None,
-    timeout: float = 10.0,
-    **kwargs: Any,
-) -> Reply:
-    """The first good reply, or RequestError saying why there is none."""
-    return request_async(session, key, payload, attachment, timeout, **kwargs).one()
 
 
 class NotReady(WireError):

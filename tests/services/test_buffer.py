@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from common.transport.zenoh_io import (MessagePublisher, WeightsServer, notice_publisher, open_session, request,
-                                       request_one)
+from common.transport.zenoh_io import (MessagePublisher, WeightsServer, data_publisher, notice_publisher, open_session,
+                                       request, request_async)
 from common.transport.wire import (
     SampleReply,
     SampleRequest,
@@ -31,13 +31,13 @@ def start_buffer(router, keys, checkpoint_dir, *extra: str) -> ServiceProcess:
 
 def sample(session, keys, n: int, split: str = "train", seed: int | None = None) -> SampleReply:
     payload, attachment = SampleRequest(batch_size=n, split=split, seed=seed, sender="test").encode()
-    reply = request_one(session, keys.buffer_sample, payload, attachment, timeout=5.0)
+    reply = request_async(session, keys.buffer_sample, payload, attachment, timeout=5.0).one()
     return SampleReply.decode(reply.payload, reply.attachment)
 
 
 def take_segments(session, keys, max_segments: int, min_version: int = 0) -> SegmentReply:
     payload, attachment = SegmentRequest(max_segments=max_segments, min_explorer_version=min_version).encode()
-    reply = request_one(session, keys.buffer_segments, payload, attachment, timeout=5.0)
+    reply = request_async(session, keys.buffer_segments, payload, attachment, timeout=5.0).one()
     return SegmentReply.decode(reply.payload, reply.attachment)
 
 
@@ -133,6 +133,9 @@ def test_rejects_bad_messages_and_keeps_serving(zenoh_router, zenoh_session, run
             source = GridSource()
             grids = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
             segments = MessagePublisher(zenoh_session, run_keys.segments, "test-actor")
+            # Bytes as they are, on the actors' keys with the actors' QoS.
+            raw_grids = data_publisher(zenoh_session, run_keys.grids)
+            raw_segments = data_publisher(zenoh_session, run_keys.segments)
             grids.publish(source.batch(300))
             metrics.wait_for(lambda f: f["size"] == 300, timeout=10)
 
@@ -148,7 +151,7 @@ def test_rejects_bad_messages_and_keeps_serving(zenoh_router, zenoh_session, run
                 source.batch(10, object_set="generated:1:10").encode(),  # another object set
             ]
             for payload, attachment in bad_grids:
-                grids.put_raw(payload, attachment)
+                raw_grids.put(payload, attachment=attachment)
             huge_segment = make_segment(t=16, e=40)
             assert huge_segment.obs.nbytes > limit
             bad_segments = [
@@ -158,7 +161,7 @@ def test_rejects_bad_messages_and_keeps_serving(zenoh_router, zenoh_session, run
                 huge_segment.encode(max_bytes=64 << 20),
             ]
             for payload, attachment in bad_segments:
-                segments.put_raw(payload, attachment)
+                raw_segments.put(payload, attachment=attachment)
             fields = metrics.wait_for(
                 lambda f: f["rejected"]["grids"]["count"] == len(bad_grids)
                 and f["rejected"]["segments"]["count"] == len(bad_segments),

@@ -22,7 +22,7 @@ from common.evaluation.trials import EvalSpec, evaluate
 from common.nets.networks import build_discriminator, build_explorer
 from common.sim.objects import load_object_set
 from common.config import build_config
-from common.transport.zenoh_io import MessagePublisher, WeightsServer
+from common.transport.zenoh_io import WeightsServer, notice_publisher
 from services.metrics.record import greedy_points, read_scalars, record
 from tests.services.helpers import MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
@@ -124,9 +124,9 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
                                 object_set="reference", num_classes=NUM_CLASSES)
         discriminator_server.publish(b"not weights", version=2, arch="tiny", object_set="reference",
                                      num_classes=NUM_CLASSES)
-        noise = MessagePublisher(zenoh_session, run_keys.weights_notice("discriminator"), "junk", reliable=False)
-        noise.put_raw(b"\x00garbage", b"{not json")
-        noise.close()
+        noise = notice_publisher(zenoh_session, run_keys.weights_notice("discriminator"))  # a notice's QoS
+        noise.put(b"\x00garbage", attachment=b"{not json")
+        noise.undeclare()
         fields = watcher.wait_for(lambda f: f["weights_rejected"] == {"explorer": 1, "discriminator": 1}
                                   and f["weights_clients"]["discriminator"]["notices_rejected"] >= 1, 30)
         assert fields["explorer_version"] == 2 and fields["evaluations"] == 2

@@ -26,7 +26,6 @@ from common.transport.zenoh_io import (
     open_session,
     request,
     request_async,
-    request_one,
 )
 from common.transport.wire import GridBatch, Metrics, SampleReply, SampleRequest, Segment, SequenceTracker
 from tests.common.transport.test_wire import make_grid_batch, make_segment, realistic_grids
@@ -185,7 +184,8 @@ def test_request_reply_and_error_replies(zenoh_router, zenoh_session, run_keys):
     with QueryServer(zenoh_session, run_keys.buffer_sample, handle) as server:
         with open_session("client", connect=[zenoh_router.endpoint]) as learner:
             assert wait_for_queryable(learner, run_keys.buffer_sample, 5)
-            reply = request_one(learner, run_keys.buffer_sample, *SampleRequest(batch_size=32, seed=3).encode(), timeout=5)
+            reply = request_async(learner, run_keys.buffer_sample, *SampleRequest(batch_size=32, seed=3).encode(),
+                                  timeout=5).one()
             sample = SampleReply.decode(reply.payload, reply.attachment)
             assert len(sample) == 32 and sample.status == "ok"
             np.testing.assert_array_equal(sample.grids, realistic_grids(32, seed=3))
@@ -196,12 +196,12 @@ def test_request_reply_and_error_replies(zenoh_router, zenoh_session, run_keys):
             replies = request(learner, run_keys.buffer_sample, *SampleRequest(batch_size=8, split="holdout").encode(), timeout=5)
             assert len(replies) == 1 and not replies[0].ok and "no holdout yet" in replies[0].error
             with pytest.raises(RequestError, match="no holdout"):
-                request_one(learner, run_keys.buffer_sample, *SampleRequest(batch_size=8, split="holdout").encode())
+                request_async(learner, run_keys.buffer_sample, *SampleRequest(batch_size=8, split="holdout").encode()).one()
             replies = request(learner, run_keys.buffer_sample, b"junk", b"junk", timeout=5)
             assert not replies[0].ok and "not valid JSON" in replies[0].error
             started = time.monotonic()
             with pytest.raises(RequestError, match="no reply"):
-                request_one(learner, run_keys.prefix + "/nobody/home", timeout=1)
+                request_async(learner, run_keys.prefix + "/nobody/home", timeout=1).one()
             assert time.monotonic() - started < 2
         assert server.served == 2 and server.errors == 3
 
@@ -417,7 +417,7 @@ def test_messages_above_the_receive_limit_are_refused_counted_and_logged_by_the_
 
         with QueryServer(service, run_keys.buffer_sample, handle, max_message_bytes=limit) as server:
             assert wait_for_queryable(actor, run_keys.buffer_sample, 5)
-            assert len(request_one(actor, run_keys.buffer_sample, b"1000", b"", timeout=5).payload) == 1000
+            assert len(request_async(actor, run_keys.buffer_sample, b"1000", b"", timeout=5).one().payload) == 1000
             replies = request(actor, run_keys.buffer_sample, str(2 * limit).encode(), b"", timeout=5)
             assert len(replies) == 1 and not replies[0].ok
             assert f"above zenoh's receive limit of {limit} bytes: not sent" in replies[0].error
