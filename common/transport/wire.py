@@ -115,9 +115,6 @@ class Keys:
     def metrics(self, service: str, id: str) -> str:
         return f"{self.prefix}/metrics/{_check_chunk(service, 'service')}/{_check_chunk(id, 'id')}"
 
-    def metrics_of(self, service: str) -> str:
-        return f"{self.prefix}/metrics/{_check_chunk(service, 'service')}/*"
-
     def alive(self, service: str, id: str) -> str:
         return f"{self.prefix}/alive/{_check_chunk(service, 'service')}/{_check_chunk(id, 'id')}"
 

@@ -81,10 +81,14 @@ class MetricsWatch:
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[float, dict]] = {}
         self.history: list[tuple[float, str, dict]] = []
-        self._subscriber = QueueSubscriber(session, keys.metrics_of(service), Metrics.decode, self._add,
+        self.service = service
+        # Every service's metrics, as `tandem metrics` subscribes to them; this one's are kept.
+        self._subscriber = QueueSubscriber(session, keys.metrics_all, Metrics.decode, self._add,
                                            capacity=64, ring=True)
 
     def _add(self, message: Metrics) -> None:
+        if message.service != self.service:
+            return
         now = time.monotonic()
         with self._lock:
             self._latest[message.id] = (now, message.fields)

@@ -65,9 +65,13 @@ class MetricsWatcher:
         self._cond = threading.Condition()
         self.latest: dict[str, dict[str, Any]] = {}
         self.count = 0
-        self._sub = QueueSubscriber(session, keys.metrics_of(service), Metrics.decode, self._on, capacity=64, ring=True)
+        self.service = service
+        # Every service's metrics, as `tandem metrics` subscribes to them; this one's are kept.
+        self._sub = QueueSubscriber(session, keys.metrics_all, Metrics.decode, self._on, capacity=64, ring=True)
 
     def _on(self, message: Metrics) -> None:
+        if message.service != self.service:
+            return
         with self._cond:
             self.latest[message.id] = message.fields
             self.count += 1

@@ -118,11 +118,12 @@ def test_router_sends_exactly_its_record(zenoh_router, zenoh_session):  # noqa: 
     arrived = threading.Event()
 
     def on_message(message: Metrics) -> None:
-        got.append(message)
-        arrived.set()
+        if message.service == "router":
+            got.append(message)
+            arrived.set()
 
     # the module's router runs under the default run name
-    with QueueSubscriber(zenoh_session, Keys("default").metrics_of("router"), Metrics.decode, on_message, ring=True):
+    with QueueSubscriber(zenoh_session, Keys("default").metrics_all, Metrics.decode, on_message, ring=True):
         assert arrived.wait(30), "no router metrics"
     assert got[0].problems == ()
     assert_exactly_declared("router", [got[0].fields])

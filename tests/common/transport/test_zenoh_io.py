@@ -290,8 +290,8 @@ def test_router_metrics_and_clean_exit_on_sigterm(run_keys):
     router = RouterProcess(extra=["--run", run_keys.run])
     try:
         metrics = []
-        with open_session("client", connect=[router.endpoint]) as session:
-            with QueueSubscriber(session, run_keys.metrics_of("router"), Metrics.decode, metrics.append, ring=True):
+        with open_session("client", connect=[router.endpoint]) as session:  # the run's one service: the router
+            with QueueSubscriber(session, run_keys.metrics_all, Metrics.decode, metrics.append, ring=True):
                 assert wait_until(lambda: metrics, 3)
         assert metrics[0].service == "router" and "uptime_s" in metrics[0].fields
         started = time.monotonic()
