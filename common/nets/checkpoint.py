@@ -281,11 +281,11 @@ def _first_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {lines[0][:300] if lines else ''}"
 
 
-def _load_payload(path: Path, map_location: Any, mmap: bool = False) -> dict[str, Any]:
+def _load_payload(path: Path, map_location: Any) -> dict[str, Any]:
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
+        payload = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, OSError, ValueError,
             AttributeError, KeyError, TypeError, IndexError) as error:
         # torch.load reports a corrupt or foreign file through many exception types.
@@ -298,13 +298,6 @@ def _load_payload(path: Path, map_location: Any, mmap: bool = False) -> dict[str
     ):
         raise UnreadableCheckpoint(f"{path}: 'state_dict' is not a mapping of names to tensors")
     return payload
-
-
-def read_meta(path: str | os.PathLike) -> CheckpointMeta:
-    """The metadata of a checkpoint, from the .pt (memory-mapped, so the weights are not read)."""
-    path = Path(path)
-    payload = _load_payload(path, map_location="cpu", mmap=True)
-    return CheckpointMeta.from_dict(payload["meta"], str(path))
 
 
 def _check_expected(meta: CheckpointMeta, source: str, **expected: Any) -> None:

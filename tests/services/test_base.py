@@ -79,7 +79,7 @@ def test_learner_service_publishes_past_a_crashed_run_and_undoes_nonfinite_weigh
     a checkpoint is written only once there is something to keep."""
     import torch
 
-    from common.nets.checkpoint import read_meta, write_json_atomically
+    from common.nets.checkpoint import load_checkpoint, write_json_atomically
     from services.learner_discriminator.main import DiscriminatorLearnerService
 
     checkpoints = tmp_path / "checkpoints"
@@ -103,4 +103,4 @@ def test_learner_service_publishes_past_a_crashed_run_and_undoes_nonfinite_weigh
     assert service.learner.nonfinite() == [] and not service.trained_since_publish
     assert service.publish(bump=True) == 7 and service.weights.published[-1][1] == good
     service.checkpoint()
-    assert read_meta(checkpoints / "discriminator.pt").version == 7 and service.checkpoints == 1
+    assert load_checkpoint(checkpoints / "discriminator.pt")[1].version == 7 and service.checkpoints == 1

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from common.nets.checkpoint import load_state_dict_bytes, read_meta
+from common.nets.checkpoint import load_checkpoint, load_state_dict_bytes
 from common.nets.networks import build_discriminator
 from common.transport.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
 from common.transport.wire import SampleReply
@@ -80,7 +80,7 @@ def test_async_learner_publishes_versions_checkpoints_and_resumes(zenoh_router, 
         learner.stop()  # SIGTERM: publishes what trained since, checkpoints, exits within 10 s
         path = checkpoints / "discriminator.pt"
         assert path.is_file()
-        saved = read_meta(path)
+        _, saved, _ = load_checkpoint(path)
         assert saved.version >= last_seen and saved.kind == "discriminator" and saved.steps > 0
         versions.close()
 
@@ -141,7 +141,7 @@ def test_alternating_learner_follows_the_phase_protocol(zenoh_router, zenoh_sess
         done = phases.wait_for(lambda p: p.phase == EXPLORER and p.iteration == 1, timeout=30)
         assert done.discriminator_version == 2
         learner.stop()
-        assert read_meta(checkpoints / "discriminator.pt").version == 2
+        assert load_checkpoint(checkpoints / "discriminator.pt")[1].version == 2
 
         # A restarted learner hears where the run is and keeps waiting for the explorer.
         learner = start_learner(zenoh_router, run_keys, checkpoints, *alternating)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.nets.checkpoint import read_meta, state_dict_to_bytes
+from common.nets.checkpoint import load_checkpoint, state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE, UNEXPLORED
 from common.nets.networks import build_discriminator
 from common.transport.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
@@ -82,7 +82,7 @@ def test_learner_trains_on_actor_segments_checkpoints_on_sigterm_and_resumes(
         assert time.monotonic() - started < 10
         path = Path(checkpoints) / "explorer.pt"
         assert path.is_file()
-        saved = read_meta(path)
+        _, saved, _ = load_checkpoint(path)
         last_published = max(n.version for n in notices.items)
         assert saved.version == last_published and saved.steps >= 4 * 128
         learner = None

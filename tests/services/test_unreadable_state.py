@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from common.config import build_config
-from common.nets.checkpoint import read_meta, write_json_atomically
+from common.nets.checkpoint import load_checkpoint, write_json_atomically
 from common.sim.objects import load_object_set
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
 from common.transport.zenoh_io import WeightsClient
@@ -84,7 +84,7 @@ def test_truncated_state_files_are_set_aside_and_the_same_command_resumes(kind, 
         line = next(line for line in text.splitlines() if "resumed from the older" in line)
         assert str(older) in line and str(tmp_path / f"{kind}.pt") in line, line
         assert "Traceback" not in text
-        saved = read_meta(tmp_path / f"{kind}.pt")  # written on the way out
+        _, saved, _ = load_checkpoint(tmp_path / f"{kind}.pt")  # written on the way out
         assert saved.version >= 1
 
         # The same command again: it resumes what it wrote, and nothing more is set aside.

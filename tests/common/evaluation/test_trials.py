@@ -257,13 +257,14 @@ def test_evaluate_summary_is_consistent():
 
 
 def test_export_copies_weights_and_metadata_without_optimiser_state(tmp_path, checkpoints):
-    from common.nets.checkpoint import read_meta
+    from common.nets.checkpoint import load_checkpoint
 
     source = checkpoints["explorer"].parent
     assert cli_main(["export", str(source), str(tmp_path / "model")]) == 0
     for kind in ("explorer", "discriminator"):
-        meta = read_meta(tmp_path / "model" / f"{kind}.pt")
+        _, meta, extras = load_checkpoint(tmp_path / "model" / f"{kind}.pt")
         assert meta.kind == kind and meta.object_set == "reference"
+        assert "optimizer" not in extras
         assert json.loads((tmp_path / "model" / f"{kind}.json").read_text())["kind"] == kind
     assert cli_main(["export", str(tmp_path / "nothing"), str(tmp_path / "m2")]) == 2
 

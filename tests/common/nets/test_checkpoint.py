@@ -16,7 +16,6 @@ from common.nets.checkpoint import (
     checkpoint_generations,
     load_checkpoint,
     load_state_dict_bytes,
-    read_meta,
     save_checkpoint,
     state_dict_from_bytes,
     state_dict_to_bytes,
@@ -64,7 +63,6 @@ def test_round_trip(saved):
     assert meta.created  # filled in at save time
     assert meta == CheckpointMeta(**{**expected.to_dict(), "created": meta.created})
     assert meta.format_version == FORMAT_VERSION
-    assert read_meta(path) == meta
     assert extras["extra_state"]["epoch"] == 7 and torch.equal(extras["extra_state"]["rng"], torch.arange(3))
     fresh = torch.optim.Adam(loaded.parameters(), lr=1e-3)
     fresh.load_state_dict(extras["optimizer"])
@@ -76,7 +74,7 @@ def test_sidecar_json(saved):
     sidecar = path.with_suffix(".json")
     assert sidecar.exists()
     data = json.loads(sidecar.read_text())
-    assert CheckpointMeta(**data) == read_meta(path)
+    assert CheckpointMeta(**data) == load_checkpoint(path)[1]
     # No temporary files left behind by the atomic writes.
     assert sorted(p.name for p in path.parent.iterdir()) == ["disc.json", "disc.pt"]
 
@@ -165,9 +163,8 @@ def test_corrupt_and_foreign_files(tmp_path, saved):
     bad_meta = tmp_path / "badmeta.pt"
     torch.save({"meta": {"kind": "discriminator"}, "state_dict": {}}, bad_meta)
     for bad in (truncated, garbage, empty, foreign, not_dict, bad_meta):
-        for loader in (read_meta, load_checkpoint):
-            with pytest.raises(CheckpointError, match=str(bad.name)):
-                loader(bad)
+        with pytest.raises(CheckpointError, match=str(bad.name)):
+            load_checkpoint(bad)
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
     # A file that is no checkpoint at all is UnreadableCheckpoint (a learner sets it aside); a
@@ -187,12 +184,12 @@ def test_keep_rotates_generations_newest_first(tmp_path):
     for version in (1, 2, 3, 4):
         save_checkpoint(path, net, _meta(version=version), keep=3)
     generations = checkpoint_generations(path, 3)
-    assert [read_meta(p).version for p in generations] == [4, 3, 2]  # version 1 was dropped
+    assert [load_checkpoint(p)[1].version for p in generations] == [4, 3, 2]  # version 1 was dropped
     assert [json.loads(p.with_suffix(".json").read_text())["version"] for p in generations] == [4, 3, 2]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         [p.name for p in generations] + [p.with_suffix(".json").name for p in generations])  # no stray files
     save_checkpoint(path, net, _meta(version=5))  # keep=1 (the default): only the newest changes
-    assert [read_meta(p).version for p in generations] == [5, 3, 2]
+    assert [load_checkpoint(p)[1].version for p in generations] == [5, 3, 2]
     with pytest.raises(CheckpointError, match="keep must be at least 1"):
         save_checkpoint(path, net, _meta(), keep=0)
 
@@ -203,7 +200,7 @@ def test_newer_format_version_refused(tmp_path):
     payload["meta"]["format_version"] = FORMAT_VERSION + 1
     torch.save(payload, path)
     with pytest.raises(CheckpointError, match=f"format_version {FORMAT_VERSION + 1}"):
-        read_meta(path)
+        load_checkpoint(path)
 
 
 def test_weights_mismatching_the_meta(tmp_path):
