@@ -14,8 +14,8 @@ Actors are remote processes publishing over the network: the buffer cannot make 
 
 * **Samples run ahead** (the learner would exceed ``samples_per_insert`` per grid beyond the
   tolerance, or the store is below ``min_size_to_sample``): the sample request is *refused*
-  (``can_sample`` / ``try_sample`` return False and ``samples_refused`` counts it); the learner
-  waits for more grids. This is exactly Reverb's behaviour.
+  (``try_sample`` returns False and ``samples_refused`` counts it); the learner waits for more
+  grids. This is exactly Reverb's behaviour.
 * **Inserts run ahead** (the learner cannot keep up): the insert is *still stored* (the store
   evicts its oldest grids) and the limiter counts the grids that Reverb would have held back in
   ``insert_overrun``. The learner is always allowed to sample in this state. With
@@ -25,9 +25,10 @@ Actors are remote processes publishing over the network: the buffer cannot make 
   far more than ``samples_per_insert`` times. With it off, the credit is kept and the learner may
   sample as fast as it can until the balance is back inside the window.
 
-``can_insert`` still reports Reverb's answer, for metrics. ``error_buffer`` must be at least
-``max(1, samples_per_insert)`` (as in Reverb, a narrower window could block both sides), and should
-be at least the learner's batch size, or a whole batch may never fit in the window.
+``on_insert`` returns how many of its grids Reverb would have held back. ``error_buffer`` must
+be at least ``max(1, samples_per_insert)`` (as in Reverb, a narrower window could block both
+sides), and should be at least the learner's batch size, or a whole batch may never fit in the
+window.
 
 Thread-safe: every method takes an internal lock.
 """
@@ -69,6 +70,8 @@ class SampleToInsertRatio:
         self._samples = 0
         self._forgiven = 0.0
         self._insert_overrun = 0
+        # Samples taken beyond the window: none, as every sample goes through try_sample, which
+        # refuses instead. Kept at 0 in stats() because the buffer's metrics declare it.
         self._sample_overrun = 0
         self._samples_refused = 0
 
@@ -107,22 +110,8 @@ class SampleToInsertRatio:
     def _can_sample(self, n: int) -> bool:
         return self._size() >= self.min_size_to_sample and self._credit(extra_samples=n) >= self._min_credit
 
-    def can_sample(self, n: int = 1) -> bool:
-        """Whether `n` samples may be taken now (Reverb's rule, which we enforce)."""
-        n = self._check_count(n)
-        with self._lock:
-            return self._can_sample(n)
-
-    def can_insert(self, n: int = 1) -> bool:
-        """Whether Reverb would let `n` inserts through now; ours always go through (see module doc)."""
-        n = self._check_count(n)
-        with self._lock:
-            if self._size() + n <= self.min_size_to_sample:
-                return True
-            return self._credit(extra_inserts=n) <= self._max_credit
-
     def max_samples_now(self) -> int:
-        """The largest n for which can_sample(n) holds (0 while sampling is blocked)."""
+        """The largest n that try_sample(n) allows now (0 while sampling is blocked)."""
         with self._lock:
             if self._size() < self.min_size_to_sample:
                 return 0
@@ -137,14 +126,6 @@ class SampleToInsertRatio:
                 return False
             self._samples += n
             return True
-
-    def on_sample(self, n: int = 1) -> None:
-        """Record `n` samples taken; ones taken while not allowed count as sample_overrun."""
-        n = self._check_count(n)
-        with self._lock:
-            if not self._can_sample(n):
-                self._sample_overrun += n
-            self._samples += n
 
     def on_insert(self, n: int = 1) -> int:
         """Record `n` inserted grids; returns how many of them Reverb would have held back."""

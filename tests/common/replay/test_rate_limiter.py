@@ -12,13 +12,11 @@ from common.replay.rate_limiter import SampleToInsertRatio
 def test_sampling_blocked_until_min_size():
     limiter = SampleToInsertRatio(samples_per_insert=2.0, min_size_to_sample=10, error_buffer=5.0)
     for _ in range(9):
-        assert limiter.can_insert(1)
-        limiter.on_insert(1)
-        assert not limiter.can_sample(1)
+        assert limiter.on_insert(1) == 0  # below min size Reverb holds nothing back
         assert not limiter.try_sample(1)
-        assert limiter.max_samples_now() == 0
+        assert limiter.max_samples_now() == 0 and not limiter.stats()["can_sample"]
     limiter.on_insert(1)
-    assert limiter.can_sample(1)
+    assert limiter.stats()["can_sample"]
     assert limiter.stats()["samples_refused"] == 9
 
 
@@ -27,52 +25,56 @@ def test_window_boundaries_are_exact():
     limiter.on_insert(10)
     # at min size the learner may run error_buffer samples ahead
     assert limiter.max_samples_now() == 5
-    assert limiter.can_sample(5) and not limiter.can_sample(6)
+    assert not limiter.try_sample(6)
     assert limiter.try_sample(5)
     assert not limiter.try_sample(1)
     assert limiter.stats()["balance"] == 5.0
     limiter.on_insert(1)  # each insert buys samples_per_insert samples
     assert limiter.max_samples_now() == 2
-    assert limiter.try_sample(2) and not limiter.can_sample(1)
+    assert limiter.try_sample(2) and limiter.max_samples_now() == 0
     # Reverb's insert side: inserts may run error_buffer samples' worth behind
-    assert limiter.can_insert(5)  # balance 5 - 2*5 = -5: on the edge
-    assert not limiter.can_insert(6)
+    assert limiter.on_insert(5) == 0  # balance 5 - 2*5 = -5: on the edge
+    assert limiter.on_insert(1) == 1  # one more: Reverb would hold it back (ours is stored, counted)
+    assert limiter.stats()["insert_overrun"] == 1
 
 
-def test_invariant_holds_when_both_sides_follow_the_rules():
+@pytest.mark.parametrize("insert_share", [0.5, 0.9])
+def test_the_balance_stays_in_the_window_whatever_the_actors_do(insert_share):
+    """Inserts are never held back (the actors are remote), samples go through try_sample: the
+    balance, Reverb's diff less the forgiven credit, never leaves [-error_buffer, +error_buffer]."""
     rng = np.random.default_rng(0)
     spi, min_size, eb = 4.0, 50, 64.0
     limiter = SampleToInsertRatio(spi, min_size, eb)
     for _ in range(5000):
-        if rng.random() < 0.5:
-            n = int(rng.integers(1, 5))
-            if limiter.can_insert(n):
-                assert limiter.on_insert(n) == 0
+        if rng.random() < insert_share:
+            limiter.on_insert(int(rng.integers(1, 5)))
         else:
             limiter.try_sample(int(rng.integers(1, 32)))
         stats = limiter.stats()
         if stats["inserts"] >= min_size:
-            assert abs(stats["samples"] - spi * (stats["inserts"] - min_size)) <= eb
+            assert -eb <= stats["balance"] <= eb
+            diff = stats["samples"] - spi * (stats["inserts"] - min_size)
+            assert stats["balance"] == pytest.approx(diff + stats["forgiven_samples"])
     stats = limiter.stats()
-    assert stats["insert_overrun"] == 0 and stats["sample_overrun"] == 0
+    assert stats["sample_overrun"] == 0
     assert stats["samples"] > 0 and stats["samples_refused"] > 0
+    assert stats["insert_overrun"] > 0 and stats["forgiven_samples"] > 0  # both sides ran ahead at times
 
 
 def test_inserts_running_ahead_are_counted_and_forgiven():
     limiter = SampleToInsertRatio(samples_per_insert=2.0, min_size_to_sample=10, error_buffer=6.0)
     assert limiter.on_insert(10) == 0
     assert limiter.on_insert(3) == 0  # 6 samples of credit: exactly error_buffer
-    assert not limiter.can_insert(1)
-    assert limiter.on_insert(1) == 1  # stored anyway, counted
+    assert limiter.on_insert(1) == 1  # beyond it: stored anyway, counted
     assert limiter.on_insert(100) == 100
     stats = limiter.stats()
     assert stats["inserts"] == 114 and stats["insert_overrun"] == 101
     assert stats["forgiven_samples"] == 202.0
     # the learner may sample, but only across the window: the backlog was forgiven
-    assert limiter.can_sample(1)
+    assert limiter.stats()["can_sample"]
     assert limiter.stats()["balance"] == -6.0
     assert limiter.max_samples_now() == 12
-    assert limiter.try_sample(12) and not limiter.can_sample(1)
+    assert limiter.try_sample(12) and limiter.max_samples_now() == 0
     # after catching up the usual ratio applies
     limiter.on_insert(1)
     assert limiter.max_samples_now() == 2
@@ -96,21 +98,12 @@ def test_partial_overrun_counts_only_the_grids_beyond_the_window():
     assert fresh.on_insert(20) == 7
 
 
-def test_samples_taken_without_permission_are_counted():
-    limiter = SampleToInsertRatio(1.0, 5, 2.0)
-    limiter.on_sample(3)
-    assert limiter.stats()["sample_overrun"] == 3
-    limiter.on_insert(5)
-    limiter.on_sample(1)  # the 3 early samples used up the credit the 5 inserts bought
-    assert limiter.stats()["sample_overrun"] == 4
-
-
 def test_deletes_reopen_the_size_gate():
     limiter = SampleToInsertRatio(1.0, 5, 10.0)
     limiter.on_insert(5)
-    assert limiter.can_sample(1)
+    assert limiter.stats()["can_sample"]
     limiter.on_delete(1)
-    assert not limiter.can_sample(1)
+    assert not limiter.stats()["can_sample"] and not limiter.try_sample(1)
     assert limiter.stats()["size"] == 4
 
 
