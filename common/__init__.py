@@ -4,21 +4,36 @@
     bench/        micro-benchmarks (`tandem bench ...`); import any room below
     robot/        `tandem robot`: the driver protocol's runner (eval's loop against a driver) and drivers
     training/     PPO, discriminator training, the learners, the actor's algorithm, in-process mode
-    evaluation/   `tandem eval` paired trials, the all-in-one baseline, calibration, figures
+    evaluation/   `tandem eval` paired trials and their records, the trial options, the all-in-one
+                  baseline, calibration, figures
     agents/       explorers and discriminators (CNN, ICP, Bayes) as policies over grids
     nets/         torch networks, their numpy incremental form, checkpoints
     replay/       the buffer's stores: grid store, segment queue, rate limiter, journal
     transport/    Zenoh: message schemas and keys (wire), sessions and pub/sub, schedule, versions, certs
     sim/          the grid encoding, objects, the PyBullet finger world, the gymnasium env
-    config.py     every setting, imported by every room; imports none of them
+    config.py     every setting, imported by every room; imports none of them (its one import of
+                  nets/networks.py is the slow path of reading the architecture names, never taken
+                  while that module is plain literals)
     files.py      whole-file atomic writes (checkpoints, snapshots, state files); imports no room
     threads.py    one torch and one BLAS thread per process; imports no room
 
-Rooms on one line of the list may not import each other unless one is listed below the other:
-training and evaluation are siblings (neither imports the other), and so is nets to replay and
-to transport. Robot sits on evaluation (its records and trial seeds), agents, sim and transport. Replay sits on transport's message types (`wire`), whose records its stores take
-and give, and on nothing else of it. `services/` and `deploy/` sit above all of
-`common`. Imports are absolute (`from common.sim.grid import GRID_SHAPE`), never relative.
+Siblings, listed one above the other, do not import each other: training and evaluation, nets and
+replay, nets and transport. Robot sits on evaluation (its records, trial seeds and options),
+agents, sim and transport. Replay sits on transport's message types (`wire`), whose records its
+stores take and give, and on nothing else of it. Within a room no modules import each other in a
+circle: what two of them share lives below both (`common.sim.grid.grid_batch_view` for the
+agents, `common.evaluation.records` for the trial loops).
+
+`services/` and `deploy/` sit above all of `common`, and `deploy/` above `services/`. Nothing in
+`common` imports them but the CLI, which starts them, and nothing imports the CLI: what it shares
+with `tandem robot` lives in `common.evaluation.options`. A benchmark of a service lives beside it
+(`services/actor/bench.py`, `services/buffer/journal_bench.py`, `deploy/oversize.py`).
+
+Imports are absolute (`from common.sim.grid import GRID_SHAPE`), never relative. An import made
+inside a function keeps a heavy library (torch, PyBullet, trimesh, zenoh) out of the modules that
+do not need it, and says so; it never hides a circle. `.importlinter`, at the repository root,
+holds these rules as import-linter contracts, which count imports inside functions as well, and
+`tests/test_layers.py` runs `lint-imports` with the tests.
 
 Importing `common` registers the gymnasium environment `tandem/FloatingFinger-v0`. The entry point
 is a string so that importing `common` stays cheap (no PyBullet, no torch).
