@@ -6,8 +6,9 @@ Services live in `services/<name>/main.py`, each exposing `add_arguments(parser)
 function, so that `tandem config` or `tandem eval --help` loads neither torch nor PyBullet.
 
 This module is the front door: it may import any room of `common`, the services and `deploy`
-(to start them), and nothing imports it but `python -m common.cli` and the `tandem` script.
-The trial options it shares with `tandem robot` live below it (`common.evaluation.options`).
+(to start them), and no module of `common`, `services` or `deploy` imports it (`.importlinter`
+says so). The trial options it shares with `tandem robot` live below it
+(`common.evaluation.options`).
 """
 
 from __future__ import annotations

@@ -3,6 +3,6 @@ snapshots, the explorer's segment queue, the sample-to-insert rate limiter, and 
 journal replayed after a crash. The store takes and gives the wire's records (`GridBatch` in,
 `SampleReply` out), so that a batch is one record from the actor to the learner.
 
-May import: `common.config`, `common.sim` (the grid encoding), `common.transport.wire` (message
-types only) and modules of this room.
+May import: `common.config`, `common.files`, `common.sim` (the grid encoding),
+`common.transport.wire` (message types only) and modules of this room. Not `common.nets`.
 """

@@ -2,6 +2,7 @@
 learners' state and checkpoints, the actor's algorithm over K envs (`actor_core`), and the
 single-process runner that wires them without Zenoh (`inprocess`).
 
-May import: `common.config`, `common.sim`, `common.nets`, `common.replay`, `common.transport`
-(message types only), `common.agents` and modules of this room. Not `common.evaluation`.
+May import: `common.config`, `common.files`, `common.sim`, `common.nets`, `common.replay`,
+`common.transport` (message types only), `common.agents` and modules of this room. Not
+`common.evaluation`.
 """

@@ -3,6 +3,6 @@ declared metrics fields (`metrics_schema`), sessions, publishers, subscribers, w
 and client, membership (`zenoh_io`), the alternating schedule's phase protocol (`schedule`),
 which weight versions to follow (`versions`), and the development TLS certificates (`certs`).
 
-May import: `common.config`, `common.sim` (the grid encoding) and modules of this room. Imports
-are absolute, so `zenoh` always means the library.
+May import: `common.config`, `common.sim` (the grid encoding) and modules of this room; not
+`common.nets`. Imports are absolute, so `zenoh` always means the library.
 """
