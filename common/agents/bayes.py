@@ -61,7 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import BayesConfig, WorldConfig
-from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE
+from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, grid_batch_view
 from common.sim.pose import PoseEstimate
 
 _MAPS_VERSION = "bayes-maps-v2"  # bump when what the cache holds, or how it is computed, changes
@@ -380,6 +380,8 @@ def load_maps(object_set, world: WorldConfig | None = None, grid: HypothesisGrid
     for the default grid) in a temporary directory renamed into place, with the meshes' helper, so
     concurrent evaluation workers never read a half-written file.
     """
+    # PyBullet (common.sim.world) and trimesh (common.sim.objects), imported where they are used:
+    # importing this module (common.agents.discriminators does) loads neither.
     from common.sim.objects import _COMPLETE_MARKER, _build_atomically, _checked_cache_dir
     from common.sim.world import contact_radius
 
@@ -690,7 +692,7 @@ class BayesDiscriminator:
                  refine_above: float | None = None, refine_cells: int | None = None, refine_rounds: int | None = None,
                  refine_splits: int | None = None, refine_mismatch: float | None = None,
                  refine_update_rounds: int | None = None, refine_max_leaves: int | None = None):
-        from common.sim.world import contact_radius
+        from common.sim.world import contact_radius  # PyBullet: see load_maps
 
         self.world = world or WorldConfig()
         self.grid = hypothesis_grid(yaws, shifts, yaw_subsamples, shift_subsamples)
@@ -811,9 +813,7 @@ class BayesDiscriminator:
         return log, contact, free
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
-        from common.agents.discriminators import _as_batch
-
-        batch = _as_batch(grids)
+        batch = grid_batch_view(grids)
         out = np.empty((len(batch), self.num_classes))
         for i, grid in enumerate(batch):
             out[i] = self._marginal(self._grid_log_likelihood(grid))
@@ -967,13 +967,6 @@ class BayesDiscriminator:
         result = self._refined[slot] = Refinement(proba / proba.sum(), refinement.leaves())
         return result
 
-    def map_pose(self, slot: int) -> tuple[int, float, float, float]:
-        """The most probable hypothesis of a followed slot: (object, yaw degrees, x, y) in world metres."""
-        index = int(np.argmax(self._log[int(slot)]))
-        label, pose = divmod(index, self.poses_per_object)
-        yaw, dx, dy = self._poses[pose]
-        return label, float(yaw), self.world.object_center[0] + float(dx), self.world.object_center[1] + float(dy)
-
     # ------------------------------------------------------------------ pose
     # The pose estimate is the posterior mean over the hypotheses whose yaw lies within this of
     # the most probable hypothesis's (yaw differences taken the short way round): finer than the
@@ -1126,6 +1119,7 @@ def measure_agreement(objects="reference", poses: int = 20, seed: int = 0, yaws:
     both against `FingerWorld.contact_map` (every cell's PyBullet query). Returns cell counts:
     disagreements over all cells and over cells in contact in either map (the object's cells).
     """
+    # PyBullet and the object meshes: this diagnostic's alone (see load_maps).
     from common.sim.env import sample_pose
     from common.sim.objects import load_object_set
     from common.sim.world import FingerWorld, contact_radius
@@ -1176,6 +1170,7 @@ def measure_contact_curve(objects="reference", poses: int = 300, seed: int = 1,
     returns, per offset bin (mm, `edges_mm`: by default 0.05 mm bins centred on
     `CONTACT_CURVE_MM`), the cells in it and the share of them in contact. `CONTACT_CURVE_P` was
     measured by this (300 poses, seed 1)."""
+    # PyBullet and the object meshes: this diagnostic's alone (see load_maps).
     from common.sim.env import sample_pose
     from common.sim.objects import load_object_set
     from common.sim.world import FingerWorld, contact_radius

@@ -26,7 +26,8 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from common.sim.grid import CURRENT, FREE, GRID_SHAPE
+from common.agents.bayes import BayesDiscriminator
+from common.sim.grid import CURRENT, FREE, grid_batch_view
 
 DISCRIMINATOR_NAMES = ("cnn", "icp", "bayes")
 
@@ -56,12 +57,6 @@ class PoseEstimator(Protocol):
         ...
 
 
-def _as_batch(grids: np.ndarray) -> np.ndarray:
-    """(B, 1, 60, 60) view of `grids` (one grid may come without the batch axis). Not checked:
-    grids were checked where they entered (`common.sim.grid.as_grid_batch`)."""
-    return np.asarray(grids).reshape(-1, *GRID_SHAPE)
-
-
 def _object_set_identity(object_set: Any) -> tuple[str | None, str | None, int | None]:
     """(spec, fingerprint, num_classes) of an ObjectSet, a spec string, or None."""
     if object_set is None:
@@ -85,6 +80,7 @@ class CNNDiscriminator:
 
     def __init__(self, module: torch.nn.Module, device: Any = None, batch_size: int = 1024,
                  num_classes: int | None = None):
+        # The networks (common.nets), imported by the CNN alone: ICP and Bayes never need them.
         from common.nets.networks import resolve_device
 
         self.device = device if isinstance(device, torch.device) else resolve_device(device or "auto")
@@ -122,7 +118,7 @@ class CNNDiscriminator:
         return out
 
     def predict_proba(self, grids: np.ndarray) -> np.ndarray:
-        batch = _as_batch(grids)
+        batch = grid_batch_view(grids)
         if (batch == CURRENT).any():  # the discriminator never sees the marker
             batch = batch.copy()
             batch[batch == CURRENT] = FREE
@@ -130,7 +126,7 @@ class CNNDiscriminator:
         out = np.empty((n, self.num_classes), dtype=np.float64)
         if n == 0:
             return out
-        from common.nets.networks import to_tensor
+        from common.nets.networks import to_tensor  # see __init__
 
         was_training = self.module.training
         self.module.eval()
@@ -154,7 +150,7 @@ class CNNDiscriminator:
     @classmethod
     def from_checkpoint(cls, path: str, object_set: Any = None, device: Any = "auto") -> "CNNDiscriminator":
         """Load a discriminator checkpoint; refuses one of another kind or for another object set."""
-        from common.nets.checkpoint import load_checkpoint
+        from common.nets.checkpoint import load_checkpoint  # see __init__
 
         spec, fingerprint, num_classes = _object_set_identity(object_set)
         module, meta, _extra = load_checkpoint(
@@ -187,6 +183,8 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
                 "checkpoint (written by the learner), or use discriminator 'icp', which needs none"
             )
         return CNNDiscriminator.from_checkpoint(checkpoint, object_set=object_set, device=device)
+    # Each discriminator's own dependencies are imported when it is asked for: ICP's scipy and
+    # shapely, the object meshes (trimesh) of a set named by its spec.
     if key == "icp":
         from common.agents.icp import ICPDiscriminator
 
@@ -196,8 +194,6 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
             object_set = load_object_set(object_set)
         return ICPDiscriminator(object_set, world=world)
     if key == "bayes":
-        from common.agents.bayes import BayesDiscriminator
-
         if isinstance(object_set, str):
             from common.sim.objects import load_object_set
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import WorldConfig
-from common.evaluation.trials import trial_seed
+from common.evaluation.records import trial_seed
 from common.robot.driver import WITHHOLD_REPLY, Driver
 from common.sim.env import FingerEpisode, sample_pose
 from common.sim.grid import CURRENT, FREE, GRID_SIZE, MOVE_DELTAS
@@ -60,6 +60,7 @@ class Fault:
 class SimDriver(Driver):
     def __init__(self, objects: str, world: WorldConfig, seed: int, *, name: str = "finger",
                  latency_s: float = 0.0, faults: tuple[Fault, ...] = (), late_s: float = 5.0) -> None:
+        # PyBullet and the object meshes (trimesh), imported when a simulated finger is made.
         from common.sim.objects import load_object_set
         from common.sim.world import FingerWorld
 

@@ -43,14 +43,6 @@ def strip_marker(grids: np.ndarray) -> np.ndarray:
     return out
 
 
-def marker_position(grid: np.ndarray) -> tuple[int, int] | None:
-    """(row, col) of the current-position marker in one grid, or None if absent."""
-    hits = np.argwhere(np.asarray(grid).reshape(GRID_SIZE, GRID_SIZE) == CURRENT)
-    if len(hits) == 0:
-        return None
-    return int(hits[0][0]), int(hits[0][1])
-
-
 class GridFormatError(ValueError):
     """An array is not a grid, or a batch of grids, in our encoding."""
 
@@ -104,6 +96,12 @@ def as_grid_batch(array: np.ndarray, allow_marker: bool = True, batch_only: bool
                 f"found {shown} ({int(bad.sum())} cells, the first in grid {grid} at row {row}, column {col})"
             )
     return batch.astype(np.uint8, copy=False)
+
+
+def grid_batch_view(grids: np.ndarray) -> np.ndarray:
+    """(B, 1, 60, 60) view of `grids` (one grid may come without the batch axis). Not checked:
+    code past the boundaries trusts grids that `as_grid_batch` checked where they entered."""
+    return np.asarray(grids).reshape(-1, *GRID_SHAPE)
 
 
 # The object's nominal centre, world (0.15, 0.15), is cell (30, 30): off the middle of the

@@ -38,7 +38,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard, receive_limit
-from common.transport.versions import SOURCE_SERVICE
+from common.transport.versions import SOURCE_SERVICE, VersionGate
 from common.transport.wire import (
     DEFAULT_MAX_BYTES,
     Keys,
@@ -459,10 +459,6 @@ class MessagePublisher:
             self.bytes += len(payload) + len(attachment)
             return seq
 
-    def put_raw(self, payload: bytes, attachment: bytes | None = None) -> None:
-        """Put bytes as they are (tests, relays); does not advance seq."""
-        self._publisher.put(payload, attachment=attachment)
-
     def stats(self) -> dict[str, Any]:
         return {"sent": self.sent, "bytes": self.bytes, "blocked_s": round(self.blocked_s, 4), "next_seq": self.seq,
                 **self.oversize.stats()}
@@ -743,18 +739,6 @@ def request(
     return request_async(session, key, payload, attachment, timeout, **kwargs).result()
 
 
-def request_one(
-    session: zenoh.Session,
-    key: str,
-    payload: bytes | None = None,
-    attachment: bytes | None = None,
-    timeout: float = 10.0,
-    **kwargs: Any,
-) -> Reply:
-    """The first good reply, or RequestError saying why there is none."""
-    return request_async(session, key, payload, attachment, timeout, **kwargs).one()
-
-
 class NotReady(WireError):
     """A query handler has nothing to answer with yet (e.g. no weights published so far)."""
 
@@ -1030,8 +1014,6 @@ class WeightsClient:
         accept: Callable[[Weights], Any] | None = None,
         notices_only: bool = False,
     ) -> None:
-        from common.transport.versions import SOURCE_SERVICE, VersionGate
-
         self.kind = kind
         self.on_update = on_update
         self.accept = accept

@@ -14,14 +14,24 @@ import signal
 import socket
 from pathlib import Path
 
+# This module is imported to run `tandem robot run` (services.robot.main imports it then), so it
+# imports everything the run needs here: zenoh, and torch and PyBullet when the runner is made.
 from common.config import WorldConfig
+from common.evaluation.all_in_one import ALL_IN_ONE
+from common.evaluation.options import UsageError, check_names, eval_spec
+from common.evaluation.trials import save_pictures
+from common.robot.client import DriverClient, DriverGone
+from common.robot.episode import Bounds
+from common.robot.records import RobotRecords
+from common.robot.runner import MOVE_NAMES, RobotRunner
+from common.sim.objects import load_object_set
+from common.transport.wire import Keys
+from common.transport.zenoh_io import open_session
 
 FALLBACK_NOISE = WorldConfig().sensor_noise
 
 
 def _labels(text: str | None, trials: int, num_classes: int) -> list[int] | None:
-    from common.cli import UsageError
-
     if text is None:
         return None
     try:
@@ -50,8 +60,6 @@ def _ask_operator(trial: int, label: int, yaw: float | None, num_classes: int) -
 
 
 def _step_line(trial, episode, move, read, confidence, prediction) -> None:
-    from common.robot.runner import MOVE_NAMES
-
     reading = "wall" if read is None else ("contact" if read else "free")
     print(f"  trial {trial} move {episode.actions}: {MOVE_NAMES[move]} -> {reading} at {episode.row, episode.col}; "
           f"object {prediction} at {confidence:.3f}", flush=True)
@@ -67,17 +75,6 @@ def _trial_line(outcome) -> str:
 
 
 def run_robot(args: argparse.Namespace) -> int:
-    from common.cli import UsageError, _check_names, _eval_spec
-    from common.evaluation.all_in_one import ALL_IN_ONE
-    from common.evaluation.trials import save_pictures
-    from common.robot.client import DriverClient, DriverGone
-    from common.robot.episode import Bounds
-    from common.robot.records import RobotRecords
-    from common.robot.runner import RobotRunner
-    from common.sim.objects import load_object_set
-    from common.transport.wire import Keys
-    from common.transport.zenoh_io import open_session
-
     if args.explorer == ALL_IN_ONE:
         raise UsageError("tandem robot run plays an explorer with a discriminator; all-in-one is not supported")
     if args.trials < 1:
@@ -90,8 +87,8 @@ def run_robot(args: argparse.Namespace) -> int:
         bounds = Bounds.parse(args.bounds) if args.bounds else Bounds()
     except ValueError as error:
         raise UsageError(str(error)) from error
-    spec = _eval_spec(args, args.noise if args.noise is not None else FALLBACK_NOISE)
-    _check_names(spec)
+    spec = eval_spec(args, args.noise if args.noise is not None else FALLBACK_NOISE)
+    check_names(spec)
     object_set = load_object_set(spec.objects)
     order = _labels(args.objects_order, spec.trials, object_set.num_classes)
     json_path = Path(args.json) if args.json else Path("runs/robot") / f"{spec.explorer}-{spec.discriminator}.json"
@@ -114,7 +111,7 @@ def run_robot(args: argparse.Namespace) -> int:
             raise UsageError(f"the driver serves objects {status.objects or '?'} ({status.num_classes} classes), "
                              f"not --objects {spec.objects} ({object_set.num_classes})")
         if args.noise is None and status.noise is not None:
-            spec = _eval_spec(args, status.noise)
+            spec = eval_spec(args, status.noise)
         if status.seed is not None and status.seed != spec.seed:  # else the records would name the wrong seed
             raise UsageError(f"the driver draws its trials for seed {status.seed}, --seed is {spec.seed}: give "
                              "tandem robot run and serve-sim the same seed")

@@ -40,7 +40,8 @@ def test_eval_defaults_are_the_config_s():
     where each is defined once: a spec built in code and one from the command line agree."""
     import dataclasses
 
-    from common.cli import _eval_spec, build_parser
+    from common.cli import build_parser
+    from common.evaluation.options import eval_spec
     from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
@@ -52,9 +53,9 @@ def test_eval_defaults_are_the_config_s():
         assert getattr(spec, name) == getattr(evaluation, name), name
     args = build_parser().parse_args(["eval"])
     assert (args.explorer, args.discriminator) == ("edge", "icp")
-    assert _eval_spec(args, args.noise) == spec
+    assert eval_spec(args, args.noise) == spec
     sweep = build_parser().parse_args(["sweep", "noise"])
-    assert _eval_spec(sweep, 0.02) == dataclasses.replace(spec, noise=0.02)
+    assert eval_spec(sweep, 0.02) == dataclasses.replace(spec, noise=0.02)
     assert sweep.noises == ",".join(f"{noise:g}" for noise in evaluation.sweep_noises)
 
 
@@ -256,13 +257,14 @@ def test_evaluate_summary_is_consistent():
 
 
 def test_export_copies_weights_and_metadata_without_optimiser_state(tmp_path, checkpoints):
-    from common.nets.checkpoint import read_meta
+    from common.nets.checkpoint import load_checkpoint
 
     source = checkpoints["explorer"].parent
     assert cli_main(["export", str(source), str(tmp_path / "model")]) == 0
     for kind in ("explorer", "discriminator"):
-        meta = read_meta(tmp_path / "model" / f"{kind}.pt")
+        _, meta, extras = load_checkpoint(tmp_path / "model" / f"{kind}.pt")
         assert meta.kind == kind and meta.object_set == "reference"
+        assert "optimizer" not in extras
         assert json.loads((tmp_path / "model" / f"{kind}.json").read_text())["kind"] == kind
     assert cli_main(["export", str(tmp_path / "nothing"), str(tmp_path / "m2")]) == 2
 
