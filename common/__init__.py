@@ -10,7 +10,8 @@
     replay/       the buffer's stores: grid store, segment queue, rate limiter, journal
     transport/    Zenoh: message schemas and keys (wire), sessions and pub/sub, schedule, versions, certs
     sim/          the grid encoding, objects, the PyBullet finger world, the gymnasium env
-    config.py     every setting, imported by every room; imports none of them
+    config.py     every setting, imported by every room; imports none of them, only registry.py
+    registry.py   the names of explorers, discriminators and architectures, declared once; imports no room
     files.py      whole-file atomic writes (checkpoints, snapshots, state files); imports no room
     threads.py    one torch and one BLAS thread per process; imports no room
 

@@ -431,21 +431,39 @@ def _cmd_plot_terminations(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluated_explorers() -> tuple[str, ...]:
+    """What `tandem eval --explorer` takes: the declared explorers (common/registry.py), then the
+    all-in-one policy, which is no explorer of its own but a loop that also names the object."""
+    from common.evaluation.all_in_one import ALL_IN_ONE
+    from common.registry import EXPLORERS
+
+    return (*EXPLORERS.names(), ALL_IN_ONE)
+
+
+def _policies() -> tuple[str, ...]:
+    """The --explorer values that are a trained policy, loaded from --explorer-checkpoint."""
+    from common.evaluation.all_in_one import ALL_IN_ONE
+    from common.registry import learned_explorers
+
+    return (*learned_explorers(), ALL_IN_ONE)
+
+
 def _check_names(spec) -> None:
     from common.evaluation.all_in_one import ALL_IN_ONE
     from common.agents.discriminators import DISCRIMINATOR_NAMES
-    from common.agents.explorers import EXPLORER_NAMES
+    from common.registry import spoken_list
 
-    if spec.explorer not in (*EXPLORER_NAMES, ALL_IN_ONE):
-        raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join((*EXPLORER_NAMES, ALL_IN_ONE))}")
+    explorers, policies = _evaluated_explorers(), _policies()
+    if spec.explorer not in explorers:
+        raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join(explorers)}")
     if spec.explorer != ALL_IN_ONE and spec.discriminator not in DISCRIMINATOR_NAMES:
         raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATOR_NAMES)}")
-    if spec.explorer in ("ppo", ALL_IN_ONE) and not spec.explorer_checkpoint:
+    if spec.explorer in policies and not spec.explorer_checkpoint:
         raise UsageError(f"--explorer {spec.explorer} needs --explorer-checkpoint")
     if spec.stochastic and not spec.escape_loops:
         raise UsageError("--no-loop-escape applies to greedy moves; --stochastic samples every move")
-    if spec.stochastic and spec.explorer not in ("ppo", ALL_IN_ONE):
-        raise UsageError("--stochastic applies to --explorer ppo or all-in-one (the others are what they are)")
+    if spec.stochastic and spec.explorer not in policies:
+        raise UsageError(f"--stochastic applies to --explorer {spoken_list(policies)} (the others are what they are)")
     if spec.discriminator == "cnn" and not spec.discriminator_checkpoint:
         raise UsageError("--discriminator cnn needs --discriminator-checkpoint")
     for path in (spec.explorer_checkpoint, spec.discriminator_checkpoint):
@@ -613,10 +631,12 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     `tandem sweep noise` share them. Defaults come from common/config.py where it has them."""
     from common.config import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
 
+    from common.registry import spoken_list
+
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
-    parser.add_argument("--explorer", default="edge", help="random, not-go-back, info-gain, edge, ppo or all-in-one "
-                                                           "(a policy that also names the object: no --discriminator)")
-    parser.add_argument("--explorer-checkpoint", help="explorer.pt for --explorer ppo or all-in-one")
+    parser.add_argument("--explorer", default="edge", help=f"{spoken_list(_evaluated_explorers())} (a policy that "
+                                                           "also names the object: no --discriminator)")
+    parser.add_argument("--explorer-checkpoint", help=f"explorer.pt for --explorer {spoken_list(_policies())}")
     parser.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
     parser.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
     parser.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")

@@ -21,6 +21,9 @@ The policies are the paper's (Sec. IV-C) and its authors':
 * ``ppo``: a learned policy network; in evaluation its most probable move, skipping moves into
   known contact cells and off the grid (the authors' rule), and drawn from the policy where an
   observation comes back (a greedy cycle).
+
+Each name is declared once, with its aliases, in `common.registry`; each class registers under its
+`name` (`@registered`), and `make_explorer` builds whichever a name or alias picks.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from common.registry import EXPLORERS, canonical_explorer_name
 from common.sim.grid import (
     CONTACT,
     CURRENT,
@@ -43,20 +47,6 @@ from common.sim.grid import (
     UNEXPLORED,
     strip_marker,
 )
-
-EXPLORER_NAMES = ("random", "not-go-back", "info-gain", "edge", "ppo")
-
-_ALIASES = {
-    "random": "random",
-    "random-walk": "random",
-    "not-go-back": "not-go-back",
-    "info-gain": "info-gain",
-    "info": "info-gain",
-    "edge": "edge",
-    "edge-follower": "edge",
-    "ppo": "ppo",
-    "tandem": "ppo",
-}
 
 OFF_GRID = -1  # value reported for a neighbour beyond the border
 CENTRE = (GRID_SIZE // 2, GRID_SIZE // 2)  # the object's nominal position, (0.15 m, 0.15 m)
@@ -122,6 +112,12 @@ def _check_inputs(grids: np.ndarray, positions: np.ndarray, indices: np.ndarray 
 
 
 # ----------------------------------------------------------------------------- base
+def registered(explorer_class: type[Explorer]) -> type[Explorer]:
+    """Class decorator: `explorer_class` builds the explorer that common/registry.py declares as
+    its `name`, so that make_explorer finds it by that name and its aliases."""
+    return EXPLORERS.register(explorer_class.name, explorer_class)
+
+
 class Explorer(ABC):
     """Base class: batched act over B environments, per-environment reset."""
 
@@ -133,6 +129,13 @@ class Explorer(ABC):
         self.num_envs = int(num_envs)
         self.seed = seed
         self.rng = np.random.default_rng(seed)
+
+    @classmethod
+    def from_options(cls, num_envs: int, seed: int | None, **_options: Any) -> Explorer:
+        """What make_explorer builds. It passes all its options (discriminator, checkpoint,
+        device, deterministic, module, escape_loops) as keywords, so that one call builds any
+        explorer; each class takes those it needs, and a rule that needs none ignores them."""
+        return cls(num_envs, seed=seed)
 
     def reset(self, index: int) -> None:
         """Environment `index` started a new episode."""
@@ -167,6 +170,7 @@ class Explorer(ABC):
         return f"{type(self).__name__}(num_envs={self.num_envs})"
 
 
+@registered
 class RandomExplorer(Explorer):
     """Random-walk: a uniform random move, off-grid moves included (they leave the finger in place)."""
 
@@ -176,6 +180,7 @@ class RandomExplorer(Explorer):
         return self.rng.integers(0, NUM_MOVES, size=len(grids))
 
 
+@registered
 class NotGoBackExplorer(Explorer):
     """A random move to an unexplored (127) in-grid neighbour.
 
@@ -189,6 +194,7 @@ class NotGoBackExplorer(Explorer):
         return self._random_among(values == UNEXPLORED)
 
 
+@registered
 class InfoGainExplorer(Explorer):
     """The paper's Info-gain: argmax_a H(p) - (H(p_w) + H(p_b)) / 2 over moves to unexplored cells.
 
@@ -220,6 +226,11 @@ class InfoGainExplorer(Explorer):
         # a hypothesis is one cell added to the slot's sums, not a whole grid to evaluate.
         self.uses_slots = callable(getattr(discriminator, "predict_proba_with_cell", None))
         self.last_gains: np.ndarray | None = None
+
+    @classmethod
+    def from_options(cls, num_envs: int, seed: int | None, *, discriminator: Any = None,
+                     **_others: Any) -> InfoGainExplorer:
+        return cls(num_envs, seed=seed, discriminator=discriminator)
 
     def _outcome_probs(self, grids: np.ndarray, indices: np.ndarray | None, rows: np.ndarray,
                        tr: np.ndarray, tc: np.ndarray) -> np.ndarray:
@@ -383,6 +394,7 @@ class _EdgeState:
         self.goal: tuple[int, int] | None = None
 
 
+@registered
 class EdgeFollowerExplorer(Explorer):
     """Contour following: keep the object on the finger's left and walk along its outline.
 
@@ -604,6 +616,7 @@ def _unwind(parent, hit):
 
 
 # ----------------------------------------------------------------------------- PPO
+@registered
 class PPOExplorer(Explorer):
     """A learned policy: an explorer network, forward(grids with marker) -> (logits (B, 4), value (B,)).
 
@@ -649,6 +662,13 @@ class PPOExplorer(Explorer):
         self.loop_escapes = np.zeros(self.num_envs, dtype=np.int64)
         self.last_probs: np.ndarray | None = None
         self.last_values: np.ndarray | None = None
+
+    @classmethod
+    def from_options(cls, num_envs: int, seed: int | None, *, module: torch.nn.Module | None = None,
+                     checkpoint: str | None = None, device: Any = "auto", deterministic: bool = True,
+                     escape_loops: bool | None = None, **_others: Any) -> PPOExplorer:
+        return cls(num_envs, seed=seed, module=module, checkpoint=checkpoint, device=device,
+                   deterministic=deterministic, escape_loops=escape_loops)
 
     def set_weights(self, state_dict: Mapping[str, Any]) -> None:
         """Load new policy weights (e.g. from the learner); stays in eval mode."""
@@ -711,29 +731,16 @@ class PPOExplorer(Explorer):
 
 
 # ----------------------------------------------------------------------------- factory
-def canonical_explorer_name(name: str) -> str:
-    key = str(name).strip().lower().replace("_", "-")
-    if key not in _ALIASES:
-        raise ValueError(f"unknown explorer {name!r}; choose one of {', '.join(EXPLORER_NAMES)}")
-    return _ALIASES[key]
-
-
 def make_explorer(name: str, num_envs: int, seed: int | None = None, discriminator: Any = None,
                   checkpoint: str | None = None, device: Any = "auto", deterministic: bool = True,
                   module: torch.nn.Module | None = None, escape_loops: bool | None = None) -> Explorer:
-    """Build an explorer by name (EXPLORER_NAMES; 'random-walk', 'info', 'edge-follower' also work).
+    """Build an explorer by its name or an alias (common/registry.py declares both: 'random-walk',
+    'info', 'edge-follower' and 'tandem' also work).
 
     'info-gain' needs `discriminator`; 'ppo' needs `checkpoint` (an explorer checkpoint) or `module`
     (`escape_loops`: see PPOExplorer).
     """
-    key = canonical_explorer_name(name)
-    if key == "random":
-        return RandomExplorer(num_envs, seed=seed)
-    if key == "not-go-back":
-        return NotGoBackExplorer(num_envs, seed=seed)
-    if key == "info-gain":
-        return InfoGainExplorer(num_envs, discriminator=discriminator, seed=seed)
-    if key == "edge":
-        return EdgeFollowerExplorer(num_envs, seed=seed)
-    return PPOExplorer(num_envs, module=module, checkpoint=checkpoint, seed=seed, device=device,
-                       deterministic=deterministic, escape_loops=escape_loops)
+    explorer_class = EXPLORERS.builder(canonical_explorer_name(name))
+    return explorer_class.from_options(num_envs, seed, discriminator=discriminator, checkpoint=checkpoint,
+                                       device=device, deterministic=deterministic, module=module,
+                                       escape_loops=escape_loops)

@@ -1,5 +1,6 @@
 """Neural networks: the torch explorer and discriminator architectures, their numpy incremental
 form for the actor (same outputs, far cheaper per step), and checkpoints and weight bytes.
 
-May import: `common.config`, `common.sim` (the grid encoding) and modules of this room.
+May import: `common.config`, `common.registry` (the architecture names), `common.sim` (the grid
+encoding) and modules of this room.
 """

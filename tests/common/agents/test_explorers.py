@@ -5,7 +5,6 @@ from torch import nn
 
 from common.nets.checkpoint import CheckpointMeta, save_checkpoint
 from common.agents.explorers import (
-    EXPLORER_NAMES,
     EdgeFollowerExplorer,
     InfoGainExplorer,
     PPOExplorer,
@@ -15,6 +14,7 @@ from common.agents.explorers import (
 )
 from common.sim.grid import CONTACT, CURRENT, FREE, UNEXPLORED, next_cell, strip_marker
 from common.nets.networks import build_explorer
+from common.registry import EXPLORERS
 
 
 # ----------------------------------------------------------------------------- a tiny world
@@ -131,7 +131,7 @@ def _make(name, n, seed=0):
     return make_explorer(name, n, seed=seed, **kwargs)
 
 
-@pytest.mark.parametrize("name", EXPLORER_NAMES)
+@pytest.mark.parametrize("name", EXPLORERS.names())
 def test_valid_moves_for_a_varied_batch(name):
     grids, positions = random_grids(6)
     explorer = _make(name, 8)

@@ -1,0 +1,105 @@
+"""common/registry.py: one declaration per explorer, discriminator and architecture, and what
+builds each registered against it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import registry
+from common.registry import EXPLORERS, Declarations, ExplorerEntry, canonical_explorer_name
+
+
+@pytest.fixture
+def scratch_explorers(monkeypatch):
+    """EXPLORERS as declared, with whatever a test declares or registers undone after it."""
+    monkeypatch.setattr(EXPLORERS, "_entries", dict(EXPLORERS._entries))
+    monkeypatch.setattr(EXPLORERS, "_builders", dict(EXPLORERS._builders))
+    return EXPLORERS
+
+
+def test_the_declared_names_are_what_users_have_always_typed():
+    assert EXPLORERS.names() == ("random", "not-go-back", "info-gain", "edge", "ppo")
+    assert registry.fixed_explorers() == ("random", "not-go-back", "info-gain", "edge")
+    assert registry.learned_explorers() == ("ppo",)
+    assert registry.teachers() == ("edge",)
+
+
+@pytest.mark.parametrize("alias, name", [
+    ("random", "random"), ("random-walk", "random"), ("Random_Walk", "random"), (" not-go-back ", "not-go-back"),
+    ("info", "info-gain"), ("info-gain", "info-gain"), ("edge-follower", "edge"), ("tandem", "ppo"), ("PPO", "ppo"),
+])
+def test_aliases_name_their_explorer(alias, name):
+    assert canonical_explorer_name(alias) == name
+
+
+def test_an_unknown_explorer_lists_the_declared_ones():
+    with pytest.raises(ValueError, match="unknown explorer 'greedy'; choose one of random, not-go-back, info-gain, "
+                                         "edge, ppo$"):
+        canonical_explorer_name("greedy")
+
+
+def test_a_name_or_alias_is_declared_once():
+    table = Declarations("explorer")
+    table.declare(ExplorerEntry("edge", aliases=("edge-follower",)))
+    for clash in (ExplorerEntry("edge"), ExplorerEntry("wall", aliases=("edge-follower",)),
+                  ExplorerEntry("edge-follower")):
+        with pytest.raises(ValueError, match="declared twice"):
+            table.declare(clash)
+    with pytest.raises(ValueError, match="lower case"):
+        table.declare(ExplorerEntry("Wall_Follower"))
+
+
+def test_only_a_declared_name_registers_and_once():
+    table = Declarations("explorer")
+    table.declare(ExplorerEntry("edge"))
+    with pytest.raises(ValueError, match="'spiral' is not declared in common/registry.py"):
+        table.register("spiral", object)
+    assert table.unbuilt() == ("edge",)
+    with pytest.raises(LookupError, match="nothing that builds it has registered"):
+        table.builder("edge")
+    table.register("edge", int)
+    table.register("edge", int)  # the same builder again (a module imported twice) is no clash
+    with pytest.raises(ValueError, match="already has a builder"):
+        table.register("edge", float)
+    assert table.builder("edge") is int and table.unbuilt() == ()
+
+
+def test_every_declared_explorer_is_a_registered_class_of_that_name():
+    from common.agents import explorers
+
+    assert EXPLORERS.unbuilt() == ()
+    for name in EXPLORERS.names():
+        explorer_class = EXPLORERS.builder(name)
+        assert issubclass(explorer_class, explorers.Explorer) and explorer_class.name == name
+
+
+def test_a_new_explorer_is_its_class_and_one_declaration(scratch_explorers):
+    from common.agents.explorers import Explorer, make_explorer, registered
+
+    scratch_explorers.declare(ExplorerEntry("always-right", aliases=("right",)))
+
+    @registered
+    class AlwaysRight(Explorer):
+        name = "always-right"
+
+        def _act(self, grids, positions, indices):
+            return np.ones(len(grids), dtype=np.int64)
+
+    explorer = make_explorer("right", 2, seed=0)
+    assert isinstance(explorer, AlwaysRight)
+    grids = np.full((2, 1, 60, 60), 127, dtype=np.uint8)
+    assert explorer.act(grids, np.array([[5, 5], [9, 9]])).tolist() == [1, 1]
+    assert registry.fixed_explorers()[-1] == "always-right"
+
+
+def test_a_class_whose_name_is_not_declared_is_refused():
+    from common.agents.explorers import Explorer, registered
+
+    with pytest.raises(ValueError, match="explorer 'spiral' is not declared"):
+        @registered
+        class Spiral(Explorer):
+            name = "spiral"
+
+            def _act(self, grids, positions, indices):
+                return np.zeros(len(grids), dtype=np.int64)
