@@ -448,24 +448,30 @@ def _policies() -> tuple[str, ...]:
     return (*learned_explorers(), ALL_IN_ONE)
 
 
+def _discriminators_from_checkpoints() -> tuple[str, ...]:
+    """The --discriminator values whose weights come from --discriminator-checkpoint."""
+    from common.registry import DISCRIMINATORS
+
+    return DISCRIMINATORS.names(lambda entry: entry.needs_checkpoint)
+
+
 def _check_names(spec) -> None:
     from common.evaluation.all_in_one import ALL_IN_ONE
-    from common.agents.discriminators import DISCRIMINATOR_NAMES
-    from common.registry import spoken_list
+    from common.registry import DISCRIMINATORS, spoken_list
 
     explorers, policies = _evaluated_explorers(), _policies()
     if spec.explorer not in explorers:
         raise UsageError(f"unknown explorer '{spec.explorer}'; known: {', '.join(explorers)}")
-    if spec.explorer != ALL_IN_ONE and spec.discriminator not in DISCRIMINATOR_NAMES:
-        raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATOR_NAMES)}")
+    if spec.explorer != ALL_IN_ONE and spec.discriminator not in DISCRIMINATORS:
+        raise UsageError(f"unknown discriminator '{spec.discriminator}'; known: {', '.join(DISCRIMINATORS.names())}")
     if spec.explorer in policies and not spec.explorer_checkpoint:
         raise UsageError(f"--explorer {spec.explorer} needs --explorer-checkpoint")
     if spec.stochastic and not spec.escape_loops:
         raise UsageError("--no-loop-escape applies to greedy moves; --stochastic samples every move")
     if spec.stochastic and spec.explorer not in policies:
         raise UsageError(f"--stochastic applies to --explorer {spoken_list(policies)} (the others are what they are)")
-    if spec.discriminator == "cnn" and not spec.discriminator_checkpoint:
-        raise UsageError("--discriminator cnn needs --discriminator-checkpoint")
+    if spec.discriminator in _discriminators_from_checkpoints() and not spec.discriminator_checkpoint:
+        raise UsageError(f"--discriminator {spec.discriminator} needs --discriminator-checkpoint")
     for path in (spec.explorer_checkpoint, spec.discriminator_checkpoint):
         if path and not Path(path).is_file():
             raise UsageError(f"checkpoint not found: {path}")
@@ -631,14 +637,15 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     `tandem sweep noise` share them. Defaults come from common/config.py where it has them."""
     from common.config import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
 
-    from common.registry import spoken_list
+    from common.registry import DISCRIMINATORS, spoken_list
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
     parser.add_argument("--explorer", default="edge", help=f"{spoken_list(_evaluated_explorers())} (a policy that "
                                                            "also names the object: no --discriminator)")
     parser.add_argument("--explorer-checkpoint", help=f"explorer.pt for --explorer {spoken_list(_policies())}")
-    parser.add_argument("--discriminator", default="icp", help="cnn, icp or bayes")
-    parser.add_argument("--discriminator-checkpoint", help="discriminator.pt for --discriminator cnn")
+    parser.add_argument("--discriminator", default="icp", help=spoken_list(DISCRIMINATORS.names()))
+    parser.add_argument("--discriminator-checkpoint",
+                        help=f"discriminator.pt for --discriminator {spoken_list(_discriminators_from_checkpoints())}")
     parser.add_argument("--objects", default=ObjectsConfig().set, help="'reference' or 'generated:SEED:N'")
     parser.add_argument("--trials", type=int, default=evaluation.trials, help="episodes, each from its own seeded start")
     parser.add_argument("--seed", type=int, default=evaluation.seed,

@@ -17,6 +17,10 @@ Two kinds exist, as in the paper:
 A discriminator that can also say where the object lies is a `PoseEstimator`: ICP (its best
 alignment) and Bayes (the posterior over poses) are; the CNN is not. `tandem eval` asks it for the
 pose of its prediction when a trial ends and reports the errors (`common.sim.pose`).
+
+Each name is declared once in `common.registry`; the function that builds it registers under that
+name (`@builds_discriminator`), and `make_discriminator` calls whichever a name picks. The builders
+import ICP and Bayes only when asked for them.
 """
 
 from __future__ import annotations
@@ -26,9 +30,8 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from common.registry import DISCRIMINATORS
 from common.sim.grid import CURRENT, FREE, GRID_SHAPE
-
-DISCRIMINATOR_NAMES = ("cnn", "icp", "bayes")
 
 
 @runtime_checkable
@@ -171,6 +174,46 @@ class CNNDiscriminator:
         return disc
 
 
+def builds_discriminator(name: str):
+    """Decorator: the function builds the discriminator that common/registry.py declares as
+    `name`. make_discriminator calls it with the object set and, as keywords, checkpoint, world,
+    device and options; each builder takes those it needs."""
+    return lambda build: DISCRIMINATORS.register(name, build)
+
+
+def _loaded(object_set: Any) -> Any:
+    """An ObjectSet, given one or its spec string."""
+    if isinstance(object_set, str):
+        from common.sim.objects import load_object_set
+
+        return load_object_set(object_set)
+    return object_set
+
+
+@builds_discriminator("cnn")
+def _cnn(object_set: Any, *, checkpoint: str | None, device: Any, **_others: Any) -> CNNDiscriminator:
+    if not checkpoint:
+        raise ValueError(
+            "discriminator 'cnn' needs a checkpoint: pass checkpoint=PATH to a discriminator "
+            "checkpoint (written by the learner), or use discriminator 'icp', which needs none"
+        )
+    return CNNDiscriminator.from_checkpoint(checkpoint, object_set=object_set, device=device)
+
+
+@builds_discriminator("icp")
+def _icp(object_set: Any, *, world: Any, **_others: Any) -> Discriminator:
+    from common.agents.icp import ICPDiscriminator
+
+    return ICPDiscriminator(_loaded(object_set), world=world)
+
+
+@builds_discriminator("bayes")
+def _bayes(object_set: Any, *, world: Any, options: Mapping[str, Any] | None, **_others: Any) -> Discriminator:
+    from common.agents.bayes import BayesDiscriminator
+
+    return BayesDiscriminator(_loaded(object_set), world=world, **dict(options or {}))
+
+
 def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None, world: Any = None,
                        device: Any = "auto", options: Mapping[str, Any] | None = None) -> Discriminator:
     """Build a discriminator by name: ``"cnn"`` (from `checkpoint`, required), ``"icp"`` or ``"bayes"``.
@@ -180,27 +223,7 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
     `world` gives it the sensor noise and pose prior it must assume.
     """
     key = str(name).strip().lower()
-    if key == "cnn":
-        if not checkpoint:
-            raise ValueError(
-                "discriminator 'cnn' needs a checkpoint: pass checkpoint=PATH to a discriminator "
-                "checkpoint (written by the learner), or use discriminator 'icp', which needs none"
-            )
-        return CNNDiscriminator.from_checkpoint(checkpoint, object_set=object_set, device=device)
-    if key == "icp":
-        from common.agents.icp import ICPDiscriminator
-
-        if isinstance(object_set, str):
-            from common.sim.objects import load_object_set
-
-            object_set = load_object_set(object_set)
-        return ICPDiscriminator(object_set, world=world)
-    if key == "bayes":
-        from common.agents.bayes import BayesDiscriminator
-
-        if isinstance(object_set, str):
-            from common.sim.objects import load_object_set
-
-            object_set = load_object_set(object_set)
-        return BayesDiscriminator(object_set, world=world, **dict(options or {}))
-    raise ValueError(f"unknown discriminator {name!r}; choose one of {', '.join(DISCRIMINATOR_NAMES)}")
+    if key not in DISCRIMINATORS:
+        raise ValueError(f"unknown discriminator {name!r}; choose one of {', '.join(DISCRIMINATORS.names())}")
+    build = DISCRIMINATORS.builder(key)
+    return build(object_set, checkpoint=checkpoint, world=world, device=device, options=options)

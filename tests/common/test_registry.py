@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from common import registry
-from common.registry import EXPLORERS, Declarations, ExplorerEntry, canonical_explorer_name
+from common.registry import (
+    DISCRIMINATORS,
+    EXPLORERS,
+    Declarations,
+    DiscriminatorEntry,
+    ExplorerEntry,
+    canonical_explorer_name,
+)
 
 
 @pytest.fixture
@@ -18,11 +25,22 @@ def scratch_explorers(monkeypatch):
     return EXPLORERS
 
 
+@pytest.fixture
+def scratch_discriminators(monkeypatch):
+    """DISCRIMINATORS as declared, with whatever a test declares or registers undone after it."""
+    monkeypatch.setattr(DISCRIMINATORS, "_entries", dict(DISCRIMINATORS._entries))
+    monkeypatch.setattr(DISCRIMINATORS, "_builders", dict(DISCRIMINATORS._builders))
+    return DISCRIMINATORS
+
+
 def test_the_declared_names_are_what_users_have_always_typed():
     assert EXPLORERS.names() == ("random", "not-go-back", "info-gain", "edge", "ppo")
     assert registry.fixed_explorers() == ("random", "not-go-back", "info-gain", "edge")
     assert registry.learned_explorers() == ("ppo",)
     assert registry.teachers() == ("edge",)
+    assert DISCRIMINATORS.names() == ("cnn", "icp", "bayes")
+    assert DISCRIMINATORS.names(lambda entry: entry.needs_checkpoint) == ("cnn",)
+    assert registry.training_episode_judges() == ("icp",)
 
 
 @pytest.mark.parametrize("alias, name", [
@@ -103,3 +121,36 @@ def test_a_class_whose_name_is_not_declared_is_refused():
 
             def _act(self, grids, positions, indices):
                 return np.zeros(len(grids), dtype=np.int64)
+
+
+def test_every_declared_discriminator_has_a_registered_builder():
+    import common.agents.discriminators  # noqa: F401  (its builders register on import)
+
+    assert DISCRIMINATORS.unbuilt() == ()
+    assert all(callable(DISCRIMINATORS.builder(name)) for name in DISCRIMINATORS.names())
+
+
+class ConstantDiscriminator:
+    """Always the same distribution over `num_classes` objects."""
+
+    def __init__(self, num_classes):
+        self.num_classes = num_classes
+
+    def predict_proba(self, grids):
+        return np.full((len(grids), self.num_classes), 1.0 / self.num_classes)
+
+
+def test_a_new_discriminator_is_its_builder_and_one_declaration(scratch_discriminators):
+    from common.agents.discriminators import builds_discriminator, make_discriminator
+
+    scratch_discriminators.declare(DiscriminatorEntry("uniform"))
+
+    @builds_discriminator("uniform")
+    def _uniform(object_set, **_others):
+        return ConstantDiscriminator(3)
+
+    made = make_discriminator("Uniform", "reference")
+    assert isinstance(made, ConstantDiscriminator)
+    assert made.predict_proba(np.zeros((2, 1, 60, 60), np.uint8)).shape == (2, 3)
+    with pytest.raises(ValueError, match="unknown discriminator 'oracle'; choose one of cnn, icp, bayes, uniform"):
+        make_discriminator("oracle", "reference")

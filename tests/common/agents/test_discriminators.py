@@ -4,13 +4,13 @@ import torch
 
 from common.nets.checkpoint import CheckpointError, CheckpointMeta, save_checkpoint
 from common.agents.discriminators import (
-    DISCRIMINATOR_NAMES,
     CNNDiscriminator,
     Discriminator,
     make_discriminator,
 )
 from common.sim.grid import CONTACT, CURRENT, FREE, UNEXPLORED
 from common.nets.networks import build_discriminator, build_explorer
+from common.registry import DISCRIMINATORS
 
 
 def _grids(n, seed=0):
@@ -30,7 +30,7 @@ def _save(tmp_path, module, kind, num_classes, object_set="reference", name="ck.
 
 
 def test_names():
-    assert DISCRIMINATOR_NAMES == ("cnn", "icp", "bayes")
+    assert DISCRIMINATORS.names() == ("cnn", "icp", "bayes")
 
 
 def test_cnn_rows_sum_to_one_and_batches():
