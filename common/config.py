@@ -5,6 +5,10 @@ then command-line overrides of the form ``section.field=value``, each layer repl
 before set. Defaults are the paper's or its authors' reference values unless a comment says why
 not. Help strings live in `field(metadata={"help": ...})` so that `tandem config --help-fields`
 and the docs read from the same source.
+
+The names a setting takes from a user (explorers, discriminators, network architectures) are
+declared in `common.registry`, which imports nothing, so that this module stays cheap to import
+(the launcher and the router load it and never torch or PyBullet).
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
 import tomli_w
+
+from common.registry import architectures_of, fixed_explorers, learned_explorers, teachers, training_episode_judges
 
 
 def _f(default: Any, help: str, **kwargs: Any) -> Any:
@@ -378,9 +384,18 @@ def _apply(obj: Any, values: dict[str, Any], prefix: str) -> None:
             setattr(obj, key, _coerce(value, hints[key], where))
 
 
-FIXED_EXPLORERS = ("random", "not-go-back", "info-gain", "edge")  # actor.explorer values that need no learner
-ACTOR_EXPLORERS = ("ppo", *FIXED_EXPLORERS)  # the values of actor.explorer
-EPISODE_DISCRIMINATORS = ("learned", "icp", "all-in-one")  # the values of episode.discriminator
+def actor_explorers() -> tuple[str, ...]:
+    """The values of actor.explorer: the policy the explorer learner trains, or a fixed explorer
+    (common/registry.py declares both), whose grids train the discriminator alone."""
+    return (*learned_explorers(), *fixed_explorers())
+
+
+def episode_discriminators() -> tuple[str, ...]:
+    """The values of episode.discriminator: the co-trained network, a declared discriminator that
+    can judge training episodes without weights (ICP), or the explorer's own predictions."""
+    return ("learned", *training_episode_judges(), "all-in-one")
+
+
 # An all-in-one explorer's actions travel as int8 (common.transport.wire.Segment): 4 moves + one per object.
 MAX_ALL_IN_ONE_OBJECTS = 127 - 4
 
@@ -454,15 +469,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "actor": {"num_envs": 128, "segment_length": 32},
         "schedule": {"initial_random_grids": 20_000},
     },
-    # The paper's fixed-explorer baselines (Random-walk, Not-go-back, Info-gain, Edge-follower): a
-    # discriminator trained on the grids of one fixed explorer, no explorer learner. The
-    # discriminator's settings are the quality preset's, so the rows compare with TANDEM's.
+    # The paper's fixed-explorer baselines (Random-walk, Not-go-back, Info-gain, Edge-follower), one
+    # preset per fixed explorer that common/registry.py declares: a discriminator trained on the
+    # grids of one fixed explorer, no explorer learner. The discriminator's settings are the
+    # quality preset's, so the rows compare with TANDEM's.
     **{f"fixed-{explorer}": {
         "network": {"discriminator_arch": "sparse", "explorer_arch": "window"},
         "discriminator": {"batch_size": 128},
         "buffer": {"capacity": 1_000_000, "min_size_to_sample": 5_000, "samples_per_insert": 2.0},
         "actor": {"num_envs": 128, "explorer": explorer},
-    } for explorer in FIXED_EXPLORERS},
+    } for explorer in fixed_explorers()},
     # The paper's PPO-ICP: the window explorer trained against ICP, which runs inside the actors
     # (it is judged only when a contact changes, a few ms each); no discriminator learner.
     "ppo-icp": {
@@ -560,42 +576,6 @@ GRID_WIRE_BYTES = 60 * 60 + 2  # one grid and its int16 label on the wire, uncom
 MESSAGE_BYTES_RANGE = (1 << 20, 256 << 20)  # at least a batch; at most the zenoh receive limit
 _ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 _KEY_FORBIDDEN = set("/*$?#@ \t\r\n")
-_ARCH_NAMES: dict[str, tuple[str, ...]] | None = None
-
-
-def _architecture_names() -> dict[str, tuple[str, ...]]:
-    """{'explorer': names, 'discriminator': names} from common/nets/networks.py, read without importing
-    torch (config is loaded by the launcher and the router, which never need it)."""
-    global _ARCH_NAMES
-    if _ARCH_NAMES is None:
-        import ast
-
-        values: dict[str, Any] = {}
-        try:
-            tree = ast.parse((Path(__file__).parent.joinpath("nets", "networks.py")).read_text(encoding="utf-8"))
-            for node in tree.body:
-                target = node.target if isinstance(node, ast.AnnAssign) else (
-                    node.targets[0] if isinstance(node, ast.Assign) and len(node.targets) == 1 else None)
-                if not isinstance(target, ast.Name) or node.value is None:
-                    continue
-                if target.id in ("ARCHITECTURES", "EXPLORER_ONLY", "DISCRIMINATOR_ONLY"):
-                    value = node.value
-                    if isinstance(value, ast.Call) and value.args:  # frozenset({...})
-                        value = value.args[0]
-                    values[target.id] = ast.literal_eval(value)
-        except (OSError, SyntaxError, ValueError):
-            values = {}
-        if set(values) != {"ARCHITECTURES", "EXPLORER_ONLY", "DISCRIMINATOR_ONLY"}:
-            from common.nets import networks  # the slow way, when the module is not plain literals
-
-            values = {"ARCHITECTURES": networks.ARCHITECTURES, "EXPLORER_ONLY": networks.EXPLORER_ONLY,
-                      "DISCRIMINATOR_ONLY": networks.DISCRIMINATOR_ONLY}
-        names = tuple(values["ARCHITECTURES"])
-        _ARCH_NAMES = {
-            "explorer": tuple(a for a in names if a not in set(values["DISCRIMINATOR_ONLY"])),
-            "discriminator": tuple(a for a in names if a not in set(values["EXPLORER_ONLY"])),
-        }
-    return _ARCH_NAMES
 
 
 def _check_endpoint(value: Any) -> str | None:
@@ -632,9 +612,6 @@ def _check_device(spec: Any) -> str | None:
 
 
 REWARDS = ("confident", "correct")  # the values of ppo.reward
-# Fixed explorers that can teach a policy (ppo.teacher): deterministic (one move to imitate, not
-# a sample of a distribution), cheap, and able to follow moves that someone else made.
-TEACHERS = ("edge",)
 
 
 def teacher_weight(config: PPOConfig, explorer_version: int) -> float:
@@ -648,7 +625,7 @@ def teacher_weight(config: PPOConfig, explorer_version: int) -> float:
 
 def trains_explorer(config: TandemConfig) -> bool:
     """Whether this config trains a PPO explorer (the explorer learner runs, actors send segments)."""
-    return config.actor.explorer == "ppo"
+    return config.actor.explorer in learned_explorers()
 
 
 def trains_discriminator(config: TandemConfig) -> bool:
@@ -661,6 +638,13 @@ def trained_kinds(config: TandemConfig) -> tuple[str, ...]:
     evaluator fetch, and which learners `tandem train` starts."""
     return tuple(kind for kind, trained in (("explorer", trains_explorer(config)),
                                             ("discriminator", trains_discriminator(config))) if trained)
+
+
+def episode_judge(config: TandemConfig) -> str | None:
+    """The discriminator that ends training episodes in place of the learned one (PPO-ICP's
+    'icp'), as `make_discriminator` names it; None when the learned one or all-in-one does."""
+    name = config.episode.discriminator
+    return name if name in training_episode_judges() else None
 
 
 def all_in_one(config: TandemConfig) -> bool:
@@ -725,11 +709,10 @@ def validate(config: TandemConfig) -> TandemConfig:
     why = _check_object_set(config.objects.set)
     if why:
         bad("objects.set", config.objects.set, why)
-    archs = _architecture_names()
     for kind in ("explorer", "discriminator"):
-        name = f"network.{kind}_arch"
-        if value_of(name) not in archs[kind]:
-            bad(name, value_of(name), f"unknown {kind} architecture; known: {', '.join(archs[kind])}")
+        name, known = f"network.{kind}_arch", architectures_of(kind)
+        if value_of(name) not in known:
+            bad(name, value_of(name), f"unknown {kind} architecture; known: {', '.join(known)}")
     why = _check_device(config.network.device)
     if why:
         bad("network.device", config.network.device, why)
@@ -787,30 +770,30 @@ def validate(config: TandemConfig) -> TandemConfig:
                 bad("transport.max_message_bytes", limit, f"{what} needs {size} bytes")
     if config.ppo.reward not in REWARDS:
         bad("ppo.reward", config.ppo.reward, f"must be one of {', '.join(map(repr, REWARDS))}")
-    if config.ppo.teacher and config.ppo.teacher not in TEACHERS:
-        bad("ppo.teacher", config.ppo.teacher, f"must be '' or one of {', '.join(map(repr, TEACHERS))}")
+    if config.ppo.teacher and config.ppo.teacher not in teachers():
+        bad("ppo.teacher", config.ppo.teacher, f"must be '' or one of {', '.join(map(repr, teachers()))}")
     elif config.ppo.teacher and all_in_one(config):
         bad("ppo.teacher", config.ppo.teacher, "a fixed explorer only moves; an all-in-one explorer also predicts")
     number("ppo.teacher_coef", 0)
     number("ppo.teacher_updates", 0)
     if config.schedule.mode not in ("async", "alternating"):
         bad("schedule.mode", config.schedule.mode, "must be 'async' or 'alternating'")
-    if config.actor.explorer not in ACTOR_EXPLORERS:
-        bad("actor.explorer", config.actor.explorer, f"must be one of {', '.join(map(repr, ACTOR_EXPLORERS))}")
+    if config.actor.explorer not in actor_explorers():
+        bad("actor.explorer", config.actor.explorer, f"must be one of {', '.join(map(repr, actor_explorers()))}")
     number("actor.guest_envs", 0)
     if config.actor.guest_envs and not config.actor.guest_explorers:
         bad("actor.guest_explorers", config.actor.guest_explorers, "guest envs need at least one fixed explorer")
     for name in config.actor.guest_explorers:
-        if name not in FIXED_EXPLORERS:
+        if name not in fixed_explorers():
             bad("actor.guest_explorers", config.actor.guest_explorers,
-                f"{name!r} is not a fixed explorer; known: {', '.join(map(repr, FIXED_EXPLORERS))}")
+                f"{name!r} is not a fixed explorer; known: {', '.join(map(repr, fixed_explorers()))}")
     if config.actor.guest_envs and not trains_discriminator(config):
         bad("actor.guest_envs", config.actor.guest_envs, "guest envs only make grids for the discriminator "
             "learner, and this configuration trains none")
-    if config.episode.discriminator not in EPISODE_DISCRIMINATORS:
+    if config.episode.discriminator not in episode_discriminators():
         bad("episode.discriminator", config.episode.discriminator,
-            f"must be one of {', '.join(map(repr, EPISODE_DISCRIMINATORS))}")
-    elif config.actor.explorer in FIXED_EXPLORERS and not trains_discriminator(config):
+            f"must be one of {', '.join(map(repr, episode_discriminators()))}")
+    elif config.actor.explorer in fixed_explorers() and not trains_discriminator(config):
         bad("episode.discriminator", config.episode.discriminator,
             f"with the fixed explorer {config.actor.explorer!r} nothing would train; a fixed explorer trains the "
             "'learned' discriminator (to measure it with ICP, use tandem eval)")

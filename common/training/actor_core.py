@@ -57,7 +57,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from common.config import TandemConfig, all_in_one, teacher_weight, trains_discriminator, trains_explorer
+from common.config import (TandemConfig, all_in_one, episode_judge, teacher_weight, trains_discriminator,
+                           trains_explorer)
 from common.agents.discriminators import CNNDiscriminator, make_discriminator
 from common.agents.judging import EpisodeJudge
 from common.sim.env import FingerVecEnv
@@ -135,9 +136,11 @@ class ActorCore:
         self.discriminator = CNNDiscriminator(
             build_discriminator(config.network.discriminator_arch, self.num_classes).to(self.device), self.device
         )
-        # PPO-ICP: ICP ends the episodes; it needs no weights, so it judges from the first step.
-        self.icp = (make_discriminator("icp", self.env.object_set, world=config.world)
-                    if config.episode.discriminator == "icp" else None)
+        # PPO-ICP: a discriminator that needs no weights (ICP) ends the episodes in place of the
+        # learned one, so it judges from the first step.
+        judge = episode_judge(config)
+        self.fixed_discriminator = (None if judge is None
+                                    else make_discriminator(judge, self.env.object_set, world=config.world))
         # A fixed explorer of its own, seeded apart from the envs and the random moves.
         self.fixed_explorer = None
         if not self.learns_explorer:
@@ -243,7 +246,7 @@ class ActorCore:
     def step(self) -> None:
         env, K = self.env, self.num_envs
         grids = env.grids  # (K, 1, 60, 60), the explorer's view
-        if self.icp is not None:
+        if self.fixed_discriminator is not None:
             judging = True
         else:
             judging = self.publishes_grids and self.discriminator_version != NO_WEIGHTS
@@ -326,7 +329,7 @@ class ActorCore:
         """The most probable object of each env in `stale`, and its probability."""
         if self.fast_discriminator is not None:
             return self.fast_discriminator.judge(stale)
-        judge = self.icp if self.icp is not None else self.discriminator
+        judge = self.fixed_discriminator if self.fixed_discriminator is not None else self.discriminator
         probs = judge.predict_proba(strip_marker(self.env.grids[stale]))
         return probs.argmax(axis=1), probs.max(axis=1)
 

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import TandemConfig, all_in_one, trained_kinds
+from common.config import TandemConfig, all_in_one, episode_judge, trained_kinds
 from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
 from common.transport.zenoh_io import WeightsClient
 from common.transport.wire import WEIGHT_KINDS, Weights
@@ -93,7 +93,7 @@ def evaluated_methods(config: TandemConfig) -> tuple[str, str]:
 
     if all_in_one(config):
         return ALL_IN_ONE, NO_DISCRIMINATOR
-    discriminator = "icp" if config.episode.discriminator == "icp" else "cnn"
+    discriminator = episode_judge(config) or "cnn"  # what ends the actors' episodes, else the learned CNN
     return config.actor.explorer, discriminator
 
 

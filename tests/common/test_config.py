@@ -124,12 +124,25 @@ def test_toml_that_is_not_utf8_is_a_config_error(tmp_path):
         build_config(toml_path=path)
 
 
-def test_architecture_names_read_without_torch_match_the_networks():
-    from common.config import _architecture_names
+def test_config_takes_the_architectures_the_networks_build():
+    from common.registry import architectures_of
 
-    names = _architecture_names()
-    assert names["explorer"] == EXPLORER_ARCHITECTURES
-    assert names["discriminator"] == DISCRIMINATOR_ARCHITECTURES
+    assert architectures_of("explorer") == EXPLORER_ARCHITECTURES
+    assert architectures_of("discriminator") == DISCRIMINATOR_ARCHITECTURES
+
+
+def test_config_knows_every_name_without_torch_or_pybullet():
+    """The launcher and the router load the config and never need torch; the names it checks
+    come from common/registry.py, which imports nothing."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from common.config import build_config; build_config('fixed-edge'); "
+            "print(sorted({'torch', 'pybullet', 'common.agents', 'common.nets'} & set(sys.modules)))")
+    run = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"
 
 
 def test_bad_config_stops_train_before_the_router_and_services_without_a_traceback(tmp_path):

@@ -111,6 +111,39 @@ def test_a_new_explorer_is_its_class_and_one_declaration(scratch_explorers):
     assert registry.fixed_explorers()[-1] == "always-right"
 
 
+def test_a_new_fixed_explorer_is_a_config_value(scratch_explorers):
+    from common.config import ConfigError, build_config
+
+    with pytest.raises(ConfigError, match="actor.explorer = 'always-right': must be one of"):
+        build_config("fixed-edge", overrides=["actor.explorer=always-right"])
+    scratch_explorers.declare(ExplorerEntry("always-right"))
+    config = build_config("fixed-edge", overrides=["actor.explorer=always-right", "actor.guest_envs=2",
+                                                   "actor.guest_explorers=edge,always-right"])
+    assert config.actor.explorer == "always-right" and config.actor.guest_explorers == ("edge", "always-right")
+    with pytest.raises(ConfigError, match="ppo.teacher = 'always-right': must be '' or one of 'edge'"):
+        build_config("kickstart", overrides=["ppo.teacher=always-right"])
+
+
+def test_every_fixed_explorer_has_its_preset():
+    from common.config import PRESETS, build_config
+
+    for name in registry.fixed_explorers():
+        assert build_config(f"fixed-{name}").actor.explorer == name
+    assert [preset for preset in PRESETS if preset.startswith("fixed-")] == [
+        f"fixed-{name}" for name in registry.fixed_explorers()]
+
+
+def test_a_discriminator_that_judges_training_episodes_is_an_episode_discriminator(scratch_discriminators):
+    from common.config import ConfigError, build_config, episode_judge
+
+    assert episode_judge(build_config("ppo-icp")) == "icp" and episode_judge(build_config("fast")) is None
+    with pytest.raises(ConfigError, match="episode.discriminator = 'uniform': must be one of 'learned', 'icp', "
+                                          "'all-in-one'"):
+        build_config("ppo-icp", overrides=["episode.discriminator=uniform"])
+    scratch_discriminators.declare(DiscriminatorEntry("uniform", ends_training_episodes=True))
+    assert episode_judge(build_config("ppo-icp", overrides=["episode.discriminator=uniform"])) == "uniform"
+
+
 def test_a_class_whose_name_is_not_declared_is_refused():
     from common.agents.explorers import Explorer, registered
 

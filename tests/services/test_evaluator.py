@@ -179,3 +179,12 @@ def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, ze
         watcher.close()
         explorer_server.close()
         discriminator_server.close()
+
+
+def test_the_evaluator_judges_with_what_ends_the_actors_episodes():
+    from services.evaluator.main import evaluated_methods
+
+    assert evaluated_methods(build_config("fast")) == ("ppo", "cnn")
+    assert evaluated_methods(build_config("ppo-icp")) == ("ppo", "icp")
+    assert evaluated_methods(build_config("fixed-edge")) == ("edge", "cnn")
+    assert evaluated_methods(build_config("all-in-one")) == ("all-in-one", "none")

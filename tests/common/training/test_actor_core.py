@@ -229,7 +229,7 @@ def test_info_gain_waits_for_discriminator_weights_then_asks_it():
 def test_ppo_icp_judges_with_icp_and_publishes_segments_but_no_grids():
     core, sink, config = make_core(**{"episode.discriminator": "icp", "actor.num_envs": 4,
                                       "actor.segment_length": 8, "world.max_actions": 300})
-    assert core.icp is not None
+    assert core.fixed_discriminator is not None
     core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
     for _ in range(40):
         core.step()
