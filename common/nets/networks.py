@@ -17,7 +17,8 @@ before the discriminator, and doing it inside means a caller that forgets cannot
 it never saw in training. Discriminators return logits (B, N); softmax them for probabilities.
 Explorers return (action logits (B, 4), value (B,)).
 
-Architectures (`ARCHITECTURES`):
+Architectures (`ARCHITECTURES`, declared with the kinds of network each can be in `common.registry`,
+where config reads them without torch; each registers its builder below, `@builds`):
 
 - "paper": the paper's Fig. 2 nets, about 130 MFLOP per grid. conv(32, 3, 1) - ReLU - conv(64, 3,
   1) - ReLU - max-pool 2 - dropout 0.25 - flatten (64 * 28 * 28 = 50176) - fc(50176, 128) - ReLU -
@@ -59,19 +60,22 @@ Two more are built so that an actor can run them for a few microseconds per env 
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
+from common import registry
 from common.nets.posemix import PoseMixtureHead, PoseMixtureTrunk
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED
 
-ARCHITECTURES: tuple[str, ...] = ("paper", "small", "tiny", "ego", "window", "sparse", "posemix")
-EXPLORER_ONLY: frozenset[str] = frozenset({"ego", "window"})
-DISCRIMINATOR_ONLY: frozenset[str] = frozenset({"sparse", "posemix"})
-DISCRIMINATOR_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in EXPLORER_ONLY)
-EXPLORER_ARCHITECTURES: tuple[str, ...] = tuple(a for a in ARCHITECTURES if a not in DISCRIMINATOR_ONLY)
+# The declared architectures, as the tuples and sets the rest of the program tests names against.
+ARCHITECTURES: tuple[str, ...] = registry.ARCHITECTURES.names()
+DISCRIMINATOR_ARCHITECTURES: tuple[str, ...] = registry.architectures_of("discriminator")
+EXPLORER_ARCHITECTURES: tuple[str, ...] = registry.architectures_of("explorer")
+EXPLORER_ONLY: frozenset[str] = frozenset(ARCHITECTURES) - frozenset(DISCRIMINATOR_ARCHITECTURES)
+DISCRIMINATOR_ONLY: frozenset[str] = frozenset(ARCHITECTURES) - frozenset(EXPLORER_ARCHITECTURES)
 EGO_WINDOW = 21  # cells; odd, so the finger sits in the middle
 WINDOW = 11  # the "window" explorer's view around the finger, in cells (odd)
 OVERVIEW_BLOCK = 6  # the "window" explorer's overview averages blocks of this many cells a side
@@ -83,8 +87,8 @@ KINDS: tuple[str, ...] = ("discriminator", "explorer")
 
 
 def _check_arch(arch: str) -> None:
-    if arch not in ARCHITECTURES:
-        raise ValueError(f"unknown network architecture {arch!r}; known: {', '.join(ARCHITECTURES)}")
+    if arch not in registry.ARCHITECTURES:
+        raise ValueError(f"unknown network architecture {arch!r}; known: {', '.join(registry.ARCHITECTURES.names())}")
 
 
 def _check_num_classes(num_classes: int) -> None:
@@ -133,9 +137,39 @@ class GridEncoder(nn.Module):
         return torch.cat(channels, dim=1).to(torch.float32)
 
 
-def _paper_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
+class Body(NamedTuple):
+    """What an architecture builds below the heads: the grid encoder, the trunk and the width of
+    its features; and a head of its own for a discriminator that turns features into class
+    logits otherwise than by one linear layer (posemix), else None."""
+
+    encoder: GridEncoder
+    trunk: nn.Module
+    width: int
+    head: nn.Module | None = None
+
+
+_KIND_WITH_ARTICLE = {"discriminator": "a discriminator", "explorer": "an explorer"}
+
+
+def builds(arch: str) -> Callable:
+    """Decorator: the function, (kind, num_classes; None for an explorer) -> Body, builds the body
+    of the architecture that common/registry.py declares as `arch`, for each kind it allows."""
+    return lambda build: registry.ARCHITECTURES.register(arch, build)
+
+
+def _build_body(arch: str, kind: str, num_classes: int | None) -> Body:
+    kinds = registry.ARCHITECTURES.entry(arch).kinds
+    if kind not in kinds:
+        raise ValueError(f"{arch!r} is {_KIND_WITH_ARTICLE[kinds[0]]} architecture; {kind}s: "
+                         f"{', '.join(registry.architectures_of(kind))}")
+    return registry.ARCHITECTURES.builder(arch)(kind, num_classes)
+
+
+@builds("paper")
+def _paper_body(kind: str, num_classes: int | None) -> Body:
+    encoder = GridEncoder("scaled", strip_marker=kind == "discriminator")
     trunk = nn.Sequential(
-        nn.Conv2d(in_channels, 32, kernel_size=3, stride=1),  # 60 -> 58
+        nn.Conv2d(encoder.out_channels, 32, kernel_size=3, stride=1),  # 60 -> 58
         nn.ReLU(),
         nn.Conv2d(32, 64, kernel_size=3, stride=1),  # 58 -> 56
         nn.ReLU(),
@@ -146,12 +180,14 @@ def _paper_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
         nn.ReLU(),
         nn.Dropout(0.5),
     )
-    return trunk, 128
+    return Body(encoder, trunk, 128)
 
 
-def _small_trunk(in_channels: int, dropout: float) -> tuple[nn.Sequential, int]:
+@builds("small")
+def _small_body(kind: str, num_classes: int | None) -> Body:
+    encoder = GridEncoder("onehot", strip_marker=kind == "discriminator")
     layers: list[nn.Module] = [
-        nn.Conv2d(in_channels, 16, kernel_size=3, stride=2, padding=1),  # 60 -> 30
+        nn.Conv2d(encoder.out_channels, 16, kernel_size=3, stride=2, padding=1),  # 60 -> 30
         nn.ReLU(),
         nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1),  # 30 -> 15
         nn.ReLU(),
@@ -161,14 +197,18 @@ def _small_trunk(in_channels: int, dropout: float) -> tuple[nn.Sequential, int]:
         nn.Linear(32 * 8 * 8, 128),
         nn.ReLU(),
     ]
-    if dropout > 0:
-        layers.append(nn.Dropout(dropout))
-    return nn.Sequential(*layers), 128
+    # Dropout only in the discriminator: in the explorer it would make the PPO ratio between
+    # the rollout's (eval) and the update's (train) log-probabilities noisy.
+    if kind == "discriminator":
+        layers.append(nn.Dropout(0.25))
+    return Body(encoder, nn.Sequential(*layers), 128)
 
 
-def _tiny_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
+@builds("tiny")
+def _tiny_body(kind: str, num_classes: int | None) -> Body:
+    encoder = GridEncoder("onehot", strip_marker=kind == "discriminator")
     trunk = nn.Sequential(
-        nn.Conv2d(in_channels, 8, kernel_size=4, stride=4),  # 60 -> 15, non-overlapping patches
+        nn.Conv2d(encoder.out_channels, 8, kernel_size=4, stride=4),  # 60 -> 15, non-overlapping patches
         nn.ReLU(),
         nn.Conv2d(8, 16, kernel_size=3, stride=2, padding=1),  # 15 -> 8
         nn.ReLU(),
@@ -176,7 +216,7 @@ def _tiny_trunk(in_channels: int) -> tuple[nn.Sequential, int]:
         nn.Linear(16 * 8 * 8, 32),
         nn.ReLU(),
     )
-    return trunk, 32
+    return Body(encoder, trunk, 32)
 
 
 class EgocentricTrunk(nn.Module):
@@ -215,6 +255,12 @@ class EgocentricTrunk(nn.Module):
         window = padded.permute(0, 2, 3, 1)[b, r, c].permute(0, 3, 1, 2)  # (B, C, 21, 21)
         position = torch.stack((rows, cols), dim=1).to(x.dtype) / (GRID_SIZE - 1)
         return self.fc(torch.cat((self.local(window), self.overview(x), position), dim=1))
+
+
+@builds("ego")
+def _ego_body(kind: str, num_classes: int | None) -> Body:
+    encoder = GridEncoder("onehot", strip_marker=False)
+    return Body(encoder, EgocentricTrunk(encoder.out_channels), 128)
 
 
 def cell_states(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -279,6 +325,11 @@ class WindowTrunk(nn.Module):
         window, overview, position = inputs
         h = torch.relu(self.window_layer(window) + self.overview_layer(overview) + self.position_layer(position))
         return torch.relu(self.hidden_layer(h))
+
+
+@builds("window")
+def _window_body(kind: str, num_classes: int | None) -> Body:
+    return Body(GridEncoder("raw", strip_marker=False), WindowTrunk(), WINDOW_HIDDEN)
 
 
 class SparseCellsTrunk(nn.Module):
@@ -346,33 +397,17 @@ class SparseCellsTrunk(nn.Module):
         return self.dropout(torch.relu(self.hidden_layer(h)))
 
 
-def _build_trunk(arch: str, kind: str) -> tuple[GridEncoder, nn.Module, int]:
-    strip = kind == "discriminator"
-    if arch in EXPLORER_ONLY and kind != "explorer":
-        raise ValueError(f"{arch!r} is an explorer architecture; discriminators: "
-                         f"{', '.join(DISCRIMINATOR_ARCHITECTURES)}")
-    if arch in DISCRIMINATOR_ONLY and kind != "discriminator":
-        raise ValueError(f"{arch!r} is a discriminator architecture; explorers: "
-                         f"{', '.join(EXPLORER_ARCHITECTURES)}")
-    if arch == "window":
-        return GridEncoder("raw", strip_marker=False), WindowTrunk(), WINDOW_HIDDEN
-    if arch == "sparse":
-        return GridEncoder("raw", strip_marker=True), SparseCellsTrunk(), SPARSE_HIDDEN
-    if arch == "ego":
-        encoder = GridEncoder("onehot", strip_marker=False)
-        return encoder, EgocentricTrunk(encoder.out_channels), 128
-    if arch == "paper":
-        encoder = GridEncoder("scaled", strip_marker=strip)
-        trunk, hidden = _paper_trunk(encoder.out_channels)
-    elif arch == "small":
-        encoder = GridEncoder("onehot", strip_marker=strip)
-        # Dropout only in the discriminator: in the explorer it would make the PPO ratio between
-        # the rollout's (eval) and the update's (train) log-probabilities noisy.
-        trunk, hidden = _small_trunk(encoder.out_channels, dropout=0.25 if strip else 0.0)
-    else:
-        encoder = GridEncoder("onehot", strip_marker=strip)
-        trunk, hidden = _tiny_trunk(encoder.out_channels)
-    return encoder, trunk, hidden
+@builds("sparse")
+def _sparse_body(kind: str, num_classes: int | None) -> Body:
+    return Body(GridEncoder("raw", strip_marker=True), SparseCellsTrunk(), SPARSE_HIDDEN)
+
+
+@builds("posemix")
+def _posemix_body(kind: str, num_classes: int | None) -> Body:
+    # Its trunk scores (object, yaw) hypotheses; its head mixes each object's over the yaws.
+    trunk = PoseMixtureTrunk(num_classes)
+    return Body(GridEncoder("raw", strip_marker=True), trunk, trunk.num_classes * trunk.yaws,
+                PoseMixtureHead(num_classes))
 
 
 class Discriminator(nn.Module):
@@ -386,13 +421,9 @@ class Discriminator(nn.Module):
         _check_num_classes(num_classes)
         self.arch = arch
         self.num_classes = int(num_classes)
-        if arch == "posemix":  # its trunk scores hypotheses, its head mixes them per class
-            self.encoder = GridEncoder("raw", strip_marker=True)
-            self.trunk = PoseMixtureTrunk(self.num_classes)
-            self.head = PoseMixtureHead(self.num_classes)
-            return
-        self.encoder, self.trunk, hidden = _build_trunk(arch, self.kind)
-        self.head = nn.Linear(hidden, self.num_classes)
+        body = _build_body(arch, self.kind, self.num_classes)
+        self.encoder, self.trunk = body.encoder, body.trunk
+        self.head = body.head if body.head is not None else nn.Linear(body.width, self.num_classes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.trunk(self.encoder(x)))
@@ -425,9 +456,10 @@ class Explorer(nn.Module):
         self.num_classes = None
         self.predictions = int(predictions)
         self.num_actions = NUM_MOVES + self.predictions
-        self.encoder, self.trunk, hidden = _build_trunk(arch, self.kind)
-        self.actor = nn.Linear(hidden, self.num_actions)
-        self.critic = nn.Linear(hidden, 1)
+        body = _build_body(arch, self.kind, None)
+        self.encoder, self.trunk = body.encoder, body.trunk
+        self.actor = nn.Linear(body.width, self.num_actions)
+        self.critic = nn.Linear(body.width, 1)
         for module in self.trunk.modules():
             if isinstance(module, (nn.Conv2d, nn.Linear)):
                 _layer_init(module, math.sqrt(2.0))

@@ -8,8 +8,10 @@ import pytest
 
 from common import registry
 from common.registry import (
+    ARCHITECTURES,
     DISCRIMINATORS,
     EXPLORERS,
+    ArchitectureEntry,
     Declarations,
     DiscriminatorEntry,
     ExplorerEntry,
@@ -23,6 +25,14 @@ def scratch_explorers(monkeypatch):
     monkeypatch.setattr(EXPLORERS, "_entries", dict(EXPLORERS._entries))
     monkeypatch.setattr(EXPLORERS, "_builders", dict(EXPLORERS._builders))
     return EXPLORERS
+
+
+@pytest.fixture
+def scratch_architectures(monkeypatch):
+    """ARCHITECTURES as declared, with whatever a test declares or registers undone after it."""
+    monkeypatch.setattr(ARCHITECTURES, "_entries", dict(ARCHITECTURES._entries))
+    monkeypatch.setattr(ARCHITECTURES, "_builders", dict(ARCHITECTURES._builders))
+    return ARCHITECTURES
 
 
 @pytest.fixture
@@ -187,3 +197,28 @@ def test_a_new_discriminator_is_its_builder_and_one_declaration(scratch_discrimi
     assert made.predict_proba(np.zeros((2, 1, 60, 60), np.uint8)).shape == (2, 3)
     with pytest.raises(ValueError, match="unknown discriminator 'oracle'; choose one of cnn, icp, bayes, uniform"):
         make_discriminator("oracle", "reference")
+
+
+def test_a_new_architecture_is_its_builder_and_one_declaration(scratch_architectures):
+    import torch
+    from torch import nn
+
+    from common.config import ConfigError, build_config
+    from common.nets.networks import Body, GridEncoder, build_discriminator, build_explorer, builds
+
+    with pytest.raises(ConfigError, match="network.explorer_arch = 'linear': unknown explorer architecture"):
+        build_config(overrides=["network.explorer_arch=linear"])
+    scratch_architectures.declare(ArchitectureEntry("linear", kinds=("explorer",)))
+
+    @builds("linear")
+    def _linear_body(kind, num_classes):
+        encoder = GridEncoder("onehot", strip_marker=False)
+        return Body(encoder, nn.Sequential(nn.Flatten(), nn.Linear(4 * 60 * 60, 8)), 8)
+
+    assert build_config(overrides=["network.explorer_arch=linear"]).network.explorer_arch == "linear"
+    logits, value = build_explorer("linear")(torch.full((2, 1, 60, 60), 127, dtype=torch.uint8))
+    assert logits.shape == (2, 4) and value.shape == (2,)
+    with pytest.raises(ValueError, match="'linear' is an explorer architecture; discriminators: paper"):
+        build_discriminator("linear", 3)
+    with pytest.raises(ConfigError, match="network.discriminator_arch = 'linear': unknown discriminator"):
+        build_config(overrides=["network.discriminator_arch=linear"])

@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from common import registry
 from common.bench.networks import compare_accuracy, run, synthetic_grids
 from common.sim.grid import CONTACT, CURRENT, FREE, UNEXPLORED
 from common.nets.networks import (
@@ -49,14 +50,31 @@ def grids() -> np.ndarray:
 
 
 def test_architecture_names():
-    assert ARCHITECTURES == ("paper", "small", "tiny", "ego", "window", "sparse")
-    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny", "sparse")
+    assert ARCHITECTURES == ("paper", "small", "tiny", "ego", "window", "sparse", "posemix")
+    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny", "sparse", "posemix")
     assert EXPLORER_ARCHITECTURES == ("paper", "small", "tiny", "ego", "window")
+    assert ARCHITECTURES == registry.ARCHITECTURES.names()  # what config validates against
     for explorer_only in ("ego", "window"):
-        with pytest.raises(ValueError, match="explorer architecture"):
+        with pytest.raises(ValueError, match=f"'{explorer_only}' is an explorer architecture; discriminators: "
+                                             "paper, small, tiny, sparse, posemix"):
             build_discriminator(explorer_only, 10)
-    with pytest.raises(ValueError, match="discriminator architecture"):
+    with pytest.raises(ValueError, match="'sparse' is a discriminator architecture; explorers: paper, small, tiny, "
+                                         "ego, window"):
         build_explorer("sparse")
+    with pytest.raises(ValueError, match="unknown network architecture 'bogus'; known: paper, small"):
+        build_explorer("bogus")
+
+
+@pytest.mark.parametrize("entry", list(registry.ARCHITECTURES), ids=lambda entry: entry.name)
+def test_every_declared_architecture_builds_the_kinds_it_declares(entry):
+    assert registry.ARCHITECTURES.unbuilt() == ()
+    for kind in ("discriminator", "explorer"):
+        if kind in entry.kinds:
+            net = _net(kind, entry.name)
+            assert (net.kind, net.arch) == (kind, entry.name)
+        else:
+            with pytest.raises(ValueError, match=f"{entry.name!r} is an? {entry.kinds[0]} architecture"):
+                build_network(kind, entry.name, 5)
 
 
 @pytest.mark.parametrize("arch", DISCRIMINATOR_ARCHITECTURES)
