@@ -258,6 +258,19 @@ def test_help_lists_every_preset_and_the_defaults(monkeypatch):
     assert "--device DEVICE torch device" in classify and "(default: cpu)" in classify
 
 
+def test_eval_help_lists_the_explorers_and_discriminators_in_their_order(monkeypatch):
+    """The choices come from common/registry.py; users see them as they always have."""
+    monkeypatch.setenv("COLUMNS", "1000")
+    for command in (["eval"], ["sweep", "noise"], ["robot", "run"]):
+        text = _help(*command)
+        assert ("--explorer EXPLORER random, not-go-back, info-gain, edge, ppo or all-in-one (a policy that also "
+                "names the object: no --discriminator)") in text, command
+        assert "--explorer-checkpoint EXPLORER_CHECKPOINT explorer.pt for --explorer ppo or all-in-one" in text
+        assert "--discriminator DISCRIMINATOR cnn, icp or bayes" in text
+        assert "--discriminator-checkpoint DISCRIMINATOR_CHECKPOINT discriminator.pt for --discriminator cnn" in text
+    assert "(default: edge)" in _help("eval") and "cnn, icp or bayes (default: icp)" in _help("eval")
+
+
 def test_config_prints_floats_short_and_keeps_them_exact(capsys):
     from common.config import TandemConfig, to_toml
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from common import registry
+from common.config import PRESETS  # built on first import, from the declarations: before any test adds to them
 from common.registry import (
     ARCHITECTURES,
     DISCRIMINATORS,
@@ -121,6 +122,67 @@ def test_a_new_explorer_is_its_class_and_one_declaration(scratch_explorers):
     assert registry.fixed_explorers()[-1] == "always-right"
 
 
+def _eval_help(capsys) -> str:
+    from common.cli import main as cli_main
+
+    with pytest.raises(SystemExit):
+        cli_main(["eval", "--help"])
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_a_new_explorer_is_a_tandem_eval_choice(scratch_explorers, monkeypatch, capsys, tmp_path):
+    import json
+
+    from common.agents.explorers import Explorer, registered
+    from common.cli import main as cli_main
+
+    monkeypatch.setenv("COLUMNS", "1000")
+    scratch_explorers.declare(ExplorerEntry("always-right"))
+
+    @registered
+    class AlwaysRight(Explorer):
+        name = "always-right"
+
+        def _act(self, grids, positions, indices):
+            return np.ones(len(grids), dtype=np.int64)
+
+    assert ("--explorer EXPLORER random, not-go-back, info-gain, edge, ppo, always-right or all-in-one (a policy"
+            in _eval_help(capsys))
+    path = tmp_path / "always-right.json"
+    assert cli_main(["eval", "--explorer", "always-right", "--discriminator", "icp", "--trials", "1", "--workers",
+                     "1", "--max-actions", "20", "--pictures-count", "0", "--json", str(path)]) == 0
+    assert json.loads(path.read_text())["explorer"] == "always-right"
+    capsys.readouterr()
+    assert cli_main(["eval", "--explorer", "spiral"]) == 2
+    assert ("unknown explorer 'spiral'; known: random, not-go-back, info-gain, edge, ppo, always-right, all-in-one"
+            in capsys.readouterr().err)
+
+
+def test_a_new_learned_explorer_needs_a_checkpoint_in_tandem_eval(scratch_explorers, monkeypatch, capsys):
+    from common.cli import main as cli_main
+
+    monkeypatch.setenv("COLUMNS", "1000")
+    scratch_explorers.declare(ExplorerEntry("dqn", learned=True))
+    assert "--explorer-checkpoint EXPLORER_CHECKPOINT explorer.pt for --explorer ppo, dqn or all-in-one" in _eval_help(
+        capsys)
+    assert cli_main(["eval", "--explorer", "dqn"]) == 2
+    assert "--explorer dqn needs --explorer-checkpoint" in capsys.readouterr().err
+    assert cli_main(["eval", "--explorer", "edge", "--stochastic"]) == 2
+    assert "--stochastic applies to --explorer ppo, dqn or all-in-one" in capsys.readouterr().err
+
+
+def test_a_new_discriminator_is_a_tandem_eval_choice(scratch_discriminators, monkeypatch, capsys):
+    from common.cli import main as cli_main
+
+    monkeypatch.setenv("COLUMNS", "1000")
+    scratch_discriminators.declare(DiscriminatorEntry("oracle", needs_checkpoint=True))
+    text = _eval_help(capsys)
+    assert "--discriminator DISCRIMINATOR cnn, icp, bayes or oracle (default: icp)" in text
+    assert "discriminator.pt for --discriminator cnn or oracle" in text
+    assert cli_main(["eval", "--discriminator", "oracle"]) == 2
+    assert "--discriminator oracle needs --discriminator-checkpoint" in capsys.readouterr().err
+
+
 def test_a_new_fixed_explorer_is_a_config_value(scratch_explorers):
     from common.config import ConfigError, build_config
 
@@ -135,7 +197,7 @@ def test_a_new_fixed_explorer_is_a_config_value(scratch_explorers):
 
 
 def test_every_fixed_explorer_has_its_preset():
-    from common.config import PRESETS, build_config
+    from common.config import build_config
 
     for name in registry.fixed_explorers():
         assert build_config(f"fixed-{name}").actor.explorer == name
