@@ -12,6 +12,14 @@ room, which registers it here against its declaration: the explorer classes
 (`common.agents.explorers`), the discriminator builders (`common.agents.discriminators`) and the
 network bodies (`common.nets.networks`). Registering a name that is not declared is an error, and
 tests/common/test_registry.py checks that every declared name has what builds it.
+
+A new explorer, for example, is its class in common/agents/explorers.py, decorated `@registered`
+with `name = "spiral"`, plus `EXPLORERS.declare(ExplorerEntry("spiral"))` here. Being fixed (not
+`learned`), it also gets a `fixed-spiral` preset, whose file deploy/configs/fixed-spiral.toml
+tests/common/test_config.py then asks for (`tandem config --preset fixed-spiral` prints it).
+
+The declarations are made when this module is imported, so every process, spawned evaluation
+workers included, sees the same ones; presets are built from them when config.py is imported.
 """
 
 from __future__ import annotations
@@ -77,7 +85,7 @@ class Declarations(Generic[Entry]):
         for name in (entry.name, *getattr(entry, "aliases", ())):
             if name in taken:
                 raise ValueError(f"{self.kind} name {name!r} is declared twice")
-            if name != _normal(name):
+            if name != _normalised(name):
                 raise ValueError(f"{self.kind} name {name!r} must be lower case with '-' between words")
         self._entries[entry.name] = entry
         return entry
@@ -121,7 +129,7 @@ class Declarations(Generic[Entry]):
         return tuple(name for name in self._entries if name not in self._builders)
 
 
-def _normal(name: str) -> str:
+def _normalised(name: str) -> str:
     return str(name).strip().lower().replace("_", "-")
 
 
@@ -149,7 +157,7 @@ ARCHITECTURES.declare(ArchitectureEntry("posemix", kinds=("discriminator",)))
 
 def canonical_explorer_name(name: str) -> str:
     """The declared explorer that `name` or one of its aliases names, any case, '_' for '-'."""
-    key = _normal(name)
+    key = _normalised(name)
     for entry in EXPLORERS:
         if key == entry.name or key in entry.aliases:
             return entry.name
@@ -181,7 +189,7 @@ def architectures_of(kind: str) -> tuple[str, ...]:
     return ARCHITECTURES.names(lambda entry: kind in entry.kinds)
 
 
-def spoken_list(names: tuple[str, ...] | list[str], last: str = "or") -> str:
+def spoken_list(names: tuple[str, ...] | list[str]) -> str:
     """('cnn', 'icp', 'bayes') -> 'cnn, icp or bayes': names as a help text lists them."""
     names = list(names)
-    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} {last} {names[-1]}"
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"

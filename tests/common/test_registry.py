@@ -284,3 +284,9 @@ def test_a_new_architecture_is_its_builder_and_one_declaration(scratch_architect
         build_discriminator("linear", 3)
     with pytest.raises(ConfigError, match="network.discriminator_arch = 'linear': unknown discriminator"):
         build_config(overrides=["network.discriminator_arch=linear"])
+
+
+def test_names_are_listed_as_a_help_text_lists_them():
+    assert registry.spoken_list(("cnn", "icp", "bayes")) == "cnn, icp or bayes"
+    assert registry.spoken_list(["ppo", "all-in-one"]) == "ppo or all-in-one"
+    assert registry.spoken_list(["cnn"]) == "cnn"
