@@ -636,7 +636,6 @@ def _add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of one evaluation, all but its noise and where it writes: `tandem eval` and
     `tandem sweep noise` share them. Defaults come from common/config.py where it has them."""
     from common.config import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
-
     from common.registry import DISCRIMINATORS, spoken_list
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
