@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import TandemConfig, all_in_one, trained_kinds
+from common.config import TandemConfig, all_in_one, episode_judge, trained_kinds
 from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
 from common.evaluation.trials import EvalSpec, evaluate
 from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
@@ -93,7 +93,7 @@ def evaluated_methods(config: TandemConfig) -> tuple[str, str]:
     """(explorer, discriminator) as `tandem eval` names them, for what this config trains."""
     if all_in_one(config):
         return ALL_IN_ONE, NO_DISCRIMINATOR
-    discriminator = "icp" if config.episode.discriminator == "icp" else "cnn"
+    discriminator = episode_judge(config) or "cnn"  # what ends the actors' episodes, else the learned CNN
     return config.actor.explorer, discriminator
 
 
