@@ -13,9 +13,12 @@ explorers went, and on a contour explorer's grids that is a thin band.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from common.agents.bayes import contact_map
-from common.config import WorldConfig
+from common.config import TandemConfig, WorldConfig
+from common.nets.networks import build_discriminator
+from common.nets.posemix import POSEMIX_YAWS
 from common.sim.grid import GRID_SIZE
 from common.sim.world import contact_radius
 
@@ -24,7 +27,7 @@ from common.sim.world import contact_radius
 # that a template stands for its bin, not its bin's centre.
 SHIFTS = 5
 YAW_SUBSAMPLES = 4
-YAW_BIN_DEG = 5.0
+YAW_BIN_DEG = 360.0 / POSEMIX_YAWS
 # The templates' starting floor eps: a reading disagrees with the geometry with about this
 # probability (the nominal 0.5% flips, and a little for the contact curve's soft edge).
 GEOMETRY_FLOOR = 0.005
@@ -50,3 +53,15 @@ def geometric_contact_probability(object_set, world: WorldConfig | None = None) 
                 for yaw in yaws:
                     maps[k] += contact_map(polygon, centre + dx, centre + dy, float(yaw), radius, world)
     return maps / (SHIFTS * SHIFTS * YAW_SUBSAMPLES)
+
+
+def build_started_discriminator(config: TandemConfig, object_set) -> torch.nn.Module:
+    """The discriminator a run starts from before any checkpoint or weights: the architecture's
+    own initialisation, or with discriminator.start = "geometry" the polygons' templates. The
+    learner starts from it, and so does every actor until the learner's first weights arrive, so
+    that the first episodes are judged by the same network the learner trains."""
+    module = build_discriminator(config.network.discriminator_arch, object_set.num_classes)
+    if config.discriminator.start == "geometry":
+        probability = geometric_contact_probability(object_set, config.world)
+        module.trunk.start_from(torch.from_numpy(probability), floor=GEOMETRY_FLOOR)
+    return module

@@ -29,15 +29,14 @@ from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from common.files import keep_aside
 from common.nets.checkpoint import (CheckpointMeta, UnreadableCheckpoint, checkpoint_generations, load_checkpoint,
                                     load_state_dict_bytes, save_checkpoint)
 from common.config import TandemConfig, all_in_one, teacher_weight
 from common.training.discriminator import DiscriminatorTrainer
-from common.training.geometric_prior import GEOMETRY_FLOOR, geometric_contact_probability
-from common.nets.networks import build_discriminator, build_explorer, resolve_device
+from common.training.geometric_prior import build_started_discriminator
+from common.nets.networks import build_explorer, resolve_device
 from common.training.ppo import PPOLearner
 from common.transport.wire import Segment
 
@@ -173,11 +172,8 @@ class DiscriminatorLearner(_Versioned):
         self.num_classes = object_set.num_classes
         self.arch = config.network.discriminator_arch
         self.device = resolve_device(device or config.network.device)
-        self.module = build_discriminator(self.arch, self.num_classes).to(self.device)
-        if config.discriminator.start == "geometry":
-            # Overwritten by the checkpoint when one resumes; a fresh run starts from the polygons.
-            probability = geometric_contact_probability(object_set, config.world)
-            self.module.trunk.start_from(torch.from_numpy(probability), floor=GEOMETRY_FLOOR)
+        # A checkpoint, when one resumes, overwrites what it starts from (discriminator.start).
+        self.module = build_started_discriminator(config, object_set).to(self.device)
         self.trainer = DiscriminatorTrainer(self.module, config.discriminator, self.device)
         self.version = 0
         self.last_eval: dict = {}

@@ -12,7 +12,7 @@ from common.nets.networks import build_discriminator
 from common.sim.grid import CONTACT, FREE, GRID_SIZE, UNEXPLORED
 from common.sim.objects import load_object_set
 from common.sim.world import contact_radius
-from common.training.geometric_prior import geometric_contact_probability
+from common.training.geometric_prior import build_started_discriminator, geometric_contact_probability
 from common.training.learners import DiscriminatorLearner
 
 
@@ -83,3 +83,13 @@ def test_start_from_checks_its_shapes():
         trunk.start_from(torch.zeros(3, GRID_SIZE, GRID_SIZE), floor=0.005)
     with pytest.raises(ValueError, match="floor"):
         trunk.start_from(torch.zeros(10, GRID_SIZE, GRID_SIZE), floor=0.7)
+
+
+def test_actors_and_the_learner_start_from_the_same_network(objects):
+    """Before the learner's first weights arrive, an actor judges with the network the learner
+    starts from, so the first episodes end by the polygons' templates, not by blobs."""
+    config = build_config("posemix")
+    learner = DiscriminatorLearner(config, objects, checkpoint_dir=None, device="cpu")
+    actors = build_started_discriminator(config, objects)
+    for name, tensor in learner.module.state_dict().items():
+        assert torch.equal(tensor, actors.state_dict()[name]), name
