@@ -71,8 +71,7 @@ from common.nets.incremental import (
     IncrementalDiscriminator,
     IncrementalWindowExplorer,
 )
-from common.nets.networks import build_explorer, resolve_device
-from common.training.geometric_prior import build_started_discriminator
+from common.nets.networks import build_discriminator, build_explorer, resolve_device
 from common.training.guests import GuestLane
 from common.training.ppo import PolicyActor, confidence_reward
 from common.transport.wire import NO_TEACHER, GridBatch, Segment, episode_id
@@ -135,7 +134,7 @@ class ActorCore:
         self.policy = PolicyActor(build_explorer(config.network.explorer_arch, self.predictions).to(self.device),
                                   self.device)
         self.discriminator = CNNDiscriminator(
-            build_started_discriminator(config, self.env.object_set).to(self.device), self.device
+            build_discriminator(config.network.discriminator_arch, self.num_classes).to(self.device), self.device
         )
         # PPO-ICP: a discriminator that needs no weights (ICP) ends the episodes in place of the
         # learned one, so it judges from the first step.

@@ -56,10 +56,9 @@ def geometric_contact_probability(object_set, world: WorldConfig | None = None) 
 
 
 def build_started_discriminator(config: TandemConfig, object_set) -> torch.nn.Module:
-    """The discriminator a run starts from before any checkpoint or weights: the architecture's
-    own initialisation, or with discriminator.start = "geometry" the polygons' templates. The
-    learner starts from it, and so does every actor until the learner's first weights arrive, so
-    that the first episodes are judged by the same network the learner trains."""
+    """The discriminator a fresh learner starts from, before any checkpoint: the architecture's
+    own initialisation, or with discriminator.start = "geometry" the polygons' templates. (Actors
+    judge nothing until the learner's first weights arrive, so they need no start of their own.)"""
     module = build_discriminator(config.network.discriminator_arch, object_set.num_classes)
     if config.discriminator.start == "geometry":
         probability = geometric_contact_probability(object_set, config.world)

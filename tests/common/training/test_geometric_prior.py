@@ -85,11 +85,10 @@ def test_start_from_checks_its_shapes():
         trunk.start_from(torch.zeros(10, GRID_SIZE, GRID_SIZE), floor=0.7)
 
 
-def test_actors_and_the_learner_start_from_the_same_network(objects):
-    """Before the learner's first weights arrive, an actor judges with the network the learner
-    starts from, so the first episodes end by the polygons' templates, not by blobs."""
+
+def test_the_learner_starts_from_build_started_discriminator(objects):
     config = build_config("posemix")
     learner = DiscriminatorLearner(config, objects, checkpoint_dir=None, device="cpu")
-    actors = build_started_discriminator(config, objects)
+    started = build_started_discriminator(config, objects)
     for name, tensor in learner.module.state_dict().items():
-        assert torch.equal(tensor, actors.state_dict()[name]), name
+        assert torch.equal(tensor, started.state_dict()[name]), name
