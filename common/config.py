@@ -24,7 +24,8 @@ from typing import Any, get_args, get_origin, get_type_hints
 
 import tomli_w
 
-from common.registry import architectures_of, fixed_explorers, learned_explorers, teachers, training_episode_judges
+from common.registry import (architectures_of, fixed_explorers, learned_explorers, spoken_list, teachers,
+                             template_architectures, training_episode_judges)
 
 
 def _f(default: Any, help: str, **kwargs: Any) -> Any:
@@ -174,7 +175,7 @@ class DiscriminatorTrainConfig:
     test_fraction: float = _f(0.2, "share of the buffer's episodes whose grids are held out for accuracy "
                                    "(authors: 80/20 split); they are evicted with the rest, oldest first")
     start: str = _f("scratch", "what a fresh discriminator (no checkpoint to resume) starts from: 'scratch' "
-                               "(its architecture's own initialisation) or 'geometry' ('posemix' only: each "
+                               "(its architecture's own initialisation) or 'geometry' (posemix and posemix-shifts: each "
                                "object's template starts as the known polygon's contact map, "
                                "common.training.geometric_prior; training then fits it to the sensor)")
 
@@ -537,6 +538,17 @@ PRESETS["posemix"] = _derived("transfer", {
 })
 
 
+# `posemix` whose hypotheses also hold the object's shift (network.discriminator_arch =
+# "posemix-shifts", common/nets/posemix.py): from the polygons alone it is right on 0.99 of its
+# explorer's and of not-go-back's trials (docs/results.md). Its training step costs about 1 s
+# whatever the batch (its 6,480-hypothesis table, not the grids, is the cost), so it learns from
+# batches of 1024: about as many grids a second as posemix's batches of 128 gave.
+PRESETS["posemix-shifts"] = _derived("posemix", {
+    "network": {"discriminator_arch": "posemix-shifts"},
+    "discriminator": {"batch_size": 1024},
+})
+
+
 def preset_help() -> str:
     """The --preset help of every command, listing PRESETS as defined (none left out, none stale)."""
     return f"config preset: {', '.join(PRESETS)}"
@@ -742,9 +754,11 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("discriminator.test_fraction", 0, 1, hi_open=True)
     if config.discriminator.start not in DISCRIMINATOR_STARTS:
         bad("discriminator.start", config.discriminator.start, f"must be one of {list(DISCRIMINATOR_STARTS)}")
-    elif config.discriminator.start == "geometry" and config.network.discriminator_arch != "posemix":
+    elif (config.discriminator.start == "geometry"
+          and config.network.discriminator_arch not in template_architectures()):
         bad("discriminator.start", config.discriminator.start,
-            f"only the 'posemix' discriminator has object templates to start from geometry, "
+            f"only the {spoken_list(template_architectures())} discriminators have object templates to "
+            f"start from geometry, "
             f"not network.discriminator_arch = {config.network.discriminator_arch!r}")
     number("buffer.capacity", 1)
     number("buffer.min_size_to_sample", 0)

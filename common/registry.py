@@ -66,6 +66,9 @@ class ArchitectureEntry:
 
     name: str
     kinds: tuple[str, ...] = ("discriminator", "explorer")  # the networks it can be
+    # Holds one contact template per object, which discriminator.start = "geometry" can start
+    # from the known polygons (common.training.geometric_prior).
+    object_templates: bool = False
 
 
 Entry = TypeVar("Entry", ExplorerEntry, DiscriminatorEntry, ArchitectureEntry)
@@ -152,7 +155,8 @@ ARCHITECTURES.declare(ArchitectureEntry("tiny"))
 ARCHITECTURES.declare(ArchitectureEntry("ego", kinds=("explorer",)))
 ARCHITECTURES.declare(ArchitectureEntry("window", kinds=("explorer",)))
 ARCHITECTURES.declare(ArchitectureEntry("sparse", kinds=("discriminator",)))
-ARCHITECTURES.declare(ArchitectureEntry("posemix", kinds=("discriminator",)))
+ARCHITECTURES.declare(ArchitectureEntry("posemix", kinds=("discriminator",), object_templates=True))
+ARCHITECTURES.declare(ArchitectureEntry("posemix-shifts", kinds=("discriminator",), object_templates=True))
 
 
 def canonical_explorer_name(name: str) -> str:
@@ -187,6 +191,11 @@ def training_episode_judges() -> tuple[str, ...]:
 def architectures_of(kind: str) -> tuple[str, ...]:
     """The architectures a network of `kind` ('explorer' or 'discriminator') can have, in order."""
     return ARCHITECTURES.names(lambda entry: kind in entry.kinds)
+
+
+def template_architectures() -> tuple[str, ...]:
+    """The discriminator architectures whose templates can start from geometry."""
+    return ARCHITECTURES.names(lambda entry: entry.object_templates)
 
 
 def spoken_list(names: tuple[str, ...] | list[str]) -> str:

@@ -30,10 +30,10 @@ import torch
 
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED
 from common.nets.networks import OVERVIEW_BLOCK, OVERVIEW_BLOCKS, WINDOW
-from common.nets.posemix import posemix_logits_of_sums
+from common.nets.posemix import PoseMixtureTrunk, posemix_logits_of_sums
 
 CELLS = GRID_SIZE * GRID_SIZE
-INCREMENTAL_DISCRIMINATORS = frozenset({"sparse", "posemix"})
+INCREMENTAL_DISCRIMINATORS = frozenset({"sparse", "posemix", "posemix-shifts"})
 INCREMENTAL_EXPLORERS = frozenset({"window"})
 
 # The row of a per-cell table that a grid value selects: free (the marker is free), unexplored
@@ -85,7 +85,7 @@ class CellSums:
     def __init__(self, num_envs: int, table: np.ndarray):
         if table.shape[:2] != (3, CELLS) or np.any(table[1]):
             raise ValueError("a cell table is (3, 3600, H) with a zero 'unexplored' row")
-        self.table = table.reshape(3 * CELLS, table.shape[2]).astype(np.float32)
+        self.table = np.asarray(table.reshape(3 * CELLS, table.shape[2]), dtype=np.float32)  # no copy if it is
         self.sums = np.zeros((num_envs, table.shape[2]), dtype=np.float32)
 
     def rebuild(self, envs: np.ndarray, grids: np.ndarray) -> None:
@@ -95,8 +95,10 @@ class CellSums:
         flat = grids.reshape(len(grids), CELLS)
         if len(envs) > 8:
             states = _STATE_ROW[flat[envs]]
-            indicators = np.concatenate((states == 0, states == 2), axis=1).astype(np.float32)
-            self.sums[envs] = indicators @ np.concatenate((self.table[:CELLS], self.table[2 * CELLS:]))
+            # Two products on views of the table, not one on a copy of its free and contact rows.
+            free = (states == 0).astype(np.float32)
+            contact = (states == 2).astype(np.float32)
+            self.sums[envs] = free @ self.table[:CELLS] + contact @ self.table[2 * CELLS:]
             return
         for env in envs.tolist():
             cells = np.flatnonzero(flat[env] != UNEXPLORED)
@@ -136,9 +138,9 @@ class IncrementalEvaluator:
 
 
 class IncrementalDiscriminator(IncrementalEvaluator):
-    """A "sparse" or "posemix" discriminator for K envs: probabilities from running first-layer
-    sums. Both are linear in the cells first; above that, "sparse" has two small layers and
-    "posemix" mixes its hypotheses' scores over yaws."""
+    """A "sparse" or "posemix"(-shifts) discriminator for K envs: probabilities from running
+    first-layer sums. Both are linear in the cells first; above that, "sparse" has two small
+    layers and "posemix" mixes its hypotheses' scores over poses."""
 
     arch = "sparse"
 
@@ -155,7 +157,8 @@ class IncrementalDiscriminator(IncrementalEvaluator):
         """Take the module's current weights (the caller rebuilds every env afterwards)."""
         self._check_arch(module)
         self.arch = module.arch
-        if module.arch == "posemix":
+        self.mixes_poses = isinstance(module.trunk, PoseMixtureTrunk)
+        if self.mixes_poses:
             self._load_posemix(module)
             return
         trunk = module.trunk
@@ -188,8 +191,9 @@ class IncrementalDiscriminator(IncrementalEvaluator):
 
     def _load_posemix(self, module: torch.nn.Module) -> None:
         with torch.no_grad():
-            weight = _numpy(module.trunk.effective_cell_weight())  # (2 * 3600, K * R)
-        table = np.zeros((3, CELLS, weight.shape[1]))
+            weight = _numpy(module.trunk.effective_cell_weight())  # (2 * 3600, K * P)
+        # float32 from the start: posemix-shifts has 6,480 hypotheses, a 280 MB table.
+        table = np.zeros((3, CELLS, weight.shape[1]), dtype=np.float32)
         table[0] = weight[:CELLS]
         table[2] = weight[CELLS:]
         self.sums = CellSums(self.num_envs, table)
@@ -199,7 +203,7 @@ class IncrementalDiscriminator(IncrementalEvaluator):
 
     def _logits_of_sums(self, h: np.ndarray) -> np.ndarray:
         """The layers above the first, from first-layer sums (n, H), which this consumes."""
-        if self.arch == "posemix":
+        if self.mixes_poses:
             return posemix_logits_of_sums(h, self.beta, self.class_bias, self.num_classes)
         n = len(h)
         while n > len(self._zeros):  # more hypotheses than envs: grow the preallocated rows

@@ -55,6 +55,8 @@ Two more are built so that an actor can run them for a few microseconds per env 
   turned to 72 yaws; each (object, yaw) scores the revealed cells by their log-likelihood, and
   the class logit mixes the yaws. Linear in the cells too, so actors evaluate it the same way.
   It is the one that judges grids from any explorer (issue 17, docs/results.md).
+- "posemix-shifts" (discriminator only): posemix whose hypotheses also hold the object's shift,
+  3 x 3 offsets within the pose prior's +-5 mm, so that a cell near an outline is not a coin toss.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ import torch
 from torch import nn
 
 from common import registry
-from common.nets.posemix import PoseMixtureHead, PoseMixtureTrunk
+from common.nets.posemix import POSEMIX_SHIFTS, PoseMixtureHead, PoseMixtureTrunk
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED
 
 # The declared architectures, as the tuples and sets the rest of the program tests names against.
@@ -406,8 +408,16 @@ def _sparse_body(kind: str, num_classes: int | None) -> Body:
 def _posemix_body(kind: str, num_classes: int | None) -> Body:
     # Its trunk scores (object, yaw) hypotheses; its head mixes each object's over the yaws.
     trunk = PoseMixtureTrunk(num_classes)
-    return Body(GridEncoder("raw", strip_marker=True), trunk, trunk.num_classes * trunk.yaws,
-                PoseMixtureHead(num_classes))
+    return Body(GridEncoder("raw", strip_marker=True), trunk, trunk.num_classes * trunk.poses,
+                PoseMixtureHead(num_classes, trunk.poses))
+
+
+@builds("posemix-shifts")
+def _posemix_shifts_body(kind: str, num_classes: int | None) -> Body:
+    # As posemix, with (object, yaw, shift) hypotheses: 3 x 3 shifts per yaw.
+    trunk = PoseMixtureTrunk(num_classes, shifts=POSEMIX_SHIFTS)
+    return Body(GridEncoder("raw", strip_marker=True), trunk, trunk.num_classes * trunk.poses,
+                PoseMixtureHead(num_classes, trunk.poses))
 
 
 class Discriminator(nn.Module):

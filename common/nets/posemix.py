@@ -25,10 +25,26 @@ the way a group convolution builds in rotation:
   shift, the finger's tessellation, a sensor's systematic errors), which is what keeps the
   confidence calibrated.
 
-Nothing about the polygons is given to it: the templates start as the same centred blob with a
-little noise and are learned from labelled grids alone. It is translation-blind beyond the one-
+Nothing about the polygons is built into it: its own initialisation is the same centred blob,
+with a little noise, for every object (`discriminator.start = "geometry"` starts the templates
+from the polygons instead, common.training.geometric_prior), and labelled grids do the rest. It is translation-blind beyond the one-
 cell shift the pose prior allows (the templates' blur absorbs that), which is right for this task
 and would not be for objects anywhere on the plane.
+
+"posemix-shifts" also hypothesises that shift: each (object, yaw) is scored at `POSEMIX_SHIFTS`
+x `POSEMIX_SHIFTS` offsets across the pose prior's +-5 mm, and the head mixes over yaws and
+shifts alike. Why: with the shift folded into the templates' blur, every cell near an outline
+reads as a coin toss, and the cells' evidence is counted as independent when it is not (they
+share one shift). The exact posterior with 3 x 3 shifts and no refinement is right on 0.98 of
+edge-follower trials where one shift gets 0.81 (100 trials, seed 1; docs/results.md).
+How: the (object, yaw) map is moved by each
+fraction of a cell by bilinear interpolation of its probabilities (`shift_blend`). Blending the
+log-likelihoods instead, which would let the trunk score moved grids with the unmoved table at
+posemix's cost, was tried: it multiplies the neighbouring maps, is sharper than the map at the
+true fraction, and from the polygons alone was right on only 0.79 of the same trials (0.98 with
+the probabilities blended). So the table is 9 times posemix's (6,480 hypotheses; a training step
+costs about 0.7-1 s on two cores against 0.1 s, whatever the batch: it is the table, not the
+grids, that costs), and the preset trains it on larger batches, less often.
 """
 
 from __future__ import annotations
@@ -51,6 +67,10 @@ _NOISE_SCALE = 2.5  # cells: the width of the initial noise's blobs (see _initia
 _NOISE_HEIGHT = 1.5  # the initial noise's standard deviation, in logits
 _REACH = 24.0  # cells: beyond this the templates start free (a 20 cm polygon, grown by the finger)
 _FAR_LOGIT = -4.0  # their logit there
+POSEMIX_SHIFTS = 3  # "posemix-shifts": hypothesised shifts per axis (offsets -2/3, 0, 2/3 of a cell)
+# The pose prior's shift spans +-5 mm per axis (world.translate_range 0.01 m): 2 cells of 5 mm.
+# The hypothesised shifts sit at the centres of equal bins of that span.
+SHIFT_SPAN_CELLS = 2.0
 
 
 def _cell_states(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -103,16 +123,48 @@ def _rotation_sampling_grids(yaws: int, size: int) -> torch.Tensor:
     return torch.stack((x, y), dim=-1).to(torch.float32)
 
 
-class PoseMixtureTrunk(nn.Module):
-    """Raw grid (B, 1, 60, 60) -> hypothesis scores (B, K * R), object-major. See the module doc."""
+def shift_offsets(shifts: int) -> np.ndarray:
+    """(shifts,) cell offsets of the hypothesised shifts along one axis: the centres of equal bins
+    of the pose prior's span (one shift: none)."""
+    return -SHIFT_SPAN_CELLS / 2 + (np.arange(shifts) + 0.5) * (SHIFT_SPAN_CELLS / shifts)
 
-    def __init__(self, num_classes: int, yaws: int = POSEMIX_YAWS, size: int = TEMPLATE_SIZE):
+
+def shift_blend(shifts: int) -> tuple[np.ndarray, np.ndarray]:
+    """The whole-cell shifts that the hypothesised ones are blended from, and the blend.
+
+    Returns (J,) whole-cell offsets per axis, and (shifts^2, J^2) bilinear weights: row s (a
+    hypothesised shift (i, j), row-major) gives the weight of each whole-cell shift (row-major)."""
+    offsets = shift_offsets(shifts)
+    whole = np.arange(np.floor(offsets.min() + 1e-9), np.ceil(offsets.max() - 1e-9) + 1).astype(int)
+    weights = np.zeros((shifts, len(whole)))
+    for index, offset in enumerate(offsets):
+        below = int(np.floor(offset + 1e-9))
+        fraction = offset - below
+        weights[index, below - whole[0]] += 1 - fraction
+        if fraction > 1e-9:
+            weights[index, below + 1 - whole[0]] += fraction
+    return whole, np.kron(weights, weights)
+
+
+class PoseMixtureTrunk(nn.Module):
+    """Raw grid (B, 1, 60, 60) -> hypothesis scores (B, K * P), object-major, for P = yaws x
+    shifts^2 poses (yaw-major, then the shift row-major). See the module doc."""
+
+    def __init__(self, num_classes: int, yaws: int = POSEMIX_YAWS, size: int = TEMPLATE_SIZE, shifts: int = 1):
         super().__init__()
         self.num_classes = int(num_classes)
         self.yaws = int(yaws)
+        self.shifts = int(shifts)
+        self.poses = self.yaws * self.shifts * self.shifts
         self.templates = nn.Parameter(_initial_templates(self.num_classes, size))
         self.floor_logit = nn.Parameter(torch.tensor(math.log(_INITIAL_FLOOR / (1 - _INITIAL_FLOOR))))
         self.register_buffer("sampling", _rotation_sampling_grids(self.yaws, size), persistent=False)
+        # (hypothesised shift, whole-cell shift di, whole-cell shift dj, weight): the bilinear
+        # blend that moves a probability map by each hypothesised fraction of a cell.
+        whole, blend = shift_blend(self.shifts)
+        self.shift_terms = [[(int(whole[d // len(whole)]), int(whole[d % len(whole)]), float(w))
+                             for d, w in enumerate(row) if w > 0] for row in blend]
+        self.margin = int(np.abs(whole).max())
         self._cached_weight: tuple[tuple, torch.Tensor] | None = None
 
     @torch.no_grad()
@@ -139,11 +191,31 @@ class PoseMixtureTrunk(nn.Module):
         floor = torch.sigmoid(self.floor_logit) * 0.5  # eps < 0.5, so a reading always means something
         return floor + (1 - 2 * floor) * torch.sigmoid(rotated)
 
+    def shifted_contact_probability(self) -> torch.Tensor:
+        """(60, 60, K, P): each hypothesis's probability of contact at each world cell, cells first.
+        A fractional shift moves the (object, yaw) map by bilinear interpolation of its
+        probabilities, reading the floor beyond the grid's edge."""
+        p = self.contact_probability().permute(2, 3, 1, 0)  # (60, 60, K, R)
+        if self.shifts == 1:
+            return p
+        m = self.margin
+        floor = torch.sigmoid(self.floor_logit) * 0.5
+        padded = nn.functional.pad(p.permute(2, 3, 0, 1), (m, m, m, m)).permute(2, 3, 0, 1)  # zeros...
+        edge = torch.ones(GRID_SIZE + 2 * m, GRID_SIZE + 2 * m, 1, 1, dtype=p.dtype, device=p.device)
+        edge[m:m + GRID_SIZE, m:m + GRID_SIZE] = 0
+        padded = padded + edge * floor  # ...and the floor where they lie off the grid
+        moved = []
+        for terms in self.shift_terms:
+            # Moved by (di, dj): cell (i, j) reads the map at (i - di, j - dj).
+            moved.append(sum(w * padded[m - di:m - di + GRID_SIZE, m - dj:m - dj + GRID_SIZE]
+                             for di, dj, w in terms))
+        return torch.stack(moved, dim=-1).reshape(GRID_SIZE, GRID_SIZE, self.num_classes, self.poses)
+
     def effective_cell_weight(self) -> torch.Tensor:
-        """(2 * 3600, K * R): each (state, cell) input's log-likelihood under each hypothesis, free
-        cells then contact cells; hypotheses object-major (column k * R + r)."""
-        p = self.contact_probability()  # (R, K, 60, 60)
-        p = p.permute(2, 3, 1, 0).reshape(GRID_SIZE * GRID_SIZE, self.num_classes * self.yaws)
+        """(2 * 3600, K * P): each (state, cell) input's log-likelihood under each hypothesis, free
+        cells then contact cells; hypotheses object-major (column k * P + p). What the trunk sums,
+        and `common.nets.incremental` with it, one row per revealed cell."""
+        p = self.shifted_contact_probability().reshape(GRID_SIZE * GRID_SIZE, self.num_classes * self.poses)
         return torch.cat((torch.log1p(-p), torch.log(p)), dim=0)
 
     def _inference_weight(self) -> torch.Tensor:
@@ -166,19 +238,19 @@ class PoseMixtureTrunk(nn.Module):
 
 
 class PoseMixtureHead(nn.Module):
-    """Hypothesis scores (B, K * R) -> class logits (B, K): log-mean-exp over yaws of beta x score,
-    plus a bias per class."""
+    """Hypothesis scores (B, K * P) -> class logits (B, K): log-mean-exp over the P poses of beta x
+    score, plus a bias per class."""
 
-    def __init__(self, num_classes: int, yaws: int = POSEMIX_YAWS):
+    def __init__(self, num_classes: int, poses: int = POSEMIX_YAWS):
         super().__init__()
         self.num_classes = int(num_classes)
-        self.yaws = int(yaws)
+        self.poses = int(poses)
         self.log_beta = nn.Parameter(torch.zeros(()))  # beta = exp(log_beta), 1 at the start
         self.bias = nn.Parameter(torch.zeros(self.num_classes))
 
     def forward(self, scores: torch.Tensor) -> torch.Tensor:
-        tempered = torch.exp(self.log_beta) * scores.reshape(-1, self.num_classes, self.yaws)
-        return torch.logsumexp(tempered, dim=2) - math.log(self.yaws) + self.bias
+        tempered = torch.exp(self.log_beta) * scores.reshape(-1, self.num_classes, self.poses)
+        return torch.logsumexp(tempered, dim=2) - math.log(self.poses) + self.bias
 
 
 def posemix_logits_of_sums(sums: np.ndarray, beta: float, bias: np.ndarray, num_classes: int) -> np.ndarray:

@@ -18,13 +18,14 @@ import torch
 from common.agents.bayes import contact_map
 from common.config import TandemConfig, WorldConfig
 from common.nets.networks import build_discriminator
-from common.nets.posemix import POSEMIX_YAWS
+from common.nets.posemix import POSEMIX_YAWS, SHIFT_SPAN_CELLS
 from common.sim.grid import GRID_SIZE
 from common.sim.world import contact_radius
 
 # The pose prior's shift is averaged over a SHIFTS x SHIFTS lattice (as `bayes` does, 5 x 5), and
 # each template also over YAW_SUBSAMPLES yaws spread across one of posemix's 5-degree yaw bins, so
-# that a template stands for its bin, not its bin's centre.
+# that a template stands for its bin, not its bin's centre. For "posemix-shifts", whose hypotheses
+# hold the shift themselves, the lattice spans only the central one of their shift bins.
 SHIFTS = 5
 YAW_SUBSAMPLES = 4
 YAW_BIN_DEG = 360.0 / POSEMIX_YAWS
@@ -33,18 +34,23 @@ YAW_BIN_DEG = 360.0 / POSEMIX_YAWS
 GEOMETRY_FLOOR = 0.005
 
 
-def geometric_contact_probability(object_set, world: WorldConfig | None = None) -> np.ndarray:
-    """(K, 60, 60) float64: for each object at yaw 0, the share of the pose prior's shifts (and
-    of one yaw bin) under which the finger at each world cell touches it. The object's centre is
-    the grid's centre cell, as posemix's templates are turned about it."""
+def geometric_contact_probability(object_set, world: WorldConfig | None = None,
+                                  hypothesised_shifts: int = 1) -> np.ndarray:
+    """(K, 60, 60) float64: for each object at yaw 0, the share of the poses one template stands
+    for (the pose prior's shifts, or the central 1 / `hypothesised_shifts` of them per axis; one
+    yaw bin) under which the finger at each world cell touches it. The object's centre is the
+    grid's centre cell, as posemix's templates are turned about it."""
     world = world or WorldConfig()
     radius = contact_radius(world)
     centre = (GRID_SIZE // 2) * world.step
     if not np.allclose(world.object_center, (centre, centre)):
         raise ValueError(f"posemix turns its templates about the grid's centre cell ({centre} m), but the "
                          f"world puts the objects at {world.object_center}")
-    half = world.translate_range / 2
-    shifts = -half + (np.arange(SHIFTS) + 0.5) * (world.translate_range / SHIFTS)
+    if hypothesised_shifts > 1 and not np.isclose(world.translate_range, SHIFT_SPAN_CELLS * world.step):
+        raise ValueError(f"posemix-shifts hypothesises shifts across {SHIFT_SPAN_CELLS:g} cells "
+                         f"({SHIFT_SPAN_CELLS * world.step} m), but world.translate_range is {world.translate_range} m")
+    span = world.translate_range / hypothesised_shifts
+    shifts = -span / 2 + (np.arange(SHIFTS) + 0.5) * (span / SHIFTS)
     yaws = ((np.arange(YAW_SUBSAMPLES) + 0.5) / YAW_SUBSAMPLES - 0.5) * YAW_BIN_DEG
     maps = np.zeros((object_set.num_classes, GRID_SIZE, GRID_SIZE))
     for k, polygon in enumerate(object_set.polygons):
@@ -61,6 +67,6 @@ def build_started_discriminator(config: TandemConfig, object_set) -> torch.nn.Mo
     judge nothing until the learner's first weights arrive, so they need no start of their own.)"""
     module = build_discriminator(config.network.discriminator_arch, object_set.num_classes)
     if config.discriminator.start == "geometry":
-        probability = geometric_contact_probability(object_set, config.world)
+        probability = geometric_contact_probability(object_set, config.world, module.trunk.shifts)
         module.trunk.start_from(torch.from_numpy(probability), floor=GEOMETRY_FLOOR)
     return module

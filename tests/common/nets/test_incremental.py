@@ -47,11 +47,12 @@ def _torch_outputs(explorer, discriminator, grids):
         return logits.numpy(), values.numpy(), torch.softmax(discriminator(x).double(), dim=1).numpy()
 
 
-@pytest.mark.parametrize("predictions, discriminator_arch", [(0, "sparse"), (10, "sparse"), (0, "posemix")])
+@pytest.mark.parametrize("predictions, discriminator_arch",
+                         [(0, "sparse"), (10, "sparse"), (0, "posemix"), (0, "posemix-shifts")])
 def test_evaluators_follow_real_episodes_exactly(env, predictions, discriminator_arch):
     """Along episodes with walls, noise flips and resets, the running sums give the torch
     modules' outputs, to float32 rounding; for an all-in-one explorer (10 prediction actions
-    beside the moves) and for the "posemix" discriminator too."""
+    beside the moves) and for the "posemix" discriminators too."""
     explorer = _scrambled(build_explorer("window", predictions), 0.2, seed=0)
     discriminator = _scrambled(build_discriminator(discriminator_arch, 10), 0.2, seed=1)
     fast_explorer = IncrementalWindowExplorer(NUM_ENVS, explorer)
@@ -108,7 +109,8 @@ def test_sampled_moves_follow_the_policy(env, predictions):
     assert np.all(np.abs(counts / draws - probs) <= tolerance)
 
 
-@pytest.mark.parametrize("first_arch, second_arch", [("sparse", "sparse"), ("sparse", "posemix"), ("posemix", "sparse")])
+@pytest.mark.parametrize("first_arch, second_arch", [("sparse", "sparse"), ("sparse", "posemix"), ("posemix", "sparse"),
+                                                     ("posemix", "posemix-shifts")])
 def test_new_weights_are_taken_on_load(env, first_arch, second_arch):
     first = _scrambled(build_discriminator(first_arch, 10), 0.2, seed=4)
     second = _scrambled(build_discriminator(second_arch, 10), 0.2, seed=5)

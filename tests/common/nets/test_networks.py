@@ -50,13 +50,13 @@ def grids() -> np.ndarray:
 
 
 def test_architecture_names():
-    assert ARCHITECTURES == ("paper", "small", "tiny", "ego", "window", "sparse", "posemix")
-    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny", "sparse", "posemix")
+    assert ARCHITECTURES == ("paper", "small", "tiny", "ego", "window", "sparse", "posemix", "posemix-shifts")
+    assert DISCRIMINATOR_ARCHITECTURES == ("paper", "small", "tiny", "sparse", "posemix", "posemix-shifts")
     assert EXPLORER_ARCHITECTURES == ("paper", "small", "tiny", "ego", "window")
     assert ARCHITECTURES == registry.ARCHITECTURES.names()  # what config validates against
     for explorer_only in ("ego", "window"):
         with pytest.raises(ValueError, match=f"'{explorer_only}' is an explorer architecture; discriminators: "
-                                             "paper, small, tiny, sparse, posemix"):
+                                             "paper, small, tiny, sparse, posemix, posemix-shifts"):
             build_discriminator(explorer_only, 10)
     with pytest.raises(ValueError, match="'sparse' is a discriminator architecture; explorers: paper, small, tiny, "
                                          "ego, window"):

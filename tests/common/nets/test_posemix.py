@@ -8,7 +8,8 @@ import numpy as np
 import torch
 
 from common.nets.networks import build_discriminator, count_parameters
-from common.nets.posemix import CENTRE_CELL, POSEMIX_YAWS, posemix_logits_of_sums
+from common.nets.posemix import (CENTRE_CELL, POSEMIX_SHIFTS, POSEMIX_YAWS, posemix_logits_of_sums, shift_blend,
+                                 shift_offsets)
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED
 
 
@@ -104,3 +105,65 @@ def test_it_learns_and_stays_small():
     module.eval()
     with torch.no_grad():
         assert module(grids).argmax(1).tolist() == [0, 1]
+
+
+def test_shift_blend_moves_by_the_bins_centres():
+    whole, blend = shift_blend(1)
+    assert whole.tolist() == [0] and blend.tolist() == [[1.0]]  # posemix: no shift at all
+    np.testing.assert_allclose(shift_offsets(POSEMIX_SHIFTS), [-2 / 3, 0.0, 2 / 3])
+    whole, blend = shift_blend(POSEMIX_SHIFTS)
+    assert whole.tolist() == [-1, 0, 1] and blend.shape == (9, 9)
+    np.testing.assert_allclose(blend.sum(axis=1), 1.0)
+    # Each hypothesised shift is the blend's mean whole-cell shift.
+    shifts = np.array([(di, dj) for di in whole for dj in whole], dtype=float)
+    expected = np.array([(si, sj) for si in shift_offsets(3) for sj in shift_offsets(3)])
+    np.testing.assert_allclose(blend @ shifts, expected, atol=1e-12)
+
+
+def test_shifted_maps_are_the_unshifted_map_moved_by_a_fraction_of_a_cell():
+    module = build_discriminator("posemix-shifts", 10)
+    trunk = module.trunk
+    with torch.no_grad():
+        trunk.templates.copy_(3 * torch.randn(trunk.templates.shape, generator=torch.Generator().manual_seed(9)))
+        base = trunk.contact_probability().permute(2, 3, 1, 0).numpy()  # (60, 60, K, R)
+        shifted = trunk.shifted_contact_probability().numpy()  # (60, 60, K, R * 9)
+    assert shifted.shape == (GRID_SIZE, GRID_SIZE, 10, POSEMIX_YAWS * 9)
+    shifted = shifted.reshape(GRID_SIZE, GRID_SIZE, 10, POSEMIX_YAWS, 3, 3)
+    np.testing.assert_allclose(shifted[..., 1, 1], base, rtol=1e-6)  # the middle shift is none
+    # Shift (+2/3, 0) of a cell: cell i reads 1/3 of the map at i and 2/3 of it at i - 1.
+    inner = slice(1, GRID_SIZE - 1)
+    np.testing.assert_allclose(shifted[inner, :, :, :, 2, 1],
+                               base[inner] / 3 + 2 * base[0:GRID_SIZE - 2] / 3, rtol=1e-5)
+    # ...and (0, -2/3): cell j reads 1/3 at j and 2/3 at j + 1.
+    np.testing.assert_allclose(shifted[:, inner, :, :, 1, 0],
+                               base[:, inner] / 3 + 2 * base[:, 2:] / 3, rtol=1e-5)
+
+
+def test_shifted_scores_are_the_log_likelihood_of_the_revealed_cells():
+    module = build_discriminator("posemix-shifts", 10)
+    with torch.no_grad():
+        module.trunk.templates.copy_(3 * torch.randn(module.trunk.templates.shape,
+                                                     generator=torch.Generator().manual_seed(10)))
+        grid = _grid(11)
+        scores = module.trunk(torch.from_numpy(grid[None])).numpy()[0]
+        p = module.trunk.shifted_contact_probability().numpy()  # (60, 60, K, P)
+    contact = (grid[0] == CONTACT)[:, :, None, None]
+    free = ((grid[0] == FREE) | (grid[0] == CURRENT))[:, :, None, None]
+    expected = (np.log(p) * contact).sum(axis=(0, 1)) + (np.log1p(-p) * free).sum(axis=(0, 1))  # (K, P)
+    np.testing.assert_allclose(scores, expected.ravel(), rtol=1e-4, atol=1e-2)
+
+
+def test_shifts_keep_the_quarter_turn_symmetry():
+    """The 3 x 3 shifts turn onto each other under a quarter turn, as the 72 yaws do."""
+    module = build_discriminator("posemix-shifts", 10)
+    with torch.no_grad():
+        module.trunk.templates.copy_(3 * torch.randn(module.trunk.templates.shape,
+                                                     generator=torch.Generator().manual_seed(12)))
+    module.eval()
+    grid = _grid(13)[0]
+    rows, cols = np.nonzero(grid != UNEXPLORED)
+    turned = np.full_like(grid, UNEXPLORED)
+    turned[CENTRE_CELL - (cols - CENTRE_CELL), CENTRE_CELL + (rows - CENTRE_CELL)] = grid[rows, cols]
+    with torch.no_grad():
+        logits = module(torch.from_numpy(np.stack((grid, turned))[:, None]))
+    np.testing.assert_allclose(logits[0].numpy(), logits[1].numpy(), atol=1e-3)

@@ -51,8 +51,9 @@ def _contour_grid(polygon, yaw_deg: float, world: WorldConfig) -> np.ndarray:
     return grid
 
 
-def test_a_learner_started_from_geometry_names_objects_it_has_never_trained_on(objects):
-    config = build_config("posemix")
+@pytest.mark.parametrize("preset", ["posemix", "posemix-shifts"])
+def test_a_learner_started_from_geometry_names_objects_it_has_never_trained_on(objects, preset):
+    config = build_config(preset)
     learner = DiscriminatorLearner(config, objects, checkpoint_dir=None, device="cpu")
     world = config.world
     grids = np.stack([_contour_grid(polygon, yaw, world) for polygon, yaw in
@@ -71,7 +72,7 @@ def test_a_fresh_posemix_from_scratch_is_not_the_geometry(objects, probability):
 
 
 def test_geometry_needs_templates():
-    with pytest.raises(ConfigError, match="discriminator.start.*only the 'posemix'"):
+    with pytest.raises(ConfigError, match="discriminator.start.*only the posemix or posemix-shifts"):
         build_config("transfer", overrides=["discriminator.start=geometry"])
     with pytest.raises(ConfigError, match="discriminator.start = 'shapes'"):
         build_config("posemix", overrides=["discriminator.start=shapes"])
@@ -92,3 +93,14 @@ def test_the_learner_starts_from_build_started_discriminator(objects):
     started = build_started_discriminator(config, objects)
     for name, tensor in learner.module.state_dict().items():
         assert torch.equal(tensor, started.state_dict()[name]), name
+
+
+def test_shifted_templates_stand_for_the_central_shift_bin_only(objects, probability):
+    """posemix-shifts holds the shift in its hypotheses, so its templates blur only over the
+    central third of the prior's shifts: sharper outlines than posemix's."""
+    central = geometric_contact_probability(objects, hypothesised_shifts=3)
+    assert central.shape == probability.shape
+    blurred = lambda p: ((p > 0.05) & (p < 0.95)).sum()
+    assert blurred(central) < 0.6 * blurred(probability)
+    with pytest.raises(ValueError, match="translate_range"):
+        geometric_contact_probability(objects, WorldConfig(translate_range=0.02), hypothesised_shifts=3)
