@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -256,6 +257,20 @@ def summarize(records: list[TrialRecord]) -> dict:
     }
 
 
+def _exit_with_parent(parent: int, period: float = 1.0) -> None:
+    """Worker initializer: end this worker once the process that started it is gone.
+
+    A parent killed by a signal (a SIGTERM from `pkill`, an operator's SIGKILL) cannot shut its
+    pool down, and the spawned workers would go on running their trials, orphaned, taking the
+    cores from whatever runs next. A daemon thread watches the parent's pid instead."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
     """Run `spec.trials` paired trials on all cores and return the summary with every record.
 
@@ -274,7 +289,8 @@ def evaluate(spec: EvalSpec, progress=None, stop=None) -> dict:
     if workers == 1:
         records = _run_chunk(spec, chunks[0], keep, stop)
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                 initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_run_chunk, spec, chunk, keep) for chunk in chunks]
             for future in futures:
                 records.extend(future.result())

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -423,3 +425,52 @@ def test_grids_as_text_round_trip_and_are_short():
         grid_from_text(["59-"] + text[1:])
     with pytest.raises(GridFormatError, match="'x'"):
         grid_from_text(["60x"] + text[1:])
+
+
+def _children(pid: int) -> list[int]:
+    """Live processes whose parent is `pid` (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads processes from /proc")
+def test_workers_end_when_a_killed_eval_leaves_them_orphaned():
+    """A killed `tandem eval` cannot shut its pool down: its workers must notice and stop,
+    not go on taking the cores (they did, for minutes, before they watched their parent)."""
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", "eval", "--explorer", "random", "--discriminator", "bayes",
+         "--trials", "400", "--workers", "2", "--seed", "4"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        workers: list[int] = []
+        while len(workers) < 2 and time.monotonic() < deadline:
+            time.sleep(0.5)
+            workers = [pid for pid in _children(parent.pid)
+                       if "multiprocessing-fork" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")]
+        assert len(workers) >= 2, "the evaluation never started its workers"
+        time.sleep(2.0)  # into their trials
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not any(_alive(pid) for pid in workers), "orphaned workers are still running"
