@@ -5,4 +5,4 @@ cd "$(dirname "$0")/.."
 bash deploy/setup.sh
 . .venv/bin/activate
 export OMP_NUM_THREADS=1
-python -m pytest -q "$@"
+python -m pytest -q --durations=25 "$@"
