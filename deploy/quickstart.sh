@@ -12,8 +12,8 @@ tandem train --preset smoke --run "$RUN" --logdir "$LOGDIR" --duration "${DURATI
 tandem eval --explorer ppo --explorer-checkpoint "$LOGDIR/checkpoints/explorer.pt" \
   --discriminator cnn --discriminator-checkpoint "$LOGDIR/checkpoints/discriminator.pt" \
   --max-actions 300 --trials 50 --json "$LOGDIR/eval-smoke.json"
-# The committed model of the best 2-core preset.
-for MODEL in transfer kickstart-turns kickstart quality; do
+# The headline committed model (the first of these that is present).
+for MODEL in posemix-shifts transfer kickstart-turns kickstart quality; do
   if [ -f "models/$MODEL/explorer.pt" ]; then
     tandem eval --explorer ppo --explorer-checkpoint "models/$MODEL/explorer.pt" \
       --discriminator cnn --discriminator-checkpoint "models/$MODEL/discriminator.pt" \
