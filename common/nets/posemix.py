@@ -27,9 +27,9 @@ the way a group convolution builds in rotation:
 
 Nothing about the polygons is built into it: its own initialisation is the same centred blob,
 with a little noise, for every object (`discriminator.start = "geometry"` starts the templates
-from the polygons instead, common.training.geometric_prior), and labelled grids do the rest. It is translation-blind beyond the one-
-cell shift the pose prior allows (the templates' blur absorbs that), which is right for this task
-and would not be for objects anywhere on the plane.
+from the polygons instead, common.training.geometric_prior), and labelled grids do the rest. It
+is translation-blind beyond the one-cell shift the pose prior allows (the templates' blur absorbs
+that), which is right for this task and would not be for objects anywhere on the plane.
 
 "posemix-shifts" also hypothesises that shift: each (object, yaw) is scored at `POSEMIX_SHIFTS`
 x `POSEMIX_SHIFTS` offsets across the pose prior's +-5 mm, and the head mixes over yaws and
@@ -37,14 +37,15 @@ shifts alike. Why: with the shift folded into the templates' blur, every cell ne
 reads as a coin toss, and the cells' evidence is counted as independent when it is not (they
 share one shift). The exact posterior with 3 x 3 shifts and no refinement is right on 0.98 of
 edge-follower trials where one shift gets 0.81 (100 trials, seed 1; docs/results.md).
-How: the (object, yaw) map is moved by each
-fraction of a cell by bilinear interpolation of its probabilities (`shift_blend`). Blending the
-log-likelihoods instead, which would let the trunk score moved grids with the unmoved table at
-posemix's cost, was tried: it multiplies the neighbouring maps, is sharper than the map at the
-true fraction, and from the polygons alone was right on only 0.79 of the same trials (0.98 with
-the probabilities blended). So the table is 9 times posemix's (6,480 hypotheses; a training step
-costs about 0.7-1 s on two cores against 0.1 s, whatever the batch: it is the table, not the
-grids, that costs), and the preset trains it on larger batches, less often.
+
+How: the (object, yaw) map is moved by each fraction of a cell by bilinear interpolation of its
+probabilities (`shift_blend`). Blending the log-likelihoods instead would let the trunk score
+moved grids with the unmoved table at posemix's cost. It was tried, and it multiplies the
+neighbouring maps, which is sharper than the map at the true fraction: from the polygons alone it
+was right on only 0.79 of the same trials (0.98 with the probabilities blended). So the table is
+9 times posemix's (6,480 hypotheses). A training step costs about 0.7-1 s on two cores against
+0.1 s, whatever the batch, since the table costs and the grids do not; the preset trains it on
+larger batches, less often.
 """
 
 from __future__ import annotations
@@ -159,8 +160,8 @@ class PoseMixtureTrunk(nn.Module):
         self.templates = nn.Parameter(_initial_templates(self.num_classes, size))
         self.floor_logit = nn.Parameter(torch.tensor(math.log(_INITIAL_FLOOR / (1 - _INITIAL_FLOOR))))
         self.register_buffer("sampling", _rotation_sampling_grids(self.yaws, size), persistent=False)
-        # (hypothesised shift, whole-cell shift di, whole-cell shift dj, weight): the bilinear
-        # blend that moves a probability map by each hypothesised fraction of a cell.
+        # Per hypothesised shift, its bilinear blend as (whole-cell di, whole-cell dj, weight)
+        # terms: what moves a probability map by that fraction of a cell.
         whole, blend = shift_blend(self.shifts)
         self.shift_terms = [[(int(whole[d // len(whole)]), int(whole[d % len(whole)]), float(w))
                              for d, w in enumerate(row) if w > 0] for row in blend]
