@@ -449,7 +449,6 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads processes from /proc")
 def test_workers_end_when_a_killed_eval_leaves_them_orphaned():
     """A killed `tandem eval` cannot shut its pool down: its workers must notice and stop,
     not go on taking the cores (they did, for minutes, before they watched their parent)."""

@@ -27,6 +27,14 @@ def _grid(seed: int, radius: int = 25) -> np.ndarray:
     return grid[None]
 
 
+def _quarter_turned(grid: np.ndarray) -> np.ndarray:
+    """`grid` (60, 60) turned a quarter about the centre cell: offsets (di, dj) -> (-dj, di)."""
+    rows, cols = np.nonzero(grid != UNEXPLORED)
+    turned = np.full_like(grid, UNEXPLORED)
+    turned[CENTRE_CELL - (cols - CENTRE_CELL), CENTRE_CELL + (rows - CENTRE_CELL)] = grid[rows, cols]
+    return turned
+
+
 def _trained_looking(seed: int) -> torch.nn.Module:
     """Templates that differ from object to object and from direction to direction."""
     module = build_discriminator("posemix", 10)
@@ -61,10 +69,7 @@ def test_outputs_do_not_change_when_the_grid_turns_a_quarter_about_the_centre():
     over yaws is the same for a grid and for it turned about the centre cell."""
     module = _trained_looking(2)
     grid = _grid(3)[0]
-    rows, cols = np.nonzero(grid != UNEXPLORED)
-    turned = np.full_like(grid, UNEXPLORED)
-    # (di, dj) -> (-dj, di): a quarter turn of the offsets from the centre cell.
-    turned[CENTRE_CELL - (cols - CENTRE_CELL), CENTRE_CELL + (rows - CENTRE_CELL)] = grid[rows, cols]
+    turned = _quarter_turned(grid)
     with torch.no_grad():
         logits = module(torch.from_numpy(np.stack((grid, turned))[:, None]))
     np.testing.assert_allclose(logits[0].numpy(), logits[1].numpy(), atol=1e-3)
@@ -161,9 +166,7 @@ def test_shifts_keep_the_quarter_turn_symmetry():
                                                      generator=torch.Generator().manual_seed(12)))
     module.eval()
     grid = _grid(13)[0]
-    rows, cols = np.nonzero(grid != UNEXPLORED)
-    turned = np.full_like(grid, UNEXPLORED)
-    turned[CENTRE_CELL - (cols - CENTRE_CELL), CENTRE_CELL + (rows - CENTRE_CELL)] = grid[rows, cols]
+    turned = _quarter_turned(grid)
     with torch.no_grad():
         logits = module(torch.from_numpy(np.stack((grid, turned))[:, None]))
     np.testing.assert_allclose(logits[0].numpy(), logits[1].numpy(), atol=1e-3)
