@@ -156,6 +156,11 @@ class PPOConfig:
     reward: str = _f("confident", "'confident': the paper's 1 when the discriminator first exceeds the threshold, "
                                   "right or wrong; 'correct': 1 only when its prediction then is right (the label "
                                   "is known in training), so the explorer gains nothing from fooling it")
+    true_class_gain: float = _f(0.0, "weight of a dense reward beside the end's: each move also pays this x "
+                                     "the rise, across the move, of the discriminator's probability of the "
+                                     "true object (known in training). Over an episode it sums to the "
+                                     "probability's total rise, so it cannot be farmed; 0 is the paper's "
+                                     "sparse reward")
     teacher: str = _f("", "kickstart the explorer from a fixed explorer ('edge'): the actors "
                           "record that explorer's move in every state the policy visits, and each PPO update adds "
                           "teacher_coef x the cross-entropy of the policy against it, fading to 0 over "
@@ -802,6 +807,10 @@ def validate(config: TandemConfig) -> TandemConfig:
         bad("ppo.teacher", config.ppo.teacher, f"must be '' or one of {', '.join(map(repr, teachers()))}")
     elif config.ppo.teacher and all_in_one(config):
         bad("ppo.teacher", config.ppo.teacher, "a fixed explorer only moves; an all-in-one explorer also predicts")
+    number("ppo.true_class_gain", 0, 10)
+    if config.ppo.true_class_gain and all_in_one(config):
+        bad("ppo.true_class_gain", config.ppo.true_class_gain,
+            "an all-in-one explorer has no discriminator whose probabilities could pay it")
     number("ppo.teacher_coef", 0)
     number("ppo.teacher_updates", 0)
     if config.schedule.mode not in ("async", "alternating"):

@@ -5,7 +5,10 @@ judges the grid before the move (marker removed); the explorer picks the move fr
 with the marker; the move is made; when the confidence exceeded the threshold, or the episode
 reached its action limit, the episode ends after that move, with reward 1 for a confident end
 (the paper's sparse reward, blind to correctness; with `ppo.reward = "correct"`, only for a
-confident end whose prediction is right) and 0 otherwise.
+confident end whose prediction is right) and 0 otherwise. With `ppo.true_class_gain` above 0 each
+move also pays that weight times the rise, across the move, of the discriminator's probability
+of the true object: the grid after the move is judged right away (the judgement the next step
+would have made anyway), so the dense reward costs no extra discriminator passes.
 
 What comes out goes to an `ActorSink`:
 - labelled grids: the discriminator's input after each move that revealed a new pixel, with the
@@ -119,6 +122,7 @@ class ActorCore:
         self.num_envs = config.actor.num_envs
         self.threshold = config.episode.confidence_threshold
         self.reward_correct_only = config.ppo.reward == "correct"
+        self.true_class_gain = float(config.ppo.true_class_gain)
         self.segment_length = config.actor.segment_length
         self.grid_batch = config.actor.publish_grids_every
         self.device = resolve_device(device or config.network.device)
@@ -180,6 +184,9 @@ class ActorCore:
         # The discriminator's last judgement of each env and the end rule, shared with the
         # evaluation's loop (common.agents.judging).
         self.judgements = EpisodeJudge(self.num_envs, self.num_classes, self.threshold)
+        # With the dense reward: the discriminator's probability of the true object in each env's
+        # last judgement (0 until a discriminator judges).
+        self.true_probability = np.zeros(self.num_envs)
         for index in range(self.num_envs):
             self._start_episode(index)
         self._reset_segment()
@@ -256,7 +263,9 @@ class ActorCore:
         judgements = self.judgements
         if judging:
             judgements.judge(self._judge)
-            confidence, prediction = judgements.confidence, judgements.prediction
+            # Copies: with the dense reward the judgements move on to the grids after the move
+            # before the episodes that end are recorded with these.
+            confidence, prediction = judgements.confidence.copy(), judgements.prediction.copy()
         else:
             confidence = np.full(K, 1.0 / self.num_classes)
             prediction = self.rng.integers(self.num_classes, size=K)
@@ -268,6 +277,7 @@ class ActorCore:
             else:
                 moves, logprobs, values = self.policy.act(grids)
             t = self._seg_t
+            probability_before = self.true_probability.copy() if self.true_class_gain else None
             if self.teacher is not None and teacher_weight(self.config.ppo, self.explorer_version) > 0:
                 self._seg_teacher[t] = self.teacher.act(grids, env.positions)
                 self.teacher.observe(moves)  # it follows where the policy went, not where it would have
@@ -306,6 +316,11 @@ class ActorCore:
             # An all-in-one guess pays only when right.
             correct = prediction == env.labels if self.reward_correct_only or self.predictions else None
             self._seg_rewards[t] = confidence_reward(confident, correct)
+            if probability_before is not None and judging:
+                # Judge the grids after the move now (only the envs whose view changed; the next
+                # step reuses these judgements), before any reset replaces an ended episode's.
+                judgements.judge(self._judge)
+                self._seg_rewards[t] += self.true_class_gain * (self.true_probability - probability_before)
             self._seg_dones[t] = ended
         # Grids that revealed a new pixel, before any reset overwrites them.
         if self.publishes_grids:
@@ -327,10 +342,15 @@ class ActorCore:
 
     def _judge(self, stale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The most probable object of each env in `stale`, and its probability."""
-        if self.fast_discriminator is not None:
+        if self.fast_discriminator is not None and not self.true_class_gain:
             return self.fast_discriminator.judge(stale)
-        judge = self.fixed_discriminator if self.fixed_discriminator is not None else self.discriminator
-        probs = judge.predict_proba(strip_marker(self.env.grids[stale]))
+        if self.fast_discriminator is not None:
+            probs = self.fast_discriminator.predict_proba(stale)
+        else:
+            judge = self.fixed_discriminator if self.fixed_discriminator is not None else self.discriminator
+            probs = judge.predict_proba(strip_marker(self.env.grids[stale]))
+        if self.true_class_gain:
+            self.true_probability[stale] = probs[np.arange(len(stale)), self.env.labels[stale]]
         return probs.argmax(axis=1), probs.max(axis=1)
 
     def _end_episode(self, index: int, confident: bool, confidence: float, prediction: int) -> None:

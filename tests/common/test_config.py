@@ -194,6 +194,8 @@ def test_baseline_modes_say_what_trains():
     (["ppo.teacher=info-gain"], "ppo.teacher = 'info-gain': must be '' or one of 'edge'"),
     (["ppo.teacher=edge", "episode.discriminator=all-in-one"], "an all-in-one explorer also predicts"),
     (["ppo.teacher_updates=-1"], "ppo.teacher_updates = -1: must be at least 0"),
+    (["ppo.true_class_gain=-0.5"], "ppo.true_class_gain = -0.5: must be at least 0 and at most 10"),
+    (["ppo.true_class_gain=0.5", "episode.discriminator=all-in-one"], "no discriminator whose probabilities"),
 ])
 def test_baseline_modes_refuse_what_cannot_train(overrides, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):

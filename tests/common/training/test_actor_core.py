@@ -133,6 +133,63 @@ def test_cached_judgements_equal_judging_every_step():
     assert reused > 100  # the cache was actually used
 
 
+def test_the_dense_reward_pays_each_moves_rise_in_the_true_objects_probability():
+    """With ppo.true_class_gain, a move that does not end its episode pays the weight times the
+    rise, from the grid before it to the grid after it, of the discriminator's probability of the
+    true object, as the torch module computes it; the end still pays the sparse reward. The
+    incremental discriminator and the torch one give the same."""
+    for arch in ("sparse", "small"):
+        core, sink, config = make_core(**{
+            "actor.num_envs": 4, "actor.segment_length": 40, "world.max_actions": 500,
+            "world.sensor_noise": 0.02, "ppo.true_class_gain": 0.5, "network.discriminator_arch": arch,
+        })
+        assert (core.fast_discriminator is not None) == (arch == "sparse")
+        discriminator = build_discriminator(arch, 10)
+        core.set_discriminator_weights(1, _scrambled_state(discriminator, 1))
+        core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+        rows = np.arange(core.num_envs)
+
+        def true_probability():
+            probs = core.discriminator.predict_proba(strip_marker(core.env.grids))
+            return probs[rows, core.env.labels]
+
+        expected, ended = [], []
+        for _ in range(40):
+            before = true_probability()
+            episodes = len(sink.episodes)
+            core.step()
+            after = true_probability()
+            expected.append(0.5 * (after - before))
+            ended.append(len(sink.episodes) > episodes)
+        segment = sink.segments[0]
+        going = ~segment.dones
+        assert going.sum() > 100 and np.abs(np.array(expected)[going]).max() > 1e-3  # it moved
+        np.testing.assert_allclose(segment.rewards[going], np.array(expected)[going], atol=1e-5)
+        # An episode that ended confidently still gets its 1 (plus the last move's rise).
+        assert all(r > 0.5 for r in segment.rewards[segment.dones & (segment.rewards != 0)])
+
+
+def test_the_dense_reward_leaves_the_episode_records_and_the_sparse_reward_alone():
+    """The judgements move on to the grids after the move before ended episodes are recorded;
+    what is recorded must still be the judgement that ended them, as without the dense reward."""
+    records = []
+    for gain in (0.0, 1.0):
+        core, sink, config = make_core(**{"actor.num_envs": 4, "actor.segment_length": 8,
+                                          "ppo.true_class_gain": gain})
+        discriminator = build_discriminator(config.network.discriminator_arch, 10)
+        state = {k: v * 0 for k, v in discriminator.state_dict().items()}
+        last_bias = [k for k in state if k.endswith("bias")][-1]
+        state[last_bias][3] = 50.0  # certain of object 3 whatever it sees
+        core.set_discriminator_weights(1, state)
+        core.set_explorer_weights(1, build_explorer(config.network.explorer_arch).state_dict())
+        for _ in range(8):
+            core.step()
+        records.append([(e.prediction, round(e.confidence, 6), e.actions) for e in sink.episodes])
+        # Every move ends its episode; its view did not get more certain, so only the end pays.
+        np.testing.assert_allclose(sink.segments[0].rewards, 1.0, atol=1e-6)
+    assert records[0] == records[1]
+
+
 def _scrambled_state(module, seed):
     """Weights big enough that the policy and the judgements are far from uniform."""
     generator = torch.Generator().manual_seed(seed)
