@@ -35,6 +35,7 @@ SERVICES = {
     "evaluator": "greedy trials of the newest weights, every so often, as metrics",
     "train": "start router, buffer, both learners and N actors on this machine",
     "soak": "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts",
+    "load": "synthetic actors at full speed into one real buffer: grids/s, drops, RSS, sample latency",
     "robot": "a trained pair on a finger through a driver over Zenoh (run), or the simulated finger (serve-sim)",
 }
 
@@ -62,6 +63,8 @@ def _service_module(command: str):
         from deploy import launch as module
     elif command == "soak":
         from deploy import soak as module
+    elif command == "load":
+        from deploy import load as module
     elif command == "robot":
         from services.robot import main as module
     else:
