@@ -11,7 +11,9 @@ It runs ``tandem train`` (by default ``--preset smoke --actors 1``, its own port
 - the weight versions announced, and the restarts the launcher made.
 
 ``--kill-every M`` also ``kill -9``s one service every M minutes, in turn (actor, buffer,
-learner-discriminator, learner-explorer, evaluator), to soak the restart path as well.
+learner-discriminator, learner-explorer, evaluator, router), to soak the restart path as well.
+The summary then gives, per process, its RSS once every service has been restarted once and its
+largest RSS after that: issue 20 asks that they stay within 10% of each other.
 
 At the end it stops the run as Ctrl-C would and writes ``soak.json`` (every sample) and
 ``soak.png`` (RSS per process against minutes, and the buffer's grids and losses) under
@@ -37,7 +39,8 @@ from pathlib import Path
 from typing import Any
 
 MAX_MINUTES = 30.0
-KILL_ORDER = ("actor", "buffer", "learner-discriminator", "learner-explorer", "evaluator")
+KILL_ORDER = ("actor", "buffer", "learner-discriminator", "learner-explorer", "evaluator", "router")
+FLAT_WITHIN = 0.10  # issue 20: RSS flat within 10% once each service has been restarted once
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -144,12 +147,27 @@ def summary_markdown(result: dict[str, Any]) -> str:
     samples = result["samples"]
     lines = [f"soak of {result['minutes']:g} min ({result['argv']}), {len(samples)} samples every "
              f"{result['interval']:g} s, launcher exit status {result['exit_status']}", "",
-             "| process | RSS first (MiB) | RSS last | RSS max |", "| --- | ---: | ---: | ---: |"]
+             "| process | RSS first (MiB) | RSS last | RSS max | after every first restart: RSS then / max since |",
+             "| --- | ---: | ---: | ---: | ---: |"]
+    # the first sample taken after each service of KILL_ORDER had been killed once
+    killed_so_far: set[str] = set()
+    round_done = None
+    for index, s in enumerate(samples):
+        killed_so_far.update(s.get("killed", []))
+        if round_done is None and killed_so_far >= set(KILL_ORDER):
+            round_done = index + 1
     names = sorted({name for s in samples for name in s["rss_mb"]})
     for name in names:
         values = [s["rss_mb"][name] for s in samples if s["rss_mb"].get(name) is not None]
-        if values:
-            lines.append(f"| {name} | {values[0]:.0f} | {values[-1]:.0f} | {max(values):.0f} |")
+        if not values:
+            continue
+        flat = "-"
+        later = [s["rss_mb"][name] for s in samples[round_done or len(samples):] if s["rss_mb"].get(name)]
+        if later:
+            growth = max(later) / later[0] - 1.0
+            flat = (f"{later[0]:.0f} / {max(later):.0f} ({growth:+.0%}, "
+                    f"{'flat' if growth <= FLAT_WITHIN else 'NOT flat'} within {FLAT_WITHIN:.0%})")
+        lines.append(f"| {name} | {values[0]:.0f} | {values[-1]:.0f} | {max(values):.0f} | {flat} |")
     last = samples[-1] if samples else {"buffer": {}, "versions": {}, "restarts": 0}
     # a restarted buffer counts afresh: add up the last counters of each buffer process
     per_process: dict[Any, dict[str, Any]] = {}

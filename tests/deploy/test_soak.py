@@ -37,5 +37,23 @@ def test_plot_and_summary(tmp_path):
     soak.plot(samples, tmp_path / "soak.png", "t")
     assert (tmp_path / "soak.png").stat().st_size > 1000
     text = soak.summary_markdown(result)
-    assert "| router | 50 | 52 | 52 |" in text
+    assert "| router | 50 | 52 | 52 | - |" in text  # not every service was restarted yet
     assert "summed over 2 buffer process(es)" in text and "| lost | 6 | 0 |" in text and "launcher restarts 1" in text and "['buffer']" in text
+
+
+def test_summary_checks_rss_after_every_service_restarted_once():
+    """Issue 20: after the first restart of each service (the router too) every process's RSS must
+    stay within 10%; the summary says per process whether it did."""
+    assert soak.KILL_ORDER[-1] == "router"
+    samples = []
+    for m, victim in enumerate([*soak.KILL_ORDER, None, None]):
+        router = 300.0 + 67 * min(m, 4) + (40 if m == 7 else 0)  # steps until the round ends, then +40
+        samples.append({"minutes": m, "rss_mb": {"router": router, "buffer": 200.0},
+                        "buffer": {"pid": 1, "size": 1, "inserted_total": 1, "seq": {}}, "versions": {},
+                        "restarts": m, "killed": [victim] if victim else []})
+    text = soak.summary_markdown({"argv": "x", "minutes": 8, "interval": 60, "exit_status": 0, "samples": samples})
+    assert "| buffer | 200 | 200 | 200 | 200 / 200 (+0%, flat within 10%) |" in text
+    assert "| router | 300 | 608 | 608 | 568 / 608 (+7%, flat within 10%) |" in text
+    samples[-1]["rss_mb"]["router"] = 700.0
+    text = soak.summary_markdown({"argv": "x", "minutes": 8, "interval": 60, "exit_status": 0, "samples": samples})
+    assert "568 / 700 (+23%, NOT flat within 10%)" in text
