@@ -522,6 +522,15 @@ def _cmd_config(args: argparse.Namespace) -> int:
         for name, default, help_text in field_help():
             print(f"{name} = {display_floats(default)!r}\n    {help_text}")
         return 0
+    if args.write_presets:
+        from common.config import PRESETS, preset_file_text
+
+        folder = Path(args.write_presets)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name in sorted(PRESETS):
+            (folder / f"{name}.toml").write_text(preset_file_text(name))
+        print(f"wrote {len(PRESETS)} presets to {folder}/<preset>.toml")
+        return 0
     print(to_toml(build_config(args.preset, args.config, args.set), for_display=True))
     return 0
 
@@ -675,6 +684,8 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("--config", help="TOML file")
     config.add_argument("--set", action="append", default=[], help="section.field=value")
     config.add_argument("--fields", action="store_true", help="list every field with its help")
+    config.add_argument("--write-presets", metavar="DIR", help="write every preset in full to DIR/<preset>.toml "
+                        "(deploy/configs is made so; a test keeps it so)")
     config.set_defaults(handler=_cmd_config)
 
     certs = commands.add_parser("certs", help="make a development CA, TLS certificates and passwords for "

@@ -887,6 +887,12 @@ def to_toml(config: TandemConfig, *, for_display: bool = False) -> str:
     return tomli_w.dumps(display_floats(data) if for_display else data)
 
 
+def preset_file_text(name: str) -> str:
+    """deploy/configs/<name>.toml: the preset resolved in full, floats exact (`tandem config
+    --write-presets deploy/configs` writes them all)."""
+    return to_toml(build_config(name))
+
+
 def display_floats(value: Any) -> Any:
     """`value` with every float in it (also in dicts, lists, tuples) rounded to 12 significant
     digits, for display: the finger height 0.05 + 0.05 + 0.0185 * 0.25 is stored as

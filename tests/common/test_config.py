@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import PRESETS, ConfigError, build_config, field_help, teacher_weight, to_toml
+from common.config import PRESETS, ConfigError, build_config, field_help, preset_file_text, teacher_weight, to_toml
 from common.nets.networks import DISCRIMINATOR_ARCHITECTURES, EXPLORER_ARCHITECTURES
 
 CONFIGS = Path(__file__).resolve().parents[2] / "deploy" / "configs"
@@ -24,8 +24,10 @@ def test_committed_toml_is_the_resolved_preset(preset):
     """deploy/configs/<preset>.toml is what `tandem config --preset <preset>` prints; a preset
     changed without regenerating its file would make `--config` and `--preset` disagree."""
     path = CONFIGS / f"{preset}.toml"
-    assert path.is_file(), f"missing {path}: write it with tandem config --preset {preset}"
+    assert path.is_file(), f"missing {path}: write it with tandem config --write-presets deploy/configs"
     assert build_config(toml_path=path) == build_config(preset)
+    # generated, every field written out: a new field shows in the files too
+    assert path.read_text() == preset_file_text(preset), "regenerate: tandem config --write-presets deploy/configs"
 
 
 def test_toml_round_trip_and_overrides():
