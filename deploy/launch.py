@@ -12,13 +12,14 @@ Every service runs as its own subprocess, ``python -m common.cli <service> --con
    (both, or the one the config trains: `learner_services`),
    the actors and (unless ``evaluator.enabled`` is false) ``tandem evaluator``, each writing one
    log file under ``<logdir>/logs/``;
-3. watches them: any service but the router that dies is logged loudly and replaced, with a
-   backoff if it keeps crashing: an actor, the recorder or the evaluator, and also the buffer
-   (it reloads its snapshot and replays its journal) and a learner (it resumes from its
-   checkpoint and continues its version numbers); training pauses meanwhile, since the others
-   wait for the buffer's replies and keep the last weights. A dead router, or a buffer or
-   learner that dies `ESSENTIAL_CRASH_LIMIT` times within `ESSENTIAL_CRASH_WINDOW_S`, is fatal:
-   everything stops and the exit status is 1;
+3. watches them: any service that dies is logged loudly and replaced, with a backoff if it
+   keeps crashing: an actor, the recorder or the evaluator, and also the buffer (it reloads its
+   snapshot and replays its journal), a learner (it resumes from its checkpoint and continues
+   its version numbers) and the router (on the same endpoint, at once: every other session
+   reconnects to it by itself and declares again what it serves); training pauses meanwhile,
+   since the others wait for the buffer's replies and keep the last weights. The router, the
+   buffer or a learner dying `ESSENTIAL_CRASH_LIMIT` times within `ESSENTIAL_CRASH_WINDOW_S` is
+   fatal: everything stops and the exit status is 1;
 4. meanwhile shows a progress line (``deploy.progress``: elapsed and remaining time, env steps/s,
    weight versions, recent success and episode length, buffer fill), redrawn on a terminal and
    printed every minute into a log;
@@ -68,9 +69,8 @@ CONFIG_NAME = "config.toml"
 ROUTER, RECORD, BUFFER = "router", "record", "buffer"
 LEARNER_DISCRIMINATOR, LEARNER_EXPLORER, ACTOR = "learner-discriminator", "learner-explorer", "actor"
 EVALUATOR = "evaluator"
-FATAL_SERVICES = (ROUTER,)  # everything talks through it: its death stops the run
 # Restarted like actors, but a crash loop is fatal: the run cannot train without them.
-ESSENTIAL_SERVICES = (BUFFER, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER)
+ESSENTIAL_SERVICES = (ROUTER, BUFFER, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER)
 ESSENTIAL_CRASH_LIMIT = 5
 ESSENTIAL_CRASH_WINDOW_S = 600.0
 # Stop order, by tier: actors first, router last. A tier gets SIGTERM as soon as the one before
@@ -92,6 +92,9 @@ STOP_TIERS: list[tuple[tuple[str, ...], float]] = [
 EARLY_SIGTERM = (RECORD,)
 READY_TIMEOUT_S = {ROUTER: 30.0, BUFFER: 90.0}
 RESTART_BACKOFF_S = (1.0, 30.0)  # first delay, cap; doubles per crash within RESTART_WINDOW_S
+# Everything waits while the router is down (zenoh drops what is put meanwhile), so it comes back
+# at once: its endpoint's port is free again as soon as the dead process's socket is closed.
+ROUTER_RESTART_BACKOFF_S = (0.05, 5.0)
 RESTART_WINDOW_S = 60.0
 
 PR_SET_PDEATHSIG = 1
@@ -315,8 +318,9 @@ class ChildSpec:
     ready_text: str | None = None
 
     @property
-    def fatal(self) -> bool:
-        return self.service in FATAL_SERVICES
+    def essential(self) -> bool:
+        """Restarted when it dies, but the run stops when it keeps dying."""
+        return self.service in ESSENTIAL_SERVICES
 
 
 def actor_id(slot: int) -> str:
@@ -576,12 +580,12 @@ class Launcher:
         return True
 
     # -- watching --------------------------------------------------------------------------------
-    def _restart_delay(self, name: str) -> float:
+    def _restart_delay(self, spec: ChildSpec) -> float:
         now = time.monotonic()
-        recent = [t for t in self.restarts.get(name, []) if now - t < RESTART_WINDOW_S]
+        recent = [t for t in self.restarts.get(spec.name, []) if now - t < RESTART_WINDOW_S]
         recent.append(now)
-        self.restarts[name] = recent
-        first, cap = RESTART_BACKOFF_S
+        self.restarts[spec.name] = recent
+        first, cap = ROUTER_RESTART_BACKOFF_S if spec.service == ROUTER else RESTART_BACKOFF_S
         return min(cap, first * 2 ** (len(recent) - 1))
 
     def check_children(self) -> None:
@@ -599,17 +603,15 @@ class Launcher:
             now = time.monotonic()
             deaths = [t for t in self.deaths.get(child.spec.name, []) if now - t < ESSENTIAL_CRASH_WINDOW_S] + [now]
             self.deaths[child.spec.name] = deaths
-            crash_loop = child.spec.service in ESSENTIAL_SERVICES and len(deaths) >= ESSENTIAL_CRASH_LIMIT
-            if child.spec.fatal or crash_loop:
-                why = (f"it died {len(deaths)} times in {ESSENTIAL_CRASH_WINDOW_S:.0f} s" if crash_loop
-                       else f"{child.spec.service} is essential")
-                self.shout(message + f"\n{why}: stopping everything")
+            if child.spec.essential and len(deaths) >= ESSENTIAL_CRASH_LIMIT:
+                self.shout(message + f"\nit died {len(deaths)} times in {ESSENTIAL_CRASH_WINDOW_S:.0f} s: "
+                           "stopping everything")
                 self.exit_code = 1
                 self.stop_reason = f"{child.spec.name} died"
                 self.stop_requested.set()
                 return
-            delay = self._restart_delay(child.spec.name)
-            self.shout(message + f"\nrestarting {child.spec.name} in {delay:.0f} s")
+            delay = self._restart_delay(child.spec)
+            self.shout(message + f"\nrestarting {child.spec.name} in {delay:.{0 if delay >= 1 else 2}f} s")
             if child.spec.service == ACTOR:
                 spec = actor_spec(self.plan, child.spec.slot)
             else:
@@ -700,7 +702,7 @@ class Launcher:
             if code == 0:  # it finished its exit between the last look and the SIGKILL: a clean stop
                 continue
             message = f"{child.spec.name} (pid {child.pid}) did not stop within the grace period: killed"
-            if child.spec.service in (*ESSENTIAL_SERVICES, *FATAL_SERVICES):
+            if child.spec.essential:
                 self.shout(message)
             else:  # an actor, the evaluator or the recorder loses nothing that matters
                 self.say(message)

@@ -421,6 +421,7 @@ EVALUATOR = _service(
 
 ROUTER = MetricsRecord("router", "the Zenoh router that every other service connects to", (
     UPTIME,
+    PID,  # a restarted router is told apart by it (the launcher restarts a dead one)
     F("listen", str, "", "the endpoint it listens on"),
     F("transports", dict, "count", "connected sessions per kind (client, peer, router)"),
     F("alive", dict, "count", "liveliness tokens per service"),

@@ -26,7 +26,7 @@ the actors' total env steps. Event files are flushed every ``--flush-secs`` and 
 `plot_curves(logdir, png_path)` draws success rate, episode length, discriminator accuracy and
 the losses against time from the event files (for docs/); `plot_greedy(logdir, png_path)` draws
 the evaluator's greedy success and actions against wall-clock minutes and `greedy_table` says
-when it first reached 0.8, 0.9 and 0.95.
+when it first reached 0.8, 0.9, 0.95 and 0.98.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ EVALUATOR_TAGS: dict[str, str] = {f"evaluator/{name}": EVALUATOR_FIELDS[name] fo
 )}
 EVALUATIONS = EVALUATOR_FIELDS["evaluations"]
 ENV_STEPS = ACTOR_FIELDS["env_steps"]
-GREEDY_THRESHOLDS = (0.8, 0.9, 0.95)
+GREEDY_THRESHOLDS = (0.8, 0.9, 0.95, 0.98)  # issue 18 asks for the minutes to 0.95 and 0.98
 for _kind in ("discriminator", "explorer"):
     for _name in ("version", "loss", "accuracy", "train_accuracy", "updates_per_s", "policy_loss", "value_loss",
                   "entropy"):
@@ -382,11 +382,16 @@ def plot_greedy(logdir: str | Path, png_path: str | Path, thresholds=GREEDY_THRE
     else:
         top.text(0.5, 0.5, "no evaluations recorded", ha="center", va="center", transform=top.transAxes,
                  color="gray")
+    # One label per evaluation: thresholds first reached at the same one share it (they overlapped).
+    reached: dict[int, tuple[dict, list[float]]] = {}
     for threshold, point in minutes_to_reach(points, thresholds).items():
         top.axhline(threshold, color="gray", linewidth=0.6, linestyle=":")
         if point is not None:
-            top.annotate(f"{threshold:g} at {point['minutes']:.0f} min", (point["minutes"], point["success"]),
-                         textcoords="offset points", xytext=(6, -12), fontsize=8)
+            reached.setdefault(id(point), (point, []))[1].append(threshold)
+    for row, (point, reached_there) in enumerate(reached.values()):
+        top.annotate(f"{' / '.join(f'{t:g}' for t in reached_there)} at {point['minutes']:.0f} min",
+                     (point["minutes"], point["success"]), textcoords="offset points",
+                     xytext=(6, -12 - 10 * row), fontsize=8)
     top.set_ylim(0.0, 1.02)
     top.set_ylabel("greedy success")
     top.set_title("greedy success (evaluator: fixed seed, newest weights)")
@@ -417,7 +422,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", metavar="PNG", help="draw the curves already in --logdir into PNG and exit")
     parser.add_argument("--greedy", metavar="PNG",
                         help="draw the evaluator's greedy success against minutes into PNG, print the minutes "
-                             "to reach 0.8, 0.9 and 0.95, and exit")
+                             "to reach 0.8, 0.9, 0.95 and 0.98, and exit")
 
 
 def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode: str = "seconds",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -101,6 +102,7 @@ def run_router(
                 alive = Counter(service for service, _ in watcher.members())
                 metrics.publish(ROUTER_METRICS.build(
                     uptime_s=round(time.monotonic() - started, 1),
+                    pid=os.getpid(),
                     listen=listen,
                     transports=_transport_counts(session),
                     alive=dict(alive),

@@ -5,8 +5,10 @@ it, that both weight versions keep rising afterwards (a restarted learner contin
 own last version), and, for the buffer, that the restarted buffer reloads (snapshot + journal)
 at least every grid it had reported storing before the kill: what a kill can lose is only the
 batches still queued in its subscriber and those sent while it is down (services/buffer/main.py,
-docs/reliability.md). A dead router is the one fatal fault: the launcher stops everything and
-exits with status 1, leaving no process behind. Waits are generous; no timing is asserted.
+docs/reliability.md). Last the router (issue 20): the launcher restarts it on the same
+endpoint, every service reconnects by itself, the buffer keeps what it stored, and both weight
+versions rise again; the run then stops cleanly, leaving no process behind. The pause is printed.
+Waits are generous; no timing is asserted.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from tests.deploy.test_launch import LauncherRun, _survivors, _wait
 from tests.zenoh_fixtures import free_port
 
 KINDS = ("explorer", "discriminator")
-VICTIMS = ("buffer", "actor", "learner-discriminator", "learner-explorer", "evaluator")
+VICTIMS = ("buffer", "actor", "learner-discriminator", "learner-explorer", "evaluator", "router")
 
 
 def _fields(watch: MetricsWatcher, service: str) -> dict:
@@ -63,13 +65,18 @@ def test_each_service_killed_in_turn_restarts_and_training_goes_on(tmp_path):
                           run, logdir)
                     stored = _fields(watch, "buffer")
                     assert stored["size"] < stored["capacity"], "the store must not evict during the test"
+                size_before = _fields(watch, "buffer").get("size") or 0
                 os.kill(victim.pid, signal.SIGKILL)
+                killed_at = time.monotonic()
 
                 # it restarts: a new process of the same service, and (via metrics) it is running
                 _wait(lambda: run.text().count("restarted ") > restarts_before, 120,
                       f"the launcher restarting {victim_service}", run, logdir)
                 [replacement] = _wait(lambda: [p for p in run.services(victim_service) if p.pid != victim.pid] or None,
                                       60, f"a new {victim_service} process", run, logdir)
+                if victim_service == "router":
+                    print(f"router killed: restarted as pid {replacement.pid} "
+                          f"{time.monotonic() - killed_at:.1f} s after the kill")
                 if victim_service != "actor":  # an actor has a fresh id; the others report under their own
                     _wait(lambda: _fields(watch, victim_service).get("pid") == replacement.pid, 240,
                           f"metrics from the restarted {victim_service}", run, logdir)
@@ -94,14 +101,16 @@ def test_each_service_killed_in_turn_restarts_and_training_goes_on(tmp_path):
                 # weight versions keep rising, above what was published before the kill
                 _wait(lambda: all(versions().get(k, 0) > before.get(k, 0) for k in KINDS), 300,
                       f"both weight versions rising after the {victim_service} kill", run, logdir)
+                if victim_service == "router":
+                    # nothing the buffer stored was lost while its router was away
+                    print(f"router killed: both weight versions rose again {time.monotonic() - killed_at:.1f} s "
+                          "after the kill")
+                    assert (_fields(watch, "buffer").get("size") or 0) >= size_before
 
-            assert run.process.poll() is None, "no kill but the router's may stop the run"
-            # the one fatal fault: a dead router stops everything, exit status 1, nothing left
-            [router] = run.services("router")
-            os.kill(router.pid, signal.SIGKILL)
+            assert run.process.poll() is None, "no kill may stop the run"
+            run.process.send_signal(signal.SIGTERM)
             code = run.process.wait(60)
-        assert code == 1, run.text()[-3000:]
-        assert "router" in run.text() and "stopping everything" in run.text()
+        assert code == 0, run.text()[-3000:]
         deadline = time.monotonic() + 10
         while _survivors(run, logdir) and time.monotonic() < deadline:
             time.sleep(0.2)

@@ -132,12 +132,13 @@ def test_command_lines(tmp_path):
     assert [a.name for a in actors] == ["actor-0", "actor-1", "actor-2"]
     evaluator = specs[8]
     assert evaluator.argv[6:] == ["--id", "0", "--started", repr(plan.started)]  # elapsed_s counts from the launch
-    assert evaluator.ready_text == "tandem evaluator 0 ready" and not evaluator.fatal
+    assert evaluator.ready_text == "tandem evaluator 0 ready" and not evaluator.essential
     ids = [a.argv[a.argv.index("--id") + 1] for a in actors]
     assert len(set(ids)) == 3 and all(i.startswith(f"a{n}-") for n, i in enumerate(ids))
     assert launch.actor_spec(plan, 0).instance_id != actors[0].instance_id  # a replacement gets a new id
-    assert {s.service for s in specs if s.fatal} == {"router"}  # the buffer and learners are restarted
-    assert set(launch.ESSENTIAL_SERVICES) == {"buffer", "learner-discriminator", "learner-explorer"}
+    # every service is restarted; a crash loop of these stops the run
+    assert {s.service for s in specs if s.essential} == {"router", "buffer", "learner-discriminator",
+                                                         "learner-explorer"}
     assert [tier[0] for tier, _ in launch.STOP_TIERS] == ["actor", "learner-explorer", "buffer", "record", "router"]
     assert launch.STOP_TIERS[0][0] == ("actor", "evaluator")
     no_record = launch.build_specs(launch.resolve(parse("--no-record", "--actors", "0", "--logdir", str(tmp_path),
