@@ -732,7 +732,8 @@ def _user_error(error: Exception) -> tuple[str, int] | None:
 
     if isinstance(error, CheckpointError):  # wrong kind, object set or architecture; unreadable
         return str(error), 2
-    from common.transport.zenoh_io import RouterUnreachable, SecurityConfigError
+    from common.transport.security import SecurityConfigError
+    from common.transport.session import RouterUnreachable
 
     if isinstance(error, SecurityConfigError):
         return str(error), 2

@@ -126,8 +126,9 @@ def synthetic_actor(index: int, endpoint: str, config_path: str, batches_per_seg
     """Publish grid batches and segments as fast as the transport takes them, from `go` to `stop`."""
     from common.config import build_config
     from common.sim.objects import load_object_set
+    from common.transport.pubsub import MessagePublisher
+    from common.transport.session import open_session, zenoh_message_limit
     from common.transport.wire import Keys
-    from common.transport.zenoh_io import MessagePublisher, open_session, zenoh_message_limit
 
     config = build_config(toml_path=config_path)
     keys = Keys(config.transport.run)
@@ -226,8 +227,8 @@ class Sampler(threading.Thread):
         return (*message.encode(), self.keys.buffer_segments)
 
     def run(self) -> None:
+        from common.transport.query import RequestError, request_async
         from common.transport.wire import SampleReply, SegmentReply, WireError
-        from common.transport.zenoh_io import RequestError, request_async
 
         limit = self.config.transport.max_message_bytes
         while not self.finished.is_set():
@@ -404,8 +405,8 @@ def markdown(stages: list[dict[str, Any]], preset: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from common.config import build_config, to_toml
+    from common.transport.session import open_session
     from common.transport.wire import Keys
-    from common.transport.zenoh_io import open_session
     from deploy.soak import free_port
     from services.metrics.main import MetricsWatcher
 

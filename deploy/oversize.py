@@ -6,7 +6,7 @@
 shared memory off (as a sender on another host would be), publishes on the grids key:
 
 1. `count_huge` messages of `huge_mb` MB (default 4 x 200 MB): above zenoh's receive limit
-   (`common.transport.zenoh_io.zenoh_message_limit`), so zenoh discards them as they arrive;
+   (`common.transport.session.zenoh_message_limit`), so zenoh discards them as they arrive;
 2. `count_between` messages just over ``max_message_bytes`` but under zenoh's limit (default
    8): they reach the buffer, whose decoder refuses, counts and logs them;
 
@@ -69,7 +69,7 @@ def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, reconne
     import zenoh
 
     from common.config import build_config
-    from common.transport.zenoh_io import open_session, zenoh_message_limit
+    from common.transport.session import open_session, zenoh_message_limit
     from common.transport.wire import Keys
     from services.metrics.main import MetricsWatcher
 

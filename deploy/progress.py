@@ -73,7 +73,7 @@ class Progress:
 
     def open(self, wait: float = 10.0) -> None:
         """Connect to the router and start listening; raises if the router cannot be reached."""
-        from common.transport.zenoh_io import open_client  # zenoh: see progress_line
+        from common.transport.session import open_client  # zenoh: see progress_line
         from common.transport.wire import Keys
         from services.metrics.main import MetricsWatcher
 

@@ -189,7 +189,7 @@ def summary_markdown(result: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     # zenoh, imported by the soak that runs: `tandem soak --help` and the CLI's parser go without it.
-    from common.transport.zenoh_io import open_session
+    from common.transport.session import open_session
     from common.transport.wire import Keys
     from services.metrics.main import MetricsWatcher
 

@@ -37,7 +37,10 @@ from common.config import ConfigError, TandemConfig, build_config, display_float
 from common.files import read_json_state
 from common.transport.metrics_schema import COMMON as COMMON_METRICS
 from common.transport.schedule import MODES
-from common.transport.zenoh_io import MetricsPublisher, WeightsServer, declare_alive, open_client
+from common.transport.membership import declare_alive
+from common.transport.pubsub import MetricsPublisher
+from common.transport.session import open_client
+from common.transport.weights_server import WeightsServer
 from common.transport.wire import Keys
 
 log = logging.getLogger("tandem.service")

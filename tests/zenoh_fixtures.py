@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from common.transport.zenoh_io import open_session
+from common.transport.session import open_session
 from common.transport.wire import Keys
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -161,7 +161,8 @@ class RouterProcess(ChildProcess):
 
 TOKEN_HOLDER = """
 import sys, time
-from common.transport.zenoh_io import open_session, declare_alive
+from common.transport.membership import declare_alive
+from common.transport.session import open_session
 from common.transport.wire import Keys
 endpoint, run, service, ident = sys.argv[1:5]
 with open_session("client", connect=[endpoint]) as session:

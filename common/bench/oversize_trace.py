@@ -26,7 +26,7 @@ ANSI = re.compile(r"\x1b\[[0-9;]*m")
 def _router(endpoint: str, limit: int, seconds: float) -> None:
     import zenoh
 
-    from common.transport.zenoh_io import make_config
+    from common.transport.session import make_config
 
     zenoh.init_log_from_env_or("warn")
     # The admin space switched on (the project's router leaves it off), to show it has no counter either.
@@ -38,7 +38,7 @@ def _router(endpoint: str, limit: int, seconds: float) -> None:
 
 
 def run(limit: int = 1 << 20, size: int = 2 << 20, out=print) -> None:
-    from common.transport.zenoh_io import open_session
+    from common.transport.session import open_session
 
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))

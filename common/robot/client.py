@@ -26,8 +26,8 @@ from common.transport.driver_wire import (
     TrialReady,
     TrialStart,
 )
+from common.transport.query import request
 from common.transport.wire import Keys, WireError
-from common.transport.zenoh_io import request
 
 log = logging.getLogger("tandem.robot.client")
 

@@ -38,8 +38,9 @@ from common.transport.driver_wire import (
     TrialStart,
     decode_command,
 )
+from common.transport.query import QueryServer
+from common.transport.session import RateLimitedLog
 from common.transport.wire import Keys, WireError
-from common.transport.zenoh_io import QueryServer, RateLimitedLog
 
 log = logging.getLogger("tandem.robot.driver")
 

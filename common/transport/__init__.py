@@ -1,7 +1,9 @@
 """Everything on the Zenoh wire: key expressions and message schemas (`wire`), each service's
-declared metrics fields (`metrics_schema`), sessions, publishers, subscribers, weights server
-and client, membership (`zenoh_io`), the alternating schedule's phase protocol (`schedule`),
-which weight versions to follow (`versions`), and the development TLS certificates (`certs`).
+declared metrics fields (`metrics_schema`), sessions (`session`), TLS, login and access control
+(`security`), publishers and subscribers (`pubsub`), request / reply (`query`), the weights
+server and client (`weights_server`, `weights_client`), membership (`membership`), the
+alternating schedule's phase protocol (`schedule`), which weight versions to follow
+(`versions`), and the development TLS certificates (`certs`).
 
 May import: `common.config`, `common.sim` (the grid encoding) and modules of this room; not
 `common.nets`. Imports are absolute, so `zenoh` always means the library.

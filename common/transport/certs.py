@@ -29,8 +29,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 # The roles, each also the zenoh user it logs in as: access control
-# (common.transport.zenoh_io.access_control) grants rights by these user names.
-from common.transport.zenoh_io import ROLES
+# (common.transport.security.access_control) grants rights by these user names.
+from common.transport.security import ROLES
 
 DEFAULT_DAYS = 365
 

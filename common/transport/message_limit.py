@@ -1,7 +1,7 @@
 """Zenoh's receive limit, and the senders' guard that keeps messages above it visible.
 
 Every session is opened with ``transport/link/rx/max_message_size`` = `receive_limit` of
-``transport.max_message_bytes`` (`common.transport.zenoh_io.zenoh_message_limit`). What zenoh
+``transport.max_message_bytes`` (`common.transport.session.zenoh_message_limit`). What zenoh
 1.10 does with a message above a receiver's limit, measured on loopback (a router and two
 clients, limit 1 MiB, a 2 MiB put; issue 20, goal 5):
 

@@ -162,7 +162,7 @@ class PhaseBroadcaster:
     def __init__(self, session: Any, keys: Keys, sender: str, *, interval: float = REPUBLISH_INTERVAL) -> None:
         # zenoh, imported by the sessions that announce or follow phases: the phase records and
         # MODES are read without it (the services' argument parsing, the in-process runner).
-        from common.transport.zenoh_io import MessagePublisher
+        from common.transport.pubsub import MessagePublisher
 
         self.interval = interval
         self.announced = 0
@@ -211,7 +211,7 @@ class PhaseWatcher:
     """
 
     def __init__(self, session: Any, keys: Keys, *, on_change: Callable[[Phase], Any] | None = None) -> None:
-        from common.transport.zenoh_io import QueueSubscriber  # zenoh: see PhaseBroadcaster
+        from common.transport.pubsub import QueueSubscriber  # zenoh: see PhaseBroadcaster
 
         self.on_change = on_change
         self.heard = 0

@@ -13,7 +13,7 @@ a payload:
 - a version is offered to a gate only from a *reply* to a weights query, with the replier's id
   that zenoh reports (``Reply.replier_id``). Zenoh fills it from the replying session; no API
   call sets it, and a router refuses a second session that opens with a zid already connected
-  (checked with zenoh-python 1.10.2, see common.transport.zenoh_io.WeightsClient);
+  (checked with zenoh-python 1.10.2, see common.transport.weights_client.WeightsClient);
 - notices (pub/sub) carry no such id (``Sample.source_info`` is empty for an ordinary put, and a
   publisher may set it to any id it has seen), so a notice is only a hint to fetch: a version a
   notice claims counts once its source's reply confirms it. A claim above what the source then

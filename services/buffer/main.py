@@ -73,7 +73,10 @@ from common.replay.rate_limiter import SampleToInsertRatio
 from common.transport.metrics_schema import BUFFER as BUFFER_METRICS
 from common.transport.schedule import MODES
 from common.replay.segment_queue import SegmentQueue
-from common.transport.zenoh_io import QueryServer, QueueSubscriber, WeightsClient, zenoh_message_limit
+from common.transport.pubsub import QueueSubscriber
+from common.transport.query import QueryServer
+from common.transport.session import zenoh_message_limit
+from common.transport.weights_client import WeightsClient
 from common.transport.wire import (
     GridBatch,
     SampleReply,

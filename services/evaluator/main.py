@@ -46,7 +46,7 @@ from common.config import TandemConfig, all_in_one, episode_judge, trained_kinds
 from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
 from common.evaluation.trials import EvalSpec, evaluate
 from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
-from common.transport.zenoh_io import WeightsClient
+from common.transport.weights_client import WeightsClient
 from common.transport.wire import WEIGHT_KINDS, Weights
 from services.base import Service, add_common_arguments, run_service
 

@@ -58,6 +58,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.transport.metrics_schema import LEARNER_DISCRIMINATOR as LEARNER_DISCRIMINATOR_METRICS
+from common.transport.query import RequestError, request_async
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
@@ -68,7 +69,7 @@ from common.transport.schedule import (
     explorer_phase,
     phase_from_dict,
 )
-from common.transport.zenoh_io import RateLimitedLog, RequestError, request_async
+from common.transport.session import RateLimitedLog
 from common.transport.wire import SampleReply, SampleRequest, WireError
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)

@@ -65,12 +65,9 @@ from common.transport.schedule import (
     phase_from_dict,
 )
 from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
-from common.transport.zenoh_io import (
-    RateLimitedLog,
-    RequestError,
-    WeightsClient,
-    request_async,
-)
+from common.transport.query import RequestError, request_async
+from common.transport.session import RateLimitedLog
+from common.transport.weights_client import WeightsClient
 from common.transport.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)

@@ -43,8 +43,11 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from common.transport import metrics_schema
+from common.transport.membership import MembershipWatcher
+from common.transport.pubsub import QueueSubscriber
+from common.transport.session import RateLimitedLog, open_client
+from common.transport.weights_client import WeightsClient
 from common.transport.wire import WEIGHT_KINDS, Keys, Metrics
-from common.transport.zenoh_io import MembershipWatcher, QueueSubscriber, RateLimitedLog, WeightsClient, open_client
 from services.base import add_common_arguments, config_from_args, configure_logging
 
 log = logging.getLogger("tandem.metrics")

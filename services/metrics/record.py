@@ -44,8 +44,8 @@ from typing import Any
 
 from common.files import read_json_state, write_atomically
 from common.transport import metrics_schema
+from common.transport.session import open_client
 from common.transport.wire import Keys
-from common.transport.zenoh_io import open_client
 from services.base import add_common_arguments, config_from_args, configure_logging
 from services.metrics.main import ACTOR_FIELDS, EVALUATOR_FIELDS, MetricsWatcher, flatten, number, role_of
 

@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     # `tandem robot --help` and the CLI's parser load none of them.
     from common.nets.checkpoint import CheckpointError
     from common.sim.objects import ObjectSetError
-    from common.transport.zenoh_io import RouterUnreachable
+    from common.transport.session import RouterUnreachable
 
     # Caught here, not left to common.cli.main, so that the message names the subcommand.
     try:
@@ -104,7 +104,7 @@ def serve_sim(args: argparse.Namespace) -> int:
     from common.robot.driver import DriverServer  # zenoh, PyBullet, trimesh: see run
     from common.robot.sim_driver import Fault, SimDriver
     from common.sim.objects import ObjectSetError
-    from common.transport.zenoh_io import open_session
+    from common.transport.session import open_session
 
     if not 0.0 <= args.noise <= 1.0:
         raise UsageError("--noise is a probability in [0, 1]")

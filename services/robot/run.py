@@ -25,8 +25,8 @@ from common.robot.episode import Bounds
 from common.robot.records import RobotRecords
 from common.robot.runner import MOVE_NAMES, RobotRunner
 from common.sim.objects import load_object_set
+from common.transport.session import open_session
 from common.transport.wire import Keys
-from common.transport.zenoh_io import open_session
 
 FALLBACK_NOISE = WorldConfig().sensor_noise
 

@@ -25,8 +25,8 @@ from common.config import TransportConfig
 from common.robot.driver import Driver, DriverServer
 from common.sim.grid import GRID_SIZE, MOVE_DELTAS
 from common.transport.driver_wire import DriverStatus, MoveCommand, MoveReply, TrialReady, TrialStart
+from common.transport.session import open_session
 from common.transport.wire import Keys
-from common.transport.zenoh_io import open_session
 
 
 class Arm(ABC):

@@ -21,7 +21,7 @@ import uuid
 
 import pytest
 
-from common.transport.zenoh_io import open_session
+from common.transport.session import open_session
 from common.transport.wire import Keys
 from services.metrics.main import MetricsWatcher
 from tests.deploy.test_launch import LauncherRun, _survivors, _wait

@@ -23,9 +23,12 @@ import torch
 
 from common.nets.checkpoint import state_dict_to_bytes
 from common.nets.networks import build_discriminator
+from common.transport.membership import MembershipWatcher
+from common.transport.pubsub import MessagePublisher, notice_publisher
+from common.transport.query import QueryServer
+from common.transport.session import open_session
+from common.transport.weights_client import WeightsClient
 from common.transport.wire import Keys, Weights, WeightsNotice
-from common.transport.zenoh_io import (MembershipWatcher, MessagePublisher, QueryServer, WeightsClient,
-                                       notice_publisher, open_session)
 from services.metrics.main import MetricsWatcher
 from tests.deploy.test_faults import KINDS, _fields
 from tests.deploy.test_launch import LauncherRun, _wait

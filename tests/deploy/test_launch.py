@@ -327,7 +327,7 @@ def test_stop_tells_the_recorder_first_and_keeps_the_banner_for_what_matters(tmp
 
 @pytest.mark.timeout(420)
 def test_train_end_to_end_stop_and_resume(tmp_path):
-    from common.transport.zenoh_io import open_session
+    from common.transport.session import open_session
     from common.transport.wire import Keys
     from services.metrics.main import MetricsWatcher
 

@@ -43,7 +43,7 @@ def test_each_mode_starts_only_the_learners_it_trains(preset, tmp_path):
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("preset", sorted(MODES))
 def test_train_a_baseline_end_to_end(preset, tmp_path):
-    from common.transport.zenoh_io import open_session
+    from common.transport.session import open_session
     from common.transport.wire import Keys
     from services.metrics.main import MetricsWatcher
 

@@ -91,7 +91,8 @@ def _snapshot(host: str, endpoint: str, run: str, security: list[str]) -> dict:
 PROBE = """
 import json, sys, time
 from common.config import build_config
-from common.transport.zenoh_io import open_client, request
+from common.transport.query import request
+from common.transport.session import open_client
 from common.transport.wire import Keys
 mode, role, run, *overrides = sys.argv[1:]
 keys = Keys(run)

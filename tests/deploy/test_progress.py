@@ -8,7 +8,9 @@ import time
 import pytest
 
 from common.config import TransportConfig
-from common.transport.zenoh_io import MetricsPublisher, WeightsServer, notice_publisher, open_session
+from common.transport.pubsub import MetricsPublisher, notice_publisher
+from common.transport.session import open_session
+from common.transport.weights_server import WeightsServer
 from deploy.progress import Progress, clock, progress_line
 from services.metrics.main import summarize
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from common.transport.zenoh_io import QueueSubscriber
+from common.transport.pubsub import QueueSubscriber
 from common.transport.wire import Keys, Metrics
 from tests.zenoh_fixtures import ChildProcess
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from common.sim.grid import GRID_SHAPE
-from common.transport.zenoh_io import QueueSubscriber
+from common.transport.pubsub import QueueSubscriber
 from common.transport.wire import GridBatch, Keys, Metrics, episode_id
 from tests.zenoh_fixtures import ChildProcess
 

@@ -17,7 +17,9 @@ from common.training.actor_core import NO_WEIGHTS
 from common.nets.checkpoint import state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE
 from common.nets.networks import build_discriminator, build_explorer
-from common.transport.zenoh_io import MembershipWatcher, WeightsServer, open_session
+from common.transport.membership import MembershipWatcher
+from common.transport.session import open_session
+from common.transport.weights_server import WeightsServer
 from common.transport.wire import GridBatch, Segment, Weights, WeightsNotice, WireError
 from tests.services.actor_helpers import Collector, MetricsWatch, start_actor, stop_all
 from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
@@ -201,7 +203,8 @@ class RogueWeights:
     process has) that holds no ``alive/weights-<kind>`` token."""
 
     def __init__(self, session, keys, kind: str, module, version: int = 2_000_000_000, arch: str = "tiny") -> None:
-        from common.transport.zenoh_io import QueryServer, notice_publisher
+        from common.transport.pubsub import notice_publisher
+        from common.transport.query import QueryServer
 
         self.weights = Weights.build(state_dict_to_bytes(module), kind=kind, version=version, arch=arch,
                                      object_set="reference", num_classes=NUM_CLASSES, sender="rogue",

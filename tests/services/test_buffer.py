@@ -8,8 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from common.transport.zenoh_io import (MessagePublisher, WeightsServer, data_publisher, notice_publisher, open_session,
-                                       request, request_async)
+from common.transport.pubsub import MessagePublisher, data_publisher, notice_publisher
+from common.transport.query import request, request_async
+from common.transport.session import open_session
+from common.transport.weights_server import WeightsServer
 from common.transport.wire import (
     SampleReply,
     SampleRequest,

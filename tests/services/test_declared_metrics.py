@@ -16,8 +16,8 @@ import pytest
 from common.config import build_config
 from common.transport import metrics_schema
 from common.transport.metrics_schema import MetricsRecord
+from common.transport.pubsub import QueueSubscriber
 from common.transport.wire import Keys, Metrics
-from common.transport.zenoh_io import QueueSubscriber
 from tests.zenoh_fixtures import zenoh_router, zenoh_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(300)

@@ -22,7 +22,8 @@ from common.evaluation.trials import EvalSpec, evaluate
 from common.nets.networks import build_discriminator, build_explorer
 from common.sim.objects import load_object_set
 from common.config import build_config
-from common.transport.zenoh_io import WeightsServer, notice_publisher
+from common.transport.pubsub import notice_publisher
+from common.transport.weights_server import WeightsServer
 from services.metrics.record import greedy_points, read_scalars, record
 from tests.services.helpers import MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401

@@ -14,9 +14,10 @@ import pytest
 
 from common.nets.checkpoint import load_checkpoint, load_state_dict_bytes
 from common.nets.networks import build_discriminator
+from common.transport.pubsub import MessagePublisher
 from common.transport.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
+from common.transport.weights_client import WeightsClient
 from common.transport.wire import SampleReply
-from common.transport.zenoh_io import MessagePublisher, WeightsClient
 from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 

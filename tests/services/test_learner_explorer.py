@@ -17,7 +17,8 @@ from common.nets.checkpoint import load_checkpoint, state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE, UNEXPLORED
 from common.nets.networks import build_discriminator
 from common.transport.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
-from common.transport.zenoh_io import MessagePublisher, WeightsServer
+from common.transport.pubsub import MessagePublisher
+from common.transport.weights_server import WeightsServer
 from common.transport.wire import Segment, WeightsNotice
 from tests.services.actor_helpers import (
     Collector,

@@ -11,8 +11,9 @@ import time
 
 import pytest
 
-from common.transport.zenoh_io import MetricsPublisher, declare_alive
 from common.transport import metrics_schema
+from common.transport.membership import declare_alive
+from common.transport.pubsub import MetricsPublisher
 from common.transport.wire import Metrics
 from services.metrics.main import ROLE_FIELDS, counters, flatten, fmt, render_text, role_of, summarize
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401

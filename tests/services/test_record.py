@@ -10,7 +10,8 @@ import time
 
 import pytest
 
-from common.transport.zenoh_io import MetricsPublisher, declare_alive
+from common.transport.membership import declare_alive
+from common.transport.pubsub import MetricsPublisher
 from services.metrics.main import summarize
 from services.metrics.record import (
     START_FILE,
@@ -172,8 +173,8 @@ def test_evaluations_are_written_once_and_plotted_against_minutes(tmp_path):
     assert reached[0.8]["minutes"] == pytest.approx(4.0)
     assert reached[0.9]["minutes"] == pytest.approx(7.0)
     assert reached[0.95]["minutes"] == pytest.approx(9.0)
-    table = greedy_table(points)
     assert reached[0.98] is None  # issue 18 asks for the minutes to 0.98 too; never reached here
+    table = greedy_table(points)
     assert "| >= 0.8 | 4.0 | 6 | 8 | 115.0 |" in table and "| >= 0.95 | 9.0 | 15 | 18 |" in table
     assert "not reached (best 0.850)" in greedy_table(points[:3], (0.9,))
 

@@ -21,7 +21,7 @@ import pytest
 
 from common.evaluation.trials import EvalSpec, evaluate
 from common.transport.driver_wire import DriverStatus, Heartbeat
-from common.transport.zenoh_io import request
+from common.transport.query import request
 from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401
 
 MODELS = REPO_ROOT / "models" / "kickstart-turns"

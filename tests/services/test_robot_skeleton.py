@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from common.transport.driver_wire import MoveCommand, MoveReply, TrialReady, TrialStart
-from common.transport.zenoh_io import request
+from common.transport.query import request
 from tests.services.test_robot import MODELS, finish, robot_run, stop_driver
 from tests.zenoh_fixtures import ChildProcess, run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401
 

@@ -22,7 +22,7 @@ from common.config import build_config
 from common.nets.checkpoint import load_checkpoint, write_json_atomically
 from common.sim.objects import load_object_set
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
-from common.transport.zenoh_io import WeightsClient
+from common.transport.weights_client import WeightsClient
 from tests.services.helpers import MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 

@@ -11,16 +11,12 @@ import time
 import pytest
 import zenoh
 
+from common.transport.pubsub import notice_publisher
+from common.transport.query import QueryServer, request
+from common.transport.session import make_config, open_session
+from common.transport.weights_client import WeightsClient
+from common.transport.weights_server import WeightsServer
 from common.transport.wire import Weights
-from common.transport.zenoh_io import (
-    QueryServer,
-    WeightsClient,
-    WeightsServer,
-    make_config,
-    notice_publisher,
-    open_session,
-    request,
-)
 from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     run_keys,
     wait_for_queryable,

@@ -16,18 +16,16 @@ import pytest
 
 from common.transport.certs import write_dev_pki
 from common.config import TransportConfig, build_config
-from common.transport.zenoh_io import (
+from common.transport.query import request
+from common.transport.security import (
     ROLES,
-    RouterUnreachable,
     SecurityConfigError,
     access_control,
     insecure_listen_warning,
-    open_client,
-    open_session,
     read_credentials,
-    request,
     security_settings,
 )
+from common.transport.session import RouterUnreachable, open_client, open_session
 from common.transport.wire import Keys
 from tests.zenoh_fixtures import ChildProcess, free_port, wait_for_matching, wait_until
 
@@ -263,7 +261,9 @@ def test_versions_follow_the_learners_session_under_access_control(secure_router
     so weights and versions are followed from the learner's session; the buffer and an observer
     may ask for versions (not weights); an actor, logged in, that serves weights and announces
     versions in the learner's name (holding a token under the learner's zid) moves nothing."""
-    from common.transport.zenoh_io import WeightsClient, WeightsServer, notice_publisher
+    from common.transport.pubsub import notice_publisher
+    from common.transport.weights_client import WeightsClient
+    from common.transport.weights_server import WeightsServer
     from tests.common.transport.test_identity import FakeWeightsServer
 
     config, _, _ = secure_router

@@ -1,0 +1,211 @@
+"""Zenoh's own security for tandem: TLS, user/password authentication and access control, from
+the transport section of the config, as zenoh config settings (`security_settings`).
+
+All off by default, so the default config gives plain TCP with no login; see deploy/README.md.
+The roles here (`ROLES`) are the user names that `access_control` grants rights to and that
+`tandem certs` (`common.transport.certs`) writes passwords for.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+
+# --------------------------------------------------------------------------------------------
+# Security: zenoh's own TLS, user/password authentication and access control, from the
+# transport section of the config. All off by default; see deploy/README.md.
+
+ROLES = ("learner-explorer", "learner-discriminator", "buffer", "actor", "evaluator", "observer")
+LEARNER_ROLES = {"learner-explorer": "explorer", "learner-discriminator": "discriminator"}
+_LOOPBACK_HOSTS = {"localhost", "127.0.0.1", "::1", "[::1]"}
+ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
+
+
+class SecurityConfigError(ValueError):
+    """The transport section asks for a security setting that cannot work as given."""
+
+
+def endpoint_parts(endpoint: str) -> tuple[str, str]:
+    """(protocol, host) of a zenoh endpoint such as tls/10.0.0.5:7447 or tcp/[::1]:7447."""
+    proto, _, rest = str(endpoint).partition("/")
+    address = rest.split("#", 1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    return proto, host
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    proto, host = endpoint_parts(endpoint)
+    return proto in ("unixsock-stream", "unixpipe") or host in _LOOPBACK_HOSTS or host.startswith("127.")
+
+
+def tls_enabled(transport: Any) -> bool:
+    return bool(getattr(transport, "tls_ca", "") or getattr(transport, "tls_certificate", ""))
+
+
+def read_credentials(path: str, role: str | None) -> tuple[str, str]:
+    """(user, password) for `role` from a file of user:password lines, or its only line."""
+    entries: dict[str, str] = {}
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise SecurityConfigError(f"transport.credentials_file {path}: cannot read it: {error}") from None
+    for number, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise SecurityConfigError(f"transport.credentials_file {path}, line {number}: expected user:password")
+        entries[user] = password
+    if role is not None and role in entries:
+        return role, entries[role]
+    if len(entries) == 1:
+        return next(iter(entries.items()))
+    raise SecurityConfigError(f"transport.credentials_file {path} has no line for {role!r} "
+                              f"(it has: {', '.join(sorted(entries)) or 'nothing'})")
+
+
+def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: tuple[str, ...] = ("ingress",)) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": list(flows), "permission": "allow", "key_exprs": key_exprs}
+
+
+def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
+    """The router's zenoh `access_control` section: deny by default, grants by user name.
+
+    Rules are checked on what each client sends into the router (ingress). Everyone logged in
+    may subscribe to metrics, weights notices and control messages, watch liveliness, publish its
+    own metrics and hold its own liveliness token (under its role's name). On top of that:
+    - everyone: ask the weights-version queryables (``weights/*/version``: a version, confirmed
+      by the session serving it, never weights; common.transport.versions);
+    - learner-explorer / learner-discriminator: publish their kind's weights notice, serve and
+      answer their kind's weights and weights-version queryables, hold their kind's
+      weights-source liveliness token (alive/weights-<kind>/<zid>), publish control (phase)
+      messages, query the buffer;
+    - buffer: subscribe to grids and segments, serve and answer the buffer's queryables;
+    - actor: publish grids and segments, query the weights queryables;
+    - evaluator: query the weights queryables;
+    - observer (`tandem metrics`, `tandem record`): only what everyone may.
+    Everything the router forwards to a client (egress) is allowed: what a client may receive
+    is decided by what it was allowed to declare.
+    """
+    t = "tandem/*"
+    rules = [
+        _rule("read-shared", ["declare_subscriber"],
+              [f"{t}/metrics/**", f"{t}/weights/*/notice", f"{t}/control/**"]),
+        _rule("watch-alive", ["declare_liveliness_subscriber", "liveliness_query"], [f"{t}/alive/**"]),
+        _rule("ask-versions", ["query"], [f"{t}/weights/*/version"]),
+        _rule("forward-all", list(ACL_MESSAGES), ["**"], flows=("egress",)),
+    ]
+    policies = [{"id": "everyone", "rules": ["read-shared", "watch-alive", "ask-versions", "forward-all"],
+                 "subjects": ["everyone"]}]
+    subjects = [{"id": "everyone", "usernames": list(roles)}]
+    for role in roles:
+        subjects.append({"id": role, "usernames": [role]})
+        own = [f"own-{role}"]
+        rules.append(_rule(f"own-{role}", ["put", "delete"], [f"{t}/metrics/{role}/*"]))
+        rules.append(_rule(f"alive-{role}", ["liveliness_token"], [f"{t}/alive/{role}/*"]))
+        own.append(f"alive-{role}")
+        if role in LEARNER_ROLES:
+            kind = LEARNER_ROLES[role]
+            buffer_key = "segments" if kind == "explorer" else "sample"
+            rules += [
+                _rule(f"{role}-notice", ["put"], [f"{t}/weights/{kind}/notice", f"{t}/control/**"]),
+                _rule(f"{role}-serve", ["declare_queryable", "reply"],
+                      [f"{t}/weights/{kind}/serve", f"{t}/weights/{kind}/version"]),
+                _rule(f"{role}-pull", ["query"], [f"{t}/buffer/{buffer_key}"]),
+                # the token that names the live source of this kind's weights (common.transport.versions)
+                _rule(f"{role}-source", ["liveliness_token"], [f"{t}/alive/weights-{kind}/*"]),
+            ]
+            own += [f"{role}-notice", f"{role}-serve", f"{role}-pull", f"{role}-source"]
+        elif role == "buffer":
+            rules += [
+                _rule("buffer-ingest", ["declare_subscriber"], [f"{t}/data/grids", f"{t}/data/segments"]),
+                _rule("buffer-serve", ["declare_queryable", "reply"], [f"{t}/buffer/sample", f"{t}/buffer/segments"]),
+            ]
+            own += ["buffer-ingest", "buffer-serve"]
+        elif role == "actor":
+            rules += [
+                _rule("actor-data", ["put"], [f"{t}/data/grids", f"{t}/data/segments"]),
+                _rule("actor-weights", ["query"], [f"{t}/weights/*/serve"]),
+            ]
+            own += ["actor-data", "actor-weights"]
+        elif role == "evaluator":
+            rules.append(_rule("evaluator-weights", ["query"], [f"{t}/weights/*/serve"]))
+            own.append("evaluator-weights")
+        policies.append({"id": role, "rules": own, "subjects": [role]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def _need_file(path: str, field: str) -> str:
+    if not Path(path).is_file():
+        raise SecurityConfigError(f"transport.{field}: no such file {path!r} (make development files with `tandem certs`)")
+    return str(Path(path).resolve())
+
+
+def security_settings(transport: Any, mode: str, role: str | None = None,
+                      endpoints: list[str] | None = None) -> dict[str, Any]:
+    """Zenoh config paths for the TLS, user/password and access-control fields of `transport`.
+
+    `mode` is "router" (listens: certificate, user dictionary, access control) or "client"
+    (connects: CA, credentials of `role`). Empty fields add nothing, so the default config gives
+    plain TCP with no login, as before. Raises SecurityConfigError on settings that cannot work.
+    """
+    settings: dict[str, Any] = {}
+    tls = tls_enabled(transport)
+    endpoints = list(endpoints or [])
+    if tls:
+        plain = [e for e in endpoints if endpoint_parts(e)[0] != "tls"]
+        if plain:
+            raise SecurityConfigError(f"TLS is configured (transport.tls_*) but {', '.join(plain)} is not a "
+                                      "tls/HOST:PORT endpoint")
+        if transport.tls_ca:
+            settings["transport/link/tls/root_ca_certificate"] = _need_file(transport.tls_ca, "tls_ca")
+        if mode == "router":
+            if not (transport.tls_certificate and transport.tls_private_key):
+                raise SecurityConfigError("a TLS router needs transport.tls_certificate and transport.tls_private_key")
+            settings["transport/link/tls/listen_certificate"] = _need_file(transport.tls_certificate, "tls_certificate")
+            settings["transport/link/tls/listen_private_key"] = _need_file(transport.tls_private_key, "tls_private_key")
+            if transport.tls_mutual:
+                if not transport.tls_ca:
+                    raise SecurityConfigError("transport.tls_mutual needs transport.tls_ca to verify clients")
+                settings["transport/link/tls/enable_mtls"] = True
+        else:
+            if not transport.tls_ca:
+                raise SecurityConfigError("a TLS client needs transport.tls_ca to verify the router")
+            if transport.tls_mutual:
+                if not (transport.tls_certificate and transport.tls_private_key):
+                    raise SecurityConfigError("transport.tls_mutual: the services need transport.tls_certificate "
+                                              "and transport.tls_private_key")
+                settings["transport/link/tls/enable_mtls"] = True
+                settings["transport/link/tls/connect_certificate"] = _need_file(transport.tls_certificate, "tls_certificate")
+                settings["transport/link/tls/connect_private_key"] = _need_file(transport.tls_private_key, "tls_private_key")
+    elif any(endpoint_parts(e)[0] == "tls" for e in endpoints):
+        raise SecurityConfigError("a tls/ endpoint needs transport.tls_ca (and, on the router, "
+                                  "transport.tls_certificate and transport.tls_private_key)")
+    if mode == "router":
+        if transport.users_file:
+            settings["transport/auth/usrpwd/dictionary_file"] = _need_file(transport.users_file, "users_file")
+        if transport.access_control:
+            if not transport.users_file:
+                raise SecurityConfigError("transport.access_control grants rights by user name: set transport.users_file")
+            settings["access_control"] = access_control()
+    elif transport.credentials_file:
+        user, password = read_credentials(transport.credentials_file, role)
+        settings["transport/auth/usrpwd/user"] = user
+        settings["transport/auth/usrpwd/password"] = password
+    return settings
+
+
+def insecure_listen_warning(transport: Any, listen: str) -> str | None:
+    """The warning a router gives when it listens beyond loopback without TLS, else None."""
+    if is_loopback_endpoint(listen) or endpoint_parts(listen)[0] == "tls":
+        return None
+    missing = ["TLS"]
+    if not transport.users_file:
+        missing.append("user/password authentication")
+    if not transport.access_control:
+        missing.append("access control")
+    return (f"the router listens on {listen}, beyond loopback, without {', '.join(missing)}: anyone who reaches "
+            "it can read and replace training data and weights (see deploy/README.md, 'Security')")
