@@ -54,7 +54,7 @@ READY_TIMEOUT_S = 120.0
 DRAIN_TIMEOUT_S = 60.0
 POOL_EPISODES = 6  # synthetic episodes per client, cycled under fresh episode ids
 POOL_ACTIONS = 400
-LINGER_S = 5.0
+RELEASE_TIMEOUT_S = 120.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -122,8 +122,9 @@ class _EpisodeStream:
 
 
 def synthetic_actor(index: int, endpoint: str, config_path: str, batches_per_segment: int,
-                    go: Any, stop: Any, results: Any) -> None:
-    """Publish grid batches and segments as fast as the transport takes them, from `go` to `stop`."""
+                    go: Any, stop: Any, release: Any, results: Any) -> None:
+    """Publish grid batches and segments as fast as the transport takes them, from `go` to `stop`;
+    keep the session open until `release`: closing it discards what zenoh still holds to send."""
     from common.config import build_config
     from common.sim.objects import load_object_set
     from common.transport.pubsub import MessagePublisher
@@ -153,12 +154,11 @@ def synthetic_actor(index: int, endpoint: str, config_path: str, batches_per_seg
             if batches % batches_per_segment == 0:
                 segments.publish(segment)
                 sent_segments += 1
-        # Let zenoh's queues drain before the session closes: closing it discards what it still holds.
-        time.sleep(LINGER_S)
         results.put(("done", index, {
             "sender": sender, "seconds": time.monotonic() - began, "grids": sent_grids, "grid_batches": batches,
             "segments": sent_segments, "grid_publisher": grids.stats(), "segment_publisher": segments.stats(),
         }))
+        release.wait(RELEASE_TIMEOUT_S)  # the buffer has taken in everything (or stopped moving)
         grids.close()
         segments.close()
 
@@ -305,9 +305,9 @@ def _counters(fields: dict[str, Any]) -> dict[str, int]:
 def run_stage(clients: int, seconds: float, config_path: Path, endpoint: str, batches_per_segment: int,
               watch: Any, samplers: list[Sampler], services: dict[str, Service]) -> dict[str, Any]:
     context = multiprocessing.get_context("spawn")
-    go, stop, results = context.Event(), context.Event(), context.Queue()
+    go, stop, release, results = context.Event(), context.Event(), context.Event(), context.Queue()
     workers = [context.Process(target=synthetic_actor, daemon=True,
-                               args=(i, endpoint, str(config_path), batches_per_segment, go, stop, results))
+                               args=(i, endpoint, str(config_path), batches_per_segment, go, stop, release, results))
                for i in range(clients)]
     for worker in workers:
         worker.start()
@@ -337,8 +337,6 @@ def run_stage(clients: int, seconds: float, config_path: Path, endpoint: str, ba
         message = results.get(timeout=120.0)
         if message[0] == "done":
             sent.append(message[2])
-    for worker in workers:
-        worker.join(30)
     for sampler in samplers:
         sampler.running.clear()
     sampled = {sampler.kind: sampler.take() for sampler in samplers}
@@ -354,6 +352,9 @@ def run_stage(clients: int, seconds: float, config_path: Path, endpoint: str, ba
         still = still + 1 if after == last else 0
         if still >= 6:  # metrics every 0.5 s
             break
+    release.set()
+    for worker in workers:
+        worker.join(30)
     for name, service in services.items():
         rss_max[name] = max(rss_max[name], service.rss_mib())
     delta = {key: after[key] - before[key] for key in after}
