@@ -554,6 +554,15 @@ PRESETS["posemix-shifts"] = _derived("posemix", {
 })
 
 
+# `posemix-shifts` with a dense reward beside the end's (ppo.true_class_gain): each move also pays
+# half the rise of the discriminator's probability of the true object. Resumed for 45 minutes on
+# models/posemix-shifts' run it cut the explorer's mean actions from 46 to 42 at 0.5% noise
+# (docs/results.md); the paper's sparse reward alone is `posemix-shifts`.
+PRESETS["posemix-shifts-dense"] = _derived("posemix-shifts", {
+    "ppo": {"true_class_gain": 0.5},
+})
+
+
 def preset_help() -> str:
     """The --preset help of every command, listing PRESETS as defined (none left out, none stale)."""
     return f"config preset: {', '.join(PRESETS)}"
