@@ -13,7 +13,7 @@ tandem eval --explorer ppo --explorer-checkpoint "$LOGDIR/checkpoints/explorer.p
   --discriminator cnn --discriminator-checkpoint "$LOGDIR/checkpoints/discriminator.pt" \
   --max-actions 300 --trials 50 --json "$LOGDIR/eval-smoke.json"
 # The headline committed model (the first of these that is present).
-for MODEL in posemix-shifts transfer kickstart-turns kickstart quality; do
+for MODEL in posemix-shifts-dense posemix-shifts transfer kickstart-turns kickstart quality; do
   if [ -f "models/$MODEL/explorer.pt" ]; then
     tandem eval --explorer ppo --explorer-checkpoint "models/$MODEL/explorer.pt" \
       --discriminator cnn --discriminator-checkpoint "models/$MODEL/discriminator.pt" \
