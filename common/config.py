@@ -227,6 +227,11 @@ class TransportConfig:
     run: str = _f("default", "run name; every key expression starts with tandem/<run>/")
     router_metrics_interval: float = _f(2.0, "seconds between the router's metrics messages")
     max_message_bytes: int = _f(64 * 1024 * 1024, "larger messages are rejected")
+    shared_memory: bool = _f(False, "zenoh's shared memory between the processes of one host, for messages over "
+                                    "3 KB. Off: each publishing process maps a 64 MiB pool into every process it "
+                                    "sends to, which keeps it after the publisher dies, so each restarted service "
+                                    "grew the router and its peers by about 67 MiB (docs/reliability.md); loopback "
+                                    "TCP carries far more than the actors send")
     # Zenoh's own security, all off by default (plain loopback on one machine); `tandem certs`
     # makes development files for every field below. deploy/README.md says how to turn it on.
     tls_ca: str = _f("", "TLS: CA certificate (PEM) that verifies the router's certificate (and, with "

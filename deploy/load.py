@@ -139,7 +139,7 @@ def synthetic_actor(index: int, endpoint: str, config_path: str, batches_per_seg
     stream = _EpisodeStream(sender, config.actor.publish_grids_every, object_set.num_classes, object_set.spec, rng)
     segment = _segment(config, stream.grids, rng)
     limit = zenoh_message_limit(config.transport)
-    with open_session("client", connect=[endpoint], wait=30.0) as session:
+    with open_session("client", connect=[endpoint], wait=30.0, shared_memory=config.transport.shared_memory) as session:
         grids = MessagePublisher(session, keys.grids, sender, reliable=True, max_message_bytes=limit)
         segments = MessagePublisher(session, keys.segments, sender, reliable=True, max_message_bytes=limit)
         results.put(("ready", index))
@@ -429,8 +429,8 @@ def run(args: argparse.Namespace) -> int:
                                      workdir / "router.log", "tandem router ready")
         services["buffer"] = Service("buffer", ["buffer", "--config", str(config_path), "--id", "0"],
                                      workdir / "buffer.log", "tandem buffer 0 ready")
-        with open_session("client", connect=[endpoint], wait=30.0) as session, \
-                MetricsWatcher(session, Keys(run_name)) as watch:
+        with open_session("client", connect=[endpoint], wait=30.0, shared_memory=config.transport.shared_memory) \
+                as session, MetricsWatcher(session, Keys(run_name)) as watch:
             samplers = [Sampler(session, Keys(run_name), config, kind) for kind in ("grids", "segments")]
             for sampler in samplers:
                 sampler.start()

@@ -143,6 +143,7 @@ def open_client(transport_config: Any, role: str | None = None,
     extra = security_settings(transport_config, "client", role or "observer", [endpoint])
     extra.update(kwargs.pop("extra", None) or {})
     kwargs.setdefault("max_message_bytes", zenoh_message_limit(transport_config))
+    kwargs.setdefault("shared_memory", bool(getattr(transport_config, "shared_memory", False)))
     return open_session("client", connect=[endpoint], extra=extra, **kwargs)
 
 

@@ -78,7 +78,8 @@ def run_router(
     if warning:
         log.warning("%s", warning)
     security = security_settings(transport, "router", endpoints=[listen])
-    config = make_config("router", listen=[listen], extra=security, max_message_bytes=zenoh_message_limit(transport))
+    config = make_config("router", listen=[listen], extra=security, max_message_bytes=zenoh_message_limit(transport),
+                         shared_memory=transport.shared_memory)
     started = time.monotonic()
     with open_session(config=config, wait=0.0) as session:
         token = declare_alive(session, keys, "router", router_id)

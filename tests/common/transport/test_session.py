@@ -115,3 +115,51 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
         assert got == [1000, 2000]
         publisher.undeclare()
         subscriber.undeclare()
+
+
+PUBLISH_AND_LEAVE = """
+import os, sys, time
+import zenoh
+from common.config import TransportConfig
+from common.transport.session import open_client
+with open_client(TransportConfig(router=sys.argv[1]), wait=10.0) as session:
+    publisher = session.declare_publisher("probe/shm", congestion_control=zenoh.CongestionControl.BLOCK)
+    for _ in range(5):
+        publisher.put(os.urandom(4 << 20))
+    time.sleep(1.0)  # closing the session at once would discard what zenoh still holds
+"""
+
+
+@pytest.mark.timeout(120)
+def test_services_sessions_leave_no_shared_memory_pool_behind():
+    """Issue 20's 67 MiB steps: with zenoh's shared memory on, every new publishing session mapped
+    its 64 MiB pool into the router (and each receiver), which kept it after the publisher left,
+    so each restarted service grew them. The services' sessions (transport.shared_memory, off by
+    default) must leave the router's RSS flat across publishers that come and go."""
+    import subprocess
+    import sys
+
+    import psutil
+
+    from common.config import TransportConfig
+    from common.transport.session import open_client
+    from tests.zenoh_fixtures import REPO_ROOT
+
+    assert TransportConfig().shared_memory is False
+    router = RouterProcess()
+    received = []
+    try:
+        with open_client(TransportConfig(router=router.endpoint), wait=10.0) as session:
+            subscriber = session.declare_subscriber("probe/shm", lambda sample: received.append(len(sample.payload)))
+            rss = []
+            for _ in range(3):
+                subprocess.run([sys.executable, "-c", PUBLISH_AND_LEAVE, router.endpoint], cwd=REPO_ROOT, check=True,
+                               timeout=60)
+                time.sleep(1.0)
+                rss.append(psutil.Process(router.process.pid).memory_info().rss / 2**20)
+            subscriber.undeclare()
+        assert len(received) == 15 and set(received) == {4 << 20}
+        # shared memory added a pool's worth (about 67 MiB) per publisher: 134 MiB over these two
+        assert rss[-1] - rss[0] < 30, rss
+    finally:
+        router.stop()
