@@ -1,10 +1,13 @@
 """Zenoh sessions as every tandem service opens them, and the small helpers the other transport
 modules share (see ``../shared/notes/zenoh.md`` for the measurements behind each choice).
 
-* Sessions: multicast scouting off, explicit endpoints, shared memory on with a pool big enough
-  for multi-MB weights, a receive limit above any message we send. `open_session` always closes
-  the session (a declared callback left at interpreter exit hangs Python); sessions must be
-  opened after any fork, so start worker processes with the ``spawn`` method.
+* Sessions: multicast scouting off, explicit endpoints, shared memory as asked (`make_config`
+  turns it on with a pool big enough for multi-MB weights; the services follow
+  `transport.shared_memory`, off by default, because each publisher's pool stays mapped in every
+  receiver after the publisher dies: 67 MiB per restarted service in the router), a receive
+  limit above any message we send. `open_session` always closes the session (a declared
+  callback left at interpreter exit hangs Python); sessions must be opened after any fork, so
+  start worker processes with the ``spawn`` method.
 * `open_client` opens a service's client session towards the run's router with the TLS and
   credentials of the transport config (`common.transport.security`), and its receive limit
   (`zenoh_message_limit`).
