@@ -167,7 +167,7 @@ def synthetic_actor(index: int, endpoint: str, config_path: str, batches_per_seg
 # The real services
 
 
-class Service:
+class ServiceProcess:
     """A `tandem <service>` subprocess with its output in a log file."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, ready_text: str) -> None:
@@ -303,7 +303,7 @@ def _counters(fields: dict[str, Any]) -> dict[str, int]:
 
 
 def run_stage(clients: int, seconds: float, config_path: Path, endpoint: str, batches_per_segment: int,
-              watch: Any, samplers: list[Sampler], services: dict[str, Service]) -> dict[str, Any]:
+              watch: Any, samplers: list[Sampler], services: dict[str, ServiceProcess]) -> dict[str, Any]:
     context = multiprocessing.get_context("spawn")
     go, stop, release, results = context.Event(), context.Event(), context.Event(), context.Queue()
     workers = [context.Process(target=synthetic_actor, daemon=True,
@@ -421,13 +421,13 @@ def run(args: argparse.Namespace) -> int:
         *args.set])
     config_path = workdir / "config.toml"
     config_path.write_text(to_toml(config))
-    services: dict[str, Service] = {}
+    services: dict[str, ServiceProcess] = {}
     results: list[dict[str, Any]] = []
     try:
-        services["router"] = Service("router", ["router", "--config", str(config_path), "--listen", endpoint,
+        services["router"] = ServiceProcess("router", ["router", "--config", str(config_path), "--listen", endpoint,
                                                 "--run", run_name, "--id", "router"],
                                      workdir / "router.log", "tandem router ready")
-        services["buffer"] = Service("buffer", ["buffer", "--config", str(config_path), "--id", "0"],
+        services["buffer"] = ServiceProcess("buffer", ["buffer", "--config", str(config_path), "--id", "0"],
                                      workdir / "buffer.log", "tandem buffer 0 ready")
         with open_session("client", connect=[endpoint], wait=30.0, shared_memory=config.transport.shared_memory) \
                 as session, MetricsWatcher(session, Keys(run_name)) as watch:

@@ -263,9 +263,11 @@ class ActorCore:
         judgements = self.judgements
         if judging:
             judgements.judge(self._judge)
-            # Copies: with the dense reward the judgements move on to the grids after the move
-            # before the episodes that end are recorded with these.
-            confidence, prediction = judgements.confidence.copy(), judgements.prediction.copy()
+            confidence, prediction = judgements.confidence, judgements.prediction
+            if self.true_class_gain:
+                # The judgements move on to the grids after the move before the episodes that
+                # end are recorded with these: keep copies.
+                confidence, prediction = confidence.copy(), prediction.copy()
         else:
             confidence = np.full(K, 1.0 / self.num_classes)
             prediction = self.rng.integers(self.num_classes, size=K)
