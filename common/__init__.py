@@ -1,6 +1,6 @@
 """tandem's domain code, in rooms layered bottom to top; a room imports only rooms below it.
 
-    cli.py        `tandem ...` / `python -m common.cli SERVICE`: the front door, may import any room
+    cli/          `tandem ...` / `python -m common.cli SERVICE`: the front door, may import any room
     bench/        micro-benchmarks (`tandem bench ...`); import any room below
     robot/        `tandem robot`: the driver protocol's runner (eval's loop against a driver) and drivers
     training/     PPO, discriminator training, the learners, the actor's algorithm, in-process mode
@@ -9,16 +9,16 @@
     agents/       explorers and discriminators (CNN, ICP, Bayes) as policies over grids
     nets/         torch networks, their numpy incremental form, checkpoints
     replay/       the buffer's stores: grid store, segment queue, rate limiter, journal
-    transport/    Zenoh: message schemas and keys (wire), sessions and pub/sub, schedule, versions, certs
+    transport/    Zenoh: keys, the generic codec, the messages, sessions and pub/sub, schedule, versions, certs
     sim/          the grid encoding, objects, the PyBullet finger world, the gymnasium env
-    config.py     every setting, imported by every room; imports none of them, only registry.py
+    config/       every setting, imported by every room; imports none of them, only registry.py
     registry.py   the names of explorers, discriminators and architectures, declared once; imports no room
     files.py      whole-file atomic writes (checkpoints, snapshots, state files); imports no room
     threads.py    one torch and one BLAS thread per process; imports no room
 
 Siblings, listed one above the other, do not import each other: training and evaluation, nets and
 replay, nets and transport. Robot sits on evaluation (its records, trial seeds and options),
-agents, sim and transport. Replay sits on transport's message types (`wire`), whose records its
+agents, sim and transport. Replay sits on transport's message types (`messages`), whose records its
 stores take and give, and on nothing else of it. Within a room no modules import each other in a
 circle: what two of them share lives below both (`common.sim.grid.grid_batch_view` for the
 agents, `common.evaluation.records` for the trial loops).

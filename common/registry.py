@@ -5,21 +5,22 @@ place that takes such a name from a user reads it here: `tandem eval --explorer/
 (their help and their checks), config validation (`actor.explorer`, `actor.guest_explorers`,
 `ppo.teacher`, `episode.discriminator`, `network.*_arch`) and the `fixed-<explorer>` presets.
 
-Why a module of its own on the bottom floor: config.py must know these names and must stay cheap
+Why a module of its own on the bottom floor: common.config must know these names and must stay cheap
 to import (the launcher and the router load it, and never need torch or PyBullet), so the
 declarations are plain data that import nothing. What builds them needs torch and stays in its
 room, which registers it here against its declaration: the explorer classes
-(`common.agents.explorers`), the discriminator builders (`common.agents.discriminators`) and the
+(`common.agents.explorers` imports each), the discriminator builders (`common.agents.discriminators`) and the
 network bodies (`common.nets.networks`). Registering a name that is not declared is an error, and
 tests/common/test_registry.py checks that every declared name has what builds it.
 
-A new explorer, for example, is its class in common/agents/explorers.py, decorated `@registered`
-with `name = "spiral"`, plus `EXPLORERS.declare(ExplorerEntry("spiral"))` here. Being fixed (not
+A new explorer, for example, is its class (a scripted rule: in common/agents/scripted_explorers.py),
+decorated `@registered` with `name = "spiral"` and listed in `common.agents.explorers`'
+`EXPLORER_CLASSES`, plus `EXPLORERS.declare(ExplorerEntry("spiral"))` here. Being fixed (not
 `learned`), it also gets a `fixed-spiral` preset, whose file deploy/configs/fixed-spiral.toml
-tests/common/test_config.py then asks for (`tandem config --preset fixed-spiral` prints it).
+tests/common/config/test_presets.py then asks for (`tandem config --preset fixed-spiral` prints it).
 
 The declarations are made when this module is imported, so every process, spawned evaluation
-workers included, sees the same ones; presets are built from them when config.py is imported.
+workers included, sees the same ones; presets are built from them when common.config.presets is imported.
 """
 
 from __future__ import annotations

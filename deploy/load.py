@@ -64,7 +64,7 @@ RELEASE_TIMEOUT_S = 120.0
 def _segment(config: Any, grids: np.ndarray, rng: np.random.Generator) -> Any:
     """One PPO segment of the preset's shape, its observations drawn from `grids` with a marker."""
     from common.sim.grid import CURRENT, FREE
-    from common.transport.wire import Segment
+    from common.transport.messages import Segment
 
     steps, envs = config.actor.segment_length, config.actor.num_envs
     obs = grids[rng.integers(len(grids), size=steps * envs)].copy()
@@ -106,7 +106,7 @@ class _EpisodeStream:
         self.passes = 0
 
     def next_batch(self) -> Any:
-        from common.transport.wire import GridBatch, episode_id
+        from common.transport.messages import GridBatch, episode_id
 
         rows = (self.position + np.arange(self.size)) % len(self.grids)
         passes = self.passes + (self.position + np.arange(self.size)) // len(self.grids)
@@ -125,11 +125,11 @@ def synthetic_actor(index: int, endpoint: str, config_path: str, batches_per_seg
                     go: Any, stop: Any, release: Any, results: Any) -> None:
     """Publish grid batches and segments as fast as the transport takes them, from `go` to `stop`;
     keep the session open until `release`: closing it discards what zenoh still holds to send."""
-    from common.config import build_config
+    from common.config.build import build_config
     from common.sim.objects import load_object_set
     from common.transport.pubsub import MessagePublisher
     from common.transport.session import open_session, zenoh_message_limit
-    from common.transport.wire import Keys
+    from common.transport.keys import Keys
 
     config = build_config(toml_path=config_path)
     keys = Keys(config.transport.run)
@@ -217,7 +217,7 @@ class Sampler(threading.Thread):
         self.seq = 0
 
     def _request(self) -> tuple[bytes, bytes, str]:
-        from common.transport.wire import SampleRequest, SegmentRequest
+        from common.transport.messages import SampleRequest, SegmentRequest
 
         self.seq += 1
         if self.kind == "grids":
@@ -228,7 +228,8 @@ class Sampler(threading.Thread):
 
     def run(self) -> None:
         from common.transport.query import RequestError, request_async
-        from common.transport.wire import SampleReply, SegmentReply, WireError
+        from common.transport.codec import WireError
+        from common.transport.messages import SampleReply, SegmentReply
 
         limit = self.config.transport.max_message_bytes
         while not self.finished.is_set():
@@ -405,11 +406,11 @@ def markdown(stages: list[dict[str, Any]], preset: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.config import build_config, to_toml
+    from common.config.build import build_config, to_toml
     from common.transport.session import open_session
-    from common.transport.wire import Keys
+    from common.transport.keys import Keys
     from deploy.soak import free_port
-    from services.metrics.main import MetricsWatcher
+    from services.metrics.watcher import MetricsWatcher
 
     stages = [int(n) for n in str(args.clients).split(",")]
     endpoint = f"tcp/127.0.0.1:{free_port()}"

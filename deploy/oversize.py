@@ -16,7 +16,7 @@ send one 10 MiB message (under the limit) and leave, with the RSS after each: wh
 keeps per session that sent a large message.
 
 Like `tandem soak` (`deploy.soak`), it runs real services and watches them through the metrics
-(`services.metrics.main.MetricsWatcher`), so it lives in `deploy/`, above the services.
+(`services.metrics.watcher.MetricsWatcher`), so it lives in `deploy/`, above the services.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def _grid_header() -> bytes:
     import numpy as np
 
     from common.sim.grid import GRID_SHAPE
-    from common.transport.wire import GridBatch
+    from common.transport.messages import GridBatch
 
     batch = GridBatch(grids=np.zeros((1,) + GRID_SHAPE, np.uint8), labels=np.zeros(1, np.int64),
                       episode_ids=np.ones(1, np.int64), step_indices=np.zeros(1, np.int64),
@@ -68,10 +68,10 @@ def run(count_huge: int = 4, huge_mb: int = 200, count_between: int = 8, reconne
     import psutil
     import zenoh
 
-    from common.config import build_config
+    from common.config.build import build_config
     from common.transport.session import open_session, zenoh_message_limit
-    from common.transport.wire import Keys
-    from services.metrics.main import MetricsWatcher
+    from common.transport.keys import Keys
+    from services.metrics.watcher import MetricsWatcher
 
     run_name = f"oversize-{uuid.uuid4().hex[:6]}"
     endpoint = f"tcp/127.0.0.1:{_free_port()}"

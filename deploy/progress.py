@@ -4,7 +4,7 @@ Between "all N services started" and the stop, the launcher shows one line: time
 left, with --duration), env steps/s summed over the actors, the weight versions the learners
 published, success rate and episode length over the actors' last 100 episodes, and the
 buffer's fill. It reads the same metrics stream as `tandem metrics`, through a client session
-of its own to the router the launcher started (`services.metrics.main.MetricsWatcher`, without
+of its own to the router the launcher started (`services.metrics.watcher.MetricsWatcher`, without
 the liveliness watch: freshness decides who counts, which is all one line needs).
 
 On a terminal the line is redrawn in place (rich's live display, refreshed by the launcher's
@@ -20,6 +20,8 @@ import logging
 import time
 from typing import Any, TextIO
 
+from services.metrics.tables import fmt
+
 log = logging.getLogger("tandem.train")
 
 REFRESH_S = 1.0  # a terminal's line is redrawn this often
@@ -34,11 +36,7 @@ def clock(seconds: float) -> str:
 
 
 def progress_line(summary: dict[str, Any] | None, elapsed: float, duration: float | None) -> str:
-    """One line from a `services.metrics.main.summarize` result ('-' for what is not known yet)."""
-    # services.metrics.main loads zenoh: imported where a line is made or the router is watched,
-    # so that importing this module does not load it.
-    from services.metrics.main import fmt
-
+    """One line from a `services.metrics.summary.summarize` result ('-' for what is not known yet)."""
     when = f"{clock(elapsed)} elapsed"
     when += f", {clock(duration - elapsed)} left" if duration else " (Ctrl-C stops)"
     if summary is None:
@@ -73,9 +71,10 @@ class Progress:
 
     def open(self, wait: float = 10.0) -> None:
         """Connect to the router and start listening; raises if the router cannot be reached."""
-        from common.transport.session import open_client  # zenoh: see progress_line
-        from common.transport.wire import Keys
-        from services.metrics.main import MetricsWatcher
+        # zenoh: imported when the router is watched, so that importing this module does not load it.
+        from common.transport.session import open_client
+        from common.transport.keys import Keys
+        from services.metrics.watcher import MetricsWatcher
 
         try:
             session = self._stack.enter_context(open_client(self.transport, wait=wait))

@@ -6,7 +6,7 @@ It runs ``tandem train`` (by default ``--preset smoke --actors 1``, its own port
 - the resident set size (RSS) of every process of the run (the launcher and each service; a
   restarted service keeps its label, so its line continues with the new process);
 - the buffer's sequence counters for grids and segments (received, gap events, numbers lost,
-  late, duplicates, sender restarts: `common.transport.wire.SequenceTracker`), its size, inserted total
+  late, duplicates, sender restarts: `common.transport.sequence.SequenceTracker`), its size, inserted total
   and journal;
 - the weight versions announced, and the restarts the launcher made.
 
@@ -190,8 +190,8 @@ def summary_markdown(result: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     # zenoh, imported by the soak that runs: `tandem soak --help` and the CLI's parser go without it.
     from common.transport.session import open_session
-    from common.transport.wire import Keys
-    from services.metrics.main import MetricsWatcher
+    from common.transport.keys import Keys
+    from services.metrics.watcher import MetricsWatcher
 
     if not 0 < args.minutes <= MAX_MINUTES:
         print(f"tandem soak: error: --minutes must be in (0, {MAX_MINUTES:g}]", file=sys.stderr)

@@ -33,7 +33,9 @@ from pathlib import Path
 from typing import Any
 
 from common.threads import limit_compute_threads
-from common.config import ConfigError, TandemConfig, build_config, display_floats, field_help, preset_help
+from common.config.build import build_config, display_floats
+from common.config.presets import preset_help
+from common.config.schema import ConfigError, TandemConfig, field_help
 from common.files import read_json_state
 from common.transport.metrics_schema import COMMON as COMMON_METRICS
 from common.transport.schedule import MODES
@@ -41,7 +43,7 @@ from common.transport.membership import declare_alive
 from common.transport.pubsub import MetricsPublisher
 from common.transport.session import open_client
 from common.transport.weights_server import WeightsServer
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 log = logging.getLogger("tandem.service")
 
@@ -59,7 +61,7 @@ def add_common_arguments(parser: argparse.ArgumentParser, default_id: str | None
 
 def add_config_flags(parser: argparse.ArgumentParser, *fields: str | tuple[str, str]) -> None:
     """A flag per config field, named after it ('learner.metrics_interval' -> --metrics-interval,
-    or a (flag, field) pair), its help and default the field's own (common/config.py). A value
+    or a (flag, field) pair), its help and default the field's own (common/config/schema.py). A value
     given overrides the field as `--set learner.metrics_interval=...` would (`config_from_args`):
     the config is where every setting lives, and the flag is only a shorter way to reach it."""
     rows = {name: (default, text) for name, default, text in field_help()}

@@ -28,3 +28,17 @@ def test_every_import_contract_is_kept():
     report = result.stdout + result.stderr
     assert result.returncode == 0, f"lint-imports found imports against the layering:\n{report}"
     assert "0 broken" in report, report
+
+
+PRODUCT_PACKAGES = ("common", "services", "deploy")
+MAX_MODULE_LINES = 600  # issue 19: a module past this holds several concerns; split it by them
+
+
+def test_no_product_module_is_over_600_lines():
+    too_long = {}
+    for package in PRODUCT_PACKAGES:
+        for path in sorted((REPO_ROOT / package).rglob("*.py")):
+            lines = len(path.read_text(encoding="utf-8").splitlines())
+            if lines > MAX_MODULE_LINES:
+                too_long[str(path.relative_to(REPO_ROOT))] = lines
+    assert not too_long, f"product modules over {MAX_MODULE_LINES} lines (split them by concern): {too_long}"

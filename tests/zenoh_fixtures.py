@@ -25,7 +25,7 @@ from typing import Any
 import pytest
 
 from common.transport.session import open_session
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -163,7 +163,7 @@ TOKEN_HOLDER = """
 import sys, time
 from common.transport.membership import declare_alive
 from common.transport.session import open_session
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 endpoint, run, service, ident = sys.argv[1:5]
 with open_session("client", connect=[endpoint]) as session:
     token = declare_alive(session, Keys(run), service, ident)

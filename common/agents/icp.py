@@ -12,36 +12,14 @@ and makes each number a constructor parameter.
 
 What it does differently, and why:
 
-* The model. The authors' model of an object is the cloud of outline pixels of the object
-  rasterised once at yaw 0, so the observed cloud (on a lattice turned by the unknown yaw) is
-  matched to a differently sampled lattice and the error floor is set by two quantisations. Here
-  the model is a curve: where the centres of outline contact cells lie. The finger touches the
-  extruded polygon P exactly when its axis is within r = `contact_radius(world)` of P, so a
-  contact cell's centre lies in D = P dilated by r (holes of D are out of the finger's reach and
-  dropped). A contact cell the finger can feel has a free 4-neighbour, 5 mm away along a grid
-  axis, outside D. Along an edge of D whose normal makes an angle phi with a grid axis, that
-  holds exactly for the cells at depth d < s * m below the edge (s the cell size,
-  m = max(|cos phi|, |sin phi|) in [0.71, 1]), and on a lattice in general position the depths of
-  those cells are spread evenly over [0, s * m). Weighting by how many such cells an edge has per
-  unit length (proportional to m), the mean depth over all edge directions is
-  (s / 2) E[m^2] / E[m] = 0.45 s (2.27 mm for 5 mm cells). The model curve is therefore the
-  boundary of D eroded by `inset` = 0.45 s, that is the boundary D would have were the finger's
-  reach 2.27 mm shorter, with its concave corners rounded as erosion rounds them. A complete
-  outline of the true object, perfectly aligned, then has a mean error of about s * m / 4, near
-  1.1 mm, well under the 2.5 mm threshold; matching the boundary of D itself would give about
-  2.3 mm, at the threshold.
+* The model is a curve, where the centres of the outline contact cells lie, and the nearest
+  point of it comes from a lookup table of its tangent lines (`common.agents.icp_model`, which
+  says why), not the authors' cloud of outline pixels rasterised at yaw 0.
 * The error is the distance from each point to the model curve (point-to-curve), not to the
   nearest of a set of model points, and ICP minimises the sum of squared point-to-curve distances
   with Gauss-Newton steps on the tangent lines of the curve (point-to-line ICP), which converges
   in a few iterations where point-to-point ICP needs tens to hundreds. The reported error is the
   mean (not squared) point-to-curve distance, like the authors' mean nearest-neighbour distance.
-* Nearest points come from a lookup table: each object's plane around its model is rasterised
-  once (1 mm cells by default) and every cell stores the tangent line of the curve at the curve
-  point nearest to the cell's centre (unit normal n and offset n . f). A point's distance is
-  |n . x - offset| with the line of its cell. Within a cell the foot point moves mostly along the
-  tangent, which does not change the line, so the error of the lookup is curvature times the
-  squared offset, under 0.1 mm where the curve is most curved. Points beyond the table use the
-  line of the nearest border cell, which still grows with their distance.
 * All objects and all initial orientations are aligned at once, as one batch of hypotheses, with
   few numpy calls per iteration (a call costs about what its arithmetic does at these sizes).
   Every hypothesis first takes a few screening steps on a subset of the cloud; those still far
@@ -64,24 +42,15 @@ What it does differently, and why:
 from __future__ import annotations
 
 import math
-import time
 from collections import OrderedDict
-from typing import Callable
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
-from scipy.spatial import cKDTree
-from shapely.geometry import MultiPolygon, Polygon
 
-from common.config import WorldConfig
+from common.agents.icp_model import OUTLINE_DEPTH_CELLS, line_table
+from common.config.schema import WorldConfig
 from common.sim.grid import CONTACT, GRID_SHAPE
 from common.sim.pose import PoseEstimate
 from common.sim.world import contact_radius
-
-# Mean depth of the outline cells' centres below the boundary of the finger-reach region, in
-# cells: (1/2) E[m^2] / E[m] with m = max(|cos phi|, |sin phi|) and phi uniform; see the module
-# docstring. E[m^2] = 1/2 + 1/pi, E[m] = 2 sqrt(2) / pi.
-OUTLINE_DEPTH_CELLS = 0.5 * (0.5 + 1.0 / math.pi) / (2.0 * math.sqrt(2.0) / math.pi)
 
 
 def grid_to_points(grid: np.ndarray, step: float = 0.005) -> np.ndarray:
@@ -95,98 +64,6 @@ def grid_to_points(grid: np.ndarray, step: float = 0.005) -> np.ndarray:
     cells = np.argwhere(grid == CONTACT)
     return cells.astype(np.float64) * step
 
-
-def _exterior_rings(geometry) -> list[np.ndarray]:
-    """The exterior rings of a (Multi)Polygon, as (V, 2) arrays with the first vertex repeated."""
-    if geometry.is_empty:
-        return []
-    parts = geometry.geoms if isinstance(geometry, MultiPolygon) else [geometry]
-    return [np.asarray(part.exterior.coords, dtype=np.float64) for part in parts if not part.is_empty]
-
-
-def model_curve(polygon: np.ndarray, reach: float, inset: float, quad_segs: int = 32) -> list[np.ndarray]:
-    """The rings on which outline contact-cell centres lie, in the object frame.
-
-    `polygon` (V, 2) object-frame vertices; `reach` the contact radius; `inset` how far inside the
-    boundary of the reach region the curve sits (see the module docstring).
-    """
-    reach_region = Polygon(polygon).buffer(reach, quad_segs=quad_segs)
-    # Holes of the reach region are pockets the finger cannot enter from outside: drop them.
-    outer = [Polygon(ring) for ring in _exterior_rings(reach_region)]
-    region = outer[0] if len(outer) == 1 else MultiPolygon(outer)
-    if inset > 0:
-        eroded = region.buffer(-inset, quad_segs=quad_segs)
-        if not eroded.is_empty:
-            region = eroded
-    return _exterior_rings(region)
-
-
-# Line tables are pure functions of (polygon, reach, inset, resolution, margin); building one takes
-# tens of milliseconds, so they are kept for the life of the process.
-_TABLE_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
-
-
-def _line_table(polygon: np.ndarray, reach: float, inset: float, resolution: float, margin: float):
-    key = (polygon.tobytes(), polygon.shape, reach, inset, resolution, margin)
-    entry = _TABLE_CACHE.get(key)
-    if entry is None:
-        entry = _rasterise(model_curve(polygon, reach, inset), resolution, margin)
-        _TABLE_CACHE[key] = entry
-    return entry
-
-
-def _rasterise(rings: list[np.ndarray], resolution: float, margin: float, band: float = 6.0):
-    """A raster of tangent lines around the curve `rings`: (cells, 3) float32 rows
-    (n_x, n_y, n . f), the centre of cell (0, 0), and the raster's shape (cells along x, y).
-
-    f is the curve point nearest to the cell's centre and n the curve's normal there. Within
-    `band` cells of the curve the nearest point is exact to a tenth of a cell (a k-d tree over
-    dense samples of the curve); further out it comes from a Euclidean distance transform, good to
-    about a cell, which there only tilts the line by a few degrees.
-    """
-    samples, normals = [], []
-    for ring in rings:
-        starts, ends = ring[:-1], ring[1:]
-        vectors = ends - starts
-        lengths = np.hypot(vectors[:, 0], vectors[:, 1])
-        keep = lengths > 1e-12
-        starts, vectors, lengths = starts[keep], vectors[keep], lengths[keep]
-        counts = np.maximum(1, np.ceil(lengths / (resolution / 10.0)).astype(np.int64))
-        seg = np.repeat(np.arange(len(starts)), counts)
-        within = (np.arange(len(seg)) - np.repeat(np.cumsum(counts) - counts, counts)) / np.repeat(counts, counts)
-        samples.append(starts[seg] + vectors[seg] * within[:, None])
-        unit = vectors / lengths[:, None]
-        normals.append(np.stack([unit[seg, 1], -unit[seg, 0]], axis=1))
-    samples_all = np.concatenate(samples)
-    normals_all = np.concatenate(normals)
-    low = samples_all.min(axis=0) - margin
-    high = samples_all.max(axis=0) + margin
-    shape = (np.ceil((high - low) / resolution).astype(np.int64) + 1).tolist()
-    # Cells holding a sample, and one sample of each.
-    cell = np.rint((samples_all - low) / resolution).astype(np.int64)
-    owner = np.full(shape, -1, dtype=np.int64)
-    owner[cell[:, 0], cell[:, 1]] = np.arange(len(samples_all))
-    cell_distance, (near_i, near_j) = distance_transform_edt(owner < 0, return_indices=True)
-    nearest = owner[near_i, near_j].ravel()
-    xs = low[0] + resolution * np.arange(shape[0])
-    ys = low[1] + resolution * np.arange(shape[1])
-    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
-    close = np.flatnonzero(cell_distance.ravel() <= band)
-    nearest[close] = cKDTree(samples_all).query(centres[close])[1]
-    foot = samples_all[nearest]
-    away = centres - foot
-    distance = np.hypot(away[:, 0], away[:, 1])
-    # The normal of the tangent line at the foot point: along (centre - foot) off the curve, the
-    # segment's normal on it.
-    normal = np.where(
-        (distance > resolution * 1e-3)[:, None],
-        away / np.maximum(distance, 1e-300)[:, None],
-        normals_all[nearest],
-    )
-    table = np.empty((len(centres), 3), dtype=np.float32)
-    table[:, :2] = normal
-    table[:, 2] = np.einsum("ij,ij->i", normal, foot)
-    return table, low, (int(shape[0]), int(shape[1]))
 
 
 class ICPDiscriminator:
@@ -241,7 +118,7 @@ class ICPDiscriminator:
             screening is sliding towards a fit that a neighbouring start reaches sooner, if at
             all. 0 screen_iterations aligns every hypothesis with the whole cloud throughout.
         inset: how far inside the reach boundary the model curve lies (m); None means
-            0.45 cells, the mean depth of outline cells (module docstring).
+            0.45 cells, the mean depth of outline cells (common.agents.icp_model).
         resolution, margin: cell size and extent beyond the curve of the line lookup table (m).
         cache_size: grids whose result is memoised (least recently used go first).
         """
@@ -267,7 +144,7 @@ class ICPDiscriminator:
         self.num_classes = len(polygons)
         tables, origins, shapes, offsets, total = [], [], [], [], 0
         for polygon in polygons:
-            table, origin, shape = _line_table(polygon, self.reach, self.inset, self.resolution, float(margin))
+            table, origin, shape = line_table(polygon, self.reach, self.inset, self.resolution, float(margin))
             tables.append(table)
             origins.append(origin)
             shapes.append(shape)
@@ -558,11 +435,6 @@ class ICPDiscriminator:
         shift = origin - self.center
         return PoseEstimate(math.degrees(yaw), float(shift[0]), float(shift[1]))
 
-    def predict(self, grids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(prediction, max probability, probabilities) per grid, like the authors' discriminators."""
-        probs = self.predict_proba(grids)
-        return probs.argmax(axis=1), probs.max(axis=1), probs
-
 
 # Sums of products over points, numbered: 0 j j, 1 j n_u, 2 j n_v, 3 j r, 4 n_u n_u, 5 n_u n_v,
 # 6 n_u r, 7 n_v n_v, 8 n_v r (j the turn column, r the residual): A's upper triangle and g.
@@ -587,99 +459,3 @@ def _solve_normal(sums: np.ndarray) -> np.ndarray:
     step = (cofactors[_ADJUGATE] * sums[_GRADIENT]).reshape(3, 3, count).sum(axis=1)
     step *= -1.0 / determinant
     return step
-
-
-# -- benchmark ---------------------------------------------------------------------------------
-
-
-def outline_grid(polygon: np.ndarray, yaw: float, shift, world: WorldConfig | None = None) -> np.ndarray:
-    """(60, 60) uint8 grid whose contact cells are the complete outline a finger can feel.
-
-    The object-frame `polygon` is turned by `yaw` (radians) and placed at the nominal centre plus
-    `shift`; a cell is contact when its centre is within the contact radius of the polygon, and
-    is kept when one of its 4-neighbours is free. Other cells are FREE.
-    """
-    import shapely
-
-    world = world if world is not None else WorldConfig()
-    size = int(round(world.workspace / world.step))
-    c, s = math.cos(yaw), math.sin(yaw)
-    placed = polygon @ np.array([[c, s], [-s, c]]) + np.asarray(world.object_center) + np.asarray(shift)
-    rows, cols = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
-    centres = shapely.points(rows.ravel() * world.step, cols.ravel() * world.step)
-    inside = (shapely.distance(Polygon(placed), centres) <= contact_radius(world)).reshape(size, size)
-    padded = np.pad(inside, 1, constant_values=False)
-    free_neighbour = ~padded[:-2, 1:-1] | ~padded[2:, 1:-1] | ~padded[1:-1, :-2] | ~padded[1:-1, 2:]
-    grid = np.zeros((size, size), dtype=np.uint8)
-    grid[inside & free_neighbour] = CONTACT
-    return grid
-
-
-def _contact_run(grid: np.ndarray, size: int, start: int, step: float) -> np.ndarray:
-    """`size` contact points of an outline grid, as an edge follower meets them from `start`.
-
-    Outline cells are ordered by angle about their centroid and a run of `size` is taken; past
-    the whole outline, cells of the contact region just inside it are added (what a flipped
-    reading that let the finger in would reveal), so that larger clouds can be timed too.
-    """
-    points = grid_to_points(grid, step)
-    centre = points.mean(axis=0)
-    order = np.argsort(np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0]))
-    points = np.roll(points[order], -(start % len(points)), axis=0)
-    if size <= len(points):
-        return points[:size]
-    contact = grid == CONTACT
-    padded = np.pad(contact, 1)
-    beside = padded[:-2, 1:-1] | padded[2:, 1:-1] | padded[1:-1, :-2] | padded[1:-1, 2:]
-    # Cells next to the outline on its inner side: not outline, but 4-adjacent to it and nearer
-    # the centroid than the outline cell's ring.
-    cells = np.argwhere(beside & ~contact).astype(np.float64) * step
-    inner = cells[np.hypot(*(cells - centre).T) < np.hypot(*(points - centre).T).mean()]
-    return np.concatenate([points, inner[: size - len(points)]])
-
-
-def benchmark(out: Callable[[str], None] = print, repeats: int = 20, seed: int = 0) -> dict[int, float]:
-    """Print and return mean milliseconds per decision (all objects, no cache) by cloud size.
-
-    Clouds are runs of the complete outline of a random reference object at a random pose, the
-    kind of cloud an edge follower collects. Both wall-clock and process CPU time are printed:
-    on a shared machine the second is the fairer measure of one core's work.
-    """
-    from common.sim.objects import load_object_set  # the object meshes (trimesh): the benchmark's alone
-
-    objects = load_object_set("reference")
-    world = WorldConfig()
-    t0 = time.perf_counter()
-    icp = ICPDiscriminator(objects, world)
-    out(
-        f"ICP discriminator: built in {1e3 * (time.perf_counter() - t0):.0f} ms; {objects.num_classes} objects x "
-        f"{icp.num_orientations} orientations, threshold {1e3 * icp.error_threshold:.1f} mm"
-    )
-    rng = np.random.default_rng(seed)
-    grids = []
-    for _ in range(repeats):
-        label = int(rng.integers(objects.num_classes))
-        yaw = rng.uniform(0.0, 2.0 * math.pi)
-        grids.append(outline_grid(objects.polygons[label], yaw, rng.uniform(-0.005, 0.005, 2), world))
-    results: dict[int, float] = {}
-    for size in (10, 25, 50, 100, 150):
-        clouds = [_contact_run(g, size, int(rng.integers(1 << 30)), world.step) for g in grids]
-        icp.match_errors(clouds[0])  # warm up
-        wall, cpu = time.perf_counter(), time.process_time()
-        for cloud in clouds:
-            icp.match_errors(cloud)
-        wall = 1e3 * (time.perf_counter() - wall) / len(clouds)
-        cpu = 1e3 * (time.process_time() - cpu) / len(clouds)
-        results[size] = wall
-        out(f"{size:4d} points: {wall:6.2f} ms per decision (CPU {cpu:5.2f} ms)")
-    grid = grids[0][None]
-    icp.predict_proba(grid)
-    t0 = time.perf_counter()
-    for _ in range(1000):
-        icp.predict_proba(grid)
-    out(f"memoised grid: {1e3 * (time.perf_counter() - t0):.1f} us per predict_proba call")
-    return results
-
-
-if __name__ == "__main__":
-    benchmark()

@@ -1,4 +1,4 @@
-"""Micro-benchmarks behind `tandem bench ...` (env, networks, bayes, buffer, robot) and
+"""Micro-benchmarks behind `tandem bench ...` (env, networks, icp, bayes, buffer, robot) and
 `oversize_trace` (where zenoh leaves a trace of an oversized message); each runs as
 `python -m common.bench.<name>`. Nothing in `common` but the CLI imports them.
 

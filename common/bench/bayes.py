@@ -31,7 +31,7 @@ def _play(episodes: int, refine_above: float | None) -> tuple[int, float, float,
 
 
 def run(episodes: int = 40, repeats: int = 2) -> None:
-    from common.config import BayesConfig
+    from common.config.schema import BayesConfig
 
     _play(1, None)  # imports, maps: not timed
     configurations = (("the grid's only (baseline)", 1.0),

@@ -40,7 +40,7 @@ def _bare_closest_points(seconds: float) -> float:
 
 
 def _gym_env_steps(seconds: float, max_actions: int = 2000) -> tuple[float, int]:
-    from common.config import WorldConfig
+    from common.config.schema import WorldConfig
     from common.sim.env import FloatingFingerEnv
 
     env = FloatingFingerEnv("reference", WorldConfig(max_actions=max_actions))

@@ -314,7 +314,7 @@ def collect_labelled_grids(explorer: str = "edge", episodes: int = 400, max_acti
     """Real grids for the accuracy comparison: the discriminator's view after every move that
     revealed a pixel, from `episodes` episodes of `explorer` on the reference objects.
     Returns (grids, labels, episode_ids)."""
-    from common.config import WorldConfig
+    from common.config.schema import WorldConfig
     from common.sim.env import FingerVecEnv
     from common.agents.explorers import make_explorer
     from common.sim.grid import strip_marker

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.evaluation.records import TrialRecord, flip_entry, trial_seed
 from common.sim.grid import CONTACT, NUM_MOVES
 from common.threads import limit_compute_threads
@@ -35,7 +35,7 @@ class AllInOnePolicy:
     def __init__(self, checkpoint: str, num_classes: int, num_envs: int, seed: int | None = None,
                  device: str = "cpu", deterministic: bool = True):
         # torch, imported where a policy is built: `trials` imports this module for ALL_IN_ONE.
-        from common.agents.explorers import PPOExplorer
+        from common.agents.ppo_explorer import PPOExplorer
 
         # PPOExplorer loads the checkpoint and gives the softmax over all of its actions.
         self.network = PPOExplorer(num_envs, checkpoint=checkpoint, device=device, seed=seed)
@@ -50,7 +50,7 @@ class AllInOnePolicy:
 
     def act(self, grids: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(actions (B,) int64: a move 0-3 or 4 + object, the policy's probability of each (B,))."""
-        from common.agents.explorers import OFF_GRID, neighbour_values
+        from common.agents.explorer_base import OFF_GRID, neighbour_values
 
         probs, _ = self.network.policy(grids)
         rows = np.arange(len(probs))

@@ -21,7 +21,7 @@ DEVICE_HELP = "torch device of the networks: auto (CUDA when present), cpu, cuda
 
 
 def add_sensor_argument(parser: argparse.ArgumentParser) -> None:
-    from common.config import SENSOR_MODELS, WorldConfig, field_help
+    from common.config.schema import SENSOR_MODELS, WorldConfig, field_help
 
     parser.add_argument("--sensor", default=WorldConfig().sensor, choices=SENSOR_MODELS,
                         help={name: text for name, _, text in field_help(WorldConfig)}["sensor"])
@@ -29,8 +29,9 @@ def add_sensor_argument(parser: argparse.ArgumentParser) -> None:
 
 def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of one evaluation, all but its noise and where it writes: `tandem eval`,
-    `tandem sweep noise` and `tandem robot run` share them. Defaults come from common/config.py where it has them."""
-    from common.config import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
+    `tandem sweep noise` and `tandem robot run` share them. Defaults come from common/config/schema.py
+    where it has them."""
+    from common.config.schema import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
     from common.registry import DISCRIMINATORS, spoken_list
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.sim.grid import grid_to_text
 from common.sim.pose import shift_error_m, yaw_error_deg
 

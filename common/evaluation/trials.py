@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
+from common.config.schema import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
 from common.evaluation.all_in_one import ALL_IN_ONE, run_chunk as _run_all_in_one_chunk
 from common.evaluation.records import TrialRecord, flip_entry, json_record, pose_entry, trial_seed
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
@@ -48,7 +48,7 @@ _WORLD, _EPISODE, _EVAL, _OBJECTS = WorldConfig(), EpisodeConfig(), EvalConfig()
 
 @dataclass
 class EvalSpec:
-    """One evaluation. Its defaults are common/config.py's, defined there once: `tandem eval`'s
+    """One evaluation. Its defaults are common/config/schema.py's, defined there once: `tandem eval`'s
     options and a spec built without them agree (the evaluator and tests build specs directly)."""
 
     explorer: str

@@ -4,5 +4,5 @@ journal replayed after a crash. The store takes and gives the wire's records (`G
 `SampleReply` out), so that a batch is one record from the actor to the learner.
 
 May import: `common.config`, `common.files`, `common.sim` (the grid encoding),
-`common.transport.wire` (message types only) and modules of this room. Not `common.nets`.
+`common.transport.messages` (message types only) and modules of this room. Not `common.nets`.
 """

@@ -7,8 +7,8 @@ episode differ from one another in a few pixels: each step reveals about one cel
 noise now and then flips a cell between FREE and CONTACT. The store therefore keeps, per episode,
 *chunks*: a keyframe (the sparse list of every cell that is not UNEXPLORED) followed by at most
 ``keyframe_interval - 1`` deltas (the cells that differ from the previous grid of the same
-episode). A cell is one uint16 entry, ``cell_index * 4 + code`` with code 0 FREE, 1 CONTACT,
-2 UNEXPLORED, so a keyframe costs 2 bytes per revealed cell and a typical delta 2-4 bytes.
+episode). A cell is one uint16 entry (`common.replay.grid_entries`), so a keyframe costs 2 bytes
+per revealed cell and a typical delta 2-4 bytes.
 
 Layout
 ------
@@ -22,9 +22,9 @@ Layout
 * open episodes: for each episode still being written, the last stored grid (3600 bytes), its
   chunk id and step index, so the next grid can be delta-encoded without decoding anything.
 
-Decoding a grid at position p of a chunk applies the keyframe and then deltas 1..p. A batch is
-decoded layer by layer (all keyframes, then every first delta, ...) with one vectorised numpy
-assignment per layer; within a layer no output cell is written twice, so the result is exact.
+A grid is decoded from its chunk's keyframe and deltas (`common.replay.grid_entries.decode_slots`).
+An insert is checked whole before anything changes (`common.replay.grid_checks`); snapshots and
+restarts are `common.replay.grid_snapshot`'s.
 
 Rules
 -----
@@ -51,28 +51,13 @@ The store is not thread-safe; the buffer service serialises calls.
 
 from __future__ import annotations
 
-import io
-from pathlib import Path
-from typing import Iterator
-
 import numpy as np
 
-from common.files import write_atomically
-from common.sim.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, UNEXPLORED, as_grid_batch
-from common.transport.wire import SampleReply
+from common.replay.grid_checks import LABEL_MAX, check_fraction, check_insert
+from common.replay.grid_entries import CELLS, CODE_OF_VALUE, changed_cells, decode_slots, revealed_cells
+from common.sim.grid import GRID_SHAPE
+from common.transport.messages import SampleReply
 
-CELLS = GRID_SIZE * GRID_SIZE
-FORMAT_VERSION = 1
-
-# value -> code and code -> value for pool entries (entry = cell * 4 + code)
-_CODE_OF_VALUE = np.zeros(256, dtype=np.uint16)
-_CODE_OF_VALUE[FREE] = 0
-_CODE_OF_VALUE[CONTACT] = 1
-_CODE_OF_VALUE[UNEXPLORED] = 2
-_VALUE_OF_CODE = np.array([FREE, CONTACT, UNEXPLORED, UNEXPLORED], dtype=np.uint8)
-
-_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
-_LABEL_MAX = 2**15 - 1
 _HOLDOUT_SALT = np.uint64(0x7A4E_D3B1_C0FF_EE17)
 SPLITS = ("train", "holdout", "all")
 
@@ -93,52 +78,6 @@ def episode_in_holdout(episode_ids: np.ndarray, fraction: float) -> np.ndarray:
     return unit < float(fraction)
 
 
-def _as_int_array(name: str, value: np.ndarray, n: int) -> np.ndarray:
-    array = np.asarray(value)
-    if array.dtype == np.bool_ or not np.issubdtype(array.dtype, np.integer):
-        raise ValueError(f"{name} must be an integer array, got dtype {array.dtype}")
-    if array.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},) to match the grids, got {array.shape}")
-    if array.dtype == np.uint64 and n and int(array.max()) > np.iinfo(np.int64).max:
-        raise ValueError(f"{name} must fit int64")
-    return array.astype(np.int64, copy=False)
-
-
-def _as_version(name: str, value: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    value = int(value)
-    if not _INT32_MIN <= value <= _INT32_MAX:
-        raise ValueError(f"{name} must fit int32, got {value}")
-    return value
-
-
-_ALL_UNEXPLORED_WORD = np.frombuffer(bytes([UNEXPLORED]) * 8, dtype=np.uint64)[0]
-_BYTE_IN_WORD = np.arange(8, dtype=np.int64)
-
-
-def _revealed_cells(flat: np.ndarray) -> np.ndarray:
-    """Sorted indices of the bytes of `flat` (length a multiple of 8) that are not UNEXPLORED.
-
-    Compares 8 bytes at a time and looks at single bytes only in words that hold a revealed cell.
-    """
-    words = np.flatnonzero(flat.view(np.uint64) != _ALL_UNEXPLORED_WORD)
-    cells = (words[:, None] * 8 + _BYTE_IN_WORD).ravel()
-    return cells[flat[cells] != UNEXPLORED]
-
-
-def _changed_cells(new: np.ndarray, old: np.ndarray) -> np.ndarray:
-    """Sorted indices of the bytes where `new` and `old` (same length, a multiple of 8) differ."""
-    words = np.flatnonzero(new.view(np.uint64) != old.view(np.uint64))
-    cells = (words[:, None] * 8 + _BYTE_IN_WORD).ravel()
-    return cells[new[cells] != old[cells]]
-
-
-def write_snapshot(arrays: dict[str, np.ndarray], path: str | Path) -> None:
-    """Write a `GridStore.snapshot` to one .npz, atomically (`common.files.write_atomically`)."""
-    write_atomically(path, lambda handle: np.savez(handle, **arrays))
-
-
 class GridStore:
     """Compact FIFO store of labelled 60x60 grids with uniform sampling; see the module doc."""
 
@@ -154,8 +93,8 @@ class GridStore:
     ) -> None:
         if int(capacity) < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
-        if num_classes is not None and not 1 <= int(num_classes) <= _LABEL_MAX + 1:
-            raise ValueError(f"num_classes must be in [1, {_LABEL_MAX + 1}], got {num_classes}")
+        if num_classes is not None and not 1 <= int(num_classes) <= LABEL_MAX + 1:
+            raise ValueError(f"num_classes must be in [1, {LABEL_MAX + 1}], got {num_classes}")
         if not 1 <= int(keyframe_interval) <= 1024:
             raise ValueError(f"keyframe_interval must be in [1, 1024], got {keyframe_interval}")
         if int(max_open_episodes) < 1 or int(stale_after) < 1:
@@ -165,7 +104,7 @@ class GridStore:
         self.keyframe_interval = int(keyframe_interval)
         self.max_open_episodes = int(max_open_episodes)
         self.stale_after = int(stale_after)
-        self._check_fraction(holdout_fraction)
+        check_fraction(holdout_fraction)
         self.holdout_fraction = float(holdout_fraction)
         self._rng = np.random.default_rng(seed)
         K = self.keyframe_interval
@@ -198,41 +137,6 @@ class GridStore:
         self._size_holdout = 0
         self._inserted_total = 0
         self._evicted_total = 0
-
-    # ------------------------------------------------------------------ validation
-
-    @staticmethod
-    def _check_fraction(fraction: float) -> None:
-        if isinstance(fraction, bool) or not 0.0 <= float(fraction) < 1.0:
-            raise ValueError(f"holdout fraction must be in [0, 1), got {fraction!r}")
-
-    def _validate(self, grids, labels, episode_ids, step_indices, episode_end, ev, dv):
-        # The store's insert is a trust boundary: the one grid check (GridFormatError is a ValueError).
-        batch = as_grid_batch(grids, allow_marker=False)
-        flat = np.ascontiguousarray(batch.reshape(len(batch), CELLS))
-        n = len(flat)
-        revealed = _revealed_cells(flat.reshape(-1))
-        labels = _as_int_array("labels", labels, n)
-        if n:
-            top = _LABEL_MAX if self.num_classes is None else self.num_classes - 1
-            low, high = int(labels.min()), int(labels.max())
-            if low < 0 or high > top:
-                raise ValueError(f"labels must be in [0, {top}], got values in [{low}, {high}]")
-        episode_ids = _as_int_array("episode_ids", episode_ids, n)
-        step_indices = _as_int_array("step_indices", step_indices, n)
-        if episode_end is None:
-            ends = np.zeros(n, dtype=bool)
-        else:
-            ends = np.asarray(episode_end)
-            if ends.shape != (n,):
-                raise ValueError(f"episode_end must have shape ({n},) to match the grids, got {ends.shape}")
-            if ends.dtype != np.bool_:
-                if not np.issubdtype(ends.dtype, np.integer) or (n and not np.isin(ends, (0, 1)).all()):
-                    raise ValueError(f"episode_end must be booleans, got dtype {ends.dtype}")
-                ends = ends.astype(bool)
-        ev = _as_version("explorer_version", ev)
-        dv = _as_version("discriminator_version", dv)
-        return flat, revealed, labels, episode_ids, step_indices, ends, ev, dv
 
     # ------------------------------------------------------------------ storage helpers
 
@@ -329,7 +233,7 @@ class GridStore:
     # ------------------------------------------------------------------ public API
 
     def add_batch(self, batch) -> int:
-        """Store a `common.transport.wire.GridBatch` (the one record of labelled grids, from the
+        """Store a `common.transport.messages.GridBatch` (the one record of labelled grids, from the
         actor's loop to here, in process too; any object with its fields will do); returns how
         many grids were stored, as `add`."""
         return self.add(batch.grids, batch.labels, batch.episode_ids, batch.step_indices, batch.episode_end,
@@ -351,9 +255,11 @@ class GridStore:
         dtype, no marker). Everything is validated before anything changes: a ValueError leaves
         the store as it was.
         """
-        g, revealed, labels, eps, steps, ends, ev, dv = self._validate(
-            grids, labels, episode_ids, step_indices, episode_end, explorer_version, discriminator_version
+        g, labels, eps, steps, ends, ev, dv = check_insert(
+            grids, labels, episode_ids, step_indices, episode_end, explorer_version, discriminator_version,
+            self.num_classes,
         )
+        revealed = revealed_cells(g.reshape(-1))
         total = len(g)
         if total == 0:
             return 0
@@ -402,7 +308,7 @@ class GridStore:
             before = np.empty((len(has_idx), CELLS), dtype=np.uint8)
             before[in_batch] = g[p[in_batch]]
             before[~in_batch] = self._open_grids[p[~in_batch] - n]
-            changed = _changed_cells(g[has_idx].reshape(-1), before.reshape(-1))
+            changed = changed_cells(g[has_idx].reshape(-1), before.reshape(-1))
             d_count = np.diff(np.searchsorted(changed, row_bounds[: len(has_idx) + 1]))
             delta_ok[has_idx] = d_count < kf_count[has_idx]
         else:
@@ -452,8 +358,8 @@ class GridStore:
         ccap = self._ccap
         at = self._pool_head - self._pool_base
         entries = self._pool[at : at + n_entries]
-        entries[:n_k] = (flat_k % CELLS) * 4 + _CODE_OF_VALUE[g_flat[flat_k]]
-        entries[n_k:] = cells_d * 4 + _CODE_OF_VALUE[g_flat[flat_d]]
+        entries[:n_k] = (flat_k % CELLS) * 4 + CODE_OF_VALUE[g_flat[flat_k]]
+        entries[n_k:] = cells_d * 4 + CODE_OF_VALUE[g_flat[flat_d]]
         starts = np.empty(n, dtype=np.int64)
         starts[kf_idx] = self._pool_head + np.cumsum(lens_k) - lens_k
         starts[dl_idx] = self._pool_head + n_k + np.cumsum(lens_d) - lens_d
@@ -516,7 +422,7 @@ class GridStore:
 
         Returns the grids now in each split.
         """
-        self._check_fraction(fraction)
+        check_fraction(fraction)
         self.holdout_fraction = float(fraction)
         if self._ccap:
             ids = np.arange(self._ctail, self._chead, dtype=np.int64)
@@ -559,53 +465,17 @@ class GridStore:
             need -= len(phys)
         return np.concatenate(chosen_c), np.concatenate(chosen_p)
 
-    def _decode(self, phys: np.ndarray, positions: np.ndarray) -> np.ndarray:
-        """Grids (B, 3600) of the slots [phys, positions]: keyframe, then deltas, layer by layer."""
-        B, K = len(phys), self.keyframe_interval
-        out = np.full(B * CELLS, UNEXPLORED, dtype=np.uint8)
-        if B == 0:
-            return out.reshape(0, CELLS)
-        layer_of, sample_of = np.nonzero(np.arange(K)[:, None] <= positions[None, :])  # layer-major
-        slot_c = phys[sample_of]
-        starts = self._s_start[slot_c, layer_of]
-        lens = self._s_len[slot_c, layer_of].astype(np.int64)
-        ends = np.cumsum(lens)
-        total = int(ends[-1])
-        index = np.repeat(starts - self._pool_base - (ends - lens), lens) + np.arange(total)
-        entries = self._pool[index]
-        flat = np.repeat(sample_of * CELLS, lens) + (entries >> 2)
-        values = _VALUE_OF_CODE[entries & 3]
-        groups_per_layer = np.bincount(layer_of, minlength=K)
-        group_ends = np.cumsum(groups_per_layer)
-        begin = 0
-        for layer in range(K):
-            if groups_per_layer[layer] == 0:
-                break
-            end = int(ends[group_ends[layer] - 1])
-            out[flat[begin:end]] = values[begin:end]  # no cell twice within one layer
-            begin = end
-        return out.reshape(B, CELLS)
-
-    def _gather(self, phys: np.ndarray, positions: np.ndarray) -> dict[str, np.ndarray]:
-        return {
-            "grids": self._decode(phys, positions).reshape((len(phys),) + GRID_SHAPE),
-            "labels": self._s_label[phys, positions].astype(np.int64),
-            "explorer_version": self._s_ev[phys, positions].astype(np.int64),
-            "discriminator_version": self._s_dv[phys, positions].astype(np.int64),
-            "episode_ids": self._c_episode[phys].copy(),
-        }
-
     def sample(
         self, batch_size: int, rng: np.random.Generator | None = None, split: str = "train"
     ) -> SampleReply:
         """A batch drawn uniformly with replacement from the grids of `split`, as the record the
-        buffer sends (`common.transport.wire.SampleReply`, status "ok" for a batch of one or more).
+        buffer sends (`common.transport.messages.SampleReply`, status "ok" for a batch of one or
+        more).
 
         Its grids are (B, 1, 60, 60) uint8 and its labels (B,) int16, both validated when they were
         inserted; num_classes is the store's (0 while it knows none), buffer_size, holdout_size and
         inserted_total its counts now. The sender and object set are the service's to fill in.
-        `iter_batches` gives the versions and episode ids too. Raises ValueError when the split is
-        empty (and `batch_size` > 0).
+        Raises ValueError when the split is empty (and `batch_size` > 0).
         """
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -616,30 +486,13 @@ class GridStore:
             grids, labels = np.zeros((0,) + GRID_SHAPE, dtype=np.uint8), np.zeros(0, dtype=np.int16)
         else:
             phys, positions = self._draw(batch_size, self._rng if rng is None else rng, split)
-            grids = self._decode(phys, positions).reshape((batch_size,) + GRID_SHAPE)
+            grids = decode_slots(self._pool, self._pool_base, self._s_start, self._s_len, phys, positions)
+            grids = grids.reshape((batch_size,) + GRID_SHAPE)
             labels = self._s_label[phys, positions].copy()
         return SampleReply(
             grids=grids, labels=labels, num_classes=self.num_classes or 0, split=split,
             buffer_size=self._size, holdout_size=self._size_holdout, inserted_total=self._inserted_total,
         )
-
-    def iter_batches(self, batch_size: int = 4096, split: str = "all") -> Iterator[dict[str, np.ndarray]]:
-        """Every stored grid of `split` once, oldest chunk first, with what was stored beside it:
-        dicts of "grids" (B, 1, 60, 60) uint8, "labels" (B,) int64, "explorer_version" and
-        "discriminator_version" (B,) int64 (the versions add() was given) and "episode_ids" (B,) int64."""
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        if self._chead == self._ctail:
-            return
-        ids = np.arange(self._ctail, self._chead, dtype=np.int64)
-        phys = ids % self._ccap
-        if split != "all":
-            phys = phys[self._c_holdout[phys] == (split == "holdout")]
-        counts = self._c_count[phys].astype(np.int64)
-        slot_c = np.repeat(phys, counts)
-        slot_p = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        for begin in range(0, len(slot_c), batch_size):
-            yield self._gather(slot_c[begin : begin + batch_size], slot_p[begin : begin + batch_size])
 
     def stats(self) -> dict:
         arrays = (
@@ -671,91 +524,3 @@ class GridStore:
             "open_episodes": len(self._open),
             "keyframe_interval": self.keyframe_interval,
         }
-
-    # ------------------------------------------------------------------ persistence
-
-    def save(self, path: str | Path) -> None:
-        """Write the whole store (grids, metadata, open episodes, counters) to one .npz, atomically."""
-        write_snapshot(self.snapshot(), path)
-
-    def snapshot(self) -> dict[str, np.ndarray]:
-        """Copies of everything `save` writes: take it under the caller's lock (tens of ms for 1e6
-        grids), then `write_snapshot` it outside, while inserts and samples go on."""
-        ids = np.arange(self._ctail, self._chead, dtype=np.int64)
-        phys = ids % self._ccap if self._ccap else ids
-        pool_start = self._live_pool_start()
-        pool = self._pool[pool_start - self._pool_base : self._pool_head - self._pool_base]
-        open_items = list(self._open.items())
-        open_ep = np.array([e for e, _ in open_items], dtype=np.int64)
-        open_state = np.array([s[1:] for _, s in open_items], dtype=np.int64).reshape(-1, 3)
-        open_state[:, 0] -= self._ctail  # chunk ids relative to the oldest live chunk
-        open_grids = self._open_grids[[s[0] for _, s in open_items]]
-        meta = np.array(
-            [
-                FORMAT_VERSION, self.capacity, -1 if self.num_classes is None else self.num_classes,
-                self.keyframe_interval, self.max_open_episodes, self.stale_after,
-                self._inserted_total, self._evicted_total, self._next_sweep,
-            ],
-            dtype=np.int64,
-        )
-        arrays = {
-            "meta": meta,
-            "holdout_fraction": np.array(self.holdout_fraction),
-            "c_count": self._c_count[phys],
-            "c_episode": self._c_episode[phys],
-            "s_start": self._s_start[phys] - pool_start,
-            "s_len": self._s_len[phys],
-            "s_label": self._s_label[phys],
-            "s_ev": self._s_ev[phys],
-            "s_dv": self._s_dv[phys],
-            "pool": pool.copy(),  # a slice of the live pool: copied, unlike the gathers above
-            "open_episode": open_ep,
-            "open_state": open_state,
-            "open_grids": open_grids,
-        }
-        return arrays
-
-    @classmethod
-    def load(cls, path: str | Path, seed: int | None = None) -> "GridStore":
-        """A store restored from save(); sampling continues with a fresh generator from `seed`."""
-        with open(path, "rb") as handle:
-            data = np.load(io.BytesIO(handle.read()), allow_pickle=False)
-            arrays = {key: data[key] for key in data.files}
-        meta = arrays["meta"].tolist()
-        if meta[0] != FORMAT_VERSION:
-            raise ValueError(f"{path}: unknown grid store format {meta[0]}")
-        _, capacity, num_classes, K, max_open, stale_after, inserted, evicted, next_sweep = meta
-        store = cls(
-            capacity=capacity,
-            num_classes=None if num_classes < 0 else num_classes,
-            seed=seed,
-            keyframe_interval=K,
-            holdout_fraction=float(arrays["holdout_fraction"]),
-            max_open_episodes=max_open,
-            stale_after=stale_after,
-        )
-        live = len(arrays["c_count"])
-        store._ensure_chunks(live)
-        store._c_count[:live] = arrays["c_count"]
-        store._c_episode[:live] = arrays["c_episode"]
-        store._c_holdout[:live] = episode_in_holdout(arrays["c_episode"], store.holdout_fraction)
-        store._s_start[:live] = arrays["s_start"]
-        store._s_len[:live] = arrays["s_len"]
-        store._s_label[:live] = arrays["s_label"]
-        store._s_ev[:live] = arrays["s_ev"]
-        store._s_dv[:live] = arrays["s_dv"]
-        store._chead = live
-        store._pool = arrays["pool"].astype(np.uint16, copy=True)
-        store._pool_head = len(store._pool)
-        counts = store._c_count[:live].astype(np.int64)
-        store._size = int(counts.sum())
-        store._size_holdout = int(counts[store._c_holdout[:live]].sum())
-        store._inserted_total, store._evicted_total = inserted, evicted
-        for episode, (chunk, step, seen), grid in zip(
-            arrays["open_episode"].tolist(), arrays["open_state"].tolist(), arrays["open_grids"]
-        ):
-            slot = store._open_slot()
-            store._open[episode] = [slot, chunk if chunk >= 0 else -1, step, seen]
-            store._open_grids[slot] = grid
-        store._next_sweep = next_sweep
-        return store

@@ -1,11 +1,11 @@
 """An append-only journal of the messages a service accepted, replayed after a crash.
 
-The buffer's snapshots (`GridStore.snapshot`, every ``buffer.save_interval`` seconds) used to be
-all it kept: a ``kill -9`` lost every grid since the last one (issue 10, finding 5: 49,998 grids
-when none had been written yet). Now every batch the store accepts is also appended, as the
-bytes that came off the wire, to a journal file before the next message is read; a snapshot
-starts a new journal file and, once written, deletes the files it covers. On start the buffer
-loads the snapshot and replays the journal files after it.
+The buffer's snapshots (`common.replay.grid_snapshot`, every ``buffer.save_interval`` seconds)
+used to be all it kept: a ``kill -9`` lost every grid since the last one (issue 10, finding 5:
+49,998 grids when none had been written yet). Now every batch the store accepts is also
+appended, as the bytes that came off the wire, to a journal file before the next message is
+read; a snapshot starts a new journal file and, once written, deletes the files it covers. On
+start the buffer loads the snapshot and replays the journal files after it.
 
 Files: ``<name>.<generation>`` beside the snapshot, generation counting up. A snapshot records the
 first generation it does not cover, so a crash anywhere in between replays each batch once.

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 import threading
 
-from common.config import TandemConfig
+from common.config.schema import TandemConfig
 
 
 class SampleToInsertRatio:

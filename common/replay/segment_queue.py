@@ -1,6 +1,6 @@
 """The explorer learner's queue of PPO rollout segments, bounded and with a policy-lag limit.
 
-A segment is a `common.transport.wire.Segment`, or anything with integer attributes
+A segment is a `common.transport.messages.Segment`, or anything with integer attributes
 ``explorer_version`` (the explorer weights that acted) and ``num_samples`` (the env steps it
 holds, T x E). The queue
 
@@ -27,7 +27,7 @@ import threading
 from collections import deque
 from typing import Any
 
-from common.config import BufferConfig
+from common.config.schema import BufferConfig
 
 
 def _int_attr(segment: Any, name: str) -> int:

@@ -27,7 +27,8 @@ from common.transport.driver_wire import (
     TrialStart,
 )
 from common.transport.query import request
-from common.transport.wire import Keys, WireError
+from common.transport.codec import WireError
+from common.transport.keys import Keys
 
 log = logging.getLogger("tandem.robot.client")
 

@@ -40,7 +40,8 @@ from common.transport.driver_wire import (
 )
 from common.transport.query import QueryServer
 from common.transport.session import RateLimitedLog
-from common.transport.wire import Keys, WireError
+from common.transport.codec import WireError
+from common.transport.keys import Keys
 
 log = logging.getLogger("tandem.robot.driver")
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.evaluation.records import trial_seed
 from common.robot.driver import WITHHOLD_REPLY, Driver
 from common.sim.env import FingerEpisode, sample_pose

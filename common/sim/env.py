@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import gymnasium
 import numpy as np
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SHAPE, GRID_SIZE, MOVE_DELTAS, NUM_MOVES, UNEXPLORED
 from common.sim.sensors import NOMINAL, SensorErrors, draw_sensor_errors, push_direction
 

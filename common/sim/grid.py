@@ -54,7 +54,7 @@ _VALUES_WITHOUT_MARKER = (FREE, UNEXPLORED, CONTACT)
 def as_grid_batch(array: np.ndarray, allow_marker: bool = True, batch_only: bool = False) -> np.ndarray:
     """Validate `array` and return it as an (N, 1, 60, 60) uint8 batch: the one grid check.
 
-    It runs where grids enter from outside: decoding from the wire (`common.transport.wire`),
+    It runs where grids enter from outside: decoding from the wire (`common.transport.fields`),
     the store's insert (`common.replay.grid_store`) and user input (`tandem classify`). Code
     past those boundaries trusts its grids and checks nothing again.
 

@@ -12,7 +12,7 @@ world's nominal object centre (`WorldConfig.object_center`); the env draws it un
 about, in exactly that convention: a yaw in degrees, in [0, 360), and a shift in metres.
 
 A polygon that maps onto itself when turned by 360/k degrees about its centroid (symmetry order k,
-`common.sim.objects.symmetry_order`) has k poses that place it identically: yaw + j 360/k with
+`common.sim.polygons.symmetry_order`) has k poses that place it identically: yaw + j 360/k with
 the origin moved so that the centroid stays put. The yaw error is therefore taken modulo 360/k,
 in [0, 180/k], and the shift error against the one of those k true poses whose yaw is nearest
 the estimate.

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import SENSOR_MODELS
+from common.config.schema import SENSOR_MODELS
 
 MIXED = "mixed"
 CONTACT_OFFSET_MAX = 0.0015  # m: contact distance error, uniform in +-this

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 
 # The reference finger (../shared/reference/finger/stats.txt): a 5 cm cylinder ending in a
 # half-sphere of 3.75 cm diameter, loaded upside down so that the half-sphere points down.
@@ -25,9 +25,9 @@ def contact_radius(world: WorldConfig) -> float:
     exact geometry says. The authors' simulation had the same margins, so we keep PyBullet's
     behaviour (faithful to their grids) and report the radius PyBullet actually realises.
     """
-    # common.sim.objects loads trimesh (seconds): imported when needed, not by the agents that
+    # common.sim.object_files loads trimesh (seconds): imported when needed, not by the agents that
     # import this module for contact_radius alone.
-    from common.sim.objects import PYBULLET_MESH_MARGIN
+    from common.sim.object_files import PYBULLET_MESH_MARGIN
 
     equator_height = world.finger_height - FINGER_CYLINDER_LENGTH
     depth_below_equator = equator_height - world.object_height
@@ -59,7 +59,7 @@ class FingerWorld:
     """
 
     def __init__(self, object_set, config: WorldConfig | None = None, cache_dir=None, reference_dir=None):
-        from common.sim.objects import finger_urdf_path  # trimesh: see contact_radius
+        from common.sim.object_files import finger_urdf_path  # trimesh: see contact_radius
 
         self.config = config or WorldConfig()
         self.object_set = object_set

@@ -30,7 +30,7 @@ is no policy whose log-probabilities they would carry); until discriminator weig
 episode ends early, so the first episodes are the paper's random, up-to-2,000-action ones that
 fill the initial buffer.
 
-Modes (common/config.py), besides the paper's co-training:
+Modes (common/config/modes.py), besides the paper's co-training:
 - a fixed explorer (`actor.explorer` = random, not-go-back, info-gain, edge) drives the episodes
   instead of the policy: grids are published as usual, no segments (nothing trains a policy).
   Info-gain asks the current discriminator, so until its weights exist the moves are random;
@@ -60,8 +60,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from common.config import (TandemConfig, all_in_one, episode_judge, teacher_weight, trains_discriminator,
-                           trains_explorer)
+from common.config.modes import all_in_one, episode_judge, teacher_weight, trains_discriminator, trains_explorer
+from common.config.schema import TandemConfig
 from common.agents.discriminators import CNNDiscriminator, make_discriminator
 from common.agents.judging import EpisodeJudge
 from common.sim.env import FingerVecEnv
@@ -77,7 +77,7 @@ from common.nets.incremental import (
 from common.nets.networks import build_discriminator, build_explorer, resolve_device
 from common.training.guests import GuestLane
 from common.training.ppo import PolicyActor, confidence_reward
-from common.transport.wire import NO_TEACHER, GridBatch, Segment, episode_id
+from common.transport.messages import NO_TEACHER, GridBatch, Segment, episode_id
 
 NO_WEIGHTS = 0  # version of a module that has not received weights yet: the wire's, learners never publish 0
 NO_PREDICTION = -1  # an all-in-one episode that reached the action limit without naming an object

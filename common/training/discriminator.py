@@ -5,7 +5,7 @@ Adam. Grids are (B, 1, 60, 60) uint8 in the grid encoding; the buffer stores the
 finger's marker already replaced by FREE (`common.sim.grid.strip_marker`), and the networks of
 `common.nets.networks` strip it themselves too. The trainer passes grids to the module unchanged.
 
-Batches arrive as the buffer's `common.transport.wire.SampleReply` (from `GridStore.sample` in
+Batches arrive as the buffer's `common.transport.messages.SampleReply` (from `GridStore.sample` in
 process, over Zenoh in the service), and `DiscriminatorTrainer.train_on` trains on one as it is.
 Two schedules use it. The asynchronous learner trains on batches as the buffer grants them. The
 authors' alternating iteration (``../shared/reference/README.md``; paper Alg. 1) is
@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common.config import DiscriminatorTrainConfig
+from common.config.schema import DiscriminatorTrainConfig
 from common.sim.grid import quarter_turns
 from common.nets.networks import to_tensor
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from common.agents.bayes import contact_map
-from common.config import TandemConfig, WorldConfig
+from common.agents.contact_geometry import contact_map
+from common.config.schema import TandemConfig, WorldConfig
 from common.nets.networks import build_discriminator
 from common.nets.posemix import POSEMIX_YAWS, SHIFT_SPAN_CELLS
 from common.sim.grid import GRID_SIZE

@@ -20,7 +20,7 @@ import numpy as np
 from common.agents.discriminators import CNNDiscriminator
 from common.agents.explorers import make_explorer
 from common.agents.judging import EpisodeJudge
-from common.config import TandemConfig
+from common.config.schema import TandemConfig
 from common.nets.incremental import CellChanges, IncrementalDiscriminator
 from common.sim.env import FingerVecEnv
 from common.sim.grid import strip_marker

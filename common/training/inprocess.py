@@ -28,13 +28,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.training.actor_core import ActorCore, EpisodeRecord
-from common.config import TandemConfig
+from common.config.schema import TandemConfig
 from common.replay.grid_store import GridStore
 from common.training.discriminator import DiscriminatorIteration
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
 from common.replay.rate_limiter import SampleToInsertRatio
 from common.replay.segment_queue import SegmentQueue
-from common.transport.wire import GridBatch, Segment
+from common.transport.messages import GridBatch, Segment
 
 
 @dataclass

@@ -33,12 +33,13 @@ import numpy as np
 from common.files import keep_aside
 from common.nets.checkpoint import (CheckpointMeta, UnreadableCheckpoint, checkpoint_generations, load_checkpoint,
                                     load_state_dict_bytes, save_checkpoint)
-from common.config import TandemConfig, all_in_one, teacher_weight
+from common.config.modes import all_in_one, teacher_weight
+from common.config.schema import TandemConfig
 from common.training.discriminator import DiscriminatorTrainer
 from common.training.geometric_prior import build_started_discriminator
 from common.nets.networks import build_explorer, resolve_device
 from common.training.ppo import PPOLearner
-from common.transport.wire import Segment
+from common.transport.messages import Segment
 
 log = logging.getLogger("tandem.learner")
 

@@ -1,7 +1,7 @@
 """The explorer's reinforcement learning: the paper's sparse reward, GAE and clipped PPO.
 
 No transport here, only its record: actors use `PolicyActor` to pick moves for a batch of
-grids and hand the steps they took to a learner as `common.transport.wire.Segment`s, the one
+grids and hand the steps they took to a learner as `common.transport.messages.Segment`s, the one
 record of a segment from the actor's loop to the update (over Zenoh or in process);
 `PPOLearner.update` turns one or more segments into one PPO update. The in-process runner and
 the distributed services call the same classes. The update follows the usual clipped-PPO recipe (as in CleanRL's ppo.py): GAE
@@ -35,9 +35,9 @@ import torch
 import torch.nn as nn
 from torch.distributions import Categorical
 
-from common.config import PPOConfig
+from common.config.schema import PPOConfig
 from common.nets.networks import to_tensor
-from common.transport.wire import NO_TEACHER, Segment
+from common.transport.messages import NO_TEACHER, Segment
 
 # The annealed learning rate never falls below this fraction of the initial one, so that a run
 # that goes past total_steps (or a resumed one) keeps learning a little instead of freezing.

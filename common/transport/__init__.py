@@ -1,4 +1,7 @@
-"""Everything on the Zenoh wire: key expressions and message schemas (`wire`), each service's
+"""Everything on the Zenoh wire: key expressions (`keys`); the bytes of a message, its JSON header
+and packed arrays (`codec`); the kinds of field a message declares (`fields`) and the one encode
+and decode that reads those declarations (`record`); the training messages (`messages`) and the
+robot driver protocol's (`driver_wire`); per-sender sequence numbers (`sequence`); each service's
 declared metrics fields (`metrics_schema`), sessions (`session`), TLS, login and access control
 (`security`), publishers and subscribers (`pubsub`), request / reply (`query`), the weights
 server and client (`weights_server`, `weights_client`), membership (`membership`), the

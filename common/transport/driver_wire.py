@@ -1,10 +1,11 @@
 """The robot driver protocol: what `tandem robot run` and a finger's driver say to each other.
 
-The messages sit beside the training messages of `common.transport.wire` and follow its rules:
-a message is a dataclass with ``encode() -> (payload, attachment)`` and ``decode(payload,
-attachment)``; the attachment is a small JSON header (schema name, `SCHEMA_VERSION`, sender,
-seq) and these messages carry every field in it, with an empty payload. Their keys are
-`wire.Keys.robot_command`, `robot_heartbeat` and `robot_stop`, under ``tandem/<run>/robot/<driver>/``.
+The messages sit beside the training messages of `common.transport.messages` and follow their
+rules, with their headers written by hand: a message is a dataclass with ``encode() -> (payload,
+attachment)`` and ``decode(payload, attachment)``; the attachment is a small JSON header (schema
+name, `SCHEMA_VERSION`, sender, seq) and these messages carry every field in it, with an empty
+payload. Their keys are `common.transport.keys.Keys.robot_command`, `robot_heartbeat` and
+`robot_stop`, under ``tandem/<run>/robot/<driver>/``.
 
 Three request/reply exchanges (zenoh queries to the driver's queryables):
 
@@ -42,6 +43,7 @@ fault on an error reply, a malformed reply, a reply of another trial or step, or
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -50,21 +52,20 @@ from typing import Any, ClassVar
 import numpy as np
 
 from common.sim.grid import GRID_SIZE, NUM_MOVES
-from common.transport.wire import (
+from common.transport.codec import (
+    MAX_HEADER_BYTES,
     MAX_ID_LENGTH,
     MAX_VERSION,
     WireError,
-    _common_fields,
-    _common_header,
-    _get,
-    _get_int,
-    _get_str,
-    MAX_HEADER_BYTES,
-    _header_bytes,
-    _json_object,
-    _Message,
-    _parse_header,
-    _to_bytes,
+    common_fields,
+    common_header,
+    get_int,
+    get_str,
+    get_value,
+    header_bytes,
+    json_object,
+    parse_header,
+    to_bytes,
 )
 
 MOVE_STATUSES = ("ok", "blocked", "out_of_bounds", "fault")
@@ -83,7 +84,7 @@ def _int(value: Any, name: str, s: str, lo: int, hi: int) -> int:
 
 
 def _optional_int(header: dict, name: str, s: str, lo: int, hi: int) -> int | None:
-    value = _get(header, name, (int, type(None)), s)
+    value = get_value(header, name, (int, type(None)), s)
     return None if value is None else _int(value, name, s, lo, hi)
 
 
@@ -96,7 +97,7 @@ def _cell(value: Any, name: str, s: str) -> tuple[int, int]:
 
 
 def _optional_cell(header: dict, name: str, s: str) -> tuple[int, int] | None:
-    value = _get(header, name, (list, type(None)), s)
+    value = get_value(header, name, (list, type(None)), s)
     return None if value is None else _cell(value, name, s)
 
 
@@ -121,21 +122,27 @@ def _finite(value: Any, name: str, s: str, lo: float = -math.inf) -> float:
 
 def _header_only(cls, payload: Any, attachment: Any) -> tuple[dict, str]:
     s = cls.SCHEMA
-    header = _parse_header(attachment, s)
-    if _to_bytes(payload, "payload"):
+    header = parse_header(attachment, s)
+    if to_bytes(payload, "payload"):
         raise WireError(f"{s}: carries no payload")
     return header, s
 
 
-class _DriverMessage(_Message, ABC):
+class _DriverMessage(ABC):
+    SCHEMA: ClassVar[str]
+
+    def replace(self, **changes: Any):
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
     @abstractmethod
     def _fields(self) -> dict[str, Any]:
         """The message's own header fields, beside the common ones (schema, sender, seq)."""
 
     def encode(self) -> tuple[bytes, bytes]:
-        header = _common_header(self.SCHEMA, self.sender, self.seq)
+        header = common_header(self.SCHEMA, self.sender, self.seq)
         header.update(self._fields())
-        return b"", _header_bytes(header)
+        return b"", header_bytes(header)
 
 
 @dataclass(kw_only=True)
@@ -156,9 +163,9 @@ class TrialStart(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> TrialStart:
         header, s = _header_only(cls, payload, attachment)
-        return cls(trial=_get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
+        return cls(trial=get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
                    object=_optional_int(header, "object", s, 0, MAX_CLASSES),
-                   start=_cell(_get(header, "start", list, s), "start", s), **_common_fields(header, s))
+                   start=_cell(get_value(header, "start", list, s), "start", s), **common_fields(header, s))
 
 
 @dataclass(kw_only=True)
@@ -184,12 +191,12 @@ class TrialReady(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> TrialReady:
         header, s = _header_only(cls, payload, attachment)
-        return cls(trial=_get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
-                   status=_choice(_get(header, "status", str, s), "status", READY_STATUSES, s),
-                   cell=_cell(_get(header, "cell", list, s), "cell", s),
+        return cls(trial=get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
+                   status=_choice(get_value(header, "status", str, s), "status", READY_STATUSES, s),
+                   cell=_cell(get_value(header, "cell", list, s), "cell", s),
                    object=_optional_int(header, "object", s, 0, MAX_CLASSES),
-                   pose=_pose(_get(header, "pose", (dict, type(None)), s), s),
-                   message=_text(_get(header, "message", str, s), "message", s), **_common_fields(header, s))
+                   pose=_pose(get_value(header, "pose", (dict, type(None)), s), s),
+                   message=_text(get_value(header, "message", str, s), "message", s), **common_fields(header, s))
 
 
 def _pose(value: Any, s: str) -> dict[str, float] | None:
@@ -225,9 +232,9 @@ class MoveCommand(_DriverMessage):
         target = _optional_cell(header, "target", s)
         if (move is None) == (target is None):
             raise WireError(f"{s}: exactly one of move and target must be given (got move {move!r}, target {target!r})")
-        return cls(trial=_get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
-                   step=_get_int(header, "step", s, lo=0, hi=MAX_VERSION), move=move, target=target,
-                   **_common_fields(header, s))
+        return cls(trial=get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
+                   step=get_int(header, "step", s, lo=0, hi=MAX_VERSION), move=move, target=target,
+                   **common_fields(header, s))
 
 
 @dataclass(kw_only=True)
@@ -255,16 +262,16 @@ class MoveReply(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> MoveReply:
         header, s = _header_only(cls, payload, attachment)
-        status = _choice(_get(header, "status", str, s), "status", MOVE_STATUSES, s)
-        reading = _get(header, "reading", (str, type(None)), s)
+        status = _choice(get_value(header, "status", str, s), "status", MOVE_STATUSES, s)
+        reading = get_value(header, "reading", (str, type(None)), s)
         if reading is not None:
             _choice(reading, "reading", READINGS, s)
             if status != "ok":
                 raise WireError(f"{s}: only status ok carries a reading (status {status}, reading {reading})")
-        return cls(trial=_get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
-                   step=_get_int(header, "step", s, lo=0, hi=MAX_VERSION), status=status, reading=reading,
-                   cell=_cell(_get(header, "cell", list, s), "cell", s),
-                   message=_text(_get(header, "message", str, s), "message", s), **_common_fields(header, s))
+        return cls(trial=get_int(header, "trial", s, lo=0, hi=MAX_VERSION),
+                   step=get_int(header, "step", s, lo=0, hi=MAX_VERSION), status=status, reading=reading,
+                   cell=_cell(get_value(header, "cell", list, s), "cell", s),
+                   message=_text(get_value(header, "message", str, s), "message", s), **common_fields(header, s))
 
 
 @dataclass(kw_only=True)
@@ -280,7 +287,7 @@ class Heartbeat(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> Heartbeat:
         header, s = _header_only(cls, payload, attachment)
-        return cls(sent_at=_finite(_get(header, "sent_at", float, s), "sent_at", s, 0.0), **_common_fields(header, s))
+        return cls(sent_at=_finite(get_value(header, "sent_at", float, s), "sent_at", s, 0.0), **common_fields(header, s))
 
 
 @dataclass(kw_only=True)
@@ -317,18 +324,18 @@ class DriverStatus(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> DriverStatus:
         header, s = _header_only(cls, payload, attachment)
-        noise = _get(header, "noise", (float, type(None)), s)
-        objects = _get(header, "objects", (str, type(None)), s)
-        return cls(driver=_get_str(header, "driver", s, max_len=MAX_ID_LENGTH, allow_empty=False),
-                   kind=_choice(_get(header, "kind", str, s), "kind", DRIVER_KINDS, s),
-                   state=_choice(_get(header, "state", str, s), "state", DRIVER_STATES, s),
-                   num_classes=_get_int(header, "num_classes", s, lo=1, hi=MAX_CLASSES),
+        noise = get_value(header, "noise", (float, type(None)), s)
+        objects = get_value(header, "objects", (str, type(None)), s)
+        return cls(driver=get_str(header, "driver", s, max_len=MAX_ID_LENGTH, allow_empty=False),
+                   kind=_choice(get_value(header, "kind", str, s), "kind", DRIVER_KINDS, s),
+                   state=_choice(get_value(header, "state", str, s), "state", DRIVER_STATES, s),
+                   num_classes=get_int(header, "num_classes", s, lo=1, hi=MAX_CLASSES),
                    trial=_optional_int(header, "trial", s, 0, MAX_VERSION),
                    objects=None if objects is None else _text(objects, "objects", s),
                    noise=None if noise is None else _finite(noise, "noise", s, 0.0),
                    seed=_optional_int(header, "seed", s, 0, MAX_VERSION),
-                   latency_s=_finite(_get(header, "latency_s", float, s), "latency_s", s, 0.0),
-                   **_common_fields(header, s))
+                   latency_s=_finite(get_value(header, "latency_s", float, s), "latency_s", s, 0.0),
+                   **common_fields(header, s))
 
 
 @dataclass(kw_only=True)
@@ -344,7 +351,7 @@ class EmergencyStop(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> EmergencyStop:
         header, s = _header_only(cls, payload, attachment)
-        return cls(reason=_text(_get(header, "reason", str, s), "reason", s), **_common_fields(header, s))
+        return cls(reason=_text(get_value(header, "reason", str, s), "reason", s), **common_fields(header, s))
 
 
 @dataclass(kw_only=True)
@@ -363,8 +370,8 @@ class StopAck(_DriverMessage):
     @classmethod
     def decode(cls, payload: Any, attachment: Any) -> StopAck:
         header, s = _header_only(cls, payload, attachment)
-        return cls(stopped=_get(header, "stopped", bool, s), message=_text(_get(header, "message", str, s), "message", s),
-                   **_common_fields(header, s))
+        return cls(stopped=get_value(header, "stopped", bool, s), message=_text(get_value(header, "message", str, s), "message", s),
+                   **common_fields(header, s))
 
 
 COMMANDS: dict[str, type] = {TrialStart.SCHEMA: TrialStart, MoveCommand.SCHEMA: MoveCommand}
@@ -380,12 +387,12 @@ def decode_command(payload: Any, attachment: Any) -> TrialStart | MoveCommand:
 
 
 def _parse_header_any(attachment: Any) -> dict:
-    raw = _to_bytes(attachment, "attachment")
+    raw = to_bytes(attachment, "attachment")
     if not raw:
         raise WireError("robot command: missing header (empty attachment)")
     if len(raw) > MAX_HEADER_BYTES:
         raise WireError(f"robot command: header of {len(raw)} bytes exceeds {MAX_HEADER_BYTES}")
-    return _json_object(raw, "header", "robot command")
+    return json_object(raw, "header", "robot command")
 
 
 __all__ = ["MOVE_STATUSES", "READY_STATUSES", "READINGS", "DRIVER_KINDS", "DRIVER_STATES", "TrialStart",

@@ -13,7 +13,7 @@ from typing import Any
 
 import zenoh
 
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 log = logging.getLogger("tandem.transport")
 

@@ -30,7 +30,7 @@ import logging
 import threading
 import time
 
-from common.transport.wire import MAX_HEADER_BYTES
+from common.transport.codec import MAX_HEADER_BYTES
 
 log = logging.getLogger("tandem.transport")
 

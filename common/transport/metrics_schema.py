@@ -1,10 +1,10 @@
-"""The metrics schema: what each service says in its `wire.Metrics` messages, declared once.
+"""The metrics schema: what each service says in its `messages.Metrics` messages, declared once.
 
 Every service publishes a flat JSON object of fields on ``metrics/<service>/<id>`` (see
-`wire.Metrics`). Each service's fields are one `MetricsRecord` below: a name, a type, a unit
+`messages.Metrics`). Each service's fields are one `MetricsRecord` below: a name, a type, a unit
 and a one-line meaning per field. The services build their metrics with `MetricsRecord.build`,
-which refuses a field the record does not declare; `wire.Metrics.encode` refuses one too, so a
-field cannot be sent without being declared. `wire.Metrics.decode` checks a received message
+which refuses a field the record does not declare; `messages.Metrics.encode` refuses one too, so a
+field cannot be sent without being declared. `messages.Metrics.decode` checks a received message
 against its service's record: an unknown or ill-typed field is left out of the message's
 fields and named in its ``problems`` (the readers log and count them), and the rest is used.
 `tandem metrics`, `tandem record` and the progress line of `tandem train` read values by these
@@ -20,7 +20,7 @@ Units: ``s`` seconds of duration, ``epoch s`` a wall-clock time (``time.time()``
 counter or a number of things, ``fraction`` a value in [0, 1], ``version`` a weights version
 (0: none yet), ``x/s`` a rate, ``bytes``, ``actions`` a number of finger moves; '' for none.
 
-This module imports nothing of tandem: `wire` imports it.
+This module imports nothing of tandem: `messages` imports it.
 """
 
 from __future__ import annotations

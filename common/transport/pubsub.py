@@ -23,7 +23,10 @@ import zenoh
 
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard
 from common.transport.session import RateLimitedLog, _bytes
-from common.transport.wire import Keys, Metrics, SequenceTracker, WireError
+from common.transport.codec import WireError
+from common.transport.keys import Keys
+from common.transport.messages import Metrics
+from common.transport.sequence import SequenceTracker
 
 log = logging.getLogger("tandem.transport")
 

@@ -24,7 +24,7 @@ import zenoh
 
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard
 from common.transport.session import RateLimitedLog, _bytes
-from common.transport.wire import WireError
+from common.transport.codec import WireError
 
 log = logging.getLogger("tandem.transport")
 

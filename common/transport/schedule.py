@@ -61,7 +61,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from common.transport.wire import Control, Keys, WireError
+from common.transport.codec import WireError
+from common.transport.keys import Keys
+from common.transport.messages import Control
 
 log = logging.getLogger("tandem.schedule")
 

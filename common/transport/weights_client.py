@@ -20,7 +20,9 @@ from common.transport.pubsub import QueueSubscriber
 from common.transport.query import PendingRequest, RequestError, request_async
 from common.transport.session import RateLimitedLog
 from common.transport.versions import SOURCE_SERVICE, VersionGate
-from common.transport.wire import DEFAULT_MAX_BYTES, Keys, Weights, WeightsNotice, WireError
+from common.transport.codec import DEFAULT_MAX_BYTES, WireError
+from common.transport.keys import Keys
+from common.transport.messages import Weights, WeightsNotice
 
 log = logging.getLogger("tandem.transport")
 

@@ -17,7 +17,9 @@ from common.transport.message_limit import receive_limit
 from common.transport.pubsub import notice_publisher
 from common.transport.query import NotReady, QueryServer
 from common.transport.versions import SOURCE_SERVICE
-from common.transport.wire import DEFAULT_MAX_BYTES, Keys, Weights, WeightsNotice
+from common.transport.codec import DEFAULT_MAX_BYTES
+from common.transport.keys import Keys
+from common.transport.messages import Weights, WeightsNotice
 
 log = logging.getLogger("tandem.transport")
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 
 from common.training.actor_core import ActorCore
-from common.config import build_config
+from common.config.build import build_config
 from common.nets import networks
 from common.nets.networks import build_discriminator, build_explorer
 from services.base import set_torch_threads

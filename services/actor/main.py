@@ -40,11 +40,13 @@ import numpy as np
 from common.training.actor_core import ActorCore, EpisodeRecord
 from common.nets.checkpoint import state_dict_from_bytes
 from common.transport.metrics_schema import ACTOR as ACTOR_METRICS
-from common.config import TandemConfig, trained_kinds
+from common.config.modes import trained_kinds
+from common.config.schema import TandemConfig
 from common.transport.pubsub import MessagePublisher
 from common.transport.session import zenoh_message_limit
 from common.transport.weights_client import WeightsClient
-from common.transport.wire import WEIGHT_KINDS, GridBatch, Segment, Weights
+from common.transport.keys import WEIGHT_KINDS
+from common.transport.messages import GridBatch, Segment, Weights
 from services.base import Service, add_common_arguments, run_service, set_torch_threads
 
 log = logging.getLogger("tandem.actor")

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from common.bench.buffer import interleaved_batches
-from common.config import build_config
-from common.transport.wire import GridBatch
+from common.config.build import build_config
+from common.transport.messages import GridBatch
 from services.buffer.main import BufferService
 
 

@@ -66,7 +66,8 @@ from typing import Any
 import numpy as np
 
 from common.sim.grid import GRID_SHAPE
-from common.replay.grid_store import GridStore, write_snapshot
+from common.replay.grid_snapshot import load_snapshot, take_snapshot, write_snapshot
+from common.replay.grid_store import GridStore
 from common.files import keep_aside, write_atomically
 from common.replay.journal import Journal, JournalError, journal_files, read_records
 from common.replay.rate_limiter import SampleToInsertRatio
@@ -77,17 +78,17 @@ from common.transport.pubsub import QueueSubscriber
 from common.transport.query import QueryServer
 from common.transport.session import zenoh_message_limit
 from common.transport.weights_client import WeightsClient
-from common.transport.wire import (
+from common.transport.codec import WireError
+from common.transport.messages import (
     GridBatch,
     SampleReply,
     SampleRequest,
     Segment,
     SegmentReply,
     SegmentRequest,
-    SequenceTracker,
     WeightsNotice,
-    WireError,
 )
+from common.transport.sequence import SequenceTracker
 from services.base import Service, add_common_arguments, add_config_flags, config_from_args, configure_logging
 
 log = logging.getLogger("tandem.buffer")
@@ -223,7 +224,7 @@ class BufferService(Service):
                 self._keep_aside(path, "other-object-set", f"holds grids of object set {spec!r}, not "
                                  f"{self.object_set.spec!r} (or of another version of it)")
                 return None, 0
-            store = GridStore.load(path, seed=self.config.seed)
+            store = load_snapshot(path, seed=self.config.seed)
         except Exception as error:  # noqa: BLE001 - a truncated zip, a bad array: keep it, start anew
             self._keep_aside(path, "unreadable", f"unreadable snapshot ({type(error).__name__}: {error})")
             return None, 0
@@ -268,7 +269,7 @@ class BufferService(Service):
         started = time.monotonic()
         with self._lock:
             size = len(self.store)
-            snapshot = self.store.snapshot()
+            snapshot = take_snapshot(self.store)
             generation = self.journal.rotate() if self.journal is not None else 0  # what comes after
         copied = time.monotonic() - started
         snapshot["object_set"] = np.frombuffer(self.object_set.spec.encode("utf-8"), np.uint8)

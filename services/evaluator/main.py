@@ -42,12 +42,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import TandemConfig, all_in_one, episode_judge, trained_kinds
+from common.config.modes import all_in_one, episode_judge, trained_kinds
+from common.config.schema import TandemConfig
 from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
 from common.evaluation.trials import EvalSpec, evaluate
 from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
 from common.transport.weights_client import WeightsClient
-from common.transport.wire import WEIGHT_KINDS, Weights
+from common.transport.keys import WEIGHT_KINDS
+from common.transport.messages import Weights
 from services.base import Service, add_common_arguments, run_service
 
 log = logging.getLogger("tandem.evaluator")

@@ -70,7 +70,8 @@ from common.transport.schedule import (
     phase_from_dict,
 )
 from common.transport.session import RateLimitedLog
-from common.transport.wire import SampleReply, SampleRequest, WireError
+from common.transport.codec import WireError
+from common.transport.messages import SampleReply, SampleRequest
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)
 

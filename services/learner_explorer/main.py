@@ -53,7 +53,7 @@ import time
 from typing import Any
 
 from common.transport.metrics_schema import LEARNER_EXPLORER as LEARNER_EXPLORER_METRICS
-from common.config import trains_discriminator
+from common.config.modes import trains_discriminator
 from common.training.learners import ExplorerLearner, nonfinite_stats
 from common.transport.schedule import (
     EXPLORER,
@@ -68,7 +68,8 @@ from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
 from common.transport.query import RequestError, request_async
 from common.transport.session import RateLimitedLog
 from common.transport.weights_client import WeightsClient
-from common.transport.wire import Segment, SegmentReply, SegmentRequest, WeightsNotice, WireError
+from common.transport.codec import WireError
+from common.transport.messages import Segment, SegmentReply, SegmentRequest, WeightsNotice
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)
 

@@ -45,9 +45,10 @@ from typing import Any
 from common.files import read_json_state, write_atomically
 from common.transport import metrics_schema
 from common.transport.session import open_client
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 from services.base import add_common_arguments, config_from_args, configure_logging
-from services.metrics.main import ACTOR_FIELDS, EVALUATOR_FIELDS, MetricsWatcher, flatten, number, role_of
+from services.metrics.summary import ACTOR_FIELDS, EVALUATOR_FIELDS, flatten, number, role_of
+from services.metrics.watcher import MetricsWatcher
 
 log = logging.getLogger("tandem.record")
 

@@ -19,9 +19,10 @@ import signal
 import sys
 import threading
 
-from common.config import SENSOR_MODELS, ConfigError, TransportConfig, WorldConfig, build_config
+from common.config.build import build_config
+from common.config.schema import SENSOR_MODELS, ConfigError, TransportConfig, WorldConfig
 from common.evaluation.options import UsageError, add_trial_arguments
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 log = logging.getLogger("tandem.robot")
 DEFAULT_DRIVER = "finger"
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     # torch, the object meshes (trimesh), PyBullet and zenoh, imported by the subcommand that runs:
     # `tandem robot --help` and the CLI's parser load none of them.
     from common.nets.checkpoint import CheckpointError
-    from common.sim.objects import ObjectSetError
+    from common.sim.polygons import ObjectSetError
     from common.transport.session import RouterUnreachable
 
     # Caught here, not left to common.cli.main, so that the message names the subcommand.
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
 def serve_sim(args: argparse.Namespace) -> int:
     from common.robot.driver import DriverServer  # zenoh, PyBullet, trimesh: see run
     from common.robot.sim_driver import Fault, SimDriver
-    from common.sim.objects import ObjectSetError
+    from common.sim.polygons import ObjectSetError
     from common.transport.session import open_session
 
     if not 0.0 <= args.noise <= 1.0:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 # This module is imported to run `tandem robot run` (services.robot.main imports it then), so it
 # imports everything the run needs here: zenoh, and torch and PyBullet when the runner is made.
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.evaluation.all_in_one import ALL_IN_ONE
 from common.evaluation.options import UsageError, check_names, eval_spec
 from common.evaluation.trials import save_pictures
@@ -26,7 +26,7 @@ from common.robot.records import RobotRecords
 from common.robot.runner import MOVE_NAMES, RobotRunner
 from common.sim.objects import load_object_set
 from common.transport.session import open_session
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 FALLBACK_NOISE = WorldConfig().sensor_noise
 

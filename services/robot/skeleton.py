@@ -21,12 +21,12 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from common.config import TransportConfig
+from common.config.schema import TransportConfig
 from common.robot.driver import Driver, DriverServer
 from common.sim.grid import GRID_SIZE, MOVE_DELTAS
 from common.transport.driver_wire import DriverStatus, MoveCommand, MoveReply, TrialReady, TrialStart
 from common.transport.session import open_session
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 
 class Arm(ABC):
@@ -84,7 +84,7 @@ class SimulatedArm(Arm):
 
     def __init__(self, objects: str = "reference", seed: int = 0) -> None:
         # PyBullet and the object meshes: the simulated arm's alone, a real arm's driver needs neither.
-        from common.config import WorldConfig
+        from common.config.schema import WorldConfig
         from common.sim.objects import load_object_set
         from common.sim.world import FingerWorld
 

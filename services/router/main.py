@@ -22,14 +22,15 @@ import time
 from collections import Counter
 from typing import Any
 
-from common.config import TransportConfig, build_config
+from common.config.build import build_config
+from common.config.schema import TransportConfig
 from common.transport.metrics_schema import ROUTER as ROUTER_METRICS
 from services.base import add_config_flags, config_flag_overrides
 from common.transport.membership import MembershipWatcher, declare_alive
 from common.transport.pubsub import MetricsPublisher
 from common.transport.security import insecure_listen_warning, security_settings
 from common.transport.session import make_config, open_session, zenoh_message_limit
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 
 log = logging.getLogger("tandem.router")
 

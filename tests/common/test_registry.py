@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common import registry
-from common.config import PRESETS  # built on first import, from the declarations: before any test adds to them
+from common.config.presets import PRESETS  # built on first import, from the declarations: before any test adds to them
 from common.registry import (
     ARCHITECTURES,
     DISCRIMINATORS,
@@ -96,15 +96,18 @@ def test_only_a_declared_name_registers_and_once():
 
 def test_every_declared_explorer_is_a_registered_class_of_that_name():
     from common.agents import explorers
+    from common.agents.explorer_base import Explorer
 
     assert EXPLORERS.unbuilt() == ()
     for name in EXPLORERS.names():
         explorer_class = EXPLORERS.builder(name)
-        assert issubclass(explorer_class, explorers.Explorer) and explorer_class.name == name
+        assert issubclass(explorer_class, Explorer) and explorer_class.name == name
+    assert explorers.EXPLORER_CLASSES == tuple(EXPLORERS.builder(name) for name in EXPLORERS.names())
 
 
 def test_a_new_explorer_is_its_class_and_one_declaration(scratch_explorers):
-    from common.agents.explorers import Explorer, make_explorer, registered
+    from common.agents.explorer_base import Explorer, registered
+    from common.agents.explorers import make_explorer
 
     scratch_explorers.declare(ExplorerEntry("always-right", aliases=("right",)))
 
@@ -133,7 +136,7 @@ def _eval_help(capsys) -> str:
 def test_a_new_explorer_is_a_tandem_eval_choice(scratch_explorers, monkeypatch, capsys, tmp_path):
     import json
 
-    from common.agents.explorers import Explorer, registered
+    from common.agents.explorer_base import Explorer, registered
     from common.cli import main as cli_main
 
     monkeypatch.setenv("COLUMNS", "1000")
@@ -184,7 +187,8 @@ def test_a_new_discriminator_is_a_tandem_eval_choice(scratch_discriminators, mon
 
 
 def test_a_new_fixed_explorer_is_a_config_value(scratch_explorers):
-    from common.config import ConfigError, build_config
+    from common.config.build import build_config
+    from common.config.schema import ConfigError
 
     with pytest.raises(ConfigError, match="actor.explorer = 'always-right': must be one of"):
         build_config("fixed-edge", overrides=["actor.explorer=always-right"])
@@ -197,7 +201,7 @@ def test_a_new_fixed_explorer_is_a_config_value(scratch_explorers):
 
 
 def test_every_fixed_explorer_has_its_preset():
-    from common.config import build_config
+    from common.config.build import build_config
 
     for name in registry.fixed_explorers():
         assert build_config(f"fixed-{name}").actor.explorer == name
@@ -206,7 +210,9 @@ def test_every_fixed_explorer_has_its_preset():
 
 
 def test_a_discriminator_that_judges_training_episodes_is_an_episode_discriminator(scratch_discriminators):
-    from common.config import ConfigError, build_config, episode_judge
+    from common.config.build import build_config
+    from common.config.modes import episode_judge
+    from common.config.schema import ConfigError
 
     assert episode_judge(build_config("ppo-icp")) == "icp" and episode_judge(build_config("fast")) is None
     with pytest.raises(ConfigError, match="episode.discriminator = 'uniform': must be one of 'learned', 'icp', "
@@ -217,7 +223,7 @@ def test_a_discriminator_that_judges_training_episodes_is_an_episode_discriminat
 
 
 def test_a_class_whose_name_is_not_declared_is_refused():
-    from common.agents.explorers import Explorer, registered
+    from common.agents.explorer_base import Explorer, registered
 
     with pytest.raises(ValueError, match="explorer 'spiral' is not declared"):
         @registered
@@ -265,7 +271,8 @@ def test_a_new_architecture_is_its_builder_and_one_declaration(scratch_architect
     import torch
     from torch import nn
 
-    from common.config import ConfigError, build_config
+    from common.config.build import build_config
+    from common.config.schema import ConfigError
     from common.nets.networks import Body, GridEncoder, build_discriminator, build_explorer, builds
 
     with pytest.raises(ConfigError, match="network.explorer_arch = 'linear': unknown explorer architecture"):

@@ -22,8 +22,8 @@ import uuid
 import pytest
 
 from common.transport.session import open_session
-from common.transport.wire import Keys
-from services.metrics.main import MetricsWatcher
+from common.transport.keys import Keys
+from services.metrics.watcher import MetricsWatcher
 from tests.deploy.test_launch import LauncherRun, _survivors, _wait
 from tests.zenoh_fixtures import free_port
 

@@ -28,8 +28,9 @@ from common.transport.pubsub import MessagePublisher, notice_publisher
 from common.transport.query import QueryServer
 from common.transport.session import open_session
 from common.transport.weights_client import WeightsClient
-from common.transport.wire import Keys, Weights, WeightsNotice
-from services.metrics.main import MetricsWatcher
+from common.transport.keys import Keys
+from common.transport.messages import Weights, WeightsNotice
+from services.metrics.watcher import MetricsWatcher
 from tests.deploy.test_faults import KINDS, _fields
 from tests.deploy.test_launch import LauncherRun, _wait
 from tests.services.test_learner_explorer import synthetic_segment

@@ -1,149 +1,24 @@
-"""`tandem train`: config resolution, command lines, process hygiene, and one real end-to-end run."""
+"""`tandem train` (`deploy.launch`): the command's exit status and help, and real end-to-end runs."""
 
 from __future__ import annotations
 
-import argparse
-import io
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
-import tomllib
 import uuid
 from pathlib import Path
 
 import psutil
 import pytest
 
-from common.config import ConfigError, build_config
 from deploy import launch
+from deploy.children import tail
+from tests.deploy.test_children import _gone
+from tests.deploy.test_plan import parse
 from tests.zenoh_fixtures import REPO_ROOT, free_port, wait_until
-
-def parse(*argv: str) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    launch.add_arguments(parser)
-    return parser.parse_args(list(argv))
-
-
-# --------------------------------------------------------------------------------------------
-# Config resolution and command lines
-
-
-def test_default_actor_count_leaves_room_for_learners():
-    assert launch.default_actor_count(1) == 1
-    assert launch.default_actor_count(2) == 1
-    assert launch.default_actor_count(4) == 3
-    assert launch.default_actor_count(8) == 6
-    assert launch.default_actor_count(16) == 13
-    assert launch.default_actor_count() >= 1
-
-
-def test_connect_endpoint():
-    assert launch.connect_endpoint("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
-    assert launch.connect_endpoint("tcp/127.0.0.1:9000") == "tcp/127.0.0.1:9000"
-    assert launch.connect_endpoint("tcp/10.1.2.3:7447") == "tcp/10.1.2.3:7447"
-    assert launch.connect_endpoint("tcp/[::]:7447") == "tcp/[::1]:7447"
-
-
-def test_resolve_layers_preset_config_overrides_and_flags(tmp_path):
-    toml = tmp_path / "mine.toml"
-    toml.write_text('[ppo]\nnum_envs = 6\n[actor]\nnum_envs = 3\n')
-    args = parse("--preset", "smoke", "--config", str(toml), "--set", "ppo.gamma=0.9", "--envs", "5",
-                 "--run", "r1", "--listen", "tcp/0.0.0.0:7999", "--logdir", str(tmp_path / "logs"), "--no-record")
-    plan = launch.resolve(args, cpus=2)
-    config = plan.config
-    assert config.network.explorer_arch == "tiny"  # preset
-    assert config.ppo.num_envs == 6  # TOML over preset
-    assert config.ppo.gamma == 0.9  # --set over TOML
-    assert config.actor.num_envs == 5  # --envs over everything
-    assert config.transport.run == "r1" and plan.run == "r1"
-    assert config.transport.listen == "tcp/0.0.0.0:7999"
-    assert config.transport.router == "tcp/127.0.0.1:7999"
-    assert plan.logdir == (tmp_path / "logs").resolve()
-    assert Path(config.learner.checkpoint_dir) == plan.logdir / "checkpoints"
-    assert plan.actors == 1 and plan.record is False and plan.duration is None
-    assert plan.tb_dir == plan.logdir / "tb" and plan.log_dir == plan.logdir / "logs"
-
-
-def test_resolve_defaults_and_errors(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    plan = launch.resolve(parse("--preset", "cpu2", "--actors", "3"))
-    assert plan.run == "default"
-    assert plan.logdir == (tmp_path / "runs" / "default").resolve()
-    assert plan.actors == 3 and plan.record is True
-    assert plan.config.network.discriminator_arch == "small"
-    assert launch.resolve(parse("--run", "x")).logdir == (tmp_path / "runs" / "x").resolve()
-    with pytest.raises(ConfigError):
-        launch.resolve(parse("--set", "ppo.no_such_field=1"))
-    with pytest.raises(ConfigError):
-        launch.resolve(parse("--envs", "0"))
-    with pytest.raises(ConfigError):
-        launch.resolve(parse("--duration", "-1"))
-    assert launch.run(parse("--set", "nonsense", "--logdir", str(tmp_path / "bad"))) == 2
-
-
-def test_saved_config_is_reused_on_restart(tmp_path):
-    logdir = tmp_path / "run"
-    first = launch.resolve(parse("--preset", "smoke", "--set", "seed=7", "--logdir", str(logdir), "--run", "keep"))
-    path = launch.write_config(first)
-    assert path == logdir.resolve() / "config.toml"
-    with open(path, "rb") as handle:
-        assert tomllib.load(handle)["learner"]["checkpoint_dir"] == str(logdir.resolve() / "checkpoints")
-    assert build_config(None, path) == first.config  # the file is the whole config
-    again = launch.resolve(parse("--logdir", str(logdir)))
-    assert again.resumed_config
-    assert again.config == first.config and again.run == "keep"
-    # an explicit preset starts from the preset instead
-    fresh = launch.resolve(parse("--preset", "cpu2", "--logdir", str(logdir)))
-    assert not fresh.resumed_config and fresh.config.seed == 0 and fresh.run == "default"
-
-
-def test_a_saved_config_cut_short_is_refused_not_completed_with_defaults(tmp_path):
-    logdir = tmp_path / "run"
-    path = launch.write_config(launch.resolve(parse("--preset", "smoke", "--logdir", str(logdir))))
-    lines = path.read_text().splitlines(keepends=True)
-    cut = "".join(lines[: len(lines) // 2])  # cut at a line end: still valid TOML, half the fields
-    path.write_text(cut)
-    with pytest.raises(ConfigError, match="config.toml lacks .*: it is damaged"):
-        launch.resolve(parse("--logdir", str(logdir)))
-    assert path.read_text() == cut  # left as it was
-    again = launch.resolve(parse("--preset", "smoke", "--logdir", str(logdir)))  # the way out the error names
-    launch.write_config(again)
-    assert launch.resolve(parse("--logdir", str(logdir))).config == again.config  # whole again
-
-
-def test_command_lines(tmp_path):
-    plan = launch.resolve(parse("--preset", "smoke", "--actors", "3", "--run", "cmd", "--logdir", str(tmp_path),
-                                "--listen", "tcp/127.0.0.1:7555"))
-    specs = launch.build_specs(plan)
-    assert [s.service for s in specs] == ["router", "record", "buffer", "learner-discriminator",
-                                          "learner-explorer", "actor", "actor", "actor", "evaluator"]
-    config_path = str(plan.config_path)
-    for spec in specs:
-        assert spec.argv[:4] == [sys.executable, "-m", "common.cli", spec.service]
-        assert spec.argv[4:6] == ["--config", config_path]  # every service shares one TOML
-    router = specs[0]
-    assert router.argv[6:] == ["--listen", "tcp/127.0.0.1:7555", "--run", "cmd", "--id", "router"]
-    assert router.ready_text == "tandem router ready"
-    assert specs[1].argv[6:] == ["--logdir", str(plan.tb_dir)]
-    actors = specs[5:8]
-    assert [a.name for a in actors] == ["actor-0", "actor-1", "actor-2"]
-    evaluator = specs[8]
-    assert evaluator.argv[6:] == ["--id", "0", "--started", repr(plan.started)]  # elapsed_s counts from the launch
-    assert evaluator.ready_text == "tandem evaluator 0 ready" and not evaluator.essential
-    ids = [a.argv[a.argv.index("--id") + 1] for a in actors]
-    assert len(set(ids)) == 3 and all(i.startswith(f"a{n}-") for n, i in enumerate(ids))
-    assert launch.actor_spec(plan, 0).instance_id != actors[0].instance_id  # a replacement gets a new id
-    # every service is restarted; a crash loop of these stops the run
-    assert {s.service for s in specs if s.essential} == {"router", "buffer", "learner-discriminator",
-                                                         "learner-explorer"}
-    assert [tier[0] for tier, _ in launch.STOP_TIERS] == ["actor", "learner-explorer", "buffer", "record", "router"]
-    assert launch.STOP_TIERS[0][0] == ("actor", "evaluator")
-    no_record = launch.build_specs(launch.resolve(parse("--no-record", "--actors", "0", "--logdir", str(tmp_path),
-                                                        "--set", "evaluator.enabled=false")))
-    assert [s.service for s in no_record] == ["router", "buffer", "learner-discriminator", "learner-explorer"]
 
 
 def test_module_runs_as_cli_command():
@@ -155,38 +30,9 @@ def test_module_runs_as_cli_command():
         assert flag in result.stdout
 
 
-CHILD_HOLDER = """
-import os, subprocess, sys, time
-from deploy.launch import make_child_setup
-child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], start_new_session=True,
-                         preexec_fn=make_child_setup(os.getpid()))
-print(child.pid, flush=True)
-time.sleep(120)
-"""
-
-
-def _gone(pid: int) -> bool:
-    try:
-        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return True
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux-only")
-def test_children_die_with_a_sigkilled_parent():
-    holder = subprocess.Popen([sys.executable, "-c", CHILD_HOLDER], cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True,
-                              env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
-    try:
-        child_pid = int(holder.stdout.readline())
-        assert not _gone(child_pid)
-        holder.kill()
-        holder.wait(5)
-        deadline = time.monotonic() + 5
-        while not _gone(child_pid) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert _gone(child_pid), "the child outlived its SIGKILLed parent"
-    finally:
-        holder.kill()
+def test_a_bad_config_exits_with_status_2(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert launch.run(parse("--set", "nonsense", "--logdir", str(tmp_path / "bad"))) == 2
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,7 +115,7 @@ def _wait(predicate, timeout: float, what: str, run: LauncherRun, logdir: Path):
         if value:
             return value
         time.sleep(1.0)
-    logs = "\n".join(f"--- {p.name}\n" + launch.tail(p, 15) for p in sorted((logdir / "logs").glob("*.log")))
+    logs = "\n".join(f"--- {p.name}\n" + tail(p, 15) for p in sorted((logdir / "logs").glob("*.log")))
     pytest.fail(f"{what} did not happen within {timeout:.0f} s (launcher status {run.process.poll()})\n"
                 f"launcher output:\n{run.text()[-4000:]}\n{logs}")
 
@@ -283,53 +129,11 @@ def _survivors(run: LauncherRun, logdir: Path) -> list[str]:
     return alive
 
 
-IGNORES_SIGTERM = ("import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('ready', flush=True); "
-                   "time.sleep(120)")
-EXITS_ON_SIGTERM = ("import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: sys.exit(0)); "
-                    "print('ready', flush=True); time.sleep(120)")
-
-
-@pytest.mark.timeout(240)
-def test_stop_tells_the_recorder_first_and_keeps_the_banner_for_what_matters(tmp_path, capsys, monkeypatch):
-    """Real children that stop on SIGTERM or ignore it: the recorder is told to stop before anyone
-    else (and once); a killed actor is reported in a plain line, a killed buffer with the banner."""
-    out = io.StringIO()
-    launcher = launch.Launcher(launch.resolve(parse("--logdir", str(tmp_path), "--actors", "0", "--grace", "1")),
-                               out=out)
-    scripts = {"actor": IGNORES_SIGTERM, "learner-explorer": EXITS_ON_SIGTERM, "buffer": IGNORES_SIGTERM,
-               "record": EXITS_ON_SIGTERM}
-    try:
-        for service, script in scripts.items():
-            name = "actor-0" if service == "actor" else service
-            child = launcher.spawn(launch.ChildSpec(name, service, [sys.executable, "-c", script], "0",
-                                                    ready_text="ready"))
-            assert launcher.wait_ready(child, 90), launch.tail(child.log_path)
-        signals: list[tuple[str, int]] = []
-        signal_group = launch.Child.signal_group
-
-        def recorded(child, sig):
-            signals.append((child.spec.name, sig))
-            signal_group(child, sig)
-
-        monkeypatch.setattr(launch.Child, "signal_group", recorded)
-        launcher.stop_all()
-    finally:
-        for child in launcher.children:
-            child.process.kill()
-    terms = [name for name, sig in signals if sig == signal.SIGTERM]
-    assert terms == ["record", "actor-0", "learner-explorer", "buffer"]
-    printed, err = out.getvalue(), capsys.readouterr().err
-    assert "actor-0 (pid" in printed and "did not stop within the grace period: killed" in printed
-    assert "!" * 78 in err and "buffer (pid" in err and "actor-0" not in err
-    assert "record" not in err and "learner-explorer" not in err  # they stopped: nothing to report
-    assert "exit statuses: actor-0=-9, learner-explorer=0, buffer=-9, record=0" in printed
-
-
 @pytest.mark.timeout(420)
 def test_train_end_to_end_stop_and_resume(tmp_path):
     from common.transport.session import open_session
-    from common.transport.wire import Keys
-    from services.metrics.main import MetricsWatcher
+    from common.transport.keys import Keys
+    from services.metrics.watcher import MetricsWatcher
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -446,3 +250,4 @@ def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
         assert not _survivors(run, logdir), _survivors(run, logdir)
     finally:
         run.kill()
+

@@ -9,8 +9,9 @@ import uuid
 import pytest
 
 from common.training.actor_core import NO_WEIGHTS
-from deploy import launch
-from tests.deploy.test_launch import LauncherRun, _survivors, _wait, parse
+from deploy.plan import LEARNER_OF_KIND, build_specs, resolve
+from tests.deploy.test_launch import LauncherRun, _survivors, _wait
+from tests.deploy.test_plan import parse
 from tests.zenoh_fixtures import free_port
 
 # Tiny settings: short episodes, small batches, frequent publications and evaluations.
@@ -30,8 +31,8 @@ MODES = {
 @pytest.mark.parametrize("preset", ["fixed-random", "fixed-not-go-back", "fixed-info-gain", "fixed-edge",
                                     "ppo-icp", "all-in-one", "fast"])
 def test_each_mode_starts_only_the_learners_it_trains(preset, tmp_path):
-    plan = launch.resolve(parse("--preset", preset, "--actors", "1", "--logdir", str(tmp_path)))
-    services = [spec.service for spec in launch.build_specs(plan)]
+    plan = resolve(parse("--preset", preset, "--actors", "1", "--logdir", str(tmp_path)))
+    services = [spec.service for spec in build_specs(plan)]
     learners = [s for s in services if s.startswith("learner-")]
     if preset == "fast":
         assert learners == ["learner-discriminator", "learner-explorer"]  # the paper's co-training
@@ -44,8 +45,8 @@ def test_each_mode_starts_only_the_learners_it_trains(preset, tmp_path):
 @pytest.mark.parametrize("preset", sorted(MODES))
 def test_train_a_baseline_end_to_end(preset, tmp_path):
     from common.transport.session import open_session
-    from common.transport.wire import Keys
-    from services.metrics.main import MetricsWatcher
+    from common.transport.keys import Keys
+    from services.metrics.watcher import MetricsWatcher
 
     learner, kind, method = MODES[preset]
     other = "explorer" if kind == "discriminator" else "discriminator"
@@ -58,7 +59,7 @@ def test_train_a_baseline_end_to_end(preset, tmp_path):
     try:
         _wait(lambda: "services started" in run.text(), 120, "all services started", run, logdir)
         assert [p.cmdline()[3] for p in run.services(learner)] == [learner]
-        assert not run.services(launch.LEARNER_OF_KIND[other])
+        assert not run.services(LEARNER_OF_KIND[other])
         with open_session("client", connect=[endpoint], wait=30.0) as session, \
                 MetricsWatcher(session, Keys(run_name)) as watch:
             def trained():

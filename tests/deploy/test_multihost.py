@@ -90,10 +90,10 @@ def _snapshot(host: str, endpoint: str, run: str, security: list[str]) -> dict:
 # services open them, from the same transport fields.
 PROBE = """
 import json, sys, time
-from common.config import build_config
+from common.config.build import build_config
 from common.transport.query import request
 from common.transport.session import open_client
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 mode, role, run, *overrides = sys.argv[1:]
 keys = Keys(run)
 transport = build_config(overrides=overrides).transport

@@ -7,12 +7,12 @@ import time
 
 import pytest
 
-from common.config import TransportConfig
+from common.config.schema import TransportConfig
 from common.transport.pubsub import MetricsPublisher, notice_publisher
 from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer
 from deploy.progress import Progress, clock, progress_line
-from services.metrics.main import summarize
+from services.metrics.summary import summarize
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(120)

@@ -13,7 +13,8 @@ from collections.abc import Callable
 from typing import Any
 
 from common.transport.pubsub import QueueSubscriber
-from common.transport.wire import Keys, Metrics
+from common.transport.keys import Keys
+from common.transport.messages import Metrics
 from tests.zenoh_fixtures import ChildProcess
 
 STARTUP_TIMEOUT = 60.0  # torch + pybullet imports on a loaded 2-core machine

@@ -17,7 +17,8 @@ import numpy as np
 
 from common.sim.grid import GRID_SHAPE
 from common.transport.pubsub import QueueSubscriber
-from common.transport.wire import GridBatch, Keys, Metrics, episode_id
+from common.transport.keys import Keys
+from common.transport.messages import GridBatch, Metrics, episode_id
 from tests.zenoh_fixtures import ChildProcess
 
 STOP_TIMEOUT_S = 10.0

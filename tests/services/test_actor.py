@@ -20,7 +20,8 @@ from common.nets.networks import build_discriminator, build_explorer
 from common.transport.membership import MembershipWatcher
 from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer
-from common.transport.wire import GridBatch, Segment, Weights, WeightsNotice, WireError
+from common.transport.codec import WireError
+from common.transport.messages import GridBatch, Segment, Weights, WeightsNotice
 from tests.services.actor_helpers import Collector, MetricsWatch, start_actor, stop_all
 from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
 

@@ -7,7 +7,7 @@ import argparse
 import threading
 import time
 
-from common.config import build_config
+from common.config.build import build_config
 from services.base import Service, add_common_arguments, add_config_flags, config_from_args
 
 

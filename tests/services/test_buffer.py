@@ -12,14 +12,9 @@ from common.transport.pubsub import MessagePublisher, data_publisher, notice_pub
 from common.transport.query import request, request_async
 from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer
-from common.transport.wire import (
-    SampleReply,
-    SampleRequest,
-    SegmentReply,
-    SegmentRequest,
-)
+from common.transport.messages import SampleReply, SampleRequest, SegmentReply, SegmentRequest
 from tests.common.transport.test_identity import FakeWeightsServer
-from tests.common.transport.test_wire import make_segment
+from tests.common.transport.samples import make_segment
 from tests.services.helpers import GridSource, MetricsWatcher, ServiceProcess, grid_label
 from tests.zenoh_fixtures import run_keys, wait_for_subscribers, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 

@@ -3,7 +3,7 @@
 Each service is built in this process and asked for its metrics in every mode that sends other
 fields (before and after setup, async and alternating, before and after a first evaluation): the
 union of the fields sent must be the record's fields, nested records included, and every message
-must encode (`wire.Metrics.encode` refuses what is not declared).
+must encode (`messages.Metrics.encode` refuses what is not declared).
 """
 
 from __future__ import annotations
@@ -13,11 +13,12 @@ from typing import Any
 
 import pytest
 
-from common.config import build_config
+from common.config.build import build_config
 from common.transport import metrics_schema
 from common.transport.metrics_schema import MetricsRecord
 from common.transport.pubsub import QueueSubscriber
-from common.transport.wire import Keys, Metrics
+from common.transport.keys import Keys
+from common.transport.messages import Metrics
 from tests.zenoh_fixtures import zenoh_router, zenoh_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(300)

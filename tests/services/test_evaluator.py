@@ -21,7 +21,7 @@ from common.nets.checkpoint import CheckpointMeta, save_checkpoint, state_dict_t
 from common.evaluation.trials import EvalSpec, evaluate
 from common.nets.networks import build_discriminator, build_explorer
 from common.sim.objects import load_object_set
-from common.config import build_config
+from common.config.build import build_config
 from common.transport.pubsub import notice_publisher
 from common.transport.weights_server import WeightsServer
 from services.metrics.record import greedy_points, read_scalars, record

@@ -17,7 +17,7 @@ from common.nets.networks import build_discriminator
 from common.transport.pubsub import MessagePublisher
 from common.transport.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
 from common.transport.weights_client import WeightsClient
-from common.transport.wire import SampleReply
+from common.transport.messages import SampleReply
 from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 
@@ -230,7 +230,7 @@ def test_the_service_runs_the_shared_iteration_on_what_the_buffer_sends(tmp_path
     """Without a session: one alternating iteration of the service is a DiscriminatorIteration
     over the buffer's replies (requests of up to learner.fetch_grids grids, a refusal asked again),
     then the weights are published as v1 and the explorer's phase announced."""
-    from common.config import build_config
+    from common.config.build import build_config
     from common.replay.grid_store import GridStore
     from services.learner_discriminator.main import DiscriminatorLearnerService
 

@@ -19,7 +19,7 @@ from common.nets.networks import build_discriminator
 from common.transport.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
 from common.transport.pubsub import MessagePublisher
 from common.transport.weights_server import WeightsServer
-from common.transport.wire import Segment, WeightsNotice
+from common.transport.messages import Segment, WeightsNotice
 from tests.services.actor_helpers import (
     Collector,
     MetricsWatch,

@@ -12,7 +12,6 @@ import pytest
 
 from common.transport.membership import declare_alive
 from common.transport.pubsub import MetricsPublisher
-from services.metrics.main import summarize
 from services.metrics.record import (
     START_FILE,
     EnvStepCounter,
@@ -26,6 +25,7 @@ from services.metrics.record import (
     read_scalars,
     scalars_of,
 )
+from services.metrics.summary import summarize
 from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, wait_for_subscribers, zenoh_router, zenoh_session  # noqa: F401
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import build_config
+from common.config.build import build_config
 from common.nets.checkpoint import load_checkpoint, write_json_atomically
 from common.sim.objects import load_object_set
 from common.training.learners import DiscriminatorLearner, ExplorerLearner

@@ -1,23 +1,16 @@
-"""The ICP discriminator (Edge-ICP / PPO-ICP baselines): geometry, decisions, memoisation, speed."""
+"""The ICP discriminator (Edge-ICP / PPO-ICP baselines): clouds, decisions, memoisation, speed."""
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 import pytest
-import shapely
-from shapely.geometry import Polygon
 
-from common.config import WorldConfig
+from common.agents.icp import ICPDiscriminator, grid_to_points
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, UNEXPLORED
-from common.agents.icp import OUTLINE_DEPTH_CELLS, ICPDiscriminator, grid_to_points, model_curve
 from common.sim.objects import load_object_set
-from common.sim.world import contact_radius
-
-WORLD = WorldConfig()
-STEP = WORLD.step
+from tests.common.agents.icp_helpers import STEP, WORLD, outline_grid, posed_polygon, random_pose
 
 
 @pytest.fixture(scope="module")
@@ -30,31 +23,6 @@ def icp(objects):
     return ICPDiscriminator(objects, WORLD)
 
 
-def posed_polygon(polygon: np.ndarray, yaw: float, shift: np.ndarray) -> Polygon:
-    """World placement: p_world = R(yaw) p + (0.15 + dx, 0.15 + dy)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    rotation = np.array([[c, -s], [s, c]])
-    return Polygon(polygon @ rotation.T + np.asarray(WORLD.object_center) + shift)
-
-
-def outline_grid(placed: Polygon) -> np.ndarray:
-    """(1, 60, 60) grid: contact cells a finger can feel (contact with a free 4-neighbour) = 255,
-    every other cell free. A cell is contact when its centre is within the contact radius of the
-    placed polygon, the test PyBullet's geometry reduces to for an extruded polygon."""
-    rows, cols = np.meshgrid(np.arange(GRID_SIZE), np.arange(GRID_SIZE), indexing="ij")
-    centres = shapely.points(rows.ravel() * STEP, cols.ravel() * STEP)
-    touching = (shapely.distance(placed, centres) <= contact_radius(WORLD)).reshape(GRID_SIZE, GRID_SIZE)
-    free = np.pad(~touching, 1, constant_values=True)
-    felt = touching & (free[:-2, 1:-1] | free[2:, 1:-1] | free[1:-1, :-2] | free[1:-1, 2:])
-    grid = np.full((1, GRID_SIZE, GRID_SIZE), FREE, dtype=np.uint8)
-    grid[0][felt] = CONTACT
-    return grid
-
-
-def random_pose(rng: np.random.Generator) -> tuple[float, np.ndarray]:
-    return float(rng.uniform(0.0, 2.0 * math.pi)), rng.uniform(-0.005, 0.005, size=2)
-
-
 def test_grid_to_points_uses_cell_centres_in_world_metres():
     grid = np.full((1, GRID_SIZE, GRID_SIZE), UNEXPLORED, dtype=np.uint8)
     grid[0, 3, 7] = CONTACT
@@ -65,39 +33,6 @@ def test_grid_to_points_uses_cell_centres_in_world_metres():
     np.testing.assert_allclose(sorted(map(tuple, points)), [(0.015, 0.035), (0.295, 0.0)])
     assert grid_to_points(grid[0], step=0.01).tolist() == [[0.03, 0.07], [0.59, 0.0]]
     assert grid_to_points(np.zeros((GRID_SIZE, GRID_SIZE), dtype=np.uint8)).shape == (0, 2)
-
-
-def test_model_curve_sits_inside_the_reach_of_the_finger(objects):
-    # The model is where outline cell centres lie: the boundary of the reach region (the polygon
-    # dilated by the contact radius) eroded by the mean outline depth. Every point of it is that
-    # depth inside the reach boundary, and within the reach of the polygon; along straight parts
-    # exactly reach - inset from it.
-    reach = contact_radius(WORLD)
-    inset = OUTLINE_DEPTH_CELLS * STEP
-    assert 0.44 * STEP < inset < 0.46 * STEP
-    for polygon in objects.polygons[:3]:
-        rings = model_curve(polygon, reach, inset)
-        assert len(rings) == 1
-        points = shapely.points(rings[0])
-        reach_boundary = Polygon(polygon).buffer(reach, quad_segs=64).exterior
-        np.testing.assert_allclose(shapely.distance(reach_boundary, points), inset, atol=2e-5)
-        distance = shapely.distance(Polygon(polygon), points)
-        assert distance.max() <= reach + 1e-6
-        assert np.median(distance) == pytest.approx(reach - inset, abs=1e-4)
-
-
-def test_outline_cells_lie_at_the_predicted_depth(objects):
-    # The inset is the mean depth of outline cells below the reach boundary, (s/2) E[m^2]/E[m].
-    rng = np.random.default_rng(3)
-    depths = []
-    for label in range(len(objects.polygons)):
-        placed = posed_polygon(objects.polygons[label], *random_pose(rng))
-        points = grid_to_points(outline_grid(placed))
-        reach_boundary = placed.buffer(contact_radius(WORLD), quad_segs=32).exterior
-        depths.append(shapely.distance(reach_boundary, shapely.points(points)))
-    depths = np.concatenate(depths)
-    assert depths.max() <= STEP + 1e-9
-    assert depths.mean() == pytest.approx(OUTLINE_DEPTH_CELLS * STEP, abs=0.15e-3)
 
 
 def test_names_the_true_object_from_a_complete_outline(objects, icp):
@@ -177,11 +112,6 @@ def test_rows_are_distributions_over_matched_objects(objects, icp):
         nonzero = row[row > 0]
         np.testing.assert_allclose(nonzero, 1.0 / len(nonzero))  # equal among matches
     assert probs[:3].argmax(axis=1).tolist() == [2, 5, 7]
-    # predict returns (prediction, max probability, probabilities).
-    prediction, confidence, same = icp.predict(np.stack(grids))
-    assert prediction[:3].tolist() == [2, 5, 7]
-    np.testing.assert_allclose(confidence, probs.max(axis=1))
-    np.testing.assert_allclose(same, probs)
 
 
 def test_results_are_memoised_on_the_contact_mask(objects):

@@ -14,7 +14,7 @@ import pytest
 from common.agents.bayes import BayesDiscriminator
 from common.agents.discriminators import PoseEstimator, make_discriminator
 from common.agents.icp import ICPDiscriminator
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.sim.env import FingerVecEnv, Pose
 from common.sim.grid import CONTACT, FREE, GRID_SIZE, UNEXPLORED, strip_marker
 from common.sim.objects import ObjectSet, load_object_set

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.cli import row_name
+from common.cli.tables import row_name
 from common.evaluation.figures import (
     FigureError,
     ear_std,

@@ -38,13 +38,13 @@ def checkpoints(tmp_path_factory):
 
 
 def test_eval_defaults_are_the_config_s():
-    """EvalSpec, `tandem eval` and `tandem sweep noise` take their defaults from common/config.py,
+    """EvalSpec, `tandem eval` and `tandem sweep noise` take their defaults from common/config/schema.py,
     where each is defined once: a spec built in code and one from the command line agree."""
     import dataclasses
 
-    from common.cli import build_parser
+    from common.cli.parser import build_parser
     from common.evaluation.options import eval_spec
-    from common.config import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
+    from common.config.schema import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
     spec = EvalSpec("edge", "icp")
@@ -326,7 +326,7 @@ def test_records_carry_the_pose_of_a_discriminator_that_gives_one():
 def test_pose_entry_by_hand():
     """A square (symmetry order 4) estimated a quarter turn off and 3 mm away in x: yaw error 0,
     shift error 3 mm; the same estimate for a wrong prediction has no errors."""
-    from common.config import WorldConfig
+    from common.config.schema import WorldConfig
     from common.evaluation.trials import pose_entry
     from common.sim.env import Pose
     from common.sim.objects import ObjectSet
@@ -376,7 +376,7 @@ def test_pictured_trials_keep_their_grid_and_flipped_readings_in_the_json(tmp_pa
     as text and its flipped readings; every listed flip read the opposite of the cell's truth (the
     same trial replayed by seed), and its cell still shows the reading unless a later reading
     there was right. Trials past --pictures-count carry neither."""
-    from common.config import WorldConfig
+    from common.config.schema import WorldConfig
     from common.sim.env import FingerVecEnv
     from common.sim.grid import CONTACT, grid_from_text
 

@@ -259,12 +259,13 @@ def test_cuda_checkpoint_loads_on_cpu(tmp_path):
 def test_a_model_of_the_reference_set_before_the_frame_fix_is_refused(tmp_path):
     """The reference polygons moved to the authors' object frame; a discriminator trained on the
     old polygons has the old fingerprint, and loading it for the current set says why it fails."""
-    from common.config import default_reference_dir
+    from common.config.schema import default_reference_dir
     from common.agents.discriminators import CNNDiscriminator
-    from common.sim.objects import DEFAULT_HEIGHT, ObjectSet, _read_reference_polygon, load_object_set
+    from common.sim.objects import DEFAULT_HEIGHT, ObjectSet, load_object_set
+    from common.sim.reference_objects import read_reference_polygon
 
     old_meshes = default_reference_dir() / "objects" / "meshes"
-    unshifted = ObjectSet("reference", tuple(_read_reference_polygon(old_meshes / f"{i}.obj", DEFAULT_HEIGHT)
+    unshifted = ObjectSet("reference", tuple(read_reference_polygon(old_meshes / f"{i}.obj", DEFAULT_HEIGHT)
                                              for i in range(10)), DEFAULT_HEIGHT)
     current = load_object_set("reference")
     assert unshifted.fingerprint() != current.fingerprint()

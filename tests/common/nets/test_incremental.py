@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.sim.env import FingerVecEnv
 from common.sim.grid import UNEXPLORED
 from common.nets.incremental import (
@@ -173,7 +173,7 @@ def test_info_gain_over_the_incremental_discriminator_equals_info_gain_over_the_
     """The guest envs' info-gain explorer weighs each hypothesis as one cell added to its slot's
     sums; along real episodes its gains are those of hypothetical grids through the torch module."""
     from common.agents.discriminators import CNNDiscriminator
-    from common.agents.explorers import InfoGainExplorer
+    from common.agents.info_gain_explorer import InfoGainExplorer
 
     module = _scrambled(build_discriminator("sparse", 10), std=0.05, seed=5)
     fast = IncrementalDiscriminator(NUM_ENVS, module)

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from common.bench.buffer import interleaved_batches, synthetic_episode
-from common.sim.grid import CONTACT, FREE, UNEXPLORED, GridFormatError
+from common.replay.grid_snapshot import take_snapshot
 from common.replay.grid_store import GridStore, episode_in_holdout
-from common.transport.wire import SampleReply
+from common.sim.grid import CONTACT, FREE, UNEXPLORED, GridFormatError
+from common.transport.messages import SampleReply
 
 
 @pytest.fixture(scope="module")
@@ -29,13 +30,29 @@ def fill(store: GridStore, batches, versions=True):
     return inserted
 
 
+# The pool's entry codes as `common.replay.grid_entries` documents them: 0 FREE, 1 CONTACT, 2 UNEXPLORED.
+VALUE_OF_CODE = np.array([FREE, CONTACT, UNEXPLORED, UNEXPLORED], dtype=np.uint8)
+
+
 def export(store: GridStore, split: str = "all") -> list[tuple]:
+    """Every stored grid of `split`, oldest chunk first, as (bytes, label, episode, ev, dv).
+
+    Read from the store's snapshot (what the buffer writes) and decoded here one entry list at a
+    time, each chunk's keyframe then its deltas: an oracle apart from the store's own decoder.
+    """
+    arrays = take_snapshot(store)
+    holdout = episode_in_holdout(arrays["c_episode"], float(arrays["holdout_fraction"]))
     rows = []
-    for out in store.iter_batches(batch_size=1000, split=split):
-        for grid, label, episode, ev, dv in zip(
-            out["grids"], out["labels"], out["episode_ids"], out["explorer_version"], out["discriminator_version"]
-        ):
-            rows.append((grid.tobytes(), int(label), int(episode), int(ev), int(dv)))
+    for chunk, count in enumerate(arrays["c_count"].tolist()):
+        if split != "all" and holdout[chunk] != (split == "holdout"):
+            continue
+        grid = np.full(3600, UNEXPLORED, dtype=np.uint8)
+        for position in range(count):
+            start = int(arrays["s_start"][chunk, position])
+            entries = arrays["pool"][start : start + int(arrays["s_len"][chunk, position])]
+            grid[entries >> 2] = VALUE_OF_CODE[entries & 3]
+            rows.append((grid.tobytes(), int(arrays["s_label"][chunk, position]), int(arrays["c_episode"][chunk]),
+                         int(arrays["s_ev"][chunk, position]), int(arrays["s_dv"][chunk, position])))
     return rows
 
 
@@ -415,28 +432,6 @@ def test_synthetic_episode_is_realistic():
     changed = np.count_nonzero(grids[1:] != grids[:-1], axis=(1, 2, 3))
     assert (changed == 1).all()  # one cell per pushed grid, as in co-training
     assert (grids[-1] == CONTACT).any()
-
-
-def test_save_and_load_resume(tmp_path, batches):
-    store = GridStore(capacity=4_000, num_classes=10, seed=0, holdout_fraction=0.2)
-    control = GridStore(capacity=4_000, num_classes=10, seed=0, holdout_fraction=0.2)
-    for batch in batches[:20]:
-        store.add(**batch, explorer_version=4)
-        control.add(**batch, explorer_version=4)
-    path = tmp_path / "buffer.npz"
-    store.save(path)
-    loaded = GridStore.load(path, seed=1)
-    assert export(loaded) == export(store)
-    for key in ("size", "capacity", "inserted_total", "evicted_total", "train_size", "holdout_size", "open_episodes"):
-        assert loaded.stats()[key] == store.stats()[key]
-    for batch in batches[20:30]:  # open episodes continue as deltas after the restart
-        loaded.add(**batch, explorer_version=5)
-        control.add(**batch, explorer_version=5)
-    assert export(loaded) == export(control)
-    assert loaded.stats()["chunks"] == control.stats()["chunks"]
-    empty = GridStore(capacity=10)
-    empty.save(tmp_path / "empty.npz")
-    assert len(GridStore.load(tmp_path / "empty.npz")) == 0
 
 
 def test_constructor_rejects_bad_parameters():

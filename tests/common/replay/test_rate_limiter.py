@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import TandemConfig
+from common.config.schema import TandemConfig
 from common.replay.rate_limiter import SampleToInsertRatio
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from common.config import BufferConfig
+from common.config.schema import BufferConfig
 from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
 
 

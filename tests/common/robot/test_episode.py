@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.robot.episode import WALK_MOVES, Bounds, InconsistentReply, RobotEpisode
 from common.sim.env import FingerVecEnv, border_walk
 from common.sim.grid import MOVE_DELTAS

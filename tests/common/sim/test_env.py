@@ -9,7 +9,7 @@ import shapely
 from gymnasium.utils.env_checker import check_env
 
 import common
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.sim.env import FingerVecEnv, FloatingFingerEnv, Pose, border_walk
 from common.sim.grid import CONTACT, CURRENT, DOWN, FREE, LEFT, RIGHT, UNEXPLORED, UP, next_cell
 from common.sim.objects import ObjectSet

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import WorldConfig
+from common.config.schema import WorldConfig
 from common.sim.grid import (
     CONTACT,
     CURRENT,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import SENSOR_MODELS, WorldConfig
+from common.config.schema import SENSOR_MODELS, WorldConfig
 from common.sim.env import FingerVecEnv, Pose
 from common.sim.sensors import (
     CONTACT_OFFSET_MAX,
@@ -108,7 +108,8 @@ def test_flips_2pct_flip_at_the_nominal_flips_and_more_with_the_same_seed():
 
 
 def test_an_unknown_sensor_is_refused_by_the_config():
-    from common.config import ConfigError, build_config
+    from common.config.build import build_config
+    from common.config.schema import ConfigError
 
     with pytest.raises(ConfigError, match="world.sensor"):
         build_config("smoke", overrides=["world.sensor=sticky"])

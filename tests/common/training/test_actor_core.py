@@ -6,12 +6,12 @@ import numpy as np
 import torch
 
 from common.training.actor_core import NO_WEIGHTS, ActorCore
-from common.config import build_config
+from common.config.build import build_config
 from common.sim.grid import CURRENT, MOVE_DELTAS, UNEXPLORED, strip_marker
 from common.agents.icp import ICPDiscriminator
-from common.agents.icp import outline_grid as icp_outline_grid
+from common.bench.icp import outline_grid as icp_outline_grid
 from common.nets.networks import build_discriminator, build_explorer
-from common.transport.wire import GridBatch, Segment
+from common.transport.messages import GridBatch, Segment
 
 
 class CollectingSink:

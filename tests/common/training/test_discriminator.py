@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import DiscriminatorTrainConfig
+from common.config.schema import DiscriminatorTrainConfig
 from common.training.discriminator import DiscriminatorIteration, DiscriminatorTrainer
 from common.sim.grid import CONTACT, FREE, GRID_SIZE, OBJECT_CENTRE_CELL, UNEXPLORED
 from common.nets.networks import build_discriminator

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from common.agents.bayes import contact_map
-from common.config import ConfigError, WorldConfig, build_config
+from common.agents.contact_geometry import contact_map
+from common.config.build import build_config
+from common.config.schema import ConfigError, WorldConfig
 from common.nets.networks import build_discriminator
 from common.sim.grid import CONTACT, FREE, GRID_SIZE, UNEXPLORED
 from common.sim.objects import load_object_set

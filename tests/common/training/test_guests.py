@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import ConfigError, build_config
+from common.config.build import build_config
+from common.config.schema import ConfigError
 from common.nets.networks import build_discriminator, build_explorer
 from common.training.actor_core import ActorCore
 from tests.common.training.test_actor_core import CollectingSink

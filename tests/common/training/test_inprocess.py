@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import build_config
+from common.config.build import build_config
 from common.training.inprocess import InProcessTrainer
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
 from common.sim.objects import load_object_set

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from common.nets.checkpoint import CheckpointError, load_checkpoint, state_dict_from_bytes, state_dict_to_bytes
-from common.config import build_config
+from common.config.build import build_config
 from common.training.learners import (KEEP_CHECKPOINTS, DiscriminatorLearner, ExplorerLearner, NonFiniteWeights,
                                      nonfinite_stats)
 from common.sim.objects import load_object_set

@@ -11,8 +11,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common.config import PPOConfig
-from common.transport.wire import Segment
+from common.config.schema import PPOConfig
+from common.transport.messages import Segment
 from common.training.ppo import (
     MIN_LR_FRACTION,
     PolicyActor,

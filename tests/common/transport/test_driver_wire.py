@@ -17,7 +17,8 @@ from common.transport.driver_wire import (
     TrialStart,
     decode_command,
 )
-from common.transport.wire import Keys, WireError
+from common.transport.codec import WireError
+from common.transport.keys import Keys
 
 GOOD = [
     TrialStart(trial=3, object=4, start=(0, 0)),

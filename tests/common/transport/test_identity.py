@@ -16,7 +16,7 @@ from common.transport.query import QueryServer, request
 from common.transport.session import make_config, open_session
 from common.transport.weights_client import WeightsClient
 from common.transport.weights_server import WeightsServer
-from common.transport.wire import Weights
+from common.transport.messages import Weights
 from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     run_keys,
     wait_for_queryable,

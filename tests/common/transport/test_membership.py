@@ -10,8 +10,8 @@ import pytest
 from common.transport.membership import MembershipWatcher, declare_alive
 from common.transport.pubsub import MessagePublisher, QueueSubscriber
 from common.transport.session import open_session
-from common.transport.wire import GridBatch
-from tests.common.transport.test_wire import make_grid_batch
+from common.transport.messages import GridBatch
+from tests.common.transport.samples import make_grid_batch
 from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     RouterProcess,
     run_keys,

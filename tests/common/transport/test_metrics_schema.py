@@ -18,7 +18,8 @@ from common.transport.metrics_schema import (
     MetricsSchemaError,
     record_of,
 )
-from common.transport.wire import Metrics, WireError
+from common.transport.codec import WireError
+from common.transport.messages import Metrics
 
 
 def test_every_record_declares_each_field_once_with_a_type_unit_and_meaning():

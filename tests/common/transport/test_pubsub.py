@@ -12,8 +12,9 @@ import zenoh
 from common.transport.pubsub import MessagePublisher, MetricsPublisher, QueueSubscriber
 from common.transport.query import QueryServer, request, request_async
 from common.transport.session import open_session
-from common.transport.wire import GridBatch, Metrics, Segment, SequenceTracker
-from tests.common.transport.test_wire import make_grid_batch, make_segment
+from common.transport.messages import GridBatch, Metrics, Segment
+from common.transport.sequence import SequenceTracker
+from tests.common.transport.samples import make_grid_batch, make_segment
 from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     run_keys,
     wait_for_matching,

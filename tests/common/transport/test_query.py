@@ -9,8 +9,8 @@ import pytest
 
 from common.transport.query import QueryServer, RequestError, request, request_async
 from common.transport.session import open_session
-from common.transport.wire import SampleReply, SampleRequest
-from tests.common.transport.test_wire import realistic_grids
+from common.transport.messages import SampleReply, SampleRequest
+from tests.common.transport.samples import realistic_grids
 from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     run_keys,
     wait_for_queryable,

@@ -15,7 +15,8 @@ import uuid
 import pytest
 
 from common.transport.certs import write_dev_pki
-from common.config import TransportConfig, build_config
+from common.config.build import build_config
+from common.config.schema import TransportConfig
 from common.transport.query import request
 from common.transport.security import (
     ROLES,
@@ -26,7 +27,7 @@ from common.transport.security import (
     security_settings,
 )
 from common.transport.session import RouterUnreachable, open_client, open_session
-from common.transport.wire import Keys
+from common.transport.keys import Keys
 from tests.zenoh_fixtures import ChildProcess, free_port, wait_for_matching, wait_until
 
 

@@ -12,7 +12,7 @@ import zenoh
 
 from common.transport.pubsub import QueueSubscriber
 from common.transport.session import RouterUnreachable, make_config, open_session
-from common.transport.wire import Metrics
+from common.transport.messages import Metrics
 from tests.zenoh_fixtures import (  # noqa: F401 - fixtures
     RouterProcess,
     free_port,
@@ -84,7 +84,7 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
     transport.max_message_bytes, so a huge message is discarded by zenoh before it is
     reassembled, and what follows still arrives. (Between the two limits the service's own
     decoder refuses, counts and logs: tests/services/test_buffer.py.)"""
-    from common.config import build_config
+    from common.config.build import build_config
     from common.transport.session import open_client, zenoh_message_limit
 
     config = build_config("smoke", overrides=[f"transport.router={zenoh_router.endpoint}",
@@ -120,7 +120,7 @@ def test_messages_over_the_configured_limit_are_dropped_on_arrival(zenoh_router,
 PUBLISH_AND_LEAVE = """
 import os, sys, time
 import zenoh
-from common.config import TransportConfig
+from common.config.schema import TransportConfig
 from common.transport.session import open_client
 with open_client(TransportConfig(router=sys.argv[1]), wait=10.0) as session:
     publisher = session.declare_publisher("probe/shm", congestion_control=zenoh.CongestionControl.BLOCK)
@@ -141,7 +141,7 @@ def test_services_sessions_leave_no_shared_memory_pool_behind():
 
     import psutil
 
-    from common.config import TransportConfig
+    from common.config.schema import TransportConfig
     from common.transport.session import open_client
     from tests.zenoh_fixtures import REPO_ROOT
 

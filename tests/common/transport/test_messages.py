@@ -1,4 +1,5 @@
-"""Schemas of common.transport.wire: every message round-trips; every malformed variant raises WireError."""
+"""The messages of common.transport.messages: every one round-trips, keeps the header it has always
+had, and refuses what its declaration or its rules refuse."""
 
 from __future__ import annotations
 
@@ -10,76 +11,28 @@ import pytest
 import zstandard
 
 from common.sim.grid import CURRENT, GRID_SHAPE
-from common.transport.wire import (
-    SCHEMA_VERSION,
+from common.transport.codec import SCHEMA_VERSION, WireError
+from common.transport.messages import (
     Control,
     GridBatch,
-    Keys,
     Metrics,
     SampleReply,
     SampleRequest,
     Segment,
     SegmentReply,
     SegmentRequest,
-    SequenceTracker,
     Weights,
     WeightsNotice,
-    WireError,
     episode_id,
 )
-
-
-def realistic_grids(n: int, seed: int = 0, marker: bool = False) -> np.ndarray:
-    """Mostly unexplored, a free walk and a contact blob, like the world's grids."""
-    rng = np.random.default_rng(seed)
-    grids = np.full((n, *GRID_SHAPE), 127, np.uint8)
-    for i in range(n):
-        r0, c0 = rng.integers(10, 40, size=2)
-        grids[i, 0, r0 : r0 + 15, c0 : c0 + 12] = 255
-        walk = rng.integers(0, 60, size=(40, 2))
-        grids[i, 0, walk[:, 0], walk[:, 1]] = 0
-        if marker:
-            grids[i, 0, walk[0, 0], walk[0, 1]] = CURRENT
-    return grids
-
-
-def make_grid_batch(n: int = 32, seed: int = 0) -> GridBatch:
-    rng = np.random.default_rng(seed)
-    return GridBatch(
-        grids=realistic_grids(n, seed),
-        labels=rng.integers(0, 10, n).astype(np.int16),
-        episode_ids=np.array([episode_id("actor-1", i // 8) for i in range(n)], np.int64),
-        step_indices=(np.arange(n) % 8).astype(np.int32),
-        episode_end=(np.arange(n) % 8) == 7,
-        num_classes=10,
-        object_set="reference",
-        explorer_version=3,
-        discriminator_version=5,
-        sender="actor-1",
-        seq=7,
-    )
-
-
-def make_segment(t: int = 8, e: int = 4, seed: int = 0) -> Segment:
-    rng = np.random.default_rng(seed)
-    return Segment(
-        obs=realistic_grids(t * e, seed, marker=True).reshape(t, e, *GRID_SHAPE),
-        actions=rng.integers(0, 4, (t, e)).astype(np.int8),
-        logprobs=-rng.random((t, e)).astype(np.float32),
-        values=rng.normal(size=(t, e)).astype(np.float32),
-        rewards=rng.normal(size=(t, e)).astype(np.float32),
-        dones=rng.random((t, e)) < 0.1,
-        bootstrap_values=rng.normal(size=e).astype(np.float32),
-        bootstrap_dones=np.zeros(e, bool),
-        explorer_version=2,
-        discriminator_version=4,
-        sender="actor-2",
-        seq=11,
-    )
-
-
-def weights_msg(data: bytes = b"\x01\x02" * 1000, version: int = 4) -> Weights:
-    return Weights.build(data, kind="discriminator", version=version, arch="tiny", object_set="reference", num_classes=10, sender="ld")
+from tests.common.transport.samples import (
+    array_specs,
+    make_grid_batch,
+    make_segment,
+    realistic_grids,
+    tamper,
+    weights_msg,
+)
 
 
 # ------------------------------------------------------------------------------------------
@@ -187,60 +140,6 @@ def test_metrics_and_control_round_trip():
 # Malformed input
 
 
-def _tamper(attachment: bytes, **changes) -> bytes:
-    header = json.loads(attachment)
-    for key, value in changes.items():
-        if value is _DELETE:
-            header.pop(key, None)
-        else:
-            header[key] = value
-    return json.dumps(header).encode()
-
-
-_DELETE = object()
-
-
-@pytest.mark.parametrize(
-    "attachment, match",
-    [
-        (b"", "missing header"),
-        (None, "missing header"),
-        (b"\xff\xfe\x00garbage", "not valid JSON"),
-        (b"{not json", "not valid JSON"),
-        (b"[1, 2, 3]", "JSON object"),
-        (b'{"schema": "tandem.GridBatch", "v": NaN}', "NaN"),
-        (b"x" * 300_000, "exceeds"),
-        (b"[" * 100_000 + b"]" * 100_000, "JSON"),
-    ],
-)
-def test_garbage_headers(attachment, match):
-    with pytest.raises(WireError, match=match):
-        GridBatch.decode(b"payload", attachment)
-
-
-def test_wrong_schema_and_version():
-    payload, attachment = make_grid_batch(4).encode()
-    with pytest.raises(WireError, match="wrong schema"):
-        Segment.decode(payload, attachment)
-    with pytest.raises(WireError, match="wrong schema"):
-        GridBatch.decode(payload, _tamper(attachment, schema="tandem.Other"))
-    with pytest.raises(WireError, match="no schema version"):
-        GridBatch.decode(payload, _tamper(attachment, v=_DELETE))
-    with pytest.raises(WireError, match="version 2 is not ours"):
-        GridBatch.decode(payload, _tamper(attachment, v=SCHEMA_VERSION + 1))
-    with pytest.raises(WireError, match="not ours"):
-        GridBatch.decode(payload, _tamper(attachment, v="1"))
-
-
-def test_schema_version_must_be_the_integer_itself():
-    """Issue 10, finding 7: a header with "v": 1.0 (or true) was accepted as version 1."""
-    payload, attachment = make_grid_batch(4).encode()
-    for version in (1.0, True):
-        with pytest.raises(WireError, match="not ours"):
-            GridBatch.decode(payload, _tamper(attachment, v=version))
-    assert len(GridBatch.decode(payload, _tamper(attachment, v=1))) == 4
-
-
 def test_segment_numbers_outside_sane_bounds_are_refused():
     """Issue 10, finding 2: a segment with rewards of 3e38 passed validation and turned the
     explorer's weights to NaN. Finite but absurd rewards, values and log-probabilities are
@@ -251,7 +150,7 @@ def test_segment_numbers_outside_sane_bounds_are_refused():
     rewards_at = segment.obs.nbytes + segment.actions.nbytes + segment.logprobs.nbytes + segment.values.nbytes
     raw[rewards_at : rewards_at + 4] = np.float32(3e38).tobytes()
     with pytest.raises(WireError, match=r"\|rewards\| must be at most 100"):
-        Segment.decode(bytes(raw), _tamper(attachment, codec="raw"))
+        Segment.decode(bytes(raw), tamper(attachment, codec="raw"))
     cases = {
         "rewards": (np.float32(3e38), r"\|rewards\| must be at most"),
         "values": (np.float32(-1e6), r"\|values\| must be at most"),
@@ -274,78 +173,49 @@ def test_segment_numbers_outside_sane_bounds_are_refused():
 def test_versions_beyond_the_exact_range_are_refused():
     payload, attachment = make_grid_batch(4).encode()
     with pytest.raises(WireError, match="explorer_version.*above"):
-        GridBatch.decode(payload, _tamper(attachment, explorer_version=10**30))
-
-
-@pytest.mark.parametrize("field", ["sender", "seq", "num_classes", "object_set", "explorer_version", "codec", "raw_nbytes", "arrays"])
-def test_missing_header_fields(field):
-    payload, attachment = make_grid_batch(4).encode()
-    with pytest.raises(WireError, match=field):
-        GridBatch.decode(payload, _tamper(attachment, **{field: _DELETE}))
-
-
-@pytest.mark.parametrize(
-    "changes, match",
-    [
-        ({"seq": -1}, "below 0"),
-        ({"seq": "3"}, "must be int"),
-        ({"seq": True}, "boolean"),
-        ({"num_classes": 0}, "below 1"),
-        ({"codec": "lz4"}, "unknown codec"),
-        ({"raw_nbytes": 12}, "disagrees"),
-        ({"sender": "x" * 500}, "longer"),
-    ],
-)
-def test_bad_header_values(changes, match):
-    payload, attachment = make_grid_batch(4).encode()
-    with pytest.raises(WireError, match=match):
-        GridBatch.decode(payload, _tamper(attachment, **changes))
-
-
-def _specs(attachment: bytes) -> list[dict]:
-    return json.loads(attachment)["arrays"]
+        GridBatch.decode(payload, tamper(attachment, explorer_version=10**30))
 
 
 def test_bad_shapes_and_dtypes():
     payload, attachment = make_grid_batch(4).encode()
-    specs = _specs(attachment)
+    specs = array_specs(attachment)
 
     wrong_dtype = [dict(s) for s in specs]
     wrong_dtype[1]["dtype"] = "<u2"  # labels declared uint16: same size, wrong type
     with pytest.raises(WireError, match="'labels' must be int16"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=wrong_dtype))
+        GridBatch.decode(payload, tamper(attachment, arrays=wrong_dtype))
 
     big_endian = [dict(s) for s in specs]
     big_endian[1]["dtype"] = ">i2"
     with pytest.raises(WireError, match="'labels' must be int16"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=big_endian))
+        GridBatch.decode(payload, tamper(attachment, arrays=big_endian))
 
     object_dtype = [dict(s) for s in specs]
     object_dtype[1]["dtype"] = "|O"
     with pytest.raises(WireError, match="not allowed"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=object_dtype))
+        GridBatch.decode(payload, tamper(attachment, arrays=object_dtype))
 
     reshaped = [dict(s) for s in specs]
     reshaped[0]["shape"] = [4, 60, 60, 1]
     with pytest.raises(WireError, match=r"\(N, 1, 60, 60\)"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=reshaped))
+        GridBatch.decode(payload, tamper(attachment, arrays=reshaped))
 
     # labels one shorter, episode ids one longer: the byte total still matches the payload
     shifted = [dict(s) for s in specs]
     shifted[1]["shape"] = [3]
     shifted[4]["shape"] = [6]
     with pytest.raises(WireError, match="'labels' must have shape"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=shifted, raw_nbytes=json.loads(attachment)["raw_nbytes"]))
+        GridBatch.decode(payload, tamper(attachment, arrays=shifted, raw_nbytes=json.loads(attachment)["raw_nbytes"]))
 
     negative = [dict(s) for s in specs]
     negative[0]["shape"] = [-4, 1, 60, 60]
     with pytest.raises(WireError, match="invalid shape"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=negative))
+        GridBatch.decode(payload, tamper(attachment, arrays=negative))
 
     renamed = [dict(s) for s in specs]
     renamed[2]["name"] = "episode_id"
     with pytest.raises(WireError, match="unexpected arrays|missing"):
-        GridBatch.decode(payload, _tamper(attachment, arrays=renamed))
+        GridBatch.decode(payload, tamper(attachment, arrays=renamed))
 
     with pytest.raises(WireError, match="shape"):
         make_grid_batch(4).replace(labels=np.zeros(3, np.int16)).encode()
@@ -370,7 +240,7 @@ def test_bad_values_rejected_on_both_sides():
     raw = make_grid_batch(4).replace(grids=np.zeros((4, 1, 60, 60), np.uint8))
     payload, attachment = raw.encode()
     raw_payload = bytearray(zstandard.ZstdDecompressor().decompress(payload))
-    raw_header = _tamper(attachment, codec="raw")
+    raw_header = tamper(attachment, codec="raw")
     assert len(GridBatch.decode(bytes(raw_payload), raw_header)) == 4
     bad = bytearray(raw_payload)
     bad[100] = 63
@@ -420,54 +290,7 @@ def test_segment_bad_values():
     offset = segment.obs.nbytes + segment.actions.nbytes + segment.logprobs.nbytes  # values start here
     raw[offset : offset + 4] = np.float32(np.nan).tobytes()
     with pytest.raises(WireError, match="'values' contains NaN"):
-        Segment.decode(bytes(raw), _tamper(attachment, codec="raw"))
-
-
-def test_oversized_payloads_and_zstd_bombs():
-    batch = make_grid_batch(64)
-    payload, attachment = batch.encode()
-    with pytest.raises(WireError, match="exceeds the limit"):
-        GridBatch.decode(payload, attachment, max_bytes=len(payload) - 1)
-    # compressed payload fits, but what it declares to decompress to does not
-    with pytest.raises(WireError, match="exceed the limit"):
-        GridBatch.decode(payload, attachment, max_bytes=len(payload) + 10)
-    with pytest.raises(WireError, match="exceed the limit"):
-        batch.encode(max_bytes=1000)
-
-    # Bomb 1: a tiny frame that inflates to 200 MB, behind a header declaring 4 grids.
-    small = make_grid_batch(4)
-    _, small_header = small.encode()
-    bomb = zstandard.ZstdCompressor(level=1).compress(bytes(200_000_000))
-    assert len(bomb) < 100_000
-    with pytest.raises(WireError, match="zstd frame holds 200000000 bytes"):
-        GridBatch.decode(bomb, small_header)
-    # Bomb 2: the same without a content size in the frame: decompression stops at the cap.
-    streamed = zstandard.ZstdCompressor(level=1, write_content_size=False).compress(bytes(200_000_000))
-    with pytest.raises(WireError, match="more than the"):
-        GridBatch.decode(streamed, small_header)
-    # Bomb 3: the header itself declares a huge shape.
-    huge = _specs(small_header)
-    huge[0]["shape"] = [2_000_000, 1, 60, 60]
-    with pytest.raises(WireError, match="exceed the limit"):
-        GridBatch.decode(bomb, _tamper(small_header, arrays=huge))
-
-
-def test_truncated_corrupt_and_padded_payloads():
-    payload, attachment = make_grid_batch(8).encode()
-    with pytest.raises(WireError, match="corrupt zstd|not a zstd|decompresses"):
-        GridBatch.decode(payload[: len(payload) // 2], attachment)
-    with pytest.raises(WireError, match="not a zstd frame|corrupt"):
-        GridBatch.decode(b"\x00" * 64, attachment)
-    with pytest.raises(WireError, match="more than"):
-        GridBatch.decode(payload + zstandard.ZstdCompressor().compress(b"extra"), attachment)
-    raw_header = _tamper(attachment, codec="raw")
-    raw = zstandard.ZstdDecompressor().decompress(payload)
-    with pytest.raises(WireError, match="payload has"):
-        GridBatch.decode(raw[:-1], raw_header)
-    with pytest.raises(WireError, match="payload has"):
-        GridBatch.decode(raw + b"\x00", raw_header)
-    with pytest.raises(WireError, match="must be bytes"):
-        GridBatch.decode(12345, attachment)
+        Segment.decode(bytes(raw), tamper(attachment, codec="raw"))
 
 
 def test_weights_verification():
@@ -480,9 +303,9 @@ def test_weights_verification():
     with pytest.raises(WireError, match="sha256"):
         Weights.decode(bytes(tampered), attachment)
     with pytest.raises(WireError, match="sha256 must be"):
-        Weights.decode(payload, _tamper(attachment, sha256="abc"))
+        Weights.decode(payload, tamper(attachment, sha256="abc"))
     with pytest.raises(WireError, match="kind must be"):
-        Weights.decode(payload, _tamper(attachment, kind="critic"))
+        Weights.decode(payload, tamper(attachment, kind="critic"))
     with pytest.raises(WireError, match="exceeds the limit"):
         Weights.decode(payload, attachment, max_bytes=100)
     with pytest.raises(WireError, match="wrong schema"):
@@ -496,9 +319,9 @@ def test_weights_verification():
 def test_request_and_reply_validation():
     _, attachment = SampleRequest(batch_size=8).encode()
     with pytest.raises(WireError, match="above"):
-        SampleRequest.decode(b"", _tamper(attachment, batch_size=10**9))
+        SampleRequest.decode(b"", tamper(attachment, batch_size=10**9))
     with pytest.raises(WireError, match="split"):
-        SampleRequest.decode(b"", _tamper(attachment, split="test"))
+        SampleRequest.decode(b"", tamper(attachment, split="test"))
     with pytest.raises(WireError, match="batch_size"):
         SampleRequest(batch_size=0).encode()
     with pytest.raises(WireError, match="carries no grids"):
@@ -509,11 +332,11 @@ def test_request_and_reply_validation():
         SampleReply.refusal("maybe", "", num_classes=3).encode()
     payload, attachment = SegmentReply(segments=[make_segment(2, 2)]).encode()
     with pytest.raises(WireError, match="at least one segment"):
-        SegmentReply.decode(payload, _tamper(attachment, segments=[]))
+        SegmentReply.decode(payload, tamper(attachment, segments=[]))
     items = json.loads(attachment)["segments"]
     items[0]["explorer_version"] = -3
     with pytest.raises(WireError, match="explorer_version"):
-        SegmentReply.decode(payload, _tamper(attachment, segments=items))
+        SegmentReply.decode(payload, tamper(attachment, segments=items))
 
 
 def test_metrics_validation():
@@ -525,60 +348,9 @@ def test_metrics_validation():
     with pytest.raises(WireError, match="'fields' is missing"):
         Metrics.decode(b'{"service":"a","id":"b","time":1.0}', attachment)
     with pytest.raises(WireError, match="exceeds"):
-        Metrics.decode(b" " * (Metrics.MAX_BYTES + 1), attachment)
+        Metrics.decode(b" " * (Metrics.MAX_BODY_BYTES + 1), attachment)
     with pytest.raises(WireError, match="not JSON"):
         Metrics(service="a", id="b", fields={"x": object()}).encode()
-
-
-# ------------------------------------------------------------------------------------------
-# Keys, ids and sequence numbers
-
-
-def test_keys():
-    keys = Keys("exp1")
-    assert keys.grids == "tandem/exp1/data/grids"
-    assert keys.segments == "tandem/exp1/data/segments"
-    assert keys.weights_notice("explorer") == "tandem/exp1/weights/explorer/notice"
-    assert keys.weights_serve("discriminator") == "tandem/exp1/weights/discriminator/serve"
-    assert keys.weights_version("explorer") == "tandem/exp1/weights/explorer/version"
-    assert keys.buffer_sample == "tandem/exp1/buffer/sample"
-    assert keys.buffer_segments == "tandem/exp1/buffer/segments"
-    assert keys.metrics("actor", "3") == "tandem/exp1/metrics/actor/3"
-    assert keys.alive("buffer", "0") == "tandem/exp1/alive/buffer/0"
-    assert keys.control("phase") == "tandem/exp1/control/phase"
-    assert keys.parse_alive("tandem/exp1/alive/actor/7") == ("actor", "7")
-    assert keys.parse_alive("tandem/other/alive/actor/7") is None
-    for bad in ("", "a/b", "a*", "$x", "a b"):
-        with pytest.raises(WireError):
-            Keys(bad)
-    with pytest.raises(WireError, match="kind"):
-        keys.weights_notice("critic")
-    with pytest.raises(WireError):
-        keys.alive("actor", "a/b")
-
-
-def test_episode_ids_are_unique_across_actors():
-    ids = {episode_id(f"actor-{a}", c) for a in range(50) for c in range(200)}
-    assert len(ids) == 50 * 200
-    assert all(0 <= i < 2**63 for i in ids)
-
-
-def test_sequence_tracker():
-    tracker = SequenceTracker()
-    assert tracker.observe("a", 0) == "first"
-    assert tracker.observe("a", 1) == "ok"
-    assert tracker.observe("a", 4) == "gap"  # 2 and 3 missing
-    assert tracker.stats()["lost"] == 2 and tracker.gaps == 1
-    assert tracker.observe("a", 2) == "late"
-    assert tracker.observe("a", 2) == "duplicate"
-    assert tracker.observe("a", 4) == "duplicate"
-    assert tracker.stats()["lost"] == 1 and tracker.late == 1 and tracker.duplicates == 2
-    assert tracker.observe("b", 10) == "first"  # another sender, its own numbering
-    assert tracker.observe("b", 11) == "ok"
-    assert tracker.observe("a", 0) == "restart"
-    assert tracker.stats()["lost"] == 0 and tracker.restarts == 1
-    assert tracker.observe("a", 1) == "ok"
-    assert tracker.stats()["senders"] == 2 and tracker.received == 10
 
 
 def test_sample_reply_values_are_checked_where_they_arrive():
@@ -592,3 +364,55 @@ def test_sample_reply_values_are_checked_where_they_arrive():
     payload, attachment = SampleReply(grids=realistic_grids(4), labels=np.full(4, 10, np.int16), num_classes=10).encode()
     with pytest.raises(WireError, match="labels"):
         SampleReply.decode(payload, attachment)
+
+
+def test_episode_ids_are_unique_across_actors():
+    ids = {episode_id(f"actor-{a}", c) for a in range(50) for c in range(200)}
+    assert len(ids) == 50 * 200
+    assert all(0 <= i < 2**63 for i in ids)
+
+
+# ------------------------------------------------------------------------------------------
+# The wire layout
+
+
+_COMMON = ["schema", "v", "sender", "seq"]
+_PACKING = ["codec", "raw_nbytes", "arrays"]
+_NOTICE = ["kind", "version", "arch", "object_set", "num_classes", "nbytes", "sha256", "published_at"]
+
+
+@pytest.mark.parametrize("message, keys, arrays", [
+    (make_grid_batch(4), ["num_classes", "object_set", "explorer_version", "discriminator_version", *_PACKING],
+     ["grids", "labels", "episode_ids", "step_indices", "episode_end"]),
+    (make_segment(), ["explorer_version", "discriminator_version", *_PACKING],
+     ["obs", "actions", "logprobs", "values", "rewards", "dones", "bootstrap_values", "bootstrap_dones", "teacher_actions"]),
+    (weights_msg().notice, _NOTICE, None),
+    (weights_msg(), _NOTICE, None),
+    (SampleRequest(batch_size=1), ["batch_size", "split", "seed"], None),
+    (SampleReply.refusal("empty", "", num_classes=3), ["status", "message", "buffer_size", "holdout_size", "inserted_total",
+     "split", "num_classes", "object_set", "explorer_version", "discriminator_version", *_PACKING], ["grids", "labels"]),
+    (SegmentRequest(), ["max_segments", "min_explorer_version"], None),
+    (SegmentReply(segments=[make_segment(2, 2)]), ["status", "message", "queued", "dropped_stale", "segments", *_PACKING],
+     ["0/obs", "0/actions", "0/logprobs", "0/values", "0/rewards", "0/dones", "0/bootstrap_values", "0/bootstrap_dones",
+      "0/teacher_actions"]),
+    (Metrics(service="buffer", id="0", fields={"size": 1}), [], None),
+    (Control(what="phase"), ["what", "time", "data"], None),
+])
+def test_headers_keep_the_layout_they_have_always_had(message, keys, arrays):
+    """Declaration order is wire order: the header's keys and the payload's arrays are those the
+    older, hand-written codec sent and reads (and that the buffer's journal holds on disk)."""
+    _, attachment = message.encode()
+    header = json.loads(attachment)
+    assert list(header) == _COMMON + keys
+    if arrays is not None:
+        assert [spec["name"] for spec in header["arrays"]] == arrays
+
+
+def test_bytes_of_a_request_and_a_listed_segment():
+    assert SampleRequest(batch_size=64, split="holdout", seed=9, sender="ld", seq=2).encode() == (
+        b"", b'{"schema":"tandem.SampleRequest","v":1,"sender":"ld","seq":2,"batch_size":64,"split":"holdout","seed":9}')
+    _, attachment = SegmentReply(segments=[make_segment(2, 2)]).encode()
+    assert json.loads(attachment)["segments"] == [{"sender": "actor-2", "seq": 11, "explorer_version": 2,
+                                                   "discriminator_version": 4}]
+    assert json.loads(Metrics(service="buffer", id="0", time=1.5, fields={"size": 1}).encode()[0]) == {
+        "service": "buffer", "id": "0", "time": 1.5, "fields": {"size": 1}}
