@@ -38,6 +38,7 @@ This module is the command: its arguments, its log file and its exit status. Wha
 and how each child is started and signalled `deploy.children`'s.
 
     tandem train --preset smoke --actors 2 --run demo        # logs in runs/demo/
+    tandem train --preset smoke --in-process --duration 60  # the same co-training in one process
     tandem metrics --run demo                                # in another terminal
     tensorboard --logdir runs/demo/tb
 """
@@ -47,12 +48,14 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import socket
 import sys
+import threading
 
 from common.config.presets import PRESETS, preset_help
 from common.config.schema import ConfigError, TransportConfig
-from deploy.plan import default_actor_count, resolve
+from deploy.plan import Plan, default_actor_count, resolve, write_config
 from deploy.supervisor import Launcher
 
 log = logging.getLogger("tandem.train")
@@ -76,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grace", type=float, default=9.0,
                         help="seconds from the first SIGTERM to SIGKILL of any survivor (at most 9.5)")
     parser.add_argument("--log-level", default=os.environ.get("TANDEM_LOG_LEVEL", "INFO"))
+    parser.add_argument("--in-process", action="store_true",
+                        help="run the same co-training in this one process, without Zenoh or services "
+                             "(a laptop, a debugger): same config, learners and checkpoints; no evaluator")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,10 +98,36 @@ def run(args: argparse.Namespace) -> int:
     root.setLevel(getattr(logging, str(args.log_level).upper(), logging.INFO))
     log.info("tandem train on %s, pid %d: %s", socket.gethostname(), os.getpid(), " ".join(sys.argv))
     try:
-        return Launcher(plan).run()
+        return _run_in_process(plan) if args.in_process else Launcher(plan).run()
     finally:
         root.removeHandler(handler)
         handler.close()
+
+
+def _run_in_process(plan: Plan) -> int:
+    """`tandem train --in-process`: `common.training.inprocess.train_for` on the resolved config,
+    its checkpoints where the learner services would write them. SIGTERM stops it as Ctrl-C
+    does: after the step in progress, with the checkpoints written."""
+    from common.training.inprocess import train_for  # torch and PyBullet, only for this mode
+
+    write_config(plan)
+    stopping = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    print(f"tandem train: in one process, {plan.source or 'defaults'}; config {plan.config_path}; "
+          f"checkpoints in {plan.checkpoint_dir}; stop with Ctrl-C"
+          + (f" or after {plan.duration:,.0f} s" if plan.duration else ""), flush=True)
+
+    def out(line: str) -> None:
+        print(f"tandem train: {line}", flush=True)
+        log.info("%s", line)
+
+    try:
+        train_for(plan.config, plan.checkpoint_dir, plan.duration or float("inf"), out=out, stop=stopping.is_set)
+    except KeyboardInterrupt:
+        pass  # train_for has written the checkpoints
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,12 +18,22 @@ Schedules:
 
 The explorer's first weights are published only after the discriminator's first, so that until
 then actors random-walk and fill the buffer, as in the paper.
+
+`tandem train --in-process` runs `train_for`: the same co-training for a wall-clock duration, with
+the services' cadence (weights to the actor every ``learner.publish_interval`` seconds, checkpoints
+every ``learner.checkpoint_interval`` seconds and at the end, in the learners' own checkpoint
+files, so `tandem eval` and a later distributed `tandem train` read them). It resumes both
+learners from those files; the grid store is not kept between runs (the buffer service's
+snapshot and journal are the distributed mode's).
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -131,9 +141,51 @@ class InProcessTrainer:
 
     # -- schedules -------------------------------------------------------------------------------------
     def run(self, env_steps: int, log=None, publish_every: int = 50) -> list[dict]:
+        """Co-train for `env_steps` actor env steps; the async schedule publishes the
+        discriminator every `publish_every` of its steps."""
+        def done() -> bool:
+            return self.actor.stats.env_steps >= env_steps
+
         if self.config.schedule.mode == "alternating":
-            return self._run_alternating(env_steps, log)
-        return self._run_async(env_steps, log, publish_every)
+            return self._run_alternating(done, log)
+        report_every = max(1000, env_steps // 20)
+        next_report = [0]
+
+        def report_due() -> bool:
+            if self.actor.stats.env_steps < next_report[0]:
+                return False
+            next_report[0] += report_every
+            return True
+
+        return self._run_async(done, log, lambda steps_since: steps_since >= publish_every, report_due)
+
+    def run_for(self, seconds: float, log=None, stop: Callable[[], bool] = lambda: False,
+                report_every_s: float = 60.0, clock: Callable[[], float] = time.monotonic) -> list[dict]:
+        """Co-train for `seconds` of wall clock or until `stop()` says so, as the services do:
+        the discriminator's weights reach the actor every learner.publish_interval seconds."""
+        end = clock() + seconds
+        interval = self.config.learner.publish_interval
+        last_publish = [clock()]
+        next_report = [clock()]
+
+        def done() -> bool:
+            return clock() >= end or stop()
+
+        def publish_due(_steps_since: int) -> bool:
+            if clock() - last_publish[0] < interval:
+                return False
+            last_publish[0] = clock()
+            return True
+
+        def report_due() -> bool:
+            if clock() < next_report[0]:
+                return False
+            next_report[0] = clock() + report_every_s
+            return True
+
+        if self.config.schedule.mode == "alternating":
+            return self._run_alternating(done, log)
+        return self._run_async(done, log, publish_due, report_due)
 
     def _report(self, log, **extra) -> None:
         row = {
@@ -148,35 +200,34 @@ class InProcessTrainer:
         if log:
             log(row)
 
-    def _run_async(self, env_steps: int, log, publish_every: int) -> list[dict]:
-        next_report = 0
-        while self.actor.stats.env_steps < env_steps:
+    def _run_async(self, done: Callable[[], bool], log, publish_due: Callable[[int], bool],
+                   report_due: Callable[[], bool]) -> list[dict]:
+        while not done():
             self.actor.step()
             while self.discriminator_step() is not None:
                 self._disc_steps_since_publish += 1
-                if self._disc_steps_since_publish >= publish_every:
+                if publish_due(self._disc_steps_since_publish):
                     self._disc_steps_since_publish = 0
                     self.publish_discriminator()
             self.explorer_update()
-            if self.actor.stats.env_steps >= next_report:
+            if report_due():
                 self._report(log, holdout_accuracy=self.holdout_accuracy())
-                next_report += max(1000, env_steps // 20)
         self.actor.flush_grids()
         self._report(log, holdout_accuracy=self.holdout_accuracy())
         return self.history
 
-    def _run_alternating(self, env_steps: int, log) -> list[dict]:
+    def _run_alternating(self, done: Callable[[], bool], log) -> list[dict]:
         schedule = self.config.schedule
         # The initial buffer, collected by the random explorer with episodes up to max_actions.
-        while len(self.store) < schedule.initial_random_grids and self.actor.stats.env_steps < env_steps:
+        while len(self.store) < schedule.initial_random_grids and not done():
             self.actor.step()
         self.actor.flush_grids()
-        while self.actor.stats.env_steps < env_steps:
+        while not done():
             self._train_discriminator_iteration()
             self.publish_discriminator()
             frozen = self.discriminator.version
             target = self.actor.stats.env_steps + schedule.explorer_steps_per_iteration
-            while self.actor.stats.env_steps < min(target, env_steps):
+            while self.actor.stats.env_steps < target and not done():
                 self.actor.step()
                 self.explorer_update(required_discriminator=frozen)
             self.actor.flush_grids()
@@ -194,5 +245,61 @@ class InProcessTrainer:
             evaluate=lambda: None if holdout is None else self.discriminator.evaluate(holdout)["accuracy"],
         )
 
+    # -- checkpoints: the learners' own files, as the learner services write them ----------------------
+    def resume(self) -> list[str]:
+        """Load each learner's newest readable checkpoint and hand its weights to the actor, as a
+        restarted learner service would publish them; returns what was resumed, for the log."""
+        resumed = []
+        if self.discriminator.resume():
+            resumed.append(f"discriminator v{self.discriminator.version} from {self.discriminator.resumed_from}")
+            self.actor.set_discriminator_weights(self.discriminator.version, self.discriminator.weights())
+        if self.explorer.resume():
+            resumed.append(f"explorer v{self.explorer.version} from {self.explorer.resumed_from}")
+            if self.discriminator.version > 0:  # else the first discriminator publication sends it
+                self.publish_explorer()
+        return resumed
+
+    def save(self) -> list[Path]:
+        """Both learners' checkpoints (each keeps its last good generations)."""
+        return [self.discriminator.save(), self.explorer.save()]
+
     def close(self) -> None:
         self.actor.close()
+
+
+def progress_line(row: dict, elapsed: float, seconds: float) -> str:
+    """One line of `tandem train --in-process` progress, shaped like the launcher's."""
+    rate = row["env_steps"] / elapsed if elapsed > 0 else 0.0
+    success = f"{row['success_rate']:.1%}" if row.get("episodes") else "-"
+    length = f"{row['episode_length']:,.1f}" if row.get("episodes") else "-"
+    accuracy = row.get("holdout_accuracy")
+    return (f"{time.strftime('%H:%M:%S', time.gmtime(elapsed))} elapsed of {seconds:,.0f} s | "
+            f"{rate:,.0f} env steps/s | explorer v{row['explorer_version']}, "
+            f"discriminator v{row['discriminator_version']} | success {success}, episode length {length} "
+            f"(last {row.get('episodes', 0)}) | {row['buffer']:,} grids held"
+            + (f" | holdout accuracy {accuracy:.3f}" if accuracy is not None else ""))
+
+
+def train_for(config: TandemConfig, checkpoint_dir: Path, seconds: float, out: Callable[[str], None] = print,
+              stop: Callable[[], bool] = lambda: False, seed: int = 0, report_every_s: float = 60.0) -> dict:
+    """`tandem train --in-process`: resume from `checkpoint_dir`, co-train for `seconds` (or until
+    `stop()`), writing checkpoints every learner.checkpoint_interval seconds and at the end, even
+    when interrupted. Returns the last progress row."""
+    trainer = InProcessTrainer(config, seed=seed, checkpoint_dir=checkpoint_dir)
+    started = time.monotonic()
+    try:
+        for line in trainer.resume():
+            out(f"resumed {line}")
+        while True:
+            slice_s = min(seconds - (time.monotonic() - started), config.learner.checkpoint_interval)
+            trainer.run_for(slice_s, stop=stop, report_every_s=report_every_s,
+                            log=lambda row: out(progress_line(row, time.monotonic() - started, seconds)))
+            if stop() or time.monotonic() - started >= seconds:
+                break
+            trainer.save()  # the periodic checkpoint; the last one is written below
+    finally:
+        # Interrupted too (Ctrl-C arrives as KeyboardInterrupt): the weights learned so far are kept.
+        saved = trainer.save()
+        trainer.close()
+    out(f"checkpoints: {', '.join(str(path) for path in saved)}")
+    return trainer.history[-1] if trainer.history else {}

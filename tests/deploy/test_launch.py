@@ -251,3 +251,47 @@ def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
     finally:
         run.kill()
 
+
+# --------------------------------------------------------------------------------------------
+# tandem train --in-process: the same co-training in one process, no router, no services
+
+
+def _in_process(argv: list[str], out: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    with open(out, "a") as handle:
+        return subprocess.Popen([sys.executable, "-m", "common.cli", "train", "--in-process", *argv], cwd=REPO_ROOT,
+                                env=env, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def test_in_process_trains_writes_checkpoints_resumes_and_stops_on_sigterm(tmp_path):
+    from common.nets.checkpoint import load_checkpoint
+
+    logdir = tmp_path / "inproc"
+    out = tmp_path / "out.txt"
+    first = _in_process(["--preset", "smoke", "--logdir", str(logdir), "--duration", "6"], out)
+    assert first.wait(timeout=180) == 0, tail(out)
+    checkpoints = logdir / "checkpoints"
+    versions = {}
+    for kind in ("discriminator", "explorer"):
+        _, meta, _ = load_checkpoint(checkpoints / f"{kind}.pt", kind=kind)
+        versions[kind] = meta.version
+    # Both learned: the discriminator from the store's samples, the explorer from PPO segments
+    # once the discriminator's first weights had reached the actor.
+    assert versions["discriminator"] >= 1 and versions["explorer"] >= 1, versions
+    assert (logdir / "config.toml").is_file()
+    # No process of any service was started: this mode never opens a zenoh session.
+    assert "router ready" not in out.read_text()
+
+    # The same command without a preset reuses the saved config and resumes both learners; SIGTERM
+    # stops it after the step in progress, with its checkpoints written, status 0.
+    second = _in_process(["--logdir", str(logdir)], out)
+    assert wait_until(lambda: "resumed explorer" in out.read_text() and "elapsed of" in out.read_text(),
+                      timeout=120), tail(out)
+    time.sleep(2.0)
+    second.send_signal(signal.SIGTERM)
+    assert second.wait(timeout=60) == 0, tail(out)
+    text = out.read_text()
+    assert f"resumed discriminator v{versions['discriminator']}" in text, text
+    _, meta, _ = load_checkpoint(checkpoints / "explorer.pt", kind="explorer")
+    assert meta.version >= versions["explorer"]
+    assert text.rstrip().splitlines()[-1].startswith("tandem train: checkpoints:"), text

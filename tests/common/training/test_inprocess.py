@@ -79,3 +79,39 @@ def test_learners_checkpoint_and_resume_continue_versions(tmp_path):
     again = ExplorerLearner(config, objects, tmp_path, "cpu")
     assert again.resume() and again.version == 1
     assert not ExplorerLearner(config, objects, tmp_path / "empty", "cpu").resume()
+
+
+def test_run_for_keeps_the_services_cadence_on_the_clock(tmp_path):
+    """`tandem train --in-process`'s loop: it stops when the clock says the duration is over and
+    hands the discriminator's weights to the actor every learner.publish_interval seconds, however
+    many steps that is, as the learner service does."""
+    config = build_config("smoke", overrides=["world.max_actions=100", "ppo.num_envs=2", "ppo.steps_per_env=32",
+                                              "learner.publish_interval=2.0"])
+    trainer = InProcessTrainer(config, seed=3, checkpoint_dir=tmp_path, device="cpu")
+    ticks = iter(range(10**9))
+    clock = lambda: next(ticks) * 0.01  # noqa: E731 - every reading moves the clock on 10 ms
+    trainer.run_for(20.0, clock=clock, report_every_s=5.0)
+    trainer.close()
+    assert clock() >= 20.0
+    # 20 s of this clock at one publication per 2 s: a handful of versions, far fewer than the
+    # discriminator's steps, which a step-counted cadence would have published every 50 of.
+    assert 2 <= trainer.discriminator.version <= 11, trainer.discriminator.version
+    assert trainer.actor.discriminator_version == trainer.discriminator.version
+    assert len(trainer.history) >= 4  # a report every 5 s of the clock, and the last one
+
+
+def test_resume_and_save_round_trip_both_learners(tmp_path):
+    config = build_config("smoke", overrides=["world.max_actions=100", "ppo.num_envs=2", "ppo.steps_per_env=32"])
+    trainer = InProcessTrainer(config, seed=4, checkpoint_dir=tmp_path, device="cpu")
+    trainer.run(1_500, publish_every=10)
+    saved = {"discriminator": trainer.discriminator.version, "explorer": trainer.explorer.version}
+    trainer.save()
+    trainer.close()
+    again = InProcessTrainer(config, seed=4, checkpoint_dir=tmp_path, device="cpu")
+    resumed = again.resume()
+    assert len(resumed) == 2, resumed
+    assert again.discriminator.version == saved["discriminator"] and again.explorer.version == saved["explorer"]
+    # The actor acts with the resumed weights at once, as after a learner service's restart.
+    assert again.actor.discriminator_version == saved["discriminator"]
+    assert again.actor.explorer_version == saved["explorer"]
+    again.close()
