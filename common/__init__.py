@@ -8,8 +8,9 @@
                   baseline, calibration, figures
     agents/       explorers and discriminators (CNN, ICP, Bayes) as policies over grids
     nets/         torch networks, their numpy incremental form, checkpoints
-    replay/       the buffer's stores: grid store, segment queue, rate limiter, journal
-    transport/    Zenoh: keys, the generic codec, the messages, sessions and pub/sub, schedule, versions, certs
+    replay/       the replay tables (grids, segments) and their parts: store, queue, limiter, journal
+    transport/    Zenoh: keys, the generic codec, the messages, sessions and pub/sub, the replay client,
+                  schedule, versions, certs
     sim/          the grid encoding, objects, the PyBullet finger world, the gymnasium env
     config/       every setting, imported by every room; imports none of them, only registry.py
     registry.py   the names of explorers, discriminators and architectures, declared once; imports no room

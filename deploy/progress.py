@@ -2,7 +2,8 @@
 
 Between "all N services started" and the stop, the launcher shows one line: time elapsed (and
 left, with --duration), env steps/s summed over the actors, the weight versions the learners
-published, success rate and episode length over the actors' last 100 episodes, and the
+published (as their live weights sources' own sessions confirmed them, never as a metrics message
+claims), success rate and episode length over the actors' last 100 episodes, and the
 buffer's fill. It reads the same metrics stream as `tandem metrics`, through a client session
 of its own to the router the launcher started (`services.metrics.watcher.MetricsWatcher`, without
 the liveliness watch: freshness decides who counts, which is all one line needs).

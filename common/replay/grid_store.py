@@ -46,7 +46,7 @@ Rules
   ``split_holdout(fraction)`` sets the fraction; ``sample(..., split="train"|"holdout"|"all")``
   chooses (the default is "train", which is every grid while the fraction is 0).
 
-The store is not thread-safe; the buffer service serialises calls.
+The store is not thread-safe; its grid table (`common.replay.grid_table`) serialises calls.
 """
 
 from __future__ import annotations

@@ -77,9 +77,9 @@ class SampleToInsertRatio:
 
     @classmethod
     def from_config(cls, config: TandemConfig, **kwargs) -> "SampleToInsertRatio":
-        """The limiter of the buffer and of the in-process runner: ``buffer.*``, with the window
-        (``samples_per_insert_tolerance``) widened to at least one discriminator batch and to
-        ``samples_per_insert`` (see the module doc: a narrower one could block both sides)."""
+        """The grid table's limiter (the buffer's and the in-process runner's): ``buffer.*``, with
+        the window (``samples_per_insert_tolerance``) widened to at least one discriminator batch
+        and to ``samples_per_insert`` (see the module doc: a narrower one could block both sides)."""
         buffer = config.buffer
         error_buffer = max(buffer.samples_per_insert_tolerance, config.discriminator.batch_size,
                            buffer.samples_per_insert)

@@ -1,4 +1,4 @@
-"""The explorer learner's queue of PPO rollout segments, bounded and with a policy-lag limit.
+"""The queue of PPO rollout segments under the segment table, bounded and with a policy-lag limit.
 
 A segment is a `common.transport.messages.Segment`, or anything with integer attributes
 ``explorer_version`` (the explorer weights that acted) and ``num_samples`` (the env steps it
@@ -40,8 +40,9 @@ def _int_attr(segment: Any, name: str) -> int:
 def oldest_fresh_version(current_version: int, max_lag: int) -> int:
     """The policy-lag rule, in weight versions: a segment collected with explorer version ``v`` is
     fresh while ``v >= current_version - max_lag`` (it lags by ``max_lag`` versions at the most).
-    The queues here and in the buffer drop segments below it; the explorer learner asks the
-    buffer for none below it. Never below 0, the first version."""
+    The queue here (the buffer's segment table) drops segments below it; the explorer learner
+    asks the buffer for none below it and trains on none below it. Never below 0, the first
+    version."""
     return max(0, int(current_version) - int(max_lag))
 
 

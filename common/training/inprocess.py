@@ -3,9 +3,12 @@
 For debugging and unit tests, as Acme keeps its single-process runner next to its distributed
 one. Data flow and decisions mirror the services exactly:
 
-    ActorCore --grids--> GridStore --samples (SampleToInsertRatio)--> DiscriminatorLearner
-              --segments--> SegmentQueue (lag check) --------------> ExplorerLearner
+    ActorCore --grids--> GridTable --samples (its rate limiter)--> DiscriminatorLearner
+              --segments--> SegmentTable (its lag rule) ----------> ExplorerLearner
     learners --versioned weights--> ActorCore
+
+The two tables are the buffer service's own (`common.replay.grid_table`,
+`common.replay.segment_table`), so they insert, sample, evict and refuse alike.
 
 Schedules:
 - async: after every actor step, the discriminator learner takes as many steps as the
@@ -23,8 +26,8 @@ then actors random-walk and fill the buffer, as in the paper.
 the services' cadence (weights to the actor every ``learner.publish_interval`` seconds, checkpoints
 every ``learner.checkpoint_interval`` seconds and at the end, in the learners' own checkpoint
 files, so `tandem eval` and a later distributed `tandem train` read them). It resumes both
-learners from those files; the grid store is not kept between runs (the buffer service's
-snapshot and journal are the distributed mode's).
+learners from those files; the grid table keeps no files here (the buffer service's snapshot
+and journal are the distributed mode's).
 """
 
 from __future__ import annotations
@@ -39,27 +42,26 @@ import numpy as np
 
 from common.training.actor_core import ActorCore, EpisodeRecord
 from common.config.schema import TandemConfig
-from common.replay.grid_store import GridStore
+from common.replay.grid_table import GridTable
+from common.replay.segment_table import SegmentTable
 from common.training.discriminator import DiscriminatorIteration
 from common.training.learners import DiscriminatorLearner, ExplorerLearner
-from common.replay.rate_limiter import SampleToInsertRatio
-from common.replay.segment_queue import SegmentQueue
-from common.transport.messages import GridBatch, Segment
+from common.transport.messages import GridBatch, SampleReply, Segment
 
 
 @dataclass
 class LocalSink:
-    store: GridStore
-    limiter: SampleToInsertRatio
-    segments: SegmentQueue
+    """The actor's output, straight into the tables, as the buffer's subscribers take it."""
+
+    segment_table: SegmentTable
+    grid_table: GridTable | None = None  # made once the actor has loaded the object set it checks against
     episodes: deque = field(default_factory=lambda: deque(maxlen=100))
 
     def grids(self, batch: GridBatch) -> None:
-        stored = self.store.add_batch(batch)
-        self.limiter.on_insert(stored)
+        self.grid_table.insert(batch)
 
     def segment(self, segment: Segment) -> None:
-        self.segments.put(segment)
+        self.segment_table.insert(segment)
 
     def episode(self, record: EpisodeRecord) -> None:
         self.episodes.append(record)
@@ -79,19 +81,15 @@ def summarize_episodes(episodes) -> dict:
 class InProcessTrainer:
     def __init__(self, config: TandemConfig, seed: int = 0, checkpoint_dir=None, device: str | None = None):
         self.config = config
-        buffer = config.buffer
-        self.store = GridStore(
-            capacity=buffer.capacity, seed=seed, holdout_fraction=config.discriminator.test_fraction,
-        )
-        self.limiter = SampleToInsertRatio.from_config(config)
-        self.segments = SegmentQueue.from_config(buffer)
-        self.sink = LocalSink(self.store, self.limiter, self.segments)
+        self.segments = SegmentTable.from_config(config.buffer)
+        self.sink = LocalSink(self.segments)
         self.actor = ActorCore(config, f"inprocess-{seed}", self.sink, seed=seed, device=device)
-        self.store.num_classes = self.actor.num_classes
         object_set = self.actor.env.object_set
+        # Rate limited in the async schedule only, as the buffer samples (schedule.mode).
+        self.grids = GridTable(config, object_set, seed=seed)
+        self.sink.grid_table = self.grids
         self.discriminator = DiscriminatorLearner(config, object_set, checkpoint_dir, device)
         self.explorer = ExplorerLearner(config, object_set, checkpoint_dir, device)
-        self.rng = np.random.default_rng(seed)
         self.ppo_batch = config.ppo.num_envs * config.ppo.steps_per_env
         self.history: list[dict] = []
         self._disc_steps_since_publish = 0
@@ -112,16 +110,17 @@ class InProcessTrainer:
 
     # -- learner steps ---------------------------------------------------------------------------------
     def discriminator_step(self) -> int | None:
-        """One batch, when the sample-to-insert limiter grants it; the steps taken (None: not granted)."""
-        batch = self.config.discriminator.batch_size
-        if not self.limiter.try_sample(batch):
+        """One batch, when the grid table grants it (its sample-to-insert limiter); the steps taken
+        (None: not granted)."""
+        reply = self.grids.sample(self.config.discriminator.batch_size, "train")
+        if reply.status != "ok":
             return None
-        return self.discriminator.train_on(self.store.sample(batch, self.rng, split="train"))
+        return self.discriminator.train_on(reply)
 
     def explorer_update(self, required_discriminator: int | None = None) -> dict | None:
         if self.explorer.version == 0 or self.segments.steps_held() < self.ppo_batch:
             return None
-        taken = self.segments.take(self.ppo_batch)
+        taken = self.segments.take(max_steps=self.ppo_batch)
         segments = [s for s in taken
                     if required_discriminator is None or s.discriminator_version == required_discriminator]
         if not segments:
@@ -130,10 +129,9 @@ class InProcessTrainer:
         self.publish_explorer()
         return stats
 
-    def _holdout_sample(self, count: int = 2048):
-        if self.store.split_size("holdout") == 0:
-            return None
-        return self.store.sample(count, self.rng, split="holdout")
+    def _holdout_sample(self, count: int = 2048) -> SampleReply | None:
+        reply = self.grids.sample(count, "holdout")
+        return reply if reply.status == "ok" else None  # else the held-out split is empty
 
     def holdout_accuracy(self, count: int = 2048) -> float | None:
         holdout = self._holdout_sample(count)
@@ -190,7 +188,7 @@ class InProcessTrainer:
     def _report(self, log, **extra) -> None:
         row = {
             "env_steps": self.actor.stats.env_steps,
-            "buffer": len(self.store),
+            "buffer": len(self.grids),
             "explorer_version": self.explorer.version,
             "discriminator_version": self.discriminator.version,
             **summarize_episodes(self.sink.episodes),
@@ -219,7 +217,7 @@ class InProcessTrainer:
     def _run_alternating(self, done: Callable[[], bool], log) -> list[dict]:
         schedule = self.config.schedule
         # The initial buffer, collected by the random explorer with episodes up to max_actions.
-        while len(self.store) < schedule.initial_random_grids and not done():
+        while len(self.grids) < schedule.initial_random_grids and not done():
             self.actor.step()
         self.actor.flush_grids()
         while not done():
@@ -239,9 +237,9 @@ class InProcessTrainer:
         the previous weights, keep the best epoch on held-out grids drawn once for all its epochs."""
         holdout = self._holdout_sample()
         iteration = DiscriminatorIteration(self.discriminator.trainer, self.config.discriminator,
-                                           train_size=self.store.split_size("train"))
+                                           train_size=self.grids.split_size("train"))
         iteration.run(
-            draw=lambda grids, _following: self.store.sample(grids, self.rng, split="train"),
+            draw=lambda grids, _following: self.grids.sample(grids, "train"),  # unlimited: alternating
             evaluate=lambda: None if holdout is None else self.discriminator.evaluate(holdout)["accuracy"],
         )
 

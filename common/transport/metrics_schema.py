@@ -298,7 +298,7 @@ LEARNER_EXPLORER = _service(
     F("version", int, "version", "the explorer weights version trained"),
     F("published_version", int, "version", "the version last published (null: waiting for a discriminator)"),
     F("waiting_for_discriminator", bool, "", "no weights published yet: the discriminator's first come first"),
-    F("discriminator_version_seen", int, "version", "the newest discriminator version its live weights server confirmed (or a phase named)"),
+    F("discriminator_version_seen", int, "version", "the newest discriminator version its live weights server confirmed (never a phase's claim)"),
     F("discriminator_version_gate", dict, "", "which discriminator versions were followed or refused, and why"),
     F("resumed", bool, "", "whether the learner resumed from a checkpoint"),
     _LEARNER_KEPT_ASIDE,
@@ -315,8 +315,8 @@ LEARNER_EXPLORER = _service(
     F("segments_used", int, "count", "segments trained on"),
     F("segments_rejected", int, "count", "segments refused, all reasons"),
     F("segments_rejected_by_reason", dict, "count", "segments refused, per reason"),
-    F("segments_queued", int, "count", "segments waiting in the learner's own queue"),
-    F("steps_queued", int, "count", "env steps in the learner's queue"),
+    F("segments_queued", int, "count", "segments in the PPO batch being assembled (the buffer keeps the rest)"),
+    F("steps_queued", int, "count", "env steps in the PPO batch being assembled"),
     F("requests", int, "count", "segment requests sent to the buffer"),
     F("request_failures", int, "count", "segment requests without a usable reply"),
     F("empty_replies", int, "count", "replies without segments"),
@@ -341,7 +341,12 @@ LEARNER_EXPLORER = _service(
     F("iteration", int, "count", "alternating: the iteration it is in or waits for"),
     F("iteration_steps", int, "count", "alternating: env steps consumed in this iteration"),
     F("completed_iteration", int, "count", "alternating: the last explorer iteration finished (-1: none)"),
-    F("phase_heard", dict, "", "alternating: the last phase announcement heard"),
+    F("phase_heard", dict, "", "alternating: the last explorer phase followed (its discriminator version "
+                               "confirmed by the live source)"),
+    F("phases_rejected", int, "count", "alternating: explorer phase announcements not followed: their "
+                                       "discriminator version is not the one the live source serves"),
+    F("phases_rejected_by_reason", dict, "count", "alternating: per reason: 'unconfirmed' (above the version "
+                                                  "the source serves when asked), 'older' (below it)"),
 )
 
 LEARNER_DISCRIMINATOR = _service(
@@ -382,7 +387,9 @@ LEARNER_DISCRIMINATOR = _service(
     F("epoch_accuracies", list, "fraction", "alternating: held-out accuracy after each epoch of this iteration"),
     F("best_epoch_accuracy", float, "fraction", "alternating: the best of those"),
     F("iterations_done", int, "count", "alternating: iterations finished by this process"),
-    F("phase_heard", dict, "", "alternating: the phase watcher's stats"),
+    F("phase_heard", dict, "", "alternating: the phase watcher's stats (the explorer's hand-overs it followed)"),
+    F("phases_rejected", int, "count", "alternating: hand-overs not followed: they named a version this "
+                                       "learner never published"),
 )
 
 # --------------------------------------------------------------------------------------------

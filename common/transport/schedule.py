@@ -46,6 +46,22 @@ Who sends what
   restarts picks the protocol up from the latest message it hears. Both learners re-publishing
   the same phase is harmless.
 
+Trust
+-----
+Phase messages are pub/sub, and zenoh does not report who put one (see
+common.transport.versions): on an open deployment anyone may announce any phase. A discriminator
+version named in a phase is therefore only a hint. The explorer learner follows an explorer phase
+only once its discriminator version is the one the live discriminator weights source serves, as
+its discriminator `WeightsClient` confirmed it from a reply of the session holding the source
+token (`PhaseWatcher` with `confirmed`); it hands the named version to that client as a claim,
+which is refused and counted as ``unconfirmed`` when the source serves less. An unconfirmed
+phase is held a few seconds, never followed, and never blocks the genuine next one. The
+discriminator learner, the source of every genuine version, follows only the explorer's
+hand-overs (explorer phases are its own announcements), and only those naming a version it
+published. The iteration numbers are not bound to anything: only access control (learner
+identities alone may publish control messages) keeps a rogue session from announcing another
+iteration with a genuine version.
+
 Actors may keep acting during either phase (the buffer keeps their grids; the discriminator's
 epoch size is fixed when its iteration starts) or pause during the discriminator phase; both are
 consistent with the protocol. In async mode nobody sends phase messages.
@@ -210,27 +226,97 @@ class PhaseWatcher:
 
     `on_change(phase)` runs on the subscriber's thread for each phase that orders above the
     previous latest; keep it short.
+
+    Phase messages are pub/sub, whose sender zenoh does not report (see common.transport.versions),
+    so anyone who can publish on the key can announce any phase. A watcher given
+    `confirmed(phase)` follows only phases for which it returns True (the explorer learner's: the
+    discriminator version named is the one the live discriminator source serves). A phase that
+    orders above the latest but is not confirmed yet is held, at most `HELD_PHASES` of them for
+    `HOLD_SECONDS` each, and taken by `recheck()` (call it when what `confirmed` reads changes)
+    once it is; an unconfirmed phase never blocks a later genuine one, since it is never the
+    latest. `on_unconfirmed(phase)` runs (on the subscriber's thread) for each announcement not
+    followed for want of confirmation: a held one, or one of the latest's order naming another
+    discriminator version; re-publications of the latest and older phases are not reported.
+    `only`, when given, is the one kind of phase ("explorer" or "discriminator") to follow;
+    announcements of the other kind are heard and ignored.
     """
 
-    def __init__(self, session: Any, keys: Keys, *, on_change: Callable[[Phase], Any] | None = None) -> None:
+    HELD_PHASES = 16
+    HOLD_SECONDS = 10 * REPUBLISH_INTERVAL  # a genuine announcement is re-sent every second meanwhile
+
+    def __init__(self, session: Any, keys: Keys, *, on_change: Callable[[Phase], Any] | None = None,
+                 confirmed: Callable[[Phase], bool] | None = None,
+                 on_unconfirmed: Callable[[Phase], Any] | None = None, only: str | None = None) -> None:
         from common.transport.pubsub import QueueSubscriber  # zenoh: see PhaseBroadcaster
 
+        if only is not None and only not in PHASES:
+            raise ValueError(f"only must be one of {PHASES} or None, got {only!r}")
         self.on_change = on_change
+        self.confirmed = confirmed
+        self.on_unconfirmed = on_unconfirmed
+        self.only = only
         self.heard = 0
         self._cond = threading.Condition()
         self._latest: Phase | None = None
+        # (order, discriminator version) -> (phase, when held): unconfirmed announcements that
+        # order above the latest, oldest first
+        self._held: dict[tuple[tuple[int, int], int], tuple[Phase, float]] = {}
         self._subscriber = QueueSubscriber(session, phase_key(keys), decode_phase, self._on_phase,
                                            capacity=64, name="phase")
 
     def _on_phase(self, phase: Phase) -> None:
+        taken = unconfirmed = False
         with self._cond:
             self.heard += 1
-            if not phase.is_after(self._latest):
+            if self.only is not None and phase.phase != self.only:
                 return
-            self._latest = phase
-            self._cond.notify_all()
+            latest = self._latest
+            if not phase.is_after(latest):
+                # A re-publication or a stale message; under confirmation, one of the latest's
+                # order naming another discriminator version is a conflicting claim to report.
+                unconfirmed = (self.confirmed is not None and latest is not None and phase.order == latest.order
+                               and phase.discriminator_version != latest.discriminator_version)
+            elif self.confirmed is None or self.confirmed(phase):
+                self._take(phase)
+                taken = True
+            else:
+                self._hold(phase)
+                unconfirmed = True
+        if taken and self.on_change is not None:
+            self.on_change(phase)
+        if unconfirmed and self.on_unconfirmed is not None:
+            self.on_unconfirmed(phase)
+
+    def _take(self, phase: Phase) -> None:  # with self._cond held
+        self._latest = phase
+        for key in [key for key, (held, _) in self._held.items() if not held.is_after(phase)]:
+            del self._held[key]
+        self._cond.notify_all()
+
+    def _hold(self, phase: Phase) -> None:  # with self._cond held
+        key = (phase.order, phase.discriminator_version)
+        self._held.pop(key, None)
+        self._held[key] = (phase, time.monotonic())
+        while len(self._held) > self.HELD_PHASES:
+            del self._held[next(iter(self._held))]
+
+    def recheck(self) -> Phase | None:
+        """Follow the latest held phase that is confirmed now, if any (returned); drop held phases
+        older than `HOLD_SECONDS`."""
+        if self.confirmed is None:
+            return None
+        with self._cond:
+            expired = time.monotonic() - self.HOLD_SECONDS
+            for key in [key for key, (_, since) in self._held.items() if since < expired]:
+                del self._held[key]
+            ready = [phase for phase, _ in self._held.values() if self.confirmed(phase)]
+            if not ready:
+                return None
+            phase = max(ready, key=lambda p: p.order)
+            self._take(phase)
         if self.on_change is not None:
             self.on_change(phase)
+        return phase
 
     def latest(self) -> Phase | None:
         with self._cond:

@@ -17,7 +17,10 @@ a payload:
 - notices (pub/sub) carry no such id (``Sample.source_info`` is empty for an ordinary put, and a
   publisher may set it to any id it has seen), so a notice is only a hint to fetch: a version a
   notice claims counts once its source's reply confirms it. A claim above what the source then
-  serves is refused as ``unconfirmed``.
+  serves is refused as ``unconfirmed``. The alternating schedule's phase messages, pub/sub too,
+  name a discriminator version in the same way: the explorer learner hands it to its
+  discriminator `WeightsClient` as a claim (`WeightsClient.claim`) and trains against it only
+  once the source serves it.
 
 A gate, fed (zid, version) from verified replies:
 
@@ -91,10 +94,11 @@ class VersionGate:
             self.version = int(version)
             return True
 
-    def refuse_unconfirmed(self, claimed: int, served: int, source: str) -> None:
-        """Count a notice that claimed `claimed` when its source, asked afterwards, served `served`."""
+    def refuse_unconfirmed(self, claimed: int, served: int, source: str, origin: str = "notice") -> None:
+        """Count a claim of `claimed` (made by a message of kind `origin`: a notice, a phase of the
+        alternating schedule) when its source, asked afterwards, served `served`."""
         with self._lock:
-            self._refuse("unconfirmed", "a notice", claimed, f"the source {source!r} serves v{served}")
+            self._refuse("unconfirmed", f"a {origin}", claimed, f"the source {source!r} serves v{served}")
 
     def refuse_not_live(self, sender: str, why: str) -> None:
         """Count a reply from session `sender` (no token) whose version could not even be read."""

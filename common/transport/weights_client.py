@@ -26,6 +26,8 @@ from common.transport.messages import Weights, WeightsNotice
 
 log = logging.getLogger("tandem.transport")
 
+CLAIMS_HELD = 64  # distinct claimed versions kept per origin between two fetches: a flood is bounded here
+
 
 # --------------------------------------------------------------------------------------------
 # Weights
@@ -60,7 +62,10 @@ class WeightsClient:
     (``Sample.source_info`` is empty for an ordinary put and settable by any publisher), so a
     notice only wakes a fetch: it never sets a version. A notice that claims more than its
     source then serves is refused as ``unconfirmed``, and further fetches wait `poll_interval`
-    (a flood of fake notices cannot make the client fetch without pause).
+    (a flood of fake notices cannot make the client fetch without pause). `claim(version, origin)`
+    does the same for a version another kind of message names (the alternating schedule's phase
+    messages): a hint to fetch, refused as ``unconfirmed`` and counted per origin
+    (`unconfirmed_by_origin`) when the source, asked afterwards, serves less.
 
     The gate (`common.transport.versions.VersionGate`) refuses replies from sessions without a
     token, and a second live source; a source that replaced a gone one is followed even below
@@ -107,7 +112,9 @@ class WeightsClient:
         self._latest: _Served | None = None
         self._announced = -1  # the newest version a notice claimed (a claim, not a version followed)
         self._claims_lock = threading.Lock()
-        self._claims: set[int] = set()  # versions notices claimed since the last fetch began
+        # (origin, version) claimed since the last fetch began, by notices or `claim`
+        self._claims: set[tuple[str, int]] = set()
+        self._unconfirmed: dict[str, int] = {}  # per origin: claims the source did not serve
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._log = RateLimitedLog(log, 5.0)
@@ -170,11 +177,18 @@ class WeightsClient:
             return
         self.notices_heard += 1
         self._announced = max(self._announced, notice.version)
-        if notice.version == self.version:
-            return  # the source re-sending what is held
+        self.claim(notice.version, "notice")
+
+    def claim(self, version: int, origin: str) -> None:
+        """A message of kind `origin` says the source serves `version`: only a hint, as a notice is.
+        It wakes a fetch; the version counts once the source serves it (`version`, `on_update`),
+        and a claim above what the source then serves is refused as ``unconfirmed`` and counted
+        under `origin` (`unconfirmed_by_origin`). Safe to call from a subscriber's callback."""
+        if version == self.version:
+            return  # what is held: nothing to confirm
         with self._claims_lock:
-            if len(self._claims) < 64:  # a flood of distinct fake claims is bounded here
-                self._claims.add(notice.version)
+            if sum(1 for held, _ in self._claims if held == origin) < CLAIMS_HELD:
+                self._claims.add((origin, int(version)))
         self._wake.set()
 
     def _fetch_loop(self) -> None:
@@ -258,9 +272,11 @@ class WeightsClient:
             if not self._stop.is_set():
                 self._log(logging.INFO, "%s weights not fetched: %s", self.kind, error)
             return False
-        unconfirmed = sorted(v for v in claims if v > chosen.notice.version)
-        for claimed in unconfirmed:
-            self.gate.refuse_unconfirmed(claimed, chosen.notice.version, chosen.source)
+        unconfirmed = sorted((version, origin) for origin, version in claims if version > chosen.notice.version)
+        for claimed, origin in unconfirmed:
+            self.gate.refuse_unconfirmed(claimed, chosen.notice.version, chosen.source, origin)
+            with self._claims_lock:
+                self._unconfirmed[origin] = self._unconfirmed.get(origin, 0) + 1
         self._take(chosen)
         return bool(unconfirmed)
 
@@ -293,6 +309,11 @@ class WeightsClient:
             except Exception:  # noqa: BLE001
                 log.exception("%s weights: on_update failed", self.kind)
 
+    def unconfirmed_by_origin(self) -> dict[str, int]:
+        """Claims the source, asked after them, did not serve, per origin ("notice", "phase", ...)."""
+        with self._claims_lock:
+            return dict(self._unconfirmed)
+
     def stats(self) -> dict[str, Any]:
         return {
             "version": self.version,
@@ -304,6 +325,7 @@ class WeightsClient:
             "not_ready": self.not_ready,
             "notices_rejected": self._notices.rejected,
             "weights_refused": self.weights_refused,
+            "unconfirmed_claims": self.unconfirmed_by_origin(),
             "gate": self.gate.stats(),
         }
 

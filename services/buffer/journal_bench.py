@@ -3,10 +3,11 @@
 ``python -m services.buffer.journal_bench [total_grids [batch_size]]`` encodes synthetic grids
 (`common.bench.buffer.interleaved_batches`, the actors' default batch of 64) as the `GridBatch`
 messages actors publish, and feeds them through the buffer's own receive path
-(`BufferService._decode_grids` then `_on_grids`: decode, store, journal) twice in one process:
-with ``persist`` off (store only) and on (store + journal append and flush per batch). It prints
-ingest grids/s (wall and this process's CPU) for both, the journal's bytes per grid on disk, how
-fast a restarted buffer replays it, and the snapshot's bytes per grid and write time.
+(`BufferService._decode_grids` then `_on_grids`: decode, then the grid table's insert: store,
+journal) twice in one process: with ``persist`` off (store only) and on (store + journal append
+and flush per batch). It prints ingest grids/s (wall and this process's CPU) for both, the
+journal's bytes per grid on disk, how fast a restarted buffer replays it, and the snapshot's
+bytes per grid and write time.
 
 It lives beside the service it measures (as `services.actor.bench` does): it drives the
 service's own methods, and nothing in `common` imports `services`.
@@ -68,20 +69,20 @@ def run(total: int = 60_000, batch_size: int = 64, seed: int = 0, out=print) -> 
                 f"{total / cpu:10,.0f} grids/s CPU")
             if not persist:
                 continue
-            service.journal.close()
+            service.grids.close(save=False)  # the journal as a kill would leave it: no snapshot
             journal_bytes = sum(p.stat().st_size for p in directory.glob("buffer.journal.*"))
             figures["journal_bytes_per_grid"] = journal_bytes / total
             began = time.perf_counter()
             restarted = _service(directory, True)  # what a restarted buffer does: replay the journal
             replay = time.perf_counter() - began
-            assert len(restarted.store) == total, (len(restarted.store), total)
+            assert len(restarted.grids) == total, (len(restarted.grids), total)
             figures["replay_per_s"] = total / replay
             began = time.perf_counter()
-            restarted._save_store()
+            restarted.grids.save()
             save = time.perf_counter() - began
-            snapshot_bytes = restarted.store_path.stat().st_size
+            snapshot_bytes = restarted.grids.snapshot_path.stat().st_size
             figures["snapshot_bytes_per_grid"], figures["snapshot_s"] = snapshot_bytes / total, save
-            restarted.journal.close()
+            restarted.grids.close(save=False)
             out(f"journal on disk {journal_bytes / total:.1f} bytes per grid ({journal_bytes / 2**20:.1f} MiB); "
                 f"a restart replays it at {total / replay:,.0f} grids/s ({replay:.1f} s, including start-up)")
             out(f"snapshot buffer.npz {snapshot_bytes / total:.1f} bytes per grid, written in {save:.2f} s; "

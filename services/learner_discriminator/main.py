@@ -9,9 +9,10 @@ the first one published is >= 1; a resumed learner publishes its resumed version
 after a crash (SIGKILL) between a publication and the next checkpoint the checkpoint's weights go
 out as a version above every one published before (``discriminator_published.json``).
 
-Data: `SampleRequest` -> ``buffer/sample`` with `request_async`, the next request in flight
-while the current batch trains, so the learner sets the pace; a ``not_ready`` reply (the buffer
-is too small or the sample/insert ratio says wait) or no reply backs off briefly. The
+Data: `SampleRequest` -> ``buffer/sample`` through the replay client
+(`common.transport.replay_client.SampleClient`, the explorer learner's too), the next request in
+flight while the current batch trains, so the learner sets the pace; a ``not_ready`` reply (the
+buffer is too small or the sample/insert ratio says wait) or no reply backs off briefly. The
 `SampleReply` is trained on as it is (`DiscriminatorTrainer.train_on`).
 
 `run` is the main loop, top to bottom, one per schedule (``schedule.mode``):
@@ -34,7 +35,9 @@ is too small or the sample/insert ratio says wait) or no reply backs off briefly
   fetched once when it starts, so that its epochs are compared on the same grids. A checkpoint
   is written after every iteration and on exit; the phase last announced is kept in
   ``<learner.checkpoint_dir>/discriminator_schedule.json`` so a restart picks up where it stopped
-  (or where the phase messages it hears say the run is).
+  (or where the phase messages it hears say the run is). Anyone may publish a phase message: it
+  follows only the explorer's hand-overs, and only those naming a version it published, counting
+  the others in ``phases_rejected`` (issue 20).
 
 SIGINT/SIGTERM: the current step ends, weights trained since the last publication are published
 as a new version, the checkpoint is written, and the process exits (well within 10 s).
@@ -58,7 +61,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.transport.metrics_schema import LEARNER_DISCRIMINATOR as LEARNER_DISCRIMINATOR_METRICS
-from common.transport.query import RequestError, request_async
+from common.transport.replay_client import NoReply, SampleClient
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
@@ -70,8 +73,7 @@ from common.transport.schedule import (
     phase_from_dict,
 )
 from common.transport.session import RateLimitedLog
-from common.transport.codec import WireError
-from common.transport.messages import SampleReply, SampleRequest
+from common.transport.messages import SampleReply
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)
 
@@ -81,86 +83,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("tandem.learner_discriminator")
 
 SCHEDULE_FILE = "discriminator_schedule.json"
-BACKOFF_S = 0.1  # after a not_ready reply
-NO_BUFFER_BACKOFF_S = 0.5  # after no reply at all
-
-
-class SampleFetcher:
-    """Pulls batches from the buffer's queryable, with at most one request in flight.
-
-    `fetch(n, split, prefetch=m)` returns the reply to a request of n grids (sending it first
-    unless one of that size and split is already in flight) and, when that reply is good and m
-    is given, sends the next request of m grids at once, so that it travels while the caller
-    trains. Returns a `SampleReply` (status ok or a refusal) or a string saying why there is none.
-    """
-
-    def __init__(self, session, key: str, sender: str, *, max_bytes: int, timeout: float,
-                 num_classes: int, object_set: str) -> None:
-        self.session = session
-        self.key = key
-        self.sender = sender
-        self.max_bytes = max_bytes
-        self.timeout = timeout
-        self.num_classes = num_classes
-        self.object_set = object_set
-        self.seq = 0
-        self.sent = 0
-        self.ok = 0
-        self.refused = 0
-        self.failed = 0
-        self.last_error: str | None = None
-        self.latency = deque(maxlen=100)
-        self._pending: tuple[Any, int, str, float] | None = None
-
-    def _send(self, n: int, split: str, seed: int | None = None) -> None:
-        request = SampleRequest(batch_size=int(n), split=split, seed=seed, sender=self.sender, seq=self.seq)
-        self.seq += 1
-        payload, attachment = request.encode()
-        pending = request_async(self.session, self.key, payload, attachment, timeout=self.timeout)
-        self._pending = (pending, int(n), split, time.monotonic())
-        self.sent += 1
-
-    def fetch(self, n: int, split: str = "train", *, prefetch: int | None = None,
-              seed: int | None = None) -> SampleReply | str:
-        if self._pending is None or self._pending[1:3] != (int(n), split) or seed is not None:
-            self._send(n, split, seed)
-        pending, _, _, started = self._pending
-        self._pending = None
-        try:
-            raw = pending.one()
-            reply = SampleReply.decode(raw.payload, raw.attachment, self.max_bytes)
-            if reply.num_classes != self.num_classes or reply.object_set != self.object_set:
-                raise WireError(f"the buffer holds object set {reply.object_set!r} ({reply.num_classes} classes), "
-                                f"this learner {self.object_set!r} ({self.num_classes})")
-        except (RequestError, WireError) as error:
-            self.failed += 1
-            self.last_error = str(error)[:500]
-            return self.last_error
-        except Exception as error:  # noqa: BLE001 - e.g. the session is closing
-            self.failed += 1
-            self.last_error = f"{type(error).__name__}: {error}"[:500]
-            return self.last_error
-        self.latency.append(time.monotonic() - started)
-        if reply.status == "ok":
-            self.ok += 1
-            if prefetch:
-                try:
-                    self._send(prefetch, split)
-                except Exception as error:  # noqa: BLE001 - the next fetch sends again
-                    self.last_error = f"prefetch failed: {error}"
-        else:
-            self.refused += 1
-            self.last_error = f"{reply.status}: {reply.message}"
-        return reply
-
-    def stats(self) -> dict[str, Any]:
-        lat = sorted(self.latency)
-        return {
-            "sent": self.sent, "ok": self.ok, "refused": self.refused, "failed": self.failed,
-            "last_error": self.last_error,
-            "latency_ms_p50": 1000 * lat[len(lat) // 2] if lat else None,
-            "latency_ms_max": 1000 * lat[-1] if lat else None,
-        }
 
 
 class DiscriminatorLearnerService(LearnerService):
@@ -178,8 +100,9 @@ class DiscriminatorLearnerService(LearnerService):
         self.batch_size = int(config.discriminator.batch_size)
         self.broadcaster: PhaseBroadcaster | None = None
         self.watcher: PhaseWatcher | None = None
-        self.train_fetcher: SampleFetcher | None = None
-        self.holdout_fetcher: SampleFetcher | None = None
+        # Two clients, so that a held-out request never takes the place of the train batch in flight.
+        self.train_client: SampleClient | None = None
+        self.holdout_client: SampleClient | None = None
         self.holdout_accuracy: float | None = None
         self.holdout_loss: float | None = None
         self.holdout_size_evaluated = 0
@@ -197,6 +120,8 @@ class DiscriminatorLearnerService(LearnerService):
         self.phase: Phase | None = None
         self.iteration: DiscriminatorIteration | None = None  # the one running, for metrics
         self.iterations_done = 0
+        self.phases_rejected = 0  # discriminator phases naming a version this learner never reached
+        self._phase_log = RateLimitedLog(log, 10.0)
 
     def build_learner(self, config, object_set):
         # torch, imported when the learner is built: this module is imported without it.
@@ -211,10 +136,17 @@ class DiscriminatorLearnerService(LearnerService):
         super().setup(session)
         common = dict(max_bytes=int(self.config.transport.max_message_bytes), timeout=self.request_timeout,
                       num_classes=self.learner.num_classes, object_set=self.object_set.spec)
-        self.train_fetcher = SampleFetcher(session, self.keys.buffer_sample, self.id, **common)
-        self.holdout_fetcher = SampleFetcher(session, self.keys.buffer_sample, self.id, **common)
+        self.train_client = SampleClient(session, self.keys, self.id, **common)
+        self.holdout_client = SampleClient(session, self.keys, self.id, **common)
         if self.alternating:
-            self.watcher = self.closing(PhaseWatcher(session, self.keys))
+            # Anyone may announce a phase (pub/sub has no trustworthy sender, issue 20). Explorer
+            # phases are this learner's own announcements, so it follows only the explorer's
+            # hand-overs, and only those naming a version it published: a forged explorer phase
+            # of the next iteration would otherwise hide the genuine hand-over for good.
+            self.watcher = self.closing(PhaseWatcher(
+                session, self.keys, only=DISCRIMINATOR,
+                confirmed=lambda phase: phase.discriminator_version <= self.learner.version,
+                on_unconfirmed=self._on_unconfirmed_phase))
             self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
         log.info("discriminator learner: %s schedule, %s net on %s, version %d",
                  self.mode, self.learner.arch, self.learner.device, self.learner.version)
@@ -230,7 +162,7 @@ class DiscriminatorLearnerService(LearnerService):
         learner = self.config.learner
         next_publish = next_eval = None
         while not self.stopped:
-            reply = self.train_fetcher.fetch(self.batch_size, "train", prefetch=self.batch_size)
+            reply = self.train_client.fetch_samples(self.batch_size, "train", prefetch=self.batch_size)
             if self._note_reply(reply):
                 self._train_on(reply)
                 if next_publish is None:  # timers start with the first training
@@ -270,6 +202,12 @@ class DiscriminatorLearnerService(LearnerService):
                 return  # stopped: teardown publishes and checkpoints; a restart runs this iteration again
             iteration = self._wait_for_discriminator(iteration)
 
+    def _on_unconfirmed_phase(self, phase: Phase) -> None:
+        if phase.discriminator_version > self.learner.version:  # not a re-publication naming an older one
+            self.phases_rejected += 1
+            self._phase_log(logging.WARNING, "phase %s not followed: this learner is at v%d", phase,
+                            self.learner.version)
+
     def _read_own_phase(self) -> Phase | None:
         return self.read_state(self.schedule_path, phase_from_dict, "the phase comes from the explorer learner's "
                                "announcements alone")
@@ -295,7 +233,7 @@ class DiscriminatorLearnerService(LearnerService):
         # 1. the buffer must hold the initial random grids (and some to train on)
         initial = self.config.schedule.initial_random_grids
         while not self.stopped:
-            reply = self.train_fetcher.fetch(1, "train")
+            reply = self.train_client.fetch_samples(1, "train")
             self._note_reply(reply)
             if (isinstance(reply, SampleReply) and reply.buffer_size >= initial
                     and reply.buffer_size - reply.holdout_size > 0):
@@ -331,7 +269,7 @@ class DiscriminatorLearnerService(LearnerService):
         """`grids` train grids from the buffer, asking again after a refusal; None when stopped.
         The next draw's request (`following` grids) is sent as this one's reply arrives."""
         while not self.stopped:
-            reply = self.train_fetcher.fetch(grids, "train", prefetch=following)
+            reply = self.train_client.fetch_samples(grids, "train", prefetch=following)
             if self._note_reply(reply):
                 return reply
             self._back_off(reply)
@@ -356,7 +294,7 @@ class DiscriminatorLearnerService(LearnerService):
     def _fetch_holdout(self, seed: int | None = None) -> SampleReply | None:
         if self.holdout_size == 0 and self.buffer_size:
             return None
-        reply = self.holdout_fetcher.fetch(self.eval_samples, "holdout", seed=seed)
+        reply = self.holdout_client.fetch_samples(self.eval_samples, "holdout", seed=seed)
         if isinstance(reply, SampleReply) and reply.status == "ok":
             self.buffer_size, self.holdout_size = reply.buffer_size, reply.holdout_size
             return reply
@@ -369,9 +307,9 @@ class DiscriminatorLearnerService(LearnerService):
         return result["accuracy"]
 
     # -- the buffer's replies ------------------------------------------------------------------------
-    def _note_reply(self, reply: SampleReply | str) -> bool:
+    def _note_reply(self, reply: SampleReply | NoReply) -> bool:
         """Record what a reply says about the buffer; True when it carries grids."""
-        if isinstance(reply, str):
+        if isinstance(reply, NoReply):
             self.no_reply += 1
             self._warn(logging.WARNING, "no batch from the buffer: %s", reply)
             return False
@@ -383,9 +321,10 @@ class DiscriminatorLearnerService(LearnerService):
             return False
         return True
 
-    def _back_off(self, reply: SampleReply | str) -> None:
-        """Wait after a refusal (briefly: the limiter) or after no reply at all (longer)."""
-        self._wait(NO_BUFFER_BACKOFF_S if isinstance(reply, str) else BACKOFF_S)
+    def _back_off(self, reply: SampleReply | NoReply) -> None:
+        """Wait after a refusal (briefly: the limiter) or after no reply at all (longer), as the
+        replay client says."""
+        self._wait(self.train_client.backoff_s(reply))
 
     def _wait(self, seconds: float) -> None:
         started = time.monotonic()
@@ -423,7 +362,7 @@ class DiscriminatorLearnerService(LearnerService):
             "not_ready": self.not_ready,
             "no_reply": self.no_reply,
             "waiting_s": round(self.waiting_s, 2),
-            "requests": self.train_fetcher.stats() if self.train_fetcher is not None else {},
+            "requests": self.train_client.stats() if self.train_client is not None else {},
             "checkpoints": self.checkpoints,
             "nonfinite_undone": self.nonfinite_undone,
             "last_nonfinite": self.last_nonfinite,
@@ -440,6 +379,7 @@ class DiscriminatorLearnerService(LearnerService):
                 best_epoch_accuracy=trainer.best_accuracy,
                 iterations_done=self.iterations_done,
                 phase_heard=self.watcher.stats() if self.watcher is not None else None,
+                phases_rejected=self.phases_rejected,
             )
         return LEARNER_DISCRIMINATOR_METRICS.build(**fields)
 

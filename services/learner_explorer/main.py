@@ -13,12 +13,16 @@ a version, as `common.training.inprocess` does: until then actors random-walk an
 paper's initial random buffer. A resumed learner publishes its resumed version at once, and so
 does a fresh one when no discriminator is trained (`episode.discriminator` icp or all-in-one).
 
-Data: `SegmentRequest` queries to the buffer's ``buffer/segments`` queryable, asking only for
-segments with ``explorer_version >= version - buffer.max_policy_lag``. Segments wait in a local
-`SegmentQueue` (the same lag rule, applied again as the version moves on) until it holds
-``ppo.num_envs * ppo.steps_per_env`` env steps; then one PPO update on that batch (lr annealed by
-the env steps consumed, kept in the checkpoint), a new version, published at once. The next
-request is sent before the update starts, so the buffer's reply travels while the update runs.
+Data: `SegmentRequest` queries to the buffer's ``buffer/segments`` queryable (its segment table)
+through the replay client (`common.transport.replay_client.SegmentClient`, the discriminator
+learner's too), one request in flight, asking for what the PPO batch being assembled still lacks
+and only for segments with ``explorer_version >= version - buffer.max_policy_lag``. The learner
+keeps no queue of its own, only that batch, until it holds ``ppo.num_envs * ppo.steps_per_env``
+env steps; then one PPO update on it (lr annealed by the env steps consumed, kept in the
+checkpoint), a new version, published at once. The next request is sent before the update
+starts, so the buffer's reply travels while the update runs; what it brings was asked for at the
+version before, so the lag rule is applied again as segments join the batch and when an update
+starts: no segment older than the allowed lag at update time is trained on (``stale``).
 Segments that cannot be used are counted in ``segments_rejected`` by reason: stale (policy lag),
 wrong discriminator version (alternating schedule), or of a version this learner never published
 (``foreign_version``: actors still running a crashed run's weights, or a segment that lies). Data
@@ -34,7 +38,12 @@ segments and update whenever a batch is ready. Schedules (``schedule.mode``):
   until ``schedule.explorer_steps_per_iteration`` env steps were consumed, then announces
   ``("discriminator", i + 1, v)`` (re-published every second by a `PhaseBroadcaster`) and idles.
   The last finished iteration is kept in ``explorer_schedule.json`` beside the checkpoint, so a
-  restarted learner neither repeats an iteration nor loses the hand-over.
+  restarted learner neither repeats an iteration nor loses the hand-over. Anyone may publish a
+  phase message, so the v it names is a hint (issue 20): the learner follows ``("explorer", i,
+  v)`` only once its discriminator `WeightsClient` holds v from the live source's own session,
+  and asks that client to confirm it; a phase naming another version is never followed, never
+  moves ``discriminator_version_seen`` and is counted in ``phases_rejected_by_reason``
+  (``unconfirmed``: above what the source serves when asked; ``older``: below it).
 
 Checkpoints every ``learner.checkpoint_interval`` seconds and on exit (SIGINT/SIGTERM: the
 current request or update finishes, then the final checkpoint is written).
@@ -64,21 +73,17 @@ from common.transport.schedule import (
     discriminator_phase,
     phase_from_dict,
 )
-from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
-from common.transport.query import RequestError, request_async
+from common.replay.segment_queue import oldest_fresh_version
+from common.transport.replay_client import NoReply, SegmentClient
 from common.transport.session import RateLimitedLog
 from common.transport.weights_client import WeightsClient
-from common.transport.codec import WireError
-from common.transport.messages import Segment, SegmentReply, SegmentRequest, WeightsNotice
+from common.transport.messages import Segment, WeightsNotice
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
                            run_service, set_torch_threads)
 
 log = logging.getLogger("tandem.learner_explorer")
 
 SCHEDULE_FILE = "explorer_schedule.json"
-REQUEST_TIMEOUT = 5.0  # seconds a segment request may take (the buffer answers at once)
-EMPTY_BACKOFF = 0.05  # seconds to wait after an empty reply
-NO_BUFFER_BACKOFF = 0.5  # seconds to wait when no buffer answered
 MAX_SEGMENTS_PER_REQUEST = 64
 
 
@@ -95,23 +100,26 @@ class ExplorerLearnerService(LearnerService):
         self.waits_for_discriminator = trains_discriminator(config)
         self.batch_steps = config.ppo.num_envs * config.ppo.steps_per_env
         self.max_lag = config.buffer.max_policy_lag
-        self.queue = SegmentQueue(max(config.buffer.segment_queue, 1), self.max_lag, self.learner.version)
-        self.discriminator_version = 0  # the newest its live weights server confirmed (or a phase named)
+        # The PPO batch being assembled, no queue: the buffer's segment table keeps what waits.
+        self.batch: list[Segment] = []
+        self.stale_dropped = 0  # segments the lag rule refused here, as the version moved on
+        self.discriminator_version = 0  # the newest its live weights server confirmed (never a phase's claim)
         self.disc_versions: WeightsClient | None = None
         self._disc_event = threading.Event()
-        self._pending = None  # a PendingRequest in flight
-        self._request_seq = 0
+        self.segment_client: SegmentClient | None = None  # from setup: requests, their failures, empty replies
         self._segment_steps_guess = max(1, config.actor.segment_length * config.actor.num_envs)
         self._log = RateLimitedLog(log, 10.0)
         # counters
-        self.requests = 0
-        self.request_failures = 0
-        self.empty_replies = 0
         self.segments_received = 0
         self.segments_used = 0
-        # segments refused here (the local queue counts its own stale and overflow drops)
+        # segments refused here (and those stale by the lag rule, in stale_dropped)
         self.rejected = {"buffer_stale": 0, "wrong_discriminator": 0, "foreign_version": 0, "bad_reply": 0,
                          "bad_actions": 0}
+        # explorer phases not followed because they named a discriminator version below the one
+        # its live source serves already (those naming one above it are the discriminator
+        # WeightsClient's "phase" claims refused as unconfirmed)
+        self.phases_naming_older = 0
+        self._phase_log = RateLimitedLog(log, 10.0)
         # Versions whose weights this learner knows: up to the checkpoint's, and those it published
         # (not those a crashed run published after that checkpoint).
         self._known_up_to = self.checkpoint_version
@@ -137,13 +145,19 @@ class ExplorerLearnerService(LearnerService):
     # -- setup -------------------------------------------------------------------------------------
     def setup(self, session) -> None:
         super().setup(session)  # the weights server; a resumed learner's weights are usable at once
+        self.segment_client = SegmentClient(session, self.keys, self.id,
+                                            max_bytes=int(self.config.transport.max_message_bytes))
         # Only versions the live discriminator weights server's own session serves count
         # (common.transport.versions); a notice alone never does.
         self.disc_versions = self.closing(WeightsClient(session, self.keys, "discriminator", notices_only=True,
                                                         on_update=self._on_discriminator_version))
         if self.alternating:
             self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
-            self.watcher = self.closing(PhaseWatcher(session, self.keys, on_change=self._on_phase))
+            # Anyone may announce a phase (pub/sub has no trustworthy sender): an explorer phase
+            # is followed only once its discriminator version is the one the live source serves.
+            self.watcher = self.closing(PhaseWatcher(session, self.keys, only=EXPLORER,
+                                                     confirmed=self._phase_confirmed,
+                                                     on_unconfirmed=self._on_unconfirmed_phase))
 
     # -- the loop ----------------------------------------------------------------------------------
     def run(self) -> None:
@@ -162,7 +176,7 @@ class ExplorerLearnerService(LearnerService):
                 if self.phase is None or self.phase.phase != EXPLORER:
                     self.pause(0.1)  # the discriminator's phase
                     continue
-            if self.queue.steps_held() >= self.batch_steps:
+            if self._steps_assembled() >= self.batch_steps:
                 self._update()
             else:
                 self._receive()
@@ -173,11 +187,25 @@ class ExplorerLearnerService(LearnerService):
         if notice.version > self.discriminator_version:
             self.discriminator_version = notice.version
             self._disc_event.set()
+        if self.watcher is not None:
+            self.watcher.recheck()  # an explorer phase held for this version may count now
 
-    def _on_phase(self, phase: Phase) -> None:
-        if phase.discriminator_version > self.discriminator_version:
-            self.discriminator_version = phase.discriminator_version
-            self._disc_event.set()
+    def _phase_confirmed(self, phase: Phase) -> bool:
+        """An explorer phase counts once the live discriminator source serves the version it names
+        (frozen through the phase: the discriminator publishes only when its own phase ends)."""
+        return self.disc_versions is not None and self.disc_versions.version == phase.discriminator_version
+
+    def _on_unconfirmed_phase(self, phase: Phase) -> None:
+        # On the phase subscriber's thread: no blocking work. A version above the one served may
+        # be genuine and just ahead of the client's fetch: the client asks the source, which
+        # confirms it (the phase is then followed) or not (counted as an unconfirmed claim).
+        served = self.disc_versions.version if self.disc_versions is not None else None
+        if served is not None and phase.discriminator_version < served:
+            self.phases_naming_older += 1
+            self._phase_log(logging.WARNING, "phase %s not followed: the live discriminator source serves v%d",
+                            phase, served)
+        elif self.disc_versions is not None:
+            self.disc_versions.claim(phase.discriminator_version, "phase")
 
     # -- weights -----------------------------------------------------------------------------------
     def on_published(self, version: int) -> None:
@@ -185,7 +213,7 @@ class ExplorerLearnerService(LearnerService):
             self._published_ranges[-1][1] = version
         else:
             self._published_ranges.append([version, version])
-        self.queue.set_current_version(version)
+        self._drop_stale()  # the version moved on: the lag rule may refuse what the batch holds
 
     def _ensure_published(self) -> bool:
         """Publish version 1 once the discriminator has a version (at once when no discriminator
@@ -239,54 +267,54 @@ class ExplorerLearnerService(LearnerService):
         if self.phase is None or latest.order != self.phase.order:
             self.iteration_steps = 0
         self.phase = latest
-        # What was queued was collected against another discriminator.
-        self.rejected["wrong_discriminator"] += len(self.queue.take())
+        # What the batch holds was collected against another discriminator.
+        self.rejected["wrong_discriminator"] += self._discard_batch()
         log.info("explorer phase %s: training %d env steps on segments of discriminator v%d", latest,
                  self.config.schedule.explorer_steps_per_iteration, latest.discriminator_version)
 
-    def _request(self, needed_steps: int) -> None:
-        """Send the next SegmentRequest unless one is in flight."""
-        if self._pending is not None:
-            return
-        count = min(MAX_SEGMENTS_PER_REQUEST, max(1, math.ceil(needed_steps / self._segment_steps_guess)))
-        request = SegmentRequest(max_segments=count,
-                                 min_explorer_version=oldest_fresh_version(self.learner.version, self.max_lag),
-                                 sender=self.id, seq=self._request_seq)
-        self._request_seq += 1
-        payload, attachment = request.encode()
-        self.requests += 1
-        try:
-            self._pending = request_async(self.session, self.keys.buffer_segments, payload, attachment,
-                                          timeout=REQUEST_TIMEOUT)
-        except Exception as error:  # noqa: BLE001 - e.g. the session is closing
-            self.request_failures += 1
-            self._log(logging.WARNING, "segment request not sent: %s", error)
+    # -- segments: the batch being assembled -----------------------------------------------------
+    def _steps_assembled(self) -> int:
+        return sum(segment.num_samples for segment in self.batch)
+
+    def _lag_floor(self) -> int:
+        """The oldest explorer version the lag rule allows at this learner's version now."""
+        return oldest_fresh_version(self.learner.version, self.max_lag)
+
+    def _drop_stale(self) -> None:
+        """Keep in the batch only what the lag rule allows now: the version moves on with every
+        update, and what was fresh before it may not be after."""
+        floor = self._lag_floor()
+        fresh = [segment for segment in self.batch if segment.explorer_version >= floor]
+        self.stale_dropped += len(self.batch) - len(fresh)
+        self.batch = fresh
+
+    def _discard_batch(self) -> int:
+        """Empty the batch; returns how many segments it held."""
+        dropped, self.batch = len(self.batch), []
+        return dropped
+
+    def _request(self) -> None:
+        """Ask the buffer's segment table for what the batch still lacks, none older than the lag
+        rule allows at this version, unless a request is in flight (its reply is used as it is)."""
+        needed = self.batch_steps - self._steps_assembled()
+        count = min(MAX_SEGMENTS_PER_REQUEST, max(1, math.ceil(needed / self._segment_steps_guess)))
+        self.segment_client.request(count, self._lag_floor())
 
     def _receive(self) -> None:
-        """Wait for the request in flight (sending one if none) and queue what it brought."""
-        self._request(self.batch_steps - self.queue.steps_held())
-        pending, self._pending = self._pending, None
-        if pending is None:
-            self.pause(NO_BUFFER_BACKOFF)
-            return
-        try:
-            reply_bytes = pending.one()
-            reply = SegmentReply.decode(reply_bytes.payload, reply_bytes.attachment,
-                                        self.config.transport.max_message_bytes)
-        except RequestError as error:
-            self.request_failures += 1
-            self._log(logging.INFO, "no segments from the buffer: %s", error)
-            self.pause(NO_BUFFER_BACKOFF)
-            return
-        except WireError as error:
-            self.rejected["bad_reply"] += 1
-            self._log(logging.WARNING, "bad segment reply: %s", error)
-            self.pause(NO_BUFFER_BACKOFF)
+        """Wait for the request in flight (sending one if none) and add what it brought to the batch."""
+        self._request()
+        reply = self.segment_client.receive()
+        if isinstance(reply, NoReply):
+            if reply.bad_reply:
+                self.rejected["bad_reply"] += 1
+                self._log(logging.WARNING, "bad segment reply: %s", reply)
+            else:
+                self._log(logging.INFO, "no segments from the buffer: %s", reply)
+            self.pause(self.segment_client.backoff_s(reply))
             return
         self.rejected["buffer_stale"] += reply.dropped_stale
         if reply.status != "ok":
-            self.empty_replies += 1
-            self.pause(EMPTY_BACKOFF)
+            self.pause(self.segment_client.backoff_s(reply))  # no fresh segments yet
             return
         for segment in reply.segments:
             self._accept(segment)
@@ -315,17 +343,35 @@ class ExplorerLearnerService(LearnerService):
         if self.alternating and (self.phase is None or segment.discriminator_version != self.phase.discriminator_version):
             self.rejected["wrong_discriminator"] += 1
             return
-        self.queue.put(segment)
+        if version < self._lag_floor():  # asked for before an update moved the version on
+            self.stale_dropped += 1
+            return
+        self.batch.append(segment)
+
+    def _take_batch(self) -> list[Segment]:
+        """The oldest segments of the batch up to batch_steps env steps (one larger than that comes
+        alone); the rest starts the next batch."""
+        count = steps = 0
+        for segment in self.batch:
+            if count and steps + segment.num_samples > self.batch_steps:
+                break
+            count += 1
+            steps += segment.num_samples
+            if steps >= self.batch_steps:
+                break
+        taken, self.batch = self.batch[:count], self.batch[count:]
+        return taken
 
     def _update(self) -> None:
-        taken = self.queue.take(self.batch_steps)
-        if not taken:
-            return
+        self._drop_stale()  # the lag rule at the version this update trains from
+        if self._steps_assembled() < self.batch_steps:
+            return  # what is left waits for more
+        taken = self._take_batch()
         version = self.learner.version
         lags = [version - item.explorer_version for item in taken]
         steps = sum(item.num_samples for item in taken)
         # Ask for the next batch now: the reply travels while this update runs.
-        self._request(self.batch_steps - self.queue.steps_held())
+        self._request()
         started = time.perf_counter()
         # A stop request ends the update between minibatches, leaving the launcher's grace period
         # for the final checkpoint rather than spending it on the rest of a slow update.
@@ -356,19 +402,25 @@ class ExplorerLearnerService(LearnerService):
                  self.iteration_steps, self.learner.version, handover)
         self.phase = None
         self.iteration_steps = 0
-        self.rejected["wrong_discriminator"] += len(self.queue.take())  # the next phase has another
+        self.rejected["wrong_discriminator"] += self._discard_batch()  # the next phase has another
         self.checkpoint()  # the hand-over survives a restart
         self.broadcaster.announce(handover)
 
     # -- metrics -----------------------------------------------------------------------------------
+    def _phases_rejected(self) -> dict[str, Any]:
+        claims = self.disc_versions.unconfirmed_by_origin() if self.disc_versions is not None else {}
+        by_reason = {"unconfirmed": claims.get("phase", 0), "older": self.phases_naming_older}
+        return {"phases_rejected": sum(by_reason.values()), "phases_rejected_by_reason": by_reason}
+
     def metrics(self) -> dict[str, Any]:
         now = time.monotonic()
         then, updates_then = self._rate_mark
         self._rate_mark = (now, self.updates)
         elapsed = now - then
         stats = self.last_stats
-        queue = self.queue.stats()
-        rejected = {**self.rejected, "stale": queue["dropped_stale"], "queue_full": queue["dropped_full"]}
+        # No queue here to overflow ("queue_full" stays 0): requests ask for what the batch lacks.
+        rejected = {**self.rejected, "stale": self.stale_dropped, "queue_full": 0}
+        client = self.segment_client
         fields: dict[str, Any] = {
             "version": self.learner.version,
             "published_version": self.published_version,
@@ -390,11 +442,11 @@ class ExplorerLearnerService(LearnerService):
             "segments_used": self.segments_used,
             "segments_rejected": sum(rejected.values()),
             "segments_rejected_by_reason": rejected,
-            "segments_queued": len(self.queue),
-            "steps_queued": self.queue.steps_held(),
-            "requests": self.requests,
-            "request_failures": self.request_failures,
-            "empty_replies": self.empty_replies,
+            "segments_queued": len(self.batch),
+            "steps_queued": self._steps_assembled(),
+            "requests": client.sent if client is not None else 0,
+            "request_failures": client.no_reply if client is not None else 0,
+            "empty_replies": client.refused if client is not None else 0,
             "update_seconds": round(self.update_seconds, 3),
             "publish_seconds": round(self.publish_seconds, 3),
             "checkpoints": self.checkpoints,
@@ -415,6 +467,7 @@ class ExplorerLearnerService(LearnerService):
                 "iteration_steps": self.iteration_steps,
                 "completed_iteration": self.completed_iteration,
                 "phase_heard": None if latest is None else latest.data(),
+                **self._phases_rejected(),
             })
         return LEARNER_EXPLORER_METRICS.build(**fields)
 

@@ -8,7 +8,8 @@ servers confirm (a notice alone is never shown), and shows:
   episode length over the actors' last 100 episodes;
 * the buffer's fill and its sample and insert rates;
 * each learner's loss, accuracy and updates/s;
-* weight versions: what each learner published, what the actors use, and the policy lag;
+* weight versions: what each learner published, as its live weights source's own session
+  confirmed it (a learner's metrics never raise it), what the actors use, and the policy lag;
 * the evaluator's last greedy evaluation: success, actions, explored cells, the weight versions
   it evaluated and the run's minutes when it began;
 * every rejected-message counter any service reports.

@@ -14,6 +14,11 @@ Every numeric field of every metrics message becomes one scalar tag ``<service>/
   greedy_actions, greedy_explored, the explorer and discriminator versions evaluated, elapsed_s
   (the run's wall time when that evaluation began) and eval_seconds.
 
+Versions (issue 20): ``versions/<kind>/published`` is what the live weights source's own session
+confirmed, and ``learners/<kind>/version`` is never above it. A learner's metrics message could
+be anyone's on an open deployment, so the fields where it reports its own version
+(`services.metrics.summary.LEARNER_OWN_VERSIONS`) get no ``<service>/<id>/`` curve.
+
 The step is whole seconds since the first recording into this log directory (kept in the file
 ``.tandem_record_start``, so a restarted run continues its curves), or with ``--step env_steps``
 the actors' total env steps. Event files are flushed every ``--flush-secs`` and on SIGINT/SIGTERM.
@@ -47,7 +52,7 @@ from common.transport import metrics_schema
 from common.transport.session import open_client
 from common.transport.keys import Keys
 from services.base import add_common_arguments, config_from_args, configure_logging
-from services.metrics.summary import ACTOR_FIELDS, EVALUATOR_FIELDS, flatten, number, role_of
+from services.metrics.summary import ACTOR_FIELDS, EVALUATOR_FIELDS, LEARNER_OWN_VERSIONS, flatten, number, role_of
 from services.metrics.watcher import MetricsWatcher
 
 log = logging.getLogger("tandem.record")
@@ -100,11 +105,13 @@ def _tag_part(text: str) -> str:
 
 
 def scalars_of(service: str, ident: str, fields: dict[str, Any]) -> dict[str, float]:
-    """{"<service>/<id>/<field>": value} for every numeric (or boolean) field, nested with '/'."""
+    """{"<service>/<id>/<field>": value} for every numeric (or boolean) field, nested with '/',
+    but a learner's report of its own version (a claim: see the module doc)."""
     out: dict[str, float] = {}
     prefix = f"{_tag_part(service)}/{_tag_part(ident)}"
+    claims = LEARNER_OWN_VERSIONS.get(role_of(service), ())
     for name, value in flatten(fields).items():
-        if name in SKIP_FIELDS:
+        if name in SKIP_FIELDS or name in claims:
             continue
         as_number = float(value) if isinstance(value, bool) else number(value)
         if as_number is None:

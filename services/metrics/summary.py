@@ -6,6 +6,13 @@ Values are read by the names that each service's record in `common.transport.met
 declares, one name per value (the field tables below); what a service has not sent yet is None.
 Rates are the services' own (``steps_per_s``, ``insert_rate``, ``updates_per_s``...); where one
 is null, it is derived from the counter beside it between two messages.
+
+Versions (issue 20): a learner's metrics message says which version it publishes, but on an open
+deployment any session may send a metrics message under its name, so that number is a claim. What
+is shown as a kind's version (``versions[kind]["published"]``) is the one its live weights source's
+own session confirmed (`versions`, from the watcher's gated `WeightsClient`s), and a learner's
+``version`` never goes above it. The actors' and the evaluator's versions are those they report
+holding, each from its own gate.
 """
 
 from __future__ import annotations
@@ -50,6 +57,16 @@ EVALUATOR_FIELDS: dict[str, str] = metrics_schema.EVALUATOR.paths(**{name: name 
     "discriminator_version", "elapsed_s", "evaluations", "trials", "seed", "eval_seconds", "evaluating_for_s",
 )})
 UPTIME = metrics_schema.UPTIME.name
+# The fields where a learner reports the version it publishes: claims, shown only as far as the
+# live source confirmed them (the summary) or not at all (the recorder's per-service curves).
+# "weights" and "weights_server" hold the learners' WeightsServer stats, not declared key by key.
+LEARNER_OWN_VERSIONS: dict[str, tuple[str, ...]] = {
+    "learner_discriminator": ("version", "resumed_version", "weights.version"),
+    "learner_explorer": ("version", "published_version", "weights_server.version"),
+}
+for _role, _paths in LEARNER_OWN_VERSIONS.items():
+    for _path in _paths:  # a renamed field fails here, not as a claim left in
+        metrics_schema.RECORDS[_role.replace("_", "-")].field(_path.split(".")[0])
 
 # Counters differenced into rates when a service's own rate is null (its first message).
 ACTOR_RATES = {"steps_per_s": "env_steps", "episodes_per_s": "episodes"}
@@ -161,6 +178,15 @@ def counters(flat: Mapping[str, Any], words: tuple[str, ...]) -> dict[str, float
     return out
 
 
+def _at_most_confirmed(reported: float | None, confirmed: Any) -> float | None:
+    """A learner's reported version, never above the version its live source confirmed; None when
+    nothing is confirmed (a report alone is a claim anyone could send)."""
+    confirmed = number(confirmed)
+    if reported is None or confirmed is None:
+        return None
+    return min(reported, confirmed)
+
+
 def _round(value: float | None, digits: int = 4) -> float | None:
     return None if value is None else round(value, digits)
 
@@ -196,7 +222,8 @@ def summarize(
     alive: (service, id) pairs holding a liveliness token; None when unknown (then freshness,
         `stale_after` seconds on the receive time, decides who counts).
     versions: per weights kind, the version its live weights server confirmed (what the gate
-        accepted, `common.transport.versions`), optional.
+        accepted, `common.transport.versions`). The only source of the versions shown as
+        published; a learner's own `version` is capped at it, and without it both read None.
     now: the local time.time() the receive times compare with (default: now).
 
     Returns a JSON-able dict: "actors", "buffer", "learners", "versions", "evaluator" (the last
@@ -236,6 +263,8 @@ def summarize(
         row.update(_extract(flat, table))
         if role == "evaluator":
             row["state"] = fields.get("state") if isinstance(fields.get("state"), str) else None
+        if role.startswith("learner_"):
+            row["version"] = _at_most_confirmed(row["version"], (versions or {}).get(role[len("learner_"):]))
         if rates and (service, ident) in prev_by_key:
             prev_fields, prev_sent, _ = _entry(prev_by_key[(service, ident)])
             prev_flat = flatten(prev_fields)
@@ -305,11 +334,7 @@ def summarize(
 
     version_summary: dict[str, dict[str, Any]] = {}
     for kind in ("explorer", "discriminator"):
-        learner = learners.get(kind)
-        published = learner.get("version") if learner else None
-        noticed = number((versions or {}).get(kind))
-        if noticed is not None and (published is None or noticed > published):
-            published = noticed
+        published = number((versions or {}).get(kind))  # confirmed by the live source, never a claim
         used = [r[f"{kind}_version"] for r in actors if r.get(f"{kind}_version") is not None]
         used_min = min(used) if used else None
         lag = None

@@ -27,7 +27,8 @@ def test_the_line_holds_time_speed_versions_success_and_fill():
     entry = lambda fields: {"fields": fields, "time": now, "received": now}  # noqa: E731
     summary = summarize({("actor", "a0"): entry(ACTOR), ("buffer", "0"): entry(BUFFER),
                          ("learner-explorer", "0"): entry({"version": 7}),
-                         ("learner-discriminator", "0"): entry({"version": 12})}, now=now)
+                         ("learner-discriminator", "0"): entry({"version": 12})},
+                        versions={"explorer": 7, "discriminator": 12}, now=now)
     line = progress_line(summary, 75.0, 600.0)
     assert line == ("0:01:15 elapsed, 0:08:45 left | 1,234 env steps/s | explorer v7, discriminator v12 | "
                     "success 75.0%, episode length 61.0 (last 100) | buffer 25.0% full")
@@ -38,12 +39,22 @@ def test_the_line_holds_time_speed_versions_success_and_fill():
     assert clock(3 * 3600 + 62) == "3:01:02"
 
 
+def _weights_servers(session, keys, explorer: int, discriminator: int) -> dict[str, WeightsServer]:
+    """Both kinds' live weights sources, serving the versions given."""
+    servers = {kind: WeightsServer(session, keys, kind, "0") for kind in ("explorer", "discriminator")}
+    servers["explorer"].publish(b"e", version=explorer, arch="tiny", object_set="reference", num_classes=10)
+    servers["discriminator"].publish(b"d", version=discriminator, arch="tiny", object_set="reference",
+                                     num_classes=10)
+    return servers
+
+
 def test_plain_lines_from_metrics_over_the_router(zenoh_router, zenoh_session, run_keys):
     """Not a terminal: the line is printed as it comes due, with what the services published."""
     out = io.StringIO()
     progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
                         interactive=None, log_interval=0.2, first_line=0.2)
     assert progress.interactive is False  # a StringIO is no terminal
+    servers = _weights_servers(zenoh_session, run_keys, 7, 12)
     publishers = [MetricsPublisher(zenoh_session, run_keys, service, ident)
                   for service, ident in (("actor", "a0"), ("buffer", "0"), ("learner-explorer", "0"),
                                          ("learner-discriminator", "0"))]
@@ -63,8 +74,8 @@ def test_plain_lines_from_metrics_over_the_router(zenoh_router, zenoh_session, r
         assert progress.print_above("a message") is False  # no live line: the launcher prints itself
     finally:
         progress.close()
-        for publisher in publishers:
-            publisher.close()
+        for thing in (*publishers, *servers.values()):
+            thing.close()
 
 
 def test_a_terminal_gets_a_live_line_with_messages_above_it(zenoh_router, run_keys):
@@ -88,9 +99,7 @@ def test_a_version_every_gate_refused_is_never_shown(zenoh_router, zenoh_session
     out = io.StringIO()
     progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
                         interactive=None, log_interval=0.2, first_line=0.2)
-    servers = {kind: WeightsServer(zenoh_session, run_keys, kind, "0") for kind in ("explorer", "discriminator")}
-    servers["explorer"].publish(b"e", version=7, arch="tiny", object_set="reference", num_classes=10)
-    servers["discriminator"].publish(b"d", version=12, arch="tiny", object_set="reference", num_classes=10)
+    servers = _weights_servers(zenoh_session, run_keys, 7, 12)
     publishers = [MetricsPublisher(zenoh_session, run_keys, "actor", "a0"),
                   MetricsPublisher(zenoh_session, run_keys, "buffer", "0")]
     progress.open(wait=5.0)
@@ -119,3 +128,44 @@ def test_a_version_every_gate_refused_is_never_shown(zenoh_router, zenoh_session
         progress.close()
         for thing in (*publishers, *servers.values()):
             thing.close()
+
+
+def test_a_version_only_a_learners_metrics_claim_is_never_shown(zenoh_router, zenoh_session, run_keys):
+    """Issue 20, goal 4: `tandem metrics` and the progress line showed a learner's own reported
+    version whenever it was above the confirmed one, and any session may publish metrics under a
+    learner's name. An attacker's learner metrics claiming v10^9 now move nothing shown: the
+    versions are those the live weights servers' own sessions confirmed."""
+    out = io.StringIO()
+    progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
+                        interactive=None, log_interval=0.2, first_line=0.2)
+    servers = _weights_servers(zenoh_session, run_keys, 7, 12)
+    progress.open(wait=5.0)
+    try:
+        with open_session("client", connect=[zenoh_router.endpoint]) as attacker:
+            forged = [MetricsPublisher(attacker, run_keys, "actor", "a0"),
+                      MetricsPublisher(attacker, run_keys, "learner-explorer", "0"),
+                      MetricsPublisher(attacker, run_keys, "learner-discriminator", "0")]
+            claims = [ACTOR, {"version": 10**9, "published_version": 10**9}, {"version": 10**9 + 1}]
+
+            def claims_heard_and_line_printed() -> bool:
+                for publisher, message in zip(forged, claims):
+                    publisher.publish(message)
+                progress.update()
+                learners = progress.watcher.summary()["services"]
+                heard = sum(1 for row in learners if row["role"].startswith("learner_"))
+                lines = out.getvalue().splitlines()
+                return heard == 2 and bool(lines) and "explorer v7, discriminator v12" in lines[-1]
+
+            assert wait_until(claims_heard_and_line_printed, 30, interval=0.3), out.getvalue()
+            for publisher in forged:
+                publisher.close()
+        summary = progress.watcher.summary()
+        assert summary["versions"]["explorer"]["published"] == 7
+        assert summary["versions"]["discriminator"]["published"] == 12
+        assert summary["learners"]["explorer"]["version"] == 7
+        assert summary["learners"]["discriminator"]["version"] == 12
+        assert "1,000,000,00" not in out.getvalue()
+    finally:
+        progress.close()
+        for server in servers.values():
+            server.close()

@@ -9,15 +9,16 @@ from __future__ import annotations
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from common.nets.checkpoint import load_checkpoint, load_state_dict_bytes
 from common.nets.networks import build_discriminator
 from common.transport.pubsub import MessagePublisher
-from common.transport.schedule import DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, discriminator_phase
+from common.transport.schedule import (DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, decode_phase,
+                                       discriminator_phase, explorer_phase, phase_key)
+from common.transport.session import open_session
 from common.transport.weights_client import WeightsClient
-from common.transport.messages import SampleReply
+from tests.services.actor_helpers import Collector
 from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
 from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
 
@@ -166,6 +167,56 @@ def test_alternating_learner_follows_the_phase_protocol(zenoh_router, zenoh_sess
         buffer.stop()
 
 
+def test_forged_phases_neither_hide_the_hand_over_nor_move_the_iteration(
+        zenoh_router, zenoh_session, run_keys, tmp_path):
+    """Issue 20, goal 1: anyone may publish a phase message. A forged ("explorer", i + 1, v + 10^6)
+    used to become the latest phase this learner heard, so the explorer's genuine hand-over
+    ("discriminator", i + 1), which orders below it, was ignored and the schedule froze for good;
+    a forged ("discriminator", 5, v + 10^6) made it run iteration 5. It now follows only the
+    explorer's hand-overs naming a version it published, and counts the others."""
+    alternating = ["--set", "schedule.mode=alternating", "--set", "schedule.initial_random_grids=600",
+                   "--set", "discriminator.epochs_per_iteration=1"]
+    ahead = 1_000_000
+    buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist", *alternating)
+    learner = None
+    explorer = PhaseBroadcaster(zenoh_session, run_keys, "test-explorer")  # the test plays the explorer learner
+    announced = Collector(zenoh_session, phase_key(run_keys), decode_phase)  # every phase message, forged or not
+
+    def learner_announced(phase: str, iteration: int, version: int, timeout: float) -> bool:
+        return announced.wait_for(lambda items: any((p.phase, p.iteration, p.discriminator_version)
+                                                    == (phase, iteration, version) for p in items), timeout)
+
+    with open_session("client", connect=[zenoh_router.endpoint]) as rogue:
+        forgeries = [PhaseBroadcaster(rogue, run_keys, "test-explorer", interval=0.3) for _ in range(2)]
+        try:
+            learner = start_learner(zenoh_router, run_keys, tmp_path / "checkpoints", *alternating)
+            metrics = MetricsWatcher(zenoh_session, run_keys, "learner-discriminator")
+            grids = MessagePublisher(zenoh_session, run_keys.grids, "test-actor")
+            assert learner_announced(DISCRIMINATOR, 0, 0, 15), announced.items[-5:]
+            source = GridSource()
+            for _ in range(2):
+                grids.publish(source.batch(400))
+            assert learner_announced(EXPLORER, 0, 1, 60), announced.items[-5:]
+
+            forgeries[0].announce(explorer_phase(1, 1 + ahead))
+            forgeries[1].announce(discriminator_phase(5, 1 + ahead))
+            fields = metrics.wait_for(lambda f: (f.get("phases_rejected") or 0) >= 1, timeout=10)
+            assert fields["phase"] == EXPLORER and fields["iteration"] == 0, fields
+            explorer.announce(discriminator_phase(1, 1))  # the explorer finished iteration 0
+            assert learner_announced(EXPLORER, 1, 2, 60), announced.items[-5:]
+            fields = metrics.wait_for(lambda f: f["iterations_done"] == 2, timeout=10)
+            assert fields["iteration"] == 1 and fields["version"] == 2
+            assert not any(p.iteration == 5 for p in announced.items if p.discriminator_version <= 2)
+            grids.close()
+            metrics.close()
+        finally:
+            for thing in (*forgeries, explorer, announced):
+                thing.close()
+            if learner is not None:
+                learner.stop()
+            buffer.stop()
+
+
 def test_killed_learner_never_reuses_a_published_version(zenoh_router, zenoh_session, run_keys, tmp_path):
     checkpoints = tmp_path / "checkpoints"
     buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist")
@@ -197,19 +248,21 @@ def test_killed_learner_never_reuses_a_published_version(zenoh_router, zenoh_ses
         buffer.stop()
 
 
-class _StoreFetcher:
-    """Stands in for the service's SampleFetcher: replies straight from a GridStore."""
+class _TableClient:
+    """Stands in for the service's SampleClient: replies straight from a grid table, as the buffer does."""
 
-    def __init__(self, store, refuse_first: int = 0) -> None:
-        self.store, self.refuse, self.asked = store, refuse_first, []
+    def __init__(self, table, refuse_first: int = 0) -> None:
+        self.table, self.refuse, self.asked = table, refuse_first, []
 
-    def fetch(self, n, split="train", *, prefetch=None, seed=None):
+    def fetch_samples(self, n, split="train", *, prefetch=None, seed=None):
         self.asked.append((n, split, prefetch))
         if self.refuse > 0:
             self.refuse -= 1
-            return SampleReply.refusal("not_ready", "wait", num_classes=10, buffer_size=len(self.store),
-                                       holdout_size=self.store.split_size("holdout"))
-        return self.store.sample(n, np.random.default_rng(seed), split=split)
+            return self.table.refusal("not_ready", "wait", split)
+        return self.table.sample(n, split, seed=seed)
+
+    def backoff_s(self, reply) -> float:
+        return 0.1
 
 
 class _Recorder:
@@ -230,27 +283,29 @@ def test_the_service_runs_the_shared_iteration_on_what_the_buffer_sends(tmp_path
     """Without a session: one alternating iteration of the service is a DiscriminatorIteration
     over the buffer's replies (requests of up to learner.fetch_grids grids, a refusal asked again),
     then the weights are published as v1 and the explorer's phase announced."""
+    from types import SimpleNamespace
+
     from common.config.build import build_config
-    from common.replay.grid_store import GridStore
+    from common.replay.grid_table import GridTable
     from services.learner_discriminator.main import DiscriminatorLearnerService
 
     config = build_config("smoke", overrides=[
         f"learner.checkpoint_dir={tmp_path}", "schedule.mode=alternating", "schedule.initial_random_grids=600",
         "discriminator.epochs_per_iteration=2", "learner.fetch_grids=256"])
-    store = GridStore(capacity=10_000, num_classes=10, seed=0, holdout_fraction=config.discriminator.test_fraction)
-    store.add_batch(GridSource().batch(800))
+    table = GridTable(config, SimpleNamespace(num_classes=10, spec="reference"), seed=0)  # alternating: unlimited
+    table.insert(GridSource().batch(800))
     service = DiscriminatorLearnerService(config, "d0")
     service.weights, service.broadcaster = _Recorder(), _Recorder()
-    service.train_fetcher, service.holdout_fetcher = _StoreFetcher(store, refuse_first=2), _StoreFetcher(store)
+    service.train_client, service.holdout_client = _TableClient(table, refuse_first=2), _TableClient(table)
     assert service._iteration(0) is True
-    train = store.split_size("train")
+    train = table.split_size("train")
     steps = train // 64
     assert service.learner.trainer.updates == 2 * steps and service.learner.version == 1
     assert service.weights.items == [1] and service.iterations_done == 1
     assert [(p.phase, p.iteration, p.discriminator_version) for p in service.broadcaster.items] == [
         (DISCRIMINATOR, 0, 0), (EXPLORER, 0, 1)]
-    asked = [n for n, split, _ in service.train_fetcher.asked if n > 1]
+    asked = [n for n, split, _ in service.train_client.asked if n > 1]
     assert sum(asked) == 2 * steps * 64 + 256 and max(asked) == 256  # 4 batches a request; the refused one again
     assert len(service.iteration.accuracies) == 2 and service.holdout_accuracy == max(service.iteration.accuracies)
-    assert service.holdout_fetcher.asked == [(service.eval_samples, "holdout", None)]  # once per iteration
+    assert service.holdout_client.asked == [(service.eval_samples, "holdout", None)]  # once per iteration
     assert (tmp_path / "discriminator.pt").is_file()

@@ -16,10 +16,12 @@ import pytest
 from common.nets.checkpoint import load_checkpoint, state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE, UNEXPLORED
 from common.nets.networks import build_discriminator
-from common.transport.schedule import DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, explorer_phase
+from common.transport.schedule import (DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, decode_phase, explorer_phase,
+                                       phase_key)
 from common.transport.pubsub import MessagePublisher
+from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer
-from common.transport.messages import Segment, WeightsNotice
+from common.transport.messages import Segment, SegmentReply, WeightsNotice
 from tests.services.actor_helpers import (
     Collector,
     MetricsWatch,
@@ -191,6 +193,149 @@ def test_alternating_schedule_trains_one_iteration_per_explorer_phase(
         stop_all(learner, actor, buffer)
         for thing in (metrics, phases, broadcaster, discriminator):
             thing.close()
+
+
+def test_a_forged_phase_moves_no_discriminator_version_and_the_schedule_goes_on(
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+    """Issue 20, goal 1: phase messages are pub/sub, so any session may announce a phase. A forged
+    ("explorer", i, v + 10^6) used to become the learner's discriminator version and the phase it
+    trained in: no segment was of that version, the iteration never ended, and the genuine phase
+    of the same order was ignored for good. Now a phase's version is a hint that the live
+    discriminator source must confirm: the forgeries, from an attacker's own session before and
+    throughout the genuine phases (this iteration's and the next one's), move nothing, are
+    counted, and the learner follows the genuine phases, iteration after iteration."""
+    endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
+    schedule = ["--set", "schedule.mode=alternating", "--set", "schedule.explorer_steps_per_iteration=512"]
+    ahead = 1_000_000
+    metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
+    announced = Collector(zenoh_session, phase_key(run_keys), decode_phase)  # every phase message, forged or not
+    broadcaster = PhaseBroadcaster(zenoh_session, run_keys, "test-discriminator")
+    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    buffer = actor = learner = None
+
+    def handed_over(iteration: int) -> bool:
+        return announced.wait_for(lambda items: any(p.phase == DISCRIMINATOR and p.iteration == iteration
+                                                    for p in items), 60)
+
+    with open_session("client", connect=[endpoint]) as rogue:
+        forgeries = [PhaseBroadcaster(rogue, run_keys, "test-discriminator", interval=0.5) for _ in range(2)]
+        try:
+            buffer, learner, actor = start_together(
+                lambda: start_buffer(endpoint, run_keys, "buf", checkpoints, *schedule),
+                lambda: start_explorer_learner(endpoint, run_keys, "ppo", checkpoints, *schedule),
+                lambda: start_actor(endpoint, run_keys, "act", "--envs", "4", *schedule),
+            )
+            publish_discriminator(discriminator, 1)
+            forgeries[0].announce(explorer_phase(0, 1 + ahead))
+            forgeries[1].announce(explorer_phase(1, 2 + ahead))
+            fields = metrics.wait_for("ppo", lambda f: f.get("published_version") == 1, 30)
+            assert fields is not None, metrics.latest("ppo")
+            fields = metrics.wait_for("ppo", lambda f: (f.get("phases_rejected") or 0) >= 1, 30)
+            assert fields is not None, metrics.latest("ppo")
+            assert fields["discriminator_version_seen"] == 1 and fields["phase"] == "idle", fields
+
+            # Iteration 0, against discriminator v1 as its source serves it.
+            broadcaster.announce(explorer_phase(0, 1))
+            assert handed_over(1), (announced.items[-5:], metrics.latest("ppo"))
+            fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 0, 5)
+            assert fields is not None and fields["updates"] >= 4, fields
+            assert fields["discriminator_version_seen"] == 1
+            version_after_0 = fields["version"]
+
+            # Iteration 1: the genuine phase is followed although a forgery of its order came first.
+            publish_discriminator(discriminator, 2)
+            broadcaster.announce(explorer_phase(1, 2))
+            assert handed_over(2), (announced.items[-5:], metrics.latest("ppo"))
+            fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 1, 5)
+            assert fields is not None and fields["version"] >= version_after_0 + 4, fields
+            assert fields["discriminator_version_seen"] == 2
+            assert fields["phase_heard"]["discriminator_version"] == 2
+            assert fields["phases_rejected_by_reason"]["unconfirmed"] >= 2, fields["phases_rejected_by_reason"]
+            assert fields["discriminator_version_gate"]["refused"]["unconfirmed"] >= 2
+            assert fields["discriminator_version_gate"]["version"] == 2
+            # The learner's own hand-overs name only the genuine versions.
+            assert {p.discriminator_version for p in announced.items if p.phase == DISCRIMINATOR} <= {1, 2}
+        finally:
+            stop_all(learner, actor, buffer)
+            for thing in (*forgeries, metrics, announced, broadcaster, discriminator):
+                thing.close()
+
+
+class _SegmentReplies:
+    """Stands in for the service's SegmentClient: one request in flight, answered by the replies
+    given in turn; records each request sent."""
+
+    def __init__(self, *replies: SegmentReply) -> None:
+        self.replies, self.asked, self.in_flight = list(replies), [], False
+        self.sent = self.no_reply = self.refused = 0  # what the service's metrics read
+
+    def request(self, max_segments: int, min_explorer_version: int) -> bool:
+        if not self.in_flight:
+            self.asked.append((max_segments, min_explorer_version))
+            self.in_flight = True
+            self.sent += 1
+        return True
+
+    def receive(self) -> SegmentReply:
+        self.in_flight = False
+        return self.replies.pop(0) if self.replies else SegmentReply(status="empty")
+
+    def backoff_s(self, reply) -> float:
+        return 0.0
+
+
+class _Weights:
+    """Stands in for the service's WeightsServer."""
+
+    def publish(self, data, version, **notice) -> None:
+        pass
+
+    def latest(self):
+        return None
+
+    def stats(self) -> dict:
+        return {}
+
+
+def test_no_segment_behind_the_lag_allowed_at_update_time_is_trained_on(tmp_path: Path):
+    """Without a session: the learner keeps only the PPO batch it is assembling (the buffer's
+    segment table keeps the rest). Segments fresh when they came but stale once updates moved the
+    version on, and segments of a reply asked for before an update, are refused: every update
+    trains only on segments at most buffer.max_policy_lag behind the version it starts from."""
+    from common.config.build import build_config
+    from services.learner_explorer.main import ExplorerLearnerService
+
+    config = build_config("smoke", overrides=[f"learner.checkpoint_dir={tmp_path}", "ppo.num_envs=4",
+                                              "ppo.steps_per_env=32", "buffer.max_policy_lag=1"])
+    service = ExplorerLearnerService(config, "e0")
+    service.weights = _Weights()
+    service.publish(bump=True)  # v1, as once the discriminator has a version
+    trained: list[tuple[int, list[int]]] = []
+
+    def update(segments, should_stop=None) -> dict:  # records, and moves the version as an update does
+        trained.append((service.learner.version, [s.explorer_version for s in segments]))
+        service.learner.bump_version()
+        return {}
+
+    service.learner.update = update
+    service.segment_client = _SegmentReplies(  # one PPO batch (128 env steps) per segment
+        SegmentReply(segments=[synthetic_segment(1), synthetic_segment(1), synthetic_segment(1)]),
+        SegmentReply(segments=[synthetic_segment(1), synthetic_segment(2), synthetic_segment(3)]))
+    for _ in range(8):  # the service's loop, without the session
+        if service._steps_assembled() >= service.batch_steps:
+            service._update()
+        else:
+            service._receive()
+    assert trained == [(1, [1]), (2, [1]), (3, [2]), (4, [3])]
+    assert all(version - ev <= 1 for version, evs in trained for ev in evs)
+    # The third v1 went stale in the batch when v3 came; the fourth came stale (asked for at v1,
+    # sent ahead of the first update, it arrived after the second).
+    fields = service.collect_metrics()
+    assert fields["segments_rejected_by_reason"]["stale"] == 2 and fields["segments_used"] == 4
+    assert fields["policy_lag_max"] == 1 and fields["segments_queued"] == 0 and fields["version"] == 5
+    assert fields["requests"] == 4
+    # Each request asks only for what the batch lacks, none older than the lag allows at its version.
+    assert service.segment_client.asked[1:] == [(1, 0), (1, 2), (1, 4)]
 
 
 @pytest.mark.parametrize("module", ["services.learner_explorer.main", "services.learner_discriminator.main"])

@@ -14,6 +14,7 @@ import pytest
 from common.transport.membership import declare_alive
 from common.transport.pubsub import MetricsPublisher
 from common.transport.messages import Metrics
+from common.transport.weights_server import WeightsServer
 from tests.services.test_metrics_summary import actor_fields
 from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
@@ -67,6 +68,9 @@ def _metrics_cli(endpoint: str, run: str, *extra: str) -> subprocess.CompletedPr
 def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_keys):  # noqa: F811
     tokens = [declare_alive(zenoh_session, run_keys, s, i)
               for s, i in (("actor", "a0"), ("actor", "a1"), ("buffer", "0"), ("learner-discriminator", "0"))]
+    # The explorer version shown is the one its live weights source serves (v6, as its learner says).
+    explorer_source = WeightsServer(zenoh_session, run_keys, "explorer", "0")
+    explorer_source.publish(b"e", version=6, arch="tiny", object_set="reference", num_classes=10)
     stop = threading.Event()
     thread = threading.Thread(target=_publish_fake_services, args=(zenoh_session, run_keys, stop), daemon=True)
     thread.start()
@@ -76,6 +80,7 @@ def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_key
     finally:
         stop.set()
         thread.join(5)
+        explorer_source.close()
         for token in tokens:
             token.undeclare()
     assert result.returncode == 0, result.stderr
@@ -93,6 +98,9 @@ def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_key
     assert summary["learners"]["discriminator"]["alive"] is True
     assert summary["learners"]["explorer"]["alive"] is False  # metrics, but no liveliness token
     assert summary["versions"]["explorer"] == {"published": 6, "actors_min": 4, "actors_max": 5, "lag": 2}
+    # The discriminator learner claims v9 in its metrics, but no live source confirmed any version.
+    assert summary["versions"]["discriminator"]["published"] is None
+    assert summary["learners"]["discriminator"]["version"] is None
     assert summary["rejected"]["buffer/0"] == {"rejected.grids.count": 2}
     assert summary["watcher"]["rejected"] >= 1  # the garbage message was counted, not shown
     assert "actor/garbage" not in out["latest"]

@@ -138,7 +138,9 @@ def test_summarize_reads_each_value_by_its_declared_name(service):
             target = target.setdefault(parent, {})
         target[leaf] = value
     fields = record.build(**fields)  # only declared names, of the declared types
-    row = summarize({(service, "x"): entry(fields)}, now=NOW)["services"][0]
+    # A learner's version is shown up to what its live source confirmed: here, far above.
+    confirmed = {"explorer": 10**9, "discriminator": 10**9}
+    row = summarize({(service, "x"): entry(fields)}, versions=confirmed, now=NOW)["services"][0]
     assert row["role"] == role_of(service) and row["uptime_s"] == 12.5
     for name, path in table.items():
         assert row[name] == pytest.approx(by_path[path]), (name, path)
@@ -153,7 +155,7 @@ def test_summarize_learners_versions_and_policy_lag():
         ("actor", "a0"): entry(actor_fields(explorer_version=3, discriminator_version=11)),
         ("actor", "a1"): entry(actor_fields(explorer_version=5, discriminator_version=12)),
     }
-    summary = summarize(latest, versions={"explorer": 6}, now=NOW)
+    summary = summarize(latest, versions={"explorer": 6, "discriminator": 12}, now=NOW)
     disc, expl = summary["learners"]["discriminator"], summary["learners"]["explorer"]
     assert disc["accuracy"] == pytest.approx(0.61)  # held-out accuracy wins over train accuracy
     assert disc["loss"] == pytest.approx(0.7) and disc["updates_per_s"] == pytest.approx(3.0)
@@ -162,6 +164,33 @@ def test_summarize_learners_versions_and_policy_lag():
     versions = summary["versions"]
     assert versions["explorer"] == {"published": 6, "actors_min": 3, "actors_max": 5, "lag": 3}  # notice: v6
     assert versions["discriminator"] == {"published": 12, "actors_min": 11, "actors_max": 12, "lag": 1}
+
+
+def test_a_version_only_a_learners_metrics_claim_is_never_shown():
+    """Issue 20, goal 4: a learner's metrics message is a claim (any session may send one under its
+    name), so the versions shown are those the live weights sources confirmed: a learner's own
+    `version` above it shows as the confirmed one, and nothing confirmed shows as nothing."""
+    latest = {
+        ("learner-discriminator", "0"): entry({"version": 10**9, "loss": 0.7}),
+        ("learner-explorer", "0"): entry({"version": 10**9 + 5, "published_version": 10**9 + 5}),
+        ("learner-explorer", "old"): entry({"version": 3}, received=NOW - 60),  # an older learner's last message
+        ("actor", "a0"): entry(actor_fields(explorer_version=4, discriminator_version=11)),
+    }
+    summary = summarize(latest, versions={"explorer": 7, "discriminator": 12}, now=NOW)
+    assert summary["versions"]["explorer"] == {"published": 7, "actors_min": 4, "actors_max": 4, "lag": 3}
+    assert summary["versions"]["discriminator"] == {"published": 12, "actors_min": 11, "actors_max": 11, "lag": 1}
+    assert summary["learners"]["explorer"]["version"] == 7
+    assert summary["learners"]["discriminator"]["version"] == 12
+    rows = {(r["service"], r["id"]): r for r in summary["services"]}
+    assert rows[("learner-explorer", "0")]["version"] == 7
+    assert rows[("learner-explorer", "old")]["version"] == 3  # below the confirmed one: as reported
+    assert "1,000,000" not in render_text(summary)
+
+    unconfirmed = summarize(latest, now=NOW)  # no live source has confirmed anything yet
+    assert unconfirmed["versions"]["explorer"]["published"] is None
+    assert unconfirmed["versions"]["discriminator"]["published"] is None
+    assert unconfirmed["learners"]["explorer"]["version"] is None
+    assert "1,000,000" not in render_text(unconfirmed)
 
 
 def test_summarize_collects_rejected_counters_and_tolerates_odd_input():

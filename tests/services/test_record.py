@@ -12,6 +12,7 @@ import pytest
 
 from common.transport.membership import declare_alive
 from common.transport.pubsub import MetricsPublisher
+from common.transport.weights_server import WeightsServer
 from services.metrics.record import (
     START_FILE,
     EnvStepCounter,
@@ -57,6 +58,19 @@ def test_env_step_counter_survives_restarts():
     assert counter.total == 250 + 50 + 30
 
 
+def test_a_learners_report_of_its_own_version_gets_no_curve():
+    """Issue 20, goal 4: any session may send metrics under a learner's name, so the fields where a
+    learner reports its own version are claims; its version's curve is the confirmed aggregate."""
+    scalars = scalars_of("learner-explorer", "0", {
+        "version": 10**9, "published_version": 10**9, "weights_server": {"version": 10**9, "served": 3},
+        "discriminator_version_seen": 4, "policy_loss": 0.5})
+    assert scalars == {"learner-explorer/0/weights_server/served": 3.0,
+                       "learner-explorer/0/discriminator_version_seen": 4.0, "learner-explorer/0/policy_loss": 0.5}
+    scalars = scalars_of("learner-discriminator", "0", {"version": 10**9, "resumed_version": 10**9,
+                                                        "weights": {"version": 10**9}, "loss": 0.25})
+    assert scalars == {"learner-discriminator/0/loss": 0.25}
+
+
 def test_recorder_writes_events_that_read_back(tmp_path):
     recorder = Recorder(tmp_path, flush_secs=1)
     start = recorder.start
@@ -68,7 +82,7 @@ def test_recorder_writes_events_that_read_back(tmp_path):
                                            "episode_length": 33.0}, "time": start + 3.7, "received": start + 3.7},
               ("learner-discriminator", "0"): {"fields": {"version": 5, "loss": 0.9, "holdout_accuracy": 0.55},
                                                "time": start + 3.7, "received": start + 3.7}}
-    summary = summarize(latest, now=start + 4)
+    summary = summarize(latest, versions={"discriminator": 5}, now=start + 4)
     assert aggregate_scalars(summary)["actors/success_rate"] == 0.5
     recorder.record_summary(summary, wall_time=start + 4.0)
     recorder.close()
@@ -202,6 +216,9 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
     token = declare_alive(zenoh_session, run_keys, "actor", "a7")
     actor = MetricsPublisher(zenoh_session, run_keys, "actor", "a7")
     learner = MetricsPublisher(zenoh_session, run_keys, "learner-explorer", "0")
+    # The live explorer source serves v5; the learner's metrics go on to claim up to v11.
+    source = WeightsServer(zenoh_session, run_keys, "explorer", "0")
+    source.publish(b"e", version=5, arch="tiny", object_set="reference", num_classes=10)
     try:
         # Pub/sub keeps no history: publish once the recorder's subscription has reached us.
         assert wait_for_subscribers(actor, 10) and wait_for_subscribers(learner, 10)
@@ -222,6 +239,7 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
         recorder.kill()
         actor.close()
         learner.close()
+        source.close()
         token.undeclare()
     assert any("tandem record:" in line for line in recorder.output)
     scalars = read_scalars(logdir)
@@ -231,7 +249,10 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
     assert max(values(scalars, "actors/steps_per_s")) == pytest.approx(61.0)
     assert values(scalars, "actors/alive")[-1] == 1.0
     assert max(values(scalars, "actors/env_steps_total")) == 1200.0
-    assert max(values(scalars, "learners/explorer/version")) == 11.0
+    # Issue 20, goal 4: only confirmed versions are written; a learner's own claim gets no curve.
+    assert max(values(scalars, "learners/explorer/version")) == 5.0
+    assert set(values(scalars, "versions/explorer/published")) == {5.0}
+    assert "learner-explorer/0/version" not in scalars
 
 
 def test_record_plot_command(tmp_path):

@@ -15,7 +15,7 @@ def test_async_schedule_trains_both_modules_and_explorer_waits_for_discriminator
     trainer = InProcessTrainer(config, seed=0, checkpoint_dir=tmp_path, device="cpu")
     history = trainer.run(3_000, log=None, publish_every=10)
     trainer.close()
-    assert len(trainer.store) > 500
+    assert len(trainer.grids) > 500
     assert trainer.discriminator.version >= 2
     assert trainer.explorer.version >= 2
     # The explorer's first weights came only after the discriminator's first version.
