@@ -55,8 +55,8 @@ def as_grid_batch(array: np.ndarray, allow_marker: bool = True, batch_only: bool
     """Validate `array` and return it as an (N, 1, 60, 60) uint8 batch: the one grid check.
 
     It runs where grids enter from outside: decoding from the wire (`common.transport.fields`),
-    the store's insert (`common.replay.grid_store`) and user input (`tandem classify`). Code
-    past those boundaries trusts its grids and checks nothing again.
+    the grid store's insert (`common.replay.grid_checks.check_insert`) and user input
+    (`tandem classify`). Code past those boundaries trusts its grids and checks nothing again.
 
     Accepts (60, 60), (N, 60, 60) and (N, 1, 60, 60) (so (1, 60, 60) is one grid either way),
     or with `batch_only` (N, 1, 60, 60) alone, as the wire carries them; of any integer dtype

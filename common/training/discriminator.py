@@ -2,7 +2,8 @@
 
 The discriminator learns object identity from partial occupancy grids with cross-entropy and
 Adam. Grids are (B, 1, 60, 60) uint8 in the grid encoding; the buffer stores them with the
-finger's marker already replaced by FREE (`common.sim.grid.strip_marker`), and the networks of
+finger's marker already replaced by FREE (the actor does it as it queues them, at the finger's
+cell: `common.training.actor_core`, ``_queue_grids``), and the networks of
 `common.nets.networks` strip it themselves too. The trainer passes grids to the module unchanged.
 
 Batches arrive as the buffer's `common.transport.messages.SampleReply` (from `GridStore.sample` in

@@ -22,7 +22,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard
-from common.transport.session import RateLimitedLog, _bytes
+from common.transport.session import RateLimitedLog, payload_bytes
 from common.transport.codec import WireError
 from common.transport.keys import Keys
 from common.transport.messages import Metrics
@@ -192,8 +192,8 @@ class QueueSubscriber(Generic[T]):
             self.deletes += 1
             return
         try:
-            payload = _bytes(sample.payload)
-            attachment = _bytes(sample.attachment)
+            payload = payload_bytes(sample.payload)
+            attachment = payload_bytes(sample.attachment)
             self.bytes += len(payload) + len(attachment)
             message = self.decoder(payload, attachment)
         except Exception as error:  # noqa: BLE001 - bad input is counted, never fatal

@@ -23,7 +23,7 @@ from typing import Any
 import zenoh
 
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, OversizeGuard
-from common.transport.session import RateLimitedLog, _bytes
+from common.transport.session import RateLimitedLog, payload_bytes
 from common.transport.codec import WireError
 
 log = logging.getLogger("tandem.transport")
@@ -78,11 +78,12 @@ def _replier(reply: zenoh.Reply) -> str | None:
 def _convert_reply(reply: zenoh.Reply) -> Reply:
     ok = reply.ok
     if ok is not None:
-        return Reply(str(ok.key_expr), _bytes(ok.payload), _bytes(ok.attachment), replier=_replier(reply))
+        return Reply(str(ok.key_expr), payload_bytes(ok.payload), payload_bytes(ok.attachment),
+                     replier=_replier(reply))
     err = reply.err
     text = "error reply"
     if err is not None:
-        raw = _bytes(err.payload)
+        raw = payload_bytes(err.payload)
         text = raw.decode("utf-8", "replace")[:2000] or text
     return Reply("", b"", b"", error=text)
 
@@ -216,7 +217,7 @@ class QueryServer:
 
     def _answer(self, query: zenoh.Query) -> None:
         try:
-            payload, attachment = self.handle(_bytes(query.payload), _bytes(query.attachment))
+            payload, attachment = self.handle(payload_bytes(query.payload), payload_bytes(query.attachment))
         except NotReady as error:
             self.not_ready += 1
             query.reply_err(f"{NOT_READY_PREFIX}{error}".encode("utf-8"))

@@ -87,6 +87,10 @@ def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
     - actor: publish grids and segments, query the weights queryables;
     - evaluator: query the weights queryables;
     - observer (`tandem metrics`, `tandem record`): only what everyone may.
+    No role has a grant for the robot driver keys (``robot/<driver>/...``, `tandem robot`), and
+    `tandem robot` logs in as no role (it sends no credentials), so with access control on the
+    router denies it: robot runs need a router without access control, login or TLS
+    (docs/robot.md).
     Everything the router forwards to a client (egress) is allowed: what a client may receive
     is decided by what it was allowed to declare.
     """

@@ -11,7 +11,7 @@ modules share (see ``../shared/notes/zenoh.md`` for the measurements behind each
 * `open_client` opens a service's client session towards the run's router with the TLS and
   credentials of the transport config (`common.transport.security`), and its receive limit
   (`zenoh_message_limit`).
-* `_bytes` and `RateLimitedLog` serve the publishers, subscribers, queryables and weights
+* `payload_bytes` and `RateLimitedLog` serve the publishers, subscribers, queryables and weights
   client built on top of these sessions.
 """
 
@@ -155,7 +155,9 @@ def zenoh_message_limit(transport_config: Any) -> int:
     return receive_limit(getattr(transport_config, "max_message_bytes", None))
 
 
-def _bytes(zbytes: Any) -> bytes:
+def payload_bytes(zbytes: Any) -> bytes:
+    """The bytes of a zenoh payload or attachment (`zenoh.ZBytes`); b"" for None, the value zenoh
+    gives a sample or query that came without one, so callers need no None check."""
     if zbytes is None:
         return b""
     return zbytes.to_bytes()

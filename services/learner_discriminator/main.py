@@ -10,7 +10,8 @@ after a crash (SIGKILL) between a publication and the next checkpoint the checkp
 out as a version above every one published before (``discriminator_published.json``).
 
 Data: `SampleRequest` -> ``buffer/sample`` through the replay client
-(`common.transport.replay_client.SampleClient`, the explorer learner's too), the next request in
+(`common.transport.replay_client.SampleClient`; the explorer learner's `SegmentClient` is the
+same `ReplayClient`: one request in flight, prefetch, back-off), the next request in
 flight while the current batch trains, so the learner sets the pace; a ``not_ready`` reply (the
 buffer is too small or the sample/insert ratio says wait) or no reply backs off briefly. The
 `SampleReply` is trained on as it is (`DiscriminatorTrainer.train_on`).

@@ -14,8 +14,9 @@ paper's initial random buffer. A resumed learner publishes its resumed version a
 does a fresh one when no discriminator is trained (`episode.discriminator` icp or all-in-one).
 
 Data: `SegmentRequest` queries to the buffer's ``buffer/segments`` queryable (its segment table)
-through the replay client (`common.transport.replay_client.SegmentClient`, the discriminator
-learner's too), one request in flight, asking for what the PPO batch being assembled still lacks
+through the replay client (`common.transport.replay_client.SegmentClient`; the discriminator
+learner's `SampleClient` is the same `ReplayClient`: one request in flight, prefetch, back-off),
+one request in flight, asking for what the PPO batch being assembled still lacks
 and only for segments with ``explorer_version >= version - buffer.max_policy_lag``. The learner
 keeps no queue of its own, only that batch, until it holds ``ppo.num_envs * ppo.steps_per_env``
 env steps; then one PPO update on it (lr annealed by the env steps consumed, kept in the
