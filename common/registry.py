@@ -1,23 +1,27 @@
-"""The names of tandem's explorers, discriminators and network architectures, each declared once.
+"""The names of tandem's explorers, discriminators and network architectures, and what builds each.
 
-A new explorer, discriminator or architecture is what builds it plus one declaration below. Every
-place that takes such a name from a user reads it here: `tandem eval --explorer/--discriminator`
-(their help and their checks), config validation (`actor.explorer`, `actor.guest_explorers`,
-`ppo.teacher`, `episode.discriminator`, `network.*_arch`) and the `fixed-<explorer>` presets.
+A new explorer, discriminator or architecture is what builds it plus one declaration below, which
+names it by entry point, "module:attribute", as gymnasium's `register(id=..., entry_point=...)`
+names an env. Every place that takes such a name from a user reads it here: `tandem eval
+--explorer/--discriminator` (their help and their checks), config validation (`actor.explorer`,
+`actor.guest_explorers`, `ppo.teacher`, `episode.discriminator`, `network.*_arch`) and the
+`fixed-<explorer>` presets.
 
 Why a module of its own on the bottom floor: common.config must know these names and must stay cheap
 to import (the launcher and the router load it, and never need torch or PyBullet), so the
 declarations are plain data that import nothing. What builds them needs torch and stays in its
-room, which registers it here against its declaration: the explorer classes
-(`common.agents.explorers` imports each), the discriminator builders (`common.agents.discriminators`) and the
-network bodies (`common.nets.networks`). Registering a name that is not declared is an error, and
-tests/common/test_registry.py checks that every declared name has what builds it.
+room: an explorer is an `Explorer` subclass, a discriminator a builder function in
+`common.agents.discriminators`, an architecture a body builder in `common.nets.networks`.
+`Declarations.builder` imports it the first time it is asked for, in whichever process asks, and
+keeps it. tests/common/test_registry.py checks that every declared entry point resolves.
 
-A new explorer, for example, is its class (a scripted rule: in common/agents/scripted_explorers.py),
-decorated `@registered` with `name = "spiral"` and listed in `common.agents.explorers`'
-`EXPLORER_CLASSES`, plus `EXPLORERS.declare(ExplorerEntry("spiral"))` here. Being fixed (not
-`learned`), it also gets a `fixed-spiral` preset, whose file deploy/configs/fixed-spiral.toml
-tests/common/config/test_presets.py then asks for (`tandem config --preset fixed-spiral` prints it).
+A new explorer, for example, is its class (a scripted rule: in common/agents/scripted_explorers.py,
+an `Explorer` subclass with `name = "spiral"`: the actors tell explorers apart by it, and
+make_explorer checks it), plus
+`EXPLORERS.declare(ExplorerEntry("spiral", builds="common.agents.scripted_explorers:SpiralExplorer"))`
+here; nothing else lists it. Being fixed (not `learned`), it also gets a `fixed-spiral` preset, and
+tests/common/config/test_presets.py then asks for that preset's file, deploy/configs/fixed-spiral.toml,
+which `tandem config --write-presets deploy/configs` writes (it is generated, not written by hand).
 
 The declarations are made when this module is imported, so every process, spawned evaluation
 workers included, sees the same ones; presets are built from them when common.config.presets is imported.
@@ -25,8 +29,13 @@ workers included, sees the same ones; presets are built from them when common.co
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import importlib
+import re
+from dataclasses import dataclass, field
 from typing import Any, Callable, Generic, Iterator, TypeVar
+
+# "module:attribute", the attribute dotted when it lies inside a class
+_ENTRY_POINT = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
 
 
 @dataclass(frozen=True)
@@ -44,6 +53,8 @@ class ExplorerEntry:
     # Can kickstart a policy (`ppo.teacher`): deterministic (one move to imitate, not a sample of
     # a distribution), cheap, and able to follow moves that someone else made.
     teaches: bool = False
+    # "module:Class": the Explorer subclass, whose `name` is this one (make_explorer checks).
+    builds: str = field(kw_only=True)
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,9 @@ class DiscriminatorEntry:
     # (`episode.discriminator = NAME`, the paper's PPO-ICP): it needs no weights and judges a grid
     # in milliseconds.
     ends_training_episodes: bool = False
+    # "module:function": object_set and, as keywords, checkpoint, world, device and options ->
+    # the discriminator (make_discriminator calls it so; each takes those it needs).
+    builds: str = field(kw_only=True)
 
 
 @dataclass(frozen=True)
@@ -70,6 +84,9 @@ class ArchitectureEntry:
     # Holds one contact template per object, which discriminator.start = "geometry" can start
     # from the known polygons (common.training.geometric_prior).
     object_templates: bool = False
+    # "module:function": (kind, num_classes; None for an explorer) -> common.nets.networks.Body,
+    # for each of `kinds`.
+    builds: str = field(kw_only=True)
 
 
 Entry = TypeVar("Entry", ExplorerEntry, DiscriminatorEntry, ArchitectureEntry)
@@ -77,12 +94,12 @@ Entry = TypeVar("Entry", ExplorerEntry, DiscriminatorEntry, ArchitectureEntry)
 
 class Declarations(Generic[Entry]):
     """Declared entries of one kind, in the order declared (the order users see them in), and
-    what builds each, registered by the room that holds it."""
+    what builds each, once it has been imported."""
 
     def __init__(self, kind: str):
         self.kind = kind
         self._entries: dict[str, Entry] = {}
-        self._builders: dict[str, Any] = {}
+        self._built: dict[str, Any] = {}
 
     def declare(self, entry: Entry) -> Entry:
         taken = {name for known in self._entries.values() for name in (known.name, *getattr(known, "aliases", ()))}
@@ -91,6 +108,11 @@ class Declarations(Generic[Entry]):
                 raise ValueError(f"{self.kind} name {name!r} is declared twice")
             if name != _normalised(name):
                 raise ValueError(f"{self.kind} name {name!r} must be lower case with '-' between words")
+        # The form is checked at import, so that a malformed one stops every process at once;
+        # whether it resolves shows when it is first built (tests/common/test_registry.py builds each).
+        if not isinstance(entry.builds, str) or not _ENTRY_POINT.fullmatch(entry.builds):
+            raise ValueError(f"{self.kind} {entry.name!r}: builds={entry.builds!r} must name what builds it "
+                             "as 'module:attribute', e.g. 'common.agents.scripted_explorers:RandomExplorer'")
         self._entries[entry.name] = entry
         return entry
 
@@ -110,27 +132,29 @@ class Declarations(Generic[Entry]):
             raise ValueError(f"unknown {self.kind} {name!r}; choose one of {', '.join(self._entries)}")
         return self._entries[name]
 
-    def register(self, name: str, builder: Any) -> Any:
-        """`builder` builds the declared `name`; returned, so that this serves as a decorator."""
-        if name not in self._entries:
-            raise ValueError(f"{self.kind} {name!r} is not declared in common/registry.py; declared: "
-                             f"{', '.join(self._entries)}")
-        if self._builders.get(name, builder) is not builder:
-            raise ValueError(f"{self.kind} {name!r} already has a builder: {self._builders[name]!r}")
-        self._builders[name] = builder
-        return builder
-
     def builder(self, name: str) -> Any:
-        """What builds the declared `name` (ValueError for an unknown name)."""
-        self.entry(name)
-        if name not in self._builders:
-            raise LookupError(f"{self.kind} {name!r} is declared in common/registry.py, but nothing that "
-                              "builds it has registered (is its module imported?)")
-        return self._builders[name]
+        """What builds the declared `name`: its entry point, imported on the first call and kept.
+        ValueError for an unknown name; ImportError, naming the entry point, for one that does not
+        resolve."""
+        entry = self.entry(name)
+        if name not in self._built:
+            self._built[name] = _resolve(entry.builds, f"{self.kind} {name!r}")
+        return self._built[name]
 
-    def unbuilt(self) -> tuple[str, ...]:
-        """Declared names that nothing has registered to build (none, once their rooms are imported)."""
-        return tuple(name for name in self._entries if name not in self._builders)
+
+def _resolve(entry_point: str, what: str) -> Any:
+    module_name, _, attribute = entry_point.partition(":")
+    where = f"{what} is built by {entry_point!r} (common/registry.py), but"
+    try:
+        target = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ImportError(f"{where} importing {module_name} failed: {error}", name=module_name) from error
+    for part in attribute.split("."):
+        try:
+            target = getattr(target, part)
+        except AttributeError:
+            raise ImportError(f"{where} {module_name} has no {attribute!r}", name=module_name) from None
+    return target
 
 
 def _normalised(name: str) -> str:
@@ -138,26 +162,34 @@ def _normalised(name: str) -> str:
 
 
 EXPLORERS: Declarations[ExplorerEntry] = Declarations("explorer")
-EXPLORERS.declare(ExplorerEntry("random", aliases=("random-walk",)))
-EXPLORERS.declare(ExplorerEntry("not-go-back"))
-EXPLORERS.declare(ExplorerEntry("info-gain", aliases=("info",)))
-EXPLORERS.declare(ExplorerEntry("edge", aliases=("edge-follower",), teaches=True))
-EXPLORERS.declare(ExplorerEntry("ppo", aliases=("tandem",), learned=True))
+EXPLORERS.declare(ExplorerEntry("random", aliases=("random-walk",),
+                                builds="common.agents.scripted_explorers:RandomExplorer"))
+EXPLORERS.declare(ExplorerEntry("not-go-back", builds="common.agents.scripted_explorers:NotGoBackExplorer"))
+EXPLORERS.declare(ExplorerEntry("info-gain", aliases=("info",),
+                                builds="common.agents.info_gain_explorer:InfoGainExplorer"))
+EXPLORERS.declare(ExplorerEntry("edge", aliases=("edge-follower",), teaches=True,
+                                builds="common.agents.scripted_explorers:EdgeFollowerExplorer"))
+EXPLORERS.declare(ExplorerEntry("ppo", aliases=("tandem",), learned=True,
+                                builds="common.agents.ppo_explorer:PPOExplorer"))
 
 DISCRIMINATORS: Declarations[DiscriminatorEntry] = Declarations("discriminator")
-DISCRIMINATORS.declare(DiscriminatorEntry("cnn", needs_checkpoint=True))
-DISCRIMINATORS.declare(DiscriminatorEntry("icp", ends_training_episodes=True))
-DISCRIMINATORS.declare(DiscriminatorEntry("bayes"))
+DISCRIMINATORS.declare(DiscriminatorEntry("cnn", needs_checkpoint=True,
+                                          builds="common.agents.discriminators:build_cnn"))
+DISCRIMINATORS.declare(DiscriminatorEntry("icp", ends_training_episodes=True,
+                                          builds="common.agents.discriminators:build_icp"))
+DISCRIMINATORS.declare(DiscriminatorEntry("bayes", builds="common.agents.discriminators:build_bayes"))
 
 ARCHITECTURES: Declarations[ArchitectureEntry] = Declarations("network architecture")
-ARCHITECTURES.declare(ArchitectureEntry("paper"))
-ARCHITECTURES.declare(ArchitectureEntry("small"))
-ARCHITECTURES.declare(ArchitectureEntry("tiny"))
-ARCHITECTURES.declare(ArchitectureEntry("ego", kinds=("explorer",)))
-ARCHITECTURES.declare(ArchitectureEntry("window", kinds=("explorer",)))
-ARCHITECTURES.declare(ArchitectureEntry("sparse", kinds=("discriminator",)))
-ARCHITECTURES.declare(ArchitectureEntry("posemix", kinds=("discriminator",), object_templates=True))
-ARCHITECTURES.declare(ArchitectureEntry("posemix-shifts", kinds=("discriminator",), object_templates=True))
+ARCHITECTURES.declare(ArchitectureEntry("paper", builds="common.nets.networks:paper_body"))
+ARCHITECTURES.declare(ArchitectureEntry("small", builds="common.nets.networks:small_body"))
+ARCHITECTURES.declare(ArchitectureEntry("tiny", builds="common.nets.networks:tiny_body"))
+ARCHITECTURES.declare(ArchitectureEntry("ego", kinds=("explorer",), builds="common.nets.networks:ego_body"))
+ARCHITECTURES.declare(ArchitectureEntry("window", kinds=("explorer",), builds="common.nets.networks:window_body"))
+ARCHITECTURES.declare(ArchitectureEntry("sparse", kinds=("discriminator",), builds="common.nets.networks:sparse_body"))
+ARCHITECTURES.declare(ArchitectureEntry("posemix", kinds=("discriminator",), object_templates=True,
+                                        builds="common.nets.networks:posemix_body"))
+ARCHITECTURES.declare(ArchitectureEntry("posemix-shifts", kinds=("discriminator",), object_templates=True,
+                                        builds="common.nets.networks:posemix_shifts_body"))
 
 
 def canonical_explorer_name(name: str) -> str:

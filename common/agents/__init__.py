@@ -5,8 +5,8 @@ when its view changed, end on confidence above the threshold or truncation).
 
 Its modules, one job each:
 
-    explorers            make_explorer: an explorer by name (imports every explorer class)
-    explorer_base        the Explorer base class, its registration, the neighbour helpers
+    explorers            make_explorer: an explorer by name (its class imported on first use)
+    explorer_base        the Explorer base class and the neighbour helpers
     scripted_explorers   random, not-go-back and the edge follower
     info_gain_explorer   info-gain, over any discriminator or the Bayes posterior
     ppo_explorer         the learned policy network's moves
@@ -20,6 +20,6 @@ Its modules, one job each:
     contact_geometry     which cells a finger touches with a polygon at a pose
     judging              the episode loop's judging and end rule
 
-May import: `common.config`, `common.registry` (whose names its classes register against),
-`common.sim`, `common.nets` and modules of this room.
+May import: `common.config`, `common.registry` (which names its explorer classes and
+discriminator builders), `common.sim`, `common.nets` and modules of this room.
 """

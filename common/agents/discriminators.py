@@ -18,9 +18,9 @@ A discriminator that can also say where the object lies is a `PoseEstimator`: IC
 alignment) and Bayes (the posterior over poses) are; the CNN is not. `tandem eval` asks it for the
 pose of its prediction when a trial ends and reports the errors (`common.sim.pose`).
 
-Each name is declared once in `common.registry`; the function that builds it registers under that
-name (`@builds_discriminator`), and `make_discriminator` calls whichever a name picks. The builders
-import ICP and Bayes only when asked for them.
+Each name is declared once in `common.registry`, with the function here that builds it
+("common.agents.discriminators:build_icp"), and `make_discriminator` calls whichever a name picks.
+The builders import ICP and Bayes only when asked for them.
 """
 
 from __future__ import annotations
@@ -170,13 +170,6 @@ class CNNDiscriminator:
         return disc
 
 
-def builds_discriminator(name: str):
-    """Decorator: the function builds the discriminator that common/registry.py declares as
-    `name`. make_discriminator calls it with the object set and, as keywords, checkpoint, world,
-    device and options; each builder takes those it needs."""
-    return lambda build: DISCRIMINATORS.register(name, build)
-
-
 def _loaded(object_set: Any) -> Any:
     """An ObjectSet, given one or its spec string."""
     if isinstance(object_set, str):
@@ -186,8 +179,7 @@ def _loaded(object_set: Any) -> Any:
     return object_set
 
 
-@builds_discriminator("cnn")
-def _cnn(object_set: Any, *, checkpoint: str | None, device: Any, **_others: Any) -> CNNDiscriminator:
+def build_cnn(object_set: Any, *, checkpoint: str | None, device: Any, **_others: Any) -> CNNDiscriminator:
     if not checkpoint:
         raise ValueError(
             "discriminator 'cnn' needs a checkpoint: pass checkpoint=PATH to a discriminator "
@@ -196,15 +188,13 @@ def _cnn(object_set: Any, *, checkpoint: str | None, device: Any, **_others: Any
     return CNNDiscriminator.from_checkpoint(checkpoint, object_set=object_set, device=device)
 
 
-@builds_discriminator("icp")
-def _icp(object_set: Any, *, world: Any, **_others: Any) -> Discriminator:
+def build_icp(object_set: Any, *, world: Any, **_others: Any) -> Discriminator:
     from common.agents.icp import ICPDiscriminator
 
     return ICPDiscriminator(_loaded(object_set), world=world)
 
 
-@builds_discriminator("bayes")
-def _bayes(object_set: Any, *, world: Any, options: Mapping[str, Any] | None, **_others: Any) -> Discriminator:
+def build_bayes(object_set: Any, *, world: Any, options: Mapping[str, Any] | None, **_others: Any) -> Discriminator:
     return BayesDiscriminator(_loaded(object_set), world=world, **dict(options or {}))
 
 
@@ -214,10 +204,9 @@ def make_discriminator(name: str, object_set: Any, checkpoint: str | None = None
 
     `object_set` is an ObjectSet or its spec string (``"reference"``, ``"generated:SEED:N"``).
     `options` go to the ``"bayes"`` constructor (yaws, shifts, mismatch; see `common.config.BayesConfig`);
-    `world` gives it the sensor noise and pose prior it must assume.
+    `world` gives it the sensor noise and pose prior it must assume. Each builder (`build_cnn`, ...;
+    common/registry.py names them) takes the object set and, as keywords, those of checkpoint,
+    world, device and options it needs.
     """
-    key = str(name).strip().lower()
-    if key not in DISCRIMINATORS:
-        raise ValueError(f"unknown discriminator {name!r}; choose one of {', '.join(DISCRIMINATORS.names())}")
-    build = DISCRIMINATORS.builder(key)
+    build = DISCRIMINATORS.builder(str(name).strip().lower())
     return build(object_set, checkpoint=checkpoint, world=world, device=device, options=options)

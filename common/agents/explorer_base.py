@@ -1,4 +1,4 @@
-"""What every explorer is: the `Explorer` base class, its registration, and the neighbour helpers.
+"""What every explorer is: the `Explorer` base class and the neighbour helpers.
 
 One explorer object drives B environments at once. `act(grids, positions, indices)` takes the
 explorer's view of each environment (the (1, 60, 60) uint8 grid *with* the current-position marker),
@@ -6,8 +6,9 @@ the finger's (row, col), and which environment each row is, and returns one move
 (0 up = r-1, 1 right = c+1, 2 down = r+1, 3 left = c-1; see `common.sim.grid`). Explorers that keep
 per-environment memory are told about a new episode through `reset(index)`.
 
-Each explorer class registers under its `name` (`@registered`) against the declaration of that
-name in `common.registry`; `common.agents.explorers` imports every class and builds one by name.
+An explorer is a subclass of `Explorer` whose `name` is the one it is declared under in
+`common.registry`, where its declaration names the class ("module:Class"); nothing else lists it.
+`common.agents.explorers.make_explorer` imports the class the first time its name is asked for.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from common.registry import EXPLORERS
 from common.sim.grid import GRID_SHAPE, GRID_SIZE, MOVE_DELTAS, NUM_MOVES
 
 OFF_GRID = -1  # value reported for a neighbour beyond the border
@@ -67,15 +67,10 @@ def _check_inputs(grids: np.ndarray, positions: np.ndarray, indices: np.ndarray 
 
 
 # ----------------------------------------------------------------------------- base
-def registered(explorer_class: type[Explorer]) -> type[Explorer]:
-    """Class decorator: `explorer_class` builds the explorer that common/registry.py declares as
-    its `name`, so that make_explorer finds it by that name and its aliases."""
-    return EXPLORERS.register(explorer_class.name, explorer_class)
-
-
 class Explorer(ABC):
     """Base class: batched act over B environments, per-environment reset."""
 
+    # The declared name (common/registry.py); the actors and guests tell explorers apart by it.
     name = "explorer"
 
     def __init__(self, num_envs: int, seed: int | None = None):

@@ -9,27 +9,20 @@ The policies are the paper's (Sec. IV-C) and its authors', each in the module of
 * ``ppo``: a learned policy network, `common.agents.ppo_explorer`.
 
 What every explorer offers (`act`, `reset`, `observe`) is `common.agents.explorer_base.Explorer`.
-Each name is declared once, with its aliases, in `common.registry`; each class registers under its
-`name` (`@registered`) when its module is imported, which this module does for all of them, and
-`make_explorer` builds whichever a name or alias picks.
+Each name is declared once, with its aliases and the class that builds it ("module:Class"), in
+`common.registry`; `make_explorer` builds whichever a name or alias picks, importing the class's
+module the first time it is asked for, so that building a scripted rule never loads the others.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from common.agents.explorer_base import Explorer
-from common.agents.info_gain_explorer import InfoGainExplorer
-from common.agents.ppo_explorer import PPOExplorer
-from common.agents.scripted_explorers import EdgeFollowerExplorer, NotGoBackExplorer, RandomExplorer
 from common.registry import EXPLORERS, canonical_explorer_name
 
-# Every explorer class, in the order common.registry declares their names: importing them here
-# registers each before make_explorer looks a name up.
-EXPLORER_CLASSES: tuple[type[Explorer], ...] = (RandomExplorer, NotGoBackExplorer, InfoGainExplorer,
-                                                EdgeFollowerExplorer, PPOExplorer)
+if TYPE_CHECKING:
+    import torch
 
 
 def make_explorer(name: str, num_envs: int, seed: int | None = None, discriminator: Any = None,
@@ -41,7 +34,15 @@ def make_explorer(name: str, num_envs: int, seed: int | None = None, discriminat
     'info-gain' needs `discriminator`; 'ppo' needs `checkpoint` (an explorer checkpoint) or `module`
     (`escape_loops`: see PPOExplorer).
     """
-    explorer_class = EXPLORERS.builder(canonical_explorer_name(name))
+    canonical = canonical_explorer_name(name)
+    explorer_class = EXPLORERS.builder(canonical)
+    # The actors and guests tell explorers apart by `name`: a class declared under another one
+    # would build, and then be taken for the wrong explorer.
+    if not (isinstance(explorer_class, type) and issubclass(explorer_class, Explorer)
+            and explorer_class.name == canonical):
+        raise TypeError(f"explorer {canonical!r} is declared to be built by {EXPLORERS.entry(canonical).builds!r}, "
+                        f"which must be an Explorer subclass with name = {canonical!r}; it is {explorer_class!r}"
+                        + (f" with name = {explorer_class.name!r}" if hasattr(explorer_class, "name") else ""))
     return explorer_class.from_options(num_envs, seed, discriminator=discriminator, checkpoint=checkpoint,
                                        device=device, deterministic=deterministic, module=module,
                                        escape_loops=escape_loops)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from common.agents.explorer_base import Explorer, neighbour_cells, neighbour_values, registered
+from common.agents.explorer_base import Explorer, neighbour_cells, neighbour_values
 from common.sim.grid import CONTACT, FREE, GRID_SHAPE, GRID_SIZE, NUM_MOVES, UNEXPLORED, strip_marker
 
 
@@ -32,7 +32,6 @@ def entropy(probs: np.ndarray) -> np.ndarray:
     return h
 
 
-@registered
 class InfoGainExplorer(Explorer):
     """The paper's Info-gain: argmax_a H(p) - (H(p_w) + H(p_b)) / 2 over moves to unexplored cells.
 

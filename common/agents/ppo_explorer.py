@@ -14,11 +14,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.agents.explorer_base import OFF_GRID, Explorer, neighbour_values, registered
+from common.agents.explorer_base import OFF_GRID, Explorer, neighbour_values
 from common.sim.grid import CONTACT, NUM_MOVES
 
 
-@registered
 class PPOExplorer(Explorer):
     """A learned policy: an explorer network, forward(grids with marker) -> (logits (B, 4), value (B,)).
 

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.agents.explorer_base import OFF_GRID, Explorer, neighbour_values, registered
+from common.agents.explorer_base import OFF_GRID, Explorer, neighbour_values
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, NUM_MOVES, UNEXPLORED
 
 CENTRE = (GRID_SIZE // 2, GRID_SIZE // 2)  # the object's nominal position, (0.15 m, 0.15 m)
 
 
-@registered
 class RandomExplorer(Explorer):
     """Random-walk: a uniform random move, off-grid moves included (they leave the finger in place)."""
 
@@ -27,7 +26,6 @@ class RandomExplorer(Explorer):
         return self.rng.integers(0, NUM_MOVES, size=len(grids))
 
 
-@registered
 class NotGoBackExplorer(Explorer):
     """A random move to an unexplored (127) in-grid neighbour.
 
@@ -54,7 +52,6 @@ class _EdgeState:
         self.goal: tuple[int, int] | None = None
 
 
-@registered
 class EdgeFollowerExplorer(Explorer):
     """Contour following: keep the object on the finger's left and walk along its outline.
 

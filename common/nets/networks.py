@@ -17,8 +17,9 @@ before the discriminator, and doing it inside means a caller that forgets cannot
 it never saw in training. Discriminators return logits (B, N); softmax them for probabilities.
 Explorers return (action logits (B, 4), value (B,)).
 
-Architectures (`ARCHITECTURES`, declared with the kinds of network each can be in `common.registry`,
-where config reads them without torch; each registers its builder below, `@builds`):
+Architectures (`ARCHITECTURES`, declared in `common.registry` with the kinds of network each can be
+and the body builder below that makes it, "common.nets.networks:paper_body"; config reads them
+there without torch):
 
 - "paper": the paper's Fig. 2 nets, about 130 MFLOP per grid. conv(32, 3, 1) - ReLU - conv(64, 3,
   1) - ReLU - max-pool 2 - dropout 0.25 - flatten (64 * 28 * 28 = 50176) - fc(50176, 128) - ReLU -
@@ -62,7 +63,7 @@ Two more are built so that an actor can run them for a few microseconds per env 
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -153,12 +154,6 @@ class Body(NamedTuple):
 _KIND_WITH_ARTICLE = {"discriminator": "a discriminator", "explorer": "an explorer"}
 
 
-def builds(arch: str) -> Callable:
-    """Decorator: the function, (kind, num_classes; None for an explorer) -> Body, builds the body
-    of the architecture that common/registry.py declares as `arch`, for each kind it allows."""
-    return lambda build: registry.ARCHITECTURES.register(arch, build)
-
-
 def _build_body(arch: str, kind: str, num_classes: int | None) -> Body:
     kinds = registry.ARCHITECTURES.entry(arch).kinds
     if kind not in kinds:
@@ -167,8 +162,7 @@ def _build_body(arch: str, kind: str, num_classes: int | None) -> Body:
     return registry.ARCHITECTURES.builder(arch)(kind, num_classes)
 
 
-@builds("paper")
-def _paper_body(kind: str, num_classes: int | None) -> Body:
+def paper_body(kind: str, num_classes: int | None) -> Body:
     encoder = GridEncoder("scaled", strip_marker=kind == "discriminator")
     trunk = nn.Sequential(
         nn.Conv2d(encoder.out_channels, 32, kernel_size=3, stride=1),  # 60 -> 58
@@ -185,8 +179,7 @@ def _paper_body(kind: str, num_classes: int | None) -> Body:
     return Body(encoder, trunk, 128)
 
 
-@builds("small")
-def _small_body(kind: str, num_classes: int | None) -> Body:
+def small_body(kind: str, num_classes: int | None) -> Body:
     encoder = GridEncoder("onehot", strip_marker=kind == "discriminator")
     layers: list[nn.Module] = [
         nn.Conv2d(encoder.out_channels, 16, kernel_size=3, stride=2, padding=1),  # 60 -> 30
@@ -206,8 +199,7 @@ def _small_body(kind: str, num_classes: int | None) -> Body:
     return Body(encoder, nn.Sequential(*layers), 128)
 
 
-@builds("tiny")
-def _tiny_body(kind: str, num_classes: int | None) -> Body:
+def tiny_body(kind: str, num_classes: int | None) -> Body:
     encoder = GridEncoder("onehot", strip_marker=kind == "discriminator")
     trunk = nn.Sequential(
         nn.Conv2d(encoder.out_channels, 8, kernel_size=4, stride=4),  # 60 -> 15, non-overlapping patches
@@ -259,8 +251,7 @@ class EgocentricTrunk(nn.Module):
         return self.fc(torch.cat((self.local(window), self.overview(x), position), dim=1))
 
 
-@builds("ego")
-def _ego_body(kind: str, num_classes: int | None) -> Body:
+def ego_body(kind: str, num_classes: int | None) -> Body:
     encoder = GridEncoder("onehot", strip_marker=False)
     return Body(encoder, EgocentricTrunk(encoder.out_channels), 128)
 
@@ -329,8 +320,7 @@ class WindowTrunk(nn.Module):
         return torch.relu(self.hidden_layer(h))
 
 
-@builds("window")
-def _window_body(kind: str, num_classes: int | None) -> Body:
+def window_body(kind: str, num_classes: int | None) -> Body:
     return Body(GridEncoder("raw", strip_marker=False), WindowTrunk(), WINDOW_HIDDEN)
 
 
@@ -399,21 +389,18 @@ class SparseCellsTrunk(nn.Module):
         return self.dropout(torch.relu(self.hidden_layer(h)))
 
 
-@builds("sparse")
-def _sparse_body(kind: str, num_classes: int | None) -> Body:
+def sparse_body(kind: str, num_classes: int | None) -> Body:
     return Body(GridEncoder("raw", strip_marker=True), SparseCellsTrunk(), SPARSE_HIDDEN)
 
 
-@builds("posemix")
-def _posemix_body(kind: str, num_classes: int | None) -> Body:
+def posemix_body(kind: str, num_classes: int | None) -> Body:
     # Its trunk scores (object, yaw) hypotheses; its head mixes each object's over the yaws.
     trunk = PoseMixtureTrunk(num_classes)
     return Body(GridEncoder("raw", strip_marker=True), trunk, trunk.num_classes * trunk.poses,
                 PoseMixtureHead(num_classes, trunk.poses))
 
 
-@builds("posemix-shifts")
-def _posemix_shifts_body(kind: str, num_classes: int | None) -> Body:
+def posemix_shifts_body(kind: str, num_classes: int | None) -> Body:
     # As posemix, with (object, yaw, shift) hypotheses: 3 x 3 shifts per yaw.
     trunk = PoseMixtureTrunk(num_classes, shifts=POSEMIX_SHIFTS)
     return Body(GridEncoder("raw", strip_marker=True), trunk, trunk.num_classes * trunk.poses,

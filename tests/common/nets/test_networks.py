@@ -67,7 +67,7 @@ def test_architecture_names():
 
 @pytest.mark.parametrize("entry", list(registry.ARCHITECTURES), ids=lambda entry: entry.name)
 def test_every_declared_architecture_builds_the_kinds_it_declares(entry):
-    assert registry.ARCHITECTURES.unbuilt() == ()
+    assert callable(registry.ARCHITECTURES.builder(entry.name))
     for kind in ("discriminator", "explorer"):
         if kind in entry.kinds:
             net = _net(kind, entry.name)
