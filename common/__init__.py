@@ -13,7 +13,10 @@
                   schedule, versions, certs
     sim/          the grid encoding, objects, the PyBullet finger world, the gymnasium env
     config/       every setting, imported by every room; imports none of them, only registry.py
-    registry.py   the names of explorers, discriminators and architectures, declared once; imports no room
+    registry.py   the names of explorers, discriminators and architectures, declared once, each with
+                  the entry point ("module:attribute") that builds it; imports no room
+    topology.py   every service, declared once: its module, help, role and grants, launch and metrics
+                  record; imports no room
     files.py      whole-file atomic writes (checkpoints, snapshots, state files); imports no room
     threads.py    one torch and one BLAS thread per process; imports no room
 
@@ -36,7 +39,9 @@ holds these rules as import-linter contracts, which count imports inside functio
 `tests/test_layers.py` runs `lint-imports` with the tests.
 
 Importing `common` registers the gymnasium environment `tandem/FloatingFinger-v0`. The entry point
-is a string so that importing `common` stays cheap (no PyBullet, no torch).
+is a string so that importing `common` stays cheap (no PyBullet, no torch); `common/registry.py`
+names what builds each explorer, discriminator and architecture the same way, for the same reason,
+and imports it only when it is first built.
 """
 
 import gymnasium

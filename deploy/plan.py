@@ -1,7 +1,7 @@
 """What `tandem train` runs, decided before any process starts: the resolved config and its paths
 (`Plan`, from the command's arguments), and every service's command line in start order
-(`ChildSpec`, `build_specs`). Nothing here starts, watches or stops a process: that is
-`deploy.supervisor`'s.
+(`ChildSpec`, `build_specs`, from the launch of each service in common/topology.py). Nothing here
+starts, watches or stops a process: that is `deploy.supervisor`'s.
 """
 
 from __future__ import annotations
@@ -18,14 +18,13 @@ from common.config.build import build_config, missing_fields, to_toml
 from common.config.modes import trained_kinds
 from common.config.schema import ConfigError, TandemConfig
 from common.files import write_atomically
+from common.topology import TOPOLOGY, Service, Topology
 
 CONFIG_NAME = "config.toml"
 
-ROUTER, RECORD, BUFFER = "router", "record", "buffer"
-LEARNER_DISCRIMINATOR, LEARNER_EXPLORER, ACTOR = "learner-discriminator", "learner-explorer", "actor"
-EVALUATOR = "evaluator"
-# Restarted like actors, but a crash loop is fatal: the run cannot train without them.
-ESSENTIAL_SERVICES = (ROUTER, BUFFER, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER)
+# The services the supervisor treats apart: without the router nothing else can run, and the
+# banner names the actors' logs by pattern.
+ROUTER, ACTOR = "router", "actor"
 
 
 # --------------------------------------------------------------------------------------------
@@ -204,11 +203,8 @@ class ChildSpec:
     instance_id: str
     slot: int = 0
     ready_text: str | None = None
-
-    @property
-    def essential(self) -> bool:
-        """Restarted when it dies, but the run stops when it keeps dying."""
-        return self.service in ESSENTIAL_SERVICES
+    # Restarted when it dies, but the run stops when it keeps dying: it cannot train without it.
+    essential: bool = False
 
 
 def actor_id(slot: int) -> str:
@@ -220,54 +216,52 @@ def service_argv(service: str, config_path: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "common.cli", service, "--config", str(config_path), *extra]
 
 
-def router_spec(plan: Plan) -> ChildSpec:
-    argv = service_argv(ROUTER, plan.config_path, "--listen", plan.listen, "--run", plan.run, "--id", "router")
-    return ChildSpec(ROUTER, ROUTER, argv, "router", ready_text="tandem router ready")
+def child_spec(plan: Plan, service: Service, slot: int = 0) -> ChildSpec:
+    """The ChildSpec of `service`'s launch; a per-actor one is slot `slot`, under a fresh id."""
+    launch = service.launch
+    per_actor = launch.instances == "per-actor"
+    instance_id = actor_id(slot) if per_actor else launch.instance_id
+    values = {"listen": plan.listen, "run": plan.run, "tb_dir": str(plan.tb_dir), "started": repr(plan.started),
+              "id": instance_id}
+    argv = service_argv(service.name, plan.config_path, *(arg.format(**values) for arg in launch.argv))
+    return ChildSpec(f"{service.name}-{slot}" if per_actor else service.name, service.name, argv, instance_id,
+                     slot=slot if per_actor else 0, essential=launch.essential,
+                     ready_text=launch.ready.format(service=service.name, id=instance_id))
 
 
-def record_spec(plan: Plan) -> ChildSpec:
-    argv = service_argv(RECORD, plan.config_path, "--logdir", str(plan.tb_dir))
-    return ChildSpec(RECORD, RECORD, argv, "record", ready_text="tandem record ready")
+def restart_spec(plan: Plan, spec: ChildSpec, topology: Topology = TOPOLOGY) -> ChildSpec:
+    """What a dead child restarts as: itself, but a per-actor instance under a fresh id."""
+    service = topology.service(spec.service)
+    return child_spec(plan, service, spec.slot) if service.launch.instances == "per-actor" else spec
 
 
-def buffer_spec(plan: Plan) -> ChildSpec:
-    argv = service_argv(BUFFER, plan.config_path, "--id", "0")
-    return ChildSpec(BUFFER, BUFFER, argv, "0", ready_text="tandem buffer 0 ready")
-
-
-def learner_spec(plan: Plan, service: str) -> ChildSpec:
-    argv = service_argv(service, plan.config_path, "--id", "0")
-    return ChildSpec(service, service, argv, "0", ready_text=f"tandem {service} 0 ready")
-
-
-def actor_spec(plan: Plan, slot: int, instance_id: str | None = None) -> ChildSpec:
-    instance_id = instance_id or actor_id(slot)
-    argv = service_argv(ACTOR, plan.config_path, "--id", instance_id)
-    return ChildSpec(f"actor-{slot}", ACTOR, argv, instance_id, slot=slot, ready_text=f"tandem actor {instance_id} ready")
-
-
-def evaluator_spec(plan: Plan) -> ChildSpec:
-    argv = service_argv(EVALUATOR, plan.config_path, "--id", "0", "--started", repr(plan.started))
-    return ChildSpec(EVALUATOR, EVALUATOR, argv, "0", ready_text="tandem evaluator 0 ready")
-
-
-LEARNER_OF_KIND = {"discriminator": LEARNER_DISCRIMINATOR, "explorer": LEARNER_EXPLORER}
-
-
-def learner_services(config: TandemConfig) -> list[str]:
+def learner_services(config: TandemConfig, topology: Topology = TOPOLOGY) -> list[str]:
     """The learners this config trains with: both for co-training; the discriminator's alone
     with a fixed explorer (actor.explorer); the explorer's alone for PPO-ICP and All-in-one."""
-    return [LEARNER_OF_KIND[kind] for kind in ("discriminator", "explorer") if kind in trained_kinds(config)]
+    kinds = trained_kinds(config)
+    return [s.name for s in topology.launched() if s.launch.when == "trained" and s.trains in kinds]
 
 
-def build_specs(plan: Plan) -> list[ChildSpec]:
-    """Every child in start order: router, recorder, buffer, learners, actors, evaluator."""
-    specs = [router_spec(plan)]
-    if plan.record:
-        specs.append(record_spec(plan))
-    specs.append(buffer_spec(plan))
-    specs.extend(learner_spec(plan, service) for service in learner_services(plan.config))
-    specs.extend(actor_spec(plan, slot) for slot in range(plan.actors))
-    if plan.evaluator:
-        specs.append(evaluator_spec(plan))
+LEARNER_OF_KIND = {s.trains: s.name for s in TOPOLOGY.launched() if s.launch.when == "trained"}
+
+
+# Whether a run starts a service, for each Launch.when of common.topology.WHEN.
+STARTS = {
+    "always": lambda plan, service: True,
+    "record": lambda plan, service: plan.record,
+    "evaluator": lambda plan, service: plan.evaluator,
+    "trained": lambda plan, service: service.trains in trained_kinds(plan.config),
+}
+
+
+def build_specs(plan: Plan, topology: Topology = TOPOLOGY) -> list[ChildSpec]:
+    """Every child in start order (router, recorder, buffer, learners, actors, evaluator)."""
+    specs = []
+    for service in topology.launched():
+        if not STARTS[service.launch.when](plan, service):
+            continue
+        if service.launch.instances == "per-actor":
+            specs.extend(child_spec(plan, service, slot) for slot in range(plan.actors))
+        else:
+            specs.append(child_spec(plan, service))
     return specs

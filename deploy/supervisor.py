@@ -18,34 +18,34 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from common.topology import TOPOLOGY, Topology
 from deploy.children import Child, become_subreaper, child_env, make_child_setup, tail
-from deploy.plan import (ACTOR, BUFFER, EVALUATOR, LEARNER_DISCRIMINATOR, LEARNER_EXPLORER, RECORD, ROUTER, ChildSpec,
-                         Plan, actor_spec, build_specs, learner_services, write_config)
+from deploy.plan import ACTOR, ROUTER, ChildSpec, Plan, build_specs, learner_services, restart_spec, write_config
 
 log = logging.getLogger("tandem.train")
 
-# A crash loop of an essential service (deploy.plan.ESSENTIAL_SERVICES) is fatal: this many deaths
-# within this many seconds.
+# A crash loop of an essential service (common.topology, Launch.essential) is fatal: this many
+# deaths within this many seconds.
 ESSENTIAL_CRASH_LIMIT = 5
 ESSENTIAL_CRASH_WINDOW_S = 600.0
+
+
+def stop_tiers(topology: Topology = TOPOLOGY) -> list[tuple[tuple[str, ...], float]]:
+    """(services, share of the grace period) by tier, from each service's Launch.stop_share."""
+    launched = [s for s in topology.services if s.launch is not None]
+    shares = sorted({s.launch.stop_share for s in launched})
+    return [(tuple(s.name for s in launched if s.launch.stop_share == share), share) for share in shares]
+
+
 # Stop order, by tier: actors first, router last. A tier gets SIGTERM as soon as the one before
 # it has exited or reached its deadline, a share of the grace period counted from the first
-# SIGTERM. The learners get the most: they write their final checkpoints. The buffer saves its
-# store too; actors, the evaluator (it drops an unfinished evaluation) and the recorder lose
-# nothing that matters.
-STOP_TIERS: list[tuple[tuple[str, ...], float]] = [
-    ((ACTOR, EVALUATOR), 0.25),
-    ((LEARNER_EXPLORER, LEARNER_DISCRIMINATOR), 0.75),
-    ((BUFFER,), 0.86),
-    ((RECORD,), 0.91),
-    ((ROUTER,), 0.96),
-]
-# Told to stop with the first tier, awaited in its own: the recorder's exit is the slowest of
-# the light services (it closes its TensorBoard writer, then an interpreter that loaded torch),
-# and on a busy machine its own share of the grace period was too short for it, while what it
-# would record during the others' shutdown does not matter.
-EARLY_SIGTERM = (RECORD,)
-READY_TIMEOUT_S = {ROUTER: 30.0, BUFFER: 90.0}
+# SIGTERM (the shares, and why each is so, are in common/topology.py).
+STOP_TIERS = stop_tiers()
+# Told to stop with the first tier, awaited in its own: for a slow exit whose last records do not
+# matter (the recorder's).
+EARLY_SIGTERM = tuple(s.name for s in TOPOLOGY.services if s.launch is not None and s.launch.early_sigterm)
+READY_TIMEOUT_S = {s.name: s.launch.ready_timeout_s for s in TOPOLOGY.launched()
+                   if s.launch.ready_timeout_s is not None}
 RESTART_BACKOFF_S = (1.0, 30.0)  # first delay, cap; doubles per crash within RESTART_WINDOW_S
 # Everything waits while the router is down (zenoh drops what is put meanwhile), so it comes back
 # at once: its endpoint's port is free again as soon as the dead process's socket is closed.
@@ -223,11 +223,7 @@ class Launcher:
                 return
             delay = self._restart_delay(child.spec)
             self.shout(message + f"\nrestarting {child.spec.name} in {delay:.{0 if delay >= 1 else 2}f} s")
-            if child.spec.service == ACTOR:
-                spec = actor_spec(self.plan, child.spec.slot)
-            else:
-                spec = child.spec
-            self._pending_restarts.append((time.monotonic() + delay, spec))
+            self._pending_restarts.append((time.monotonic() + delay, restart_spec(self.plan, child.spec)))
 
     def start_pending(self) -> None:
         now = time.monotonic()

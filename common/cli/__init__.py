@@ -12,9 +12,10 @@ commands live in the package's modules:
     tools.py     `tandem objects`, `classify`, `bench`, `export`, `config`, `certs`
 
 Services live in `services/<name>/main.py`, each exposing `add_arguments(parser)` and
-`run(args) -> int`. They are imported only when invoked, so `tandem eval` never loads zenoh and
-`tandem actor` never loads matplotlib; so is every room a command uses, inside the command's own
-function, so that `tandem config` or `tandem eval --help` loads neither torch nor PyBullet.
+`run(args) -> int`, and are declared, with `deploy`'s commands, in common/topology.py, which
+names each one's module. They are imported only when invoked, so `tandem eval` never loads zenoh
+and `tandem actor` never loads matplotlib; so is every room a command uses, inside the command's
+own function, so that `tandem config` or `tandem eval --help` loads neither torch nor PyBullet.
 
 This package is the front door: it may import any room of `common`, the services and `deploy`
 (to start them), and no module of `common`, `services` or `deploy` imports it (`.importlinter`
@@ -25,43 +26,20 @@ says so). The trial options it shares with `tandem robot` live below it
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 
 from common.cli.parser import SERVICES, build_parser
 from common.evaluation.options import UsageError
+from common.topology import TOPOLOGY
 
 
 def _service_module(command: str):
-    """The module of a service command. Imported here, only when invoked (so `tandem eval`
-    never loads zenoh), by plain import statements that tools following imports can see."""
-    if command == "router":
-        from services.router import main as module
-    elif command == "actor":
-        from services.actor import main as module
-    elif command == "buffer":
-        from services.buffer import main as module
-    elif command == "learner-explorer":
-        from services.learner_explorer import main as module
-    elif command == "learner-discriminator":
-        from services.learner_discriminator import main as module
-    elif command == "metrics":
-        from services.metrics import main as module
-    elif command == "record":
-        from services.metrics import record as module
-    elif command == "evaluator":
-        from services.evaluator import main as module
-    elif command == "train":
-        from deploy import launch as module
-    elif command == "soak":
-        from deploy import soak as module
-    elif command == "load":
-        from deploy import load as module
-    elif command == "robot":
-        from services.robot import main as module
-    else:
-        raise KeyError(command)
-    return module
+    """The module of a service command, named by its entry in common/topology.py and imported
+    here, only when invoked (so `tandem eval` never loads zenoh). tests/common/test_topology.py
+    imports every entry's module, so a misspelt one fails there, not in a user's hands."""
+    return importlib.import_module(TOPOLOGY.service(command).module)
 
 
 def _run(argv: list[str]) -> int:

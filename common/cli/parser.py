@@ -3,8 +3,8 @@
 `build_parser` declares every command but the services, with its options and help texts, and
 hangs each on its handler (in `common.cli.evaluate`, `common.cli.tables`, `common.cli.tools`).
 A service declares its own options (`add_arguments`); here it has only its name and its line of
-help (`SERVICES`), so that `tandem --help` lists it. The first line above is the description
-`tandem --help` prints.
+help (`SERVICES`, from common/topology.py), so that `tandem --help` lists it. The first line above
+is the description `tandem --help` prints.
 """
 
 from __future__ import annotations
@@ -15,22 +15,10 @@ from common.cli.evaluate import cmd_calibration, cmd_eval, cmd_sweep_noise
 from common.cli.tables import cmd_plot, cmd_plot_terminations, cmd_table
 from common.cli.tools import BENCHMARKS, cmd_bench, cmd_certs, cmd_classify, cmd_config, cmd_export, cmd_objects
 from common.evaluation.options import DEVICE_HELP, add_sensor_argument, add_trial_arguments
+from common.topology import TOPOLOGY
 
-# command -> what it does; `common.cli._service_module` names the module with add_arguments(parser) and run(args)
-SERVICES = {
-    "router": "a Zenoh router session (no external binary)",
-    "actor": "K PyBullet envs; publishes grids, PPO segments and metrics",
-    "buffer": "stores labelled grids and PPO segments, serves samples",
-    "learner-explorer": "PPO learner; publishes explorer weights",
-    "learner-discriminator": "CNN learner; publishes discriminator weights",
-    "metrics": "live table of every service's metrics",
-    "record": "write the metrics stream to TensorBoard event files",
-    "evaluator": "greedy trials of the newest weights, every so often, as metrics",
-    "train": "start router, buffer, both learners and N actors on this machine",
-    "soak": "run a smoke deployment for N minutes, recording RSS, sequence gaps and restarts",
-    "load": "synthetic actors at full speed into one real buffer: grids/s, drops, RSS, sample latency",
-    "robot": "a trained pair on a finger through a driver over Zenoh (run), or the simulated finger (serve-sim)",
-}
+# command -> what it does: every program of common/topology.py, each handed its own argv
+SERVICES = {service.name: service.help for service in TOPOLOGY.services}
 
 
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):

@@ -10,6 +10,6 @@ replay tables (`replay_client`), membership (`membership`), the alternating sche
 protocol (`schedule`), which weight versions to follow (`versions`), and the development TLS
 certificates (`certs`).
 
-May import: `common.config`, `common.sim` (the grid encoding) and modules of this room; not
-`common.nets`. Imports are absolute, so `zenoh` always means the library.
+May import: `common.config`, `common.sim` (the grid encoding), `common.topology` (the roles and
+their grants) and modules of this room; not `common.nets`. Imports are absolute, so `zenoh` always means the library.
 """

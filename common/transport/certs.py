@@ -30,7 +30,7 @@ from pathlib import Path
 
 # The roles, each also the zenoh user it logs in as: access control
 # (common.transport.security.access_control) grants rights by these user names.
-from common.transport.security import ROLES
+from common.topology import TOPOLOGY
 
 DEFAULT_DAYS = 365
 
@@ -141,7 +141,7 @@ def _load_ca(out: Path):
     return cert, key
 
 
-def make_passwords(roles: Iterable[str] = ROLES) -> dict[str, str]:
+def make_passwords(roles: Iterable[str] = TOPOLOGY.roles()) -> dict[str, str]:
     """A fresh random password for each role (URL-safe, no ':' so zenoh's dictionary parses it)."""
     return {role: secrets.token_urlsafe(24) for role in roles}
 

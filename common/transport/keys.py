@@ -42,7 +42,6 @@ class Keys:
         self.metrics_all = f"{self.prefix}/metrics/**"
         self.alive_all = f"{self.prefix}/alive/**"
         self.control_all = f"{self.prefix}/control/**"
-        self.weights_all = f"{self.prefix}/weights/**"
 
     def weights_notice(self, kind: str) -> str:
         """Small WeightsNotice messages: the latest version of `kind`."""

@@ -2,8 +2,8 @@
 the transport section of the config, as zenoh config settings (`security_settings`).
 
 All off by default, so the default config gives plain TCP with no login; see deploy/README.md.
-The roles here (`ROLES`) are the user names that `access_control` grants rights to and that
-`tandem certs` (`common.transport.certs`) writes passwords for.
+The roles (the user names that `access_control` grants rights to and that `tandem certs`,
+`common.transport.certs`, writes passwords for) and their grants are declared in common/topology.py.
 """
 
 from __future__ import annotations
@@ -11,16 +11,26 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from common.topology import EVERYONE, OWN, TOPOLOGY, Grant, Topology
+
 
 # --------------------------------------------------------------------------------------------
 # Security: zenoh's own TLS, user/password authentication and access control, from the
 # transport section of the config. All off by default; see deploy/README.md.
 
-ROLES = ("learner-explorer", "learner-discriminator", "buffer", "actor", "evaluator", "observer")
-LEARNER_ROLES = {"learner-explorer": "explorer", "learner-discriminator": "discriminator"}
 _LOOPBACK_HOSTS = {"localhost", "127.0.0.1", "::1", "[::1]"}
 ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
+# zenoh's ACL messages for each verb of common.topology.VERBS
+VERB_MESSAGES = {
+    "put": ["put"],
+    "publish": ["put", "delete"],
+    "subscribe": ["declare_subscriber"],
+    "serve": ["declare_queryable", "reply"],
+    "query": ["query"],
+    "token": ["liveliness_token"],
+    "watch": ["declare_liveliness_subscriber", "liveliness_query"],
+}
 
 
 class SecurityConfigError(ValueError):
@@ -71,74 +81,36 @@ def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: tuple[
     return {"id": rule_id, "messages": messages, "flows": list(flows), "permission": "allow", "key_exprs": key_exprs}
 
 
-def access_control(roles: tuple[str, ...] = ROLES) -> dict[str, Any]:
+def _grant_rule(rule_id: str, grant: Grant, role: str | None = None) -> dict:
+    """The rule of `grant`, its keys under every run the router carries; `role` fills in OWN's."""
+    keys = grant.keys if role is None else [key.format(role=role) for key in grant.keys]
+    return _rule(rule_id, list(VERB_MESSAGES[grant.verb]), [f"tandem/*/{key}" for key in keys])
+
+
+def access_control(roles: tuple[str, ...] | None = None, topology: Topology = TOPOLOGY) -> dict[str, Any]:
     """The router's zenoh `access_control` section: deny by default, grants by user name.
 
-    Rules are checked on what each client sends into the router (ingress). Everyone logged in
-    may subscribe to metrics, weights notices and control messages, watch liveliness, publish its
-    own metrics and hold its own liveliness token (under its role's name). On top of that:
-    - everyone: ask the weights-version queryables (``weights/*/version``: a version, confirmed
-      by the session serving it, never weights; common.transport.versions);
-    - learner-explorer / learner-discriminator: publish their kind's weights notice, serve and
-      answer their kind's weights and weights-version queryables, hold their kind's
-      weights-source liveliness token (alive/weights-<kind>/<zid>), publish control (phase)
-      messages, query the buffer;
-    - buffer: subscribe to grids and segments, serve and answer the buffer's queryables;
-    - actor: publish grids and segments, query the weights queryables;
-    - evaluator: query the weights queryables;
-    - observer (`tandem metrics`, `tandem record`): only what everyone may.
-    No role has a grant for the robot driver keys (``robot/<driver>/...``, `tandem robot`), and
-    `tandem robot` logs in as no role (it sends no credentials), so with access control on the
-    router denies it: robot runs need a router without access control, login or TLS
-    (docs/robot.md).
+    `roles`: the users to name (default: every role of `topology`, in its order). Rules are
+    checked on what each client sends into the router (ingress): every role gets what
+    `common.topology.EVERYONE` grants, its `OWN` grants (its metrics and liveliness token under
+    its own name) and the grants its services declare. No role has a grant for the robot driver
+    keys (``robot/<driver>/...``, `tandem robot`), and `tandem robot` logs in as no role (it
+    sends no credentials), so with access control on the router denies it: robot runs need a
+    router without access control, login or TLS (docs/robot.md).
     Everything the router forwards to a client (egress) is allowed: what a client may receive
     is decided by what it was allowed to declare.
     """
-    t = "tandem/*"
-    rules = [
-        _rule("read-shared", ["declare_subscriber"],
-              [f"{t}/metrics/**", f"{t}/weights/*/notice", f"{t}/control/**"]),
-        _rule("watch-alive", ["declare_liveliness_subscriber", "liveliness_query"], [f"{t}/alive/**"]),
-        _rule("ask-versions", ["query"], [f"{t}/weights/*/version"]),
-        _rule("forward-all", list(ACL_MESSAGES), ["**"], flows=("egress",)),
-    ]
-    policies = [{"id": "everyone", "rules": ["read-shared", "watch-alive", "ask-versions", "forward-all"],
-                 "subjects": ["everyone"]}]
+    roles = topology.roles() if roles is None else roles
+    rules = [_grant_rule(grant.name, grant) for grant in EVERYONE]
+    rules.append(_rule("forward-all", list(ACL_MESSAGES), ["**"], flows=("egress",)))
+    policies = [{"id": "everyone", "rules": [rule["id"] for rule in rules], "subjects": ["everyone"]}]
     subjects = [{"id": "everyone", "usernames": list(roles)}]
     for role in roles:
         subjects.append({"id": role, "usernames": [role]})
-        own = [f"own-{role}"]
-        rules.append(_rule(f"own-{role}", ["put", "delete"], [f"{t}/metrics/{role}/*"]))
-        rules.append(_rule(f"alive-{role}", ["liveliness_token"], [f"{t}/alive/{role}/*"]))
-        own.append(f"alive-{role}")
-        if role in LEARNER_ROLES:
-            kind = LEARNER_ROLES[role]
-            buffer_key = "segments" if kind == "explorer" else "sample"
-            rules += [
-                _rule(f"{role}-notice", ["put"], [f"{t}/weights/{kind}/notice", f"{t}/control/**"]),
-                _rule(f"{role}-serve", ["declare_queryable", "reply"],
-                      [f"{t}/weights/{kind}/serve", f"{t}/weights/{kind}/version"]),
-                _rule(f"{role}-pull", ["query"], [f"{t}/buffer/{buffer_key}"]),
-                # the token that names the live source of this kind's weights (common.transport.versions)
-                _rule(f"{role}-source", ["liveliness_token"], [f"{t}/alive/weights-{kind}/*"]),
-            ]
-            own += [f"{role}-notice", f"{role}-serve", f"{role}-pull", f"{role}-source"]
-        elif role == "buffer":
-            rules += [
-                _rule("buffer-ingest", ["declare_subscriber"], [f"{t}/data/grids", f"{t}/data/segments"]),
-                _rule("buffer-serve", ["declare_queryable", "reply"], [f"{t}/buffer/sample", f"{t}/buffer/segments"]),
-            ]
-            own += ["buffer-ingest", "buffer-serve"]
-        elif role == "actor":
-            rules += [
-                _rule("actor-data", ["put"], [f"{t}/data/grids", f"{t}/data/segments"]),
-                _rule("actor-weights", ["query"], [f"{t}/weights/*/serve"]),
-            ]
-            own += ["actor-data", "actor-weights"]
-        elif role == "evaluator":
-            rules.append(_rule("evaluator-weights", ["query"], [f"{t}/weights/*/serve"]))
-            own.append("evaluator-weights")
-        policies.append({"id": role, "rules": own, "subjects": [role]})
+        own = [_grant_rule(grant.name.format(role=role), grant, role) for grant in OWN]
+        own += [_grant_rule(f"{role}-{grant.name}", grant) for grant in topology.grants(role)]
+        rules += own
+        policies.append({"id": role, "rules": [rule["id"] for rule in own], "subjects": [role]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

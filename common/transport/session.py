@@ -28,6 +28,7 @@ from typing import Any
 
 import zenoh
 
+from common.topology import OBSERVER
 from common.transport.message_limit import ZENOH_MAX_MESSAGE_BYTES, receive_limit
 from common.transport.security import security_settings
 
@@ -143,7 +144,7 @@ def open_client(transport_config: Any, role: str | None = None,
     """open_session in client mode towards `transport_config.router` (a TransportConfig), with its
     TLS and credentials; `role` picks the user from transport.credentials_file (default observer)."""
     endpoint = transport_config.router
-    extra = security_settings(transport_config, "client", role or "observer", [endpoint])
+    extra = security_settings(transport_config, "client", role or OBSERVER, [endpoint])
     extra.update(kwargs.pop("extra", None) or {})
     kwargs.setdefault("max_message_bytes", zenoh_message_limit(transport_config))
     kwargs.setdefault("shared_memory", bool(getattr(transport_config, "shared_memory", False)))

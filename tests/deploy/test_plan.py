@@ -13,7 +13,7 @@ import pytest
 from common.config.build import build_config
 from common.config.schema import ConfigError
 from deploy.launch import add_arguments
-from deploy.plan import actor_spec, build_specs, connect_endpoint, default_actor_count, resolve, write_config
+from deploy.plan import build_specs, connect_endpoint, default_actor_count, resolve, restart_spec, write_config
 
 
 def parse(*argv: str) -> argparse.Namespace:
@@ -125,7 +125,9 @@ def test_command_lines(tmp_path):
     assert evaluator.ready_text == "tandem evaluator 0 ready" and not evaluator.essential
     ids = [a.argv[a.argv.index("--id") + 1] for a in actors]
     assert len(set(ids)) == 3 and all(i.startswith(f"a{n}-") for n, i in enumerate(ids))
-    assert actor_spec(plan, 0).instance_id != actors[0].instance_id  # a replacement gets a new id
+    again = restart_spec(plan, actors[0])  # a replacement gets a new id, in the same slot
+    assert again.instance_id != actors[0].instance_id and (again.name, again.slot) == ("actor-0", 0)
+    assert restart_spec(plan, router) is router
     # every service is restarted; a crash loop of these stops the run
     assert {s.service for s in specs if s.essential} == {"router", "buffer", "learner-discriminator",
                                                          "learner-explorer"}

@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+from common.topology import TOPOLOGY
 from deploy import supervisor
 from deploy.children import Child, tail
 from deploy.plan import ChildSpec, resolve
@@ -37,8 +38,8 @@ def test_stop_tells_the_recorder_first_and_keeps_the_banner_for_what_matters(tmp
     try:
         for service, script in scripts.items():
             name = "actor-0" if service == "actor" else service
-            child = launcher.spawn(ChildSpec(name, service, [sys.executable, "-c", script], "0",
-                                             ready_text="ready"))
+            child = launcher.spawn(ChildSpec(name, service, [sys.executable, "-c", script], "0", ready_text="ready",
+                                             essential=TOPOLOGY.service(service).launch.essential))
             assert launcher.wait_ready(child, 90), tail(child.log_path)
         signals: list[tuple[str, int]] = []
         signal_group = Child.signal_group

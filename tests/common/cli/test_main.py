@@ -1,11 +1,10 @@
 """What a new user meets at the front door (issue 9): one-line errors, pipes, no router; and the
-commands dispatched by plain import statements."""
+commands dispatched by the modules common/topology.py names."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -54,21 +53,17 @@ def test_no_router_says_what_to_do(capsys, caplog):
     assert "retrying" in caplog.text
 
 
-def test_commands_are_dispatched_by_import_statements():
-    """Every service and benchmark module is named in an import statement of the common/cli package,
-    so that tools that follow imports see the whole program, and each resolves to what the CLI calls."""
-    import ast
-
+def test_commands_are_dispatched_from_the_topology():
+    """Every service command is handed to the module its entry in common/topology.py names, with
+    that entry's help, and the benchmarks resolve to what `tandem bench` calls."""
     import common.cli as cli
     from common.cli import tools
+    from common.topology import TOPOLOGY
 
-    trees = [ast.parse(path.read_text()) for path in sorted(Path(cli.__file__).parent.glob("*.py"))]
-    imported = {f"{node.module}.{alias.name}" for tree in trees for node in ast.walk(tree)
-                if isinstance(node, ast.ImportFrom) for alias in node.names}
-    assert "importlib" not in {alias.name for tree in trees for node in ast.walk(tree) if isinstance(node, ast.Import)
-                               for alias in node.names}
+    assert cli.SERVICES == {service.name: service.help for service in TOPOLOGY.services}
     for command in cli.SERVICES:
         module = cli._service_module(command)
-        assert module.__name__ in imported and callable(module.add_arguments) and callable(module.run)
+        assert module.__name__ == TOPOLOGY.service(command).module
+        assert callable(module.add_arguments) and callable(module.run)
     for target in tools.BENCHMARKS:
         assert callable(tools._benchmark(target))

@@ -7,19 +7,21 @@ a role). Issue 10, finding 1: no authentication, and anyone could serve weights.
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 
 from common.transport.certs import write_dev_pki
 from common.config.build import build_config
 from common.config.schema import TransportConfig
+from common.topology import TOPOLOGY
 from common.transport.query import request
 from common.transport.security import (
-    ROLES,
     SecurityConfigError,
     access_control,
     insecure_listen_warning,
@@ -45,7 +47,7 @@ def test_certs_writes_a_ca_router_certificate_and_passwords(tmp_path):
     for name in ("ca_key", "router_key", "client_key", "users", "credentials:actor"):
         assert stat.S_IMODE(os.stat(files[name]).st_mode) == 0o600, name
     users = dict(line.split(":", 1) for line in files["users"].read_text().splitlines())
-    assert set(users) == set(ROLES)
+    assert set(users) == set(TOPOLOGY.roles())
     assert read_credentials(str(files["credentials:all"]), "actor") == ("actor", users["actor"])
     assert read_credentials(str(files["credentials:actor"]), "buffer") == ("actor", users["actor"])  # its only user
     with pytest.raises(FileExistsError):
@@ -95,6 +97,17 @@ def test_access_control_is_deny_by_default_and_names_every_role():
                     and any("/weights/" in k for k in r["key_exprs"])}
     holders = {role for role, ids in granted.items() if set(ids) & weight_rules}
     assert holders == {"learner-explorer", "learner-discriminator"}
+
+
+def test_access_rules_are_those_users_routers_run():
+    """Frozen: access_control_frozen.json was written by access_control before its rules came
+    from common/topology.py. The router's rules decide who may do what in a user's deployment, so
+    declaring them elsewhere must not change a rule, an id or an order, for the default roles or
+    for a list a caller picks. A change of the rules themselves rewrites the file, on purpose."""
+    frozen = json.loads((Path(__file__).parent / "access_control_frozen.json").read_text())
+    assert access_control() == frozen["default"]
+    assert access_control(("actor", "observer")) == frozen["actor,observer"]
+    assert access_control(("learner-discriminator", "buffer")) == frozen["learner-discriminator,buffer"]
 
 
 # --------------------------------------------------------------------------------------------
