@@ -15,6 +15,7 @@ import uuid
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from common.transport.certs import write_dev_pki
 from common.config.build import build_config
@@ -195,6 +196,7 @@ def test_roles_may_do_only_their_own_part(secure_router):
         open_client(t, role="buffer", wait=5.0) as buffer,
         open_client(t, role="learner-explorer", wait=5.0) as learner,
         open_client(t, role="observer", wait=5.0) as observer,
+        open_client(t, role="evaluator", wait=5.0) as evaluator,
     ):
         grids, grid_sub = _collector(buffer, keys.grids)
         notices, notice_sub = _collector(observer, keys.weights_notice("explorer"))
@@ -220,12 +222,14 @@ def test_roles_may_do_only_their_own_part(secure_router):
         _put_when_heard(buffer, keys.weights_notice("explorer"), b"buffer-notice")
         _put_when_heard(learner, keys.grids, b"grid-from-learner")
         _put_when_heard(observer, keys.grids, b"grid-from-observer")
-        # The actor's own queryable would answer it locally, so wait_for_queryable cannot tell
-        # when the learner's reaches it: ask until an answer comes.
+        # Another session that may ask for weights asks, and asks every queryable (a complete one
+        # alone would satisfy the default target): the actor's own queryable would answer the
+        # actor locally, whatever the router allows. Ask until the learner's has reached it.
         replies = []
 
         def answered() -> bool:
-            replies[:] = request(actor, keys.weights_serve("explorer"), timeout=3.0)
+            replies[:] = request(evaluator, keys.weights_serve("explorer"), timeout=3.0,
+                                 target=zenoh.QueryTarget.ALL)
             return bool(replies)
 
         assert wait_until(answered, 15.0, interval=0.1)
