@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -274,3 +275,19 @@ def test_a_model_of_the_reference_set_before_the_frame_fix_is_refused(tmp_path):
     path = save_checkpoint(tmp_path / "old.pt", build_discriminator("tiny", 10), meta)
     with pytest.raises(CheckpointError, match="object_fingerprint mismatch.*authors' frame; retrain it"):
         CNNDiscriminator.from_checkpoint(str(path), current)
+
+
+COMMITTED_MODELS = sorted((Path(__file__).resolve().parents[3] / "models").glob("*/*.pt"))
+
+
+@pytest.mark.parametrize("path", COMMITTED_MODELS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_committed_model_still_loads(path):
+    """Models written by earlier versions of the code load into today's networks (issue 19's
+    'nothing changes for users'): a renamed layer or a changed meta field fails here."""
+    module, meta, _ = load_checkpoint(path)
+    assert meta.kind in ("explorer", "discriminator") and path.stem == meta.kind
+    assert all(torch.isfinite(t).all() for t in module.state_dict().values() if t.is_floating_point())
+
+
+def test_the_repository_commits_models():
+    assert len(COMMITTED_MODELS) >= 20  # the glob above found them: the parametrised test ran
