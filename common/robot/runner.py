@@ -54,7 +54,7 @@ class TrialOutcome:
 
 class RobotRunner:
     def __init__(self, spec: EvalSpec, client: DriverClient, *, world, bounds: Bounds | None = None,
-                 start_timeout: float = 600.0, on_step=None) -> None:
+                 start_timeout: float = 600.0, on_step=None, stop_requested=None) -> None:
         # torch and the object meshes (trimesh), imported when a runner is made: `tandem robot run`
         # checks its options and finds its driver first.
         import torch
@@ -70,6 +70,9 @@ class RobotRunner:
         self.bounds = bounds or Bounds()
         self.start_timeout = start_timeout
         self.on_step = on_step
+        # Asked before every command; True stops the run as Ctrl-C does (tandem robot run's
+        # signal handler sets it).
+        self.stop_requested = stop_requested or (lambda: False)
         self.object_set = load_object_set(spec.objects)
         self.discriminator = make_discriminator(spec.discriminator, self.object_set,
                                                 checkpoint=spec.discriminator_checkpoint, world=world,
@@ -140,6 +143,8 @@ class RobotRunner:
         return self.last
 
     def _command(self, trial: int, move: int):
+        if self.stop_requested():
+            raise KeyboardInterrupt
         reply = self.client.move(trial, self.commands, move)
         self.commands += 1
         if reply.status in ("blocked", "fault"):

@@ -12,6 +12,7 @@ import dataclasses
 import os
 import signal
 import socket
+import threading
 from pathlib import Path
 
 # This module is imported to run `tandem robot run` (services.robot.main imports it then), so it
@@ -92,12 +93,17 @@ def run_robot(args: argparse.Namespace) -> int:
     object_set = load_object_set(spec.objects)
     order = _labels(args.objects_order, spec.trials, object_set.num_classes)
     json_path = Path(args.json) if args.json else Path("runs/robot") / f"{spec.explorer}-{spec.discriminator}.json"
-    interrupted = []
+    stop_requested = threading.Event()
 
-    def interrupt(*_):  # SIGTERM as Ctrl-C: the emergency stop goes out either way
-        interrupted.append(True)
+    def interrupt(*_):
+        # Ctrl-C and SIGTERM alike: the emergency stop goes out either way. The flag besides the
+        # exception: the runner checks it before every command, so that a KeyboardInterrupt lost
+        # in library code (one Ctrl-C was, once, in a loaded test run; where is not established)
+        # still stops the finger at its next move.
+        stop_requested.set()
         raise KeyboardInterrupt
 
+    signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
     with open_session("client", connect=[args.connect]) as session:
         client = DriverClient(session, Keys(args.run), args.driver, sender=f"runner/{socket.gethostname()}-{os.getpid()}",
@@ -120,7 +126,7 @@ def run_robot(args: argparse.Namespace) -> int:
               f"seed {status.seed if status.seed is not None else '-'}, latency {status.latency_s} s", flush=True)
         world = dataclasses.replace(WorldConfig(), sensor_noise=spec.noise, max_actions=spec.max_actions)
         runner = RobotRunner(spec, client, world=world, bounds=bounds, start_timeout=args.start_timeout,
-                             on_step=_step_line if args.show_steps else None)
+                             on_step=_step_line if args.show_steps else None, stop_requested=stop_requested.is_set)
         meta = {"explorer": spec.explorer, "discriminator": spec.discriminator, "objects": spec.objects,
                 "noise": spec.noise, "seed": spec.seed, "threshold": spec.threshold, "max_actions": spec.max_actions,
                 "stochastic": spec.stochastic, "escape_loops": spec.escape_loops,
@@ -134,6 +140,8 @@ def run_robot(args: argparse.Namespace) -> int:
         client.start_heartbeat()
         try:
             for trial in range(spec.trials):
+                if stop_requested.is_set():
+                    raise KeyboardInterrupt
                 truth = placed = order[trial] if order else None
                 if args.prompt:
                     label, yaw = (order[trial], None) if order else runner.eval_object(trial)

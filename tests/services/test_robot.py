@@ -8,6 +8,7 @@ emergency stop, and a malformed command is answered, counted and survived. No te
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -19,7 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config.schema import WorldConfig
 from common.evaluation.trials import EvalSpec, evaluate
+from common.robot.client import DriverClient
+from common.robot.runner import RobotRunner
 from common.transport.driver_wire import DriverStatus, Heartbeat
 from common.transport.query import request
 from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401
@@ -207,6 +211,28 @@ def test_ctrl_c_sends_the_emergency_stop_and_keeps_the_records(zenoh_router, run
     assert summary["stopped"] is True
     assert summary["records"][-1]["end"] == "fault" and "Ctrl-C" in summary["records"][-1]["fault"]
     assert "1 emergency stops" in driver_output
+
+
+def test_a_stop_request_is_asked_before_every_command(zenoh_router, zenoh_session, run_keys):
+    """tandem robot run's signal handler also sets a flag that the runner asks before each
+    command, so that a Ctrl-C whose KeyboardInterrupt were lost still stops the finger at its
+    next move: here the flag alone, raised after five commands, ends the trial there."""
+    driver = serve_sim(zenoh_router.endpoint, run_keys.run, "--seed", "0")
+    client = DriverClient(zenoh_session, run_keys, "finger", sender="test-stop", reply_timeout=10.0)
+    try:
+        client.wait_for_driver(30.0)
+        spec = EvalSpec(explorer="ppo", discriminator="cnn", explorer_checkpoint=str(MODELS / "explorer.pt"),
+                        discriminator_checkpoint=str(MODELS / "discriminator.pt"), trials=1, seed=0,
+                        workers=1, envs_per_worker=1, sample_pictures=0)
+        world = dataclasses.replace(WorldConfig(), sensor_noise=spec.noise, max_actions=spec.max_actions)
+        runner = RobotRunner(spec, client, world=world, stop_requested=lambda: runner.commands >= 5)
+        with pytest.raises(KeyboardInterrupt):
+            runner.run_trial(0, None, None)
+        assert runner.commands == 5
+        assert runner.last is not None and "Ctrl-C" in runner.last.fault
+    finally:
+        client.close()
+        stop_driver(driver)
 
 
 def test_a_malformed_command_is_answered_counted_and_survived(zenoh_router, zenoh_session, run_keys):
