@@ -10,7 +10,9 @@ declares (world.sensor, discriminator.start, ppo.reward) are named here, beside 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
+import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,12 +30,38 @@ def default_cache_dir() -> Path:
 
 
 def default_reference_dir() -> Path:
-    """The paper's objects and finger: $TANDEM_REFERENCE, else ../shared/reference beside the checkout."""
+    """The paper's objects and finger: $TANDEM_REFERENCE, else ../shared/reference beside the
+    checkout, else beside the checkout it was cloned from (and so on, up a few clones), so that
+    `git clone /path/to/tandem /tmp/x` finds them as its origin does. Where none holds them: the
+    first place, which the loaders' errors then name."""
     env = os.environ.get("TANDEM_REFERENCE")
     if env:
         return Path(env)
-    # this file is <checkout>/common/config/schema.py: parents[3] is the folder around the checkout
-    return Path(__file__).resolve().parents[3] / "shared" / "reference"
+    checkout = Path(__file__).resolve().parents[2]  # this file is <checkout>/common/config/schema.py
+    first = checkout.parent / "shared" / "reference"
+    for _ in range(MAX_CLONE_HOPS):
+        candidate = checkout.parent / "shared" / "reference"
+        if candidate.is_dir():
+            return candidate
+        checkout = _local_origin(checkout)
+        if checkout is None:
+            break
+    return first
+
+
+MAX_CLONE_HOPS = 4
+
+
+@functools.lru_cache(maxsize=8)
+def _local_origin(checkout: Path) -> Path | None:
+    """The checkout's git origin when it is a folder on this machine (asked of git once)."""
+    try:
+        url = subprocess.run(["git", "-C", str(checkout), "config", "--get", "remote.origin.url"],
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):  # no git, or not a git checkout
+        return None
+    path = Path(url.removeprefix("file://"))
+    return path.resolve() if url and path.is_absolute() and path.is_dir() else None
 
 
 # discriminator.start values (common.training.learners).

@@ -8,7 +8,6 @@ import sys
 import time
 
 import psutil
-import pytest
 
 from tests.zenoh_fixtures import REPO_ROOT
 
@@ -30,7 +29,6 @@ def _gone(pid: int) -> bool:
         return True
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux-only")
 def test_children_die_with_a_sigkilled_parent():
     holder = subprocess.Popen([sys.executable, "-c", CHILD_HOLDER], cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True,
                               env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})

@@ -229,7 +229,6 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
         second.kill()
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux-only")
 @pytest.mark.timeout(240)
 def test_sigkilled_launcher_leaves_no_orphans(tmp_path):
     logdir = (tmp_path / "run").resolve()

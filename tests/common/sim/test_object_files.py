@@ -60,8 +60,6 @@ def test_urdfs_collide_exactly_like_the_polygons(reference_set: ObjectSet, tmp_p
 
 
 def test_finger_urdf_is_the_reference_mesh(tmp_path: Path, bullet: int) -> None:
-    if not (REFERENCE / "finger" / "simplified_finger_mesh.stl").is_file():
-        pytest.skip("reference assets not present")
     path = finger_urdf_path(cache_dir=tmp_path)
     assert tmp_path in path.parents
     copied = path.parent / "simplified_finger_mesh.stl"

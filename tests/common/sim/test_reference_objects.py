@@ -25,9 +25,7 @@ def signed_area(coords: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def reference_set() -> ObjectSet:
-    if not (REFERENCE / REFERENCE_MESHES / "0.obj").is_file():
-        pytest.skip("reference assets not present")
-    return load_object_set("reference")
+    return load_object_set("reference")  # fails, naming where it looked, without the assets
 
 
 def test_reference_set_has_ten_ccw_polygons_matching_the_meshes(reference_set: ObjectSet) -> None:
@@ -67,8 +65,6 @@ def test_reference_set_is_in_the_authors_shifted_frame(reference_set: ObjectSet)
 def test_missing_reference_files_raise_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(ObjectSetError, match="reference meshes not found"):
         load_object_set("reference", reference_dir=tmp_path)
-    if not (REFERENCE / REFERENCE_MESHES).is_dir():
-        pytest.skip("reference assets not present")
     meshes = tmp_path / REFERENCE_MESHES
     shutil.copytree(REFERENCE / REFERENCE_MESHES, meshes)
     (meshes / "7.obj").unlink()
