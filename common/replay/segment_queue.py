@@ -27,8 +27,6 @@ import threading
 from collections import deque
 from typing import Any
 
-from common.config.schema import BufferConfig
-
 
 def _int_attr(segment: Any, name: str) -> int:
     value = getattr(segment, name, None)
@@ -65,10 +63,6 @@ class SegmentQueue:
         self._dropped_stale_queued = 0
         self._taken_segments = 0
         self._taken_steps = 0
-
-    @classmethod
-    def from_config(cls, config: BufferConfig, current_version: int = 0) -> "SegmentQueue":
-        return cls(capacity=config.segment_queue, max_lag=config.max_policy_lag, current_version=current_version)
 
     def stale(self, segment: Any) -> bool:
         """Whether `segment` breaks the policy-lag rule at the current version."""

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from common.config.schema import BufferConfig
 from common.replay.segment_queue import SegmentQueue, oldest_fresh_version
 
 
@@ -115,10 +114,8 @@ def test_validation_and_config():
     with pytest.raises(ValueError):
         SegmentQueue(capacity=0)
     assert queue.put(Segment(np.int64(0), np.int32(4)))
-    config = BufferConfig()
-    queue = SegmentQueue.from_config(config, current_version=3)
-    assert queue.capacity == config.segment_queue and queue.max_lag == config.max_policy_lag
-    assert queue.stats()["current_version"] == 3
+    queue = SegmentQueue(capacity=5, max_lag=1, current_version=3)
+    assert queue.capacity == 5 and queue.max_lag == 1 and queue.stats()["current_version"] == 3
 
 
 def test_the_policy_lag_rule():
