@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.replay.grid_entries import CELLS
-from common.sim.grid import as_grid_batch
+from common.sim.grid import GRID_SHAPE, as_grid_batch
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 LABEL_MAX = 2**15 - 1  # labels are stored as int16
@@ -38,11 +38,20 @@ def check_fraction(fraction: float) -> None:
         raise ValueError(f"holdout fraction must be in [0, 1), got {fraction!r}")
 
 
-def check_insert(grids, labels, episode_ids, step_indices, episode_end, ev, dv, num_classes: int | None):
+def check_insert(grids, labels, episode_ids, step_indices, episode_end, ev, dv, num_classes: int | None, *,
+                 grids_checked: bool = False):
     """(grids as (N, 3600) uint8, labels, episode ids and step indices as int64, episode ends as
-    bool, the two versions as int) for `GridStore.add`; raises ValueError on anything else."""
-    # The store's insert is a trust boundary: the one grid check (GridFormatError is a ValueError).
-    batch = as_grid_batch(grids, allow_marker=False)
+    bool, the two versions as int) for `GridStore.add`; raises ValueError on anything else.
+
+    `grids_checked`: the grids' values passed `as_grid_batch` where they entered (a decoded
+    GridBatch), so only their shape and dtype are checked: the buffer's ingest scans each grid once."""
+    if grids_checked:
+        batch = np.asarray(grids)
+        if batch.dtype != np.uint8 or batch.ndim != 4 or batch.shape[1:] != GRID_SHAPE:
+            raise ValueError(f"checked grids must be an (N, 1, 60, 60) uint8 batch, got {batch.dtype} {batch.shape}")
+    else:
+        # A trust boundary for raw arrays: the one grid check (GridFormatError is a ValueError).
+        batch = as_grid_batch(grids, allow_marker=False)
     flat = np.ascontiguousarray(batch.reshape(len(batch), CELLS))
     n = len(flat)
     labels = _as_int_array("labels", labels, n)

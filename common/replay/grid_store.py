@@ -234,10 +234,13 @@ class GridStore:
 
     def add_batch(self, batch) -> int:
         """Store a `common.transport.messages.GridBatch` (the one record of labelled grids, from the
-        actor's loop to here, in process too; any object with its fields will do); returns how
-        many grids were stored, as `add`."""
+        actor's loop to here, in process too); returns how many grids were stored, as `add`.
+
+        Its grids' values are not scanned again: a GridBatch's grids were checked by
+        `as_grid_batch` where they entered (its decode, from the wire or the journal) or written by
+        the env's own encoder (in process). Everything else is checked as by `add`."""
         return self.add(batch.grids, batch.labels, batch.episode_ids, batch.step_indices, batch.episode_end,
-                        batch.explorer_version, batch.discriminator_version)
+                        batch.explorer_version, batch.discriminator_version, grids_checked=True)
 
     def add(
         self,
@@ -248,16 +251,19 @@ class GridStore:
         episode_end: np.ndarray | None = None,
         explorer_version: int = 0,
         discriminator_version: int = 0,
+        *,
+        grids_checked: bool = False,
     ) -> int:
         """Store a batch of grids (any mix of episodes, in arrival order); returns how many were stored.
 
         Grids are checked by `common.sim.grid.as_grid_batch` (any of its shapes, any integer
-        dtype, no marker). Everything is validated before anything changes: a ValueError leaves
-        the store as it was.
+        dtype, no marker), unless `grids_checked` says that already happened (then they must be
+        an (N, 1, 60, 60) uint8 batch). Everything is validated before anything changes: a
+        ValueError leaves the store as it was.
         """
         g, labels, eps, steps, ends, ev, dv = check_insert(
             grids, labels, episode_ids, step_indices, episode_end, explorer_version, discriminator_version,
-            self.num_classes,
+            self.num_classes, grids_checked=grids_checked,
         )
         revealed = revealed_cells(g.reshape(-1))
         total = len(g)

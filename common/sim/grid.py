@@ -54,9 +54,10 @@ _VALUES_WITHOUT_MARKER = (FREE, UNEXPLORED, CONTACT)
 def as_grid_batch(array: np.ndarray, allow_marker: bool = True, batch_only: bool = False) -> np.ndarray:
     """Validate `array` and return it as an (N, 1, 60, 60) uint8 batch: the one grid check.
 
-    It runs where grids enter from outside: decoding from the wire (`common.transport.fields`),
-    the grid store's insert (`common.replay.grid_checks.check_insert`) and user input
-    (`tandem classify`). Code past those boundaries trusts its grids and checks nothing again.
+    It runs where grids enter from outside: decoding from the wire or the buffer's journal
+    (`common.transport.fields`), the grid store's insert of raw arrays
+    (`common.replay.grid_checks.check_insert`; a decoded GridBatch is not scanned again) and user
+    input (`tandem classify`). Code past those boundaries trusts its grids and checks nothing again.
 
     Accepts (60, 60), (N, 60, 60) and (N, 1, 60, 60) (so (1, 60, 60) is one grid either way),
     or with `batch_only` (N, 1, 60, 60) alone, as the wire carries them; of any integer dtype

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -448,3 +449,17 @@ def test_bench_runs_and_reports():
     assert any("raw uint8 baseline" in line for line in lines)
     assert figures["grid_store_bytes_per_grid"] < 300 < figures["raw_bytes_per_grid"]
     assert figures["grid_store_sample_per_s"] > 0 and figures["grid_store_ingest_per_s"] > 0
+
+
+def test_a_decoded_batch_is_not_scanned_again_but_must_have_the_wire_shape():
+    """add_batch takes a GridBatch, whose grids its decode already checked (or the env wrote):
+    the buffer's ingest scans each grid once. Its shape and dtype are still checked."""
+    store = GridStore(capacity=10, seed=0)
+    grid = single_episode_grids(1)[0].reshape(1, 1, 60, 60).astype(np.uint8)
+    batch = SimpleNamespace(grids=grid, labels=np.array([3]), episode_ids=np.array([1]), step_indices=np.array([0]),
+                            episode_end=np.array([True]), explorer_version=0, discriminator_version=0)
+    assert store.add_batch(batch) == 1
+    for wrong in (grid.astype(np.int64), grid.reshape(1, 60, 60)):
+        with pytest.raises(ValueError, match=r"\(N, 1, 60, 60\) uint8"):
+            store.add_batch(SimpleNamespace(**{**vars(batch), "grids": wrong}))
+    assert len(store) == 1
