@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --once: how long to collect (default 5; actors report every 1-2 s)")
     parser.add_argument("--refresh", type=float, default=1.0, help="seconds between redraws of the live table")
     parser.add_argument("--width", type=int, default=160, help="with --once: text width")
+    parser.add_argument("--wait", type=float, default=10.0,
+                        help="seconds to keep trying to reach the router before giving up (default 10; a script "
+                             "that starts the run and its watcher together may want more)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
-            session_context = open_client(config.transport, wait=10.0)
+            session_context = open_client(config.transport, wait=max(0.0, args.wait))
             session = session_context.__enter__()
         except Exception as error:  # noqa: BLE001 - no router answers (RouterUnreachable says what to do)
             print(f"tandem metrics: error: {error}", file=sys.stderr)

@@ -123,7 +123,7 @@ def test_metrics_once_fails_cleanly_without_router(run_keys):  # noqa: F811
     started = time.monotonic()
     result = subprocess.run(
         [sys.executable, "-m", "common.cli", "metrics", "--connect", f"tcp/127.0.0.1:{free_port()}",
-         "--run", run_keys.run, "--once", "--seconds", "0.1"],
+         "--run", run_keys.run, "--once", "--seconds", "0.1", "--wait", "1"],
         cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
     )
     assert result.returncode == 1

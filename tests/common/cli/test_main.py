@@ -45,9 +45,10 @@ def test_no_router_says_what_to_do(capsys, caplog):
     from tests.zenoh_fixtures import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    assert cli_main(["metrics", "--connect", endpoint, "--once", "--seconds", "0"]) == 1
+    # --wait 1: the default 10 s of retrying would only slow the suite down
+    assert cli_main(["metrics", "--connect", endpoint, "--once", "--seconds", "0", "--wait", "1"]) == 1
     err = capsys.readouterr().err
-    assert f"tandem metrics: error: cannot reach the router at {endpoint}" in err
+    assert f"tandem metrics: error: cannot reach the router at {endpoint} (no answer for 1 s)" in err
     assert "`tandem router`" in err and "--connect" in err
     assert ".rs:" not in err and ".rs:" not in caplog.text  # zenoh's Rust source location, nor in the warning
     assert "retrying" in caplog.text
