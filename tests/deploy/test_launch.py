@@ -140,9 +140,10 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
     run_name = f"e2e-{uuid.uuid4().hex[:8]}"
     logdir = (tmp_path / "run").resolve()
     # A short greedy evaluation: the test needs one to happen, and 20 trials of 300 moves at the
-    # evaluator's low priority took 73 s of this test's 117.
+    # evaluator's low priority took 73 s of this test's 117; 4 trials of 300 still took 22 s, as
+    # smoke's early pairs are never confident, so the trials are capped at 150 moves.
     argv = ["--preset", "smoke", "--actors", "2", "--run", run_name, "--listen", endpoint, "--logdir", str(logdir),
-            "--set", "evaluator.trials=4", "--set", "evaluator.interval=5"]
+            "--set", "evaluator.trials=4", "--set", "evaluator.interval=5", "--set", "world.max_actions=150"]
     keys = Keys(run_name)
 
     # ---- first run: data flows, both learners publish, actors pick the versions up

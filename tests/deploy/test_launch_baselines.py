@@ -14,11 +14,15 @@ from tests.deploy.test_launch import LauncherRun, _survivors, _wait
 from tests.deploy.test_plan import parse
 from tests.zenoh_fixtures import free_port
 
-# Tiny settings: short episodes, small batches, frequent publications and evaluations.
+# Tiny settings: short episodes, small batches, frequent publications and evaluations. The
+# evaluator runs at the actors' priority: at its default nice 10 beside a busy actor and learner,
+# fixed-edge's 4 trials took 28 s of the test's 44. These tests check which services each mode
+# runs; the evaluator's low priority is tests/deploy/test_launch.py's.
 TINY = ["actor.num_envs=8", "world.max_actions=150", "actor.metrics_interval=1", "actor.publish_grids_every=64",
         "learner.publish_interval=2", "learner.checkpoint_interval=15", "buffer.min_size_to_sample=200",
         "buffer.capacity=50000", "discriminator.batch_size=64", "ppo.num_envs=8", "ppo.steps_per_env=16",
-        "actor.segment_length=16", "evaluator.interval=5", "evaluator.trials=4", "evaluator.envs=4"]
+        "actor.segment_length=16", "evaluator.interval=5", "evaluator.trials=4", "evaluator.envs=4",
+        "evaluator.nice=0"]
 
 # preset -> (the learner it runs, the kind of weights it trains, what the evaluator plays)
 MODES = {
