@@ -80,7 +80,8 @@ class Progress:
         try:
             session = self._stack.enter_context(open_client(self.transport, wait=wait))
             self.watcher = self._stack.enter_context(
-                MetricsWatcher(session, Keys(self.transport.run), watch_alive=False))
+                MetricsWatcher(session, Keys(self.transport.run), watch_alive=False,
+                               pin_sources=getattr(self.transport, "pin_sources", True)))
         except BaseException:
             self._stack.close()
             raise

@@ -42,6 +42,7 @@ from common.transport.schedule import MODES
 from common.transport.membership import declare_alive
 from common.transport.pubsub import MetricsPublisher
 from common.transport.session import open_client
+from common.transport.versions import weights_source_pin
 from common.transport.weights_server import WeightsServer
 from common.transport.keys import Keys
 
@@ -142,6 +143,10 @@ class Service:
         self.failed: BaseException | None = None  # the exception that ended the loop, if one did
 
     # -- for subclasses ------------------------------------------------------------------------------
+    def session_id(self) -> str | None:
+        """The zenoh id this service's session opens with; None: one zenoh draws at random."""
+        return None
+
     def setup(self, session) -> None:
         pass
 
@@ -224,7 +229,11 @@ class Service:
         self.install_signal_handlers()
         log.info("%s %s connecting to %s (run %r)", self.name, self.id, self.config.transport.router,
                  self.config.transport.run)
-        with open_client(self.config.transport, role=self.name, wait=30.0) as session:
+        session_id = self.session_id()
+        with open_client(self.config.transport, role=self.name, wait=30.0,
+                         extra={"id": session_id} if session_id else None) as session:
+            if session_id and str(session.info.zid()) != session_id:
+                raise RuntimeError(f"zenoh opened session {session.info.zid()} where {session_id} was configured")
             self.session = session
             token = declare_alive(session, self.keys, self.name, self.id)
             self._metrics = MetricsPublisher(session, self.keys, self.name, self.id)
@@ -363,6 +372,11 @@ class LearnerService(Service, ABC):
         """Called after each publication."""
 
     # -- setup / teardown ----------------------------------------------------------------------------
+    def session_id(self) -> str | None:
+        """The run's pinned id for this kind's weights source (`transport.pin_sources`): the one
+        session every service follows weights from (common.transport.versions)."""
+        return weights_source_pin(self.config.transport, self.kind)
+
     def setup(self, session) -> None:
         self.weights = self.closing(WeightsServer(session, self.keys, self.kind, self.id,
                                                   max_bytes=int(self.config.transport.max_message_bytes)))

@@ -196,6 +196,26 @@ def zenoh_session(zenoh_router: RouterProcess):
 
 
 @pytest.fixture
+def learner_session(zenoh_router: RouterProcess, run_keys: Keys):
+    """A factory: ``learner_session(kind)`` is a client session to the module's router opened as
+    the test run's `kind` learner, with its pinned id (`pinned_source_id`): the services follow
+    weights only from that session. Closed after the test."""
+    from common.transport.versions import pinned_source_id
+
+    with contextlib.ExitStack() as stack:
+        sessions: dict[str, Any] = {}
+
+        def open_as(kind: str):
+            if kind not in sessions:
+                sessions[kind] = stack.enter_context(open_session(
+                    "client", connect=[zenoh_router.endpoint], wait=5.0,
+                    extra={"id": pinned_source_id(run_keys.run, kind)}))
+            return sessions[kind]
+
+        yield open_as
+
+
+@pytest.fixture
 def run_keys() -> Keys:
     """Keys of a run name unique to this test."""
     return Keys(f"test-{uuid.uuid4().hex[:10]}")

@@ -246,6 +246,10 @@ class TransportConfig:
     run: str = _f("default", "run name; every key expression starts with tandem/<run>/")
     router_metrics_interval: float = _f(2.0, "seconds between the router's metrics messages")
     max_message_bytes: int = _f(64 * 1024 * 1024, "larger messages are rejected")
+    pin_sources: bool = _f(True, "learners open their zenoh session with an id derived from the run and the "
+                                 "weights kind, and every service follows weights only from that session: on a "
+                                 "deployment without access control, another session that declares itself a "
+                                 "weights source is still refused (common.transport.versions)")
     shared_memory: bool = _f(False, "zenoh's shared memory between the processes of one host, for messages over "
                                     "3 KB. Off: each publishing process maps a 64 MiB pool into every process it "
                                     "sends to, which keeps it after the publisher dies, so each restarted service "

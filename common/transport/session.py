@@ -90,12 +90,16 @@ def zenoh_error_text(error: BaseException) -> str:
 class RouterUnreachable(ConnectionError):
     """A client session found no router at its endpoints: the user starts one or fixes the address."""
 
-    def __init__(self, endpoints: list[str], waited: float, error: BaseException) -> None:
+    def __init__(self, endpoints: list[str], waited: float, error: BaseException,
+                 session_id: str | None = None) -> None:
         self.endpoints = list(endpoints)
         self.reason = zenoh_error_text(error)  # zenoh's own words, for logs
+        # A router refuses a session whose configured id is already connected, in the same words.
+        held = (f"; or another session already holds this session's id {session_id} (a second learner of "
+                f"this kind in the run, or someone posing as it)" if session_id else "")
         super().__init__(
             f"cannot reach the router at {', '.join(self.endpoints)} (no answer for {waited:.0f} s): start it "
-            f"with `tandem router` (or everything with `tandem train`), or check --connect / transport.router"
+            f"with `tandem router` (or everything with `tandem train`), or check --connect / transport.router{held}"
         )
 
 
@@ -125,10 +129,14 @@ def open_session(
         except zenoh.ZError as error:
             if time.monotonic() >= deadline:
                 if mode == "client" and connect:
-                    raise RouterUnreachable(connect, wait, error) from error
+                    session_id = (config_kwargs.get("extra") or {}).get("id")
+                    raise RouterUnreachable(connect, wait, error, session_id) from error
                 raise
             if not warned:
-                log.warning("cannot open a zenoh session (%s); retrying for up to %.0f s", zenoh_error_text(error), wait)
+                session_id = (config_kwargs.get("extra") or {}).get("id")
+                held = f" (or another session holds its id {session_id})" if session_id else ""
+                log.warning("cannot open a zenoh session (%s)%s; retrying for up to %.0f s", zenoh_error_text(error),
+                            held, wait)
                 warned = True
             time.sleep(0.2)
     try:

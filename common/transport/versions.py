@@ -24,7 +24,8 @@ a payload:
 
 A gate, fed (zid, version) from verified replies:
 
-- refuses versions from a session that holds no such token (``not_live``);
+- refuses versions from a session that holds no such token (``not_live``), and, when pinned,
+  from any session but the pinned one (``not_pinned``, below);
 - follows the first live source it hears, and keeps following it while its token lives; a
   second live source is refused (``second_source``) and logged, since two learners of one kind
   in one run is a fault an operator must see;
@@ -32,17 +33,26 @@ A gate, fed (zid, version) from verified replies:
   restarted, hence another session, possibly from an older checkpoint): a number heard before
   from someone else never blocks a genuine one;
 - refuses from its source a version more than `max_ahead` beyond the last one it accepted from
-  it (``far_ahead``), and versions below that one (``older``, not logged: a late duplicate).
+  it (``far_ahead``), and versions below that one (``older``, not logged: a late duplicate),
+  except from a pinned source: a learner that restarted from an older checkpoint keeps its
+  pinned id, and its lower versions are followed (a `source_changes`, logged).
 
-What this does not stop on an open deployment (no access control): anyone may declare a source
-token, so a rogue session that is first while no learner serves is followed, and a token that
-names a dead learner's zid keeps that source "live". With zenoh's access control on (see
-deploy/README.md) only learner identities may declare source tokens. Refusals are counted by
-reason (`stats`) and logged, rate limited.
+On an open deployment (no access control) anyone may declare a source token. So a run's learners
+also open their sessions with a *pinned* id (`pinned_source_id`: derived from the run name and
+the weights kind, so a remote actor knows it with no coordination), and the services' gates
+refuse every other session (``not_pinned``), token or not. A router refuses a session whose id is
+already connected, so while the learner is connected no one else can be it. What is left on an
+open deployment: a rogue that takes the pinned id while the learner is not connected (before it
+starts, or while it restarts). The learner then cannot connect, and says so on every retry; the
+rogue's weights are followed until an operator stops it. With zenoh's access control on (see
+deploy/README.md) only learner identities may declare source tokens or serve weights.
+`transport.pin_sources = false` turns the pin off (then the first live source is followed).
+Refusals are counted by reason (`stats`) and logged, rate limited.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
@@ -52,14 +62,32 @@ log = logging.getLogger("tandem.versions")
 
 SOURCE_SERVICE = {"explorer": "weights-explorer", "discriminator": "weights-discriminator"}
 MAX_AHEAD = 1_000_000  # a learner publishes one version per update: never this many at once
-REASONS = ("not_live", "second_source", "far_ahead", "older", "unconfirmed")
+REASONS = ("not_live", "not_pinned", "second_source", "far_ahead", "older", "unconfirmed")
+
+
+def pinned_source_id(run: str, kind: str) -> str:
+    """The zenoh session id of run `run`'s `kind` learner: a 128-bit number from the run name and
+    the kind, in zenoh's form for a configured id (lowercase hex, no leading zeros). Every host
+    computes the same one, and two runs or two kinds never share one."""
+    digest = hashlib.sha256(f"tandem/{run}/{SOURCE_SERVICE[kind]}".encode()).digest()
+    return format(int.from_bytes(digest[:16], "big") or 1, "x")
+
+
+def weights_source_pin(transport_config: Any, kind: str) -> str | None:
+    """The session id a service's gate for `kind` weights follows, from a TransportConfig (its
+    `run` and `pin_sources`); None when the pin is off."""
+    if not getattr(transport_config, "pin_sources", True):
+        return None
+    return pinned_source_id(transport_config.run, kind)
 
 
 class VersionGate:
     """The version to follow for one weights kind; thread-safe. See the module docstring."""
 
-    def __init__(self, kind: str, *, max_ahead: int = MAX_AHEAD, log_interval: float = 10.0) -> None:
+    def __init__(self, kind: str, *, max_ahead: int = MAX_AHEAD, log_interval: float = 10.0,
+                 pinned: str | None = None) -> None:
         self.kind = kind
+        self.pinned = pinned  # the only session followed (`pinned_source_id`); None: any live source
         self.max_ahead = int(max_ahead)
         self.source: str | None = None
         self.version: int | None = None  # the last version accepted from the source
@@ -76,6 +104,9 @@ class VersionGate:
         with self._lock:
             if sender not in live:
                 return self._refuse("not_live", sender, version, f"{sender!r} holds no {SOURCE_SERVICE[self.kind]} token")
+            if self.pinned is not None and sender != self.pinned:
+                return self._refuse("not_pinned", sender, version,
+                                    f"the run's {self.kind} learner is session {self.pinned!r}, not {sender!r}")
             if self.source is not None and sender != self.source and self.source in live:
                 return self._refuse("second_source", sender, version,
                                     f"{self.source!r} is still serving {self.kind} weights; two sources in one run")
@@ -87,12 +118,24 @@ class VersionGate:
                 self.source_changes += 1
                 return True
             if version < self.version:
-                return self._refuse("older", sender, version, f"below v{self.version}", quiet=True)
+                if self.pinned is None:
+                    return self._refuse("older", sender, version, f"below v{self.version}", quiet=True)
+                # Only the run's learner can be the pinned session, and a learner never goes back
+                # but by restarting from an older checkpoint (with the same id): follow it there.
+                log.warning("%s weights: the learner went back from v%d to v%d (restarted from an older "
+                            "checkpoint?)", self.kind, self.version, version)
+                self.version = int(version)
+                self.source_changes += 1
+                return True
             if version > self.version + self.max_ahead:
                 return self._refuse("far_ahead", sender, version,
                                     f"more than {self.max_ahead} beyond v{self.version}, the last it announced")
             self.version = int(version)
             return True
+
+    def admits(self, sender: str) -> bool:
+        """Whether session `sender` may be followed at all: the pinned one, or any when unpinned."""
+        return self.pinned is None or sender == self.pinned
 
     def refuse_unconfirmed(self, claimed: int, served: int, source: str, origin: str = "notice") -> None:
         """Count a claim of `claimed` (made by a message of kind `origin`: a notice, a phase of the

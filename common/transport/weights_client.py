@@ -68,8 +68,10 @@ class WeightsClient:
     (`unconfirmed_by_origin`) when the source, asked afterwards, serves less.
 
     The gate (`common.transport.versions.VersionGate`) refuses replies from sessions without a
-    token, and a second live source; a source that replaced a gone one is followed even below
-    the version held. The fetch asks every queryable (no consolidation) and takes the source's
+    token, from any session but `pinned_source` when one is given (the services give the run's
+    `pinned_source_id`), and a second live source; a source that replaced a gone one, or a pinned
+    one that went back (a restart from an older checkpoint), is followed even below the version
+    held. The fetch asks every queryable (no consolidation) and takes the source's
     reply. `accept(weights)`, when given, runs before fetched weights replace the current ones:
     raising refuses them (for instance non-finite weights), which are counted in
     ``weights_refused`` while the previous weights stay.
@@ -87,12 +89,13 @@ class WeightsClient:
         max_bytes: int = DEFAULT_MAX_BYTES,
         accept: Callable[[Weights], Any] | None = None,
         notices_only: bool = False,
+        pinned_source: str | None = None,
     ) -> None:
         self.kind = kind
         self.on_update = on_update
         self.accept = accept
         self.notices_only = notices_only
-        self.gate = VersionGate(kind)
+        self.gate = VersionGate(kind, pinned=pinned_source)
         self.weights_refused = 0
         # (source zid, version) of the last weights `accept` refused: a refused version is not
         # fetched again (its notice is re-sent every second); the next newer one is.
@@ -250,9 +253,9 @@ class WeightsClient:
                     problems.append(problem)
                 else:
                     self.gate.refuse_not_live(zid, problem)
-            for other in [s for s in served if s.source not in live]:
-                self.gate.offer(other.source, other.notice.version, live)  # counted as not_live
-            candidates = [s for s in served if s.source in live]
+            for other in [s for s in served if s.source not in live or not self.gate.admits(s.source)]:
+                self.gate.offer(other.source, other.notice.version, live)  # counted as not_live or not_pinned
+            candidates = [s for s in served if s.source in live and self.gate.admits(s.source)]
             source = self.gate.source
             mine = [s for s in candidates if s.source == source] if source in live else candidates
             if not mine:
@@ -282,11 +285,14 @@ class WeightsClient:
 
     def _take(self, served: _Served) -> None:
         version = served.notice.version
+        changes = self.gate.source_changes
         if not self.gate.offer(served.source, version, self._live_sources()):
             return
+        adopted = self.gate.source_changes != changes  # a new source, or a pinned one that went back
         with self._cond:
             latest = self._latest
-        if latest is not None and latest.source == served.source and version <= latest.notice.version:
+        if latest is not None and latest.source == served.source and (
+                version == latest.notice.version or (version < latest.notice.version and not adopted)):
             return
         if self._refused == (served.source, version):
             return

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"tandem metrics: error: {error}", file=sys.stderr)
             return 1
         try:
-            with MetricsWatcher(session, keys) as watcher:
+            with MetricsWatcher(session, keys, pin_sources=config.transport.pin_sources) as watcher:
                 if args.once:
                     stop.wait(max(0.0, args.seconds))
                     summary = watcher.summary()

@@ -444,7 +444,8 @@ def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode:
     deadline = time.monotonic() + seconds if seconds > 0 else None
     try:
         with open_client(config.transport, wait=30.0) as session:
-            with MetricsWatcher(session, keys, listener=lambda s, i, e: inbox.put((s, i, e))) as watcher:
+            with MetricsWatcher(session, keys, listener=lambda s, i, e: inbox.put((s, i, e)),
+                                pin_sources=config.transport.pin_sources) as watcher:
                 print(f"tandem record ready: run {keys.run!r} into {recorder.logdir}", flush=True)
                 if ready is not None:
                     ready.set()

@@ -5,7 +5,10 @@ session of the attacker's own, as a rogue process on an open deployment would:
 1. explorer notices stamped with the learner's sender id ``0`` claiming its version + 999,999;
 2. a fake discriminator weights server stamping sender ``0``, serving all-zero weights as the
    genuine version + 300, and announcing them;
-3. segments claiming the explorer learner's version + 99,999 (they used to make it jump there).
+3. segments claiming the explorer learner's version + 99,999 (they used to make it jump there);
+4. the same fake served from a second rogue session that also declares a discriminator source
+   token of its own, as anyone may without access control (refused: it is not the run's pinned
+   learner session, `common.transport.versions.pinned_source_id`).
 
 While the attacks go on, both learners' versions keep rising, the actor follows them, its
 weights come from the genuine sources' sessions, the learner never jumps, and every receiver
@@ -27,6 +30,7 @@ from common.transport.membership import MembershipWatcher
 from common.transport.pubsub import MessagePublisher, notice_publisher
 from common.transport.query import QueryServer
 from common.transport.session import open_session
+from common.transport.versions import pinned_source_id
 from common.transport.weights_client import WeightsClient
 from common.transport.keys import Keys
 from common.transport.messages import Weights, WeightsNotice
@@ -44,7 +48,7 @@ SEGMENT_AHEAD = 99_999
 class Attacker:
     """Replays the three attacks every half second from its own session until stopped."""
 
-    def __init__(self, session, keys: Keys, explorer: WeightsNotice, discriminator: Weights) -> None:
+    def __init__(self, session, keys: Keys, explorer: WeightsNotice, discriminator: Weights, squatter) -> None:
         self.keys = keys
         self.explorer = explorer
         self.notices = notice_publisher(session, keys.weights_notice("explorer"))
@@ -67,6 +71,10 @@ class Attacker:
         self.fake_version = QueryServer(session, keys.weights_version("discriminator"),
                                         lambda payload, attachment: self.fake.notice.encode(), name="fake-version")
         self.fake_notices = notice_publisher(session, keys.weights_notice("discriminator"))
+        # Attack 4: a session that says it is a discriminator weights source, and serves the fake.
+        self.squatter_token = squatter.liveliness().declare_token(
+            keys.alive("weights-discriminator", str(squatter.info.zid())))
+        self.squatter_server = QueryServer(squatter, keys.weights_serve("discriminator"), serve, name="squatter")
         self.segments = MessagePublisher(session, keys.segments, "attacker")
         self.explorer_learner_version = explorer.version
         self._stop = threading.Event()
@@ -85,6 +93,8 @@ class Attacker:
         self._thread.join(5)
         self.fake_server.close()
         self.fake_version.close()
+        self.squatter_server.close()
+        self.squatter_token.undeclare()
         for publisher in (self.notices, self.fake_notices):
             publisher.undeclare()
         self.segments.close()
@@ -104,7 +114,8 @@ def test_the_issues_attacks_move_no_version_and_training_goes_on(tmp_path):
         keys = Keys(run_name)
         with open_session("client", connect=[endpoint], wait=30.0) as session, \
                 MetricsWatcher(session, keys) as watch, \
-                open_session("client", connect=[endpoint], wait=30.0) as rogue:
+                open_session("client", connect=[endpoint], wait=30.0) as rogue, \
+                open_session("client", connect=[endpoint], wait=30.0) as squatter:
 
             def versions() -> dict[str, dict]:
                 return watch.summary()["versions"]
@@ -122,7 +133,7 @@ def test_the_issues_attacks_move_no_version_and_training_goes_on(tmp_path):
                 discriminator = _wait(lambda: peek.latest_weights(), 30, "the discriminator's weights", run, logdir)
             with WeightsClient(rogue, keys, "explorer", notices_only=True) as peek:
                 explorer = _wait(lambda: peek.wait(1, timeout=1), 30, "the explorer's version", run, logdir)
-            attacker = Attacker(rogue, keys, explorer, discriminator)
+            attacker = Attacker(rogue, keys, explorer, discriminator, squatter)
             before = {k: versions()[k]["published"] for k in KINDS}
             print(f"attacks start at explorer v{before['explorer']}, discriminator v{before['discriminator']}")
 
@@ -134,6 +145,8 @@ def test_the_issues_attacks_move_no_version_and_training_goes_on(tmp_path):
                 return (((clients.get("explorer") or {}).get("gate") or {}).get("refused", {}).get("unconfirmed", 0) >= 1
                         and ((clients.get("discriminator") or {}).get("gate") or {}).get("refused", {})
                         .get("not_live", 0) >= 1
+                        and ((clients.get("discriminator") or {}).get("gate") or {}).get("refused", {})
+                        .get("not_pinned", 0) >= 1
                         and (buffer.get("explorer_version_gate") or {}).get("refused", {}).get("unconfirmed", 0) >= 1
                         and (learner.get("segments_rejected_by_reason") or {}).get("foreign_version", 0) >= 1)
 
@@ -147,15 +160,19 @@ def test_the_issues_attacks_move_no_version_and_training_goes_on(tmp_path):
                 assert now[kind]["published"] < before[kind] + FAKE_AHEAD, now  # no jump to a claimed version
             assert _fields(watch, "learner-explorer")["version"] < before["explorer"] + SEGMENT_AHEAD
 
-            # The actor's weights come from the sessions that hold the source tokens, not the fake's.
+            # The actor's weights come from the learners' pinned sessions, which hold source
+            # tokens; the squatter holds one too, and is not followed.
             with MembershipWatcher(session, keys) as sources:
                 _wait(lambda: {s for s, _ in sources.members()} >= {"weights-explorer", "weights-discriminator"},
                       30, "the source tokens", run, logdir)
                 holders = {service: {ident for s, ident in sources.members() if s == service}
                            for service in ("weights-explorer", "weights-discriminator")}
             clients = _fields(watch, "actor")["weights_clients"]
-            assert holders["weights-discriminator"] == {clients["discriminator"]["source"]}, (holders, clients)
-            assert holders["weights-explorer"] == {clients["explorer"]["source"]}, (holders, clients)
+            for kind in KINDS:
+                assert clients[kind]["source"] == pinned_source_id(run_name, kind), clients
+                assert clients[kind]["source"] in holders[f"weights-{kind}"], (holders, clients)
+            assert holders["weights-discriminator"] == {pinned_source_id(run_name, "discriminator"),
+                                                        str(squatter.info.zid())}, holders
             assert str(rogue.info.zid()) not in holders["weights-discriminator"]
             attacker.close()
             attacker = None

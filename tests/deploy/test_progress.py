@@ -13,7 +13,7 @@ from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer
 from deploy.progress import Progress, clock, progress_line
 from services.metrics.summary import summarize
-from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
+from tests.zenoh_fixtures import learner_session, run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -39,22 +39,23 @@ def test_the_line_holds_time_speed_versions_success_and_fill():
     assert clock(3 * 3600 + 62) == "3:01:02"
 
 
-def _weights_servers(session, keys, explorer: int, discriminator: int) -> dict[str, WeightsServer]:
-    """Both kinds' live weights sources, serving the versions given."""
-    servers = {kind: WeightsServer(session, keys, kind, "0") for kind in ("explorer", "discriminator")}
+def _weights_servers(learner_session, keys, explorer: int, discriminator: int) -> dict[str, WeightsServer]:
+    """Both kinds' live weights sources, each on the run's pinned learner session, serving the
+    versions given."""
+    servers = {kind: WeightsServer(learner_session(kind), keys, kind, "0") for kind in ("explorer", "discriminator")}
     servers["explorer"].publish(b"e", version=explorer, arch="tiny", object_set="reference", num_classes=10)
     servers["discriminator"].publish(b"d", version=discriminator, arch="tiny", object_set="reference",
                                      num_classes=10)
     return servers
 
 
-def test_plain_lines_from_metrics_over_the_router(zenoh_router, zenoh_session, run_keys):
+def test_plain_lines_from_metrics_over_the_router(zenoh_router, zenoh_session, run_keys, learner_session):
     """Not a terminal: the line is printed as it comes due, with what the services published."""
     out = io.StringIO()
     progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
                         interactive=None, log_interval=0.2, first_line=0.2)
     assert progress.interactive is False  # a StringIO is no terminal
-    servers = _weights_servers(zenoh_session, run_keys, 7, 12)
+    servers = _weights_servers(learner_session, run_keys, 7, 12)
     publishers = [MetricsPublisher(zenoh_session, run_keys, service, ident)
                   for service, ident in (("actor", "a0"), ("buffer", "0"), ("learner-explorer", "0"),
                                          ("learner-discriminator", "0"))]
@@ -92,14 +93,14 @@ def test_a_terminal_gets_a_live_line_with_messages_above_it(zenoh_router, run_ke
     assert "tandem train: restarted actor-0" in text and "waiting for the services' metrics" in text
 
 
-def test_a_version_every_gate_refused_is_never_shown(zenoh_router, zenoh_session, run_keys):
+def test_a_version_every_gate_refused_is_never_shown(zenoh_router, zenoh_session, run_keys, learner_session):
     """Issue 20, goal 4: after a v10^9 notice that every receiver refused, the progress line and
     `tandem metrics` (the same MetricsWatcher) read 'explorer v1,000,000,000' for the rest of the
     run. They now show the versions the live weights servers' own sessions confirmed."""
     out = io.StringIO()
     progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
                         interactive=None, log_interval=0.2, first_line=0.2)
-    servers = _weights_servers(zenoh_session, run_keys, 7, 12)
+    servers = _weights_servers(learner_session, run_keys, 7, 12)
     publishers = [MetricsPublisher(zenoh_session, run_keys, "actor", "a0"),
                   MetricsPublisher(zenoh_session, run_keys, "buffer", "0")]
     progress.open(wait=5.0)
@@ -130,7 +131,7 @@ def test_a_version_every_gate_refused_is_never_shown(zenoh_router, zenoh_session
             thing.close()
 
 
-def test_a_version_only_a_learners_metrics_claim_is_never_shown(zenoh_router, zenoh_session, run_keys):
+def test_a_version_only_a_learners_metrics_claim_is_never_shown(zenoh_router, zenoh_session, run_keys, learner_session):
     """Issue 20, goal 4: `tandem metrics` and the progress line showed a learner's own reported
     version whenever it was above the confirmed one, and any session may publish metrics under a
     learner's name. An attacker's learner metrics claiming v10^9 now move nothing shown: the
@@ -138,7 +139,7 @@ def test_a_version_only_a_learners_metrics_claim_is_never_shown(zenoh_router, ze
     out = io.StringIO()
     progress = Progress(TransportConfig(router=zenoh_router.endpoint, run=run_keys.run), out, 600.0,
                         interactive=None, log_interval=0.2, first_line=0.2)
-    servers = _weights_servers(zenoh_session, run_keys, 7, 12)
+    servers = _weights_servers(learner_session, run_keys, 7, 12)
     progress.open(wait=5.0)
     try:
         with open_session("client", connect=[zenoh_router.endpoint]) as attacker:

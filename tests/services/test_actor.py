@@ -19,11 +19,12 @@ from common.sim.grid import CURRENT, GRID_SHAPE
 from common.nets.networks import build_discriminator, build_explorer
 from common.transport.membership import MembershipWatcher
 from common.transport.session import open_session
+from common.transport.versions import pinned_source_id
 from common.transport.weights_server import WeightsServer
 from common.transport.codec import WireError
 from common.transport.messages import GridBatch, Segment, Weights, WeightsNotice
 from tests.services.actor_helpers import Collector, MetricsWatch, start_actor, stop_all
-from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import learner_session, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 NUM_CLASSES = 10  # the reference object set
 
@@ -72,12 +73,13 @@ def test_weights_server_stamps_publication_time(zenoh_session, run_keys):
 # The actor process
 
 
-def test_actor_publishes_grids_then_versioned_segments_and_picks_up_new_weights(zenoh_router, zenoh_session, run_keys):
+def test_actor_publishes_grids_then_versioned_segments_and_picks_up_new_weights(zenoh_router, zenoh_session, run_keys,
+                                                                                learner_session):
     grids = Collector(zenoh_session, run_keys.grids, GridBatch.decode)
     segments = Collector(zenoh_session, run_keys.segments, Segment.decode)
     metrics = MetricsWatch(zenoh_session, run_keys, "actor")
-    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
     actor = None
     try:
         actor = start_actor(zenoh_router.endpoint, run_keys, "a1", "--envs", "3")
@@ -135,9 +137,10 @@ def test_actor_publishes_grids_then_versioned_segments_and_picks_up_new_weights(
             thing.close()
 
 
-def test_late_actor_gets_current_weights_at_once_and_survives_a_killed_peer(zenoh_router, zenoh_session, run_keys):
-    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
+def test_late_actor_gets_current_weights_at_once_and_survives_a_killed_peer(zenoh_router, zenoh_session, run_keys,
+                                                                            learner_session):
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
     metrics = MetricsWatch(zenoh_session, run_keys, "actor")
     grids = Collector(zenoh_session, run_keys.grids, GridBatch.decode)
     members = MembershipWatcher(zenoh_session, run_keys, "actor", debounce=0.2)
@@ -232,13 +235,15 @@ def _nan_module(module):
 
 
 def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarted_learner(
-        zenoh_router, zenoh_session, run_keys):
+        zenoh_router, zenoh_session, run_keys, learner_session):
     sessions = contextlib.ExitStack()
     rogue_zenoh = sessions.enter_context(open_session("client", connect=[zenoh_router.endpoint]))
-    # A restarted learner is another process, so another zenoh session: another source.
-    restarted_zenoh = sessions.enter_context(open_session("client", connect=[zenoh_router.endpoint]))
-    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "learner-e")
-    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "learner-d")
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "learner-e")
+    # Its own session, closed below as a killed learner's would be.
+    first_learner = contextlib.ExitStack()
+    discriminator_zenoh = first_learner.enter_context(open_session(
+        "client", connect=[zenoh_router.endpoint], extra={"id": pinned_source_id(run_keys.run, "discriminator")}))
+    discriminator_server = WeightsServer(discriminator_zenoh, run_keys, "discriminator", "learner-d")
     metrics = MetricsWatch(zenoh_session, run_keys, "actor")
     rogues = []
     actor = restarted = None
@@ -273,9 +278,13 @@ def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarte
         publish(explorer_server, build_explorer("tiny"), 4)
         assert metrics.wait_for("a1", lambda f: f["explorer_version"] == 4, 10)
 
-        # The discriminator learner restarts under another id from an older checkpoint: the actor
-        # follows its lower number once the old source is gone.
+        # The discriminator learner restarts from an older checkpoint: another process, so another
+        # zenoh session, with the same pinned id. The actor follows its lower number once the old
+        # session's source token is gone.
         discriminator_server.close()
+        first_learner.close()
+        restarted_zenoh = sessions.enter_context(open_session(
+            "client", connect=[zenoh_router.endpoint], extra={"id": pinned_source_id(run_keys.run, "discriminator")}))
         restarted = WeightsServer(restarted_zenoh, run_keys, "discriminator", "learner-d2")
         publish(restarted, build_discriminator("tiny", NUM_CLASSES), 3)
         fields = metrics.wait_for("a1", lambda f: f["discriminator_version"] == 3, 10)
@@ -287,4 +296,5 @@ def test_actor_ignores_rogue_versions_refuses_nan_weights_and_follows_a_restarte
         for thing in (metrics, explorer_server, discriminator_server, restarted, *rogues):
             if thing is not None:
                 thing.close()
+        first_learner.close()
         sessions.close()

@@ -16,7 +16,8 @@ from common.transport.messages import SampleReply, SampleRequest, SegmentReply, 
 from tests.common.transport.test_identity import FakeWeightsServer
 from tests.common.transport.samples import make_segment
 from tests.services.helpers import GridSource, MetricsWatcher, ServiceProcess, grid_label
-from tests.zenoh_fixtures import run_keys, wait_for_subscribers, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
+from tests.zenoh_fixtures import (learner_session, run_keys, wait_for_subscribers, wait_until,  # noqa: F401 - fixtures
+                                  zenoh_router, zenoh_session)
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -190,10 +191,10 @@ def test_rejects_bad_messages_and_keeps_serving(zenoh_router, zenoh_session, run
 META = dict(arch="tiny", object_set="reference", num_classes=10)
 
 
-def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_path):
+def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_path, learner_session):
     buffer = start_buffer(zenoh_router, run_keys, tmp_path)
     # The test publishes versions as the explorer learner does: from a weights server.
-    explorer = WeightsServer(zenoh_session, run_keys, "explorer", "test-explorer")
+    explorer = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-explorer")
     try:
         with ready_metrics(zenoh_session, run_keys) as metrics:
             segments = MessagePublisher(zenoh_session, run_keys.segments, "test-actor")
@@ -238,13 +239,14 @@ def test_stale_segments_are_dropped(zenoh_router, zenoh_session, run_keys, tmp_p
         buffer.stop()
 
 
-def test_forged_explorer_versions_do_not_stop_explorer_training(zenoh_router, zenoh_session, run_keys, tmp_path):
+def test_forged_explorer_versions_do_not_stop_explorer_training(zenoh_router, zenoh_session, run_keys, tmp_path,
+                                                                learner_session):
     """Issue 10, finding 3, and issue 20, attack 1: a notice announcing a far-ahead explorer
     version, even stamped with the learner's own sender id, made the buffer drop every real
     segment as stale. The buffer now takes versions only from the reply of the session holding
     the live explorer weights token; the forged notice and a fake weights server are refused."""
     buffer = start_buffer(zenoh_router, run_keys, tmp_path, "--no-persist")
-    explorer = WeightsServer(zenoh_session, run_keys, "explorer", "0")
+    explorer = WeightsServer(learner_session("explorer"), run_keys, "explorer", "0")
     fake = None
     try:
         with ready_metrics(zenoh_session, run_keys) as metrics, \

@@ -26,7 +26,7 @@ from common.transport.pubsub import notice_publisher
 from common.transport.weights_server import WeightsServer
 from services.metrics.record import greedy_points, read_scalars, record
 from tests.services.helpers import MetricsWatcher, ServiceProcess
-from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import REPO_ROOT, learner_session, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 NUM_CLASSES = 10  # the reference object set
 TRIALS = 6
@@ -65,9 +65,10 @@ def eval_here(tmp_path, explorer, discriminator) -> dict:
     return evaluate(spec)
 
 
-def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_router, zenoh_session, run_keys):
-    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
+def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_router, zenoh_session, run_keys,
+                                                             learner_session):
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
     watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
     started = time.time() - 600.0  # the run began ten minutes ago
     # `tandem record` into a log directory, as `tandem train` runs it
@@ -158,9 +159,9 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
         discriminator_server.close()
 
 
-def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, zenoh_session, run_keys):
-    explorer_server = WeightsServer(zenoh_session, run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(zenoh_session, run_keys, "discriminator", "test-learner")
+def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, zenoh_session, run_keys, learner_session):
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
     watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
     evaluator = None
     try:

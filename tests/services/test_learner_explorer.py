@@ -31,7 +31,7 @@ from tests.services.actor_helpers import (
     start_together,
     stop_all,
 )
-from tests.zenoh_fixtures import run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import learner_session, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 NUM_CLASSES = 10
 SERVICE = "learner-explorer"
@@ -43,11 +43,11 @@ def publish_discriminator(server: WeightsServer, version: int) -> None:
 
 
 def test_learner_trains_on_actor_segments_checkpoints_on_sigterm_and_resumes(
-        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path, learner_session):
     endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
     notices = Collector(zenoh_session, run_keys.weights_notice("explorer"), WeightsNotice.decode)
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
-    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    discriminator = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-discriminator")
     buffer = actor = learner = None
     try:
         buffer, learner, actor = start_together(
@@ -115,14 +115,15 @@ def synthetic_segment(explorer_version: int, steps: int = 32, envs: int = 4) -> 
                    bootstrap_dones=np.zeros(envs, bool), explorer_version=explorer_version, discriminator_version=1)
 
 
-def test_segments_never_move_the_learners_version(zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+def test_segments_never_move_the_learners_version(zenoh_router, zenoh_session, run_keys, tmp_path: Path,
+                                                  learner_session):
     """Issue 20, attack 2: a segment claiming a version ahead (a crashed run's actors, or a lie)
     used to make the learner adopt that version and publish (one took it from v1,022 to
     v101,020). Data never moves a learner's version: such segments are refused and counted."""
     endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
     notices = Collector(zenoh_session, run_keys.weights_notice("explorer"), WeightsNotice.decode)
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
-    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    discriminator = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-discriminator")
     segments = MessagePublisher(zenoh_session, run_keys.segments, "old-actor")
     buffer = learner = None
     try:
@@ -150,13 +151,13 @@ def test_segments_never_move_the_learners_version(zenoh_router, zenoh_session, r
 
 
 def test_alternating_schedule_trains_one_iteration_per_explorer_phase(
-        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path, learner_session):
     endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
     schedule = ["--set", "schedule.mode=alternating", "--set", "schedule.explorer_steps_per_iteration=512"]
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
     phases = PhaseWatcher(zenoh_session, run_keys)
     broadcaster = PhaseBroadcaster(zenoh_session, run_keys, "test-discriminator")
-    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    discriminator = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-discriminator")
     buffer = actor = learner = None
     try:
         buffer, learner, actor = start_together(
@@ -196,7 +197,7 @@ def test_alternating_schedule_trains_one_iteration_per_explorer_phase(
 
 
 def test_a_forged_phase_moves_no_discriminator_version_and_the_schedule_goes_on(
-        zenoh_router, zenoh_session, run_keys, tmp_path: Path):
+        zenoh_router, zenoh_session, run_keys, tmp_path: Path, learner_session):
     """Issue 20, goal 1: phase messages are pub/sub, so any session may announce a phase. A forged
     ("explorer", i, v + 10^6) used to become the learner's discriminator version and the phase it
     trained in: no segment was of that version, the iteration never ended, and the genuine phase
@@ -210,7 +211,7 @@ def test_a_forged_phase_moves_no_discriminator_version_and_the_schedule_goes_on(
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
     announced = Collector(zenoh_session, phase_key(run_keys), decode_phase)  # every phase message, forged or not
     broadcaster = PhaseBroadcaster(zenoh_session, run_keys, "test-discriminator")
-    discriminator = WeightsServer(zenoh_session, run_keys, "discriminator", "test-discriminator")
+    discriminator = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-discriminator")
     buffer = actor = learner = None
 
     def handed_over(iteration: int) -> bool:

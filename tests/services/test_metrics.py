@@ -16,7 +16,7 @@ from common.transport.pubsub import MetricsPublisher
 from common.transport.messages import Metrics
 from common.transport.weights_server import WeightsServer
 from tests.services.test_metrics_summary import actor_fields
-from tests.zenoh_fixtures import REPO_ROOT, run_keys, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import REPO_ROOT, learner_session, run_keys, zenoh_router, zenoh_session  # noqa: F401
 
 
 def _unchecked(service: str, ident: str, fields: dict) -> tuple[bytes, bytes]:
@@ -65,11 +65,11 @@ def _metrics_cli(endpoint: str, run: str, *extra: str) -> subprocess.CompletedPr
     )
 
 
-def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_keys):  # noqa: F811
+def test_metrics_once_json_against_a_router(zenoh_router, zenoh_session, run_keys, learner_session):  # noqa: F811
     tokens = [declare_alive(zenoh_session, run_keys, s, i)
               for s, i in (("actor", "a0"), ("actor", "a1"), ("buffer", "0"), ("learner-discriminator", "0"))]
     # The explorer version shown is the one its live weights source serves (v6, as its learner says).
-    explorer_source = WeightsServer(zenoh_session, run_keys, "explorer", "0")
+    explorer_source = WeightsServer(learner_session("explorer"), run_keys, "explorer", "0")
     explorer_source.publish(b"e", version=6, arch="tiny", object_set="reference", num_classes=10)
     stop = threading.Event()
     thread = threading.Thread(target=_publish_fake_services, args=(zenoh_session, run_keys, stop), daemon=True)

@@ -27,7 +27,8 @@ from services.metrics.record import (
     scalars_of,
 )
 from services.metrics.summary import summarize
-from tests.zenoh_fixtures import REPO_ROOT, ChildProcess, run_keys, wait_for_subscribers, zenoh_router, zenoh_session  # noqa: F401
+from tests.zenoh_fixtures import (REPO_ROOT, ChildProcess, learner_session, run_keys, wait_for_subscribers,  # noqa: F401
+                                  zenoh_router, zenoh_session)
 
 
 def values(scalars, tag):
@@ -206,7 +207,7 @@ def test_evaluations_are_written_once_and_plotted_against_minutes(tmp_path):
     assert (tmp_path / "cli.png").is_file()
 
 
-def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, run_keys):  # noqa: F811
+def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, run_keys, learner_session):  # noqa: F811
     logdir = tmp_path / "tb"
     recorder = ChildProcess(
         ["-m", "common.cli", "record", "--logdir", str(logdir), "--connect", zenoh_router.endpoint,
@@ -217,7 +218,7 @@ def test_record_service_against_a_router(tmp_path, zenoh_router, zenoh_session, 
     actor = MetricsPublisher(zenoh_session, run_keys, "actor", "a7")
     learner = MetricsPublisher(zenoh_session, run_keys, "learner-explorer", "0")
     # The live explorer source serves v5; the learner's metrics go on to claim up to v11.
-    source = WeightsServer(zenoh_session, run_keys, "explorer", "0")
+    source = WeightsServer(learner_session("explorer"), run_keys, "explorer", "0")
     source.publish(b"e", version=5, arch="tiny", object_set="reference", num_classes=10)
     try:
         # Pub/sub keeps no history: publish once the recorder's subscription has reached us.

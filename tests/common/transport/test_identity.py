@@ -13,7 +13,8 @@ import zenoh
 
 from common.transport.pubsub import notice_publisher
 from common.transport.query import QueryServer, request
-from common.transport.session import make_config, open_session
+from common.transport.session import RouterUnreachable, make_config, open_session
+from common.transport.versions import pinned_source_id
 from common.transport.weights_client import WeightsClient
 from common.transport.weights_server import WeightsServer
 from common.transport.messages import Weights
@@ -164,3 +165,39 @@ def test_a_fake_weights_server_in_the_learners_name_is_never_used(zenoh_router, 
             if fake is not None:
                 fake.close()
     server.close()
+
+
+def test_a_pinned_client_refuses_a_source_token_holder_that_came_first(zenoh_router, run_keys):
+    """What the pin adds on a deployment without access control: a rogue that declares a source
+    token of its own and serves before the learner does was followed (first come); with the
+    run's pinned id (what every service uses) it is refused, and the learner followed once it
+    serves. An unpinned client, beside it, shows the difference."""
+    learner_id = pinned_source_id(run_keys.run, "discriminator")
+    with open_session("client", connect=[zenoh_router.endpoint]) as actor, \
+            open_session("client", connect=[zenoh_router.endpoint]) as attacker:
+        genuine = Weights.build(b"\x01" * 4000, kind="discriminator", version=1022, sender="0",
+                                published_at=time.time(), **META)
+        fake = FakeWeightsServer(attacker, run_keys, genuine, token_id=str(attacker.info.zid()))
+        pinned = WeightsClient(actor, run_keys, "discriminator", poll_interval=0.2, pinned_source=learner_id)
+        unpinned = WeightsClient(actor, run_keys, "discriminator", poll_interval=0.2)
+        server = None
+        try:
+            assert unpinned.wait(1322, timeout=10) is not None  # the fake's version + 300, all zeros
+            assert wait_until(lambda: pinned.gate.stats()["refused"]["not_pinned"] >= 1, 10), pinned.stats()
+            assert pinned.version is None
+            with open_session("client", connect=[zenoh_router.endpoint], extra={"id": learner_id}) as learner:
+                server = _genuine(learner, run_keys, "discriminator")
+                assert pinned.wait(1022, timeout=10) is not None
+                assert pinned.latest() == (1022, b"\x01" * 4000) and pinned.source == learner_id
+                # while the learner is connected, nobody else can open a session with its id
+                with pytest.raises(RouterUnreachable, match=learner_id):
+                    with open_session("client", connect=[zenoh_router.endpoint], wait=0.5, extra={"id": learner_id}):
+                        pass
+                server.close()
+                server = None
+        finally:
+            pinned.close()
+            unpinned.close()
+            fake.close()
+            if server is not None:
+                server.close()
