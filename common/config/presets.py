@@ -158,9 +158,12 @@ PRESETS["posemix-shifts"] = _derived("posemix", {
 # `posemix-shifts` with a dense reward beside the end's (ppo.true_class_gain): each move also pays
 # half the rise of the discriminator's probability of the true object. Resumed for 45 minutes on
 # models/posemix-shifts' run it cut the explorer's mean actions from 46 to 42 at 0.5% noise
-# (docs/results.md); the paper's sparse reward alone is `posemix-shifts`.
+# (docs/results.md); the paper's sparse reward alone is `posemix-shifts`. From scratch the
+# edge-follower teacher fades over 300 explorer versions, not kickstart's 600: on a quiet machine
+# the explorer passes v300 within 10 minutes, and the dense reward takes it below the teacher's
+# action count only once the teacher is off (60 minutes: 41.5-42.0 actions, models/scratch60).
 PRESETS["posemix-shifts-dense"] = _derived("posemix-shifts", {
-    "ppo": {"true_class_gain": 0.5},
+    "ppo": {"true_class_gain": 0.5, "teacher_updates": 300},
 })
 
 
