@@ -121,6 +121,7 @@ def open_session(
     if config is None:
         config = make_config(mode, connect, listen, **config_kwargs)
     deadline = time.monotonic() + max(0.0, wait)
+    session_id = (config_kwargs.get("extra") or {}).get("id")  # a configured id, named if refused
     warned = False
     while True:
         try:
@@ -129,11 +130,9 @@ def open_session(
         except zenoh.ZError as error:
             if time.monotonic() >= deadline:
                 if mode == "client" and connect:
-                    session_id = (config_kwargs.get("extra") or {}).get("id")
                     raise RouterUnreachable(connect, wait, error, session_id) from error
                 raise
             if not warned:
-                session_id = (config_kwargs.get("extra") or {}).get("id")
                 held = f" (or another session holds its id {session_id})" if session_id else ""
                 log.warning("cannot open a zenoh session (%s)%s; retrying for up to %.0f s", zenoh_error_text(error),
                             held, wait)

@@ -19,7 +19,7 @@ from common.transport.membership import MembershipWatcher
 from common.transport.pubsub import QueueSubscriber
 from common.transport.query import PendingRequest, RequestError, request_async
 from common.transport.session import RateLimitedLog
-from common.transport.versions import SOURCE_SERVICE, VersionGate
+from common.transport.versions import SOURCE_SERVICE, VersionGate, pinned_source_id
 from common.transport.codec import DEFAULT_MAX_BYTES, WireError
 from common.transport.keys import Keys
 from common.transport.messages import Weights, WeightsNotice
@@ -68,8 +68,8 @@ class WeightsClient:
     (`unconfirmed_by_origin`) when the source, asked afterwards, serves less.
 
     The gate (`common.transport.versions.VersionGate`) refuses replies from sessions without a
-    token, from any session but `pinned_source` when one is given (the services give the run's
-    `pinned_source_id`), and a second live source; a source that replaced a gone one, or a pinned
+    token, from any session but the run's `pinned_source_id` for this kind when `pinned` (the
+    services follow `transport.pin_sources`), and a second live source; a source that replaced a gone one, or a pinned
     one that went back (a restart from an older checkpoint), is followed even below the version
     held. The fetch asks every queryable (no consolidation) and takes the source's
     reply. `accept(weights)`, when given, runs before fetched weights replace the current ones:
@@ -89,13 +89,13 @@ class WeightsClient:
         max_bytes: int = DEFAULT_MAX_BYTES,
         accept: Callable[[Weights], Any] | None = None,
         notices_only: bool = False,
-        pinned_source: str | None = None,
+        pinned: bool = False,
     ) -> None:
         self.kind = kind
         self.on_update = on_update
         self.accept = accept
         self.notices_only = notices_only
-        self.gate = VersionGate(kind, pinned=pinned_source)
+        self.gate = VersionGate(kind, pinned=pinned_source_id(keys.run, kind) if pinned else None)
         self.weights_refused = 0
         # (source zid, version) of the last weights `accept` refused: a refused version is not
         # fetched again (its notice is re-sent every second); the next newer one is.

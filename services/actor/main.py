@@ -44,7 +44,6 @@ from common.config.modes import trained_kinds
 from common.config.schema import TandemConfig
 from common.transport.pubsub import MessagePublisher
 from common.transport.session import zenoh_message_limit
-from common.transport.versions import weights_source_pin
 from common.transport.weights_client import WeightsClient
 from common.transport.keys import WEIGHT_KINDS
 from common.transport.messages import GridBatch, Segment, Weights
@@ -139,7 +138,7 @@ class ActorService(Service):
             self._clients[kind] = self.closing(WeightsClient(
                 session, self.keys, kind, accept=self._on_weights,
                 poll_interval=self.config.actor.weights_poll, max_bytes=self.config.transport.max_message_bytes,
-                pinned_source=weights_source_pin(self.config.transport, kind),
+                pinned=self.config.transport.pin_sources,
             ))
         log.info("actor %s: %d envs, objects %r, explorer %s (%s), discriminator %s (%s), seed %d", self.id,
                  self.core.num_envs, self.object_set, self.config.actor.explorer, self.config.network.explorer_arch,

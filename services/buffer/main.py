@@ -77,7 +77,6 @@ from common.transport.query import QueryServer
 from common.transport.schedule import MODES
 from common.transport.sequence import SequenceTracker
 from common.transport.session import zenoh_message_limit
-from common.transport.versions import weights_source_pin
 from common.transport.weights_client import WeightsClient
 from services.base import Service, add_common_arguments, add_config_flags, config_from_args, configure_logging
 
@@ -165,7 +164,7 @@ class BufferService(Service):
         ))
         self.explorer_weights = self.closing(WeightsClient(
             session, keys, "explorer", notices_only=True, on_update=self._on_explorer_version,
-            pinned_source=weights_source_pin(self.config.transport, "explorer")))
+            pinned=self.config.transport.pin_sources))
         limit = zenoh_message_limit(self.config.transport)  # a reply above it would vanish: refused, counted
         self.sample_server = self.closing(QueryServer(session, keys.buffer_sample, self._serve_sample, name="sample",
                                                       max_message_bytes=limit))

@@ -47,7 +47,6 @@ from common.config.schema import TandemConfig
 from common.evaluation.all_in_one import ALL_IN_ONE, NO_DISCRIMINATOR
 from common.evaluation.trials import EvalSpec, evaluate
 from common.transport.metrics_schema import EVALUATOR as EVALUATOR_METRICS
-from common.transport.versions import weights_source_pin
 from common.transport.weights_client import WeightsClient
 from common.transport.keys import WEIGHT_KINDS
 from common.transport.messages import Weights
@@ -153,7 +152,7 @@ class EvaluatorService(Service):
             self._clients[kind] = self.closing(WeightsClient(
                 session, self.keys, kind, accept=self._on_weights,
                 poll_interval=self.config.actor.weights_poll, max_bytes=self.config.transport.max_message_bytes,
-                pinned_source=weights_source_pin(self.config.transport, kind),
+                pinned=self.config.transport.pin_sources,
             ))
         self.state = "waiting for weights"
         self._thread = threading.Thread(target=self._evaluate_loop, name="evaluate", daemon=True)

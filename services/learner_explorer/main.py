@@ -77,7 +77,6 @@ from common.transport.schedule import (
 from common.replay.segment_queue import oldest_fresh_version
 from common.transport.replay_client import NoReply, SegmentClient
 from common.transport.session import RateLimitedLog
-from common.transport.versions import weights_source_pin
 from common.transport.weights_client import WeightsClient
 from common.transport.messages import Segment, WeightsNotice
 from services.base import (LearnerService, add_common_arguments, add_config_flags, add_torch_threads_argument,
@@ -153,7 +152,7 @@ class ExplorerLearnerService(LearnerService):
         # (common.transport.versions); a notice alone never does.
         self.disc_versions = self.closing(WeightsClient(
             session, self.keys, "discriminator", notices_only=True, on_update=self._on_discriminator_version,
-            pinned_source=weights_source_pin(self.config.transport, "discriminator")))
+            pinned=self.config.transport.pin_sources))
         if self.alternating:
             self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
             # Anyone may announce a phase (pub/sub has no trustworthy sender): an explorer phase

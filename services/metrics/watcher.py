@@ -18,7 +18,6 @@ from typing import Any
 from common.transport.membership import MembershipWatcher
 from common.transport.pubsub import QueueSubscriber
 from common.transport.session import RateLimitedLog
-from common.transport.versions import pinned_source_id
 from common.transport.weights_client import WeightsClient
 from common.transport.keys import WEIGHT_KINDS
 from common.transport.messages import Metrics
@@ -64,9 +63,7 @@ class MetricsWatcher:
         # confirmed them), never as a notice claims: a refused v1e9 notice used to be shown as
         # the run's version for good (issue 20). Pinned as the services are (transport.pin_sources).
         self.version_clients = {
-            kind: WeightsClient(session, keys, kind, notices_only=True,
-                                pinned_source=pinned_source_id(keys.run, kind) if pin_sources else None)
-            for kind in WEIGHT_KINDS}
+            kind: WeightsClient(session, keys, kind, notices_only=True, pinned=pin_sources) for kind in WEIGHT_KINDS}
         self._closables.extend(self.version_clients.values())
         self.membership = MembershipWatcher(session, keys, debounce=1.0) if watch_alive else None
         if self.membership is not None:

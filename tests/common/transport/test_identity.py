@@ -178,7 +178,7 @@ def test_a_pinned_client_refuses_a_source_token_holder_that_came_first(zenoh_rou
         genuine = Weights.build(b"\x01" * 4000, kind="discriminator", version=1022, sender="0",
                                 published_at=time.time(), **META)
         fake = FakeWeightsServer(attacker, run_keys, genuine, token_id=str(attacker.info.zid()))
-        pinned = WeightsClient(actor, run_keys, "discriminator", poll_interval=0.2, pinned_source=learner_id)
+        pinned = WeightsClient(actor, run_keys, "discriminator", poll_interval=0.2, pinned=True)
         unpinned = WeightsClient(actor, run_keys, "discriminator", poll_interval=0.2)
         server = None
         try:
