@@ -67,7 +67,8 @@ class DriverClient:
         good = [r for r in replies if r.ok]
         if not good:
             errors = "; ".join(r.error or "" for r in replies)
-            if errors.strip().lower() == "timeout":
+            # zenoh may report one timeout per route the query took: "Timeout; Timeout" is no answer too
+            if all((r.error or "").strip().lower() == "timeout" for r in replies):
                 raise DriverFault(f"the driver did not answer within {timeout:g} s ({key})")
             raise DriverFault(f"the driver refused the request: {errors}")
         try:
