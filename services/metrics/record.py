@@ -15,9 +15,12 @@ Every numeric field of every metrics message becomes one scalar tag ``<service>/
   (the run's wall time when that evaluation began) and eval_seconds.
 
 Versions (issue 20): ``versions/<kind>/published`` is what the live weights source's own session
-confirmed, and ``learners/<kind>/version`` is never above it. A learner's metrics message could
-be anyone's on an open deployment, so the fields where it reports its own version
-(`services.metrics.summary.LEARNER_OWN_VERSIONS`) get no ``<service>/<id>/`` curve.
+confirmed, and ``learners/<kind>/version``, ``versions/<kind>/actors_min`` and ``actors_max`` are
+never above it. A metrics message could be anyone's on an open deployment, so the fields where a
+learner reports its own version (`services.metrics.summary.LEARNER_OWN_VERSIONS`) or an actor or
+the evaluator the versions it holds (`services.metrics.summary.HELD_VERSIONS`) get no
+``<service>/<id>/`` curve, and ``evaluator/explorer_version`` and ``discriminator_version`` are
+written only up to the confirmed version of their kind.
 
 The step is whole seconds since the first recording into this log directory (kept in the file
 ``.tandem_record_start``, so a restarted run continues its curves), or with ``--step env_steps``
@@ -52,7 +55,8 @@ from common.transport import metrics_schema
 from common.transport.session import open_client
 from common.transport.keys import Keys
 from services.base import add_common_arguments, config_from_args, configure_logging
-from services.metrics.summary import ACTOR_FIELDS, EVALUATOR_FIELDS, LEARNER_OWN_VERSIONS, flatten, number, role_of
+from services.metrics.summary import (ACTOR_FIELDS, EVALUATOR_FIELDS, HELD_VERSIONS, LEARNER_OWN_VERSIONS,
+                                     at_most_confirmed, flatten, number, role_of)
 from services.metrics.watcher import MetricsWatcher
 
 log = logging.getLogger("tandem.record")
@@ -82,6 +86,15 @@ EVALUATOR_TAGS: dict[str, str] = {f"evaluator/{name}": EVALUATOR_FIELDS[name] fo
     "eval_seconds",
 )}
 EVALUATIONS = EVALUATOR_FIELDS["evaluations"]
+# Fields that are claims about versions (the module doc): no per-service curve. The held versions
+# by their declared field names.
+VERSION_CLAIMS: dict[str, tuple[str, ...]] = {
+    **LEARNER_OWN_VERSIONS,
+    **{role: tuple((ACTOR_FIELDS if role == "actor" else EVALUATOR_FIELDS)[column] for column in columns)
+       for role, columns in HELD_VERSIONS.items()},
+}
+# evaluator/<tag> -> the weights kind whose confirmed version caps it
+EVALUATOR_VERSION_TAGS = {f"evaluator/{column}": kind for column, kind in HELD_VERSIONS["evaluator"].items()}
 ENV_STEPS = ACTOR_FIELDS["env_steps"]
 GREEDY_THRESHOLDS = (0.8, 0.9, 0.95, 0.98)  # issue 18 asks for the minutes to 0.95 and 0.98
 for _kind in ("discriminator", "explorer"):
@@ -106,10 +119,10 @@ def _tag_part(text: str) -> str:
 
 def scalars_of(service: str, ident: str, fields: dict[str, Any]) -> dict[str, float]:
     """{"<service>/<id>/<field>": value} for every numeric (or boolean) field, nested with '/',
-    but a learner's report of its own version (a claim: see the module doc)."""
+    but the versions a service reports as its own or as held (claims: see the module doc)."""
     out: dict[str, float] = {}
     prefix = f"{_tag_part(service)}/{_tag_part(ident)}"
-    claims = LEARNER_OWN_VERSIONS.get(role_of(service), ())
+    claims = VERSION_CLAIMS.get(role_of(service), ())
     for name, value in flatten(fields).items():
         if name in SKIP_FIELDS or name in claims:
             continue
@@ -186,16 +199,20 @@ class Recorder:
             return int(self.env_steps.total)
         return max(0, int((wall_time if wall_time is not None else time.time()) - self.start))
 
-    def record_message(self, service: str, ident: str, fields: dict[str, Any], wall_time: float | None = None) -> int:
-        """Write one metrics message's scalars; returns how many."""
+    def record_message(self, service: str, ident: str, fields: dict[str, Any], wall_time: float | None = None,
+                       confirmed: dict[str, int] | None = None) -> int:
+        """Write one metrics message's scalars; returns how many. `confirmed`: per weights kind, the
+        version its live source confirmed (`MetricsWatcher.confirmed_versions`), which caps the
+        versions an evaluation reports; a kind without one gets no version tag."""
         wall_time = time.time() if wall_time is None else wall_time
         self.env_steps.observe(service, ident, fields)
         scalars = scalars_of(service, ident, fields)
         if role_of(service) == "evaluator":
-            scalars.update(self._new_evaluation(service, ident, fields))
+            scalars.update(self._new_evaluation(service, ident, fields, confirmed or {}))
         return self._write(scalars, wall_time)
 
-    def _new_evaluation(self, service: str, ident: str, fields: dict[str, Any]) -> dict[str, float]:
+    def _new_evaluation(self, service: str, ident: str, fields: dict[str, Any],
+                        confirmed: dict[str, int]) -> dict[str, float]:
         """The evaluator/... scalars when this message reports an evaluation not written yet."""
         count = number(fields.get(EVALUATIONS))
         if count is None or count < 1 or number(fields.get(EVALUATOR_TAGS["evaluator/greedy_success"])) is None:
@@ -206,6 +223,8 @@ class Recorder:
         out = {}
         for tag, name in EVALUATOR_TAGS.items():
             value = number(fields.get(name))
+            if tag in EVALUATOR_VERSION_TAGS:
+                value = at_most_confirmed(value, confirmed.get(EVALUATOR_VERSION_TAGS[tag]))
             if value is not None:
                 out[tag] = value
         return out
@@ -456,7 +475,8 @@ def record(config: Any, logdir: str | Path, stop: threading.Event, *, step_mode:
                     try:
                         while True:
                             service, ident, entry = inbox.get_nowait()
-                            recorder.record_message(service, ident, entry["fields"], entry["received"])
+                            recorder.record_message(service, ident, entry["fields"], entry["received"],
+                                                    confirmed=watcher.confirmed_versions())
                             messages += 1
                     except queue.Empty:
                         pass

@@ -11,8 +11,10 @@ Versions (issue 20): a learner's metrics message says which version it publishes
 deployment any session may send a metrics message under its name, so that number is a claim. What
 is shown as a kind's version (``versions[kind]["published"]``) is the one its live weights source's
 own session confirmed (`versions`, from the watcher's gated `WeightsClient`s), and a learner's
-``version`` never goes above it. The actors' and the evaluator's versions are those they report
-holding, each from its own gate.
+``version`` never goes above it. The same holds for the versions an actor or the evaluator reports
+holding: each comes from that service's own gate, but its metrics message could be anyone's, so it
+is shown only up to the confirmed version of its kind (`HELD_VERSIONS`), and not at all while
+nothing of that kind is confirmed.
 """
 
 from __future__ import annotations
@@ -67,6 +69,14 @@ LEARNER_OWN_VERSIONS: dict[str, tuple[str, ...]] = {
 for _role, _paths in LEARNER_OWN_VERSIONS.items():
     for _path in _paths:  # a renamed field fails here, not as a claim left in
         metrics_schema.RECORDS[_role.replace("_", "-")].field(_path.split(".")[0])
+# The versions an actor or the evaluator reports holding, by the summary's column name, and the
+# weights kind each one is of: capped at that kind's confirmed version (the module doc).
+HELD_VERSIONS: dict[str, dict[str, str]] = {
+    role: {f"{kind}_version": kind for kind in ("explorer", "discriminator")} for role in ("actor", "evaluator")
+}
+for _role, _columns in HELD_VERSIONS.items():
+    for _column in _columns:  # the columns are read from the declared records
+        assert _column in (ACTOR_FIELDS if _role == "actor" else EVALUATOR_FIELDS), (_role, _column)
 
 # Counters differenced into rates when a service's own rate is null (its first message).
 ACTOR_RATES = {"steps_per_s": "env_steps", "episodes_per_s": "episodes"}
@@ -178,9 +188,10 @@ def counters(flat: Mapping[str, Any], words: tuple[str, ...]) -> dict[str, float
     return out
 
 
-def _at_most_confirmed(reported: float | None, confirmed: Any) -> float | None:
-    """A learner's reported version, never above the version its live source confirmed; None when
-    nothing is confirmed (a report alone is a claim anyone could send)."""
+def at_most_confirmed(reported: float | None, confirmed: Any) -> float | None:
+    """A reported version (a learner's own, or one an actor or the evaluator says it holds), never
+    above the version the kind's live source confirmed; None when nothing is confirmed (a report
+    alone is a claim anyone could send)."""
     confirmed = number(confirmed)
     if reported is None or confirmed is None:
         return None
@@ -223,7 +234,8 @@ def summarize(
         `stale_after` seconds on the receive time, decides who counts).
     versions: per weights kind, the version its live weights server confirmed (what the gate
         accepted, `common.transport.versions`). The only source of the versions shown as
-        published; a learner's own `version` is capped at it, and without it both read None.
+        published; a learner's own `version` and the versions actors and the evaluator report
+        holding are capped at it, and without it all of them read None.
     now: the local time.time() the receive times compare with (default: now).
 
     Returns a JSON-able dict: "actors", "buffer", "learners", "versions", "evaluator" (the last
@@ -264,7 +276,9 @@ def summarize(
         if role == "evaluator":
             row["state"] = fields.get("state") if isinstance(fields.get("state"), str) else None
         if role.startswith("learner_"):
-            row["version"] = _at_most_confirmed(row["version"], (versions or {}).get(role[len("learner_"):]))
+            row["version"] = at_most_confirmed(row["version"], (versions or {}).get(role[len("learner_"):]))
+        for column, kind in HELD_VERSIONS.get(role, {}).items():
+            row[column] = at_most_confirmed(row.get(column), (versions or {}).get(kind))
         if rates and (service, ident) in prev_by_key:
             prev_fields, prev_sent, _ = _entry(prev_by_key[(service, ident)])
             prev_flat = flatten(prev_fields)

@@ -93,8 +93,12 @@ class MetricsWatcher:
             latest = {k: dict(v) for k, v in self._latest.items()}
             previous = {k: dict(h[0]) for k, h in self._history.items() if len(h) > 1}
         alive = self.membership.members() if self.membership is not None else None
-        versions = {kind: client.version for kind, client in self.version_clients.items() if client.version is not None}
-        return {"latest": latest, "previous": previous, "alive": alive, "versions": versions}
+        return {"latest": latest, "previous": previous, "alive": alive, "versions": self.confirmed_versions()}
+
+    def confirmed_versions(self) -> dict[str, int]:
+        """Per weights kind, the version its live source's own session confirmed (kinds without one
+        are left out): the only versions shown or recorded as accepted."""
+        return {kind: client.version for kind, client in self.version_clients.items() if client.version is not None}
 
     def summary(self, now: float | None = None) -> dict[str, Any]:
         snap = self.snapshot()

@@ -63,7 +63,7 @@ def test_summarize_sums_actors_and_weights_their_windows():
         ("actor", "a1"): entry(actor_fields(envs=8, steps_per_s=100.0, episodes_per_s=0.5, success_rate=1.0,
                                             episode_length=10.0, episode_window=100, explorer_version=6)),
     }
-    summary = summarize(latest, alive=[("actor", "a0"), ("actor", "a1")], now=NOW)
+    summary = summarize(latest, alive=[("actor", "a0"), ("actor", "a1")], versions={"explorer": 7}, now=NOW)
     actors = summary["actors"]
     assert actors["alive"] == 2
     assert actors["envs"] == 12
@@ -190,6 +190,33 @@ def test_a_version_only_a_learners_metrics_claim_is_never_shown():
     assert unconfirmed["versions"]["explorer"]["published"] is None
     assert unconfirmed["versions"]["discriminator"]["published"] is None
     assert unconfirmed["learners"]["explorer"]["version"] is None
+    assert "1,000,000" not in render_text(unconfirmed)
+
+
+def test_a_held_version_an_actors_or_the_evaluators_metrics_claim_is_never_shown():
+    """Issue 20, goal 1 on an open deployment: any session may publish metrics under an actor's or
+    the evaluator's name, so a version one of them reports holding is shown only up to the
+    confirmed version of its kind, and not at all while nothing of that kind is confirmed."""
+    evaluator_fields = {"greedy_success": 0.9, "evaluations": 3, "explorer_version": 10**9,
+                        "discriminator_version": 5}
+    latest = {
+        ("actor", "genuine"): entry(actor_fields(explorer_version=6, discriminator_version=11)),
+        ("actor", "forged"): entry(actor_fields(explorer_version=10**9, discriminator_version=10**9 + 1)),
+        ("evaluator", "0"): entry(evaluator_fields),
+    }
+    summary = summarize(latest, versions={"explorer": 7, "discriminator": 12}, now=NOW)
+    assert summary["versions"]["explorer"] == {"published": 7, "actors_min": 6, "actors_max": 7, "lag": 1}
+    assert summary["versions"]["discriminator"] == {"published": 12, "actors_min": 11, "actors_max": 12, "lag": 1}
+    rows = {(r["service"], r["id"]): r for r in summary["services"]}
+    assert rows[("actor", "forged")]["explorer_version"] == 7
+    assert rows[("actor", "genuine")]["explorer_version"] == 6  # below the confirmed one: as reported
+    assert summary["evaluator"]["explorer_version"] == 7 and summary["evaluator"]["discriminator_version"] == 5
+    assert "1,000,000" not in render_text(summary)
+
+    unconfirmed = summarize(latest, versions={"explorer": 7}, now=NOW)  # no discriminator source yet
+    assert unconfirmed["versions"]["discriminator"]["actors_min"] is None
+    assert unconfirmed["versions"]["discriminator"]["actors_max"] is None
+    assert unconfirmed["evaluator"]["discriminator_version"] is None
     assert "1,000,000" not in render_text(unconfirmed)
 
 

@@ -30,7 +30,8 @@ def evaluator_fields(**extra):
 
 def test_summarize_and_render_show_the_greedy_evaluation():
     latest = {("actor", "a0"): entry(actor_fields()), ("evaluator", "0"): entry(evaluator_fields())}
-    summary = summarize(latest, alive=[("actor", "a0"), ("evaluator", "0")], now=NOW)
+    summary = summarize(latest, alive=[("actor", "a0"), ("evaluator", "0")],
+                        versions={"explorer": 40, "discriminator": 42}, now=NOW)
     evaluator = summary["evaluator"]
     assert evaluator["greedy_success"] == 0.84 and evaluator["greedy_actions"] == 61.5
     assert evaluator["explorer_version"] == 40 and evaluator["discriminator_version"] == 42

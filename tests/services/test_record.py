@@ -72,6 +72,24 @@ def test_a_learners_report_of_its_own_version_gets_no_curve():
     assert scalars == {"learner-discriminator/0/loss": 0.25}
 
 
+def test_the_versions_an_actor_or_the_evaluator_reports_holding_are_capped_or_left_out(tmp_path):
+    """Issue 20, goal 1 on an open deployment: any session may publish metrics as an actor or the
+    evaluator, so the versions they report holding get no per-service curve, and an evaluation's
+    versions are written only up to the confirmed ones (none for a kind nothing confirmed)."""
+    assert scalars_of("actor", "a0", {"explorer_version": 10**9, "discriminator_version": 10**9, "env_steps": 5}) \
+        == {"actor/a0/env_steps": 5.0}
+    assert "evaluator/0/explorer_version" not in scalars_of("evaluator", "0", {"explorer_version": 10**9})
+    recorder = Recorder(tmp_path)
+    forged = {"state": "waiting", "evaluations": 1, "greedy_success": 0.5, "explorer_version": 10**9,
+              "discriminator_version": 10**9}
+    recorder.record_message("evaluator", "0", forged, wall_time=recorder.start + 1, confirmed={"explorer": 7})
+    recorder.close()
+    scalars = read_scalars(tmp_path)
+    assert values(scalars, "evaluator/explorer_version") == [7.0]
+    assert "evaluator/discriminator_version" not in scalars
+    assert values(scalars, "evaluator/greedy_success") == [0.5]
+
+
 def test_recorder_writes_events_that_read_back(tmp_path):
     recorder = Recorder(tmp_path, flush_secs=1)
     start = recorder.start
@@ -165,7 +183,8 @@ def test_evaluations_are_written_once_and_plotted_against_minutes(tmp_path):
             fields.update(greedy_success=success, greedy_actions=200 - 100 * success, greedy_explored=50.0,
                           explorer_version=versions[0], discriminator_version=versions[1], elapsed_s=elapsed,
                           eval_seconds=30.0)
-        recorder.record_message("evaluator", "0", fields, wall_time=start + second)
+        recorder.record_message("evaluator", "0", fields, wall_time=start + second,
+                                confirmed={"explorer": 100, "discriminator": 100})
 
     heartbeat(5, 0)  # no evaluation yet: nothing under evaluator/
     heartbeat(130, 1, 0.5, 120.0, (3, 4))
