@@ -185,14 +185,20 @@ class Topology:
         return tuple(sorted((s for s in self.services if s.launch is not None), key=lambda s: s.launch.start))
 
 
-def _learner_grants(kind: str, pulls: str) -> tuple[Grant, ...]:
-    """The two learners' grants differ only in their weights kind and the buffer queryable they pull."""
+def _learner_grants(kind: str, pulls: str, peer: str) -> tuple[Grant, ...]:
+    """The two learners' grants differ only in their weights kind, the buffer queryable they pull
+    and the other learner (`peer`, its weights kind) whose phase announcements they follow."""
     return (
         Grant("notice", "put", (f"weights/{kind}/notice", "control/**")),
         Grant("serve", "serve", (f"weights/{kind}/serve", f"weights/{kind}/version")),
         Grant("pull", "query", (f"buffer/{pulls}",)),
         # the token that names the live source of this kind's weights (common.transport.versions)
         Grant("source", "token", (f"alive/weights-{kind}/*",)),
+        # The alternating schedule: a phase counts only as its announcer's own reply to a query
+        # (common.transport.schedule, "Trust"), so each learner serves what it announces and asks
+        # the other learner for what that one announces.
+        Grant("announce", "serve", (f"control/phase/announcer/{kind}",)),
+        Grant("follow", "query", (f"control/phase/announcer/{peer}",)),
     )
 
 
@@ -220,12 +226,13 @@ TOPOLOGY = Topology((
             launch=Launch(start=2, stop_share=0.86, essential=True, ready_timeout_s=90.0),
             metrics_record="buffer"),
     Service("learner-explorer", "services.learner_explorer.main", "PPO learner; publishes explorer weights",
-            role="learner-explorer", grants=_learner_grants("explorer", pulls="segments"), trains="explorer",
+            role="learner-explorer", grants=_learner_grants("explorer", pulls="segments", peer="discriminator"),
+            trains="explorer",
             launch=Launch(start=4, stop_share=0.75, when="trained", essential=True),
             metrics_record="learner-explorer"),
     Service("learner-discriminator", "services.learner_discriminator.main",
             "CNN learner; publishes discriminator weights",
-            role="learner-discriminator", grants=_learner_grants("discriminator", pulls="sample"),
+            role="learner-discriminator", grants=_learner_grants("discriminator", pulls="sample", peer="explorer"),
             trains="discriminator",
             launch=Launch(start=3, stop_share=0.75, when="trained", essential=True),
             metrics_record="learner-discriminator"),

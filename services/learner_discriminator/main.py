@@ -36,9 +36,14 @@ buffer is too small or the sample/insert ratio says wait) or no reply backs off 
   fetched once when it starts, so that its epochs are compared on the same grids. A checkpoint
   is written after every iteration and on exit; the phase last announced is kept in
   ``<learner.checkpoint_dir>/discriminator_schedule.json`` so a restart picks up where it stopped
-  (or where the phase messages it hears say the run is). Anyone may publish a phase message: it
-  follows only the explorer's hand-overs, and only those naming a version it published, counting
-  the others in ``phases_rejected`` (issue 20).
+  (or where the explorer learner's announcements say the run is). Anyone may publish a phase
+  message (issue 20), so one heard is only a hint: it follows only the explorer learner's
+  hand-overs as that learner's pinned session itself answers a query of what it announces
+  (`PhaseWatcher(announcer="explorer")`, common.transport.schedule's "Trust"), and only those
+  naming a version it published. What it does not follow is counted in ``phases_rejected``, by
+  reason in ``phase_heard.rejected_by_reason``: ``not_announcer``, ``not_announced`` (a forgery,
+  also one naming a version it published and another iteration), ``unanswered`` and
+  ``unpublished_version``.
 
 SIGINT/SIGTERM: the current step ends, weights trained since the last publication are published
 as a new version, the checkpoint is written, and the process exits (well within 10 s).
@@ -66,6 +71,7 @@ from common.transport.replay_client import NoReply, SampleClient
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
+    REFUSALS,
     Phase,
     PhaseBroadcaster,
     PhaseWatcher,
@@ -121,7 +127,8 @@ class DiscriminatorLearnerService(LearnerService):
         self.phase: Phase | None = None
         self.iteration: DiscriminatorIteration | None = None  # the one running, for metrics
         self.iterations_done = 0
-        self.phases_rejected = 0  # discriminator phases naming a version this learner never reached
+        # hand-overs the explorer learner announced naming a version this learner never reached
+        self.phases_naming_unpublished = 0
         self._phase_log = RateLimitedLog(log, 10.0)
 
     def build_learner(self, config, object_set):
@@ -140,15 +147,20 @@ class DiscriminatorLearnerService(LearnerService):
         self.train_client = SampleClient(session, self.keys, self.id, **common)
         self.holdout_client = SampleClient(session, self.keys, self.id, **common)
         if self.alternating:
-            # Anyone may announce a phase (pub/sub has no trustworthy sender, issue 20). Explorer
+            # What it announces, served to the explorer learner's queries from this session,
+            # whose id (pinned) is what that learner trusts.
+            self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id, kind=self.kind))
+            # Anyone may publish a phase (pub/sub has no trustworthy sender, issue 20). Explorer
             # phases are this learner's own announcements, so it follows only the explorer's
-            # hand-overs, and only those naming a version it published: a forged explorer phase
-            # of the next iteration would otherwise hide the genuine hand-over for good.
+            # hand-overs, as the explorer learner's session itself answers them (the iteration is
+            # bound to it), and only those naming a version it published: a forged explorer phase
+            # of the next iteration would otherwise hide the genuine hand-over for good. Its own
+            # discriminator phases, heard too, are its own (`own`).
             self.watcher = self.closing(PhaseWatcher(
-                session, self.keys, only=DISCRIMINATOR,
+                session, self.keys, announcer="explorer", pinned=self.config.transport.pin_sources,
+                only=DISCRIMINATOR, own=self.broadcaster,
                 confirmed=lambda phase: phase.discriminator_version <= self.learner.version,
                 on_unconfirmed=self._on_unconfirmed_phase))
-            self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
         log.info("discriminator learner: %s schedule, %s net on %s, version %d",
                  self.mode, self.learner.arch, self.learner.device, self.learner.version)
 
@@ -185,7 +197,8 @@ class DiscriminatorLearnerService(LearnerService):
 
     # -- alternating schedule ------------------------------------------------------------------------
     def _run_alternating(self) -> None:
-        self.pause(LISTEN_ON_START)  # hear where the run is before acting
+        # Learn where the run is before acting: the watcher asks the explorer learner at once.
+        self.pause(LISTEN_ON_START)
         heard, own = self.watcher.latest(), self._read_own_phase()
         state = heard if heard is not None and heard.is_after(own) else own
         if state is None:
@@ -205,7 +218,7 @@ class DiscriminatorLearnerService(LearnerService):
 
     def _on_unconfirmed_phase(self, phase: Phase) -> None:
         if phase.discriminator_version > self.learner.version:  # not a re-publication naming an older one
-            self.phases_rejected += 1
+            self.phases_naming_unpublished += 1
             self._phase_log(logging.WARNING, "phase %s not followed: this learner is at v%d", phase,
                             self.learner.version)
 
@@ -372,6 +385,11 @@ class DiscriminatorLearnerService(LearnerService):
             "weights": self.weights.stats() if self.weights is not None else {},
         }
         if self.alternating:
+            # Who said it (the watcher's refusals, common.transport.schedule.REFUSALS), then, for
+            # the explorer learner's own hand-overs, the version they name.
+            rejected_by_reason = (self.watcher.refused_by_reason() if self.watcher is not None
+                                  else dict.fromkeys(REFUSALS, 0))
+            rejected_by_reason["unpublished_version"] = self.phases_naming_unpublished
             fields.update(
                 phase=None if self.phase is None else self.phase.phase,
                 iteration=None if self.phase is None else self.phase.iteration,
@@ -379,8 +397,9 @@ class DiscriminatorLearnerService(LearnerService):
                 epoch_accuracies=[] if self.iteration is None else list(self.iteration.accuracies),
                 best_epoch_accuracy=trainer.best_accuracy,
                 iterations_done=self.iterations_done,
-                phase_heard=self.watcher.stats() if self.watcher is not None else None,
-                phases_rejected=self.phases_rejected,
+                phase_heard=None if self.watcher is None else {**self.watcher.stats(),
+                                                               "rejected_by_reason": rejected_by_reason},
+                phases_rejected=sum(rejected_by_reason.values()),
             )
         return LEARNER_DISCRIMINATOR_METRICS.build(**fields)
 

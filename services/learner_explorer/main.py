@@ -40,11 +40,16 @@ segments and update whenever a batch is ready. Schedules (``schedule.mode``):
   ``("discriminator", i + 1, v)`` (re-published every second by a `PhaseBroadcaster`) and idles.
   The last finished iteration is kept in ``explorer_schedule.json`` beside the checkpoint, so a
   restarted learner neither repeats an iteration nor loses the hand-over. Anyone may publish a
-  phase message, so the v it names is a hint (issue 20): the learner follows ``("explorer", i,
-  v)`` only once its discriminator `WeightsClient` holds v from the live source's own session,
-  and asks that client to confirm it; a phase naming another version is never followed, never
-  moves ``discriminator_version_seen`` and is counted in ``phases_rejected_by_reason``
-  (``unconfirmed``: above what the source serves when asked; ``older``: below it).
+  phase message (issue 20), so one heard is only a hint: the learner follows ``("explorer", i,
+  v)`` only as the discriminator learner's own reply to a query of what it announces (its
+  pinned session, `PhaseWatcher(announcer="discriminator")`), and only once its discriminator
+  `WeightsClient` holds v from the live source's own session, asking that client to confirm it.
+  A phase it does not follow never moves ``discriminator_version_seen`` nor the iteration, and
+  is counted in ``phases_rejected_by_reason``: ``not_announcer`` (a reply from another session),
+  ``not_announced`` (heard, but not what the discriminator learner announces: a forgery, also
+  one naming the genuine version and another iteration), ``unanswered`` (heard while the
+  discriminator learner gave no reply), and, for an announced one, ``unconfirmed`` (a version
+  above what the source serves when asked) or ``older`` (below it).
 
 Checkpoints every ``learner.checkpoint_interval`` seconds and on exit (SIGINT/SIGTERM: the
 current request or update finishes, then the final checkpoint is written).
@@ -68,6 +73,7 @@ from common.training.learners import ExplorerLearner, nonfinite_stats
 from common.transport.schedule import (
     EXPLORER,
     LISTEN_ON_START,
+    REFUSALS,
     Phase,
     PhaseBroadcaster,
     PhaseWatcher,
@@ -116,9 +122,9 @@ class ExplorerLearnerService(LearnerService):
         # segments refused here (and those stale by the lag rule, in stale_dropped)
         self.rejected = {"buffer_stale": 0, "wrong_discriminator": 0, "foreign_version": 0, "bad_reply": 0,
                          "bad_actions": 0}
-        # explorer phases not followed because they named a discriminator version below the one
-        # its live source serves already (those naming one above it are the discriminator
-        # WeightsClient's "phase" claims refused as unconfirmed)
+        # explorer phases the discriminator learner announced but not followed, because they named
+        # a discriminator version below the one its live source serves already (those naming one
+        # above it are the discriminator WeightsClient's "phase" claims refused as unconfirmed)
         self.phases_naming_older = 0
         self._phase_log = RateLimitedLog(log, 10.0)
         # Versions whose weights this learner knows: up to the checkpoint's, and those it published
@@ -154,17 +160,23 @@ class ExplorerLearnerService(LearnerService):
             session, self.keys, "discriminator", notices_only=True, on_update=self._on_discriminator_version,
             pinned=self.config.transport.pin_sources))
         if self.alternating:
-            self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id))
-            # Anyone may announce a phase (pub/sub has no trustworthy sender): an explorer phase
-            # is followed only once its discriminator version is the one the live source serves.
-            self.watcher = self.closing(PhaseWatcher(session, self.keys, only=EXPLORER,
+            # Its hand-overs, served to the discriminator learner's queries from this session,
+            # whose id (pinned) is what that learner trusts.
+            self.broadcaster = self.closing(PhaseBroadcaster(session, self.keys, self.id, kind=self.kind))
+            # Anyone may publish a phase (pub/sub has no trustworthy sender): an explorer phase
+            # counts only as the discriminator learner's session's own reply (the iteration is
+            # bound to it), and only once its discriminator version is the one the live source
+            # serves.
+            self.watcher = self.closing(PhaseWatcher(session, self.keys, announcer="discriminator",
+                                                     pinned=self.config.transport.pin_sources, only=EXPLORER,
                                                      confirmed=self._phase_confirmed,
                                                      on_unconfirmed=self._on_unconfirmed_phase))
 
     # -- the loop ----------------------------------------------------------------------------------
     def run(self) -> None:
         if self.alternating:
-            self.pause(LISTEN_ON_START)  # hear the current phase (re-published every second) first
+            # Learn the current phase first: the watcher asks the discriminator learner at once.
+            self.pause(LISTEN_ON_START)
             self._follow_phase()
         while not self.stopped and not self._ensure_published():
             self._disc_event.wait(0.2)  # until the discriminator has a version
@@ -198,7 +210,7 @@ class ExplorerLearnerService(LearnerService):
         return self.disc_versions is not None and self.disc_versions.version == phase.discriminator_version
 
     def _on_unconfirmed_phase(self, phase: Phase) -> None:
-        # On the phase subscriber's thread: no blocking work. A version above the one served may
+        # On the phase watcher's thread: keep it short. A version above the one served may
         # be genuine and just ahead of the client's fetch: the client asks the source, which
         # confirms it (the phase is then followed) or not (counted as an unconfirmed claim).
         served = self.disc_versions.version if self.disc_versions is not None else None
@@ -410,8 +422,11 @@ class ExplorerLearnerService(LearnerService):
 
     # -- metrics -----------------------------------------------------------------------------------
     def _phases_rejected(self) -> dict[str, Any]:
+        # Who said it (the watcher's refusals, common.transport.schedule.REFUSALS), then, for what
+        # the discriminator learner itself announced, the version it names.
+        by_reason = self.watcher.refused_by_reason() if self.watcher is not None else dict.fromkeys(REFUSALS, 0)
         claims = self.disc_versions.unconfirmed_by_origin() if self.disc_versions is not None else {}
-        by_reason = {"unconfirmed": claims.get("phase", 0), "older": self.phases_naming_older}
+        by_reason.update(unconfirmed=claims.get("phase", 0), older=self.phases_naming_older)
         return {"phases_rejected": sum(by_reason.values()), "phases_rejected_by_reason": by_reason}
 
     def metrics(self) -> dict[str, Any]:

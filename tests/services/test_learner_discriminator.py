@@ -14,13 +14,14 @@ import pytest
 from common.nets.checkpoint import load_checkpoint, load_state_dict_bytes
 from common.nets.networks import build_discriminator
 from common.transport.pubsub import MessagePublisher
-from common.transport.schedule import (DISCRIMINATOR, EXPLORER, PhaseBroadcaster, PhaseWatcher, decode_phase,
-                                       discriminator_phase, explorer_phase, phase_key)
+from common.transport.messages import Control
+from common.transport.schedule import (DISCRIMINATOR, EXPLORER, Phase, PhaseBroadcaster, PhaseWatcher,
+                                       discriminator_phase, explorer_phase, parse_phase, phase_key)
 from common.transport.session import open_session
 from common.transport.weights_client import WeightsClient
 from tests.services.actor_helpers import Collector
 from tests.services.helpers import Feeder, GridSource, MetricsWatcher, ServiceProcess
-from tests.zenoh_fixtures import run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401 - fixtures
+from tests.zenoh_fixtures import learner_session, run_keys, wait_until, zenoh_router, zenoh_session  # noqa: F401
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -104,14 +105,17 @@ def test_async_learner_publishes_versions_checkpoints_and_resumes(zenoh_router, 
         buffer.stop()
 
 
-def test_alternating_learner_follows_the_phase_protocol(zenoh_router, zenoh_session, run_keys, tmp_path):
+def test_alternating_learner_follows_the_phase_protocol(zenoh_router, zenoh_session, run_keys, tmp_path,
+                                                        learner_session):
     alternating = ["--set", "schedule.mode=alternating", "--set", "schedule.initial_random_grids=600",
                    "--set", "discriminator.epochs_per_iteration=2"]
     checkpoints = tmp_path / "checkpoints"
     buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist", *alternating)
     learner = None
-    explorer = PhaseBroadcaster(zenoh_session, run_keys, "test-explorer")  # the test plays the explorer learner
-    phases = PhaseWatcher(zenoh_session, run_keys)
+    # The test plays the explorer learner, from its pinned session: the discriminator learner
+    # follows hand-overs only as that session answers them.
+    explorer = PhaseBroadcaster(learner_session("explorer"), run_keys, "test-explorer", kind="explorer")
+    phases = PhaseWatcher(zenoh_session, run_keys, announcer="discriminator")  # what the learner announces
     try:
         learner = start_learner(zenoh_router, run_keys, checkpoints, *alternating)
         metrics = MetricsWatcher(zenoh_session, run_keys, "learner-discriminator")
@@ -167,27 +171,47 @@ def test_alternating_learner_follows_the_phase_protocol(zenoh_router, zenoh_sess
         buffer.stop()
 
 
+def decode_with_sender(payload: bytes, attachment: bytes) -> tuple[str, Phase]:
+    """A phase message as (the sender it names, the phase): only the test knows who sent what."""
+    control = Control.decode(payload, attachment)
+    return control.sender, parse_phase(control)
+
+
 def test_forged_phases_neither_hide_the_hand_over_nor_move_the_iteration(
-        zenoh_router, zenoh_session, run_keys, tmp_path):
+        zenoh_router, zenoh_session, run_keys, tmp_path, learner_session):
     """Issue 20, goal 1: anyone may publish a phase message. A forged ("explorer", i + 1, v + 10^6)
     used to become the latest phase this learner heard, so the explorer's genuine hand-over
     ("discriminator", i + 1), which orders below it, was ignored and the schedule froze for good;
-    a forged ("discriminator", 5, v + 10^6) made it run iteration 5. It now follows only the
-    explorer's hand-overs naming a version it published, and counts the others."""
+    a forged ("discriminator", 5, v + 10^6) made it run iteration 5. Once hand-overs had to name a
+    version it published, a forged ("discriminator", j, v) naming one still made it run iteration
+    j early (the schedule skipped iterations). It now follows only hand-overs as the explorer
+    learner's pinned session answers them, naming a version it published, and counts the others;
+    the attacker's session also answers on the explorer's announcer key, and is refused."""
     alternating = ["--set", "schedule.mode=alternating", "--set", "schedule.initial_random_grids=600",
                    "--set", "discriminator.epochs_per_iteration=1"]
     ahead = 1_000_000
     buffer = start("buffer", zenoh_router, run_keys, tmp_path / "buffer", "--no-persist", *alternating)
     learner = None
-    explorer = PhaseBroadcaster(zenoh_session, run_keys, "test-explorer")  # the test plays the explorer learner
-    announced = Collector(zenoh_session, phase_key(run_keys), decode_phase)  # every phase message, forged or not
+    # The test plays the explorer learner, from its pinned session.
+    explorer = PhaseBroadcaster(learner_session("explorer"), run_keys, "test-explorer", kind="explorer")
+    # Every phase message, forged or not, with the sender it names: the test and the attacker
+    # both name "test-explorer", so the others are the learner's.
+    announced = Collector(zenoh_session, phase_key(run_keys), decode_with_sender)
+
+    def learners(phase: str) -> list[tuple[int, int]]:
+        """(iteration, version) of each phase of this kind the learner announced, each once, in order."""
+        return list(dict.fromkeys((p.iteration, p.discriminator_version) for sender, p in announced.items
+                                  if sender != "test-explorer" and p.phase == phase))
 
     def learner_announced(phase: str, iteration: int, version: int, timeout: float) -> bool:
-        return announced.wait_for(lambda items: any((p.phase, p.iteration, p.discriminator_version)
-                                                    == (phase, iteration, version) for p in items), timeout)
+        return announced.wait_for(lambda items: (iteration, version) in learners(phase), timeout)
+
+    def refused(fields, reason: str) -> int:
+        return (((fields.get("phase_heard") or {}).get("rejected_by_reason")) or {}).get(reason, 0)
 
     with open_session("client", connect=[zenoh_router.endpoint]) as rogue:
-        forgeries = [PhaseBroadcaster(rogue, run_keys, "test-explorer", interval=0.3) for _ in range(2)]
+        forgeries = [PhaseBroadcaster(rogue, run_keys, "test-explorer", kind="explorer", interval=0.3)
+                     for _ in range(3)]
         try:
             learner = start_learner(zenoh_router, run_keys, tmp_path / "checkpoints", *alternating)
             metrics = MetricsWatcher(zenoh_session, run_keys, "learner-discriminator")
@@ -200,13 +224,37 @@ def test_forged_phases_neither_hide_the_hand_over_nor_move_the_iteration(
 
             forgeries[0].announce(explorer_phase(1, 1 + ahead))
             forgeries[1].announce(discriminator_phase(5, 1 + ahead))
-            fields = metrics.wait_for(lambda f: (f.get("phases_rejected") or 0) >= 1, timeout=10)
+            # The attack a version check alone let through: v1, which it published, and an
+            # iteration the explorer never handed over. The explorer learner has announced
+            # nothing yet: unanswered, and the rogue's replies are not the explorer learner's.
+            forgeries[2].announce(discriminator_phase(3, 1))
+            fields = metrics.wait_for(lambda f: refused(f, "unanswered") >= 2 and refused(f, "not_announcer") >= 1,
+                                      timeout=10)
             assert fields["phase"] == EXPLORER and fields["iteration"] == 0, fields
             explorer.announce(discriminator_phase(1, 1))  # the explorer finished iteration 0
             assert learner_announced(EXPLORER, 1, 2, 60), announced.items[-5:]
             fields = metrics.wait_for(lambda f: f["iterations_done"] == 2, timeout=10)
             assert fields["iteration"] == 1 and fields["version"] == 2
-            assert not any(p.iteration == 5 for p in announced.items if p.discriminator_version <= 2)
+
+            # While the explorer trains iteration 1, a forged hand-over of iteration 2 naming v2
+            # (published, current) is refused again and again: not what the explorer announces.
+            # (Counted with the other forgery's refusals: a few more than two of each.)
+            forgeries[2].announce(discriminator_phase(2, 2))
+            refused_then = refused(fields, "not_announced")
+            fields = metrics.wait_for(lambda f: refused(f, "not_announced") >= refused_then + 6, timeout=20)
+            assert fields["phase"] == EXPLORER and fields["iteration"] == 1 and fields["iterations_done"] == 2, fields
+            assert all(iteration < 2 for iteration, _ in learners(DISCRIMINATOR)), learners(DISCRIMINATOR)
+            explorer.announce(discriminator_phase(2, 2))  # the genuine hand-over of iteration 2
+            assert learner_announced(EXPLORER, 2, 3, 60), announced.items[-5:]
+            fields = metrics.wait_for(lambda f: f["iterations_done"] == 3, timeout=10)
+            assert fields["iteration"] == 2 and fields["version"] == 3
+
+            # The genuine iterations ran in order, each once, none early.
+            assert learners(DISCRIMINATOR) == [(0, 0), (1, 1), (2, 2)], announced.items[-10:]
+            assert learners(EXPLORER) == [(0, 1), (1, 2), (2, 3)], announced.items[-10:]
+            by_reason = fields["phase_heard"]["rejected_by_reason"]
+            assert by_reason["not_announced"] >= 2 and by_reason["not_announcer"] >= 1, by_reason
+            assert fields["phases_rejected"] == sum(by_reason.values())
             grids.close()
             metrics.close()
         finally:

@@ -16,12 +16,12 @@ import pytest
 from common.nets.checkpoint import load_checkpoint, state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE, UNEXPLORED
 from common.nets.networks import build_discriminator
-from common.transport.schedule import (DISCRIMINATOR, PhaseBroadcaster, PhaseWatcher, decode_phase, explorer_phase,
-                                       phase_key)
+from common.transport.schedule import (DISCRIMINATOR, Phase, PhaseBroadcaster, PhaseWatcher, discriminator_phase,
+                                       explorer_phase, parse_phase, phase_key)
 from common.transport.pubsub import MessagePublisher
 from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer
-from common.transport.messages import Segment, SegmentReply, WeightsNotice
+from common.transport.messages import Control, Segment, SegmentReply, WeightsNotice
 from tests.services.actor_helpers import (
     Collector,
     MetricsWatch,
@@ -35,6 +35,12 @@ from tests.zenoh_fixtures import learner_session, run_keys, zenoh_router, zenoh_
 
 NUM_CLASSES = 10
 SERVICE = "learner-explorer"
+
+
+def decode_with_sender(payload: bytes, attachment: bytes) -> tuple[str, Phase]:
+    """A phase message as (the sender it names, the phase): only the test knows who sent what."""
+    control = Control.decode(payload, attachment)
+    return control.sender, parse_phase(control)
 
 
 def publish_discriminator(server: WeightsServer, version: int) -> None:
@@ -155,8 +161,11 @@ def test_alternating_schedule_trains_one_iteration_per_explorer_phase(
     endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
     schedule = ["--set", "schedule.mode=alternating", "--set", "schedule.explorer_steps_per_iteration=512"]
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
-    phases = PhaseWatcher(zenoh_session, run_keys)
-    broadcaster = PhaseBroadcaster(zenoh_session, run_keys, "test-discriminator")
+    phases = PhaseWatcher(zenoh_session, run_keys, announcer="explorer")  # the learner's hand-overs
+    # The test plays the discriminator learner, from its pinned session: the explorer learner
+    # follows phases only as that session answers them.
+    broadcaster = PhaseBroadcaster(learner_session("discriminator"), run_keys, "test-discriminator",
+                                   kind="discriminator")
     discriminator = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-discriminator")
     buffer = actor = learner = None
     try:
@@ -201,25 +210,40 @@ def test_a_forged_phase_moves_no_discriminator_version_and_the_schedule_goes_on(
     """Issue 20, goal 1: phase messages are pub/sub, so any session may announce a phase. A forged
     ("explorer", i, v + 10^6) used to become the learner's discriminator version and the phase it
     trained in: no segment was of that version, the iteration never ended, and the genuine phase
-    of the same order was ignored for good. Now a phase's version is a hint that the live
-    discriminator source must confirm: the forgeries, from an attacker's own session before and
-    throughout the genuine phases (this iteration's and the next one's), move nothing, are
-    counted, and the learner follows the genuine phases, iteration after iteration."""
+    of the same order was ignored for good. Once the version was bound to the live source, a
+    forgery naming the genuine current version and another iteration was still followed (the
+    learner trained it as that iteration: the schedule skipped iterations). Now a phase counts
+    only as the discriminator learner's pinned session answers it: the forgeries, from an
+    attacker's own session (which also answers on the announcer's key) before and throughout the
+    genuine phases, move nothing, are counted, and the learner trains the genuine iterations, in
+    order."""
     endpoint, checkpoints = zenoh_router.endpoint, str(tmp_path / "checkpoints")
     schedule = ["--set", "schedule.mode=alternating", "--set", "schedule.explorer_steps_per_iteration=512"]
     ahead = 1_000_000
     metrics = MetricsWatch(zenoh_session, run_keys, SERVICE)
-    announced = Collector(zenoh_session, phase_key(run_keys), decode_phase)  # every phase message, forged or not
-    broadcaster = PhaseBroadcaster(zenoh_session, run_keys, "test-discriminator")
+    # Every phase message, forged or not, with the sender it names (the learner's id is "ppo";
+    # the test and the attacker both name "test-discriminator").
+    announced = Collector(zenoh_session, phase_key(run_keys), decode_with_sender)
+    # The test plays the discriminator learner, from its pinned session.
+    broadcaster = PhaseBroadcaster(learner_session("discriminator"), run_keys, "test-discriminator",
+                                   kind="discriminator")
     discriminator = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-discriminator")
     buffer = actor = learner = None
 
+    def hand_overs() -> list[int]:
+        """The iterations the learner handed over, each once, in the order first heard."""
+        return list(dict.fromkeys(p.iteration for sender, p in announced.items
+                                  if sender == "ppo" and p.phase == DISCRIMINATOR))
+
     def handed_over(iteration: int) -> bool:
-        return announced.wait_for(lambda items: any(p.phase == DISCRIMINATOR and p.iteration == iteration
-                                                    for p in items), 60)
+        return announced.wait_for(lambda items: iteration in hand_overs(), 60)
+
+    def refused(fields, reason: str) -> int:
+        return (fields.get("phases_rejected_by_reason") or {}).get(reason, 0)
 
     with open_session("client", connect=[endpoint]) as rogue:
-        forgeries = [PhaseBroadcaster(rogue, run_keys, "test-discriminator", interval=0.5) for _ in range(2)]
+        forgeries = [PhaseBroadcaster(rogue, run_keys, "test-discriminator", kind="discriminator", interval=0.5)
+                     for _ in range(3)]
         try:
             buffer, learner, actor = start_together(
                 lambda: start_buffer(endpoint, run_keys, "buf", checkpoints, *schedule),
@@ -229,33 +253,59 @@ def test_a_forged_phase_moves_no_discriminator_version_and_the_schedule_goes_on(
             publish_discriminator(discriminator, 1)
             forgeries[0].announce(explorer_phase(0, 1 + ahead))
             forgeries[1].announce(explorer_phase(1, 2 + ahead))
+            # The attack a version check alone let through: the genuine current version (v1, as
+            # its source serves it), another iteration.
+            forgeries[2].announce(explorer_phase(3, 1))
             fields = metrics.wait_for("ppo", lambda f: f.get("published_version") == 1, 30)
             assert fields is not None, metrics.latest("ppo")
-            fields = metrics.wait_for("ppo", lambda f: (f.get("phases_rejected") or 0) >= 1, 30)
+            # Nothing announced by the discriminator learner yet: every forgery is unanswered, and
+            # the rogue's replies on the announcer's key are not the learner's.
+            fields = metrics.wait_for("ppo", lambda f: refused(f, "unanswered") >= 3
+                                      and refused(f, "not_announcer") >= 1, 30)
             assert fields is not None, metrics.latest("ppo")
             assert fields["discriminator_version_seen"] == 1 and fields["phase"] == "idle", fields
+            assert fields["completed_iteration"] == -1 and fields["iteration"] == 0, fields
 
-            # Iteration 0, against discriminator v1 as its source serves it.
+            # Iteration 0, against discriminator v1 as its source serves it; the forgeries now
+            # contradict what the discriminator learner announces.
             broadcaster.announce(explorer_phase(0, 1))
             assert handed_over(1), (announced.items[-5:], metrics.latest("ppo"))
-            fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 0, 5)
-            assert fields is not None and fields["updates"] >= 4, fields
+            fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 0
+                                      and refused(f, "not_announced") >= 2, 10)
+            assert fields is not None and fields["updates"] >= 4, metrics.latest("ppo")
             assert fields["discriminator_version_seen"] == 1
             version_after_0 = fields["version"]
 
-            # Iteration 1: the genuine phase is followed although a forgery of its order came first.
+            # Iteration 1: the genuine phase is followed although forgeries of its order and
+            # above, one naming the genuine version v2, came first.
+            forgeries[2].announce(explorer_phase(2, 2))
             publish_discriminator(discriminator, 2)
+            broadcaster.announce(discriminator_phase(1, 1))  # the discriminator learner's own phase
             broadcaster.announce(explorer_phase(1, 2))
             assert handed_over(2), (announced.items[-5:], metrics.latest("ppo"))
-            fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 1, 5)
+            fields = metrics.wait_for("ppo", lambda f: f.get("completed_iteration") == 1, 10)
             assert fields is not None and fields["version"] >= version_after_0 + 4, fields
+            # The forgery of the next iteration naming v2 goes on, and is refused again and again
+            # after the hand-over (counted with the other forgery's refusals: a few more than two
+            # of each): the learner idles, waiting for iteration 2.
+            refused_then = refused(fields, "not_announced")
+            fields = metrics.wait_for("ppo", lambda f: refused(f, "not_announced") >= refused_then + 6, 20)
+            assert fields is not None, metrics.latest("ppo")
+            assert fields["phase"] == "idle" and fields["completed_iteration"] == 1 and fields["iteration"] == 2
+            assert hand_overs() == [1, 2], announced.items[-10:]
             assert fields["discriminator_version_seen"] == 2
-            assert fields["phase_heard"]["discriminator_version"] == 2
-            assert fields["phases_rejected_by_reason"]["unconfirmed"] >= 2, fields["phases_rejected_by_reason"]
-            assert fields["discriminator_version_gate"]["refused"]["unconfirmed"] >= 2
+            assert fields["phase_heard"]["discriminator_version"] == 2 and fields["phase_heard"]["iteration"] == 1
+            # Refused for who said them, before their versions were even looked at: no forged
+            # version reached the discriminator version gate as a claim.
+            by_reason = fields["phases_rejected_by_reason"]
+            assert by_reason["not_announced"] >= 2 and by_reason["not_announcer"] >= 1, by_reason
+            assert fields["phases_rejected"] == sum(by_reason.values())
+            assert fields["discriminator_version_gate"]["refused"]["unconfirmed"] == 0
             assert fields["discriminator_version_gate"]["version"] == 2
-            # The learner's own hand-overs name only the genuine versions.
-            assert {p.discriminator_version for p in announced.items if p.phase == DISCRIMINATOR} <= {1, 2}
+            # The genuine iterations ran in order, none skipped, none repeated, and the learner's
+            # own hand-overs name only the genuine versions.
+            assert hand_overs() == [1, 2], announced.items[-10:]
+            assert {p.discriminator_version for sender, p in announced.items if sender == "ppo"} == {1, 2}
         finally:
             stop_all(learner, actor, buffer)
             for thing in (*forgeries, metrics, announced, broadcaster, discriminator):
