@@ -68,13 +68,12 @@ import numpy as np
 
 from common.transport.metrics_schema import LEARNER_DISCRIMINATOR as LEARNER_DISCRIMINATOR_METRICS
 from common.transport.replay_client import NoReply, SampleClient
+from common.transport.phase_watcher import REFUSALS, PhaseWatcher
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
-    REFUSALS,
     Phase,
     PhaseBroadcaster,
-    PhaseWatcher,
     discriminator_phase,
     explorer_phase,
     phase_from_dict,
@@ -385,7 +384,7 @@ class DiscriminatorLearnerService(LearnerService):
             "weights": self.weights.stats() if self.weights is not None else {},
         }
         if self.alternating:
-            # Who said it (the watcher's refusals, common.transport.schedule.REFUSALS), then, for
+            # Who said it (the watcher's refusals, common.transport.phase_watcher.REFUSALS), then, for
             # the explorer learner's own hand-overs, the version they name.
             rejected_by_reason = (self.watcher.refused_by_reason() if self.watcher is not None
                                   else dict.fromkeys(REFUSALS, 0))

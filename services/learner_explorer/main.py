@@ -70,13 +70,12 @@ from typing import Any
 from common.transport.metrics_schema import LEARNER_EXPLORER as LEARNER_EXPLORER_METRICS
 from common.config.modes import trains_discriminator
 from common.training.learners import ExplorerLearner, nonfinite_stats
+from common.transport.phase_watcher import REFUSALS, PhaseWatcher
 from common.transport.schedule import (
     EXPLORER,
     LISTEN_ON_START,
-    REFUSALS,
     Phase,
     PhaseBroadcaster,
-    PhaseWatcher,
     discriminator_phase,
     phase_from_dict,
 )
@@ -422,7 +421,7 @@ class ExplorerLearnerService(LearnerService):
 
     # -- metrics -----------------------------------------------------------------------------------
     def _phases_rejected(self) -> dict[str, Any]:
-        # Who said it (the watcher's refusals, common.transport.schedule.REFUSALS), then, for what
+        # Who said it (the watcher's refusals, common.transport.phase_watcher.REFUSALS), then, for what
         # the discriminator learner itself announced, the version it names.
         by_reason = self.watcher.refused_by_reason() if self.watcher is not None else dict.fromkeys(REFUSALS, 0)
         claims = self.disc_versions.unconfirmed_by_origin() if self.disc_versions is not None else {}

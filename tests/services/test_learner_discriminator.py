@@ -15,8 +15,17 @@ from common.nets.checkpoint import load_checkpoint, load_state_dict_bytes
 from common.nets.networks import build_discriminator
 from common.transport.pubsub import MessagePublisher
 from common.transport.messages import Control
-from common.transport.schedule import (DISCRIMINATOR, EXPLORER, Phase, PhaseBroadcaster, PhaseWatcher,
-                                       discriminator_phase, explorer_phase, parse_phase, phase_key)
+from common.transport.phase_watcher import PhaseWatcher
+from common.transport.schedule import (
+    DISCRIMINATOR,
+    EXPLORER,
+    Phase,
+    PhaseBroadcaster,
+    discriminator_phase,
+    explorer_phase,
+    parse_phase,
+    phase_key,
+)
 from common.transport.session import open_session
 from common.transport.weights_client import WeightsClient
 from tests.services.actor_helpers import Collector

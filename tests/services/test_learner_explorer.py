@@ -16,8 +16,16 @@ import pytest
 from common.nets.checkpoint import load_checkpoint, state_dict_to_bytes
 from common.sim.grid import CURRENT, GRID_SHAPE, UNEXPLORED
 from common.nets.networks import build_discriminator
-from common.transport.schedule import (DISCRIMINATOR, Phase, PhaseBroadcaster, PhaseWatcher, discriminator_phase,
-                                       explorer_phase, parse_phase, phase_key)
+from common.transport.phase_watcher import PhaseWatcher
+from common.transport.schedule import (
+    DISCRIMINATOR,
+    Phase,
+    PhaseBroadcaster,
+    discriminator_phase,
+    explorer_phase,
+    parse_phase,
+    phase_key,
+)
 from common.transport.pubsub import MessagePublisher
 from common.transport.session import open_session
 from common.transport.weights_server import WeightsServer

@@ -20,16 +20,14 @@ import zenoh
 from common.config.build import build_config
 from common.transport.certs import write_dev_pki
 from common.transport.keys import Keys
+from common.transport.phase_watcher import REFUSALS, PhaseWatcher, judge_hint
 from common.transport.schedule import (
     DISCRIMINATOR,
     EXPLORER,
-    REFUSALS,
     PhaseBroadcaster,
-    PhaseWatcher,
     announced_phase_key,
     discriminator_phase,
     explorer_phase,
-    judge_hint,
 )
 from common.transport.security import access_control
 from common.transport.session import open_client, open_session
