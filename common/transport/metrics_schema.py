@@ -341,12 +341,15 @@ LEARNER_EXPLORER = _service(
     F("iteration", int, "count", "alternating: the iteration it is in or waits for"),
     F("iteration_steps", int, "count", "alternating: env steps consumed in this iteration"),
     F("completed_iteration", int, "count", "alternating: the last explorer iteration finished (-1: none)"),
-    F("phase_heard", dict, "", "alternating: the last explorer phase followed (its discriminator version "
-                               "confirmed by the live source)"),
-    F("phases_rejected", int, "count", "alternating: explorer phase announcements not followed: their "
-                                       "discriminator version is not the one the live source serves"),
-    F("phases_rejected_by_reason", dict, "count", "alternating: per reason: 'unconfirmed' (above the version "
-                                                  "the source serves when asked), 'older' (below it)"),
+    F("phase_heard", dict, "", "alternating: the last explorer phase followed (announced by the "
+                               "discriminator learner's own session, its discriminator version confirmed by "
+                               "the live source)"),
+    F("phases_rejected", int, "count", "alternating: explorer phases heard and not followed, all reasons"),
+    F("phases_rejected_by_reason", dict, "count", "alternating: per reason: who said it, 'not_announcer' "
+                                                  "(a reply from another session), 'not_announced' (a phase "
+                                                  "the announcer does not announce: forged), 'unanswered' (no "
+                                                  "announcer's reply); then what it names, 'unconfirmed' (above "
+                                                  "the version the source serves when asked), 'older' (below it)"),
 )
 
 LEARNER_DISCRIMINATOR = _service(
@@ -387,9 +390,11 @@ LEARNER_DISCRIMINATOR = _service(
     F("epoch_accuracies", list, "fraction", "alternating: held-out accuracy after each epoch of this iteration"),
     F("best_epoch_accuracy", float, "fraction", "alternating: the best of those"),
     F("iterations_done", int, "count", "alternating: iterations finished by this process"),
-    F("phase_heard", dict, "", "alternating: the phase watcher's stats (the explorer's hand-overs it followed)"),
-    F("phases_rejected", int, "count", "alternating: hand-overs not followed: they named a version this "
-                                       "learner never published"),
+    F("phase_heard", dict, "", "alternating: the phase watcher's stats (the explorer's hand-overs it followed), "
+                               "with 'rejected_by_reason': 'not_announcer', 'not_announced', 'unanswered' (as "
+                               "the explorer learner's) and 'unpublished_version' (a hand-over naming a version "
+                               "this learner never published)"),
+    F("phases_rejected", int, "count", "alternating: hand-overs heard and not followed, all reasons"),
 )
 
 # --------------------------------------------------------------------------------------------
