@@ -67,8 +67,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from common.transport.metrics_schema import LEARNER_DISCRIMINATOR as LEARNER_DISCRIMINATOR_METRICS
-from common.transport.replay_client import NoReply, SampleClient
 from common.transport.phase_watcher import REFUSALS, PhaseWatcher
+from common.transport.replay_client import NoReply, SampleClient
 from common.transport.schedule import (
     DISCRIMINATOR,
     LISTEN_ON_START,
