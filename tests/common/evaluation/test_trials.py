@@ -189,7 +189,22 @@ def _classify(*args):
                           capture_output=True, text=True, timeout=120)
 
 
-def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints):
+def _classify_here(capsys, *args) -> tuple[int, str, str]:
+    """`tandem classify` in this process: (exit status, stdout, stderr) of the same `main` the
+    command runs (`python -m common.cli` exits with what it returns), without the 2-3 s a new
+    interpreter spends importing torch. The first test below runs the command as a process."""
+    from common.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main(["classify", *map(str, args)])
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code if isinstance(exit_.code, int) else 1
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints, capsys):
     grids = np.full((3, 1, 60, 60), 127, dtype=np.uint8)
     grids[:, 0, 10, 10] = 63  # the marker is accepted and removed
     grids[1, 0, 20:25, 30] = 255
@@ -208,9 +223,9 @@ def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints):
     for array, count in ((np.full((60, 60), 127, dtype=np.uint8), 1), (np.full((1, 60, 60), 127, dtype=np.uint8), 1),
                          (np.full((3, 60, 60), 127, dtype=np.int64), 3), (grids.astype(np.int32), 3)):
         np.save(path, array)
-        result = _classify("--checkpoint", checkpoints["discriminator"], path, "--json")
-        assert result.returncode == 0, result.stderr
-        assert len(json.loads(result.stdout)["predictions"]) == count
+        code, out, err = _classify_here(capsys, "--checkpoint", checkpoints["discriminator"], path, "--json")
+        assert code == 0, err
+        assert len(json.loads(out)["predictions"]) == count
 
 
 @pytest.mark.parametrize(
@@ -226,29 +241,30 @@ def test_classify_prints_one_line_per_grid_and_json(tmp_path, checkpoints):
         (np.full((60, 60), -129, dtype=np.int16), "found -129"),
     ],
 )
-def test_classify_rejects_bad_arrays(tmp_path, checkpoints, array, message):
+def test_classify_rejects_bad_arrays(tmp_path, checkpoints, capsys, array, message):
     path = tmp_path / "bad.npy"
     np.save(path, array)
-    result = _classify("--checkpoint", checkpoints["discriminator"], path)
-    assert result.returncode != 0
-    assert message in result.stderr and "Traceback" not in result.stderr
+    code, _, err = _classify_here(capsys, "--checkpoint", checkpoints["discriminator"], path)
+    assert code != 0
+    assert message in err and "Traceback" not in err
 
 
-def test_classify_rejects_non_npy_missing_file_and_wrong_checkpoint(tmp_path, checkpoints):
+def test_classify_rejects_non_npy_missing_file_and_wrong_checkpoint(tmp_path, checkpoints, capsys):
     text = tmp_path / "grids.npy"
     text.write_text("not an array")
-    result = _classify("--checkpoint", checkpoints["discriminator"], text)
+    code, _, err = _classify_here(capsys, "--checkpoint", checkpoints["discriminator"], text)
     # np.load itself would call it pickled data: say what it is and what is read instead.
-    assert result.returncode == 2 and "is a text file, not a .npy array" in result.stderr
-    assert "numpy.save" in result.stderr and "pickle" not in result.stderr
+    assert code == 2 and "is a text file, not a .npy array" in err
+    assert "numpy.save" in err and "pickle" not in err
     archive = tmp_path / "grids.npz"
     np.savez(archive, a=np.full((60, 60), 127, dtype=np.uint8))
-    result = _classify("--checkpoint", checkpoints["discriminator"], archive)
-    assert result.returncode == 2 and "is a zip archive (an .npz" in result.stderr
-    result = _classify("--checkpoint", checkpoints["discriminator"], tmp_path / "missing.npy")
-    assert result.returncode != 0 and "no such file" in result.stderr
+    code, _, err = _classify_here(capsys, "--checkpoint", checkpoints["discriminator"], archive)
+    assert code == 2 and "is a zip archive (an .npz" in err
+    code, _, err = _classify_here(capsys, "--checkpoint", checkpoints["discriminator"], tmp_path / "missing.npy")
+    assert code != 0 and "no such file" in err
     np.save(text, np.full((60, 60), 127, dtype=np.uint8))
-    result = _classify("--checkpoint", checkpoints["explorer"], text)  # an explorer is no discriminator
+    # an explorer is no discriminator; as a process too, so that its exit status is seen
+    result = _classify("--checkpoint", checkpoints["explorer"], text)
     assert result.returncode != 0 and "kind" in result.stderr and "Traceback" not in result.stderr
 
 
