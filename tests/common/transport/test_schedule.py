@@ -17,8 +17,6 @@ import uuid
 import pytest
 import zenoh
 
-from common.config.build import build_config
-from common.transport.certs import write_dev_pki
 from common.transport.keys import Keys
 from common.transport.phase_watcher import REFUSALS, PhaseWatcher, judge_hint
 from common.transport.schedule import (
@@ -34,8 +32,10 @@ from common.transport.session import open_client, open_session
 from common.transport.versions import pinned_source_id
 from common.transport.weights_client import WeightsClient
 from common.transport.weights_server import WeightsServer
-from tests.zenoh_fixtures import ChildProcess, free_port, wait_until
+from tests.zenoh_fixtures import wait_until
 from tests.zenoh_fixtures import learner_session, run_keys, zenoh_router  # noqa: F401 - fixtures
+# the secure router the security tests start: TLS, login and common/topology.py's access rules
+from tests.common.transport.test_security import secure_router  # noqa: F401 - a fixture
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -235,34 +235,11 @@ def test_a_learners_own_announcements_need_no_answer(zenoh_router, learner_sessi
 # Against a real router with TLS, login and access control
 
 
-@pytest.fixture(scope="module")
-def secure_router(tmp_path_factory):
-    """A `tandem router` with TLS, login and the access rules of common/topology.py, as
-    tests/common/transport/test_security.py starts it; yields (config, router)."""
-    folder = tmp_path_factory.mktemp("pki")
-    files = write_dev_pki(folder)
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    overrides = [
-        f"transport.listen={endpoint}", f"transport.router={endpoint}",
-        f"transport.tls_ca={files['ca']}", f"transport.tls_certificate={files['router']}",
-        f"transport.tls_private_key={files['router_key']}", f"transport.users_file={files['users']}",
-        f"transport.credentials_file={files['credentials:all']}", "transport.access_control=true",
-    ]
-    args = ["-m", "services.router.main", "--metrics-interval", "0.5"]
-    for override in overrides:
-        args += ["--set", override]
-    router = ChildProcess(args, ready_text="tandem router ready", timeout=30)
-    try:
-        yield build_config(overrides=overrides), router
-    finally:
-        router.stop()
-
-
 def test_under_access_control_the_learners_follow_each_other_and_no_other_role_can_answer(secure_router):
     """The rules let each learner serve its own announcer key and ask the other's: both
     directions of the protocol work, from the learners' pinned sessions. An actor, logged in,
     may neither publish a phase, nor answer on a learner's announcer key, nor ask one."""
-    config, _ = secure_router
+    config, _, _ = secure_router
     keys = Keys(f"sec{uuid.uuid4().hex[:8]}")
     t = config.transport
 
