@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.config.build import build_config, missing_fields, to_toml
+from common.config.build import FIELDS_ADDED_LATER, build_config, missing_fields, to_toml
 from common.config.modes import trained_kinds
 from common.config.schema import ConfigError, TandemConfig
 from common.files import write_atomically
@@ -114,7 +114,9 @@ def resolve(args: argparse.Namespace, cpus: int | None = None) -> Plan:
         resumed_config = True
     config = build_config(args.preset, toml_path, list(args.set or []))
     if resumed_config:
-        _check_saved_config(Path(toml_path))
+        newer = _check_saved_config(Path(toml_path))
+        if newer:
+            source += f"; {', '.join(newer)} at the default{'s' if len(newer) > 1 else ''}: added to tandem since"
     if args.set:
         source = (source + " + " if source else "") + " ".join(f"--set {s}" for s in args.set)
     run_name = args.run or config.transport.run
@@ -167,19 +169,24 @@ def _override(config: TandemConfig, overrides: list[str]) -> TandemConfig:
         os.unlink(path)
 
 
-def _check_saved_config(path: Path) -> None:
+def _check_saved_config(path: Path) -> list[str]:
     """A saved config.toml holds every field (`write_config`); one that lacks some was cut short,
     and read as it is would run with defaults where the run had its own values. It holds the
     run's settings, not its state: refused with a clear error, never guessed at; the checkpoints
-    are untouched, and the same command with the run's --preset or --config rewrites the file."""
+    are untouched, and the same command with the run's --preset or --config rewrites the file.
+    Fields added to tandem since the file was written (`FIELDS_ADDED_LATER`) are not damage:
+    they take their defaults, and are returned so that the caller can say so."""
     import tomllib
 
     with open(path, "rb") as handle:
         missing = missing_fields(tomllib.load(handle))
-    if missing:
-        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
-        raise ConfigError(f"{path} lacks {', '.join(missing[:5])}{more}: it is damaged (cut short?). Run again with "
+    newer = [name for name in missing if name in FIELDS_ADDED_LATER]
+    damaged = [name for name in missing if name not in FIELDS_ADDED_LATER]
+    if damaged:
+        more = f" and {len(damaged) - 5} more" if len(damaged) > 5 else ""
+        raise ConfigError(f"{path} lacks {', '.join(damaged[:5])}{more}: it is damaged (cut short?). Run again with "
                           f"the run's --preset or --config (and --set) to rewrite it; its checkpoints are kept")
+    return newer
 
 
 def write_config(plan: Plan) -> Path:

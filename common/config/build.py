@@ -162,6 +162,15 @@ def display_floats(value: Any) -> Any:
     return value
 
 
+# Fields added to the schema after runs began saving their config.toml, with when. A run's saved
+# file from before lacks them, and is not damaged for that: each takes its default (the behaviour
+# the run had, where the field names a new behaviour), and `tandem train --logdir <run>` says so.
+# Lacking any other field, a file was cut short (`missing_fields`). Add each new field here.
+FIELDS_ADDED_LATER: dict[str, str] = {
+    "evaluator.give_up_after": "2026-12-21",
+}
+
+
 def missing_fields(data: dict[str, Any], config_type: type = TandemConfig, prefix: str = "") -> list[str]:
     """Dotted names of the fields of `config_type` that `data` (a parsed TOML file) lacks. A file
     written by `to_toml` has every one, so a saved config that lacks some was cut short: read as

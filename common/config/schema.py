@@ -316,6 +316,9 @@ class EvaluatorConfig:
     enabled: bool = _f(True, "`tandem train` starts one evaluator")
     interval: float = _f(120.0, "seconds from the start of one evaluation to the next (later when one takes "
                                 "longer; skipped while neither weight version changed)")
+    give_up_after: float = _f(240.0, "seconds after which a running evaluation is given up for newer weights, "
+                                     "when newer have arrived and the one before was not given up too "
+                                     "(0: never); early pairs rarely stop before the action limit")
     trials: int = _f(100, "paired trials per evaluation (greedy ppo explorer + cnn discriminator, as tandem eval; "
                                  "with a fixed explorer, ICP or all-in-one: what the actors use)")
     seed: int = _f(0, "trial seed, the same every time so that versions compare (0: the first trials of "

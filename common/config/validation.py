@@ -242,6 +242,7 @@ def validate(config: TandemConfig) -> TandemConfig:
     if not noises or any(not 0.0 <= noise <= 1.0 for noise in noises) or len(set(noises)) != len(noises):
         bad("eval.sweep_noises", noises, "must be distinct flip probabilities in [0, 1], at least one")
     number("evaluator.interval", 0)
+    number("evaluator.give_up_after", 0)
     number("evaluator.trials", 1)
     number("evaluator.seed", 0)
     number("evaluator.envs", 1)

@@ -405,6 +405,7 @@ EVALUATOR = _service(
     F("state", str, "", "'starting', 'waiting' or 'evaluating'"),
     F("method", str, "", "'<explorer> + <discriminator>' evaluated"),
     F("evaluations", int, "count", "evaluations finished"),
+    F("evaluations_given_up", int, "count", "evaluations given up for newer weights (evaluator.give_up_after)"),
     F("trials", int, "count", "trials per evaluation"),
     F("seed", int, "", "the trials' fixed seed"),
     F("interval_s", float, "s", "seconds between evaluations"),

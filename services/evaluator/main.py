@@ -24,6 +24,13 @@ It stays out of the way of training: one process, one torch thread, the evaluati
 of its own (so heartbeats keep coming), and its niceness raised by `evaluator.nice`. A stop
 request ends an evaluation between two steps; the unfinished one is not reported.
 
+It keeps up with training: an evaluation still running `evaluator.give_up_after` seconds after
+it began, while newer weights wait, is given up (counted in `evaluations_given_up`, not
+reported) and the newest pair evaluated at once. Why: an early pair rarely stops before the
+action limit, and the first evaluation of a 60-minute run, on v1 weights, took 9 minutes, so
+the minutes to 0.95 success could not be told apart from 9. Never two in a row, so that an
+evaluation finishes however fast the weights change.
+
     tandem evaluator --connect tcp/HOST:7447 --run NAME --config runs/NAME/config.toml
 """
 
@@ -80,6 +87,17 @@ def _restore_priority() -> None:
     _lower_session_group_priority(0)
 
 
+class _Halt:
+    """What `evaluate` asks between two steps: stop (the service stops) or give up (newer weights)."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+        self.given_up = threading.Event()
+
+    def is_set(self) -> bool:
+        return self.stop.is_set() or self.given_up.is_set()
+
+
 @dataclass
 class _Decoded:
     """Weights fetched and decoded on a fetch thread, waiting for the next evaluation."""
@@ -109,6 +127,7 @@ class EvaluatorService(Service):
         self.run_started = time.time() if started is None else float(started)
         self.state = "starting"
         self.evaluations = 0
+        self.evaluations_given_up = 0
         self.evaluation_errors = 0
         self.last: dict[str, Any] | None = None  # the last finished evaluation
         self.progress_started: float | None = None  # wall clock when the running evaluation began
@@ -117,6 +136,9 @@ class EvaluatorService(Service):
         self._lock = threading.Lock()
         self._newest: dict[str, _Decoded] = {}
         self._arrived = threading.Event()
+        self._halt = _Halt(self.stop_event)  # of the running evaluation
+        self._evaluating: tuple[int, int] | None = None  # its (explorer, discriminator) versions
+        self._gave_up_last = False  # the previous evaluation was given up: finish this one
         self._clients: dict[str, WeightsClient] = {}
         self._thread: threading.Thread | None = None
         self._workdir: Path | None = None
@@ -198,6 +220,12 @@ class EvaluatorService(Service):
         self._arrived.set()
 
     # -- evaluating (its own thread) -------------------------------------------------------------
+    @staticmethod
+    def _versions(pair: dict[str, _Decoded | None]) -> tuple[int, int]:
+        """(explorer, discriminator) versions of a pair; 0 for the kind this run does not train."""
+        return tuple(pair[kind].version if pair.get(kind) is not None else 0
+                     for kind in ("explorer", "discriminator"))
+
     def _evaluate_loop(self) -> None:
         evaluated: tuple[int, int] | None = None
         next_due = 0.0
@@ -208,7 +236,7 @@ class EvaluatorService(Service):
                 self.state = "waiting for weights"
                 self._wait_for_weights()
                 continue
-            versions = tuple(pair[kind].version if kind in pair else 0 for kind in ("explorer", "discriminator"))
+            versions = self._versions(pair)
             if versions == evaluated:
                 self.state = "waiting for new weights"
                 self._wait_for_weights()
@@ -219,8 +247,10 @@ class EvaluatorService(Service):
                 self.stop_event.wait(wait)
                 continue
             next_due = time.monotonic() + self.settings.interval
+            self._halt = _Halt(self.stop_event)
+            self._evaluating = versions
             try:
-                result = self._evaluate(pair)
+                result = self._evaluate(pair, self._halt)
             except Exception as error:  # noqa: BLE001 - e.g. weights that do not load: next time
                 self.evaluation_errors += 1
                 log.exception("evaluation of explorer v%d + discriminator v%d failed: %s", *versions, error)
@@ -228,9 +258,16 @@ class EvaluatorService(Service):
                 continue
             finally:
                 self.progress_started = None
+                self._evaluating = None
+            if result is None and self._halt.given_up.is_set() and not self.stop_event.is_set():
+                self.evaluations_given_up += 1
+                self._gave_up_last = True
+                next_due = 0.0  # the newest pair at once
+                continue
             if result is None:  # stopped part way
                 break
             evaluated = versions
+            self._gave_up_last = False
             with self._lock:
                 self.last = result
                 self.evaluations += 1
@@ -239,6 +276,24 @@ class EvaluatorService(Service):
                      result["elapsed_s"] / 60, result["success"], result["actions_mean"],
                      result["explored_mean"], result["trials"], result["seconds"])
         self.state = "stopped"
+
+    def _give_up_if_overtaken(self) -> None:
+        """Give up the running evaluation once it has run `evaluator.give_up_after` seconds while
+        newer weights wait, unless the one before it was given up (see the module's docstring)."""
+        limit = self.settings.give_up_after
+        began, evaluating = self.progress_started, self._evaluating
+        if not limit or began is None or evaluating is None or self._gave_up_last or self._halt.given_up.is_set():
+            return
+        running = time.time() - began
+        if running < limit:
+            return
+        with self._lock:
+            newest = self._versions({kind: self._newest.get(kind) for kind in self.kinds})
+        if newest == evaluating:
+            return
+        log.info("giving up the evaluation of explorer v%d + discriminator v%d after %.0f s: explorer v%d + "
+                 "discriminator v%d wait", *evaluating, running, *newest)
+        self._halt.given_up.set()
 
     def _wait_for_weights(self) -> None:
         self._arrived.wait(0.5)
@@ -259,7 +314,7 @@ class EvaluatorService(Service):
                               predictions=predictions)
         return save_checkpoint(self._workdir / f"{kind}.pt", module, meta)
 
-    def _evaluate(self, pair: dict[str, _Decoded]) -> dict[str, Any] | None:
+    def _evaluate(self, pair: dict[str, _Decoded], halt: _Halt) -> dict[str, Any] | None:
         began = time.time()
         self.progress_started = began
         self.state = "evaluating"
@@ -274,8 +329,8 @@ class EvaluatorService(Service):
             max_actions=world.max_actions, workers=1, envs_per_worker=self.settings.envs, sample_pictures=0,
             device="cpu",
         )
-        summary = evaluate(spec, stop=self.stop_event)
-        if self.stop_event.is_set() or summary["trials"] < spec.trials:
+        summary = evaluate(spec, stop=halt)
+        if self.stop_event.is_set() or summary["trials"] < spec.trials:  # stopped or given up part way
             return None
         return {
             "success": summary["success_rate"],
@@ -295,6 +350,7 @@ class EvaluatorService(Service):
     # -- the loop --------------------------------------------------------------------------------
     def tick(self) -> bool:
         self.stop_event.wait(0.25)
+        self._give_up_if_overtaken()
         return True
 
     def teardown(self) -> None:
@@ -324,6 +380,7 @@ class EvaluatorService(Service):
             "state": self.state,
             "method": f"{self.explorer} + {self.discriminator}",
             "evaluations": self.evaluations,
+            "evaluations_given_up": self.evaluations_given_up,
             "trials": self.settings.trials,
             "seed": self.settings.seed,
             "interval_s": self.settings.interval,

@@ -104,6 +104,31 @@ def test_a_saved_config_cut_short_is_refused_not_completed_with_defaults(tmp_pat
     assert resolve(parse("--logdir", str(logdir))).config == again.config  # whole again
 
 
+def test_a_saved_config_from_an_older_tandem_takes_the_defaults_of_fields_added_since(tmp_path):
+    import tomli_w
+
+    from common.config.build import FIELDS_ADDED_LATER
+    from common.config.schema import TandemConfig
+
+    logdir = tmp_path / "run"
+    first = resolve(parse("--preset", "smoke", "--set", "seed=4", "--logdir", str(logdir)))
+    path = write_config(first)
+    with open(path, "rb") as handle:
+        data = tomllib.load(handle)
+    for name in FIELDS_ADDED_LATER:  # as an older tandem wrote it
+        section, field_name = name.split(".")
+        del data[section][field_name]
+    path.write_text(tomli_w.dumps(data))
+    again = resolve(parse("--logdir", str(logdir)))
+    assert again.config == first.config and again.config.seed == 4  # the run's own values, the new at defaults
+    assert all(name in again.source for name in FIELDS_ADDED_LATER) and "added to tandem since" in again.source
+    # every name in the list is a field of the schema
+    defaults = TandemConfig()
+    for name in FIELDS_ADDED_LATER:
+        section, field_name = name.split(".")
+        assert hasattr(getattr(defaults, section), field_name), name
+
+
 def test_command_lines(tmp_path):
     plan = resolve(parse("--preset", "smoke", "--actors", "3", "--run", "cmd", "--logdir", str(tmp_path),
                          "--listen", "tcp/127.0.0.1:7555"))

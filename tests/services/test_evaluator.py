@@ -183,6 +183,67 @@ def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, ze
         discriminator_server.close()
 
 
+def sure_of_one_object(seed: int):
+    """A discriminator confident of object 0 on any grid: every episode ends at its first judgement."""
+    _, discriminator = networks(seed)
+    last = [module for module in discriminator.modules() if isinstance(module, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-20.0)
+        last.bias[0] = 20.0
+    return discriminator
+
+
+def test_a_long_evaluation_is_given_up_for_newer_weights_but_never_two_in_a_row(zenoh_router, zenoh_session,
+                                                                                run_keys, learner_session):
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
+    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+    evaluator = None
+
+    def evaluating_newest(discriminator_version: int) -> dict:
+        return watcher.wait_for(lambda f: f["newest_discriminator_version"] == discriminator_version
+                                and f["state"] == "evaluating" and (f["evaluating_for_s"] or 0) > 0, 60)
+
+    try:
+        # An untrained pair rarely stops before the action limit: each of its evaluations is long.
+        evaluator = start_evaluator(zenoh_router.endpoint, run_keys.run, "--set", "evaluator.trials=60",
+                                    "--set", "world.max_actions=2000", "--set", "evaluator.give_up_after=1")
+        explorer, _ = networks(5)
+        publish(explorer_server, explorer, 1)
+        publish(discriminator_server, networks(6)[1], 1)
+        evaluating_newest(1)
+        # Newer weights: the long evaluation is given up, and the newest pair (quick) evaluated.
+        publish(discriminator_server, sure_of_one_object(7), 2)
+        fields = watcher.wait_for(lambda f: f["evaluations"] >= 1, 120)
+        assert fields["evaluations_given_up"] == 1
+        assert (fields["explorer_version"], fields["discriminator_version"]) == (1, 2)
+        assert fields["greedy_actions"] == 1.0  # every trial ended at its first judgement
+        # A finished evaluation lets the next long one be given up again ...
+        publish(discriminator_server, networks(8)[1], 3)
+        evaluating_newest(3)
+        publish(discriminator_server, networks(9)[1], 4)
+        fields = watcher.wait_for(lambda f: f["evaluations_given_up"] >= 2, 60)
+        assert fields["evaluations"] == 1
+        evaluating_newest(4)
+        # ... but not two in a row: v4's evaluation runs on although v5 waits.
+        publish(discriminator_server, sure_of_one_object(10), 5)
+        watcher.wait_for(lambda f: f["newest_discriminator_version"] == 5, 30)
+        time.sleep(3.0)  # three times evaluator.give_up_after
+        fields = watcher.wait_for(lambda f: f["newest_discriminator_version"] == 5, 30)
+        assert fields["evaluations_given_up"] == 2 and fields["evaluations"] == 1 and fields["state"] == "evaluating"
+        assert evaluator.stop() == 0
+        text = evaluator.text()
+        assert text.count("giving up the evaluation of explorer v1 + discriminator v") == 2, text[-3000:]
+        assert "Traceback" not in text
+    finally:
+        if evaluator is not None:
+            evaluator.kill_quietly()
+        watcher.close()
+        explorer_server.close()
+        discriminator_server.close()
+
+
 def test_the_evaluator_judges_with_what_ends_the_actors_episodes():
     from services.evaluator.main import evaluated_methods
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.cli import main as cli_main
 from common.config.schema import WorldConfig
 from common.evaluation.trials import EvalSpec, evaluate
 from common.robot.client import DriverClient
@@ -282,10 +283,22 @@ def test_a_run_refuses_a_driver_of_another_seed_or_object_set(zenoh_router, run_
     (["run", "--bounds", "0,0,70,10"], "bounds must lie within 0..59"),
     (["run", "--discriminator", "cnn"], "--discriminator cnn needs --discriminator-checkpoint"),
 ])
-def test_bad_options_get_a_clear_error_before_anything_starts(args, words):
-    done = subprocess.run([sys.executable, "-m", "common.cli", "robot", *args, "--connect", "tcp/127.0.0.1:1"],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and words in done.stderr, done.stderr + done.stdout
+def test_bad_options_get_a_clear_error_before_anything_starts(args, words, capsys):
+    # `tandem robot`'s main() in this process: the same code, exit status and message as the
+    # command, without an interpreter and torch to start for each case (one case below does).
+    try:
+        code = cli_main(["robot", *args, "--connect", "tcp/127.0.0.1:1"])
+    except SystemExit as exit_:  # argparse's own refusals
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2 and words in err, err
+    assert "Traceback" not in err
+
+
+def test_a_bad_option_of_the_command_itself_exits_2_with_one_line():
+    done = subprocess.run([sys.executable, "-m", "common.cli", "robot", "run", "--bounds", "0,0,70,10", "--connect",
+                           "tcp/127.0.0.1:1"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "bounds must lie within 0..59" in done.stderr, done.stderr + done.stdout
     assert "Traceback" not in done.stderr
 
 
