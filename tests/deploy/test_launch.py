@@ -114,7 +114,7 @@ def _wait(predicate, timeout: float, what: str, run: LauncherRun, logdir: Path):
         value = predicate()
         if value:
             return value
-        time.sleep(1.0)
+        time.sleep(0.25)  # the predicates read what the watcher already holds: cheap
     logs = "\n".join(f"--- {p.name}\n" + tail(p, 15) for p in sorted((logdir / "logs").glob("*.log")))
     pytest.fail(f"{what} did not happen within {timeout:.0f} s (launcher status {run.process.poll()})\n"
                 f"launcher output:\n{run.text()[-4000:]}\n{logs}")
@@ -141,9 +141,11 @@ def test_train_end_to_end_stop_and_resume(tmp_path):
     logdir = (tmp_path / "run").resolve()
     # A short greedy evaluation: the test needs one to happen, and 20 trials of 300 moves at the
     # evaluator's low priority took 73 s of this test's 117; 4 trials of 300 still took 22 s, as
-    # smoke's early pairs are never confident, so the trials are capped at 150 moves.
+    # smoke's early pairs are never confident, so the trials are capped at 150 moves, and the
+    # evaluator runs at normal priority (its low priority has tests of its own).
     argv = ["--preset", "smoke", "--actors", "2", "--run", run_name, "--listen", endpoint, "--logdir", str(logdir),
-            "--set", "evaluator.trials=4", "--set", "evaluator.interval=5", "--set", "world.max_actions=150"]
+            "--set", "evaluator.trials=4", "--set", "evaluator.interval=5", "--set", "world.max_actions=150",
+            "--set", "evaluator.nice=0"]
     keys = Keys(run_name)
 
     # ---- first run: data flows, both learners publish, actors pick the versions up

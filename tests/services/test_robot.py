@@ -82,7 +82,7 @@ def assert_same_trials(robot: list[dict], evaluated: list[dict]) -> None:
         assert mine["yaw_deg"] == pytest.approx(theirs["yaw_deg"])
 
 
-def test_robot_run_against_serve_sim_matches_tandem_eval(zenoh_router, run_keys, tmp_path):
+def test_robot_run_against_serve_sim_matches_tandem_eval(zenoh_router, run_keys, tmp_path, capsys):
     trials = 4
     driver = serve_sim(zenoh_router.endpoint, run_keys.run, "--seed", "0")
     try:
@@ -111,13 +111,14 @@ def test_robot_run_against_serve_sim_matches_tandem_eval(zenoh_router, run_keys,
     grids = np.load(tmp_path / first["grids"])
     assert grids.shape == (first["actions"] + 1, 1, 60, 60)
     assert (tmp_path / "robot-trials" / "trial-0000.png").is_file() and (tmp_path / "robot.png").is_file()
-    classify = subprocess.run([sys.executable, "-m", "common.cli", "classify", "--checkpoint",
-                               str(MODELS / "discriminator.pt"), str(tmp_path / first["grids"]), "--json"],
-                              cwd=REPO_ROOT, capture_output=True, text=True, check=True)
-    assert json.loads(classify.stdout)["predictions"][-1] == first["prediction"]
-    table = subprocess.run([sys.executable, "-m", "common.cli", "table", str(tmp_path / "robot.json")],
-                           cwd=REPO_ROOT, capture_output=True, text=True, check=True)
-    assert "| TANDEM" in table.stdout and f"| {trials} |" in table.stdout
+    # read back by tandem classify and tandem table (their main() here: the commands' own code)
+    capsys.readouterr()
+    assert cli_main(["classify", "--checkpoint", str(MODELS / "discriminator.pt"), str(tmp_path / first["grids"]),
+                     "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["predictions"][-1] == first["prediction"]
+    assert cli_main(["table", str(tmp_path / "robot.json")]) == 0
+    table = capsys.readouterr().out
+    assert "| TANDEM" in table and f"| {trials} |" in table
 
 
 def test_a_sensor_model_of_serve_sim_plays_as_tandem_eval_plays_it(zenoh_router, run_keys, tmp_path):
