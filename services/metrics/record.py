@@ -360,7 +360,9 @@ def greedy_points(scalars: dict[str, list[tuple[float, int, float]]]) -> list[di
             offset = previous
         seconds = raw + offset
         previous = seconds
-        point = {"minutes": seconds / 60.0, "success": success}
+        # TensorBoard keeps float32, so a success of 0.95 comes back as 0.9499999881 and would
+        # not count as reaching 0.95; the evaluator publishes it rounded to 4 places anyway.
+        point = {"minutes": seconds / 60.0, "success": round(success, 4)}
         for name in ("greedy_actions", "explorer_version", "discriminator_version"):
             point[name.replace("greedy_", "")] = by_event[f"evaluator/{name}"].get((wall, step))
         points.append(point)

@@ -193,11 +193,11 @@ def test_evaluations_are_written_once_and_plotted_against_minutes(tmp_path):
     heartbeat(370, 3, 0.8, 360.0, (9, 12))
     # the run resumes: a new evaluator whose clock starts again; minutes go on from 6
     heartbeat(900, 1, 0.92, 60.0, (12, 15))
-    heartbeat(1020, 2, 0.96, 180.0, (15, 18))
+    heartbeat(1020, 2, 0.95, 180.0, (15, 18))  # exactly 0.95 (float32 in TensorBoard) reaches 0.95
     recorder.close()
 
     scalars = read_scalars(tmp_path / "tb")
-    assert values(scalars, "evaluator/greedy_success") == pytest.approx([0.5, 0.85, 0.8, 0.92, 0.96])
+    assert values(scalars, "evaluator/greedy_success") == pytest.approx([0.5, 0.85, 0.8, 0.92, 0.95])
     assert values(scalars, "evaluator/explorer_version") == [3.0, 6.0, 9.0, 12.0, 15.0]
     assert len(scalars["evaluator/0/evaluations"]) == 7  # every heartbeat, as for any service
     points = greedy_points(scalars)
