@@ -163,8 +163,8 @@ def display_floats(value: Any) -> Any:
 
 
 # Fields added to the schema after runs began saving their config.toml, with when. A run's saved
-# file from before lacks them, and is not damaged for that: each takes its default (the behaviour
-# the run had, where the field names a new behaviour), and `tandem train --logdir <run>` says so.
+# file from before lacks them, and is not damaged for that: each takes its default, as a new run
+# would, and `tandem train --logdir <run>` says so in its banner (then saves the file whole).
 # Lacking any other field, a file was cut short (`missing_fields`). Add each new field here.
 FIELDS_ADDED_LATER: dict[str, str] = {
     "evaluator.give_up_after": "2026-12-21",
