@@ -79,6 +79,8 @@ class Explorer(ABC):
         self.num_envs = int(num_envs)
         self.seed = seed
         self.rng = np.random.default_rng(seed)
+        # Episodes given a stream of their own at reset (`reset(index, seed=...)`), by env index.
+        self._episode_rngs: dict[int, np.random.Generator] = {}
 
     @classmethod
     def from_options(cls, num_envs: int, seed: int | None, **_options: Any) -> Explorer:
@@ -87,10 +89,35 @@ class Explorer(ABC):
         explorer; each class takes those it needs, and a rule that needs none ignores them."""
         return cls(num_envs, seed=seed)
 
-    def reset(self, index: int) -> None:
-        """Environment `index` started a new episode."""
+    def reset(self, index: int, seed: int | None = None) -> None:
+        """Environment `index` started a new episode. With `seed`, the episode draws its random
+        moves from a stream of its own: `tandem eval` gives one per trial, so that a trial's random
+        walk is the same whichever discriminator ends the other trials batched beside it, and
+        whenever. Two discriminators driven by `random` or `not-go-back` then meet the same walks
+        (on one shared stream they met the same objects and poses, but other walks). Without
+        `seed`, the explorer's shared stream (the actors' envs, which no one pairs)."""
         if not 0 <= int(index) < self.num_envs:
             raise ValueError(f"index {index} outside [0, {self.num_envs})")
+        if seed is None:
+            self._episode_rngs.pop(int(index), None)
+        else:
+            self._episode_rngs[int(index)] = np.random.default_rng(seed)
+
+    def rng_for(self, index: int) -> np.random.Generator:
+        """The random stream of env `index`'s episode: its own when reset with a seed."""
+        return self._episode_rngs.get(int(index), self.rng)
+
+    def _uniform(self, indices: np.ndarray, width: int) -> np.ndarray:
+        """(B, width) uniform draws in [0, 1), row b from env indices[b]'s stream."""
+        if not self._episode_rngs:
+            return self.rng.random((len(indices), width))
+        return np.stack([self.rng_for(index).random(width) for index in indices]).reshape(len(indices), width)
+
+    def _integers(self, indices: np.ndarray, high: int) -> np.ndarray:
+        """(B,) uniform integers in [0, high), entry b from env indices[b]'s stream."""
+        if not self._episode_rngs:
+            return self.rng.integers(0, high, size=len(indices))
+        return np.array([self.rng_for(index).integers(0, high) for index in indices], dtype=np.int64)
 
     def act(self, grids: np.ndarray, positions: np.ndarray, indices: np.ndarray | None = None) -> np.ndarray:
         grids, positions, indices = _check_inputs(grids, positions, indices, self.num_envs)
@@ -106,14 +133,15 @@ class Explorer(ABC):
         """The moves actually made after the last `act`, when another explorer drove (a teacher
         asked for its move in the states a learning policy visits). Stateless rules ignore it."""
 
-    def _random_among(self, allowed: np.ndarray) -> np.ndarray:
-        """One uniformly random True column per row of (B, 4) `allowed`; rows with none: any move."""
-        keys = self.rng.random(allowed.shape)
+    def _random_among(self, allowed: np.ndarray, indices: np.ndarray) -> np.ndarray:
+        """One uniformly random True column per row of (B, 4) `allowed`, row b for env
+        indices[b]; rows with none: any move."""
+        keys = self._uniform(indices, allowed.shape[1])
         keys[~allowed] = -1.0
         moves = keys.argmax(axis=1)
         none = ~allowed.any(axis=1)
         if none.any():
-            moves[none] = self.rng.integers(0, NUM_MOVES, size=int(none.sum()))
+            moves[none] = self._integers(indices[none], NUM_MOVES)
         return moves
 
     def __repr__(self) -> str:

@@ -145,13 +145,13 @@ class InfoGainExplorer(Explorer):
             best = float(row.max())
             if best > self.POSTERIOR_MIN_GAIN:
                 ties = np.flatnonzero(row >= best - 1e-12)
-                moves[i] = ties[self.rng.integers(len(ties))] if len(ties) > 1 else ties[0]
+                moves[i] = ties[self.rng_for(slot).integers(len(ties))] if len(ties) > 1 else ties[0]
                 continue
             cells, cell_gains = model.informative_cells(slot, self.POSTERIOR_MIN_GAIN)
             move = _first_move_to_best(grids[i, 0], (int(positions[i, 0]), int(positions[i, 1])), cells, cell_gains)
             if move is None:
                 values = neighbour_values(grids[i:i + 1], positions[i:i + 1])
-                move = int(self._random_among(values == UNEXPLORED)[0])
+                move = int(self._random_among(values == UNEXPLORED, indices[i:i + 1])[0])
             moves[i] = move
         self.last_gains = gains
         return moves
@@ -165,15 +165,16 @@ class InfoGainExplorer(Explorer):
         moves = np.empty(len(grids), dtype=np.int64)
         for i in range(len(grids)):
             options = np.flatnonzero(candidate[i])
+            rng = self.rng_for(indices[i])
             if len(options) == 0:
-                moves[i] = self.rng.integers(0, NUM_MOVES)
+                moves[i] = rng.integers(0, NUM_MOVES)
                 continue
             g = gains[i, options]
             finite = np.isfinite(g)
             if len(options) == 1:
                 moves[i] = options[0]
             elif (finite.all() and np.ptp(g) <= 1e-12) or not finite.any():
-                moves[i] = options[self.rng.integers(0, len(options))]
+                moves[i] = options[rng.integers(0, len(options))]
             else:
                 moves[i] = options[int(np.argmax(np.where(finite, g, -np.inf)))]
         return moves

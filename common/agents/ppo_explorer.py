@@ -68,8 +68,8 @@ class PPOExplorer(Explorer):
         return cls(num_envs, seed=seed, module=module, checkpoint=checkpoint, device=device,
                    deterministic=deterministic, escape_loops=escape_loops)
 
-    def reset(self, index: int) -> None:
-        super().reset(index)
+    def reset(self, index: int, seed: int | None = None) -> None:
+        super().reset(index, seed)
         self._seen[int(index)].clear()
         self.loop_escapes[int(index)] = 0
 
@@ -104,7 +104,7 @@ class PPOExplorer(Explorer):
         moves = probs.argmax(axis=1)
         if sample.any():
             cdf = np.cumsum(probs[sample], axis=1)
-            u = self.rng.random(len(cdf)) * cdf[:, -1]
+            u = self._uniform(indices[sample], 1)[:, 0] * cdf[:, -1]
             moves[sample] = np.minimum((u[:, None] >= cdf).sum(axis=1), NUM_MOVES - 1)
         if not self.deterministic:  # a sampled move stands as drawn, as in training
             return moves

@@ -23,7 +23,7 @@ class RandomExplorer(Explorer):
     name = "random"
 
     def _act(self, grids, positions, indices):
-        return self.rng.integers(0, NUM_MOVES, size=len(grids))
+        return self._integers(indices, NUM_MOVES)
 
 
 class NotGoBackExplorer(Explorer):
@@ -36,7 +36,7 @@ class NotGoBackExplorer(Explorer):
 
     def _act(self, grids, positions, indices):
         values = neighbour_values(grids, positions)
-        return self._random_among(values == UNEXPLORED)
+        return self._random_among(values == UNEXPLORED, indices)
 
 
 # ----------------------------------------------------------------------------- edge follower
@@ -90,8 +90,8 @@ class EdgeFollowerExplorer(Explorer):
         self.patience = int(patience)
         self._states = [_EdgeState() for _ in range(self.num_envs)]
 
-    def reset(self, index: int) -> None:
-        super().reset(index)
+    def reset(self, index: int, seed: int | None = None) -> None:
+        super().reset(index, seed)
         self._states[int(index)] = _EdgeState()
 
     def observe(self, moves: np.ndarray, indices: np.ndarray | None = None) -> None:

@@ -81,3 +81,10 @@ def json_record(record: TrialRecord) -> dict:
 def trial_seed(seed: int, trial: int) -> int:
     """The episode seed of trial `trial`: independent of the method, the worker and the order."""
     return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
+
+
+def explorer_trial_seed(seed: int, trial: int) -> int:
+    """The seed of trial `trial`'s random moves (`Explorer.reset(slot, seed=...)`), a stream apart
+    from its episode seed: like it, independent of the method, the worker and the order, so that
+    the same trial under two discriminators is the same walk."""
+    return int(np.random.SeedSequence([seed, trial, 0xE7]).generate_state(1)[0])

@@ -38,7 +38,7 @@ import numpy as np
 
 from common.config.schema import EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig
 from common.evaluation.all_in_one import ALL_IN_ONE, run_chunk as _run_all_in_one_chunk
-from common.evaluation.records import TrialRecord, flip_entry, json_record, pose_entry, trial_seed
+from common.evaluation.records import TrialRecord, explorer_trial_seed, flip_entry, json_record, pose_entry, trial_seed
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
 from common.threads import limit_compute_threads
 
@@ -108,8 +108,9 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
     explorer = make_explorer(
         spec.explorer,
         num_envs,
-        # The explorer's own randomness gets a stream apart from every trial's episode seed.
-        seed=int(np.random.SeedSequence([spec.seed, trial_ids[0], 0xE7]).generate_state(1)[0]),
+        # Each trial's random moves get a stream of their own at its reset (explorer_trial_seed),
+        # apart from its episode seed; this shared one is what they replace.
+        seed=explorer_trial_seed(spec.seed, trial_ids[0]),
         discriminator=discriminator,
         checkpoint=spec.explorer_checkpoint,
         device=spec.device,
@@ -129,7 +130,7 @@ def _run_chunk(spec: EvalSpec, trial_ids: list[int], keep_grids: set[int], stop=
         trial = pending.pop(0)
         slot_trial[slot] = trial
         env.reset(slot, seed=trial_seed(spec.seed, trial))
-        explorer.reset(slot)
+        explorer.reset(slot, seed=explorer_trial_seed(spec.seed, trial))
         judged[slot] = []
         if follows:
             discriminator.start_episode(slot, strip_marker(env.grids[slot]))

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.agents.judging import EpisodeJudge
-from common.evaluation.records import TrialRecord, pose_entry, trial_seed
+from common.evaluation.records import TrialRecord, explorer_trial_seed, pose_entry, trial_seed
 from common.evaluation.trials import EvalSpec
 from common.robot.client import DriverClient, DriverFault, DriverGone
 from common.robot.episode import WALK_MOVES, WALK_START, Bounds, InconsistentReply, RobotEpisode
@@ -169,7 +169,7 @@ class RobotRunner:
 
     def _explore(self, trial: int) -> tuple[float, int, str]:
         episode, judge, discriminator = self.episode, self.judge, self.discriminator
-        self.explorer.reset(0)
+        self.explorer.reset(0, seed=explorer_trial_seed(self.spec.seed, trial))
         self.exploring = True
         if self.follows:
             discriminator.start_episode(0, strip_marker(episode.grid[None])[0])

@@ -13,6 +13,7 @@ import pytest
 
 from common.nets.checkpoint import CheckpointMeta, save_checkpoint
 from common.cli import main as cli_main
+from common.evaluation.records import explorer_trial_seed
 from common.evaluation.trials import EvalSpec, _run_chunk, evaluate, summarize, trial_seed
 from common.nets.networks import build_discriminator, build_explorer
 from common.sim.objects import load_object_set
@@ -104,6 +105,23 @@ def test_trials_are_paired_across_methods():
         (r.object, r.yaw_deg) for r in sorted(b, key=lambda r: r.trial)
     ]
     assert trial_seed(5, 0) != trial_seed(5, 1) and trial_seed(5, 0) != trial_seed(6, 0)
+
+
+@pytest.mark.parametrize("explorer", ["random", "not-go-back"])
+def test_a_trials_random_walk_is_its_own_whatever_runs_beside_it(explorer):
+    """Each trial draws its random moves from a stream of its own (explorer_trial_seed): the same
+    walk alone or batched beside others, so that two discriminators driven by a random explorer
+    meet the same walks. On one shared stream they did not: a trial got whatever draws the
+    trials beside it left, and those depend on when each ends, which is the discriminator's doing."""
+    trials = list(range(6))
+    spec = dict(explorer=explorer, discriminator="icp", trials=len(trials), seed=11, max_actions=60)
+    batched = {r.trial: r for r in _run_chunk(EvalSpec(**spec, envs_per_worker=3), trials, set(trials))}
+    for trial in trials:
+        [alone] = _run_chunk(EvalSpec(**spec, envs_per_worker=1), [trial], {trial})
+        mine = batched[trial]
+        assert (alone.actions, alone.explored, alone.prediction) == (mine.actions, mine.explored, mine.prediction)
+        assert np.array_equal(np.asarray(alone.final_grid), np.asarray(mine.final_grid)), trial
+    assert explorer_trial_seed(11, 0) not in (trial_seed(11, 0), explorer_trial_seed(11, 1), explorer_trial_seed(12, 0))
 
 
 def test_a_sensor_model_changes_the_readings_and_nothing_else_of_a_trial():
