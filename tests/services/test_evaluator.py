@@ -15,6 +15,7 @@ import threading
 import time
 
 import psutil
+import pytest
 import torch
 
 from common.nets.checkpoint import CheckpointMeta, save_checkpoint, state_dict_to_bytes
@@ -42,6 +43,21 @@ def publish(server: WeightsServer, module, version: int, arch: str = "tiny") -> 
                    num_classes=NUM_CLASSES)
 
 
+@pytest.fixture
+def served(zenoh_session, run_keys, learner_session):
+    """(explorer, discriminator) weights servers, each from its learner's pinned session, and a
+    watch on the evaluator's metrics: the learners an evaluator meets in a run."""
+    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
+    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
+    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+    try:
+        yield explorer_server, discriminator_server, watcher
+    finally:
+        watcher.close()
+        explorer_server.close()
+        discriminator_server.close()
+
+
 def start_evaluator(endpoint: str, run: str, *extra: str) -> ServiceProcess:
     return ServiceProcess("evaluator", endpoint, run, "--id", "e1",
                           "--set", f"evaluator.trials={TRIALS}", "--set", "evaluator.interval=0",
@@ -65,11 +81,8 @@ def eval_here(tmp_path, explorer, discriminator) -> dict:
     return evaluate(spec)
 
 
-def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_router, zenoh_session, run_keys,
-                                                             learner_session):
-    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
-    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_router, zenoh_session, run_keys, served):
+    explorer_server, discriminator_server, watcher = served
     started = time.time() - 600.0  # the run began ten minutes ago
     # `tandem record` into a log directory, as `tandem train` runs it
     record_config = build_config("smoke", overrides=[f"transport.router={zenoh_router.endpoint}",
@@ -154,15 +167,10 @@ def test_evaluator_evaluates_newest_weights_like_tandem_eval(tmp_path, zenoh_rou
         stop_record.set()
         if evaluator is not None:
             evaluator.kill_quietly()
-        watcher.close()
-        explorer_server.close()
-        discriminator_server.close()
 
 
-def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, zenoh_session, run_keys, learner_session):
-    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
-    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, run_keys, served):
+    explorer_server, discriminator_server, watcher = served
     evaluator = None
     try:
         # Many long trials: an untrained pair rarely stops before the action limit.
@@ -178,9 +186,6 @@ def test_evaluator_stops_cleanly_in_the_middle_of_an_evaluation(zenoh_router, ze
     finally:
         if evaluator is not None:
             evaluator.kill_quietly()
-        watcher.close()
-        explorer_server.close()
-        discriminator_server.close()
 
 
 def sure_of_one_object(seed: int):
@@ -194,11 +199,8 @@ def sure_of_one_object(seed: int):
     return discriminator
 
 
-def test_a_long_evaluation_is_given_up_for_newer_weights_but_never_two_in_a_row(zenoh_router, zenoh_session,
-                                                                                run_keys, learner_session):
-    explorer_server = WeightsServer(learner_session("explorer"), run_keys, "explorer", "test-learner")
-    discriminator_server = WeightsServer(learner_session("discriminator"), run_keys, "discriminator", "test-learner")
-    watcher = MetricsWatcher(zenoh_session, run_keys, "evaluator")
+def test_a_long_evaluation_is_given_up_for_newer_weights_but_never_two_in_a_row(zenoh_router, run_keys, served):
+    explorer_server, discriminator_server, watcher = served
     evaluator = None
 
     def evaluating_newest(discriminator_version: int) -> dict:
@@ -239,9 +241,6 @@ def test_a_long_evaluation_is_given_up_for_newer_weights_but_never_two_in_a_row(
     finally:
         if evaluator is not None:
             evaluator.kill_quietly()
-        watcher.close()
-        explorer_server.close()
-        discriminator_server.close()
 
 
 def test_the_evaluator_judges_with_what_ends_the_actors_episodes():
