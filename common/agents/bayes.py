@@ -42,7 +42,7 @@ import numpy as np
 from common.agents.bayes_maps import hypothesis_grid, load_maps, unpack_counts
 from common.agents.bayes_refinement import PoseRefinement, Refinement
 from common.agents.contact_geometry import cell_centres
-from common.config.schema import BayesConfig, WorldConfig
+from common.config.schema import BAYES_READINGS, BayesConfig, WorldConfig
 from common.sim.grid import CONTACT, CURRENT, FREE, GRID_SIZE, grid_batch_view
 from common.sim.pose import PoseEstimate
 
@@ -81,7 +81,8 @@ class BayesDiscriminator:
                  mismatch: float | None = None, sensor_noise: float | None = None, cache_dir: Path | None = None,
                  refine_above: float | None = None, refine_cells: int | None = None, refine_rounds: int | None = None,
                  refine_splits: int | None = None, refine_mismatch: float | None = None,
-                 refine_update_rounds: int | None = None, refine_max_leaves: int | None = None):
+                 refine_update_rounds: int | None = None, refine_max_leaves: int | None = None,
+                 readings: str | None = None):
         from common.sim.world import contact_radius  # PyBullet: see common.agents.bayes_maps.load_maps
 
         self.world = world or WorldConfig()
@@ -120,6 +121,11 @@ class BayesDiscriminator:
         self._reads = np.zeros((0, len(cells), 2), dtype=np.int32)  # per slot and cell: contact, free readings
         self._posterior: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per followed slot, until its next reading
         config = BayesConfig()
+        # "grid": a followed slot counts the grid as it stands, as a grid-reading discriminator
+        # sees it: a reading replaces what its cell showed instead of adding to it.
+        self.readings = config.readings if readings is None else str(readings)
+        if self.readings not in BAYES_READINGS:
+            raise ValueError(f"readings must be one of {list(BAYES_READINGS)}, got {self.readings!r}")
         self.refine_above = float(config.refine_above if refine_above is None else refine_above)
         pick = lambda value, default: type(default)(default if value is None else value)  # noqa: E731
         self.refine_cells = pick(refine_cells, config.refine_cells)
@@ -246,7 +252,12 @@ class BayesDiscriminator:
             self._ensure(slot)
             reads = self._reads[slot, row]
             before = self._cell_tables(int(reads[0]), int(reads[1]))[0]
-            reads[0 if contact else 1] += 1
+            if self.readings == "grid":  # the cell now shows this reading alone, as the grid does
+                if reads[0 if contact else 1] == 1 and reads[1 if contact else 0] == 0:
+                    continue  # it showed this already: the grid is as it was
+                reads[:] = (1, 0) if contact else (0, 1)
+            else:
+                reads[0 if contact else 1] += 1
             after = self._cell_tables(int(reads[0]), int(reads[1]))[0]
             self._add_change(self._log[slot], row, after - before)
             self._posterior.pop(slot, None)

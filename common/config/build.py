@@ -168,6 +168,7 @@ def display_floats(value: Any) -> Any:
 # Lacking any other field, a file was cut short (`missing_fields`). Add each new field here.
 FIELDS_ADDED_LATER: dict[str, str] = {
     "evaluator.give_up_after": "2026-12-21",
+    "bayes.readings": "2026-12-22",
 }
 
 

@@ -70,6 +70,9 @@ DISCRIMINATOR_STARTS = ("scratch", "geometry")
 SENSOR_MODELS = ("nominal", "contact-offset", "position-bias", "object-shift", "flips-2pct", "combined", "mixed")
 # ppo.reward values (common.training.actor_core).
 REWARDS = ("confident", "correct")
+# What the `bayes` discriminator counts as evidence: every sensor reading, or the grid as it
+# stands (the last reading of each revealed cell), which is all a grid-reading discriminator has.
+BAYES_READINGS = ("all", "grid")
 
 
 @dataclass
@@ -139,6 +142,10 @@ class BayesConfig:
     mismatch: float = _f(0.002, "model-mismatch floor: chance that a cell's truth differs from a hypothesis's "
                                 "map for reasons it does not know (the pose between subsamples, mesh "
                                 "tessellation); each reading of the cell then flips with the sensor noise")
+    readings: str = _f("all", "what it counts as evidence: 'all' every sensor reading, the re-readings of "
+                              "known cells included (the limit for the readings); 'grid' the grid as it "
+                              "stands, the last reading of each revealed cell (the limit for what a "
+                              "discriminator that reads the grid is given)")
     refine_above: float = _f(0.9, "when an env's object posterior on the grid exceeds this, it is replaced by one "
                                   "refined on continuous poses near the surviving hypotheses (1 never refines)")
     refine_cells: int = _f(16, "refinement: the most probable hypotheses per surviving object whose cells are searched")

@@ -12,7 +12,8 @@ from typing import Any
 
 from common.config.modes import (MAX_ALL_IN_ONE_OBJECTS, actor_explorers, all_in_one, episode_discriminators,
                                  trains_discriminator, trains_explorer)
-from common.config.schema import DISCRIMINATOR_STARTS, REWARDS, SENSOR_MODELS, ConfigError, TandemConfig, field_help
+from common.config.schema import (BAYES_READINGS, DISCRIMINATOR_STARTS, REWARDS, SENSOR_MODELS, ConfigError, TandemConfig,
+                                  field_help)
 from common.registry import architectures_of, fixed_explorers, spoken_list, teachers, template_architectures
 
 GRID_WIRE_BYTES = 60 * 60 + 2  # one grid and its int16 label on the wire, uncompressed
@@ -134,6 +135,8 @@ def validate(config: TandemConfig) -> TandemConfig:
     number("discriminator.batch_size", 1, 1 << 16)
     number("discriminator.epochs_per_iteration", 1)
     number("discriminator.test_fraction", 0, 1, hi_open=True)
+    if config.bayes.readings not in BAYES_READINGS:
+        bad("bayes.readings", config.bayes.readings, f"must be one of {list(BAYES_READINGS)}")
     if config.discriminator.start not in DISCRIMINATOR_STARTS:
         bad("discriminator.start", config.discriminator.start, f"must be one of {list(DISCRIMINATOR_STARTS)}")
     elif (config.discriminator.start == "geometry"

@@ -31,7 +31,8 @@ def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of one evaluation, all but its noise and where it writes: `tandem eval`,
     `tandem sweep noise` and `tandem robot run` share them. Defaults come from common/config/schema.py
     where it has them."""
-    from common.config.schema import BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig, field_help
+    from common.config.schema import (BAYES_READINGS, BayesConfig, EpisodeConfig, EvalConfig, ObjectsConfig, WorldConfig,
+                                      field_help)
     from common.registry import DISCRIMINATORS, spoken_list
 
     world, episode, evaluation = WorldConfig(), EpisodeConfig(), EvalConfig()
@@ -76,6 +77,8 @@ def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bayes: " + bayes_help["mismatch"])
     parser.add_argument("--bayes-refine-above", type=float, default=bayes.refine_above,
                         help="bayes: " + bayes_help["refine_above"])
+    parser.add_argument("--bayes-readings", choices=BAYES_READINGS, default=bayes.readings,
+                        help="bayes: " + bayes_help["readings"])
     parser.add_argument("--bayes-noise", type=float,
                         help="bayes: the flip probability it assumes (default: the evaluation's noise, the true one)")
 
@@ -84,6 +87,10 @@ def bayes_options(args: argparse.Namespace) -> dict:
     options = {"yaws": args.bayes_yaws, "shifts": args.bayes_shifts, "yaw_subsamples": args.bayes_yaw_subsamples,
                "shift_subsamples": args.bayes_shift_subsamples, "mismatch": args.bayes_mismatch,
                "refine_above": args.bayes_refine_above}
+    if args.bayes_readings != "all":
+        # Named only where it is not the default, so that a record says what it always said
+        # unless it was judged on grids alone (records of either kind compare as before).
+        options["readings"] = args.bayes_readings
     if args.bayes_noise is not None:
         if not 0.0 < args.bayes_noise < 0.5:
             raise UsageError("--bayes-noise is a flip probability in (0, 0.5)")

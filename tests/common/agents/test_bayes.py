@@ -19,7 +19,7 @@ from common.agents.info_gain_explorer import InfoGainExplorer
 from common.config.schema import WorldConfig
 from common.evaluation.trials import EvalSpec, _run_chunk
 from common.sim.env import FingerVecEnv
-from common.sim.grid import GRID_SHAPE, UNEXPLORED, strip_marker
+from common.sim.grid import GRID_SHAPE, GRID_SIZE, MOVE_DELTAS, UNEXPLORED, strip_marker
 from common.sim.objects import load_object_set
 
 # One pose per yaw, no shifts, no subsampling: a binary map per hypothesis.
@@ -136,6 +136,41 @@ def test_bare_grids_and_followed_slots_agree_after_the_border_walk(objects, coar
         assert np.allclose(coarse.predict_proba(strip_marker(env.grids)), coarse.episode_proba([0, 1]))
     finally:
         env.close()
+
+
+def test_on_grids_alone_a_followed_slot_is_judged_as_its_grid_stands(objects):
+    """readings="grid" counts what the grid shows, the last reading of each revealed cell: along a
+    real random walk, re-readings and flips included, a followed slot's posterior equals the bare
+    grid's at every step. Counting every reading ("all") it differs once a cell was read again."""
+    world = WorldConfig(sensor_noise=0.05)  # flips often enough that re-readings disagree
+    on_grid = BayesDiscriminator(objects, world, mismatch=0.0, refine_above=1.0, readings="grid", **COARSE)
+    every = BayesDiscriminator(objects, world, mismatch=0.0, refine_above=1.0, **COARSE)
+    env = FingerVecEnv(1, objects, world)
+    rng = np.random.default_rng(3)
+    try:
+        env.reset(0, seed=21)
+        for disc in (on_grid, every):
+            disc.start_episode(0, strip_marker(env.grids[0]))
+        differed = False
+        for _ in range(300):
+            position = env.positions[0].copy()
+            move = int(rng.integers(len(MOVE_DELTAS)))
+            env.step(np.array([move]), np.array([0]))
+            target = position + MOVE_DELTAS[move]
+            if np.all((target >= 0) & (target < GRID_SIZE)):
+                for disc in (on_grid, every):
+                    disc.observe_readings([0], [int(target[0] * GRID_SIZE + target[1])], env.contacts[[0]])
+            bare = on_grid.predict_proba(strip_marker(env.grids[[0]]))
+            assert np.allclose(on_grid.episode_proba([0]), bare, atol=1e-9)
+            differed |= not np.allclose(every.episode_proba([0]), bare, atol=1e-6)
+        assert differed
+    finally:
+        env.close()
+
+
+def test_an_unknown_kind_of_readings_is_refused(objects):
+    with pytest.raises(ValueError, match="readings must be one of"):
+        BayesDiscriminator(objects, WorldConfig(), readings="some", **COARSE)
 
 
 def test_make_discriminator_builds_bayes(objects):
