@@ -241,8 +241,15 @@ def test_a_malformed_command_is_answered_counted_and_survived(zenoh_router, zeno
     driver = serve_sim(zenoh_router.endpoint, run_keys.run)
     try:
         key = run_keys.robot_command("finger")
-        for attachment in (b"", b"not json", b'{"schema":"tandem.robot.MoveCommand","v":1,"sender":"t","seq":0,'
-                                             b'"trial":0,"step":0,"move":7,"target":null}'):
+        # "ready" is printed once the driver has declared its queryables, but the router may not
+        # route to them yet: a query that no queryable received has no reply (and is not counted),
+        # so the first is asked again until the driver answers.
+        deadline = time.monotonic() + 30
+        while not (replies := request(zenoh_session, key, b"", b"", timeout=5)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(replies) == 1 and not replies[0].ok
+        for attachment in (b"not json", b'{"schema":"tandem.robot.MoveCommand","v":1,"sender":"t","seq":0,'
+                                        b'"trial":0,"step":0,"move":7,"target":null}'):
             replies = request(zenoh_session, key, b"", attachment, timeout=5)
             assert len(replies) == 1 and not replies[0].ok
         assert "move must be an integer in [0, 3]" in replies[0].error
