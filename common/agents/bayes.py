@@ -28,7 +28,9 @@ contact map (`common.agents.bayes_maps`: the hypotheses, their maps and the maps
 Every in-grid move reads the sensor (a move into a known cell too), so the readings are more than
 the grid shows: an env slot followed through `start_episode` and `observe_readings` (what
 `common.evaluation.trials` does for a discriminator that has them) gets every reading; `predict_proba`
-on bare grids counts each revealed cell as one reading of what it shows.
+on bare grids counts each revealed cell as one reading of what it shows. With ``readings="grid"`` a
+followed slot counts its grid in that way too (a reading replaces its cell's, as the grid's encoder
+does), which is the posterior of what a grid-reading discriminator is given.
 """
 
 from __future__ import annotations
