@@ -5,8 +5,13 @@ cd "$(dirname "$0")/.."
 bash deploy/setup.sh
 . .venv/bin/activate
 export OMP_NUM_THREADS=1
-# Two workers, each given whole test files (their routers and fixtures are per file): most tests
-# wait on real processes and a router (the robot tests alone kept the two cores 43% busy), and
-# two workers took the suite from 697 s to 445 s (docs/reliability.md). TANDEM_TEST_WORKERS=0
-# runs it in this one process, as before.
-python -m pytest -q --durations=25 -n "${TANDEM_TEST_WORKERS:-2}" --dist loadfile "$@"
+# Two workers, each given whole test files (their routers and fixtures are per file), when the
+# cores are free: most tests wait on real processes and a router (the robot tests alone kept the
+# two cores 43% busy), and two workers took the suite from 697 s to 445 s on a quiet machine
+# (docs/reliability.md). On a busy one they only add load: beside a smoke training run two
+# workers failed two learner tests on their time limits, where one passes. So the suite runs in
+# one process when the last minute's load average is already at the core count.
+# TANDEM_TEST_WORKERS=N chooses (0: this one process).
+workers=${TANDEM_TEST_WORKERS:-$(python -c 'import os; print(2 if os.getloadavg()[0] < (os.cpu_count() or 1) else 0)')}
+echo "test.sh: $workers pytest-xdist workers (0: one process); load average $(cut -d' ' -f1-3 /proc/loadavg 2>/dev/null)"
+python -m pytest -q --durations=25 -n "$workers" --dist loadfile "$@"
