@@ -167,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("--fields", action="store_true", help="list every field with its help")
     config.add_argument("--write-presets", metavar="DIR", help="write every preset in full to DIR/<preset>.toml "
                         "(deploy/configs is made so; a test keeps it so)")
+    config.add_argument("--write-start", metavar="DIR",
+                        help="write the discriminator a fresh run of this config starts from, untrained, as "
+                             "DIR/discriminator.pt (with discriminator.start = 'geometry': the known polygons' "
+                             "templates), to evaluate what the prior alone knows")
     config.set_defaults(handler=cmd_config)
 
     certs = commands.add_parser("certs", help="make a development CA, TLS certificates and passwords for "

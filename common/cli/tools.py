@@ -160,7 +160,28 @@ def cmd_config(args: argparse.Namespace) -> int:
             (folder / f"{name}.toml").write_text(preset_file_text(name))
         print(f"wrote {len(PRESETS)} presets to {folder}/<preset>.toml")
         return 0
-    print(to_toml(build_config(args.preset, args.config, args.set), for_display=True))
+    config = build_config(args.preset, args.config, args.set)
+    if args.write_start:
+        return _write_start(config, Path(args.write_start), args.preset)
+    print(to_toml(config, for_display=True))
+    return 0
+
+
+def _write_start(config, folder: Path, preset: str | None) -> int:
+    """The discriminator a fresh learner of `config` starts from (its first weights, before any
+    grid), saved as a model: what the polygons alone know, with discriminator.start = "geometry"."""
+    from common.nets.checkpoint import CheckpointMeta, save_checkpoint
+    from common.sim.objects import load_object_set
+    from common.training.geometric_prior import build_started_discriminator
+
+    objects = load_object_set(config.objects.set)
+    module = build_started_discriminator(config, objects)
+    meta = CheckpointMeta(kind="discriminator", arch=config.network.discriminator_arch, object_set=objects.spec,
+                          object_fingerprint=objects.fingerprint(), num_classes=objects.num_classes, version=0,
+                          steps=0, extra={"untrained_start": config.discriminator.start, "preset": preset})
+    path = save_checkpoint(folder / "discriminator.pt", module, meta)
+    print(f"{path}: the untrained {config.network.discriminator_arch} discriminator "
+          f"(discriminator.start = {config.discriminator.start!r})")
     return 0
 
 
