@@ -9,7 +9,7 @@ export OMP_NUM_THREADS=1
 # cores are free: most tests wait on real processes and a router (the robot tests alone kept the
 # two cores 43% busy), and two workers took the suite from 697 s to 445 s on a quiet machine
 # (docs/reliability.md). On a busy one they only add load: beside a smoke training run two
-# workers failed two learner tests on their time limits, where one passes. So the suite runs in
+# workers failed two learner tests on their time limits, which pass in one process. So it runs in
 # one process when the last minute's load average is already at the core count.
 # TANDEM_TEST_WORKERS=N chooses (0: this one process).
 workers=${TANDEM_TEST_WORKERS:-$(python -c 'import os; print(2 if os.getloadavg()[0] < (os.cpu_count() or 1) else 0)')}
