@@ -7,8 +7,8 @@ bash deploy/setup.sh
 export OMP_NUM_THREADS=1
 # Two workers, each given whole test files (their routers and fixtures are per file), when the
 # cores are free: most tests wait on real processes and a router (the robot tests alone kept the
-# two cores 43% busy), and two workers took the suite from 697 s to 445 s on a quiet machine
-# (docs/reliability.md). On a busy one they only add load: beside a smoke training run two
+# two cores 43% busy), so two workers take about a third off on a quiet machine
+# (docs/reliability.md has the runs). On a busy one they only add load: beside a smoke training run two
 # workers failed two learner tests on their time limits, which pass in one process. So it runs in
 # one process when the last minute's load average is already at the core count.
 # TANDEM_TEST_WORKERS=N chooses (0: this one process).

@@ -255,9 +255,10 @@ class BayesDiscriminator:
             reads = self._reads[slot, row]
             before = self._cell_tables(int(reads[0]), int(reads[1]))[0]
             if self.readings == "grid":  # the cell now shows this reading alone, as the grid does
-                if reads[0 if contact else 1] == 1 and reads[1 if contact else 0] == 0:
+                shown = (1, 0) if contact else (0, 1)
+                if tuple(reads) == shown:
                     continue  # it showed this already: the grid is as it was
-                reads[:] = (1, 0) if contact else (0, 1)
+                reads[:] = shown
             else:
                 reads[0 if contact else 1] += 1
             after = self._cell_tables(int(reads[0]), int(reads[1]))[0]
