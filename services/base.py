@@ -412,6 +412,13 @@ class LearnerService(Service, ABC):
             self.learner.bump_version()
         version = self.learner.version
         data = state_dict_to_bytes(self.learner.module)
+        # Recorded before it goes out: a SIGKILL between the two then costs a version number that
+        # no weights had, never a number that two sets of weights share. (Recorded after, a kill
+        # in between let the next run publish other weights under a version actors had seen.)
+        try:
+            write_json_atomically(self.version_path, {"version": version, "time": time.time()})
+        except OSError as error:
+            log.warning("cannot record the published version in %s: %s", self.version_path, error)
         self.weights.publish(data, version=version, arch=self.learner.arch, object_set=self.object_set.spec,
                              num_classes=self.object_set.num_classes)
         self._good_weights = data
@@ -419,10 +426,6 @@ class LearnerService(Service, ABC):
         self.published += 1
         self.published_version = version
         self.last_publish_time = time.time()
-        try:
-            write_json_atomically(self.version_path, {"version": version, "time": self.last_publish_time})
-        except OSError as error:
-            log.warning("cannot record the published version in %s: %s", self.version_path, error)
         self.on_published(version)
         self.publish_seconds += time.perf_counter() - started
         log.log(self.publish_log_level, "published %s v%d", self.kind, version)
